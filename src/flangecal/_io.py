@@ -1,0 +1,181 @@
+"""Small I/O helpers shared by every reader and writer: YAML/CSV loading with clear errors,
+finite-number checks, and atomic writes (never a half-written output)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+import yaml
+
+from .errors import InputError
+
+
+def _opencv_yaml_loader() -> type:
+    """A SafeLoader that also reads OpenCV FileStorage files (``%YAML:1.0`` / ``!!opencv-matrix``)."""
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    def construct_opencv_matrix(loader: yaml.SafeLoader, node: yaml.Node) -> dict:
+        mapping = loader.construct_mapping(node, deep=True)
+        mapping["__opencv_matrix__"] = True
+        return mapping
+
+    Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", construct_opencv_matrix)
+    Loader.add_constructor("tag:yaml.org,2002:opencv-nd-matrix", construct_opencv_matrix)
+    return Loader
+
+
+_LOADER = _opencv_yaml_loader()
+
+
+def read_text(path: str | os.PathLike, what: str) -> str:
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{what} file '{p}' does not exist.")
+    if p.is_dir():
+        raise InputError(f"{what} file '{p}' is a directory, expected a file.")
+    try:
+        return p.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise InputError(f"{what} file '{p}' is not UTF-8 text.") from None
+    except OSError as exc:
+        raise InputError(f"{what} file '{p}' cannot be read: {exc.strerror}.") from None
+
+
+def load_yaml(path: str | os.PathLike, what: str) -> dict:
+    """Read a YAML mapping; OpenCV's ``%YAML:1.0`` header and ``!!opencv-matrix`` tags are accepted."""
+    text = read_text(path, what)
+    lines = text.splitlines()
+    # OpenCV 4 writes "%YAML:1.0", which PyYAML rejects; OpenCV 5 writes "%YAML 1.2".
+    if lines and lines[0].startswith("%YAML"):
+        lines = lines[1:]
+    text = "\n".join(lines)
+    try:
+        data = yaml.load(text, Loader=_LOADER)  # noqa: S506 - SafeLoader subclass
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or "invalid syntax"
+        raise InputError(f"{what} file '{path}' is not valid YAML{where}: {problem}.") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{what} file '{path}' must contain a YAML mapping, found {type(data).__name__}.")
+    return data
+
+
+def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[tuple[int, dict]]]:
+    """Read a CSV with a header; ``#`` comment lines and blank lines are skipped.
+
+    Returns the header and ``(line_number, row_dict)`` pairs (1-based line numbers, for messages).
+    """
+    text = read_text(path, what)
+    numbered = [(i + 1, line) for i, line in enumerate(text.splitlines())
+                if line.strip() and not line.lstrip().startswith("#")]
+    if not numbered:
+        raise InputError(f"{what} file '{path}' is empty, expected a header line and rows.")
+    reader = csv.reader([line for _, line in numbered])
+    rows = list(reader)
+    header = [h.strip() for h in rows[0]]
+    if len(set(header)) != len(header):
+        raise InputError(f"{what} file '{path}' line {numbered[0][0]}: duplicate column names in the header.")
+    out = []
+    for (lineno, _), values in zip(numbered[1:], rows[1:]):
+        if len(values) != len(header):
+            raise InputError(
+                f"{what} file '{path}' line {lineno}: {len(values)} fields, expected {len(header)} "
+                f"as in the header.")
+        out.append((lineno, {h: v.strip() for h, v in zip(header, values)}))
+    return header, out
+
+
+def parse_float(value: Any, where: str, field: str) -> float:
+    """A finite float, or an InputError naming ``where`` and ``field``."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: field '{field}' is '{value}', expected a number.") from None
+    if not math.isfinite(x):
+        raise InputError(f"{where}: field '{field}' is {value}, expected a finite number.")
+    return x
+
+
+def finite_array(value: Any, where: str, field: str, shape: tuple | None = None) -> np.ndarray:
+    """A float64 array of the given shape (None entries = any size) with only finite values."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: field '{field}' must be numeric.") from None
+    if shape is not None:
+        ok = arr.ndim == len(shape) and all(s is None or s == a for s, a in zip(shape, arr.shape))
+        if not ok:
+            want = "×".join("N" if s is None else str(s) for s in shape)
+            raise InputError(f"{where}: field '{field}' has shape {arr.shape}, expected {want}.")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{where}: field '{field}' contains NaN or infinite values.")
+    return arr
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write a file atomically: a temporary file beside it, then a rename."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=str(p.parent))
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Convert numpy arrays/scalars (recursively) to plain lists and floats for JSON/YAML."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def dumps_json(obj: Any) -> str:
+    return json.dumps(to_jsonable(obj), indent=2) + "\n"
+
+
+def write_csv(path: str | os.PathLike, header: list[str], rows: Iterable[Iterable[Any]]) -> None:
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow([f"{v:.9g}" if isinstance(v, float) else v for v in r])
+    atomic_write_text(path, buf.getvalue())

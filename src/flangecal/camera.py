@@ -1,0 +1,239 @@
+"""Camera intrinsics and OpenCV's lens-distortion model: projection, undistortion, readers.
+
+Convention
+----------
+OpenCV pinhole camera: x right, y down, z forward; pixel coordinates with the centre of the
+top-left pixel at (0, 0). "Normalised" coordinates are ``(X/Z, Y/Z)`` of the ideal pinhole, before
+distortion. Distortion is OpenCV's model with 4, 5, 8, 12 or 14 coefficients
+``k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4 [tx ty]]]]`` (tilt angles in radians), implemented here in
+float64 and checked against ``cv2.projectPoints``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._io import finite_array, load_yaml
+from .errors import InputError
+
+VALID_DIST_COUNTS = (0, 4, 5, 8, 12, 14)
+
+
+def _tilt_matrix(tau_x: float, tau_y: float) -> np.ndarray:
+    """OpenCV's tilted-sensor projection matrix (``computeTiltProjectionMatrix``)."""
+    cx, sx = np.cos(tau_x), np.sin(tau_x)
+    cy, sy = np.cos(tau_y), np.sin(tau_y)
+    rot_x = np.array([[1, 0, 0], [0, cx, sx], [0, -sx, cx]])
+    rot_y = np.array([[cy, 0, -sy], [0, 1, 0], [sy, 0, cy]])
+    rot_xy = rot_y @ rot_x
+    proj_z = np.array([[rot_xy[2, 2], 0, -rot_xy[0, 2]], [0, rot_xy[2, 2], -rot_xy[1, 2]], [0, 0, 1]])
+    return proj_z @ rot_xy
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Intrinsics ``K`` (3, 3), distortion coefficients (n,), and image size in pixels.
+
+    Parameters
+    ----------
+    K : ndarray, shape (3, 3)
+        Camera matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` in pixels.
+    dist : ndarray, shape (n,)
+        OpenCV distortion coefficients, n in {0, 4, 5, 8, 12, 14}.
+    width, height : int
+        Image size in pixels.
+    """
+
+    K: np.ndarray
+    dist: np.ndarray
+    width: int
+    height: int
+    source: str = field(default="", compare=False)
+
+    def __post_init__(self) -> None:
+        K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
+        d = np.asarray(self.dist, dtype=np.float64).reshape(-1)
+        if d.size not in VALID_DIST_COUNTS:
+            raise InputError(f"camera{self._where()}: {d.size} distortion coefficients, expected "
+                             f"4, 5, 8, 12 or 14 (OpenCV's model).")
+        if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-9 or np.any(K[1:, 0] != 0):
+            raise InputError(f"camera{self._where()}: camera_matrix must be [[fx, s, cx], "
+                             f"[0, fy, cy], [0, 0, 1]] with fx, fy > 0.")
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise InputError(f"camera{self._where()}: image_width and image_height must be positive.")
+        full = np.zeros(14)
+        full[: d.size] = d
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "dist", d)
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        object.__setattr__(self, "_dist14", full)
+        object.__setattr__(self, "_tilt", _tilt_matrix(full[12], full[13]) if d.size == 14 else None)
+
+    def _where(self) -> str:
+        return f" '{self.source}'" if self.source else ""
+
+    # ----------------------------------------------------------------------------------------
+    @property
+    def has_distortion(self) -> bool:
+        return bool(np.any(self.dist != 0))
+
+    def distort(self, xn) -> np.ndarray:
+        """Pixels (N, 2) of normalised pinhole coordinates ``xn`` (N, 2), distortion applied."""
+        xn = np.asarray(xn, dtype=np.float64).reshape(-1, 2)
+        k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = self._dist14[:12]
+        x, y = xn[:, 0], xn[:, 1]
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        r6 = r4 * r2
+        radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
+        if self._tilt is not None:
+            v = np.stack([xd, yd, np.ones_like(xd)], axis=1) @ self._tilt.T
+            xd, yd = v[:, 0] / v[:, 2], v[:, 1] / v[:, 2]
+        K = self.K
+        return np.stack([K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=1)
+
+    def distort_jacobian(self, xn, h: float = 1e-7) -> np.ndarray:
+        """d(pixel)/d(normalised), shape (N, 2, 2), by central differences (the model is smooth)."""
+        xn = np.asarray(xn, dtype=np.float64).reshape(-1, 2)
+        J = np.empty((xn.shape[0], 2, 2))
+        for j in range(2):
+            e = np.zeros(2)
+            e[j] = h
+            J[:, :, j] = (self.distort(xn + e) - self.distort(xn - e)) / (2 * h)
+        return J
+
+    def pinhole_normalize(self, px) -> np.ndarray:
+        """``K⁻¹`` applied to pixels (no distortion removed)."""
+        px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+        K = self.K
+        y = (px[:, 1] - K[1, 2]) / K[1, 1]
+        x = (px[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+        return np.stack([x, y], axis=1)
+
+    def undistort(self, px, tol_px: float = 1e-9, max_iter: int = 30) -> np.ndarray:
+        """Normalised pinhole coordinates (N, 2) of distorted pixels ``px`` (N, 2).
+
+        Newton's method on the forward model, to ``tol_px`` pixels; points where it does not
+        converge (far outside the calibrated field) are NaN.
+        """
+        px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+        xn = self.pinhole_normalize(px)
+        if not self.has_distortion:
+            return xn
+        active = np.ones(len(xn), dtype=bool)
+        for _ in range(max_iter):
+            idx = np.nonzero(active)[0]
+            if idx.size == 0:
+                break
+            r = self.distort(xn[idx]) - px[idx]
+            J = self.distort_jacobian(xn[idx])
+            step = np.linalg.solve(J, r[:, :, None])[:, :, 0]
+            xn[idx] -= step
+            done = np.abs(r).max(axis=1) < tol_px
+            active[idx[done]] = False
+        bad = np.abs(self.distort(xn) - px).max(axis=1) > 1e-6
+        xn[bad] = np.nan
+        return xn
+
+    def project(self, P_cam) -> np.ndarray:
+        """Pixels (N, 2) of camera-frame points ``P_cam`` (N, 3), mm; points behind are NaN."""
+        P = np.asarray(P_cam, dtype=np.float64).reshape(-1, 3)
+        z = P[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = P[:, :2] / z[:, None]
+        xn[z <= 0] = np.nan
+        return self.distort(xn)
+
+    def ray(self, px) -> np.ndarray:
+        """Unit viewing rays (N, 3) in the camera frame through pixels ``px`` (N, 2)."""
+        xn = self.undistort(px)
+        v = np.column_stack([xn, np.ones(len(xn))])
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    def check_image_size(self, shape, image_name: str) -> None:
+        """Raise if an image of numpy ``shape`` does not match the intrinsics."""
+        h, w = shape[:2]
+        if (w, h) != (self.width, self.height):
+            raise InputError(f"image '{image_name}' is {w}×{h} px but the camera intrinsics"
+                             f"{self._where()} are for {self.width}×{self.height} px.")
+
+    # ----------------------------------------------------------------------------------------
+    def to_opencv_yaml(self) -> str:
+        """OpenCV FileStorage YAML text (``%YAML:1.0``), as ``cv2.FileStorage`` writes it."""
+        def mat(name: str, M: np.ndarray) -> str:
+            M = np.atleast_2d(M)
+            data = ", ".join(f"{v:.17g}" for v in M.reshape(-1))
+            return (f"{name}: !!opencv-matrix\n   rows: {M.shape[0]}\n   cols: {M.shape[1]}\n"
+                    f"   dt: d\n   data: [ {data} ]\n")
+        return ("%YAML:1.0\n---\n" + f"image_width: {self.width}\nimage_height: {self.height}\n"
+                + mat("camera_matrix", self.K) + mat("distortion_coefficients", self.dist[None, :]))
+
+
+# --------------------------------------------------------------------------------------------
+def _matrix_field(doc: dict, key: str, where: str) -> np.ndarray:
+    node = doc[key]
+    if isinstance(node, dict):
+        if "data" not in node:
+            raise InputError(f"{where}: field '{key}' has no 'data' list.")
+        data = finite_array(node["data"], where, f"{key}.data")
+        rows, cols = node.get("rows"), node.get("cols")
+        if rows is not None and cols is not None:
+            if int(rows) * int(cols) != data.size:
+                raise InputError(f"{where}: field '{key}' declares {rows}×{cols} but holds "
+                                 f"{data.size} values.")
+            return data.reshape(int(rows), int(cols))
+        return data
+    return finite_array(node, where, key)
+
+
+def _first_key(doc: dict, keys: tuple[str, ...]) -> str | None:
+    for k in keys:
+        if k in doc:
+            return k
+    return None
+
+
+def read_camera(path: str | os.PathLike) -> CameraModel:
+    """Read intrinsics: OpenCV FileStorage YAML (``%YAML:1.0`` or ``%YAML 1.2``) or ROS camera_info.
+
+    Accepted keys: ``camera_matrix`` (or ``K``/``k``), ``distortion_coefficients`` (or
+    ``dist_coeffs``, ``D``/``d``), ``image_width``/``image_height`` (or ``width``/``height``).
+    """
+    where = f"camera file '{path}'"
+    doc = load_yaml(path, "camera")
+    kkey = _first_key(doc, ("camera_matrix", "K", "k"))
+    if kkey is None:
+        raise InputError(f"{where}: missing field 'camera_matrix' (3×3 intrinsics).")
+    K = _matrix_field(doc, kkey, where)
+    if K.size != 9:
+        raise InputError(f"{where}: field '{kkey}' has {K.size} values, expected 9 (3×3).")
+    dkey = _first_key(doc, ("distortion_coefficients", "dist_coeffs", "D", "d"))
+    if dkey is None:
+        raise InputError(f"{where}: missing field 'distortion_coefficients' (OpenCV model, "
+                         f"4, 5, 8, 12 or 14 values).")
+    dist = _matrix_field(doc, dkey, where).reshape(-1)
+    model = doc.get("distortion_model")
+    if model is not None and model not in ("plumb_bob", "rational_polynomial"):
+        raise InputError(f"{where}: distortion_model '{model}' is not supported, expected "
+                         f"plumb_bob or rational_polynomial (OpenCV's model).")
+    if dist.size not in VALID_DIST_COUNTS:
+        raise InputError(f"{where}: field '{dkey}' has {dist.size} values, expected 4, 5, 8, 12 "
+                         f"or 14 (OpenCV's distortion model).")
+    size = []
+    for keys in (("image_width", "width"), ("image_height", "height")):
+        k = _first_key(doc, keys)
+        if k is None:
+            raise InputError(f"{where}: missing field '{keys[0]}' (pixels).")
+        v = doc[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v <= 0 or v != int(v):
+            raise InputError(f"{where}: field '{k}' is {v!r}, expected a positive whole number.")
+        size.append(int(v))
+    if dist.size == 0:
+        dist = np.zeros(5)
+    return CameraModel(K.reshape(3, 3), dist, size[0], size[1], source=str(path))

@@ -1,0 +1,31 @@
+"""One exception family for every failure a user can cause or fix.
+
+The CLI turns a :class:`FlangecalError` into one sentence on stderr and a non-zero exit status;
+any other exception is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+
+class FlangecalError(Exception):
+    """Base class: a known failure, reported to the user as one clear sentence."""
+
+    exit_code = 2
+
+
+class InputError(FlangecalError, ValueError):
+    """A file, field or argument is missing or malformed (names the file, field and expectation)."""
+
+    exit_code = 2
+
+
+class DetectionError(FlangecalError):
+    """The flange (or part of it) could not be found in an image."""
+
+    exit_code = 3
+
+
+class DegenerateError(FlangecalError, ValueError):
+    """The data cannot determine the requested quantity (too little or degenerate motion, ...)."""
+
+    exit_code = 4

@@ -1,0 +1,1 @@
+"""Geometry: rigid transforms, conics, circle poses, 3-D circles, averaging."""
