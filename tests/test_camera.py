@@ -1,0 +1,116 @@
+"""Camera model vs cv2.projectPoints for every coefficient count; readers for both formats."""
+
+import cv2
+import numpy as np
+import pytest
+
+from flangecal.camera import CameraModel, read_camera
+from flangecal.errors import InputError
+
+K = np.array([[1800.0, 0.0, 643.2], [0.0, 1795.0, 478.9], [0.0, 0.0, 1.0]])
+
+
+@pytest.mark.parametrize("n", [4, 5, 8, 12, 14])
+def test_projection_matches_opencv(n):
+    rng = np.random.default_rng(n)
+    dist = rng.normal(scale=0.03, size=n)
+    if n >= 8:
+        dist[5:8] *= 0.2
+    cam = CameraModel(K, dist, 1280, 960)
+    P = np.column_stack([rng.uniform(-150, 150, (200, 2)), rng.uniform(280, 600, 200)])
+    ref, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), K, dist)
+    np.testing.assert_allclose(cam.project(P), ref[:, 0], atol=1e-9)
+
+
+@pytest.mark.parametrize("n", [5, 8, 14])
+def test_undistort_inverts_distort(n):
+    rng = np.random.default_rng(10 + n)
+    dist = rng.normal(scale=0.03, size=n)
+    cam = CameraModel(K, dist, 1280, 960)
+    xn = rng.uniform(-0.35, 0.35, (500, 2))
+    px = cam.distort(xn)
+    np.testing.assert_allclose(cam.undistort(px), xn, atol=1e-11)
+    J = cam.distort_jacobian(xn[:3])
+    h = 1e-6
+    num = (cam.distort(xn[:3] + [h, 0]) - cam.distort(xn[:3] - [h, 0])) / (2 * h)
+    np.testing.assert_allclose(J[:, :, 0], num, rtol=1e-6)
+
+
+def test_undistort_matches_opencv():
+    dist = np.array([-0.15, 0.08, 0.001, -0.0008, -0.01])
+    cam = CameraModel(K, dist, 1280, 960)
+    px = np.random.default_rng(1).uniform([0, 0], [1280, 960], (100, 2))
+    ref = cv2.undistortPoints(px.reshape(-1, 1, 2), K, dist,
+                              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14))
+    np.testing.assert_allclose(cam.undistort(px), ref[:, 0], atol=1e-8)
+
+
+def test_opencv_filestorage_round_trip(tmp_path):
+    dist = np.array([-0.12, 0.05, 0.0005, -0.0003, 0.002])
+    path = tmp_path / "cam.yaml"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", 1280)
+    fs.write("image_height", 960)
+    fs.write("camera_matrix", K)
+    fs.write("distortion_coefficients", dist.reshape(1, -1))
+    fs.release()
+    cam = read_camera(path)
+    np.testing.assert_allclose(cam.K, K)
+    np.testing.assert_allclose(cam.dist, dist)
+    assert (cam.width, cam.height) == (1280, 960)
+    # our writer produces the OpenCV 4 header, which both we and cv2 read
+    path2 = tmp_path / "cam2.yaml"
+    path2.write_text(cam.to_opencv_yaml())
+    assert path2.read_text().startswith("%YAML:1.0")
+    np.testing.assert_allclose(read_camera(path2).dist, dist)
+    fs = cv2.FileStorage(str(path2), cv2.FILE_STORAGE_READ)
+    np.testing.assert_allclose(fs.getNode("camera_matrix").mat(), K)
+
+
+def test_dist_coeffs_alias_and_ros_camera_info(tmp_path):
+    p = tmp_path / "ros.yaml"
+    p.write_text(
+        "image_width: 1024\nimage_height: 768\ncamera_name: cam\n"
+        "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [1500, 0, 512, 0, 1500, 384, 0, 0, 1]\n"
+        "distortion_model: rational_polynomial\n"
+        "distortion_coefficients:\n  rows: 1\n  cols: 8\n  data: [-0.1, 0.01, 0, 0, 0, 0.01, 0, 0]\n")
+    cam = read_camera(p)
+    assert cam.dist.size == 8 and cam.width == 1024
+    p2 = tmp_path / "alias.yaml"
+    p2.write_text("%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n"
+                  "camera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n"
+                  "   data: [ 800., 0., 320., 0., 800., 240., 0., 0., 1. ]\n"
+                  "dist_coeffs: !!opencv-matrix\n   rows: 1\n   cols: 4\n   dt: d\n"
+                  "   data: [ 0.1, 0., 0., 0. ]\n")
+    assert read_camera(p2).dist.tolist() == [0.1, 0, 0, 0]
+
+
+@pytest.mark.parametrize("text, match", [
+    ("image_width: 10\nimage_height: 10\n", "camera_matrix"),
+    ("camera_matrix: [1, 0, 0, 0, 1, 0, 0, 0, 1]\ndistortion_coefficients: [0, 0, 0]\n"
+     "image_width: 10\nimage_height: 10\n", "4, 5, 8, 12 or 14"),
+    ("camera_matrix: [1, 0, 0, 0, 1, 0, 0, 0, 1]\ndistortion_coefficients: [0, 0, 0, .nan]\n"
+     "image_width: 10\nimage_height: 10\n", "NaN"),
+    ("camera_matrix: [1, 0, 0, 0, 1, 0, 0, 0, 1]\ndistortion_coefficients: [0, 0, 0, 0]\n"
+     "image_height: 10\n", "image_width"),
+    ("camera_matrix: [1, 0, 0\n", "not valid YAML"),
+    ("- 1\n- 2\n", "mapping"),
+])
+def test_bad_camera_files(tmp_path, text, match):
+    p = tmp_path / "bad.yaml"
+    p.write_text(text)
+    with pytest.raises(InputError, match=match) as exc:
+        read_camera(p)
+    assert "bad.yaml" in str(exc.value)
+
+
+def test_missing_camera_file(tmp_path):
+    with pytest.raises(InputError, match="does not exist"):
+        read_camera(tmp_path / "nope.yaml")
+
+
+def test_image_size_check():
+    cam = CameraModel(K, np.zeros(5), 1280, 960)
+    cam.check_image_size((960, 1280, 3), "a.png")
+    with pytest.raises(InputError, match="1024×768"):
+        cam.check_image_size((768, 1024), "a.png")
