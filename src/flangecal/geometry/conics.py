@@ -1,0 +1,543 @@
+"""Conics: ellipse fitting (algebraic and robust geometric), distances, and circle images.
+
+Convention
+----------
+A conic is a symmetric 3×3 matrix ``C`` with ``[x y 1] C [x y 1]ᵀ = 0``. Every conic returned by
+this module is scale-normalised to ``‖C‖_F = 1`` with the sign chosen so that, for an ellipse,
+points **inside** give a negative value (equivalently: the upper-left 2×2 block is positive
+definite). The coordinates are whatever the caller uses; the vision code uses **normalised camera
+coordinates** (undistorted pixels with ``K⁻¹`` applied, the image plane z = 1), in which the image
+of a circle of the flange is ``conic_of_circle(flange2cam, center_xy, radius)``.
+
+An ellipse in parameter form is ``(cx, cy, a, b, theta)``: centre, semi-axes and the angle (rad)
+of the ``a`` axis from +x. The canonical form has ``a >= b > 0`` and ``theta`` in ``[0, π)``.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..errors import DegenerateError, InputError
+
+logger = logging.getLogger(__name__)
+
+#: losses accepted by :func:`refine_conic` (scipy.optimize.least_squares names)
+LOSSES = ("linear", "huber", "soft_l1", "cauchy", "arctan")
+
+# Consistency factor of the median absolute deviation for a normal distribution.
+_MAD_TO_SIGMA = 1.482602218505602
+
+
+# --------------------------------------------------------------------------------------------
+# basic conic algebra
+def normalize_conic(C) -> np.ndarray:
+    """Scale a conic to ``‖C‖_F = 1`` with the module's sign (upper-left block of positive trace).
+
+    Parameters
+    ----------
+    C : array_like, shape (3, 3)
+        A conic matrix (symmetrised on the way).
+
+    Returns
+    -------
+    C : ndarray, shape (3, 3)
+        For an ellipse, interior points give negative values.
+    """
+    C = np.asarray(C, dtype=np.float64)
+    if C.shape != (3, 3):
+        raise InputError(f"conic has shape {C.shape}, expected (3, 3).")
+    if not np.all(np.isfinite(C)):
+        raise InputError("conic contains NaN or infinite values.")
+    C = 0.5 * (C + C.T)
+    n = np.linalg.norm(C)
+    if n == 0.0:
+        raise DegenerateError("the conic matrix is zero.")
+    C = C / n
+    if np.trace(C[:2, :2]) < 0:
+        C = -C
+    return C
+
+
+def is_ellipse(C, rtol: float = 1e-12) -> bool:
+    """True if ``C`` is a real, non-degenerate ellipse (any scale or sign)."""
+    C = normalize_conic(C)
+    A = C[:2, :2]
+    return bool(np.linalg.det(A) > rtol and np.linalg.det(C) < -rtol * 1e-3)
+
+
+def transform_conic(C, H) -> np.ndarray:
+    """The conic ``C`` after the point mapping ``x' ~ H x``: ``C' = H⁻ᵀ C H⁻¹`` (normalised).
+
+    Parameters
+    ----------
+    C : array_like, shape (3, 3)
+        Conic in the source coordinates.
+    H : array_like, shape (3, 3)
+        Invertible homography from source to destination homogeneous coordinates.
+
+    Returns
+    -------
+    C_dst : ndarray, shape (3, 3)
+    """
+    H = np.asarray(H, dtype=np.float64)
+    if H.shape != (3, 3):
+        raise InputError(f"homography has shape {H.shape}, expected (3, 3).")
+    Hinv = np.linalg.inv(H)
+    C = np.asarray(C, dtype=np.float64)
+    # Keep the sign of the quadratic form (a positive scale), then normalise.
+    C_dst = Hinv.T @ C @ Hinv
+    n = np.linalg.norm(C_dst)
+    if not np.isfinite(n) or n == 0.0:
+        raise DegenerateError("the transformed conic is degenerate (singular homography?).")
+    return C_dst / n
+
+
+def conic_from_ellipse(cx: float, cy: float, a: float, b: float, theta: float) -> np.ndarray:
+    """Conic matrix of the ellipse with centre ``(cx, cy)``, semi-axes ``a, b``, angle ``theta``.
+
+    Parameters
+    ----------
+    cx, cy : float
+        Centre.
+    a, b : float
+        Semi-axes (> 0), ``a`` along the direction ``theta`` (rad from +x).
+    theta : float
+        Orientation in radians.
+
+    Returns
+    -------
+    C : ndarray, shape (3, 3)
+        Normalised, interior negative (module convention).
+    """
+    if not (np.isfinite([cx, cy, a, b, theta]).all() and a > 0 and b > 0):
+        raise InputError(f"ellipse ({cx}, {cy}, {a}, {b}, {theta}) must be finite with a, b > 0.")
+    c, s = np.cos(theta), np.sin(theta)
+    # local frame: x' = Rᵀ (x - c); x'²/a² + y'²/b² - 1 = 0
+    ellipse2world = np.array([[c, -s, cx], [s, c, cy], [0.0, 0.0, 1.0]])
+    C_local = np.diag([1.0 / a ** 2, 1.0 / b ** 2, -1.0])
+    world2ellipse = np.linalg.inv(ellipse2world)
+    return normalize_conic(world2ellipse.T @ C_local @ world2ellipse)
+
+
+def ellipse_from_conic(C) -> tuple[float, float, float, float, float]:
+    """Centre, semi-axes and orientation of an ellipse conic.
+
+    Parameters
+    ----------
+    C : array_like, shape (3, 3)
+        Ellipse conic, any scale and sign.
+
+    Returns
+    -------
+    cx, cy, a, b, theta : float
+        Canonical: ``a >= b > 0``, ``theta`` (rad) in ``[0, π)`` is the direction of ``a``.
+
+    Raises
+    ------
+    DegenerateError
+        If ``C`` is not a real ellipse (hyperbola, parabola, imaginary or degenerate conic).
+    """
+    C = normalize_conic(C)
+    A = C[:2, :2]
+    g = C[:2, 2]
+    detA = np.linalg.det(A)
+    if not detA > 0:
+        raise DegenerateError(f"the conic is not an ellipse (det of the quadratic part "
+                              f"{detA:.3g} <= 0).")
+    center = -np.linalg.solve(A, g)
+    value_at_center = C[2, 2] + g @ center
+    if not value_at_center < 0:
+        raise DegenerateError("the conic is an imaginary or point ellipse (no real points).")
+    evals, evecs = np.linalg.eigh(A)  # ascending: evals[0] belongs to the major axis
+    a = float(np.sqrt(-value_at_center / evals[0]))
+    b = float(np.sqrt(-value_at_center / evals[1]))
+    theta = float(np.arctan2(evecs[1, 0], evecs[0, 0]) % np.pi)
+    if theta >= np.pi:  # float rounding of the modulo
+        theta = 0.0
+    return float(center[0]), float(center[1]), a, max(min(b, a), 0.0), theta
+
+
+def conic_value(C, points) -> np.ndarray:
+    """``[x y 1] C [x y 1]ᵀ`` for each point (N, 2) → (N,)."""
+    C = np.asarray(C, dtype=np.float64)
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    Ph = np.column_stack([P, np.ones(len(P))])
+    return np.einsum("ni,ij,nj->n", Ph, C, Ph)
+
+
+def sampson_distance(C, points) -> np.ndarray:
+    """Signed first-order geometric distance of points to a conic.
+
+    ``d = Q(p) / ‖∇Q(p)‖`` with ``Q(p) = [p 1] C [p 1]ᵀ``; exact to first order in the distance,
+    independent of the scale of ``C``.
+
+    Parameters
+    ----------
+    C : array_like, shape (3, 3)
+        Conic (normalised to the module's sign, so that ellipse interiors are negative).
+    points : array_like, shape (N, 2)
+
+    Returns
+    -------
+    d : ndarray, shape (N,)
+        Positive outside an ellipse, negative inside, in the units of ``points``.
+    """
+    C = normalize_conic(C)
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    Ph = np.column_stack([P, np.ones(len(P))])
+    CP = Ph @ C
+    Q = np.einsum("ni,ni->n", CP, Ph)
+    grad_norm = 2.0 * np.hypot(CP[:, 0], CP[:, 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = Q / grad_norm
+    return d
+
+
+def conic_of_circle(flange2cam, center_xy, radius: float) -> np.ndarray:
+    """Image conic, in normalised camera coordinates, of a circle in the flange plane z = 0.
+
+    Parameters
+    ----------
+    flange2cam : array_like, shape (4, 4)
+        Pose of the flange in the camera (maps flange points into the camera), mm.
+    center_xy : array_like, shape (2,)
+        Circle centre in the flange frame, mm.
+    radius : float
+        Circle radius, mm.
+
+    Returns
+    -------
+    C : ndarray, shape (3, 3)
+        ``H⁻ᵀ Q H⁻¹ / ‖·‖_F`` with ``H = [r1 r2 t]`` the plane-to-image homography and ``Q`` the
+        circle in flange-plane coordinates. The scale is positive, so when the circle lies in
+        front of the camera its interior is negative (module convention).
+
+    Convention
+    ----------
+    Normalised coordinates ``(X/Z, Y/Z)`` of the OpenCV camera frame, no distortion.
+    """
+    T = np.asarray(flange2cam, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise InputError(f"flange2cam has shape {T.shape}, expected (4, 4).")
+    cxy = np.asarray(center_xy, dtype=np.float64).reshape(2)
+    H = np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]])
+    Q = np.array([[1.0, 0.0, -cxy[0]], [0.0, 1.0, -cxy[1]],
+                  [-cxy[0], -cxy[1], cxy @ cxy - float(radius) ** 2]])
+    # Scale Q to unit leading coefficient per mm² so that large and small circles are alike.
+    return transform_conic(Q / max(float(radius) ** 2, 1e-300), H)
+
+
+# --------------------------------------------------------------------------------------------
+# fitting
+def _normalizing_transform(P: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Hartley normalisation: weighted centroid to the origin, mean distance √2."""
+    centroid = (w[:, None] * P).sum(axis=0) / w.sum()
+    dist = np.hypot(*(P - centroid).T)
+    mean_dist = (w * dist).sum() / w.sum()
+    if not mean_dist > 0:
+        raise DegenerateError("cannot fit an ellipse: all points coincide.")
+    s = np.sqrt(2.0) / mean_dist
+    return np.array([[s, 0.0, -s * centroid[0]], [0.0, s, -s * centroid[1]], [0.0, 0.0, 1.0]])
+
+
+def _check_points(points, weights, what: str) -> tuple[np.ndarray, np.ndarray]:
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 2:
+        raise InputError(f"{what}: points have shape {P.shape}, expected (N, 2).")
+    if not np.all(np.isfinite(P)):
+        raise InputError(f"{what}: points contain NaN or infinite values.")
+    if len(P) < 5:
+        raise DegenerateError(f"{what}: {len(P)} points, an ellipse needs at least 5.")
+    if weights is None:
+        w = np.ones(len(P))
+    else:
+        w = np.asarray(weights, dtype=np.float64).reshape(-1)
+        if w.shape != (len(P),) or not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise InputError(f"{what}: weights must be {len(P)} finite values >= 0.")
+        if np.count_nonzero(w) < 5:
+            raise DegenerateError(f"{what}: fewer than 5 points have a non-zero weight.")
+    return P, w
+
+
+def _sampson_rms(C: np.ndarray, P: np.ndarray, w: np.ndarray) -> float:
+    Ph = np.column_stack([P, np.ones(len(P))])
+    CP = Ph @ C
+    d = np.einsum("ni,ni->n", CP, Ph) / (2.0 * np.hypot(CP[:, 0], CP[:, 1]) + 1e-300)
+    return float(np.sqrt(np.sum(w * d * d) / np.sum(w)))
+
+
+def fit_conic(points, weights=None) -> np.ndarray:
+    """Direct least-squares ellipse fit (Fitzgibbon et al. 1999, Halíř & Flusser 1998).
+
+    The points are first centred and scaled (Hartley normalisation) so the result does not depend
+    on the origin or unit of the coordinates; the ellipse-specific constraint ``4ac − b² = 1``
+    makes the result an ellipse whatever the data.
+
+    Parameters
+    ----------
+    points : array_like, shape (N, 2)
+        N >= 5 points on (or near) the ellipse.
+    weights : array_like, shape (N,), optional
+        Non-negative weights of the algebraic residuals.
+
+    Returns
+    -------
+    C : ndarray, shape (3, 3)
+        Normalised conic (module convention: interior negative, ‖C‖_F = 1).
+
+    Raises
+    ------
+    DegenerateError
+        Fewer than 5 points, collinear or coincident points, or data that no real ellipse fits.
+    """
+    P, w = _check_points(points, weights, "ellipse fit")
+    N = _normalizing_transform(P, w)
+    Pn = P @ N[:2, :2].T + N[:2, 2]
+    x, y = Pn[:, 0], Pn[:, 1]
+    sw = np.sqrt(w)[:, None]
+    D1 = np.column_stack([x * x, x * y, y * y]) * sw
+    D2 = np.column_stack([x, y, np.ones_like(x)]) * sw
+    S1 = D1.T @ D1
+    S2 = D1.T @ D2
+    S3 = D2.T @ D2
+    if np.linalg.cond(S3) > 1e12:
+        raise DegenerateError("cannot fit an ellipse: the points are collinear.")
+    T = -np.linalg.solve(S3, S2.T)
+    M = S1 + S2 @ T
+    # Multiply by the inverse of the constraint matrix [[0, 0, 2], [0, -1, 0], [2, 0, 0]].
+    M = np.vstack([M[2] / 2.0, -M[1], M[0] / 2.0])
+    evals, evecs = np.linalg.eig(M)
+    evecs = np.real_if_close(evecs, tol=1e6)
+    if np.iscomplexobj(evecs):
+        evecs = evecs.real
+    constraint = 4.0 * evecs[0] * evecs[2] - evecs[1] ** 2
+    candidates = np.flatnonzero(constraint > 0)
+    if candidates.size == 0:
+        raise DegenerateError("cannot fit an ellipse to the points (no elliptic solution).")
+    # Theory gives exactly one candidate; with exact data rounding may admit more, so keep the
+    # one of least algebraic cost for the unit constraint.
+    costs = []
+    for k in candidates:
+        a1 = evecs[:, k] / np.sqrt(constraint[k])
+        a2 = T @ a1
+        costs.append(np.sum((D1 @ a1 + D2 @ a2) ** 2))
+    k = candidates[int(np.argmin(costs))]
+    a1 = evecs[:, k]
+    a2 = T @ a1
+    A, B, Cc = a1
+    D, E, F = a2
+    C_n = np.array([[A, B / 2, D / 2], [B / 2, Cc, E / 2], [D / 2, E / 2, F]])
+    # Non-elliptic data (e.g. a hyperbola branch): the constrained fit is forced to an ellipse
+    # that fits far worse than the free conic, which then is not an ellipse.
+    D = np.hstack([D1, D2])
+    free = np.linalg.eigh(D.T @ D)[1][:, 0]
+    A_f, B_f, C_f = free[:3]
+    if 4 * A_f * C_f - B_f ** 2 <= 0:
+        rms_ellipse = _sampson_rms(C_n, Pn, w)
+        C_free = np.array([[A_f, B_f / 2, free[3] / 2], [B_f / 2, C_f, free[4] / 2],
+                           [free[3] / 2, free[4] / 2, free[5]]])
+        rms_free = _sampson_rms(C_free, Pn, w)
+        if rms_ellipse > 10.0 * rms_free + 1e-9:
+            raise DegenerateError(f"cannot fit an ellipse: the points follow a hyperbola or "
+                                  f"parabola (ellipse residual {rms_ellipse / N[0, 0]:.3g} vs "
+                                  f"{rms_free / N[0, 0]:.3g} for a free conic).")
+    C = normalize_conic(N.T @ C_n @ N)
+    if not is_ellipse(C, rtol=0.0):
+        raise DegenerateError("cannot fit an ellipse to the points (the best conic has no real "
+                              "points).")
+    return C
+
+
+# --------------------------------------------------------------------------------------------
+# robust geometric refinement
+def _foot_points_first_quadrant(e0: float, e1: float, y0: np.ndarray, y1: np.ndarray):
+    """Closest points on the ellipse ``x²/e0² + y²/e1² = 1`` (``e0 >= e1``) to points with
+    ``y0, y1 >= 0`` (Eberly, "Distance from a point to an ellipse"), by vectorised bisection."""
+    x0 = np.empty_like(y0)
+    x1 = np.empty_like(y1)
+    # Points within rounding of an axis take the axis formulas (the bisection's s + 1 or s + r0
+    # would underflow to 0 there).
+    near_major = y1 <= 1e-12 * e1
+    near_minor = ~near_major & (y0 <= 1e-12 * e0)
+    general = ~near_major & ~near_minor
+    on_minor = near_minor
+    on_major = near_major
+    if np.any(general):
+        z0 = y0[general] / e0
+        z1 = y1[general] / e1
+        r0 = (e0 / e1) ** 2
+        g = z0 * z0 + z1 * z1 - 1.0
+        lo = z1 - 1.0
+        hi = np.where(g < 0, 0.0, np.hypot(r0 * z0, z1) - 1.0)
+        n0 = r0 * z0
+        for _ in range(110):
+            s = 0.5 * (lo + hi)
+            f = (n0 / (s + r0)) ** 2 + (z1 / (s + 1.0)) ** 2 - 1.0
+            lo = np.where(f > 0, s, lo)
+            hi = np.where(f > 0, hi, s)
+        s = 0.5 * (lo + hi)
+        s = np.where(g == 0, 0.0, s)
+        x0[general] = r0 * y0[general] / (s + r0)
+        x1[general] = y1[general] / (s + 1.0)
+    if np.any(on_minor):
+        x0[on_minor] = 0.0
+        x1[on_minor] = e1
+    if np.any(on_major):
+        numer = e0 * y0[on_major]
+        denom = e0 * e0 - e1 * e1
+        inside_evolute = numer < denom
+        xde = np.where(inside_evolute, numer / max(denom, 1e-300), 1.0)
+        x0[on_major] = np.where(inside_evolute, e0 * xde, e0)
+        x1[on_major] = np.where(inside_evolute, e1 * np.sqrt(np.clip(1 - xde * xde, 0, 1)), 0.0)
+    return x0, x1
+
+
+def ellipse_distance(params, points, return_jacobian: bool = False):
+    """Signed orthogonal distance of points to an ellipse, optionally with its Jacobian.
+
+    Parameters
+    ----------
+    params : array_like, shape (5,)
+        ``(cx, cy, log a, log b, theta)``; the log axes keep the ellipse valid in optimisation.
+    points : array_like, shape (N, 2)
+    return_jacobian : bool
+        Also return ``d distance / d params`` (N, 5), exact by the envelope theorem
+        (``−n · ∂e/∂ψ`` at the foot point).
+
+    Returns
+    -------
+    d : ndarray, shape (N,)
+        Positive outside, negative inside.
+    J : ndarray, shape (N, 5), if ``return_jacobian``.
+    """
+    cx, cy, la, lb, theta = np.asarray(params, dtype=np.float64)
+    a, b = np.exp(la), np.exp(lb)
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    c, s = np.cos(theta), np.sin(theta)
+    dx, dy = P[:, 0] - cx, P[:, 1] - cy
+    u = c * dx + s * dy
+    v = -s * dx + c * dy
+    if a >= b:
+        f0, f1 = _foot_points_first_quadrant(a, b, np.abs(u), np.abs(v))
+    else:
+        f1, f0 = _foot_points_first_quadrant(b, a, np.abs(v), np.abs(u))
+    f0 = np.copysign(f0, u)
+    f1 = np.copysign(f1, v)
+    # outward normal at the foot point, in the ellipse frame
+    n0, n1 = f0 / (a * a), f1 / (b * b)
+    nn = np.hypot(n0, n1)
+    n0, n1 = n0 / nn, n1 / nn
+    d = n0 * (u - f0) + n1 * (v - f1)
+    if not return_jacobian:
+        return d
+    nwx = c * n0 - s * n1
+    nwy = s * n0 + c * n1
+    J = np.column_stack([-nwx, -nwy, -n0 * f0, -n1 * f1, -(n1 * f0 - n0 * f1)])
+    return d, J
+
+
+def _robust_sigma(r: np.ndarray, floor: float) -> float:
+    return max(_MAD_TO_SIGMA * float(np.median(np.abs(r))), floor)
+
+
+def refine_conic(points, C0, weights=None, loss: str = "huber", f_scale: float | None = None,
+                 max_iter: int = 100, inlier_threshold: float | None = None,
+                 max_rounds: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """Robust geometric (orthogonal-distance) refinement of an ellipse.
+
+    The ellipse is parametrised as ``(cx, cy, log a, log b, theta)``, so every iterate is a real
+    ellipse; residuals are exact signed orthogonal distances with an analytic Jacobian. The
+    robust fit alternates: (1) ``least_squares`` with ``loss`` and scale ``f_scale``; (2) a robust
+    noise estimate ``σ̂ = 1.4826 · median|d|``; (3) inliers ``|d| < inlier_threshold``; the next
+    round fits the inliers only, until the inlier set stops changing. Outliers therefore have no
+    influence on the final ellipse, which is a (weighted) geometric least-squares fit of the
+    inliers when ``loss="linear"`` and a Huber fit of them by default. With ~10–20 % outliers
+    (a highlight, a second nearby contour) ``C0`` from :func:`fit_conic` on all points suffices.
+
+    Parameters
+    ----------
+    points : array_like, shape (N, 2)
+        Edge points (any unit; the fit is done on Hartley-normalised copies).
+    C0 : array_like, shape (3, 3)
+        Initial ellipse conic.
+    weights : array_like, shape (N,), optional
+        Non-negative weights of the squared distances (e.g. 1/σ_i²).
+    loss : {"huber", "linear", "soft_l1", "cauchy", "arctan"}
+        Robust loss of scipy.optimize.least_squares.
+    f_scale : float, optional
+        Soft inlier scale of the loss, in the units of ``points``. Default ``1.345 · σ̂``,
+        re-estimated each round.
+    max_iter : int
+        Maximum function evaluations of each least-squares round.
+    inlier_threshold : float, optional
+        Distance (units of ``points``) beyond which a point is an outlier. Default ``3 · σ̂``,
+        re-estimated each round (with a floor of 1e-9 × the mean radius, for exact data).
+    max_rounds : int
+        Maximum number of fit / re-classify rounds.
+
+    Returns
+    -------
+    C : ndarray, shape (3, 3)
+        Refined ellipse conic (module convention).
+    inlier_mask : ndarray, shape (N,), bool
+
+    Raises
+    ------
+    DegenerateError
+        If ``C0`` is not an ellipse, or fewer than 5 points remain inliers.
+    """
+    if loss not in LOSSES:
+        raise InputError(f"loss '{loss}' is unknown, expected one of {', '.join(LOSSES)}.")
+    P, w = _check_points(points, weights, "ellipse refinement")
+    N = _normalizing_transform(P, w)
+    scale = N[0, 0]
+    Pn = P @ N[:2, :2].T + N[:2, 2]
+    cx, cy, a, b, theta = ellipse_from_conic(transform_conic(C0, N))
+    params = np.array([cx, cy, np.log(a), np.log(b), theta])
+    sqrt_w = np.sqrt(w)
+    floor = 1e-9 * np.sqrt(a * b)
+    fixed_scale = None if f_scale is None else float(f_scale) * scale
+    fixed_threshold = None if inlier_threshold is None else float(inlier_threshold) * scale
+    if (fixed_scale is not None and not fixed_scale > 0) or (
+            fixed_threshold is not None and not fixed_threshold > 0):
+        raise InputError("refine_conic: f_scale and inlier_threshold must be > 0.")
+
+    d = ellipse_distance(params, Pn)
+    active = w > 0
+    for round_index in range(max_rounds):
+        sigma = _robust_sigma(d[active], floor)
+        idx = np.flatnonzero(active)
+        if idx.size < 5:
+            raise DegenerateError(f"ellipse refinement: only {idx.size} inlier points remain, "
+                                  f"an ellipse needs at least 5.")
+        scale_now = fixed_scale if fixed_scale is not None else 1.345 * sigma
+
+        def fun(p, idx=idx):
+            return sqrt_w[idx] * ellipse_distance(p, Pn[idx])
+
+        def jac(p, idx=idx):
+            _, J = ellipse_distance(p, Pn[idx], return_jacobian=True)
+            return sqrt_w[idx, None] * J
+
+        result = least_squares(fun, params, jac=jac, loss=loss, f_scale=scale_now,
+                               max_nfev=max_iter, x_scale="jac")
+        params = result.x
+        d = ellipse_distance(params, Pn)
+        # MAD over all points: robust to the outliers still present in the first round.
+        sigma = _robust_sigma(d[w > 0], floor)
+        threshold = fixed_threshold if fixed_threshold is not None else 3.0 * sigma
+        new_active = (np.abs(d) < threshold) & (w > 0)
+        logger.debug("refine_conic round %d: %d/%d inliers, sigma %.3g", round_index,
+                     new_active.sum(), len(P), sigma / scale)
+        if np.array_equal(new_active, active):
+            break
+        active = new_active
+    if np.count_nonzero(active) < 5:
+        raise DegenerateError(f"ellipse refinement: only {np.count_nonzero(active)} inlier "
+                              f"points remain, an ellipse needs at least 5.")
+    cx, cy, la, lb, theta = params
+    C_n = conic_from_ellipse(cx, cy, np.exp(la), np.exp(lb), theta)
+    return transform_conic(C_n, np.linalg.inv(N)), active.copy()
