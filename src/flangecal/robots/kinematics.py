@@ -192,8 +192,8 @@ class KinematicModel:
     def to_dict(self) -> dict:
         """The YAML mapping of formats.md."""
         return {"name": self.name, "convention": self.convention,
-                "joints": [{"alpha": j.alpha, "a": j.a, "d": j.d, "theta_offset": j.theta_offset}
-                           for j in self.joints],
+                "joints": [{"alpha": float(j.alpha), "a": float(j.a), "d": float(j.d),
+                            "theta_offset": float(j.theta_offset)} for j in self.joints],
                 "coupling": self.coupling,
                 "tool0": None if self.tool0 is None else self.tool0.tolist()}
 
