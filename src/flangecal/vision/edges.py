@@ -1,0 +1,407 @@
+"""Sub-pixel edge location along given normals (1-D searches in a grey image).
+
+The pose fit samples points on the predicted image of every flange contour and asks, for each,
+where the intensity step really is along the contour normal. :func:`subpixel_edges` answers that
+for all samples at once (vectorised; ~3000 samples take a few ms).
+
+Method
+------
+1. The image is cropped to the samples' bounding box and its gradient is computed with sampled
+   Gaussian-derivative kernels of scale ``smooth_sigma_px`` (float64).
+2. Coarse search: the directional derivative ``g(t) = ∇I(p + t·n)·n`` is sampled at
+   ``step_px`` (≤ 0.25 px) over ``[search_min_px, search_max_px]`` with bilinear interpolation of
+   the gradient images. The edge strength is ``−g`` for polarity +1 (intensity falls along the
+   normal), ``+g`` for −1 and ``|g|`` for 0. Among the local maxima of the strength inside the
+   range whose strength is at least ``strong_fraction`` × the strongest one, the one nearest
+   to ``t = 0`` (the predicted position) is taken.
+3. Fine location: the gradient images are interpolated bicubically (Keys, a = −0.5) at
+   ``t₀ − h, t₀, t₀ + h`` and the vertex of the parabola through the three strengths is taken,
+   re-centred until it moves less than 1e-3 px. Because the sampled profile is the smooth
+   Gaussian-derivative response (not a finite difference of a bilinear profile), the vertex is
+   not pulled towards pixel centres: on blurred straight steps the location is unbiased to
+   better than 0.01 px for blur σ 0.5–1.5 px (tests/test_edges.py).
+
+Bias on curved edges
+--------------------
+The gradient maximum of a blurred circle of radius ``r`` lies ``≈ σ²/(2r)`` *towards the centre
+of curvature*, where ``σ²`` is the total variance of the edge profile (optics blur + pixel area
+1/12 px² + the derivative filter ``smooth_sigma_px²``). For a Ø6 mm hole seen at 20–40 px
+radius this is 0.02–0.1 px, not negligible for metrology, so when the caller passes the signed
+``curvature_px`` of each sample the bias is removed: ``σ²`` is measured from the width of the
+derivative peaks (median over all samples, or given as ``edge_sigma_px``) and every point moves
+by ``κ·σ²/2`` away from its centre of curvature. Tests check the residual bias on discs of
+radius 3–150 px.
+
+Convention
+----------
+Pixel coordinates follow OpenCV: the centre of the top-left pixel is (0, 0), x right, y down.
+Normals are unit vectors in pixels; with polarity +1 they point from the bright side to the
+dark side. ``t`` (the signed offset along the normal) is in pixels.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["subpixel_edges", "ellipse_samples", "gaussian_gradient"]
+
+
+# --------------------------------------------------------------------------------------------
+# gradient and interpolation helpers
+def _gaussian_kernels(sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sampled Gaussian (sum 1) and its derivative (unit response to a unit ramp), radius 4σ."""
+    radius = max(1, int(np.ceil(4.0 * sigma)))
+    k = np.arange(-radius, radius + 1, dtype=np.float64)
+    g = np.exp(-0.5 * (k / sigma) ** 2)
+    g /= g.sum()
+    d = -k * g
+    # Normalise so that correlating with a ramp f(k) = k returns exactly 1.
+    d /= np.sum(d * k)
+    return g, d
+
+
+def gaussian_gradient(gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Image gradient ``(dI/dx, dI/dy)`` by Gaussian-derivative filtering, float64.
+
+    Parameters
+    ----------
+    gray : ndarray, shape (H, W)
+        Intensity image (any real dtype).
+    sigma : float
+        Scale of the Gaussian (px). ``sigma <= 0`` means central differences without smoothing.
+
+    Returns
+    -------
+    gx, gy : ndarray, shape (H, W), float64
+        Intensity change per pixel along +x (right) and +y (down).
+    """
+    img = np.ascontiguousarray(gray, dtype=np.float64)
+    if sigma <= 0:
+        g = np.array([1.0])
+        d = np.array([0.5, 0.0, -0.5])
+    else:
+        g, d = _gaussian_kernels(sigma)
+    # cv2 filters are correlations: dst(x) = Σ k[i] src(x + i − r), so d (odd, −k·g) gives +dI/dx.
+    gx = cv2.sepFilter2D(img, cv2.CV_64F, d, g, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.sepFilter2D(img, cv2.CV_64F, g, d, borderType=cv2.BORDER_REPLICATE)
+    return gx, gy
+
+
+def _bilinear(images: tuple[np.ndarray, ...], x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
+    """Bilinear interpolation of several same-size images at points (x, y) (any shape)."""
+    h, w = images[0].shape
+    xc = np.clip(x, 0.0, w - 1.000001)
+    yc = np.clip(y, 0.0, h - 1.000001)
+    x0 = np.floor(xc).astype(np.intp)
+    y0 = np.floor(yc).astype(np.intp)
+    fx = xc - x0
+    fy = yc - y0
+    i00 = y0 * w + x0
+    out = []
+    for img in images:
+        flat = img.ravel()
+        v00 = flat[i00]
+        v01 = flat[i00 + 1]
+        v10 = flat[i00 + w]
+        v11 = flat[i00 + w + 1]
+        out.append((v00 * (1 - fx) + v01 * fx) * (1 - fy) + (v10 * (1 - fx) + v11 * fx) * fy)
+    return out
+
+
+def _remap_bilinear(gx: np.ndarray, gy: np.ndarray, x: np.ndarray, y: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples of two images at (x, y) (2-D arrays) with ``cv2.remap`` (float32)."""
+    both = np.dstack([gx, gy]).astype(np.float32)
+    mx = x.astype(np.float32)
+    my = y.astype(np.float32)
+    out = np.empty(x.shape + (2,), dtype=np.float32)
+    rows = 30000  # OpenCV image dimensions must stay below 2**15
+    for r0 in range(0, x.shape[0], rows):
+        out[r0:r0 + rows] = cv2.remap(both, mx[r0:r0 + rows], my[r0:r0 + rows], cv2.INTER_LINEAR,
+                                      borderMode=cv2.BORDER_REPLICATE)
+    return out[..., 0].astype(np.float64), out[..., 1].astype(np.float64)
+
+
+def _keys_weights(f: np.ndarray) -> np.ndarray:
+    """Keys cubic-convolution weights (a = −0.5) for taps −1, 0, 1, 2 at fraction f; (..., 4)."""
+    f2 = f * f
+    f3 = f2 * f
+    w_m1 = -0.5 * f3 + f2 - 0.5 * f
+    w_0 = 1.5 * f3 - 2.5 * f2 + 1.0
+    w_1 = -1.5 * f3 + 2.0 * f2 + 0.5 * f
+    w_2 = 0.5 * f3 - 0.5 * f2
+    return np.stack([w_m1, w_0, w_1, w_2], axis=-1)
+
+
+def _bspline3_weights(f: np.ndarray) -> np.ndarray:
+    """Cubic B-spline weights for taps −1, 0, 1, 2 at fraction f; shape (..., 4)."""
+    g = 1.0 - f
+    f2 = f * f
+    f3 = f2 * f
+    return np.stack([g * g * g / 6.0, (3.0 * f3 - 6.0 * f2 + 4.0) / 6.0,
+                     (-3.0 * f3 + 3.0 * f2 + 3.0 * f + 1.0) / 6.0, f3 / 6.0], axis=-1)
+
+
+def _spline_coefficients(img: np.ndarray) -> np.ndarray:
+    """Cubic B-spline interpolation coefficients of an image (exact interpolation at pixels)."""
+    return ndimage.spline_filter(img, order=3, mode="mirror", output=np.float64)
+
+
+def _bicubic(images: tuple[np.ndarray, ...], x: np.ndarray, y: np.ndarray,
+             weights=_bspline3_weights) -> list[np.ndarray]:
+    """Cubic interpolation (4×4 taps) of same-size images at points (x, y) (1-D arrays).
+
+    With the default B-spline weights ``images`` must be spline coefficients
+    (:func:`_spline_coefficients`); with :func:`_keys_weights` they are the pixel values.
+    """
+    h, w = images[0].shape
+    xc = np.clip(x, 1.0, w - 3.000001)
+    yc = np.clip(y, 1.0, h - 3.000001)
+    x0 = np.floor(xc).astype(np.intp)
+    y0 = np.floor(yc).astype(np.intp)
+    wx = weights(xc - x0)  # (N, 4)
+    wy = weights(yc - y0)
+    offs = np.arange(-1, 3)
+    idx = (y0[:, None, None] + offs[None, :, None]) * w + (x0[:, None, None] + offs[None, None, :])
+    wgt = wy[:, :, None] * wx[:, None, :]  # (N, 4, 4)
+    return [np.einsum("nij,nij->n", img.ravel()[idx], wgt) for img in images]
+
+
+# --------------------------------------------------------------------------------------------
+def ellipse_samples(ellipse, spacing_px: float = 1.5, min_count: int = 24
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points, outward unit normals and signed curvature sampled on an image ellipse.
+
+    Parameters
+    ----------
+    ellipse : tuple of float
+        ``(cx, cy, a, b, theta)``: centre (px), semi-axes (px), angle of the ``a`` axis from +x
+        towards +y (rad).
+    spacing_px : float
+        Approximate arc-length spacing of the samples (px).
+    min_count : int
+        Minimum number of samples.
+
+    Returns
+    -------
+    points : ndarray, shape (N, 2)
+        Pixel coordinates on the ellipse.
+    normals_out : ndarray, shape (N, 2)
+        Outward unit normals.
+    curvature_out : ndarray, shape (N,)
+        Curvature (1/px) signed for the outward normals: negative (the centre of curvature
+        lies inward). For normals pointing inward use ``-normals_out`` and ``-curvature_out``.
+    """
+    cx, cy, a, b, theta = (float(v) for v in ellipse)
+    perimeter = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))
+    n = max(int(min_count), int(np.ceil(perimeter / spacing_px)))
+    s = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    c, si = np.cos(s), np.sin(s)
+    ct, st = np.cos(theta), np.sin(theta)
+    rot = np.array([[ct, -st], [st, ct]])
+    local = np.stack([a * c, b * si], axis=1)
+    points = local @ rot.T + [cx, cy]
+    nrm_local = np.stack([b * c, a * si], axis=1)
+    nrm_len = np.linalg.norm(nrm_local, axis=1)
+    normals = (nrm_local / nrm_len[:, None]) @ rot.T
+    curvature = -(a * b) / nrm_len ** 3
+    return points, normals, curvature
+
+
+# --------------------------------------------------------------------------------------------
+def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, polarity=0, *,
+                   smooth_sigma_px: float = 1.0, step_px: float = 0.25,
+                   strong_fraction: float = 0.5, min_strength: float = 0.0,
+                   curvature_px=None, edge_sigma_px: float | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Locate the intensity step along each sample's normal with sub-pixel precision.
+
+    Parameters
+    ----------
+    gray : ndarray, shape (H, W)
+        Grey image (uint8, uint16 or float); used as float64.
+    samples_px : ndarray, shape (M, 2)
+        Predicted edge positions (px).
+    normals_px : ndarray, shape (M, 2)
+        Search directions (normalised internally). For polarity +1 they point from the bright
+        side to the dark side.
+    search_min_px, search_max_px : float or ndarray, shape (M,)
+        Search interval of the offset ``t`` along the normal (px), ``search_min <= 0 <=
+        search_max`` typically; edges outside are never returned, so a caller can keep the
+        search away from a neighbouring edge (e.g. the flange side wall's silhouette).
+    polarity : {+1, -1, 0}
+        +1: intensity falls along the normal; −1: it rises; 0: either (strongest wins; among
+        comparably strong ones the one nearest the prediction).
+    smooth_sigma_px : float
+        Scale of the Gaussian-derivative filter (px).
+    step_px : float
+        Coarse sampling step along the normal (px); at most 0.25 is used.
+    strong_fraction : float
+        A local maximum counts as a candidate if its strength is at least this fraction of the
+        strongest one in the sample's interval; the candidate nearest ``t = 0`` wins.
+    min_strength : float
+        Candidates weaker than this (intensity units per px) are discarded.
+    curvature_px : float or ndarray, shape (M,), optional
+        Signed curvature of the true contour at each sample (1/px), positive when the centre of
+        curvature lies on the +normal side. When given, the curvature bias of the gradient
+        maximum (≈ σ²κ/2 towards the centre of curvature) is removed.
+    edge_sigma_px : float, optional
+        Total σ of the edge profile after the derivative filter, for the curvature correction;
+        by default measured from the derivative peak widths (median over all samples).
+
+    Returns
+    -------
+    points_px : ndarray, shape (M, 2)
+        Edge positions (px); NaN rows where no edge was found in the interval.
+    strength : ndarray, shape (M,)
+        Edge strength |dI/dn| at the located edge (intensity units per px); 0 where none.
+
+    Convention
+    ----------
+    Pixel coordinates with the centre of the top-left pixel at (0, 0) (OpenCV), x right, y down.
+    """
+    img = np.asarray(gray)
+    if img.ndim != 2:
+        raise ValueError(f"gray has shape {img.shape}, expected a 2-D grey image (H, W).")
+    samples = np.asarray(samples_px, dtype=np.float64).reshape(-1, 2)
+    normals = np.asarray(normals_px, dtype=np.float64).reshape(-1, 2)
+    m = samples.shape[0]
+    if normals.shape[0] != m:
+        raise ValueError(f"normals_px has {normals.shape[0]} rows, expected {m} (one per sample).")
+    if polarity not in (-1, 0, 1):
+        raise ValueError(f"polarity is {polarity!r}, expected +1, -1 or 0.")
+    points_out = np.full((m, 2), np.nan)
+    strength_out = np.zeros(m)
+    if m == 0:
+        return points_out, strength_out
+    tmin = np.broadcast_to(np.asarray(search_min_px, dtype=np.float64), (m,)).copy()
+    tmax = np.broadcast_to(np.asarray(search_max_px, dtype=np.float64), (m,)).copy()
+    nlen = np.linalg.norm(normals, axis=1)
+    ok = np.isfinite(samples).all(axis=1) & np.isfinite(nlen) & (nlen > 0) & (tmax >= tmin)
+    ok &= np.isfinite(tmin) & np.isfinite(tmax)
+    if not ok.any():
+        return points_out, strength_out
+    idx_ok = np.nonzero(ok)[0]
+    p0 = samples[idx_ok]
+    nrm = normals[idx_ok] / nlen[idx_ok, None]
+    lo, hi = tmin[idx_ok], tmax[idx_ok]
+    h = min(float(step_px), 0.25)
+
+    # Crop to the region the searches can touch (+ filter support) so the gradient is cheap.
+    height, width = img.shape
+    reach = np.maximum(np.abs(lo), np.abs(hi)) + 2.0
+    margin = int(np.ceil(4.0 * max(smooth_sigma_px, 0.5))) + 4
+    ext_lo = np.floor((p0 - reach[:, None]).min(axis=0)).astype(int) - margin
+    ext_hi = np.ceil((p0 + reach[:, None]).max(axis=0)).astype(int) + margin
+    x0, y0 = max(0, ext_lo[0]), max(0, ext_lo[1])
+    x1, y1 = min(width, ext_hi[0] + 1), min(height, ext_hi[1] + 1)
+    if x1 - x0 < 5 or y1 - y0 < 5:
+        return points_out, strength_out
+    gx, gy = gaussian_gradient(img[y0:y1, x0:x1], smooth_sigma_px)
+    origin = np.array([x0, y0], dtype=np.float64)
+    q0 = p0 - origin
+    sign = -1.0 if polarity == 1 else 1.0
+
+    def strength_of(dx, dy, nn):
+        g = dx * nn[..., 0] + dy * nn[..., 1]
+        return np.abs(g) if polarity == 0 else sign * g
+
+    # ---- coarse search on a common t grid (one extra step each side for the local-max test)
+    t_lo, t_hi = float(lo.min()) - h, float(hi.max()) + h
+    nt = int(np.floor((t_hi - t_lo) / h + 1e-9)) + 1
+    t = t_lo + h * np.arange(nt)
+    px = q0[:, 0:1] + t[None, :] * nrm[:, 0:1]
+    py = q0[:, 1:2] + t[None, :] * nrm[:, 1:2]
+    inside_img = (px >= 0) & (py >= 0) & (px <= gx.shape[1] - 1) & (py <= gx.shape[0] - 1)
+    # The coarse stage only needs the peak to ±h/2, so OpenCV's fast bilinear remap (which
+    # quantises positions to 1/32 px) is good enough here; the fine stage is float64 throughout.
+    dx, dy = _remap_bilinear(gx, gy, px, py)
+    s = strength_of(dx, dy, nrm[:, None, :])
+    in_range = (t[None, :] >= lo[:, None] - 1e-9) & (t[None, :] <= hi[:, None] + 1e-9) & inside_img
+    s_masked = np.where(in_range, s, -np.inf)
+    left = np.concatenate([np.full((len(q0), 1), -np.inf), s_masked[:, :-1]], axis=1)
+    right = np.concatenate([s_masked[:, 1:], np.full((len(q0), 1), -np.inf)], axis=1)
+    # A peak must be a strict local maximum with both neighbours in range (not the interval end).
+    is_peak = in_range & (s_masked >= left) & (s_masked > right) & np.isfinite(left) & np.isfinite(right)
+    is_peak &= s_masked > 0
+    best = np.where(is_peak, s_masked, -np.inf).max(axis=1)
+    cand = is_peak & (s_masked >= strong_fraction * best[:, None]) & (s_masked > min_strength)
+    dist = np.where(cand, np.abs(t)[None, :], np.inf)
+    pick = np.argmin(dist, axis=1)
+    found = np.isfinite(dist[np.arange(len(q0)), pick])
+    if not found.any():
+        return points_out, strength_out
+    sel = np.nonzero(found)[0]
+    t0 = t[pick[sel]]
+    q = q0[sel]
+    nn = nrm[sel]
+
+    # ---- fine location: parabola vertex on spline-interpolated strengths, re-centred.
+    # Cubic-convolution (Keys) interpolation pulls the maxima of axis-aligned edges towards
+    # pixel centres by up to 0.075 px; exact cubic B-spline interpolation removes that.
+    cx_, cy_ = _spline_coefficients(gx), _spline_coefficients(gy)
+
+    def strengths_at(tt, rows=slice(None)):
+        """Strengths at offsets ``tt`` (n,) or (n, k) of the selected rows."""
+        tt = np.asarray(tt)
+        t2 = tt.reshape(tt.shape[0], -1)
+        pts = q[rows][:, None, :] + t2[:, :, None] * nn[rows][:, None, :]
+        ddx, ddy = _bicubic((cx_, cy_), pts[..., 0].ravel(), pts[..., 1].ravel())
+        nrep = np.repeat(nn[rows], t2.shape[1], axis=0)
+        return strength_of(ddx, ddy, nrep).reshape(tt.shape)
+
+    active = np.arange(len(sel))
+    three = np.array([-h, 0.0, h])
+    for _ in range(4):
+        ta = t0[active]
+        sm, sc, sp = strengths_at(ta[:, None] + three[None, :], active).T
+        curv = sm - 2.0 * sc + sp
+        with np.errstate(divide="ignore", invalid="ignore"):
+            delta = np.where(curv < 0, 0.5 * h * (sm - sp) / curv, 0.0)
+        delta = np.clip(delta, -h, h)
+        t0[active] = ta + delta
+        active = active[np.abs(delta) >= 1e-3]
+        if active.size == 0:
+            break
+    # Keep only edges that stayed inside the requested interval.
+    inside = (t0 >= lo[sel] - 1e-6) & (t0 <= hi[sel] + 1e-6)
+    s_final = strengths_at(t0)
+    good = inside & (s_final > 0) & (s_final > min_strength)
+
+    if curvature_px is not None:
+        kappa = np.broadcast_to(np.asarray(curvature_px, dtype=np.float64), (m,))[idx_ok][sel]
+        if edge_sigma_px is None:
+            s_pm = strengths_at(t0[:, None] + np.array([-1.0, 1.0])[None, :])
+            var = _peak_variance(s_pm[:, 0], s_final, s_pm[:, 1], good)
+        else:
+            var = float(edge_sigma_px) ** 2
+        # The gradient maximum sits σ²κ/2 towards the centre of curvature: move it back.
+        t0 = t0 - 0.5 * var * np.where(np.isfinite(kappa), kappa, 0.0)
+
+    pts = q + t0[:, None] * nn + origin
+    out_idx = idx_ok[sel[good]]
+    points_out[out_idx] = pts[good]
+    strength_out[out_idx] = s_final[good]
+    return points_out, strength_out
+
+
+def _peak_variance(s_minus: np.ndarray, s_peak: np.ndarray, s_plus: np.ndarray,
+                   valid: np.ndarray) -> float:
+    """Median variance (px²) of the derivative peaks, from a log-parabola through t ± 1 px.
+
+    For a Gaussian peak ``s(t) ∝ exp(−t²/2σ²)`` the log-parabola gives σ² exactly:
+    ``σ² = −1 / ln(s₋ s₊ / s₀²)``.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = s_minus * s_plus / (s_peak * s_peak)
+        var = -1.0 / np.log(ratio)
+    use = valid & (s_minus > 0) & (s_plus > 0) & (ratio > 0) & (ratio < 1) & np.isfinite(var)
+    if not use.any():
+        return 0.0
+    return float(np.median(var[use]))

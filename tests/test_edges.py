@@ -1,0 +1,168 @@
+"""subpixel_edges on synthetic blurred steps with exactly known edge positions.
+
+Ground truth comes from an independent forward model: a straight step is rendered analytically
+(Gaussian-blurred step, integrated over each pixel by 8×8 supersampling); a disc is drawn on a
+16× supersampled grid, blurred there and area-averaged down (cv2.INTER_AREA), which is the
+continuous "blur, then integrate over the pixel" camera model.
+"""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+from scipy.special import ndtr
+
+from flangecal.vision.edges import ellipse_samples, gaussian_gradient, subpixel_edges
+
+LOW, HIGH = 40.0, 200.0
+FILTER_SIGMA = 1.0  # the default smooth_sigma_px of subpixel_edges
+
+
+def straight_step(size: int, angle: float, offset: float, sigma: float, ss: int = 8):
+    """Image of a blurred straight step: bright where n·(x − c) < offset; returns (img, n, c)."""
+    n = np.array([np.cos(angle), np.sin(angle)])
+    c = (size - 1) / 2.0
+    f = (np.arange(size * ss) + 0.5) / ss - 0.5
+    X, Y = np.meshgrid(f, f)
+    d = (X - c) * n[0] + (Y - c) * n[1] - offset
+    fine = LOW + (HIGH - LOW) * ndtr(-d / sigma)
+    return cv2.resize(fine, (size, size), interpolation=cv2.INTER_AREA), n, c
+
+
+def disc_image(size: int, cx: float, cy: float, r: float, sigma: float, ss: int = 16):
+    f = (np.arange(size * ss) + 0.5) / ss - 0.5
+    X, Y = np.meshgrid(f, f)
+    fine = np.where((X - cx) ** 2 + (Y - cy) ** 2 < r * r, HIGH, LOW).astype(np.float64)
+    fine = cv2.GaussianBlur(fine, (0, 0), sigma * ss)
+    return cv2.resize(fine, (size, size), interpolation=cv2.INTER_AREA)
+
+
+def _straight_errors(rng, sigma, noise_dn, n_images=12):
+    errs = []
+    for _ in range(n_images):
+        angle = rng.uniform(0, 2 * np.pi)
+        offset = rng.uniform(-0.5, 0.5)
+        img, n, c = straight_step(64, angle, offset, sigma)
+        if noise_dn > 0:
+            img = img + rng.normal(0, noise_dn, img.shape)
+        tangent = np.array([-n[1], n[0]])
+        s = np.arange(-15, 16)
+        # predictions scattered ±2 px along the normal: the result must not depend on them
+        pts = c + s[:, None] * tangent + rng.uniform(-2, 2, (len(s), 1)) * n
+        found, strength = subpixel_edges(img, pts, np.tile(n, (len(s), 1)), -5, 5, polarity=1)
+        assert np.all(np.isfinite(found)) and np.all(strength > 0)
+        errs.append((found - c) @ n - offset)
+    return np.concatenate(errs)
+
+
+@pytest.mark.parametrize("sigma", [0.5, 0.8, 1.2, 1.5])
+def test_straight_edges_unbiased(sigma):
+    rng = np.random.default_rng(int(sigma * 10))
+    clean = _straight_errors(rng, sigma, 0.0)
+    # no noise: the phase-dependent error (pixel locking) stays small everywhere
+    assert abs(clean.mean()) < 0.005
+    assert np.abs(clean).max() < 0.025
+    noisy = _straight_errors(rng, sigma, 2.0)
+    # 2 DN noise on a 160 DN step: mean over ~370 points must stay unbiased to < 0.02 px
+    assert abs(noisy.mean()) < 0.02
+    assert noisy.std() < 0.08
+
+
+def test_axis_aligned_phase_sweep():
+    # Axis-aligned edges are where interpolation pulls maxima towards pixel centres; sweep the
+    # sub-pixel phase and bound the locking error.
+    errs = []
+    for offset in np.linspace(-0.5, 0.5, 11):
+        img, n, c = straight_step(48, 0.0, offset, 0.7)
+        pts = c + np.arange(-8, 9)[:, None] * np.array([0.0, 1.0])
+        found, _ = subpixel_edges(img, pts, np.tile(n, (len(pts), 1)), -4, 4, polarity=1)
+        errs.append(np.mean((found - c) @ n) - offset)
+    assert np.abs(errs).max() < 0.02
+
+
+@pytest.mark.parametrize("sigma", [0.5, 1.0, 1.5])
+def test_curvature_bias_and_correction(sigma):
+    var_total = sigma ** 2 + 1.0 / 12.0 + FILTER_SIGMA ** 2
+    for r in (10.0, 15.0, 25.0, 60.0, 150.0):
+        size = int(2 * r + 24)
+        cx, cy = (size - 1) / 2 + 0.31, (size - 1) / 2 - 0.17
+        img = disc_image(size, cx, cy, r, sigma, ss=16 if r < 80 else 8)
+        pts, normals, kappa = ellipse_samples((cx, cy, r, r, 0.0), spacing_px=1.0)
+        raw, _ = subpixel_edges(img, pts, normals, -2.5, 2.5, polarity=1)
+        raw_bias = np.mean(np.hypot(raw[:, 0] - cx, raw[:, 1] - cy) - r)
+        # the gradient maximum of a blurred circle sits σ²/(2r) inside it ...
+        assert raw_bias == pytest.approx(-var_total / (2 * r), rel=0.12, abs=0.002)
+        # ... and passing the curvature removes that bias, for bright discs and dark holes
+        fixed, _ = subpixel_edges(img, pts, normals, -2.5, 2.5, polarity=1, curvature_px=kappa)
+        hole, _ = subpixel_edges(HIGH + LOW - img, pts, -normals, -2.5, 2.5, polarity=1,
+                                 curvature_px=-kappa)
+        for found in (fixed, hole):
+            bias = np.mean(np.hypot(found[:, 0] - cx, found[:, 1] - cy) - r)
+            assert abs(bias) < 0.006, (r, bias)
+
+
+def test_polarity_and_search_interval():
+    # A bright vertical bar from x = 20 to x = 30: rising edge at 20, falling edge at 30.
+    size = 64
+    x = np.arange(size)
+    f = (np.arange(size * 8) + 0.5) / 8 - 0.5
+    fine = LOW + (HIGH - LOW) * (ndtr((f - 20.0) / 0.8) - ndtr((f - 30.0) / 0.8))
+    row = cv2.resize(fine[None, :], (size, 1), interpolation=cv2.INTER_AREA)[0]
+    img = np.tile(row, (size, 1))
+    assert img.shape == (size, size) and x.size == size
+    pts = np.array([[25.0, 32.0], [25.0, 33.0]])
+    nrm = np.array([[1.0, 0.0], [1.0, 0.0]])
+    falling, _ = subpixel_edges(img, pts, nrm, -8, 8, polarity=1)
+    rising, _ = subpixel_edges(img, pts, nrm, -8, 8, polarity=-1)
+    assert np.allclose(falling[:, 0], 30.0, atol=0.02)
+    assert np.allclose(rising[:, 0], 20.0, atol=0.02)
+    # either polarity: both are equally strong, the one nearer the prediction wins
+    near_fall, _ = subpixel_edges(img, pts + [3.0, 0.0], nrm, -12, 12, polarity=0)
+    near_rise, _ = subpixel_edges(img, pts - [3.0, 0.0], nrm, -12, 12, polarity=0)
+    assert np.allclose(near_fall[:, 0], 30.0, atol=0.02)
+    assert np.allclose(near_rise[:, 0], 20.0, atol=0.02)
+    # per-sample intervals: the first sample may only look backwards, the second forwards
+    both, _ = subpixel_edges(img, pts, nrm, np.array([-8.0, 1.0]), np.array([-1.0, 8.0]), 0)
+    assert both[0, 0] == pytest.approx(20.0, abs=0.02)
+    assert both[1, 0] == pytest.approx(30.0, abs=0.02)
+    # no edge inside the interval: NaN and zero strength
+    none, strength = subpixel_edges(img, pts, nrm, -2, 2, polarity=1)
+    assert np.all(np.isnan(none)) and np.all(strength == 0)
+    # the wrong polarity inside a window holding only the falling edge finds nothing
+    wrong, _ = subpixel_edges(img, pts + [5.0, 0.0], nrm, -3, 3, polarity=-1)
+    assert np.all(np.isnan(wrong))
+
+
+def test_strength_is_gradient_magnitude_and_inputs_checked():
+    img, n, c = straight_step(48, 0.4, 0.2, 1.0)
+    pts = c + np.zeros((3, 2))
+    _, strength = subpixel_edges(img, pts, np.tile(n, (3, 1)), -3, 3, polarity=1)
+    gx, gy = gaussian_gradient(img, FILTER_SIGMA)
+    expected = (HIGH - LOW) / np.sqrt(2 * np.pi * (1.0 + 1 / 12 + FILTER_SIGMA ** 2))
+    assert np.allclose(strength, expected, rtol=0.03)
+    assert np.hypot(gx, gy).max() == pytest.approx(expected, rel=0.05)
+    with pytest.raises(ValueError):
+        subpixel_edges(img, pts, np.tile(n, (2, 1)), -3, 3, polarity=1)
+    with pytest.raises(ValueError):
+        subpixel_edges(img, pts, np.tile(n, (3, 1)), -3, 3, polarity=2)
+    found, _ = subpixel_edges(img, np.array([[np.nan, 1.0]]), n[None], -3, 3)
+    assert np.all(np.isnan(found))
+
+
+def test_speed_3000_samples():
+    rng = np.random.default_rng(3)
+    img = np.full((960, 1280), 60.0)
+    cv2.ellipse(img, (640, 480), (170, 120), 17.0, 0, 360, 200.0, -1)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0) + rng.normal(0, 2.0, img.shape)
+    pts, nrm, kap = ellipse_samples((640, 480, 170, 120, np.radians(17.0)), spacing_px=0.3)
+    pts, nrm, kap = pts[:3000], nrm[:3000], kap[:3000]
+    subpixel_edges(img, pts, nrm, -5, 5, 1, curvature_px=kap)
+    t0 = time.perf_counter()
+    found, _ = subpixel_edges(img, pts, nrm, -5, 5, 1, curvature_px=kap)
+    elapsed = time.perf_counter() - t0
+    assert np.isfinite(found).all()
+    # a few ms on a desktop core; generous bound for loaded CI machines
+    assert elapsed < 0.15
