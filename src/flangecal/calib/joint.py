@@ -1,0 +1,661 @@
+"""The joint maximum-likelihood estimate of ``cam2vflange`` (and ``tbase2vbase``) over the edge
+points of every calibrate shot, through the robot readings, with the readings' own noise.
+
+Model, per shot ``i`` (conventions.md)::
+
+    tflange2cam_i = inv(cam2vflange) @ inv(vflange2vbase_i) @ tbase2vbase @ tflange2tbase_i
+
+where ``tflange2tbase_i = exp(e_t) @ reading_t`` and ``vflange2vbase_i = exp(e_v) @ reading_v``
+are the true flange poses, the readings perturbed by zero-mean Gaussian errors ``e`` with the
+robot's repeatability as 1σ (one error per *distinct* reading: shots taken without moving a robot
+share its reading and so its error). The measurements are the sub-pixel edge points: residual
+``edge_residuals(tflange2cam_i, observation_i, δ_i) / σ_i`` (px over the shot's edge noise) with a
+free edge offset ``δ_i`` per shot (blur + gamma widen the bright face).
+
+Parameters of the fit: ``cam2vflange`` (6, free), ``tbase2vbase`` (6: free when estimated,
+Gaussian prior with the tracker's 6×6 covariance when measured, or held fixed when given as a
+matrix without covariance), the reading errors (6 per distinct reading, prior N(0, σ²)) and the
+edge offsets (1 per shot). ``scipy.optimize.least_squares`` (TRF, LSMR) runs on an analytic
+sparse Jacobian: each shot's rows touch only the two global poses and its own nuisances, so the
+cost grows linearly with the number of shots.
+
+Covariance: ``(JᵀJ)⁻¹`` of the whitened problem at the optimum, marginal blocks for the two
+poses, mapped to the left perturbation of the estimates ``[rotation vector (rad), translation
+(mm)]``, and scaled by the a-posteriori variance factor of the edge residuals when that exceeds 1
+(a model that fits worse than the single-image noise says must not claim the single-image
+precision). ``cov_cam2vflange_from_base_link`` is the part of the ``cam2vflange`` covariance
+that comes from the base link's prior (the tracker's uncertainty), i.e. the full marginal minus
+the marginal with ``tbase2vbase`` held fixed.
+
+Convention
+----------
+Transforms are ``a2b`` 4×4 in mm; pose perturbations are left perturbations ``a2b_true =
+exp_pose(δ) @ a2b_est`` with ``δ = [rotvec (rad), translation (mm)]``; residuals in px.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import least_squares
+
+from ..errors import DegenerateError, InputError
+from ..geometry.transforms import exp_pose, invert_transform, log_pose, skew
+from ..vision.observation import FlangeObservation, edge_residuals, plane_homography
+from .session import ReadingNoise
+
+log = logging.getLogger(__name__)
+
+BASE_LINK_MODES = ("free", "prior", "fixed")
+
+
+# --------------------------------------------------------------------------------------------
+# small Lie-group helpers (left perturbations, [w, v] order)
+def adjoint(a2b) -> np.ndarray:
+    """6×6 adjoint of ``a2b`` for ``[w, v]`` left perturbations: ``a2b exp(ε) = exp(Ad ε) a2b``.
+
+    ``Ad = [[R, 0], [[t]× R, R]]``.
+    """
+    T = np.asarray(a2b, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.zeros((6, 6))
+    out[:3, :3] = R
+    out[3:, 3:] = R
+    out[3:, :3] = skew(t) @ R
+    return out
+
+
+def _left_jacobian_so3(w) -> np.ndarray:
+    """``Exp(w + dw) = Exp(J_l(w) dw) Exp(w)`` to first order."""
+    w = np.asarray(w, dtype=np.float64)
+    th = float(np.linalg.norm(w))
+    W = skew(w)
+    if th < 1e-8:
+        return np.eye(3) + 0.5 * W
+    return (np.eye(3) + (1 - math.cos(th)) / th ** 2 * W
+            + (th - math.sin(th)) / th ** 3 * (W @ W))
+
+
+def exp_pose_jacobian(delta) -> np.ndarray:
+    """6×6 ``G`` with ``exp_pose(δ + dδ) @ M = exp_pose(G dδ) @ exp_pose(δ) @ M`` to first order.
+
+    For :func:`~flangecal.geometry.transforms.exp_pose` (rotation ``Exp(w)``, translation ``v``):
+    ``G = [[J_l(w), 0], [[v]× J_l(w), I]]``.
+    """
+    d = np.asarray(delta, dtype=np.float64).reshape(6)
+    Jl = _left_jacobian_so3(d[:3])
+    G = np.eye(6)
+    G[:3, :3] = Jl
+    G[3:, :3] = skew(d[3:]) @ Jl
+    return G
+
+
+def contour_pose_jacobian(flange2cam, observation: FlangeObservation) -> np.ndarray:
+    """d(edge residual, px) / d(left perturbation of ``flange2cam``), shape (M, 6), inliers only.
+
+    Rows follow :func:`flangecal.vision.observation.edge_residuals` (contour order, inliers).
+    Analytic derivative of the distance ``edge_residuals`` computes (linearised at the Sampson
+    foot point), with the foot point held fixed: exact to relative order (d/r)².
+
+    Convention
+    ----------
+    With ``H = [r1 r2 t]`` and the image conic ``C = H⁻ᵀ Q H⁻¹``, a left perturbation gives
+    ``dH = M H`` (rotation: ``M = [e_k]×``; translation: ``dH = e_k e3ᵀ``, ``M = e_k H⁻¹[2]``) and
+    ``dC = −(Mᵀ C + C M)``.
+    """
+    T = np.asarray(flange2cam, dtype=np.float64)
+    H = plane_homography(T)
+    Hinv = np.linalg.inv(H)
+    Ms = np.zeros((6, 3, 3))
+    for k in range(3):
+        Ms[k] = skew(np.eye(3)[k])
+        Ms[3 + k, k, :] = Hinv[2]
+    out = []
+    for ce in observation.contours:
+        sel = ce.inliers
+        x = ce.points_norm[sel]
+        if x.shape[0] == 0:
+            continue
+        J = ce.jac_px_from_norm[sel]
+        cx, cy = ce.center_xy
+        r = ce.radius
+        Q = np.array([[1.0, 0.0, -cx], [0.0, 1.0, -cy], [-cx, -cy, cx * cx + cy * cy - r * r]])
+        C = Hinv.T @ Q @ Hinv
+        C = 0.5 * (C + C.T)
+        scale = 1.0 / np.linalg.norm(C)
+        C = C * scale
+        dC = -(np.transpose(Ms, (0, 2, 1)) @ C + C @ Ms)  # (6, 3, 3)
+        A = np.linalg.inv(J)  # (N, 2, 2): normalised from pixel
+        # Sampson foot point y (as edge_residuals does), then d = (f(y) + g(y)·(x − y)) / |Aᵀg(y)|
+        # differentiated with y held fixed: exact to O(d²/r²).
+        xh = np.column_stack([x, np.ones(len(x))])
+        Cx = xh @ C
+        f = np.einsum("ni,ni->n", xh, Cx)
+        h = np.einsum("nij,ni->nj", A, 2.0 * Cx[:, :2])
+        step = np.einsum("nij,nj->ni", A, h) * (f / np.einsum("nj,nj->n", h, h))[:, None]
+        y = x - step
+        yh = np.column_stack([y, np.ones(len(y))])
+        Cy = yh @ C
+        gy = 2.0 * Cy[:, :2]
+        num = np.einsum("ni,ni->n", yh, Cy) + np.einsum("ni,ni->n", gy, step)
+        hy = np.einsum("nij,ni->nj", A, gy)
+        hn = np.sqrt(np.einsum("nj,nj->n", hy, hy))
+        dCy = np.einsum("nj,kjl->knl", yh, dC)  # (6, N, 3)
+        dnum = np.einsum("ni,kni->kn", yh, dCy) + 2.0 * np.einsum("kni,ni->kn", dCy[:, :, :2], step)
+        dh = np.einsum("nij,kni->knj", A, 2.0 * dCy[:, :, :2])
+        dd = dnum / hn - num * np.einsum("nj,knj->kn", hy, dh) / hn ** 3
+        side = 1.0 if ce.bright_inside else -1.0
+        out.append(side * dd.T)
+    return np.vstack(out) if out else np.empty((0, 6))
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class JointResult:
+    """The joint ML estimate and its uncertainty.
+
+    Parameters
+    ----------
+    cam2vflange, tbase2vbase : ndarray, shape (4, 4)
+        Estimates (mm).
+    cov_cam2vflange, cov_tbase2vbase : ndarray, shape (6, 6)
+        Left-perturbation covariances ``[rad, mm]`` (zeros for a fixed base link).
+    cov_cam2vflange_from_base_link : ndarray, shape (6, 6)
+        The part of ``cov_cam2vflange`` contributed by the base link's prior (tracker).
+    base_link_mode : str
+        ``free``, ``prior`` or ``fixed``.
+    tflange2cam : ndarray, shape (N, 4, 4)
+        Flange poses the model predicts per shot (with the corrected readings).
+    tflange2tbase, vflange2vbase : ndarray, shape (N, 4, 4)
+        The readings corrected by the fitted reading errors.
+    reading_errors_sigma : ndarray, shape (N, 12)
+        Fitted reading errors per shot in units of their prior σ (target 6, vision 6).
+    edge_offsets_px, rms_px, sigma_px : ndarray, shape (N,)
+        Per-shot edge offset δ, edge-residual RMS under the model, and the σ used.
+    variance_factor : float
+        A-posteriori variance factor of the edge residuals (χ²/dof).
+    cov_scale : float
+        The factor applied to the covariance, ``max(1, variance_factor)``.
+    n_points : int
+    nfev : int
+    seconds : float
+    message : str
+    """
+
+    cam2vflange: np.ndarray
+    tbase2vbase: np.ndarray
+    cov_cam2vflange: np.ndarray
+    cov_tbase2vbase: np.ndarray
+    cov_cam2vflange_from_base_link: np.ndarray
+    base_link_mode: str
+    tflange2cam: np.ndarray
+    tflange2tbase: np.ndarray
+    vflange2vbase: np.ndarray
+    reading_errors_sigma: np.ndarray
+    edge_offsets_px: np.ndarray
+    rms_px: np.ndarray
+    sigma_px: np.ndarray
+    variance_factor: float
+    cov_scale: float
+    n_points: int
+    nfev: int
+    seconds: float
+    message: str
+
+
+def _groups(readings: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """Index (N,) of the distinct reading each shot uses (identical readings share one index)."""
+    ids = np.empty(len(readings), dtype=int)
+    reps: list[np.ndarray] = []
+    for i, M in enumerate(readings):
+        for j, Rj in enumerate(reps):
+            if np.abs(M - Rj).max() <= tol * max(1.0, np.abs(M).max()):
+                ids[i] = j
+                break
+        else:
+            ids[i] = len(reps)
+            reps.append(M)
+    return ids
+
+
+class _Problem:
+    """Parameter layout, residuals and the sparse Jacobian of the joint fit."""
+
+    def __init__(self, observations, T_read, V_read, X0, Y0, mode, Y_cov, sigma_px,
+                 target_noise, vision_noise):
+        self.obs = list(observations)
+        self.n = len(self.obs)
+        self.T_read, self.V_read = T_read, V_read
+        self.X0, self.Y0, self.mode = X0, Y0, mode
+        self.sigma = sigma_px
+        self.sig_t = target_noise.sigma6() if target_noise is not None else None
+        self.sig_v = vision_noise.sigma6() if vision_noise is not None else None
+        self.gt = _groups(T_read) if self.sig_t is not None else None
+        self.gv = _groups(V_read) if self.sig_v is not None else None
+        self.n_gt = 0 if self.gt is None else int(self.gt.max()) + 1
+        self.n_gv = 0 if self.gv is None else int(self.gv.max()) + 1
+        # parameter layout
+        self.ix = np.arange(6)
+        off = 6
+        self.iy = None
+        if mode != "fixed":
+            self.iy = np.arange(off, off + 6)
+            off += 6
+        self.it = off + np.arange(6 * self.n_gt).reshape(-1, 6)
+        off += 6 * self.n_gt
+        self.iv = off + np.arange(6 * self.n_gv).reshape(-1, 6)
+        off += 6 * self.n_gv
+        self.idelta = off + np.arange(self.n)
+        self.n_params = off + self.n
+        self.W = None
+        if mode == "prior":
+            # residual W y with WᵀW = cov⁻¹ (cov = L Lᵀ, W = L⁻¹)
+            L = np.linalg.cholesky(Y_cov)
+            self.W = np.linalg.inv(L)
+        self.n_edge = np.array([o.n_inliers for o in self.obs])
+        self.edge_start = np.concatenate([[0], np.cumsum(self.n_edge)])
+        self.n_edge_total = int(self.edge_start[-1])
+        self.n_prior = (6 if mode == "prior" else 0) + 6 * (self.n_gt + self.n_gv)
+
+    # -- state from parameters ---------------------------------------------------------------
+    def unpack(self, theta):
+        X = exp_pose(theta[self.ix]) @ self.X0
+        Y = self.Y0 if self.iy is None else exp_pose(theta[self.iy]) @ self.Y0
+        et = np.zeros((self.n, 6))
+        ev = np.zeros((self.n, 6))
+        if self.n_gt:
+            et = theta[self.it][self.gt] * self.sig_t
+        if self.n_gv:
+            ev = theta[self.iv][self.gv] * self.sig_v
+        T = np.stack([exp_pose(et[i]) @ self.T_read[i] for i in range(self.n)])
+        V = np.stack([exp_pose(ev[i]) @ self.V_read[i] for i in range(self.n)])
+        return X, Y, T, V, et, ev, theta[self.idelta]
+
+    def poses(self, theta):
+        X, Y, T, V, *_ = self.unpack(theta)
+        Xi = invert_transform(X)
+        return np.stack([Xi @ invert_transform(V[i]) @ Y @ T[i] for i in range(self.n)])
+
+    def residuals(self, theta) -> np.ndarray:
+        X, Y, T, V, et, ev, delta = self.unpack(theta)
+        Xi = invert_transform(X)
+        out = []
+        for i, o in enumerate(self.obs):
+            F = Xi @ invert_transform(V[i]) @ Y @ T[i]
+            out.append(edge_residuals(F, o, float(delta[i])) / self.sigma[i])
+        if self.W is not None:
+            out.append(self.W @ theta[self.iy])
+        if self.n_gt:
+            out.append(theta[self.it].ravel())
+        if self.n_gv:
+            out.append(theta[self.iv].ravel())
+        return np.concatenate(out)
+
+    def jacobian(self, theta) -> sp.csr_matrix:
+        X, Y, T, V, et, ev, delta = self.unpack(theta)
+        Xi = invert_transform(X)
+        Gx = exp_pose_jacobian(theta[self.ix])
+        Gy = exp_pose_jacobian(theta[self.iy]) if self.iy is not None else None
+        rows, cols, vals = [], [], []
+        for i, o in enumerate(self.obs):
+            m = int(self.n_edge[i])
+            if m == 0:
+                continue
+            r0 = int(self.edge_start[i])
+            Vi_inv = invert_transform(V[i])
+            vbase2cam = Xi @ Vi_inv
+            F = vbase2cam @ Y @ T[i]
+            D = contour_pose_jacobian(F, o) / self.sigma[i]  # (m, 6)
+            blocks = [(self.ix, D @ (-adjoint(Xi)) @ Gx)]
+            Ad_vb = adjoint(vbase2cam)
+            if self.iy is not None:
+                blocks.append((self.iy, D @ Ad_vb @ Gy))
+            if self.n_gt:
+                Gt = exp_pose_jacobian(et[i]) * self.sig_t[None, :]
+                blocks.append((self.it[self.gt[i]], D @ adjoint(vbase2cam @ Y) @ Gt))
+            if self.n_gv:
+                Gv = exp_pose_jacobian(ev[i]) * self.sig_v[None, :]
+                blocks.append((self.iv[self.gv[i]], D @ (-Ad_vb) @ Gv))
+            blocks.append((self.idelta[i:i + 1], np.full((m, 1), -1.0 / self.sigma[i])))
+            for idx, B in blocks:
+                rr = np.repeat(np.arange(r0, r0 + m), len(idx))
+                cc = np.tile(idx, m)
+                rows.append(rr)
+                cols.append(cc)
+                vals.append(B.ravel())
+        r0 = self.n_edge_total
+        if self.W is not None:
+            rows.append(np.repeat(np.arange(r0, r0 + 6), 6))
+            cols.append(np.tile(self.iy, 6))
+            vals.append(self.W.ravel())
+            r0 += 6
+        for idx in (self.it, self.iv):
+            k = idx.size
+            if k:
+                rows.append(np.arange(r0, r0 + k))
+                cols.append(idx.ravel())
+                vals.append(np.ones(k))
+                r0 += k
+        n_rows = self.n_edge_total + self.n_prior
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(n_rows, self.n_params))
+
+    def sparsity(self) -> sp.csr_matrix:
+        J = self.jacobian(np.zeros(self.n_params))
+        J.data[:] = 1.0
+        return J
+
+
+def pose_space_estimate(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflange0,
+                        tbase2vbase0, base_link: str = "prior", tbase2vbase_cov=None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least squares of the chain in pose space (the start of the edge-point fit).
+
+    Each shot's measured flange pose is treated as a Gaussian measurement of the model pose,
+    residual ``L_i⁻¹ log(model_i · measured_i⁻¹)`` with ``cov6_i = L_i L_iᵀ``; the readings are
+    taken as exact. To first order this is the edge-point likelihood with every shot's edge
+    information condensed into its 6×6 covariance; the edge-point fit then removes the
+    approximation (and adds the reading noise and edge offsets).
+
+    Parameters
+    ----------
+    tflange2cam : array_like, shape (N, 4, 4)
+        Measured flange poses (single-image fits).
+    cov6 : array_like, shape (N, 6, 6) or None
+        Their left-perturbation covariances ``[rad, mm]``; None: 0.05° and 0.1 mm per axis.
+    tflange2tbase, vflange2vbase : array_like, shape (N, 4, 4)
+        The readings.
+    cam2vflange0, tbase2vbase0 : ndarray, shape (4, 4)
+        Start values (``tbase2vbase0`` is also the prior mean for ``base_link="prior"``).
+    base_link : {"prior", "free", "fixed"}
+    tbase2vbase_cov : ndarray, shape (6, 6), optional
+
+    Returns
+    -------
+    cam2vflange, tbase2vbase : ndarray, shape (4, 4)
+    """
+    F = np.asarray(tflange2cam, dtype=np.float64).reshape(-1, 4, 4)
+    T = np.asarray(tflange2tbase, dtype=np.float64).reshape(-1, 4, 4)
+    V = np.asarray(vflange2vbase, dtype=np.float64).reshape(-1, 4, 4)
+    n = F.shape[0]
+    if cov6 is None:
+        cov6 = np.repeat(np.diag([math.radians(0.05) ** 2] * 3 + [0.1 ** 2] * 3)[None], n, axis=0)
+    Winv = []
+    for c in np.asarray(cov6, dtype=np.float64).reshape(-1, 6, 6):
+        c = 0.5 * (c + c.T) + np.diag([1e-14] * 3 + [1e-8] * 3)
+        Winv.append(np.linalg.inv(np.linalg.cholesky(c)))
+    X0 = np.asarray(cam2vflange0, dtype=np.float64)
+    Y0 = np.asarray(tbase2vbase0, dtype=np.float64)
+    free_y = base_link != "fixed"
+    Wy = None
+    if base_link == "prior":
+        cy = 0.5 * (tbase2vbase_cov + tbase2vbase_cov.T) + np.diag([1e-12] * 3 + [1e-6] * 3)
+        Wy = np.linalg.inv(np.linalg.cholesky(cy))
+    Vinv = invert_transform(V)
+
+    def state(theta):
+        X = exp_pose(theta[:6]) @ X0
+        Y = exp_pose(theta[6:12]) @ Y0 if free_y else Y0
+        return X, Y
+
+    def fun(theta):
+        X, Y = state(theta)
+        Xi = invert_transform(X)
+        out = [Winv[i] @ log_pose(Xi @ Vinv[i] @ Y @ T[i], F[i]) for i in range(n)]
+        if Wy is not None:
+            out.append(Wy @ theta[6:12])
+        return np.concatenate(out)
+
+    def jac(theta):
+        X, Y = state(theta)
+        Xi = invert_transform(X)
+        Gx = exp_pose_jacobian(theta[:6])
+        rows = []
+        for i in range(n):
+            vb2c = Xi @ Vinv[i]
+            blk = [Winv[i] @ (-adjoint(Xi)) @ Gx]
+            if free_y:
+                blk.append(Winv[i] @ adjoint(vb2c) @ exp_pose_jacobian(theta[6:12]))
+            rows.append(np.hstack(blk))
+        if Wy is not None:
+            rows.append(np.hstack([np.zeros((6, 6)), Wy]))
+        return np.vstack(rows)
+
+    theta0 = np.zeros(12 if free_y else 6)
+    sol = least_squares(fun, theta0, jac=jac, method="trf", x_scale="jac", ftol=1e-14,
+                        xtol=1e-14, gtol=1e-14, max_nfev=100)
+    return state(sol.x)
+
+
+def _check_inputs(observations, tflange2tbase, vflange2vbase, sigma_px):
+    n = len(observations)
+    T = np.asarray(tflange2tbase, dtype=np.float64).reshape(-1, 4, 4)
+    V = np.asarray(vflange2vbase, dtype=np.float64).reshape(-1, 4, 4)
+    if n == 0 or T.shape[0] != n or V.shape[0] != n:
+        raise InputError(f"joint estimate: {n} observations, {T.shape[0]} target and "
+                         f"{V.shape[0]} vision readings, expected the same positive number.")
+    if sigma_px is None:
+        sigma_px = [o.sigma_px for o in observations]
+    s = np.asarray(sigma_px, dtype=np.float64).reshape(-1)
+    if s.shape[0] != n:
+        raise InputError(f"joint estimate: {s.shape[0]} edge-noise values for {n} shots.")
+    bad = ~np.isfinite(s) | (s <= 0)
+    if np.any(bad):
+        i = int(np.nonzero(bad)[0][0])
+        raise InputError(f"joint estimate: shot '{observations[i].image}' has edge noise "
+                         f"sigma_px = {s[i]}, expected a positive number from its single-image fit.")
+    for i, o in enumerate(observations):
+        if o.n_inliers < 6:
+            raise DegenerateError(f"joint estimate: shot '{o.image}' has {o.n_inliers} inlier edge "
+                                  f"points, expected at least 6.")
+    return T, V, s
+
+
+def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vflange2vbase,
+                   cam2vflange0, tbase2vbase0, *, base_link: str = "prior",
+                   tbase2vbase_cov=None, edge_offsets0=None, sigma_px=None,
+                   target_noise: ReadingNoise | None = ReadingNoise(),
+                   vision_noise: ReadingNoise | None = ReadingNoise(),
+                   measured_tflange2cam=None, measured_cov6=None,
+                   max_nfev: int = 50) -> JointResult:
+    """One maximum-likelihood fit over the edge points of all calibrate shots.
+
+    Parameters
+    ----------
+    observations : sequence of FlangeObservation
+        Edge points per shot (inlier masks from the single-image fit are kept).
+    tflange2tbase, vflange2vbase : array_like, shape (N, 4, 4)
+        The robots' readings per shot (mm).
+    cam2vflange0 : ndarray, shape (4, 4)
+        Start value (the paper fusion, or the A X = Y B closed form).
+    tbase2vbase0 : ndarray, shape (4, 4)
+        Start value; with ``base_link="prior"`` also the prior mean (the tracker's value).
+    base_link : {"prior", "free", "fixed"}
+        ``prior``: Gaussian prior with ``tbase2vbase_cov``; ``free``: estimated from the shots
+        (tracker-free); ``fixed``: held at ``tbase2vbase0``.
+    tbase2vbase_cov : ndarray, shape (6, 6), optional
+        Left-perturbation covariance ``[rad, mm]`` of ``tbase2vbase0`` (needed for ``prior``).
+    edge_offsets0 : array_like, shape (N,), optional
+        Start values of the per-shot edge offsets δ (px), e.g. ``FlangePose.edge_offset_px``.
+    sigma_px : array_like, shape (N,), optional
+        Per-shot edge noise 1σ (px); default ``observation.sigma_px``.
+    target_noise, vision_noise : ReadingNoise or None
+        1σ of each robot's reading; None treats the readings as exact.
+    measured_tflange2cam : array_like, shape (N, 4, 4), optional
+        Single-image flange poses; when given, :func:`pose_space_estimate` first moves the start
+        to within the noise (the edge residuals are only meaningful within a few pixels).
+    measured_cov6 : array_like, shape (N, 6, 6), optional
+        Their covariances.
+    max_nfev : int
+        Iteration limit of the solver.
+
+    Returns
+    -------
+    JointResult
+
+    Raises
+    ------
+    InputError, DegenerateError
+        Inconsistent inputs; a shot without edge points; a singular information matrix (the
+        shots cannot determine the free parameters).
+    """
+    t_start = time.perf_counter()
+    if base_link not in BASE_LINK_MODES:
+        raise InputError(f"joint estimate: base_link is '{base_link}', expected one of "
+                         f"{', '.join(BASE_LINK_MODES)}.")
+    T, V, sig = _check_inputs(observations, tflange2tbase, vflange2vbase, sigma_px)
+    X0 = np.asarray(cam2vflange0, dtype=np.float64)
+    Y0 = np.asarray(tbase2vbase0, dtype=np.float64)
+    Y_cov = None
+    if base_link == "prior":
+        if tbase2vbase_cov is None:
+            raise InputError("joint estimate: base_link 'prior' needs tbase2vbase_cov (6×6).")
+        Y_cov = np.asarray(tbase2vbase_cov, dtype=np.float64).reshape(6, 6)
+        Y_cov = 0.5 * (Y_cov + Y_cov.T)
+        # A (near-)singular tracker covariance: floor it at 1e-9 of its scale (1 µrad / 1 µm
+        # level) so the prior stays a proper Gaussian.
+        floor = np.diag([1e-12] * 3 + [1e-6] * 3)
+        Y_cov = Y_cov + floor
+    if measured_tflange2cam is not None:
+        X0, Y_start = pose_space_estimate(measured_tflange2cam, measured_cov6, T, V, X0, Y0,
+                                          base_link, Y_cov)
+        if base_link == "free":
+            Y0 = Y_start  # with a prior, the prior mean stays the reference; start there
+    prob = _Problem(observations, T, V, X0, Y0, base_link, Y_cov, sig, target_noise, vision_noise)
+    theta0 = np.zeros(prob.n_params)
+    if edge_offsets0 is not None:
+        d0 = np.asarray(edge_offsets0, dtype=np.float64).reshape(-1)
+        theta0[prob.idelta] = np.where(np.isfinite(d0), d0, 0.0)
+    sol = least_squares(prob.residuals, theta0, jac=prob.jacobian, method="trf",
+                        tr_solver="lsmr", x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=1e-10, tr_options={"atol": 1e-14, "btol": 1e-14, "maxiter": 5000},
+                        max_nfev=max_nfev)
+    theta = sol.x
+    J = prob.jacobian(theta)
+    r = prob.residuals(theta)
+    N = (J.T @ J).toarray()
+    # Jacobi-scaled information matrix: rank deficiency means the shots do not determine the free
+    # parameters (e.g. tracker-free without enough motion); scaling removes the unit mix.
+    dscale = 1.0 / np.sqrt(np.maximum(np.diag(N), 1e-300))
+    Ns = N * dscale[:, None] * dscale[None, :]
+    w_eig = np.linalg.eigvalsh(Ns)
+    if w_eig[0] <= 1e-11 * w_eig[-1]:
+        raise DegenerateError("joint estimate: the shots do not determine cam2vflange and "
+                              "tbase2vbase (singular information matrix); add shots with the "
+                              "vision robot rotated about two different axes.")
+    cov = np.linalg.inv(Ns) * dscale[:, None] * dscale[None, :]
+    cov = 0.5 * (cov + cov.T)
+    dof = max(prob.n_edge_total - prob.n_params, 1)
+    edge_r = r[:prob.n_edge_total]
+    variance_factor = float(edge_r @ edge_r / dof)
+    cov_scale = max(1.0, variance_factor)
+    cov *= cov_scale
+    Gx = exp_pose_jacobian(theta[prob.ix])
+    cov_X = Gx @ cov[np.ix_(prob.ix, prob.ix)] @ Gx.T
+    cov_Y = np.zeros((6, 6))
+    cov_X_base = np.zeros((6, 6))
+    if prob.iy is not None:
+        Gy = exp_pose_jacobian(theta[prob.iy])
+        cov_Y = Gy @ cov[np.ix_(prob.iy, prob.iy)] @ Gy.T
+        if base_link == "prior":
+            keep = np.setdiff1d(np.arange(prob.n_params), prob.iy)
+            ds = dscale[keep]
+            cov_fixed = (np.linalg.inv(Ns[np.ix_(keep, keep)]) * ds[:, None] * ds[None, :]
+                         * cov_scale)
+            pos = np.searchsorted(keep, prob.ix)
+            cov_X_fixed = Gx @ cov_fixed[np.ix_(pos, pos)] @ Gx.T
+            cov_X_base = cov_X - cov_X_fixed
+    X, Y, Tc, Vc, et, ev, delta = prob.unpack(theta)
+    F = prob.poses(theta)
+    rms = np.empty(prob.n)
+    for i, o in enumerate(prob.obs):
+        e = edge_residuals(F[i], o, float(delta[i]))
+        rms[i] = math.sqrt(float(np.mean(e * e)))
+    rerr = np.zeros((prob.n, 12))
+    if prob.n_gt:
+        rerr[:, :6] = theta[prob.it][prob.gt]
+    if prob.n_gv:
+        rerr[:, 6:] = theta[prob.iv][prob.gv]
+    seconds = time.perf_counter() - t_start
+    log.debug("joint estimate: %d shots, %d edge points, %d parameters, %d evaluations, %.2f s, "
+              "variance factor %.3f", prob.n, prob.n_edge_total, prob.n_params, sol.nfev, seconds,
+              variance_factor)
+    return JointResult(
+        cam2vflange=X, tbase2vbase=Y, cov_cam2vflange=0.5 * (cov_X + cov_X.T),
+        cov_tbase2vbase=0.5 * (cov_Y + cov_Y.T),
+        cov_cam2vflange_from_base_link=0.5 * (cov_X_base + cov_X_base.T),
+        base_link_mode=base_link, tflange2cam=F, tflange2tbase=Tc, vflange2vbase=Vc,
+        reading_errors_sigma=rerr, edge_offsets_px=np.asarray(delta).copy(), rms_px=rms,
+        sigma_px=sig, variance_factor=variance_factor, cov_scale=cov_scale,
+        n_points=prob.n_edge_total, nfev=int(sol.nfev), seconds=seconds,
+        message=str(sol.message))
+
+
+# --------------------------------------------------------------------------------------------
+def synthetic_observation(camera, flange, flange2cam, rng: np.random.Generator,
+                          sigma_px: float = 0.1, edge_offset_px: float = 0.0,
+                          points_per_px: float = 1.0, image: str = "synthetic",
+                          min_points: int = 24) -> FlangeObservation:
+    """The forward model of the edge measurements: a :class:`FlangeObservation` from the truth.
+
+    Samples every model circle of ``flange`` (outer rim and holes), projects it through
+    ``camera`` (distortion included), shifts each point by ``edge_offset_px`` along the image
+    normal towards the dark side (outwards for the rim, into the holes) and adds Gaussian noise
+    of ``sigma_px`` along that normal. For tests and benchmarks that need exact ground truth
+    without rendering.
+
+    Parameters
+    ----------
+    camera : CameraModel
+    flange : FlangeModel
+    flange2cam : ndarray, shape (4, 4)
+        True flange pose in the camera (mm).
+    rng : numpy.random.Generator
+    sigma_px : float
+        Edge noise 1σ along the normal, px (also stored as the observation's ``sigma_px``).
+    edge_offset_px : float
+        True edge offset δ (px).
+    points_per_px : float
+        Sampling density along each projected contour.
+    image : str
+    min_points : int
+        Minimum number of points per contour.
+    """
+    from ..vision.observation import make_contour_edges
+
+    T = np.asarray(flange2cam, dtype=np.float64)
+    contours = []
+    for name, center, radius in flange.circles():
+        bright_inside = name == "outer"
+        # contour length in px, from a coarse projection
+        phi = np.linspace(0, 2 * np.pi, 65)
+        P = np.column_stack([center[0] + radius * np.cos(phi), center[1] + radius * np.sin(phi),
+                             np.zeros_like(phi)])
+        px = camera.project(P @ T[:3, :3].T + T[:3, 3])
+        length = float(np.sum(np.linalg.norm(np.diff(px, axis=0), axis=1)))
+        m = max(min_points, int(length * points_per_px))
+        phi = rng.uniform(0, 2 * np.pi) + np.arange(m) * 2 * np.pi / m
+        h = 1e-4
+        pts = []
+        for dphi in (0.0, h):
+            Q = np.column_stack([center[0] + radius * np.cos(phi + dphi),
+                                 center[1] + radius * np.sin(phi + dphi), np.zeros(m)])
+            pts.append(camera.project(Q @ T[:3, :3].T + T[:3, 3]))
+        px0, tangent = pts[0], pts[1] - pts[0]
+        normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        # orient the normal outwards (away from the projected circle's centre side)
+        Qo = np.column_stack([center[0] + 1.01 * radius * np.cos(phi),
+                              center[1] + 1.01 * radius * np.sin(phi), np.zeros(m)])
+        out_dir = camera.project(Qo @ T[:3, :3].T + T[:3, 3]) - px0
+        normal *= np.sign(np.sum(normal * out_dir, axis=1))[:, None]
+        dark = normal if bright_inside else -normal
+        shift = edge_offset_px + rng.normal(scale=sigma_px, size=m)
+        contours.append(make_contour_edges(camera, name, center, radius,
+                                           px0 + dark * shift[:, None], bright_inside))
+    return FlangeObservation(image=image, contours=tuple(contours), sigma_px=float(sigma_px))
