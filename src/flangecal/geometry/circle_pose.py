@@ -1,0 +1,301 @@
+"""3-D pose of a circle from its image conic, and images of the centres of coplanar circles.
+
+Implements the paper's §2.2.1 (eqs. 3–8, after Safaee-Rad et al., IEEE T-RA 8(5), 1992) and
+§2.2.2 (eqs. 9–10), plus a projective cross-check (vanishing line and pole).
+
+Convention
+----------
+Conics are in **normalised camera coordinates** (undistorted, ``K⁻¹`` applied: the plane z = 1 of
+the OpenCV camera frame), in the sign/scale convention of :mod:`flangecal.geometry.conics`.
+Centres are in the camera frame in the unit of the radius (mm). Normals are unit vectors pointing
+out of the visible face, towards the camera (``normal · center < 0``).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import DegenerateError, InputError
+from .conics import normalize_conic
+
+logger = logging.getLogger(__name__)
+
+#: relative size of an imaginary part of a pencil eigenvalue accepted as rounding
+_IMAG_TOL = 1e-6
+
+
+@dataclass(frozen=True)
+class CirclePose:
+    """One solution of the circle-pose problem.
+
+    Attributes
+    ----------
+    normal : ndarray, shape (3,)
+        Unit normal of the circle's plane in the camera frame, towards the camera
+        (``normal · center < 0``).
+    center : ndarray, shape (3,)
+        Circle centre in the camera frame, in the unit of the radius (mm).
+    """
+
+    normal: np.ndarray
+    center: np.ndarray
+
+
+def _check_conic(C, what: str) -> np.ndarray:
+    try:
+        return normalize_conic(C)
+    except InputError as exc:
+        raise InputError(f"{what}: {exc}") from None
+
+
+def circle_poses_from_conic(C, radius: float) -> list[CirclePose]:
+    """Both 3-D poses of a circle of known radius whose image is the conic ``C``.
+
+    Method (paper eqs. 3–8): the cone through the optical centre and the image ellipse is
+    ``Pᵀ C P = 0`` (P in the camera frame). Its eigen-decomposition ``C = V diag(λ) Vᵀ`` with
+    ``λ1 >= λ2 > 0 > λ3`` gives the canonical cone ``λ1 X² + λ2 Y² + λ3 Z² = 0`` (eq. 5). Subtract
+    ``λ2 (X² + Y² + Z²)`` and the cone becomes ``(λ1 − λ2) X² − (λ2 − λ3) Z² = −λ2 |P|²``, a
+    product of two planes through the origin plus a sphere: the planes ``l X + n Z = h`` with
+    ``l = ±sqrt((λ1−λ2)/(λ1−λ3))``, ``m = 0``, ``n = sqrt((λ2−λ3)/(λ1−λ3))`` (eq. 7) cut the cone
+    in circles — this confirms the paper's index convention (the middle eigenvalue is the one
+    with ``m = 0``). On the plane ``l X + n Z = h`` the cone coincides with the sphere
+    ``|P|² + k (l X − n Z) = 0``, ``k = h (λ1−λ3)/λ2``; the circle is the plane section of that
+    sphere, which gives the centre in closed form and ``h`` from the radius.
+
+    Parameters
+    ----------
+    C : array_like, shape (3, 3)
+        Image conic of the circle, normalised coordinates (any scale and sign).
+    radius : float
+        Circle radius (mm); the centres scale with it.
+
+    Returns
+    -------
+    poses : list of CirclePose, length 2
+        The two solutions (the sign of ``l``). In the frontal case ``λ1 = λ2`` they coincide.
+
+    Raises
+    ------
+    DegenerateError
+        If ``C`` is not the image of a circle in front of the camera (signature not (+, +, −)).
+    """
+    if not (np.isfinite(radius) and radius > 0):
+        raise InputError(f"circle radius is {radius}, expected a positive number (mm).")
+    C = _check_conic(C, "circle pose")
+    evals, evecs = np.linalg.eigh(C)  # ascending: λ3, λ2, λ1
+    lam3, lam2, lam1 = evals
+    if not (lam3 < 0 < lam2):
+        raise DegenerateError(f"the conic is not the image of a circle in front of the camera "
+                              f"(eigenvalues {lam1:.3g}, {lam2:.3g}, {lam3:.3g}, expected two "
+                              f"positive and one negative).")
+    V = evecs[:, ::-1]  # columns for λ1, λ2, λ3
+    span = lam1 - lam3
+    # rounding can make λ1 − λ2 slightly negative in the frontal case
+    l_abs = np.sqrt(max(lam1 - lam2, 0.0) / span)
+    n = np.sqrt(max(lam2 - lam3, 0.0) / span)
+    alpha = span / lam2
+    poses = []
+    for l in (l_abs, -l_abs):
+        normal_c = np.array([l, 0.0, n])  # canonical frame, away from the camera
+        # sphere |P|² + k (lX − nZ) = 0 with k = alpha h: centre S = (k/2)(−l, 0, n)
+        S_unit = 0.5 * alpha * np.array([-l, 0.0, n])  # S for h = 1
+        offset_unit = 1.0 - normal_c @ S_unit  # signed distance from S to the plane, h = 1
+        rho2_unit = S_unit @ S_unit - offset_unit ** 2
+        if not rho2_unit > 0:
+            raise DegenerateError("the conic is not the image of a circle (empty section).")
+        h = radius / np.sqrt(rho2_unit)
+        center_c = h * (S_unit + offset_unit * normal_c)
+        center = V @ center_c
+        normal = V @ normal_c
+        # V's column signs are arbitrary: orient the plane so that the centre is in front
+        # (z > 0), then the normal towards the camera.
+        if center[2] < 0:
+            center = -center
+        if normal @ center > 0:
+            normal = -normal
+        poses.append(CirclePose(normal=normal / np.linalg.norm(normal), center=center))
+    return poses
+
+
+# --------------------------------------------------------------------------------------------
+# images of centres of coplanar circles
+def _pencil_eigen(C_a: np.ndarray, C_b: np.ndarray):
+    """Real eigenvalues and eigenvectors (points) of ``C_a⁻¹ C_b``: the vertices of the
+    degenerate members ``C_b − μ C_a`` of the pencil."""
+    M = np.linalg.solve(C_a, C_b)
+    evals, evecs = np.linalg.eig(M)
+    scale = np.max(np.abs(evals))
+    if np.max(np.abs(evals.imag)) > _IMAG_TOL * scale:
+        raise DegenerateError("the two circles' images intersect or touch (complex pencil "
+                              "eigenvalues): the line of centres is not defined by them.")
+    return evals.real, evecs.real
+
+
+def line_of_centers(C_a, C_b, rule: str = "paper") -> np.ndarray:
+    """Image of the line through the centres of two coplanar circles (paper §2.2.2, eqs. 9–10).
+
+    The eigenvectors of ``q_ab = C_a⁻¹ C_b`` are the vertices of the three degenerate conics of
+    the pencil ``C_b − μ C_a``: the two *limiting points* of the circle pair (real for disjoint or
+    nested circles), which lie on the line of centres, and the vanishing point of the radical
+    axis direction (vertex of the line pair {radical axis, vanishing line}).
+
+    Parameters
+    ----------
+    C_a, C_b : array_like, shape (3, 3)
+        Image conics of two coplanar, non-intersecting, non-concentric circles.
+    rule : {"paper", "signature"}
+        How the two limiting points are told from the vanishing point. ``"paper"``: the pair of
+        eigenvectors closest to each other after normalising to the image plane (paper step b).
+        ``"signature"``: drop the vertex of the member with signature (+, −, 0), the real line
+        pair; this holds even when the vanishing point is close to the ellipses (strong
+        perspective), and agrees with the paper's rule otherwise.
+
+    Returns
+    -------
+    line : ndarray, shape (3,)
+        Homogeneous line ``(a, b, c)``, ``a x + b y + c = 0``, scaled to ``a² + b² = 1``.
+
+    Raises
+    ------
+    DegenerateError
+        Intersecting circles (complex limiting points), concentric or tangent circles (a double
+        eigenvalue: the limiting points coincide, so any line through them fits).
+    """
+    if rule not in ("paper", "signature"):
+        raise InputError(f"rule '{rule}' is unknown, expected 'paper' or 'signature'.")
+    C_a = _check_conic(C_a, "line of centres, first conic")
+    C_b = _check_conic(C_b, "line of centres, second conic")
+    evals, evecs = _pencil_eigen(C_a, C_b)
+    # A double eigenvalue: concentric circles (the pencil contains the doubled vanishing line
+    # and the limiting points merge at the centre) or tangent circles (they merge at the
+    # point of contact); either way the two circles give no line.
+    spread = np.max(np.abs(evals))
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        if abs(evals[i] - evals[j]) < 1e-9 * spread:
+            raise DegenerateError("line of centres: the two circles are concentric (or tangent), "
+                                  "their centres do not define a line.")
+    if rule == "paper":
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pts = evecs[:2] / evecs[2]
+        best, best_dist = None, np.inf
+        for i, j in ((0, 1), (0, 2), (1, 2)):
+            dist = np.hypot(*(pts[:, i] - pts[:, j]))
+            if np.isfinite(dist) and dist < best_dist:
+                best, best_dist = (i, j), dist
+        if best is None:
+            raise DegenerateError("line of centres: no two pencil eigenvectors are finite image "
+                                  "points.")
+        i, j = best
+    else:  # "signature"
+        indefinite = []
+        for k in range(3):
+            D = C_b - evals[k] * C_a
+            ev = np.linalg.eigvalsh(0.5 * (D + D.T))
+            big = np.max(np.abs(ev))
+            indefinite.append(ev[0] < -1e-9 * big and ev[-1] > 1e-9 * big)
+        if sum(indefinite) != 1:
+            raise DegenerateError("line of centres: the pencil has no unique real line pair "
+                                  "(are the circles coplanar and disjoint?).")
+        i, j = [k for k in range(3) if not indefinite[k]]
+    v_i = evecs[:, i] / np.linalg.norm(evecs[:, i])
+    v_j = evecs[:, j] / np.linalg.norm(evecs[:, j])
+    line = np.cross(v_i, v_j)
+    if np.linalg.norm(line) < 1e-12:
+        raise DegenerateError("line of centres: the two limiting points coincide (concentric "
+                              "circles), their centres do not define a line.")
+    return line / np.hypot(line[0], line[1])
+
+
+def _intersect_lines(lines: np.ndarray, what: str, min_sin: float = 1e-6) -> np.ndarray:
+    """Least-squares intersection of homogeneous lines (rows scaled to a² + b² = 1)."""
+    L = np.asarray(lines, dtype=np.float64)
+    L = L / np.hypot(L[:, 0], L[:, 1])[:, None]
+    normals = L[:, :2]
+    # conditioning: the smallest singular value of the normals measures the crossing angle
+    sv = np.linalg.svd(normals, compute_uv=False)
+    if len(L) < 2 or sv[-1] < min_sin * sv[0]:
+        raise DegenerateError(f"{what}: the lines are (nearly) parallel — the circle centres are "
+                              f"collinear, so their intersection is not defined.")
+    xy, *_ = np.linalg.lstsq(normals, -L[:, 2], rcond=None)
+    return xy
+
+
+def image_of_center(C_a, C_b, C_c, rule: str = "paper") -> np.ndarray:
+    """Image of the centre of circle ``a`` from the image conics of three coplanar circles.
+
+    The paper's §2.2.2: the image of the line of centres a–b (:func:`line_of_centers`) and of
+    a–c meet at the image of the centre of ``a``. (Not the centre of ellipse ``a``: under
+    perspective these differ.)
+
+    Parameters
+    ----------
+    C_a, C_b, C_c : array_like, shape (3, 3)
+        Image conics (normalised coordinates) of three coplanar, pairwise disjoint circles.
+    rule : {"paper", "signature"}
+        Passed to :func:`line_of_centers`.
+
+    Returns
+    -------
+    center : ndarray, shape (2,)
+        Normalised image coordinates of the centre of circle ``a``.
+
+    Raises
+    ------
+    DegenerateError
+        If the three centres are collinear (the two lines coincide; this includes three equal
+        circles in a row), or if a pair is concentric or intersecting. Use
+        :func:`image_of_center_from_normal` when the plane normal is known.
+    """
+    lines = np.vstack([line_of_centers(C_a, C_b, rule), line_of_centers(C_a, C_c, rule)])
+    # 1e-3 rad: below that the intersection of the two lines is ill-conditioned by > 1000x.
+    return _intersect_lines(lines, "image of a circle centre", min_sin=1e-3)
+
+
+def intersect_lines(lines) -> np.ndarray:
+    """Least-squares intersection point (2,) of >= 2 homogeneous image lines (K, 3).
+
+    Minimises the sum of squared point-to-line distances.
+    """
+    return _intersect_lines(np.atleast_2d(lines), "line intersection", min_sin=1e-3)
+
+
+def vanishing_line(normal) -> np.ndarray:
+    """Image (normalised coordinates) of the line at infinity of the plane with this normal.
+
+    The plane's directions ``D`` satisfy ``normal · D = 0``; their images ``D/D_z`` form the line
+    ``normal · (x, y, 1) = 0``. Returned scaled to ``a² + b² = 1``.
+    """
+    n = np.asarray(normal, dtype=np.float64).reshape(3)
+    s = np.hypot(n[0], n[1])
+    if s < 1e-15:
+        raise DegenerateError("the plane is parallel to the image plane: its vanishing line is at "
+                              "infinity.")
+    return n / s
+
+
+def image_of_center_from_normal(C, normal) -> np.ndarray:
+    """Image of a circle's centre as the pole of its plane's vanishing line: ``C⁻¹ normal``.
+
+    Projective cross-check of :func:`image_of_center`: the centre of a circle is the pole of the
+    line at infinity with respect to the circle, and poles and polars are preserved by the
+    projection. Stable also for frontal views and collinear centres.
+
+    Parameters
+    ----------
+    C : array_like, shape (3, 3)
+        Image conic (normalised coordinates).
+    normal : array_like, shape (3,)
+        Plane normal in the camera frame (either sign).
+
+    Returns
+    -------
+    center : ndarray, shape (2,)
+    """
+    C = _check_conic(C, "image of a circle centre")
+    p = np.linalg.solve(C, np.asarray(normal, dtype=np.float64).reshape(3))
+    if abs(p[2]) < 1e-12 * np.linalg.norm(p):
+        raise DegenerateError("the circle centre is imaged at infinity.")
+    return p[:2] / p[2]
