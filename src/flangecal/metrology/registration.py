@@ -491,7 +491,8 @@ def point_registration(data: TrackerData, model: KinematicModel | None = None,
             f"little motion (found {labels}).")
     dof = 3 * N - n_par
     chi2 = float(cost / dof)
-    if chi2 > 4.0:
+    # A chi-square per dof well beyond its sampling spread means a model error, not noise.
+    if chi2 > max(1.5, 1.0 + 5.0 * np.sqrt(2.0 / dof)):
         warnings.append(f"{data.source}: residuals are {np.sqrt(chi2):.1f}× the noise model "
                         f"(RMS {np.sqrt(np.mean(np.sum(e ** 2, axis=1))):.3g} mm); check the "
                         f"kinematic model, the noise model (--noise) or the SMR mounting.")
