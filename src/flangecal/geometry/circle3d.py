@@ -232,8 +232,9 @@ def fit_circle_3d(points, sigma=None, label: str = "points", max_iter: int = 50)
         raise DegenerateError(f"{label} is too short to define a circle: its points spread only "
                               f"{rms_axes[0]:.3g} mm RMS (noise {noise:.3g} mm).")
     if rms_axes[1] <= max(5.0 * noise, 1e-9 * rms_axes[0]):
-        raise DegenerateError(f"{label} is too flat to define a circle: its points lie on a line "
-                              f"within {rms_axes[1]:.3g} mm RMS (noise {noise:.3g} mm); sweep a "
+        raise DegenerateError(f"{label} is too short or too flat to define a circle: its {N} "
+                              f"points lie on a line ({rms_axes[0]:.3g} mm RMS along it, "
+                              f"{rms_axes[1]:.3g} mm across, noise {noise:.3g} mm); sweep a "
                               f"longer arc or move the target further from the axis.")
     n = Vt[2]
     B = _basis_for(n, Vt[0])
