@@ -805,7 +805,7 @@ def render_flange(camera: CameraModel, flange: FlangeModel, flange2cam,
 
 
 def render_truth(camera: CameraModel, flange: FlangeModel, flange2cam,
-                 thickness: float | None = None) -> dict:
+                 thickness: float | None = None, hole_depth: float | None = None) -> dict:
     """Exact projected geometry of a flange view, for tests and overlays.
 
     Parameters
@@ -815,6 +815,8 @@ def render_truth(camera: CameraModel, flange: FlangeModel, flange2cam,
     flange2cam : ndarray, shape (4, 4)
     thickness : float, optional
         Side-wall height for the silhouette, mm (default ``flange.thickness``).
+    hole_depth : float, optional
+        Depth of the holes for ``"hole_bottoms"``, mm (default ``RenderOptions().hole_depth``).
 
     Returns
     -------
@@ -826,7 +828,9 @@ def render_truth(camera: CameraModel, flange: FlangeModel, flange2cam,
         ``"centers_cam"``: {name: (3,) mm}; ``"normal_cam"`` (3,) face normal (towards the
         camera); ``"center_cam"`` (3,) flange origin, mm; ``"silhouette"`` (M, 2) px outline
         of the flange including its side wall; ``"face_coverage"`` (H, W) exact fraction of
-        each pixel covered by the face (rim disc minus holes); ``"flange2cam"`` (4, 4).
+        each pixel covered by the face (rim disc minus holes); ``"hole_bottoms"``: {hole name:
+        (M, 2) px outline of the visible part of the hole's dark bottom, or None when the rim
+        hides it}; ``"flange2cam"`` (4, 4).
 
     Raises
     ------
@@ -852,6 +856,9 @@ def render_truth(camera: CameraModel, flange: FlangeModel, flange2cam,
                          else out["outer"])
     shape = (camera.height, camera.width)
     holes = [out[h.name] for h in flange.holes]
+    depth = float(RenderOptions().hole_depth if hole_depth is None else hole_depth)
+    out["hole_bottoms"] = {h.name: (scene.hole_bottom_px(h.center, h.radius, depth) if depth > 0
+                                    else out[h.name]) for h in flange.holes}
     out["face_coverage"] = np.clip(polygon_coverage([out["outer"]] + holes, shape,
                                                     [1.0] + [-1.0] * len(holes)), 0, 1)
     return out
