@@ -1,0 +1,52 @@
+"""``flangecal simulate``: write a complete simulated session folder with its ground truth."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from .._io import dumps_json
+from ..geometry.transforms import POSE_FORMATS
+from ..sim.cell import PRESETS, simulate_cell
+from ..sim.session_writer import check_output_dir, write_session
+
+
+def run(args) -> int:
+    check_output_dir(args.out, args.force)  # refuse before spending seconds on rendering
+    t0 = time.perf_counter()
+    cell = simulate_cell(np.random.default_rng(args.seed), args.preset, seed=args.seed)
+    paths = write_session(cell, args.out, pose_format=args.pose_format, force=args.force)
+    elapsed = time.perf_counter() - t0
+    if args.json:
+        sys.stdout.write(dumps_json({
+            "format": "flangecal.simulate/1", "out": str(args.out), "preset": args.preset,
+            "seed": args.seed, "session": paths["session"], "truth": paths["truth"],
+            "shots": len(cell.shots), "seconds": elapsed}))
+    else:
+        n_cal = sum(1 for s in cell.shots if s.role == "calibrate")
+        print(f"wrote {paths['session']}: {args.preset} cell, {n_cal} calibrate + "
+              f"{len(cell.shots) - n_cal} validate shots"
+              + (", tracker files for both robots" if "tracker_target" in paths else
+                 ", tbase2vbase to be estimated") + f", ground truth in {paths['truth']}"
+              f" ({elapsed:.1f} s)")
+        print(f"next: flangecal calibrate {paths['session']}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "simulate", help="write a simulated session folder (images, readings, tracker, truth)",
+        description="Simulate a dual-robot cell and write a complete session folder in the "
+                    "formats of docs/formats.md, plus truth.json with all ground truth.")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (must be empty)")
+    p.add_argument("--preset", choices=PRESETS, default="paper",
+                   help="paper: the paper's layout with a tracker (default); free: both robots "
+                        "move, tbase2vbase estimated from the shots")
+    p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    p.add_argument("--pose-format", choices=tuple(POSE_FORMATS), default="abb",
+                   help="how robot readings are written (default abb)")
+    p.add_argument("--force", action="store_true", help="overwrite files in a non-empty DIR")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    p.set_defaults(func=run)
