@@ -464,9 +464,15 @@ def _cylinder_shade(scene: _Scene, radius: float, window, light: np.ndarray,
                     shading: float) -> np.ndarray:
     """Lambert factor (h, w) of the cylinder mantle x²+y² = r² seen through each pixel."""
     r0, c0, r1, c1 = window
+    h, w = r1 - r0, c1 - c0
     if shading == 0:
-        return np.ones((r1 - r0, c1 - c0))
-    xn = _approx_normalised(scene.camera, _window_pixels(window))
+        return np.ones((h, w))
+    # shading is smooth: evaluate at the centres of 4×4 blocks, interpolate bilinearly
+    step = 4
+    nh, nw = -(-h // step), -(-w // step)
+    jj, ii = np.meshgrid(c0 + step * np.arange(nw) + 0.5 * (step - 1),
+                         r0 + step * np.arange(nh) + 0.5 * (step - 1))
+    xn = _approx_normalised(scene.camera, np.column_stack([jj.ravel(), ii.ravel()]))
     D = np.column_stack([xn, np.ones(len(xn))]) @ scene.R  # rays in the flange frame (R^T d)
     C = scene.camera_in_flange
     a = np.maximum(D[:, 0] ** 2 + D[:, 1] ** 2, 1e-300)
@@ -476,8 +482,9 @@ def _cylinder_shade(scene: _Scene, radius: float, window, light: np.ndarray,
     X = C[:2] + s[:, None] * D[:, :2]
     u = X / np.maximum(np.hypot(X[:, 0], X[:, 1]), 1e-300)[:, None]
     normal_cam = np.column_stack([u, np.zeros(len(u))]) @ scene.R.T
-    lambert = np.clip(normal_cam @ light, 0.0, 1.0)
-    return ((1 - shading) + shading * lambert).reshape(r1 - r0, c1 - c0)
+    lambert = np.clip(normal_cam @ light, 0.0, 1.0).reshape(nh, nw)
+    fine = cv2.resize(lambert, (nw * step, nh * step), interpolation=cv2.INTER_LINEAR)[:h, :w]
+    return (1 - shading) + shading * fine
 
 
 def _bbox_window(points_list, shape, pad: int = 2):
