@@ -614,13 +614,14 @@ def _refine(kind, A, B, state, w, sigma_user):
     else:
         # variance-component estimation: weight each channel by its own residual noise, then
         # re-estimate the noise at the refined solution and refine again until it settles
+        # (a fixed point: the result does not depend on the closed form it started from)
         sigma = _estimate_sigma(*res_u(state), wu, p_channel)
-        for _ in range(4):
+        for _ in range(30):
             state, r, J, it = _lm(res_u, jac_u, state, apply, wu, sigma)
             iterations += it
             new_sigma = _estimate_sigma(*res_u(state), wu, p_channel)
-            settled = (abs(np.log(new_sigma[0] / sigma[0])) < 0.01
-                       and abs(np.log(new_sigma[1] / sigma[1])) < 0.01)
+            settled = (abs(np.log(new_sigma[0] / sigma[0])) < 1e-9
+                       and abs(np.log(new_sigma[1] / sigma[1])) < 1e-9)
             sigma = new_sigma
             if settled:
                 break
@@ -891,9 +892,11 @@ def solve_axxb(A, B, method: str = "park", robust: bool = False, refine: bool = 
     ----------
     ``A`` and ``B`` are relative motions in the ``a2b`` convention, lengths in mm (both in the
     same unit). The linearised covariance treats the motions as independent; motions built
-    from shared absolute poses (``pairs="all"``, or consecutive pairs) are correlated, so it is
-    optimistic by up to a factor ~2 in σ. Tsai's method is singular for a rotation of X near
-    180°. cv2 equivalent: ``cv2.calibrateHandEye(R_gripper2base, t_gripper2base, R_target2cam,
+    from shared absolute poses are correlated, so it is optimistic: in simulation (15 poses)
+    the mean normalised squared error is ~10 instead of 6 for consecutive pairs (σ ~1.3× too
+    small) and ~50 for all pairs (σ ~3× too small). For an uncertainty, prefer
+    :func:`solve_axyb` on the absolute poses, whose covariance is consistent. Tsai's method is
+    singular for a rotation of X near 180°. cv2 equivalent: ``cv2.calibrateHandEye(R_gripper2base, t_gripper2base, R_target2cam,
     t_target2cam, method=cv2.CALIB_HAND_EYE_PARK)`` on the absolute poses equals
     ``solve_axxb(*handeye_motions(gripper2base, target2cam, pairs="all"), method="park",
     refine=False)``.
