@@ -114,6 +114,26 @@ def test_ellipse_distance_jacobian_matches_finite_differences():
     assert ellipse_distance(params, kinks[:1])[0] == pytest.approx(-3.0, abs=1e-12)
 
 
+@pytest.mark.parametrize("b", [10.0, 9.99, 2.0, 0.1])
+def test_ellipse_distance_near_centre_and_axes_against_brute_force(b):
+    """The foot-point solver where it is hardest: at and near the centre, within 1e-6 of the
+    axes (inside the evolute), for a circle, a near-circle and eccentric ellipses."""
+    rng = np.random.default_rng(3)
+    a = 10.0
+    P = np.vstack([rng.uniform(-a, a, (20, 2)) * [1, 1e-6], rng.uniform(-a, a, (20, 2)) * [1e-6, 1],
+                   rng.normal(0, 1e-9, (5, 2)), [[0.0, 0.0], [a / 2, 0.0], [0.0, b / 2]],
+                   rng.uniform(-2 * a, 2 * a, (20, 2))])
+    d = ellipse_distance([0.0, 0.0, np.log(a), np.log(b), 0.0], P)
+    t = np.linspace(0, 2 * np.pi, 40001)
+    E = np.column_stack([a * np.cos(t), b * np.sin(t)])
+    for p, dist in zip(P, d):
+        k = np.argmin(np.hypot(*(E - p).T))
+        tt = np.linspace(t[k] - 3e-4, t[k] + 3e-4, 6001)  # refine around the grid minimum
+        brute = np.min(np.hypot(a * np.cos(tt) - p[0], b * np.sin(tt) - p[1]))
+        assert abs(abs(dist) - brute) < 1e-9 * a
+        assert (dist < 0) == ((p[0] / a) ** 2 + (p[1] / b) ** 2 < 1)
+
+
 def test_transform_conic_maps_points():
     rng = np.random.default_rng(1)
     H = np.eye(3) + 0.2 * rng.normal(size=(3, 3))

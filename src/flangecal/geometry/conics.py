@@ -355,39 +355,55 @@ def fit_conic(points, weights=None) -> np.ndarray:
 # robust geometric refinement
 def _foot_points_first_quadrant(e0: float, e1: float, y0: np.ndarray, y1: np.ndarray):
     """Closest points on the ellipse ``x²/e0² + y²/e1² = 1`` (``e0 >= e1``) to points with
-    ``y0, y1 >= 0`` (Eberly, "Distance from a point to an ellipse"), by vectorised bisection."""
+    ``y0, y1 >= 0``.
+
+    Eberly's formulation ("Distance from a point to an ellipse, an ellipsoid, or a
+    hyperellipsoid"): with ``z = y / e`` and ``r0 = (e0/e1)²`` the foot point is
+    ``x0 = r0 y0 / (s + r0)``, ``x1 = y1 / (s + 1)`` where ``s`` is the unique root of
+    ``F(s) = (r0 z0/(s + r0))² + (z1/(s + 1))² − 1`` with ``s > −1``. It is solved here for
+    ``u = s + 1 > 0``, which near the centre or the major axis is tiny and would lose all its
+    digits as ``s + 1``, by bisection on ``log u`` and a Newton polish in ``log u``.
+    """
     x0 = np.empty_like(y0)
     x1 = np.empty_like(y1)
-    # Points within rounding of an axis take the axis formulas (the bisection's s + 1 or s + r0
-    # would underflow to 0 there).
-    near_major = y1 <= 1e-12 * e1
-    near_minor = ~near_major & (y0 <= 1e-12 * e0)
-    general = ~near_major & ~near_minor
-    on_minor = near_minor
-    on_major = near_major
+    on_major = y1 <= 1e-300  # exactly on the major axis (incl. the centre): closed form
+    on_minor = ~on_major & (y0 <= 1e-300)
+    general = ~on_major & ~on_minor
     if np.any(general):
         z0 = y0[general] / e0
         z1 = y1[general] / e1
         r0 = (e0 / e1) ** 2
-        g = z0 * z0 + z1 * z1 - 1.0
-        lo = z1 - 1.0
-        hi = np.where(g < 0, 0.0, np.hypot(r0 * z0, z1) - 1.0)
+        c = (e0 - e1) * (e0 + e1) / (e1 * e1)  # r0 − 1 without cancellation
         n0 = r0 * z0
-        for _ in range(110):
-            s = 0.5 * (lo + hi)
-            f = (n0 / (s + r0)) ** 2 + (z1 / (s + 1.0)) ** 2 - 1.0
-            lo = np.where(f > 0, s, lo)
-            hi = np.where(f > 0, hi, s)
-        s = 0.5 * (lo + hi)
-        s = np.where(g == 0, 0.0, s)
-        x0[general] = r0 * y0[general] / (s + r0)
-        x1[general] = y1[general] / (s + 1.0)
+        g = z0 * z0 + z1 * z1 - 1.0
+        # F(u) = (n0/(u + c))² + (z1/u)² − 1 decreases on u > 0; F(z1) >= 0 >= F(hi)
+        lo = np.log(z1)
+        hi = np.log(np.where(g < 0, np.minimum(1.0, np.hypot(n0, z1)), np.hypot(n0, z1)))
+        lo = np.minimum(lo, hi)
+        for _ in range(34):
+            w = 0.5 * (lo + hi)
+            u = np.exp(w)
+            f = (n0 / (u + c)) ** 2 + (z1 / u) ** 2 - 1.0
+            lo = np.where(f > 0, w, lo)
+            hi = np.where(f > 0, hi, w)
+        w = 0.5 * (lo + hi)
+        for _ in range(3):
+            u = np.exp(w)
+            q0 = n0 / (u + c)
+            q1 = z1 / u
+            f = q0 * q0 + q1 * q1 - 1.0
+            df = -2.0 * u * (q0 * q0 / (u + c) + q1 * q1 / u)  # dF/dw
+            w = np.clip(w - f / np.where(df < 0, df, -1.0), lo, hi)
+        u = np.exp(w)
+        u = np.where(g == 0, 1.0, u)  # on the ellipse: the point itself
+        x0[general] = r0 * y0[general] / (u + c)
+        x1[general] = y1[general] / u
     if np.any(on_minor):
         x0[on_minor] = 0.0
         x1[on_minor] = e1
     if np.any(on_major):
         numer = e0 * y0[on_major]
-        denom = e0 * e0 - e1 * e1
+        denom = (e0 - e1) * (e0 + e1)
         inside_evolute = numer < denom
         xde = np.where(inside_evolute, numer / max(denom, 1e-300), 1.0)
         x0[on_major] = np.where(inside_evolute, e0 * xde, e0)
@@ -515,12 +531,21 @@ def refine_conic(points, C0, weights=None, loss: str = "huber", f_scale: float |
                                   f"an ellipse needs at least 5.")
         scale_now = fixed_scale if fixed_scale is not None else 1.345 * sigma
 
-        def fun(p, idx=idx):
-            return sqrt_w[idx] * ellipse_distance(p, Pn[idx])
+        cache: dict = {}
 
-        def jac(p, idx=idx):
-            _, J = ellipse_distance(p, Pn[idx], return_jacobian=True)
-            return sqrt_w[idx, None] * J
+        def evaluate(p, idx=idx, cache=cache):
+            # least_squares asks for the residuals and then the Jacobian at the same point
+            key = p.tobytes()
+            if cache.get("key") != key:
+                r, J = ellipse_distance(p, Pn[idx], return_jacobian=True)
+                cache.update(key=key, r=sqrt_w[idx] * r, J=sqrt_w[idx, None] * J)
+            return cache
+
+        def fun(p):
+            return evaluate(p)["r"]
+
+        def jac(p):
+            return evaluate(p)["J"]
 
         result = least_squares(fun, params, jac=jac, loss=loss, f_scale=scale_now,
                                max_nfev=max_iter, x_scale="jac")
