@@ -290,3 +290,11 @@ def test_refine_conic_rejects_bad_arguments():
         refine_conic(P, np.diag([1.0, -1.0, -1.0]))
     with pytest.raises(InputError):
         refine_conic(P, C0, f_scale=-1.0)
+
+
+def test_is_ellipse_is_unit_independent():
+    from flangecal.geometry.conics import is_ellipse
+    big_px = conic_from_ellipse(3000.0, 2000.0, 1500.0, 900.0, 0.2)  # det(A) ≈ 1e-13 here
+    assert is_ellipse(big_px) and is_ellipse(-5 * big_px)
+    assert is_ellipse(conic_from_ellipse(1e-3, 2e-3, 4e-4, 1e-4, 1.0))
+    assert not is_ellipse(np.diag([1.0, -1.0, -1.0])) and not is_ellipse(np.eye(3))

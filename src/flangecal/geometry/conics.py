@@ -61,11 +61,14 @@ def normalize_conic(C) -> np.ndarray:
     return C
 
 
-def is_ellipse(C, rtol: float = 1e-12) -> bool:
-    """True if ``C`` is a real, non-degenerate ellipse (any scale or sign)."""
+def is_ellipse(C) -> bool:
+    """True if ``C`` is a real, non-degenerate ellipse (any scale or sign).
+
+    Sign tests only (``det A > 0`` and, with the module's sign, ``det C < 0``), so the answer
+    does not depend on the coordinate unit, which scales the determinants by large powers.
+    """
     C = normalize_conic(C)
-    A = C[:2, :2]
-    return bool(np.linalg.det(A) > rtol and np.linalg.det(C) < -rtol * 1e-3)
+    return bool(np.linalg.det(C[:2, :2]) > 0 and np.linalg.det(C) < 0)
 
 
 def transform_conic(C, H) -> np.ndarray:
@@ -345,7 +348,7 @@ def fit_conic(points, weights=None) -> np.ndarray:
                                   f"parabola (ellipse residual {rms_ellipse / N[0, 0]:.3g} vs "
                                   f"{rms_free / N[0, 0]:.3g} for a free conic).")
     C = normalize_conic(N.T @ C_n @ N)
-    if not is_ellipse(C, rtol=0.0):
+    if not is_ellipse(C):
         raise DegenerateError("cannot fit an ellipse to the points (the best conic has no real "
                               "points).")
     return C
@@ -490,7 +493,8 @@ def refine_conic(points, C0, weights=None, loss: str = "huber", f_scale: float |
         Maximum function evaluations of each least-squares round.
     inlier_threshold : float, optional
         Distance (units of ``points``) beyond which a point is an outlier. Default ``3 · σ̂``,
-        re-estimated each round (with a floor of 1e-9 × the mean radius, for exact data).
+        re-estimated each round (with a floor of 1e-9 × the mean radius, for exact data). With
+        weights, distances are compared after multiplying by ``sqrt(w_i / mean(w))``.
     max_rounds : int
         Maximum number of fit / re-classify rounds.
 
@@ -521,7 +525,10 @@ def refine_conic(points, C0, weights=None, loss: str = "huber", f_scale: float |
             fixed_threshold is not None and not fixed_threshold > 0):
         raise InputError("refine_conic: f_scale and inlier_threshold must be > 0.")
 
-    d = ellipse_distance(params, Pn)
+    # Classification uses weight-standardised distances (relative weights keep the unit of the
+    # points), so that with weights 1/σ_i² a noisier point is not called an outlier too early.
+    rel_sqrt_w = np.sqrt(w / w[w > 0].mean())
+    d = rel_sqrt_w * ellipse_distance(params, Pn)
     active = w > 0
     for round_index in range(max_rounds):
         sigma = _robust_sigma(d[active], floor)
@@ -550,7 +557,7 @@ def refine_conic(points, C0, weights=None, loss: str = "huber", f_scale: float |
         result = least_squares(fun, params, jac=jac, loss=loss, f_scale=scale_now,
                                max_nfev=max_iter, x_scale="jac")
         params = result.x
-        d = ellipse_distance(params, Pn)
+        d = rel_sqrt_w * ellipse_distance(params, Pn)
         # MAD over all points: robust to the outliers still present in the first round.
         sigma = _robust_sigma(d[w > 0], floor)
         threshold = fixed_threshold if fixed_threshold is not None else 3.0 * sigma
