@@ -134,8 +134,8 @@ def _transform_card(name: str, meaning: str, T: np.ndarray, cov6, std: Mapping |
   <div class="sub">{_esc(meaning)}</div>
   <div class="big">t = ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) mm</div>
   <div>rotation {angle:.4f}° about ({axis[0]:.4f}, {axis[1]:.4f}, {axis[2]:.4f})</div>
-  <div>quaternion (w, x, y, z) = ({q[0]:.6f}, {q[1]:.6f}, {q[2]:.6f}, {q[3]:.6f})</div>
-  <div>KUKA A, B, C = ({abc[0]:.4f}, {abc[1]:.4f}, {abc[2]:.4f})°</div>
+  <div class="sigma">quaternion (w, x, y, z) = ({q[0]:.6f}, {q[1]:.6f}, {q[2]:.6f}, {q[3]:.6f})
+    · KUKA A, B, C = ({abc[0]:.4f}, {abc[1]:.4f}, {abc[2]:.4f})°</div>
   <div class="sigma">{sig}</div>
   {per_axis}
   <pre class="matrix">{_matrix_text(T)}</pre>
@@ -185,7 +185,9 @@ def _shot_geometry(shot: dict) -> tuple[str, str]:
         return "—", "—"
     T = np.asarray(T, dtype=np.float64)
     dist = float(np.linalg.norm(T[:3, 3]))
-    tilt = angle_between_deg(-T[:3, 2], -T[:3, 3])  # face normal vs the ray back to the camera
+    # the face's normal line against the viewing ray (0° = seen face-on)
+    tilt = angle_between_deg(T[:3, 2], T[:3, 3])
+    tilt = min(tilt, 180.0 - tilt)
     return f"{dist:.1f}", f"{tilt:.1f}"
 
 
@@ -283,7 +285,7 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
             f"<tr><td>{_esc(v.get('image'))}</td><td>{_f(v.get('normal_error_deg'), 4)}</td>"
             f"<td>{_f(v.get('rotation_error_deg'), 4)}</td>"
             f"<td>{_f(v.get('position_error_mm'), 3)}</td></tr>" for v in validation)
-        fig, ax = plots.new_figure(1, 5.0, 2.4)
+        fig, ax = plots.new_figure(1, 4.2, 2.2)
         plots.plot_validation(ax, validation, paper_validation_deg)
         parts.append(
             "<section><h2>Validation (paper §3.3)</h2><table><tr><th>shot</th>"
@@ -320,11 +322,11 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
 
     if residuals:
         names = list(residuals)
-        ncols = 2
+        ncols = 3
         nrows = int(math.ceil(len(names) / ncols))
         import matplotlib.pyplot as plt
 
-        fig, axs = plt.subplots(nrows, ncols, figsize=(7.2, 1.7 * nrows + 0.3), squeeze=False,
+        fig, axs = plt.subplots(nrows, ncols, figsize=(8.0, 1.6 * nrows + 0.3), squeeze=False,
                                 layout="constrained", sharey=True)
         for k, name in enumerate(names):
             plots.plot_residuals(axs[k // ncols][k % ncols], residuals[name],
@@ -366,7 +368,7 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
                                             truth_offset_mm=off)
             parts.append(f"<figure><img src='{plots.figure_data_uri(fig)}' alt='{k} ellipses'>"
                          "</figure>")
-        fig, ax = plots.new_figure(1, 5.0, 2.4)
+        fig, ax = plots.new_figure(1, 4.2, 2.2)
         plots.plot_rotation_sigmas(ax, covs, {"cam2vflange": "#2b6cb0", "tbase2vbase": "#805ad5"})
         parts.append(f"<figure><img src='{plots.figure_data_uri(fig)}' alt='rotation sigmas'>"
                      "</figure></section>")

@@ -88,7 +88,10 @@ def plot_translation_ellipses(ax, a2b, cov6, title: str, color: str = "#2b6cb0",
         a.set_ylabel(f"δ{AXES[j]} (µm)")
         a.set_aspect("equal", adjustable="datalim")
     ax[0].set_title(title, loc="left")
-    ax[0].legend(loc="best", fontsize=7, frameon=False)
+    handles, labels = ax[0].get_legend_handles_labels()
+    # outside the axes, so it never hides an ellipse
+    ax[-1].legend(handles, labels, loc="center left", bbox_to_anchor=(1.04, 0.5), fontsize=7,
+                  frameon=False)
 
 
 def plot_rotation_sigmas(ax, cov6_by_name: dict, colors: dict | None = None) -> None:
@@ -138,10 +141,12 @@ def plot_validation(ax, validation: list[dict], paper_deg: tuple[float, ...] = (
               for i, v in enumerate(validation)]
     errs = [float(v.get("normal_error_deg", np.nan) or np.nan) for v in validation]
     x = np.arange(len(validation))
-    ax.bar(x, errs, 0.55, color=ROLE_COLORS["validate"], label="flangecal")
+    bars = ax.bar(x, errs, 0.4, color=ROLE_COLORS["validate"], label="flangecal")
+    ax.bar_label(bars, [f"{e:.3f}°" for e in errs], fontsize=7, padding=2)
     for k, p in enumerate(paper_deg[:len(validation)]):
-        ax.plot(k, p, "_", ms=22, mew=2, color="#4a5568", label="paper (fused)" if k == 0 else None)
+        ax.plot(k, p, "_", ms=18, mew=2, color="#4a5568", label="paper (fused)" if k == 0 else None)
     ax.set_xticks(x, labels, fontsize=8)
+    ax.set_xlim(-0.7, max(len(validation), 2) - 0.3)
     ax.set_ylabel("normal error (deg)")
     ax.set_title("Validation: flange normal error", loc="left")
     if paper_deg:
