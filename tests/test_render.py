@@ -145,6 +145,22 @@ def test_face_on_area_and_centroid_are_exact():
     np.testing.assert_allclose(measured, expected, atol=1e-3)
 
 
+def test_flange_cut_by_the_image_border_keeps_exact_partial_area():
+    camera = pinhole_camera()
+    fx, fy, cx = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2]
+    Z = 350.0
+    opts = replace(FLAT, hole_level=1.0, hole_wall_level=1.0)   # the whole disc is uniform
+    rho_x, rho_y = 25.0 * fx / Z, 25.0 * fy / Z
+    for d_px in (40.0, -30.0):   # disc centre 40 px inside / 30 px outside the left border
+        u = d_px - 0.5
+        pose = face_on((u - cx) * Z / fx, 0.0, Z, spin_deg=11.0)
+        img = render_linear(camera, paper_flange(), pose, opts, np.random.default_rng(0))
+        d = d_px / rho_x   # in units of the (x-)radius: the disc is an ellipse ρx × ρy
+        beyond = math.acos(d) - d * math.sqrt(1 - d * d)   # unit-circle segment past the line
+        expected = rho_x * rho_y * (math.pi - beyond)
+        assert img.sum() == pytest.approx(expected, rel=1e-5)   # chord deficit ~1e-6
+
+
 @pytest.mark.parametrize("tilt", [20.0, 50.0])
 def test_contours_are_the_projected_circles(tilt):
     camera = default_camera()

@@ -464,8 +464,8 @@ def _cylinder_shade(scene: _Scene, radius: float, window, light: np.ndarray,
                     shading: float) -> np.ndarray:
     """Lambert factor (h, w) of the cylinder mantle x²+y² = r² seen through each pixel."""
     r0, c0, r1, c1 = window
-    h, w = r1 - r0, c1 - c0
-    if shading == 0:
+    h, w = max(r1 - r0, 0), max(c1 - c0, 0)
+    if shading == 0 or h == 0 or w == 0:
         return np.ones((h, w))
     # shading is smooth: evaluate at the centres of 4×4 blocks, interpolate bilinearly
     step = 4
@@ -690,7 +690,7 @@ def render_linear(camera: CameraModel, flange: FlangeModel, flange2cam, options:
 
     # the flange: disjoint regions, one "over" against what lies behind its silhouette
     face_field = np.full(layers.face.shape, float(options.face_level))
-    if options.face_texture > 0 or options.highlight > 0:
+    if (options.face_texture > 0 or options.highlight > 0) and face_field.size:
         px = _window_pixels(fw)
         xn = _approx_normalised(camera, px)
         D = np.column_stack([xn, np.ones(len(xn))]) @ scene.R
