@@ -410,6 +410,20 @@ def test_presets_render_fast_and_the_face_is_the_brightest_large_region():
         assert np.median(img[face]) > np.median(img[ring]) + 40
 
 
+def test_randomized_options_render_thin_and_thick_scenes():
+    camera = default_camera(1024, 768)
+    flange = paper_flange()
+    rng = np.random.default_rng(21)
+    for thick in (False, True):
+        opts = RenderOptions.randomized(rng, thick=thick)
+        assert (opts.thickness > 0) == thick and opts.wrist == thick
+        assert opts.face_level - opts.background_level >= 0.25 and opts.gamma < 1
+        pose = sample_flange2cam(rng, camera, flange)
+        img = render_flange(camera, flange, pose, opts, np.random.default_rng(1))
+        face = render_truth(camera, flange, pose)["face_coverage"] == 1.0
+        assert np.median(img[face]) > np.median(img[~face]) + 20
+
+
 # ---------------------------------------------------------------------------------------------
 # cameras and poses
 def test_default_camera_is_realistic():

@@ -187,6 +187,36 @@ class RenderOptions:
         return replace(cls.realistic(), thickness=8.0, wall_level=0.42, wall_shading=0.7,
                        wrist=True, wrist_level=0.1, blur_sigma_px=1.3)
 
+    @classmethod
+    def randomized(cls, rng: np.random.Generator, thick: bool | None = None) -> "RenderOptions":
+        """Hard settings drawn at random, for robustness tests and benchmarks.
+
+        Face 0.45–0.9, background 0.05–0.35 (≤ face − 0.25), side wall 0.15–0.8 of the face (so the rim
+        contrast on the wall side can be low), PSF 0.7–1.8 px, gradient ≤ 0.35, vignetting
+        ≤ 0.35, gamma 1/2.4–1/1.8, 1500–8000 e⁻, read noise 1–3 DN, 3–10 clutter objects.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+        thick : bool, optional
+            True: 5–10 mm side wall and a wrist body; False: thin plate; None: either.
+        """
+        thick = bool(rng.random() < 0.5) if thick is None else bool(thick)
+        face = rng.uniform(0.45, 0.9)
+        return cls(face_level=face, hole_level=rng.uniform(0.0, 0.08),
+                   hole_wall_level=rng.uniform(0.1, 0.45) * face,
+                   hole_depth=rng.uniform(6.0, 15.0),
+                   wall_level=rng.uniform(0.15, 0.8) * face, wall_shading=rng.uniform(0.3, 0.9),
+                   light_dir=tuple(rng.normal(size=3) + np.array([0.0, 0.0, -1.5])),
+                   thickness=rng.uniform(5.0, 10.0) if thick else 0.0, wrist=thick,
+                   wrist_level=rng.uniform(0.03, 0.2), wrist_diameter=None,
+                   background_level=rng.uniform(0.05, min(0.35, face - 0.25)), clutter=int(rng.integers(3, 11)),
+                   blur_sigma_px=rng.uniform(0.7, 1.8),
+                   illumination_gradient=rng.uniform(0.0, 0.35),
+                   vignetting=rng.uniform(0.0, 0.35), highlight=rng.uniform(0.0, 0.3),
+                   face_texture=rng.uniform(0.0, 0.05), gamma=1.0 / rng.uniform(1.8, 2.4),
+                   shot_noise=rng.uniform(1500.0, 8000.0), read_noise=rng.uniform(1.0, 3.0))
+
 
 # ============================================================================================
 # exact-area polygon rasteriser
