@@ -227,3 +227,48 @@ def test_noisy_conics_error_matches_linearised_noise_propagation():
     # and in plain numbers for this 0.1 px noise: the normal to a few hundredths of a degree
     assert np.sqrt(np.mean(np.square(normal_err))) < 2.0 * np.sqrt(2) * sigma_normal_deg
     assert max(normal_err) < 0.2 and max(center_err) < 1.0
+
+
+def test_plane_spin_is_less_noisy_where_the_pin_ray_grazes_the_sphere():
+    """Eq. 16 (|r1| = 1) intersects the pin's ray with the sphere of radius d about the centre.
+    When the ray is perpendicular to the pin direction r1 it is tangent to that sphere at the
+    pin: the root slides along the ray with any noise, and with the face tilted about r1 that
+    slide has an in-plane component across r1, i.e. a spin error. The plane intersection has
+    no such amplification."""
+    sigma_px = 0.1
+    r1 = np.array([1.0, 0.0, 0.0])  # the pin direction, perpendicular to the viewing ray
+    tilt = np.radians(40.0)  # face tilted about r1
+    r3 = np.array([0.0, np.sin(tilt), -np.cos(tilt)])
+    truth = transform_from(np.column_stack([r1, np.cross(r3, r1), r3]), [0.0, 0.0, 400.0])
+    rng = np.random.default_rng(8)
+    spin_paper, spin_plane = [], []
+    for _ in range(25):
+        conics = {name: fit_conic(to_normalised(
+            contour_points_px(truth, c, r, n := 360 if name == "outer" else 48)
+            + sigma_px * rng.normal(size=(n, 2)))) for name, c, r in FLANGE.circles()}
+        T = paper_flange_pose(conics, FLANGE).flange2cam
+        T_plane = paper_flange_pose(conics, FLANGE, spin="plane").flange2cam
+        assert np.allclose(T_plane[:3, 2:], T[:3, 2:])  # same normal and centre
+        spin_paper.append(spin_error_deg(T, truth))
+        spin_plane.append(spin_error_deg(T_plane, truth))
+    rms_paper = np.sqrt(np.mean(np.square(spin_paper)))
+    rms_plane = np.sqrt(np.mean(np.square(spin_plane)))
+    # pin image error ≈ 0.1 px · sqrt(2/48) / (2.5 px/mm) ≈ 0.01 mm → 0.01/20 rad ≈ 0.03°
+    assert rms_plane < 0.06
+    assert rms_plane < 0.25 * rms_paper  # measured: 0.46° (paper) vs 0.033° (plane)
+
+
+def spin_error_deg(flange2cam, truth):
+    """Angle (deg) about the estimated normal from the estimated x axis to the true one."""
+    R = flange2cam[:3, :3]
+    x_true = truth[:3, 0] - (truth[:3, 0] @ R[:, 2]) * R[:, 2]
+    return float(np.degrees(np.arctan2(np.cross(R[:, 0], x_true) @ R[:, 2], R[:, 0] @ x_true)))
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_plane_spin_variant_is_exact_too(seed):
+    truth = random_flange2cam(np.random.default_rng(500 + seed))
+    result = paper_flange_pose(exact_conics(truth), FLANGE, ambiguity_mm=0.0, spin="plane")
+    assert rotation_angle(result.flange2cam, truth) < 1e-9
+    with pytest.raises(InputError, match="spin"):
+        paper_flange_pose(exact_conics(truth), FLANGE, spin="bolts")
