@@ -43,7 +43,8 @@ def tilted(camera, tilt_deg, distance=400.0, azimuth_deg=30.0, spin_deg=17.0) ->
     """flange2cam at the image centre, face normal tilted from the viewing ray."""
     ray = np.array([0.02, -0.01, 1.0])
     ray /= np.linalg.norm(ray)
-    axis = np.cross(ray, [math.cos(math.radians(azimuth_deg)), math.sin(math.radians(azimuth_deg)), 0])
+    az = math.radians(azimuth_deg)
+    axis = np.cross(ray, [math.cos(az), math.sin(az), 0.0])
     axis /= np.linalg.norm(axis)
     normal = matrix_from_rotvec(axis * math.radians(tilt_deg)) @ -ray
     x = np.cross([0.0, 1.0, 0.0], normal)
@@ -71,8 +72,12 @@ def clip_area(poly, x0, y0, x1, y1) -> float:
         pts = out
         if not pts:
             return 0.0
-    a = np.array(pts)
-    return 0.5 * abs(np.sum(a[:, 0] * np.roll(a[:, 1], -1) - np.roll(a[:, 0], -1) * a[:, 1]))
+    return shoelace_area(np.array(pts))
+
+
+def shoelace_area(poly) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * abs(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
 
 
 def per_pixel_reference(poly, shape):
@@ -224,7 +229,8 @@ def test_visible_hole_bottom_is_seen_through_the_opening():
             if outline is None:
                 continue
             n_visible += 1
-            rays = np.column_stack([camera.undistort(outline), np.ones(len(outline))]) @ cam2flange[:3, :3].T
+            rays = (np.column_stack([camera.undistort(outline), np.ones(len(outline))])
+                    @ cam2flange[:3, :3].T)
             for z in (0.0, -depth):   # inside the opening AND inside the bottom disc
                 s = (z - origin[2]) / rays[:, 2]
                 d = np.hypot(*((origin + s[:, None] * rays)[:, :2] - hole.center).T)
@@ -237,8 +243,7 @@ def test_visible_hole_bottom_is_seen_through_the_opening():
         # the rendered dark bottom area matches the outline areas (exact coverage)
         lin = render_linear(camera, flange, pose, replace(opts, face_level=0.0, hole_level=1.0),
                             np.random.default_rng(0))
-        area = sum(0.5 * abs(np.sum(o[:, 0] * np.roll(o[:, 1], -1) - np.roll(o[:, 0], -1) * o[:, 1]))
-                   for o in truth["hole_bottoms"].values() if o is not None)
+        area = sum(shoelace_area(o) for o in truth["hole_bottoms"].values() if o is not None)
         assert lin.sum() == pytest.approx(area, rel=1e-9)
     # steep and deep: the bottom disappears behind the opening's rim
     steep = render_truth(camera, flange, tilted(camera, 55.0), hole_depth=20.0)
@@ -343,7 +348,8 @@ def _edge_crossing_px(img, center, radii, lo, hi, n_dir=90):
         prof = map_coordinates(coeffs, [y, x], order=3, prefilter=False)
         level = 0.5 * (lo + hi)
         k = np.nonzero((prof[:-1] >= level) & (prof[1:] < level))[0][0]
-        crossings.append(radii[k] + (prof[k] - level) / (prof[k] - prof[k + 1]) * (radii[1] - radii[0]))
+        step = radii[1] - radii[0]
+        crossings.append(radii[k] + (prof[k] - level) / (prof[k] - prof[k + 1]) * step)
     return float(np.mean(crossings))
 
 

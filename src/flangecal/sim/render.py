@@ -191,8 +191,8 @@ class RenderOptions:
     def randomized(cls, rng: np.random.Generator, thick: bool | None = None) -> "RenderOptions":
         """Hard settings drawn at random, for robustness tests and benchmarks.
 
-        Face 0.45–0.9, background 0.05–0.35 (≤ face − 0.25), side wall 0.15–0.8 of the face (so the rim
-        contrast on the wall side can be low), PSF 0.7–1.8 px, gradient ≤ 0.35, vignetting
+        Face 0.45–0.9, background 0.05–0.35 (≤ face − 0.25), side wall 0.15–0.8 of the face (so
+        the rim contrast on the wall side can be low), PSF 0.7–1.8 px, gradient ≤ 0.35, vignetting
         ≤ 0.35, gamma 1/2.4–1/1.8, 1500–8000 e⁻, read noise 1–3 DN, 3–10 clutter objects.
 
         Parameters
@@ -210,7 +210,8 @@ class RenderOptions:
                    light_dir=tuple(rng.normal(size=3) + np.array([0.0, 0.0, -1.5])),
                    thickness=rng.uniform(5.0, 10.0) if thick else 0.0, wrist=thick,
                    wrist_level=rng.uniform(0.03, 0.2), wrist_diameter=None,
-                   background_level=rng.uniform(0.05, min(0.35, face - 0.25)), clutter=int(rng.integers(3, 11)),
+                   background_level=rng.uniform(0.05, min(0.35, face - 0.25)),
+                   clutter=int(rng.integers(3, 11)),
                    blur_sigma_px=rng.uniform(0.7, 1.8),
                    illumination_gradient=rng.uniform(0.0, 0.35),
                    vignetting=rng.uniform(0.0, 0.35), highlight=rng.uniform(0.0, 0.3),
@@ -313,7 +314,8 @@ def polygon_coverage(polygons, shape, signs=None, window=None) -> np.ndarray:
     dy = vb - va
     row = np.floor(0.5 * (va + vb))
     inside = (row >= 0) & (row < h) & (dy != 0)
-    ua, ub, dy, row, wgt = ua[inside], ub[inside], dy[inside], row[inside].astype(np.int64), wt[e][inside]
+    ua, ub, dy, wgt = ua[inside], ub[inside], dy[inside], wt[e][inside]
+    row = row[inside].astype(np.int64)
     um = 0.5 * (np.clip(ua, 0, w) + np.clip(ub, 0, w))
     col = np.minimum(np.floor(um), w).astype(np.int64)
     frac = um - col
@@ -371,7 +373,8 @@ class _Scene:
         for _ in range(6):
             ang = theta0 + span * np.arange(n + 1) / n
             mid = ang[:-1] + 0.5 * span / n
-            pts = self.camera.distort(self.normalised(self.circle_points(center_xy, radius, z, ang)))
+            pts = self.camera.distort(self.normalised(
+                self.circle_points(center_xy, radius, z, ang)))
             m = self.camera.distort(self.normalised(self.circle_points(center_xy, radius, z, mid)))
             chord = pts[1:] - pts[:-1]
             length = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-300)
@@ -424,7 +427,8 @@ class _Scene:
             return px
         nxt = np.roll(hull, -1, axis=0)
         idx = np.repeat(np.arange(len(hull)), n_sub)
-        frac = (np.arange(int(n_sub.sum())) - np.repeat(np.cumsum(n_sub) - n_sub, n_sub)) / n_sub[idx]
+        first = np.repeat(np.cumsum(n_sub) - n_sub, n_sub)
+        frac = (np.arange(int(n_sub.sum())) - first) / n_sub[idx]
         dense = hull[idx] + frac[:, None] * (nxt[idx] - hull[idx])
         return self.camera.distort(dense)
 
@@ -759,7 +763,8 @@ def render_linear(camera: CameraModel, flange: FlangeModel, flange2cam, options:
         gain = np.ones(shape)
         if options.illumination_gradient > 0:
             psi = rng.uniform(0, 2 * math.pi)
-            gain *= 1 + options.illumination_gradient * (math.cos(psi) * jj + math.sin(psi) * ii) / half_diag
+            ramp = (math.cos(psi) * jj + math.sin(psi) * ii) / half_diag
+            gain *= 1 + options.illumination_gradient * ramp
         if options.vignetting > 0:
             gain *= 1 - options.vignetting * (jj * jj + ii * ii) / half_diag ** 2
         image *= gain
