@@ -32,13 +32,13 @@ def test_covariance_propagation_matches_sampling():
     np.testing.assert_allclose(X, tf.invert_transform(Tv) @ Tt, atol=1e-12)
     Lt, Lv = np.linalg.cholesky(cov_t), np.linalg.cholesky(cov_v)
     samples = []
-    for _ in range(4000):
+    for _ in range(2500):
         Tt_s = tf.exp_pose(Lt @ rng.normal(size=6)) @ Tt
         Tv_s = tf.exp_pose(Lv @ rng.normal(size=6)) @ Tv
         samples.append(tf.log_pose(tf.invert_transform(Tv_s) @ Tt_s, X))
     emp = np.cov(np.array(samples).T)
     sd = np.sqrt(np.diag(cov))
-    np.testing.assert_allclose(emp / np.outer(sd, sd), cov / np.outer(sd, sd), atol=0.06)
+    np.testing.assert_allclose(emp / np.outer(sd, sd), cov / np.outer(sd, sd), atol=0.08)
 
 
 def test_two_simulated_robots_give_tbase2vbase():

@@ -229,14 +229,34 @@ def _solve_single_axis(normals, centers, radii, weights_n, center_info, radius_i
 
     s = np.array(smr_init, float) if smr_init is not None else np.zeros(3)
     t = np.zeros(3)
-    for it in range(30):
+    # Stage 1: the centres alone are linear in (t, s): one exact least-squares step on them
+    # (rows 0-2 of each circle's 4 rows); the radii then refine it (Gauss-Newton, stage 2).
+    res, Jt, Js = residuals(t, s)
+    centre_rows = np.concatenate([np.arange(4 * k, 4 * k + 3) for k in range(len(obs))])
+    J = Jt if smr_fixed else np.hstack([Jt, Js])
+    step, *_ = np.linalg.lstsq(J[centre_rows], -res[centre_rows], rcond=None)
+    t = t + step[:3]
+    if not smr_fixed:
+        s = s + step[3:]
+    cost = np.sum(residuals(t, s)[0] ** 2)
+    for it in range(50):
         res, Jt, Js = residuals(t, s)
         J = Jt if smr_fixed else np.hstack([Jt, Js])
         step, *_ = np.linalg.lstsq(J, -res, rcond=None)
-        t = t + step[:3]
-        if not smr_fixed:
-            s = s + step[3:]
-        if np.abs(step).max() < 1e-11:
+        if np.abs(step).max() < 1e-10:
+            break
+        for _ in range(30):
+            t_new = t + step[:3]
+            s_new = s if smr_fixed else s + step[3:]
+            cost_new = np.sum(residuals(t_new, s_new)[0] ** 2)
+            if cost_new <= cost:
+                break
+            step = step / 2
+        else:
+            break  # no descent left: converged to rounding
+        decrease = cost - cost_new
+        t, s, cost = t_new, s_new, cost_new
+        if decrease <= 1e-14 * (1 + cost):
             break
     res, Jt, Js = residuals(t, s)
     J = Jt if smr_fixed else np.hstack([Jt, Js])
@@ -245,7 +265,7 @@ def _solve_single_axis(normals, centers, radii, weights_n, center_info, radius_i
 
 def single_axis(data: TrackerData, model: KinematicModel, noise: TrackerNoise | None = None,
                 smr_in_flange=None, circles: list[SweepCircle] | None = None,
-                warnings: list[str] | None = None) -> TrackerResult:
+                warnings: list[str] | None = None, with_covariance: bool = True) -> TrackerResult:
     """The paper's single-axis estimate of ``base2tracker`` (and the SMR offset).
 
     Parameters
@@ -257,6 +277,8 @@ def single_axis(data: TrackerData, model: KinematicModel, noise: TrackerNoise | 
     noise : TrackerNoise, optional
     smr_in_flange : array_like, shape (3,), optional
         Known SMR offset (mm, flange frame), held fixed; estimated when omitted.
+    with_covariance : bool
+        False skips the covariance propagation (zeros), e.g. for a starting point.
 
     Returns
     -------
@@ -316,7 +338,7 @@ def single_axis(data: TrackerData, model: KinematicModel, noise: TrackerNoise | 
         return np.concatenate([log_pose(transform_from(R2, t2), base2tracker), s2 - s])
 
     cov_full = np.zeros((9, 9))
-    for k, c in enumerate(circles):
+    for k, c in enumerate(circles if with_covariance else []):
         Jk = np.zeros((9, 6))
         steps = [1e-4, 1e-4, 1e-4, 1e-7, 1e-7, 1e-4]
         for m in range(6):
@@ -528,7 +550,8 @@ def estimate_base2tracker(data: TrackerData, model: KinematicModel | None = None
         joints = {c.joint for c in circles}
         if 1 in joints and len(circles) >= 3:
             try:
-                sa = single_axis(data, model, noise, smr_in_flange, circles, [])
+                sa = single_axis(data, model, noise, smr_in_flange, circles, [],
+                                 with_covariance=False)
                 init = (sa.base2tracker, sa.smr_in_flange)
             except DegenerateError as exc:
                 log.debug("single-axis start unavailable: %s", exc)
