@@ -416,6 +416,32 @@ def test_presets_render_fast_and_the_face_is_the_brightest_large_region():
         assert np.median(img[face]) > np.median(img[ring]) + 40
 
 
+def test_clutter_stays_clear_of_the_flange_but_comes_close():
+    import cv2
+
+    camera = default_camera()
+    flange = paper_flange()
+    opts = replace(RenderOptions.thick(), wrist=False, clutter=12, blur_sigma_px=0.0,
+                   illumination_gradient=0.0, vignetting=0.0, highlight=0.0, face_texture=0.0)
+    rng = np.random.default_rng(8)
+    nearest = []
+    for seed in range(3):
+        pose = sample_flange2cam(rng, camera, flange)
+        with_clutter = render_linear(camera, flange, pose, opts, np.random.default_rng(seed))
+        without = render_linear(camera, flange, pose, replace(opts, clutter=0),
+                                np.random.default_rng(seed))
+        truth = render_truth(camera, flange, pose, thickness=opts.thickness)
+        body = polygon_coverage([truth["silhouette"]], with_clutter.shape) > 0
+        gap = int(opts.clutter_gap_px)
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * gap + 1, 2 * gap + 1))
+        clear = cv2.dilate(body.astype(np.uint8), kernel).astype(bool)
+        changed = np.abs(with_clutter - without) > 1e-12
+        assert changed.any() and not np.any(changed & clear)
+        dist = cv2.distanceTransform((~body).astype(np.uint8), cv2.DIST_L2, 5)
+        nearest.append(dist[changed].min())
+    assert min(nearest) < 20.0     # some clutter sits right beside the flange
+
+
 def test_randomized_options_render_thin_and_thick_scenes():
     camera = default_camera(1024, 768)
     flange = paper_flange()

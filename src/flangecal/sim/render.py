@@ -240,7 +240,8 @@ def polygon_coverage(polygons, shape, signs=None, window=None) -> np.ndarray:
     Returns
     -------
     coverage : ndarray, shape (r1 - r0, c1 - c0)
-        ``Σ signs_k · area(polygon_k ∩ pixel)`` in pixel units (1 = fully covered). Not clipped.
+        ``Σ signs_k · area(polygon_k ∩ pixel)`` in pixel units (1 = fully covered). Not clipped;
+        values below 1e-9 in magnitude (rounding residue) are exactly 0.
 
     Convention
     ----------
@@ -323,7 +324,10 @@ def polygon_coverage(polygons, shape, signs=None, window=None) -> np.ndarray:
     dyw = dy * wgt
     acc = np.bincount(idx, weights=dyw * (1.0 - frac), minlength=h * (w + 2))
     acc += np.bincount(idx + 1, weights=dyw * frac, minlength=h * (w + 2))
-    return np.cumsum(acc.reshape(h, w + 2), axis=1)[:, :w]
+    coverage = np.cumsum(acc.reshape(h, w + 2), axis=1)[:, :w]
+    # rounding leaves ~1e-15 residues right of each polygon; areas < 1e-9 px² are zero
+    coverage[np.abs(coverage) < 1e-9] = 0.0
+    return coverage
 
 
 # ============================================================================================
@@ -607,7 +611,7 @@ def _clutter_polygon(rng: np.random.Generator, center: np.ndarray, size: float) 
     return center + local @ np.array([[cr, sr], [-sr, cr]])
 
 
-def _draw_clutter(image, rng, options, keepout, flange_center_px, flange_radius_px) -> None:
+def _draw_clutter(image, rng, options, keepout, flange_center_px, silhouette_px) -> None:
     H, W = image.shape
     placed = 0
     for _ in range(int(options.clutter) * 40):
@@ -615,10 +619,12 @@ def _draw_clutter(image, rng, options, keepout, flange_center_px, flange_radius_
             break
         size = rng.uniform(10.0, 0.12 * max(H, W))
         if rng.random() < 0.5:
-            # close to the flange: centre just outside its silhouette
-            ang = rng.uniform(0, 2 * math.pi)
-            dist = flange_radius_px + options.clutter_gap_px + size * rng.uniform(0.6, 1.3)
-            center = flange_center_px + dist * np.array([math.cos(ang), math.sin(ang)])
+            # close to the flange: just outside a random point of its silhouette
+            edge = silhouette_px[rng.integers(len(silhouette_px))]
+            out = edge - flange_center_px
+            out /= max(float(np.hypot(*out)), 1e-9)
+            reach = options.clutter_gap_px + 3 * options.blur_sigma_px + size * rng.uniform(0.7, 1.4)
+            center = edge + reach * out
         else:
             center = rng.uniform([0, 0], [W - 1, H - 1])
         poly = _clutter_polygon(rng, center, size)
@@ -707,11 +713,9 @@ def render_linear(camera: CameraModel, flange: FlangeModel, flange2cam, options:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * gap + 1, 2 * gap + 1))
         keepout = cv2.dilate(keepout.astype(np.uint8), kernel).astype(bool)
     center_px = camera.project(scene.t[None, :])[0]
-    sil_all = np.vstack(silhouettes)
     radius_px = float(np.max(np.hypot(*(layers.outer_px - center_px).T)))
     if options.clutter > 0:
-        _draw_clutter(image, rng, options, keepout, center_px,
-                      float(np.max(np.hypot(*(sil_all - center_px).T))))
+        _draw_clutter(image, rng, options, keepout, center_px, layers.silhouette_px)
 
     if wrist is not None:
         w_radius, w_sil, w_front = wrist
