@@ -333,7 +333,9 @@ def polygon_coverage(polygons, shape, signs=None, window=None) -> np.ndarray:
 # ============================================================================================
 # geometry: dense contours of 3-D circles in distorted pixels
 def _distortion_valid_radius(camera: CameraModel) -> float:
-    """Normalised radius up to which the radial distortion is monotonic (at most 3)."""
+    """Normalised radius up to which the radial distortion is monotonic (inf without it)."""
+    if not camera.has_distortion:
+        return math.inf
     r = np.linspace(0.0, 3.0, 3001)
     px = camera.distort(np.column_stack([r, np.zeros_like(r)]))
     radial = px[:, 0] - camera.K[0, 2]
@@ -475,8 +477,8 @@ def _check_pose(scene: _Scene, flange: FlangeModel, thickness: float) -> None:
     rims = np.vstack([scene.circle_points((0, 0), R, z, ang) for z in {0.0, -thickness}])
     if not scene.check_in_front(rims, "flange"):
         raise InputError("flange2cam puts part of the flange behind the camera or outside the "
-                         "camera's distortion range (normalised radius "
-                         f"{scene.r_valid:.2f}); expected the whole flange in front of it.")
+                         "range where the camera's distortion model is monotonic (normalised "
+                         f"radius {scene.r_valid:.2f}); expected the whole flange in front of it.")
     if scene.camera_in_flange[2] <= 0:
         raise InputError("flange2cam shows the back of the flange (the camera is at z ≤ 0 of "
                          "the flange frame); expected the face (+z) towards the camera.")
