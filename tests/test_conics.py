@@ -244,12 +244,13 @@ def _contaminated(rng, truth, sigma, n_in, outlier_fraction):
     return np.vstack([P, arc, blob]), n_in
 
 
+@pytest.mark.parametrize("fraction", [0.15, 0.25])
 @pytest.mark.parametrize("seed", range(4))
-def test_refine_conic_with_15_percent_outliers(seed):
+def test_refine_conic_with_structured_outliers(seed, fraction):
     rng = np.random.default_rng(seed)
     truth = (640.0 + 50 * seed, 480.0, 120.0, 70.0, 0.4 + 0.7 * seed)
     sigma, n_in = 0.25, 400
-    P, n_in = _contaminated(rng, truth, sigma, n_in, 0.15)
+    P, n_in = _contaminated(rng, truth, sigma, n_in, fraction)
     C0 = fit_conic(P)
     C, inliers = refine_conic(P, C0)
     # a least-squares fit of the inliers alone: σ_c ≈ σ sqrt(2/N); 5σ bounds
@@ -262,6 +263,24 @@ def test_refine_conic_with_15_percent_outliers(seed):
     # Gaussian inliers beyond the ~3σ̂ threshold are lost (≈ 0.3–1 %); all outliers rejected
     assert inliers[:n_in].mean() > 0.98
     assert not inliers[n_in:].any()
+
+
+def test_refine_conic_with_uniform_clutter():
+    rng = np.random.default_rng(21)
+    truth = (500.0, 400.0, 90.0, 60.0, 2.5)
+    sigma, n_in = 0.3, 300
+    t = rng.uniform(0, 2 * np.pi, n_in)
+    P = ellipse_points(*truth, t) + sigma * rng.normal(size=(n_in, 1)) * \
+        ellipse_normals(90.0, 60.0, 2.5, t)
+    clutter = rng.uniform([380.0, 280.0], [620.0, 520.0], (120, 2))  # 29 % of all points
+    C, inliers = refine_conic(np.vstack([P, clutter]), fit_conic(np.vstack([P, clutter])))
+    sigma_c = sigma * np.sqrt(2.0 / n_in)
+    assert params_close(ellipse_from_conic(C), truth, 5 * sigma_c, 5 * sigma_c / 60.0,
+                        5 * sigma_c / 30.0)
+    assert inliers[:n_in].mean() > 0.98
+    # clutter that happens to lie within 3σ of the rim is indistinguishable from edge points
+    d = np.abs(ellipse_distance([500.0, 400.0, np.log(90.0), np.log(60.0), 2.5], clutter))
+    assert not inliers[n_in:][d > 5 * sigma].any()
 
 
 def test_refine_conic_exact_and_weighted_and_linear_loss():
