@@ -145,3 +145,25 @@ def test_too_short_sweep_is_named():
                    n_points=15)
     with pytest.raises(DegenerateError, match="sweep 'j3'"):
         estimate_base2tracker(data, MODEL)
+
+
+def test_sweeps_recorded_backwards():
+    rng = np.random.default_rng(21)
+    sweeps = {1: (40.0, -80.0), 3: (30.0, -60.0), 4: (90.0, -180.0)}
+    data = _sweeps(rng, sweeps=sweeps, n_points=20)
+    for method in ("points", "single-axis"):
+        r = estimate_base2tracker(data, MODEL, method)
+        rot, trans = tf.transform_errors(r.base2tracker, TRUTH)
+        assert rot < 0.02 and trans < 0.4, method
+
+
+def test_a_gross_error_is_named_in_a_warning():
+    rng = np.random.default_rng(22)
+    data = _sweeps(rng, n_points=20)
+    points = data.points.copy()
+    points[25] += [0.0, 0.3, 0.0]
+    bad = type(data)(points, data.sweep, data.joint, data.q, data.flange2base)
+    r = estimate_base2tracker(bad, MODEL)
+    hits = [w for w in r.warnings if "row 26" in w]
+    assert len(hits) == 1 and "sweep 'j3'" in hits[0]
+    assert not any("row" in w for w in estimate_base2tracker(data, MODEL).warnings)

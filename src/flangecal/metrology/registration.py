@@ -518,6 +518,14 @@ def point_registration(data: TrackerData, model: KinematicModel | None = None,
         warnings.append(f"{data.source}: residuals are {np.sqrt(chi2):.1f}× the noise model "
                         f"(RMS {np.sqrt(np.mean(np.sum(e ** 2, axis=1))):.3g} mm); check the "
                         f"kinematic model, the noise model (--noise) or the SMR mounting.")
+    # Single gross errors (a broken beam, a mis-seated SMR) stand out in the whitened residuals;
+    # 5σ in 3-D happens by chance about once in 10⁵ points.
+    mahal = np.sqrt(np.sum(r.reshape(N, 3) ** 2, axis=1))
+    for i in np.flatnonzero(mahal > 5.0)[:5]:
+        where = f"line {data.lines[i]}" if data.lines[i] else f"row {i + 1}"
+        warnings.append(f"{data.source} {where} (sweep '{data.sweep[i]}'): residual "
+                        f"{np.linalg.norm(e[i]):.3g} mm is {mahal[i]:.1f}σ of the noise model; "
+                        f"check this measurement.")
     if smr_fixed:
         smr_cov, cross = np.zeros((3, 3)), np.zeros((6, 3))
     else:
