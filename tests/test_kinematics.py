@@ -13,9 +13,8 @@ from flangecal.geometry import transforms as tf
 from flangecal.robots.kinematics import (DHJoint, KinematicModel, PRESETS, kinematics_from_dict,
                                          read_kinematics)
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "irb1410_robotstudio_poses.csv"
-if not DATA.exists():
-    DATA = Path("/work/shared/data/irb1410_robotstudio_poses.csv")
+DATA = (Path(__file__).resolve().parents[2] / "shared" / "data"
+        / "irb1410_robotstudio_poses.csv")
 
 
 def _csv():

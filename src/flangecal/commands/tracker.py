@@ -20,7 +20,7 @@ def add_estimation_options(p: argparse.ArgumentParser) -> None:
                    help="points: joint ML fit of every measurement (default); single-axis: the "
                         "paper's circle method")
     p.add_argument("--noise", nargs=2, type=float, metavar=("A", "B"), default=(0.010, 0.003),
-                   help="tracker 1σ per coordinate A mm + B mm/m of distance (default 0.010 0.003)")
+                   help="tracker 1σ per coord. A mm + B mm/m of distance (default 0.010 0.003)")
     p.add_argument("--joint-noise", type=float, default=0.0005, metavar="DEG",
                    help="1σ of the joint readings in degrees (default 0.0005)")
     p.add_argument("--pose-format", default="abb", choices=("abb", "kuka", "ur", "matrix"),

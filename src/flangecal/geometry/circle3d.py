@@ -180,7 +180,8 @@ def _residuals_and_jacobian(P, c, n, B, r, w):
     return res, J, rho, h
 
 
-def fit_circle_3d(points, sigma=None, label: str = "points", max_iter: int = 50) -> tuple[Circle3D, list[str]]:
+def fit_circle_3d(points, sigma=None, label: str = "points",
+                  max_iter: int = 50) -> tuple[Circle3D, list[str]]:
     """Fit a circle to 3-D points; returns the circle and warnings (list of sentences).
 
     Steps: plane by SVD, Hyper algebraic fit in that plane, then Gauss-Newton on the exact

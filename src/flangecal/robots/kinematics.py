@@ -47,7 +47,7 @@ class DHJoint:
 
 @dataclass(frozen=True, eq=False)
 class KinematicModel:
-    """A serial arm: DH table, convention, coupling and optional ``tool0`` (last DH frame → flange).
+    """A serial arm: DH table, convention, coupling, optional ``tool0`` (last DH frame → flange).
 
     Convention
     ----------
@@ -75,8 +75,8 @@ class KinematicModel:
                              f"at least 3 joints.")
         if self.tool0 is not None:
             from ..geometry.transforms import check_transform
-            object.__setattr__(self, "tool0", check_transform(self.tool0,
-                                                              f"kinematic model '{self.name}' tool0"))
+            tool0 = check_transform(self.tool0, f"kinematic model '{self.name}' tool0")
+            object.__setattr__(self, "tool0", tool0)
 
     # ----------------------------------------------------------------------------------------
     @property
