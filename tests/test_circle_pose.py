@@ -169,8 +169,8 @@ def test_equal_disjoint_circles_are_fine():
     flange2cam = random_flange2cam(rng)
     xy = {"a": [10.0, -5.0], "b": [-12.0, 3.0], "c": [2.0, 15.0]}
     C = {k: conic_of_circle(flange2cam, v, 3.0) for k, v in xy.items()}
-    assert np.abs(image_of_center(C["a"], C["b"], C["c"]) - image_point(flange2cam, xy["a"])).max() \
-        < 1e-11
+    center = image_of_center(C["a"], C["b"], C["c"])
+    assert np.abs(center - image_point(flange2cam, xy["a"])).max() < 1e-11
 
 
 def test_intersect_lines_least_squares():

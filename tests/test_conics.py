@@ -237,7 +237,8 @@ def _contaminated(rng, truth, sigma, n_in, outlier_fraction):
     n_out = int(round(outlier_fraction * n_in / (1 - outlier_fraction)))
     n_arc = n_out // 2
     ta = rng.uniform(0.3, 1.5, n_arc)
-    arc = ellipse_points(cx, cy, 1.12 * a, 1.12 * b, theta, ta) + sigma * rng.normal(size=(n_arc, 2))
+    arc = ellipse_points(cx, cy, 1.12 * a, 1.12 * b, theta, ta) + \
+        sigma * rng.normal(size=(n_arc, 2))
     tb = 3.5 + 0.05 * rng.normal(size=n_out - n_arc)
     blob = ellipse_points(cx, cy, 0.93 * a, 0.93 * b, theta, tb) + \
         0.5 * sigma * rng.normal(size=(n_out - n_arc, 2))

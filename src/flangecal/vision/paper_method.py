@@ -228,8 +228,9 @@ def paper_flange_pose(conics: Mapping[str, np.ndarray], flange: FlangeModel,
     names = {name: (center, radius) for name, center, radius in flange.circles()}
     unknown = sorted(set(conics) - set(names))
     if unknown:
+        expected = ", ".join(["outer"] + [h.name for h in flange.holes])
         raise InputError(f"paper flange pose: conic name(s) {', '.join(unknown)} are not contours "
-                         f"of flange '{flange.name}' (expected 'outer' or {', '.join(h.name for h in flange.holes)}).")
+                         f"of flange '{flange.name}' (expected {expected}).")
     if "outer" not in conics:
         raise DetectionError("paper flange pose: the outer contour's conic is missing.")
     pin_name = flange.pin.name
@@ -273,6 +274,10 @@ def paper_flange_pose(conics: Mapping[str, np.ndarray], flange: FlangeModel,
     pin_err = np.abs(pin_dist - d)
     hole_rms = np.array([_hole_rms(T, hole_images, flange) for T in flange2cams])
     normal_gap = angle_between_deg(solutions[0].normal, solutions[1].normal)
+    if not pin_err.min() <= pin_tol:
+        raise DetectionError(f"paper flange pose: neither circle-pose solution puts the pin hole "
+                             f"at d = {d:.3f} mm from the centre (|OO1| = {pin_dist[0]:.3f} and "
+                             f"{pin_dist[1]:.3f} mm, tolerance {pin_tol:.3f} mm).")
     by_pin = int(np.argmin(pin_err))
     by_holes = int(np.argmin(hole_rms))
     pin_decides = abs(pin_err[0] - pin_err[1]) > ambiguity
@@ -291,9 +296,9 @@ def paper_flange_pose(conics: Mapping[str, np.ndarray], flange: FlangeModel,
                              f"mm) although their normals differ by {normal_gap:.2f}°.")
     other = 1 - chosen
     if not pin_err[chosen] <= pin_tol:
-        raise DetectionError(f"paper flange pose: neither circle-pose solution puts the pin hole "
-                             f"at d = {d:.3f} mm from the centre (|OO1| = {pin_dist[0]:.3f} and "
-                             f"{pin_dist[1]:.3f} mm, tolerance {pin_tol:.3f} mm).")
+        raise DetectionError(f"paper flange pose: the solution that fits the holes puts the pin "
+                             f"hole at {pin_dist[chosen]:.3f} mm from the centre, not within "
+                             f"{pin_tol:.3f} mm of d = {d:.3f} mm.")
     logger.debug("paper pose: |OO1| %s (d = %.3f), hole RMS %s, normals %.3f° apart, by %s",
                  pin_dist, d, hole_rms, normal_gap, selection)
     return PaperPose(flange2cam=flange2cams[chosen], alternative=flange2cams[other],
