@@ -7,8 +7,8 @@ import pytest
 from flangecal.errors import DegenerateError
 from flangecal.geometry import transforms as tf
 from flangecal.metrology.noise import TrackerNoise
-from flangecal.metrology.registration import (estimate_base2tracker, point_registration,
-                                              single_axis)
+from flangecal.metrology.registration import (check_readings, estimate_base2tracker,
+                                              point_registration, single_axis)
 from flangecal.robots.kinematics import read_kinematics
 from flangecal.sim.tracker import dual_robot_cell, simulate_poses, simulate_sweeps
 
@@ -167,3 +167,20 @@ def test_a_gross_error_is_named_in_a_warning():
     hits = [w for w in r.warnings if "row 26" in w]
     assert len(hits) == 1 and "sweep 'j3'" in hits[0]
     assert not any("row" in w for w in estimate_base2tracker(data, MODEL).warnings)
+
+
+def test_reading_checks_warn():
+    rng = np.random.default_rng(23)
+    data = _sweeps(rng, n_points=15)
+    assert check_readings(data, MODEL) == []
+    q = data.q.copy()
+    q[15:30, 1] += np.linspace(0, 0.5, 15)  # joint 2 drifts during the joint-3 sweep
+    w = check_readings(type(data)(data.points, data.sweep, data.joint, q, None), MODEL)
+    assert len(w) == 1 and "sweep 'j3' (joint 3) also moves q2" in w[0]
+    f2b = data.flange2base.copy()
+    f2b[:, :3, 3] += [0.0, 0.0, 2.0]        # poses exported with a 2 mm tool
+    w = check_readings(type(data)(data.points, data.sweep, data.joint, data.q, f2b), MODEL)
+    assert len(w) == 1 and "does not reproduce the f_ flange poses (up to 2 mm" in w[0]
+    relabelled = type(data)(data.points, data.sweep, np.where(data.joint == 3, 2, data.joint),
+                            data.q, data.flange2base)
+    assert "labelled joint 2 but reading q3" in check_readings(relabelled, MODEL)[0]

@@ -534,6 +534,56 @@ def point_registration(data: TrackerData, model: KinematicModel | None = None,
                          smr_fixed, tuple(warnings))
 
 
+#: Tolerances of :func:`check_readings`.
+HELD_JOINT_TOL_DEG = 0.01
+POSE_MISMATCH_MM = 0.1
+POSE_MISMATCH_DEG = 0.01
+
+
+def check_readings(data: TrackerData, model: KinematicModel | None) -> list[str]:
+    """Consistency checks of the robot readings; returns warnings (sentences).
+
+    - In a single-joint sweep the other readings should stay put (within
+      ``HELD_JOINT_TOL_DEG``) and the labelled joint should be the one that moves.
+    - With both joint readings and flange poses, the model's forward kinematics should
+      reproduce the controller's flange poses (a mismatch means a wrong model, an active tool or
+      work object in the pose export, or mixed-up columns).
+    """
+    out: list[str] = []
+    if data.q is not None:
+        for label, joint, idx in data.sweeps():
+            if joint == 0 or joint > data.q.shape[1] or len(idx) < 2:
+                continue
+            span = np.ptp(data.q[idx], axis=0)
+            moving = int(np.argmax(span)) + 1
+            if moving != joint:
+                out.append(f"{data.source}: sweep '{label}' is labelled joint {joint} but reading "
+                           f"q{moving} moves most ({span[moving - 1]:.3g}° vs "
+                           f"{span[joint - 1]:.3g}°).")
+                continue
+            others = [(k + 1, s) for k, s in enumerate(span)
+                      if k + 1 != joint and s > HELD_JOINT_TOL_DEG]
+            if others:
+                which = ", ".join(f"q{k} by {s:.3g}°" for k, s in others)
+                out.append(f"{data.source}: sweep '{label}' (joint {joint}) also moves {which}; "
+                           f"the single-axis method assumes the other joints are held.")
+    if model is not None and data.q is not None and data.flange2base is not None \
+            and data.q.shape[1] == model.n_joints:
+        fk = model.flange2base(data.q)
+        dpos = np.linalg.norm(fk[:, :3, 3] - data.flange2base[:, :3, 3], axis=1)
+        rel = np.einsum("nji,njk->nik", fk[:, :3, :3], data.flange2base[:, :3, :3])
+        cosang = np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)
+        dang = np.degrees(np.arccos(cosang))
+        worst = int(np.argmax(dpos))
+        if dpos.max() > POSE_MISMATCH_MM or dang.max() > POSE_MISMATCH_DEG:
+            where = f"line {data.lines[worst]}" if data.lines[worst] else f"row {worst + 1}"
+            out.append(f"{data.source}: the kinematic model '{model.name}' does not reproduce "
+                       f"the f_ flange poses (up to {dpos.max():.3g} mm / {dang.max():.3g}°, "
+                       f"{where}); check the model, and that the poses are tool0 in the base "
+                       f"frame. The joint readings are used.")
+    return out
+
+
 def estimate_base2tracker(data: TrackerData, model: KinematicModel | None = None,
                           method: str = "points", smr_in_flange=None,
                           noise: TrackerNoise | None = None) -> TrackerResult:
@@ -551,6 +601,7 @@ def estimate_base2tracker(data: TrackerData, model: KinematicModel | None = None
         if not np.all(np.isfinite(smr_in_flange)):
             raise InputError("the SMR offset must be three finite numbers (mm).")
     circles, warnings = fit_sweep_circles(data, noise, model)
+    warnings += check_readings(data, model)
     if method == "single-axis":
         return single_axis(data, model, noise, smr_in_flange, circles, warnings)
     init = None
