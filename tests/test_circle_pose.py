@@ -6,7 +6,8 @@ import pytest
 from flangecal.errors import DegenerateError, InputError
 from flangecal.geometry.circle_pose import (circle_poses_from_conic, image_of_center,
                                             image_of_center_from_normal, intersect_lines,
-                                            line_of_centers, vanishing_line)
+                                            line_of_centers, vanishing_line,
+                                            vanishing_line_from_conics)
 from flangecal.geometry.conics import conic_from_ellipse, conic_of_circle, ellipse_from_conic
 from flangecal.geometry.transforms import (angle_between_deg, look_at, matrix_from_rotvec,
                                            transform_from, transform_points)
@@ -209,3 +210,26 @@ def test_signature_rule_survives_a_grazing_view_where_the_closest_pair_rule_fail
     bad = line_of_centers(C_pin, C_outer, rule="paper")
     assert max(abs(good @ c) for c in centers) < 1e-12
     assert max(abs(bad @ c) for c in centers) > 1e-3
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_vanishing_line_from_the_pencils_is_the_plane_normal(seed):
+    rng = np.random.default_rng(300 + seed)
+    flange2cam = random_flange2cam(rng)
+    normal = flange2cam[:3, 2] * np.sign(flange2cam[2, 2])  # sign convention: third comp. >= 0
+    circles = [([0.0, 0.0], 25.0), ([20.0, 0.0], 3.0), ([0.0, 20.0], 3.0), ([-20.0, 0.0], 3.0)]
+    C = [conic_of_circle(flange2cam, *c) for c in circles]
+    assert np.linalg.norm(vanishing_line_from_conics(C[1], C[0], C[2]) - normal) < 1e-10
+    # collinear centres (pin, outer, opposite bolt) do not matter to this construction
+    assert np.linalg.norm(vanishing_line_from_conics(C[1], C[0], C[3]) - normal) < 1e-10
+    # it tells the two circle-pose solutions apart without any model dimension
+    poses = circle_poses_from_conic(C[0], 25.0)
+    line = vanishing_line_from_conics(C[1], C[0], C[2])
+    gaps = [angle_between_deg(p.normal, line) for p in poses]
+    gaps = [min(g, 180.0 - g) for g in gaps]
+    true_index = int(np.argmin([angle_between_deg(p.normal, flange2cam[:3, 2]) for p in poses]))
+    assert gaps[true_index] < 1e-7
+    # and its pole gives each centre's image
+    for c, conic in zip(circles, C):
+        assert np.abs(image_of_center_from_normal(conic, line) -
+                      image_point(flange2cam, c[0])).max() < 1e-10

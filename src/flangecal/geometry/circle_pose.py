@@ -223,6 +223,76 @@ def _intersect_lines(lines: np.ndarray, what: str, min_sin: float = 1e-6) -> np.
     return xy
 
 
+def _real_line_pair(C_a: np.ndarray, C_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two lines of the real line-pair member of the pencil ``C_b − μ C_a``: the image of
+    the line at infinity of the circles' plane and the image of their radical axis."""
+    evals, _ = _pencil_eigen(C_a, C_b)
+    best = None
+    for mu in evals:
+        D = C_b - mu * C_a
+        D = 0.5 * (D + D.T)
+        ev, vec = np.linalg.eigh(D)
+        # the member with one clearly positive and one clearly negative eigenvalue; its third
+        # eigenvalue is zero up to noise
+        order = np.argsort(np.abs(ev))
+        small, e1, e2 = ev[order]
+        if e1 * e2 < 0:
+            score = abs(small) / min(abs(e1), abs(e2))
+            if best is None or score < best[0]:
+                best = (score, ev, vec)
+    if best is None:
+        raise DegenerateError("the two conics' pencil has no real line pair (are the circles "
+                              "coplanar and disjoint?).")
+    _, ev, vec = best
+    pos, neg = int(np.argmax(ev)), int(np.argmin(ev))
+    u = np.sqrt(ev[pos]) * vec[:, pos]
+    v = np.sqrt(-ev[neg]) * vec[:, neg]
+    # D ≈ u uᵀ − v vᵀ = ½ [(u + v)(u − v)ᵀ + (u − v)(u + v)ᵀ]
+    return u + v, u - v
+
+
+def vanishing_line_from_conics(C_a, C_b, C_c) -> np.ndarray:
+    """Image of the line at infinity of the plane of three coplanar circles, from their conics.
+
+    Each pair's pencil contains a real line pair, {vanishing line, radical axis}; the two
+    pairs (a, b) and (a, c) share the vanishing line. Its pole with respect to a circle's conic
+    is the image of that circle's centre (:func:`image_of_center_from_normal`), and in
+    normalised coordinates it *is* the plane normal (``n · (x, y, 1) = 0``), which tells the two
+    solutions of :func:`circle_poses_from_conic` apart without any model dimension — exactly,
+    but with noisy conics of small holes it is a weak test (simulated 0.1 px edge noise, views
+    8–15° off the normal: 6 % wrong, against none for the pin/all-holes tests of the paper
+    method), so it is provided as a cross-check, not used for the decision.
+
+    Parameters
+    ----------
+    C_a, C_b, C_c : array_like, shape (3, 3)
+        Image conics (normalised coordinates) of three coplanar, pairwise disjoint circles.
+        Collinear centres are fine here (unlike :func:`image_of_center`): the radical axes
+        are then parallel but distinct.
+
+    Returns
+    -------
+    line : ndarray, shape (3,)
+        Homogeneous line, unit norm (as a 3-vector), sign with positive third component.
+    """
+    C_a = _check_conic(C_a, "vanishing line, first conic")
+    C_b = _check_conic(C_b, "vanishing line, second conic")
+    C_c = _check_conic(C_c, "vanishing line, third conic")
+    pair_ab = [l / np.linalg.norm(l) for l in _real_line_pair(C_a, C_b)]
+    pair_ac = [l / np.linalg.norm(l) for l in _real_line_pair(C_a, C_c)]
+    # the common line: the two lines closest to parallel as 3-vectors (sign-free)
+    candidates = sorted(((np.linalg.norm(np.cross(p, q)), i, j)
+                         for i, p in enumerate(pair_ab) for j, q in enumerate(pair_ac)))
+    if candidates[1][0] < 1e-9:
+        raise DegenerateError("vanishing line: the two circle pairs have the same radical axis, "
+                              "so the common line of their pencils is not unique.")
+    _, i, j = candidates[0]
+    p, q = pair_ab[i], pair_ac[j]
+    line = p + np.sign(p @ q) * q
+    line /= np.linalg.norm(line)
+    return line if line[2] >= 0 else -line
+
+
 def image_of_center(C_a, C_b, C_c, rule: str = "paper") -> np.ndarray:
     """Image of the centre of circle ``a`` from the image conics of three coplanar circles.
 
