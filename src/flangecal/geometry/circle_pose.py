@@ -56,7 +56,8 @@ def circle_poses_from_conic(C, radius: float) -> list[CirclePose]:
 
     Method (paper eqs. 3–8): the cone through the optical centre and the image ellipse is
     ``Pᵀ C P = 0`` (P in the camera frame). Its eigen-decomposition ``C = V diag(λ) Vᵀ`` with
-    ``λ1 >= λ2 > 0 > λ3`` gives the canonical cone ``λ1 X² + λ2 Y² + λ3 Z² = 0`` (eq. 5). Subtract
+    ``λ1 >= λ2 > 0 > λ3`` (the roots of the paper's cubic (6), here from a symmetric
+    eigen-solver) gives the canonical cone ``λ1 X² + λ2 Y² + λ3 Z² = 0`` (eq. 5). Subtract
     ``λ2 (X² + Y² + Z²)`` and the cone becomes ``(λ1 − λ2) X² − (λ2 − λ3) Z² = −λ2 |P|²``, a
     product of two planes through the origin plus a sphere: the planes ``l X + n Z = h`` with
     ``l = ±sqrt((λ1−λ2)/(λ1−λ3))``, ``m = 0``, ``n = sqrt((λ2−λ3)/(λ1−λ3))`` (eq. 7) cut the cone
@@ -75,7 +76,9 @@ def circle_poses_from_conic(C, radius: float) -> list[CirclePose]:
     Returns
     -------
     poses : list of CirclePose, length 2
-        The two solutions (the sign of ``l``). In the frontal case ``λ1 = λ2`` they coincide.
+        The two solutions (the sign of ``l``), in no particular order. When the normal points
+        along the line of sight to the centre (``λ1 = λ2``; not the same as facing the optical
+        axis) they coincide; near it the normal is known to about ``sqrt(eps)`` ≈ 1e-8.
 
     Raises
     ------
