@@ -186,7 +186,8 @@ def sampson_distance(C, points) -> np.ndarray:
     Returns
     -------
     d : ndarray, shape (N,)
-        Positive outside an ellipse, negative inside, in the units of ``points``.
+        Positive outside an ellipse, negative inside, in the units of ``points``; ``-inf`` at
+        an ellipse's centre, where the gradient vanishes.
     """
     C = normalize_conic(C)
     P = np.asarray(points, dtype=np.float64).reshape(-1, 2)
