@@ -195,7 +195,8 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
                  truth: Mapping | None = None, overlays: Mapping[str, np.ndarray] | None = None,
                  residuals: Mapping[str, np.ndarray] | None = None,
                  title: str = "flangecal calibration report",
-                 paper_validation_deg: tuple[float, ...] = ()) -> Path:
+                 paper_validation_deg: tuple[float, ...] = (),
+                 overlay_caption: str = "Fitted model contours drawn over each image.") -> Path:
     """Write a self-contained HTML report of a calibration (atomically).
 
     Parameters
@@ -218,6 +219,8 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
     title : str
     paper_validation_deg : tuple of float
         Published validation errors to draw beside ours (e.g. the paper's ``(0.187, 0.229)``).
+    overlay_caption : str
+        What the overlays show.
 
     Returns
     -------
@@ -342,7 +345,7 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
             f"<figure><img src='{plots.image_data_uri(img)}' alt='{_esc(name)}'>"
             f"<figcaption>{_esc(name)}</figcaption></figure>" for name, img in overlays.items())
         parts.append("<section><h2>Detections</h2><div class='thumbs'>" + thumbs
-                     + "</div><p class='note'>Fitted model contours drawn over each image.</p>"
+                     + f"</div><p class='note'>{_esc(overlay_caption)}</p>"
                      "</section>")
 
     # ---- uncertainty -----------------------------------------------------------------------
@@ -356,7 +359,7 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
                   "covariance [rotation vector rad, translation mm].")
     if covs:
         parts.append("<section><h2>Uncertainty</h2>"
-                     f"<p class='note'>How it was obtained: {_esc(how)} 1σ values are the RMS "
+                     f"<p class='note'>How it was obtained: {_esc(how.rstrip('. '))}. 1σ values are the RMS "
                      "over the three axes. Ellipses: 1σ, 2σ, 3σ of the translation.</p>")
         for k, C in covs.items():
             T = np.asarray(doc[k], dtype=np.float64)
