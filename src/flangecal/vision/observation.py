@@ -24,9 +24,9 @@ import numpy as np
 
 from ..camera import CameraModel
 
-#: Number of foot-point iterations in :func:`edge_residuals`; the first is the Sampson distance,
-#: the second brings the error from O(d²/r) down to O(d³/r²) (≪ 1e-3 px within ±3 px).
-_FOOT_ITERATIONS = 2
+#: Newton steps for the foot point in :func:`signed_pixel_distance` (the Sampson distance alone
+#: is off by O(d²/r): 0.1–0.4 px at 3 px from the image of a Ø6 hole).
+_FOOT_ITERATIONS = 6
 
 
 @dataclass(frozen=True)
@@ -171,6 +171,12 @@ def plane_homography(flange2cam) -> np.ndarray:
     return np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]])
 
 
+def _plane_conic(center_xy, radius: float) -> np.ndarray:
+    cx, cy = np.asarray(center_xy, dtype=np.float64).reshape(2)
+    return np.array([[1.0, 0.0, -cx], [0.0, 1.0, -cy],
+                     [-cx, -cy, cx * cx + cy * cy - radius * radius]])
+
+
 def circle_conic_normalised(flange2cam, center_xy, radius: float) -> np.ndarray:
     """Image conic ``C`` (3, 3) in normalised coordinates of the circle (centre, radius) in the
     flange plane z = 0, with the sign fixed so that ``xᵀ C x > 0`` outside the circle.
@@ -179,81 +185,243 @@ def circle_conic_normalised(flange2cam, center_xy, radius: float) -> np.ndarray:
     ``x = H p / s`` gives ``xᵀ C x = (pᵀ Q p) / s²``, so the sign of the plane conic survives.
     Scaled to unit Frobenius norm (a positive factor) for conditioning.
     """
-    cx, cy = np.asarray(center_xy, dtype=np.float64).reshape(2)
-    Q = np.array([[1.0, 0.0, -cx], [0.0, 1.0, -cy], [-cx, -cy, cx * cx + cy * cy - radius * radius]])
     Hinv = np.linalg.inv(plane_homography(flange2cam))
-    C = Hinv.T @ Q @ Hinv
+    C = Hinv.T @ _plane_conic(center_xy, radius) @ Hinv
     C = 0.5 * (C + C.T)
     return C / np.linalg.norm(C)
 
 
-def signed_pixel_distance(C, points_norm, jac_px_from_norm,
-                          iterations: int = _FOOT_ITERATIONS) -> np.ndarray:
-    """Signed pixel distance (N,) of points to a conic given in normalised coordinates.
+def _ellipse_distance(conics, owner, u, v, jac, n_iter):
+    """Vectorised core of the signed pixel distance for points of several ellipses.
 
-    The first iteration is the Sampson (first-order) distance measured in the pixel metric
-    ``Jᵀ J`` of the lens at each point; each further iteration re-linearises the conic at the
-    current foot point (Newton projection), so the result is the geometric distance to the
-    distorted image of the conic up to the lens's second-order variation over a few pixels.
+    ``conics`` (K, 3, 3) symmetric, ``owner`` (N,) the conic index of each point, ``u, v`` (N,)
+    normalised coordinates, ``jac`` = (j00, j01, j10, j11, a00, a01, a10, a11) per-point
+    components of J = d pixel / d normalised and of J⁻¹.  Returns (signed distance (N,), pixel
+    norm of ∇f (N,) for the conics as given, f (N,)).  Points of conics that are not real
+    ellipses (a wild pose during an optimisation) get the Sampson distance.
+    """
+    j00, j01, j10, j11, a00, a01, a10, a11 = jac
+    C2 = conics[:, :2, :2]
+    lin = conics[:, :2, 2]
+    det_c = C2[:, 0, 0] * C2[:, 1, 1] - C2[:, 0, 1] ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xc = -np.stack([C2[:, 1, 1] * lin[:, 0] - C2[:, 0, 1] * lin[:, 1],
+                        C2[:, 0, 0] * lin[:, 1] - C2[:, 0, 1] * lin[:, 0]], axis=1) / det_c[:, None]
+    kc = conics[:, 2, 2] + np.sum(lin * xc, axis=1)
+    # f > 0 outside and a bounded inside: C₂ positive definite and k < 0
+    ellipse = (det_c > 0) & (C2[:, 0, 0] > 0) & (kc < 0) & np.all(np.isfinite(xc), axis=1)
+    ca, cb, cc = C2[owner, 0, 0], C2[owner, 0, 1], C2[owner, 1, 1]
+    # f and ∇f from the conic directly (valid for any conic)
+    lu, lv = lin[owner, 0], lin[owner, 1]
+    gx = 2 * (ca * u + cb * v + lu)
+    gy = 2 * (cb * u + cc * v + lv)
+    f_val = ca * u * u + 2 * cb * u * v + cc * v * v + 2 * lu * u + 2 * lv * v + conics[owner, 2, 2]
+    hx = a00 * gx + a10 * gy  # Aᵀ ∇f: the gradient in pixels
+    hy = a01 * gx + a11 * gy
+    grad_px = np.sqrt(hx * hx + hy * hy)
+    sampson = f_val / grad_px
+    if n_iter == 0 or not np.any(ellipse):
+        return sampson, grad_px, f_val
+    k = np.where(ellipse, kc, -1.0)[owner]
+    du = u - np.where(ellipse[:, None], xc, 0.0)[owner, 0]
+    dv = v - np.where(ellipse[:, None], xc, 0.0)[owner, 1]
+    # pixel-scaled coordinates w = J Δ; the ellipse is wᵀ S w = 1, S = Aᵀ C₂ A / (−k)
+    w0 = j00 * du + j01 * dv
+    w1 = j10 * du + j11 * dv
+    t00 = ca * a00 + cb * a10
+    t01 = ca * a01 + cb * a11
+    t10 = cb * a00 + cc * a10
+    t11 = cb * a01 + cc * a11
+    s00 = (a00 * t00 + a10 * t10) / -k
+    s01 = (a00 * t01 + a10 * t11) / -k
+    s11 = (a01 * t01 + a11 * t11) / -k
+    half_tr = 0.5 * (s00 + s11)
+    rad = np.hypot(0.5 * (s00 - s11), s01)
+    s_small, s_large = half_tr - rad, half_tr + rad
+    # Squared components along the minor (large eigenvalue) and major axes without trig:
+    # z1² = wᵀ(S − s_small I)w / (2 rad); its cancellation error is harmless when the ellipse is
+    # nearly a circle because the split then hardly changes F.
+    ww = w0 * w0 + w1 * w1
+    wsw = s00 * w0 * w0 + 2 * s01 * w0 * w1 + s11 * w1 * w1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z1sq = np.where(rad > 0, (wsw - s_small * ww) / (2 * rad), 0.0)
+        z1sq = np.clip(z1sq, 0.0, ww)
+        z0 = np.sqrt(ww - z1sq)
+        z1 = np.sqrt(z1sq)
+        a2, b2 = 1.0 / s_small, 1.0 / s_large
+        a_, b_ = np.sqrt(a2), np.sqrt(b2)
+        az0, bz1 = a_ * z0, b_ * z1
+        # Eberly: foot y_i = a_i² z_i / (t + a_i²), t the root of the convex decreasing
+        # F(t) = Σ (a_i z_i / (t + a_i²))² − 1 on (−b², ∞).  Start at the first-order root
+        # t ≈ d / |S z| (d the Sampson distance), kept above a lower bound of the root (F ≥ 0
+        # there); Newton from the right of the root lands on its left, then climbs monotonically.
+        lower = np.maximum(-b2 + b_ * z1, -a2 + a_ * z0)
+        t = sampson / np.sqrt((s_small * z0) ** 2 + (s_large * z1) ** 2)
+        t = np.where(np.isfinite(t) & (t > lower), t, lower)
+        for _ in range(n_iter):
+            ta, tb = t + a2, t + b2
+            q0 = az0 / ta
+            q1 = bz1 / tb
+            F = q0 * q0 + q1 * q1 - 1.0
+            dF = -2.0 * (q0 * q0 / ta + q1 * q1 / tb)
+            t_new = t - F / dF
+            t = np.where(np.isfinite(t_new), np.maximum(t_new, lower), t)
+        r0 = z0 * t / (t + a2)
+        r1 = z1 * t / (t + b2)
+        dist = np.copysign(np.sqrt(r0 * r0 + r1 * r1), f_val)
+    good = ellipse[owner] & np.isfinite(dist)
+    return np.where(good, dist, sampson), grad_px, f_val
+
+
+def signed_pixel_distance(C, points_norm, jac_px_from_norm,
+                          iterations: int | None = None) -> np.ndarray:
+    """Signed pixel distance (N,) of points to an ellipse given as a conic in normalised coords.
+
+    The distance is measured in the local pixel metric of the lens at each point: with
+    ``w = J (x − x_c)`` (``x_c`` the conic's centre) the ellipse becomes, per point, an ellipse in
+    pixel-scaled coordinates, and the nearest point on it is found as in Eberly's "distance from
+    a point to an ellipse": in the ellipse's axis frame the foot is ``y_i = a_i² z_i / (t + a_i²)``
+    with ``t`` the root of the convex, decreasing ``F(t) = Σ (a_i z_i / (t + a_i²))² − 1``, solved
+    by safeguarded Newton steps started at the Sampson solution.  What is left is the lens's
+    second-order variation over the distance itself (< 1e-3 px within ±3 px for usual lenses).
 
     Parameters
     ----------
     C : ndarray, shape (3, 3)
-        Conic in normalised coordinates; the sign is positive on the side where ``xᵀ C x > 0``.
+        Symmetric conic of a real ellipse in normalised coordinates (either overall sign); the
+        distance is positive where ``xᵀ C x > 0``.
     points_norm : ndarray, shape (N, 2)
         Undistorted normalised points.
     jac_px_from_norm : ndarray, shape (N, 2, 2)
         d pixel / d normalised at each point.
+    iterations : int, optional
+        Newton steps (default ``_FOOT_ITERATIONS``); 0 returns the Sampson distance.
 
     Returns
     -------
     ndarray, shape (N,)
         Signed distance in pixels.
     """
-    x = np.asarray(points_norm, dtype=np.float64)
-    J = np.asarray(jac_px_from_norm, dtype=np.float64)
+    x = np.asarray(points_norm, dtype=np.float64).reshape(-1, 2)
+    J = np.asarray(jac_px_from_norm, dtype=np.float64).reshape(-1, 2, 2)
     if x.shape[0] == 0:
         return np.empty(0)
-    # A = J⁻¹ (closed form 2×2 inverse); the pixel metric's inverse is A Aᵀ.
-    det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
-    A = np.empty_like(J)
-    A[:, 0, 0] = J[:, 1, 1] / det
-    A[:, 1, 1] = J[:, 0, 0] / det
-    A[:, 0, 1] = -J[:, 0, 1] / det
-    A[:, 1, 0] = -J[:, 1, 0] / det
-    a, b, c = C[0, 0], C[0, 1], C[1, 1]
-    d, e, f = C[0, 2], C[1, 2], C[2, 2]
-    y = x
-    dist = np.zeros(x.shape[0])
-    for _ in range(max(1, int(iterations))):
-        u, v = y[:, 0], y[:, 1]
-        fy = a * u * u + 2 * b * u * v + c * v * v + 2 * d * u + 2 * e * v + f
-        gx = 2 * (a * u + b * v + d)
-        gy = 2 * (b * u + c * v + e)
-        num = fy + gx * (x[:, 0] - u) + gy * (x[:, 1] - v)
-        # Aᵀ g: the gradient expressed in pixels.
-        hx = A[:, 0, 0] * gx + A[:, 1, 0] * gy
-        hy = A[:, 0, 1] * gx + A[:, 1, 1] * gy
-        denom = hx * hx + hy * hy
-        scale = num / denom
-        # Foot point: x − (A Aᵀ g) · num / |Aᵀ g|².
-        step_x = A[:, 0, 0] * hx + A[:, 0, 1] * hy
-        step_y = A[:, 1, 0] * hx + A[:, 1, 1] * hy
-        y = np.column_stack([x[:, 0] - step_x * scale, x[:, 1] - step_y * scale])
-        dist = num / np.sqrt(denom)
-    return dist
+    C = np.asarray(C, dtype=np.float64)
+    flip = -1.0 if C[0, 0] + C[1, 1] < 0 else 1.0
+    n_iter = _FOOT_ITERATIONS if iterations is None else max(0, int(iterations))
+    jac = _jacobian_components(J)
+    dist, _, _ = _ellipse_distance((flip * C)[None], np.zeros(x.shape[0], dtype=np.intp),
+                                   np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1]),
+                                   jac, n_iter)
+    return flip * dist
+
+
+def _jacobian_components(J):
+    j00, j01 = np.ascontiguousarray(J[:, 0, 0]), np.ascontiguousarray(J[:, 0, 1])
+    j10, j11 = np.ascontiguousarray(J[:, 1, 0]), np.ascontiguousarray(J[:, 1, 1])
+    det = j00 * j11 - j01 * j10
+    return (j00, j01, j10, j11, j11 / det, -j01 / det, -j10 / det, j00 / det)
+
+
+class PreparedEdges:
+    """The edge points of an observation packed for fast repeated residual evaluation.
+
+    Build once per inlier set, then call :meth:`residuals` / :meth:`residuals_and_jacobian` for
+    many candidate poses (a pose fit, or the joint multi-shot calibration).
+
+    Parameters
+    ----------
+    observation : FlangeObservation
+    inliers_only : bool
+        Pack only each contour's inliers (True) or all points.
+
+    Convention
+    ----------
+    Residuals in px, positive on the dark side, as :func:`edge_residuals`; Jacobian columns are
+    the left perturbation ``[rotvec (rad), translation (mm)]`` of ``flange2cam``
+    (``exp_pose(δ) @ flange2cam``), in the camera frame.
+    """
+
+    def __init__(self, observation: FlangeObservation, inliers_only: bool = True):
+        u, v, jacs, owner, counts = [], [], [], [], []
+        for i, ce in enumerate(observation.contours):
+            sel = ce.inliers if inliers_only else np.ones(ce.n_points, dtype=bool)
+            u.append(ce.points_norm[sel, 0])
+            v.append(ce.points_norm[sel, 1])
+            jacs.append(ce.jac_px_from_norm[sel])
+            owner.append(np.full(int(np.count_nonzero(sel)), i, dtype=np.intp))
+            counts.append(int(np.count_nonzero(sel)))
+        self.counts = tuple(counts)
+        k = len(observation.contours)
+        self.owner = np.concatenate(owner) if k else np.empty(0, dtype=np.intp)
+        self.u = np.concatenate(u) if k else np.empty(0)
+        self.v = np.concatenate(v) if k else np.empty(0)
+        J = np.concatenate(jacs) if k else np.empty((0, 2, 2))
+        self.jac = _jacobian_components(J)
+        self.side = np.array([1.0 if ce.bright_inside else -1.0 for ce in observation.contours])
+        self.plane_conics = np.array([_plane_conic(ce.center_xy, ce.radius)
+                                      for ce in observation.contours]).reshape(k, 3, 3)
+        self.n = int(self.u.size)
+
+    def _conics(self, flange2cam):
+        Hinv = np.linalg.inv(plane_homography(flange2cam))
+        C = np.einsum("ji,kjl,lm->kim", Hinv, self.plane_conics, Hinv)
+        return Hinv, 0.5 * (C + np.transpose(C, (0, 2, 1)))
+
+    def residuals(self, flange2cam, edge_offset_px: float = 0.0,
+                  iterations: int | None = None) -> np.ndarray:
+        """Residuals (N,) px of the packed points for ``flange2cam``."""
+        if self.n == 0:
+            return np.empty(0)
+        _, C = self._conics(flange2cam)
+        # unit scale per conic (a positive factor: the sign convention survives)
+        C = C / np.linalg.norm(C, axis=(1, 2))[:, None, None]
+        n_iter = _FOOT_ITERATIONS if iterations is None else max(0, int(iterations))
+        dist, _, _ = _ellipse_distance(C, self.owner, self.u, self.v, self.jac, n_iter)
+        return self.side[self.owner] * dist - edge_offset_px
+
+    def residuals_and_jacobian(self, flange2cam, edge_offset_px: float = 0.0,
+                               iterations: int | None = None):
+        """Residuals (N,) px and their Jacobian (N, 6) w.r.t. the left pose perturbation.
+
+        The Jacobian is that of the first-order (Sampson) distance, ``∂f/∂δ / |∇f|_px`` — exact
+        on the contour and accurate to O(d/r) off it, which is all Gauss–Newton and the
+        linearised covariance need.  The derivative w.r.t. ``edge_offset_px`` is −1.
+        """
+        if self.n == 0:
+            return np.empty(0), np.empty((0, 6))
+        T = np.asarray(flange2cam, dtype=np.float64)
+        Hinv, C = self._conics(T)
+        scale = np.linalg.norm(C, axis=(1, 2))
+        Cn = C / scale[:, None, None]
+        n_iter = _FOOT_ITERATIONS if iterations is None else max(0, int(iterations))
+        dist, grad_px, _ = _ellipse_distance(Cn, self.owner, self.u, self.v, self.jac, n_iter)
+        side = self.side[self.owner]
+        res = side * dist - edge_offset_px
+        # f = pᵀ Q p with p = H⁻¹ x̃; for dH = [w]× H + v e₃ᵀ: ∂f/∂w = 2 (q × x̃), ∂f/∂v = −2 p₃ q,
+        # q = H⁻ᵀ Q p  (all for the conic scaled by 1/scale like the distance)
+        xt = np.column_stack([self.u, self.v, np.ones(self.n)])
+        p = xt @ Hinv.T
+        Qp = np.einsum("nij,nj->ni", self.plane_conics[self.owner], p)
+        q = Qp @ Hinv / scale[self.owner, None]
+        dfdw = 2.0 * np.cross(q, xt)
+        dfdv = -2.0 * p[:, 2:3] * q
+        jac = np.hstack([dfdw, dfdv]) * (side / grad_px)[:, None]
+        return res, jac
 
 
 def edge_residuals(flange2cam, observation: FlangeObservation, edge_offset_px: float = 0.0,
                    inliers_only: bool = True) -> np.ndarray:
     """Signed image distance (px) of every edge point to its projected model circle.
 
-    For each contour, the distance of its edge points to ``C = conic of the model circle`` in
-    normalised coordinates is measured in pixels through ``jac_px_from_norm`` (Sampson distance,
-    refined by one Newton foot-point step), signed positive on the dark side of the edge, minus
-    ``edge_offset_px``.  The offset is a common edge shift towards the dark side caused by blur
-    and gamma (a bright face looks larger): it moves the outer rim out and shrinks the holes, so
-    it is separable from the flange distance.
+    For each contour, the distance of its edge points to the image conic of the model circle
+    (normalised coordinates) is measured in pixels through ``jac_px_from_norm``: the Sampson
+    (first-order) distance, refined to the geometric foot-point distance in the local pixel
+    metric (:func:`signed_pixel_distance`).  It is signed positive on the dark side of the edge,
+    minus ``edge_offset_px``: a common edge shift towards the dark side caused by blur and gamma
+    (a bright face looks larger), which moves the outer rim out and shrinks the holes, so it is
+    separable from the flange distance.  For many evaluations on the same points, build a
+    :class:`PreparedEdges` once.
 
     Parameters
     ----------
@@ -276,16 +444,4 @@ def edge_residuals(flange2cam, observation: FlangeObservation, edge_offset_px: f
     ----------
     ``flange2cam`` maps flange-frame points (mm) to the OpenCV camera frame; residuals in px.
     """
-    T = np.asarray(flange2cam, dtype=np.float64)
-    out = []
-    for ce in observation.contours:
-        if inliers_only:
-            pts, jac = ce.points_norm[ce.inliers], ce.jac_px_from_norm[ce.inliers]
-        else:
-            pts, jac = ce.points_norm, ce.jac_px_from_norm
-        C = circle_conic_normalised(T, ce.center_xy, ce.radius)
-        dist = signed_pixel_distance(C, pts, jac)
-        # xᵀCx > 0 outside the circle: that is the dark side for the rim, the bright for holes.
-        side = 1.0 if ce.bright_inside else -1.0
-        out.append(side * dist - edge_offset_px)
-    return np.concatenate(out) if out else np.empty(0)
+    return PreparedEdges(observation, inliers_only).residuals(flange2cam, edge_offset_px)

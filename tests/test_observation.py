@@ -1,0 +1,130 @@
+"""Tests of the edge measurement model: distances against brute force on projected circles."""
+
+import numpy as np
+import pytest
+
+from flangecal.flange import paper_flange
+from flangecal.geometry.transforms import exp_pose, transform_points
+from flangecal.sim.poses import default_camera, sample_flange2cam
+from flangecal.vision.observation import (FlangeObservation, PreparedEdges, edge_residuals,
+                                          make_contour_edges, signed_pixel_distance,
+                                          circle_conic_normalised)
+
+
+def _dense_contour(camera, flange2cam, center, radius, n=60001):
+    theta = np.linspace(0.0, 2 * np.pi, n)
+    P = np.column_stack([center[0] + radius * np.cos(theta), center[1] + radius * np.sin(theta),
+                         np.zeros(n)])
+    return camera.project(transform_points(flange2cam, P))
+
+
+def _brute_distance(dense, points):
+    """Distance from each point to the polyline through the dense projected contour."""
+    out = np.empty(len(points))
+    seg_a, seg_b = dense[:-1], dense[1:]
+    d_ab = seg_b - seg_a
+    len2 = np.sum(d_ab * d_ab, axis=1)
+    for i, p in enumerate(points):
+        near = np.argsort(np.sum((seg_a - p) ** 2, axis=1))[:4]
+        s = np.clip(np.sum((p - seg_a[near]) * d_ab[near], axis=1) / len2[near], 0, 1)
+        out[i] = np.min(np.linalg.norm(seg_a[near] + s[:, None] * d_ab[near] - p, axis=1))
+    return out
+
+
+def _offset_points(rng, dense, n, max_offset):
+    k = rng.integers(1, len(dense) - 1, n)
+    tangent = dense[k + 1] - dense[k - 1]
+    normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    offset = rng.uniform(-max_offset, max_offset, n)
+    return dense[k] + normal * offset[:, None]
+
+
+def test_distance_matches_brute_force_within_3px():
+    rng = np.random.default_rng(11)
+    camera = default_camera()
+    flange = paper_flange()
+    worst = 0.0
+    sampson_worst = 0.0
+    for _ in range(12):
+        flange2cam = sample_flange2cam(rng, camera, flange)
+        for name, center, radius in flange.circles():
+            dense = _dense_contour(camera, flange2cam, center, radius)
+            pts = _offset_points(rng, dense, 30, 3.0)
+            truth = _brute_distance(dense, pts)
+            ce = make_contour_edges(camera, name, center, radius, pts, name == "outer")
+            res = edge_residuals(flange2cam, FlangeObservation("t", (ce,), np.nan))
+            worst = max(worst, np.max(np.abs(np.abs(res) - truth)))
+            C = circle_conic_normalised(flange2cam, center, radius)
+            sampson = signed_pixel_distance(C, ce.points_norm, ce.jac_px_from_norm, iterations=0)
+            sampson_worst = max(sampson_worst, np.max(np.abs(np.abs(sampson) - truth)))
+    assert worst < 1e-3
+    # the plain first-order distance is not good enough: the test can tell the difference
+    assert sampson_worst > 0.05
+
+
+def test_sign_convention_dark_side_positive_and_offset():
+    camera = default_camera()
+    flange = paper_flange()
+    flange2cam = sample_flange2cam(np.random.default_rng(3), camera, flange)
+    contours = []
+    expected = []
+    for name, center, radius in flange.circles():
+        # 1 mm outside each circle in the plane: dark side for the rim, bright side for holes
+        theta = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+        P = np.column_stack([center[0] + (radius + 0.2) * np.cos(theta),
+                             center[1] + (radius + 0.2) * np.sin(theta), np.zeros(16)])
+        px = camera.project(transform_points(flange2cam, P))
+        contours.append(make_contour_edges(camera, name, center, radius, px, name == "outer"))
+        expected.append(np.full(16, 1.0 if name == "outer" else -1.0))
+    obs = FlangeObservation("t", tuple(contours), np.nan)
+    res = edge_residuals(flange2cam, obs)
+    assert np.all(np.sign(res) == np.concatenate(expected))
+    shifted = edge_residuals(flange2cam, obs, edge_offset_px=0.25)
+    np.testing.assert_allclose(shifted, res - 0.25, atol=1e-12)
+
+
+def test_inlier_masks_and_nan_rows_dropped():
+    camera = default_camera()
+    flange = paper_flange()
+    flange2cam = sample_flange2cam(np.random.default_rng(5), camera, flange)
+    name, center, radius = flange.circles()[0]
+    dense = _dense_contour(camera, flange2cam, center, radius, 101)[:-1]
+    pts = dense.copy()
+    pts[7] = np.nan
+    ce = make_contour_edges(camera, name, center, radius, pts, True)
+    assert ce.n_points == len(dense) - 1 and ce.inliers.all()
+    mask = np.ones(ce.n_points, dtype=bool)
+    mask[:10] = False
+    obs = FlangeObservation("t", (ce,), np.nan).with_inliers([mask], sigma_px=0.2)
+    assert obs.n_inliers == ce.n_points - 10 and obs.sigma_px == 0.2
+    assert edge_residuals(flange2cam, obs).shape == (ce.n_points - 10,)
+    assert edge_residuals(flange2cam, obs, inliers_only=False).shape == (ce.n_points,)
+    np.testing.assert_allclose(edge_residuals(flange2cam, obs), 0.0, atol=1e-6)
+    with pytest.raises(ValueError):
+        ce.with_inliers(np.ones(3, dtype=bool))
+
+
+def test_prepared_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(8)
+    camera = default_camera()
+    flange = paper_flange()
+    flange2cam = sample_flange2cam(rng, camera, flange)
+    contours = []
+    for name, center, radius in flange.circles():
+        dense = _dense_contour(camera, flange2cam, center, radius, 201)[:-1]
+        contours.append(make_contour_edges(camera, name, center, radius,
+                                           dense + rng.normal(0, 0.05, dense.shape),
+                                           name == "outer"))
+    prepared = PreparedEdges(FlangeObservation("t", tuple(contours), np.nan))
+    res, jac = prepared.residuals_and_jacobian(flange2cam, 0.1)
+    np.testing.assert_allclose(res, prepared.residuals(flange2cam, 0.1), atol=1e-12)
+    numeric = np.empty_like(jac)
+    for k in range(6):
+        step = np.zeros(6)
+        step[k] = 1e-3 if k >= 3 else 1e-6
+        numeric[:, k] = (prepared.residuals(exp_pose(step) @ flange2cam)
+                         - prepared.residuals(exp_pose(-step) @ flange2cam)) / (2 * step[k])
+    # Sampson-level derivative: exact on the contour, O(d/r) off it (points within 0.2 px)
+    scale = np.abs(numeric).max(axis=0)
+    assert np.max(np.abs(jac - numeric) / scale) < 0.02
