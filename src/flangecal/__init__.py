@@ -9,6 +9,8 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+from .calib.handeye import relative_motions, solve_axxb, solve_axyb  # noqa: E402
 from .errors import DegenerateError, DetectionError, FlangecalError, InputError  # noqa: E402
 
-__all__ = ["__version__", "FlangecalError", "InputError", "DetectionError", "DegenerateError"]
+__all__ = ["__version__", "FlangecalError", "InputError", "DetectionError", "DegenerateError",
+           "solve_axxb", "solve_axyb", "relative_motions"]
