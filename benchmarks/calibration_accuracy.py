@@ -113,8 +113,8 @@ def opencv_solutions(session, poses: CachedPoses) -> dict:
     out = {}
     for name, m in CV2_AXYB:
         R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(
-            [T[:3, :3] for T in tbase2cam], [T[:3, 3] for T in tbase2cam],
-            [T[:3, :3] for T in vbase2vflange], [T[:3, 3] for T in vbase2vflange], method=m)
+            [T[:3, :3] for T in tbase2cam], [T[:3, 3:] for T in tbase2cam],
+            [T[:3, :3] for T in vbase2vflange], [T[:3, 3:] for T in vbase2vflange], method=m)
         vbase2tbase = transform_from(R_b2w, np.ravel(t_b2w))
         vflange2cam = transform_from(R_g2c, np.ravel(t_g2c))
         out[f"cv2 {name}"] = (invert_transform(vflange2cam), invert_transform(vbase2tbase))
@@ -153,6 +153,8 @@ def run_cell(preset: str, seed: int, image_level: str, render_options, workdir: 
                 sols[method] = (r.cam2vflange, r.tbase2vbase)
             except Exception as exc:  # a failure is a result of the benchmark, not a crash
                 print(f"  {preset} seed {seed} {image_level} {level} {method}: {exc}", file=sys.stderr)
+                rows.append({"preset": preset, "seed": seed, "image": image_level,
+                             "reading": level, "method": method, "failed": True})
             timing[method] = time.perf_counter() - t
         if preset == "free":
             sols.update(opencv_solutions(session, poses))
@@ -179,12 +181,17 @@ def summarise(rows: list[dict]) -> str:
              "| tbase2vbase trans (mm) median / p95 |",
              "|---|---|---|---|---|---|---|---|---|"]
     for k in keys:
-        sel = [r for r in rows if (r["preset"], r["image"], r["reading"], r["method"]) == k]
+        every = [r for r in rows if (r["preset"], r["image"], r["reading"], r["method"]) == k]
+        sel = [r for r in every if not r.get("failed")]
+        failed = len(every) - len(sel)
 
         def mp(field, nd):
+            if not sel:
+                return "—"
             v = np.array([r[field] for r in sel])
             return f"{np.median(v):.{nd}f} / {np.percentile(v, 95):.{nd}f}"
-        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {len(sel)} | {mp('X_rot_deg', 4)} | "
+        n = f"{len(sel)}" + (f" ({failed} failed)" if failed else "")
+        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {n} | {mp('X_rot_deg', 4)} | "
                      f"{mp('X_trans_mm', 3)} | {mp('Y_rot_deg', 4)} | {mp('Y_trans_mm', 3)} |")
     return "\n".join(lines)
 
