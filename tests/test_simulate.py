@@ -94,3 +94,9 @@ def test_free_session_estimates_the_base_link(tmp_path):
     assert truth["pose_format"] == "ur" and len(truth["shots"]) == 3
     with pytest.raises(InputError, match="render=False"):
         write_session(simulate_cell(np.random.default_rng(9), "free", render=False), tmp_path / "x")
+
+
+def test_bad_shot_count_is_refused(tmp_path, capsys):
+    assert main(["simulate", "--out", str(tmp_path / "x"), "--shots", "0"]) == InputError.exit_code
+    assert "--shots is 0" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

@@ -9,14 +9,21 @@ import numpy as np
 
 from .._io import dumps_json
 from ..geometry.transforms import POSE_FORMATS
+from ..errors import InputError
 from ..sim.cell import PRESETS, simulate_cell
+from ..sim.render import RenderOptions
 from ..sim.session_writer import check_output_dir, write_session
 
 
 def run(args) -> int:
+    if args.shots is not None and args.shots < 1 or args.validate < 0:
+        raise InputError(f"--shots is {args.shots} and --validate {args.validate}, expected at "
+                         f"least one calibrate shot and no negative count.")
     check_output_dir(args.out, args.force)  # refuse before spending seconds on rendering
     t0 = time.perf_counter()
-    cell = simulate_cell(np.random.default_rng(args.seed), args.preset, seed=args.seed)
+    options = getattr(RenderOptions, args.images)()
+    cell = simulate_cell(np.random.default_rng(args.seed), args.preset, options, seed=args.seed,
+                         n_calibrate=args.shots, n_validate=args.validate)
     paths = write_session(cell, args.out, pose_format=args.pose_format, force=args.force)
     elapsed = time.perf_counter() - t0
     if args.json:
@@ -47,6 +54,13 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     p.add_argument("--pose-format", choices=tuple(POSE_FORMATS), default="abb",
                    help="how robot readings are written (default abb)")
+    p.add_argument("--shots", type=int, default=None, metavar="N",
+                   help="calibrate shots (default: 5 for paper, 12 for free)")
+    p.add_argument("--validate", type=int, default=2, metavar="N",
+                   help="validation shots (default 2)")
+    p.add_argument("--images", choices=("clean", "realistic", "thick"), default="thick",
+                   help="image realism preset of flangecal.sim.render (default thick: 8 mm side "
+                        "wall, wrist, clutter, noise)")
     p.add_argument("--force", action="store_true", help="overwrite files in a non-empty DIR")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.set_defaults(func=run)
