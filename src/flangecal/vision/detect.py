@@ -1,0 +1,750 @@
+"""Coarse detection of the flange face and its holes, with hole names from the flange geometry.
+
+Pipeline (OpenCV for the coarse stage)
+--------------------------------------
+1. **Candidate regions.** The image is binarised several ways (global Otsu, two local mean
+   thresholds, a few grey-level quantiles) and every outer contour of plausible size is a
+   candidate: a bright region that may be the face (possibly joined with a bright side wall or a
+   touching clutter object).
+2. **Hole blobs.** Inside each candidate, a morphological black-hat (closing minus image, kernel
+   larger than the biggest expected hole) turns the holes into bright blobs regardless of the
+   illumination ramp; Otsu inside the region separates them. Blobs that touch the region's
+   boundary (concavities, the side wall, the wrist) or are not elliptical are dropped.
+3. **Pattern assignment.** For every triple of blobs and every ordered triple of model holes an
+   affinity model→image is computed; it must keep the face towards the camera (an image of the
+   face is never mirrored: with OpenCV's y-down pixels the affinity's determinant is negative)
+   and predict hole sizes that match the blobs. Each hypothesis predicts all model holes; blobs
+   within tolerance are matched, the affinity is refitted to all matches and its residual (mm
+   in the flange plane) scores it. The assignment with the most matched holes and the smallest
+   residual wins; if a *different* assignment with as many matches fits nearly as well the image
+   is ambiguous and a :class:`DetectionError` is raised rather than guessing. Nothing in this
+   is specific to the 5-hole paper flange: any :class:`FlangeModel` works, and a pattern whose
+   pin cannot be told from the bolts by geometry is reported as such.
+4. **Outer ellipse.** The model→image homography from the matched hole centres (affinity with 3)
+   predicts the face rim; the rim is then located with :func:`subpixel_edges` along that
+   prediction (so neither a bright nor a dark side wall nor a neighbouring object can bend it)
+   and a robust ellipse fit gives :attr:`Detection.outer`.
+
+Convention
+----------
+Pixel coordinates follow OpenCV: the centre of the top-left pixel is (0, 0), x right, y down.
+Ellipses are ``(cx, cy, a, b, theta)``: centre (px), semi-axes ``a >= b`` (px) and the direction
+of ``a`` in radians from +x towards +y, in ``[0, π)``. Model (flange-frame) coordinates are mm.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..camera import CameraModel
+from ..errors import DetectionError, InputError
+from ..flange import FlangeModel
+from .edges import ellipse_samples, subpixel_edges
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["Detection", "detect_flange", "to_gray", "ellipse_points", "conic_of_ellipse",
+           "ellipse_of_conic", "fit_ellipse_robust"]
+
+#: Pixels kept between the face rim and the image border; closer means "cut by the border".
+BORDER_MARGIN_PX = 3.0
+
+
+@dataclass(frozen=True)
+class Detection:
+    """Coarse image of a flange: rim and hole ellipses, hole names, boundary points.
+
+    Attributes
+    ----------
+    outer : tuple of 5 floats
+        Face rim ellipse ``(cx, cy, a, b, theta)`` in distorted pixels.
+    holes : dict of str to tuple of 5 floats
+        Ellipse of every hole found, keyed by the flange model's hole names.
+    missing : tuple of str
+        Model holes that were not found (hidden, cut, covered by a highlight).
+    contour_points : dict of str to ndarray, shape (N, 2)
+        Boundary points (px): ``"outer"`` are edge points on the rim (sub-pixel, inliers of the
+        rim fit), holes are the threshold contour of each blob (pixel-accurate).
+    gray : ndarray, shape (H, W), float64
+        The grey image used (0–255 scale; see :func:`to_gray`).
+    model2image : ndarray, shape (3, 3)
+        Approximate plane homography from flange-plane mm (z = 0) to distorted pixels, fitted
+        to the matched hole centres (an affinity when only three holes matched).
+    assignment_error_mm : float
+        RMS residual of the hole-pattern fit in the flange plane (mm).
+    runner_up_error_mm : float
+        The same for the best *different* assignment with as many holes (inf if none).
+    rim_support : float
+        Fraction of the candidate region's outline lying on the rim the assignment predicts
+        (a bright side wall or touching clutter lowers it; below 0.2 the detection is refused).
+    """
+
+    outer: tuple
+    holes: dict
+    missing: tuple
+    contour_points: dict
+    gray: np.ndarray = field(repr=False)
+    model2image: np.ndarray = field(default_factory=lambda: np.eye(3), repr=False)
+    assignment_error_mm: float = 0.0
+    runner_up_error_mm: float = math.inf
+    rim_support: float = math.nan
+
+
+# ============================================================================================
+# image conversion
+def to_gray(image) -> np.ndarray:
+    """Grey float64 image on a 0–255 scale from a grey, BGR or BGRA uint8/uint16/float image.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W), (H, W, 3) or (H, W, 4)
+        uint8 (used as is), uint16 (scaled by the smallest bit depth ≥ 8 holding its maximum,
+        so 10-, 12- and 16-bit data all map to 0–255) or float (used as is). Colour is BGR
+        (OpenCV's order), converted with the ITU-R BT.601 luma weights.
+
+    Returns
+    -------
+    gray : ndarray, shape (H, W), float64
+    """
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        b, g, r = (img[:, :, k].astype(np.float64) for k in range(3))
+        gray = 0.114 * b + 0.587 * g + 0.299 * r
+    elif img.ndim == 3 and img.shape[2] == 1:
+        gray = img[:, :, 0].astype(np.float64)
+    elif img.ndim == 2:
+        gray = img.astype(np.float64)
+    else:
+        raise InputError(f"image has shape {img.shape}, expected (H, W) grey or (H, W, 3) BGR.")
+    if img.dtype == np.uint16:
+        top = float(gray.max()) if gray.size else 0.0
+        bits = max(8, int(math.ceil(math.log2(top + 1.0)))) if top > 0 else 8
+        gray *= 255.0 / (2 ** bits - 1)
+    elif img.dtype not in (np.uint8,) and not np.issubdtype(img.dtype, np.floating):
+        raise InputError(f"image dtype is {img.dtype}, expected uint8, uint16 or float.")
+    if np.issubdtype(img.dtype, np.floating) and not np.all(np.isfinite(gray)):
+        raise InputError("image contains NaN or infinite values.")
+    return gray
+
+
+# ============================================================================================
+# ellipse helpers (px)
+def _canonical(cx, cy, a, b, theta) -> tuple:
+    if b > a:
+        a, b, theta = b, a, theta + 0.5 * math.pi
+    return (float(cx), float(cy), float(a), float(b), float(theta % math.pi))
+
+
+def _from_cv_box(box) -> tuple:
+    (cx, cy), (w, h), ang = box
+    return _canonical(cx, cy, 0.5 * w, 0.5 * h, math.radians(ang))
+
+
+def conic_of_ellipse(ellipse) -> np.ndarray:
+    """Conic matrix (3, 3) of an ellipse ``(cx, cy, a, b, theta)``: ``[x y 1] C [x y 1]ᵀ = 0``,
+    negative inside, scaled so that the quadratic part has unit Frobenius norm."""
+    cx, cy, a, b, theta = (float(v) for v in ellipse)
+    c, s = math.cos(theta), math.sin(theta)
+    R = np.array([[c, -s], [s, c]])
+    A = R @ np.diag([1 / a ** 2, 1 / b ** 2]) @ R.T
+    ctr = np.array([cx, cy])
+    C = np.zeros((3, 3))
+    C[:2, :2] = A
+    C[:2, 2] = C[2, :2] = -A @ ctr
+    C[2, 2] = ctr @ A @ ctr - 1.0
+    return C / np.linalg.norm(A)
+
+
+def ellipse_of_conic(C) -> tuple | None:
+    """``(cx, cy, a, b, theta)`` of an ellipse conic, or None if ``C`` is not a real ellipse."""
+    C = np.asarray(C, dtype=np.float64)
+    C = 0.5 * (C + C.T)
+    A, g, f = C[:2, :2], C[:2, 2], C[2, 2]
+    if np.linalg.det(A) <= 0:
+        return None
+    if np.trace(A) < 0:
+        A, g, f = -A, -g, -f
+    ctr = -np.linalg.solve(A, g)
+    k = -(f + g @ ctr)  # A (x - c)·(x - c) = k on the ellipse
+    if not k > 0:
+        return None
+    w, V = np.linalg.eigh(A / k)
+    a, b = 1 / math.sqrt(w[0]), 1 / math.sqrt(w[1])
+    theta = math.atan2(V[1, 0], V[0, 0])
+    return _canonical(ctr[0], ctr[1], a, b, theta)
+
+
+def ellipse_points(ellipse, n: int = 360) -> np.ndarray:
+    """``n`` points (n, 2) evenly spaced in the ellipse's parameter."""
+    cx, cy, a, b, theta = (float(v) for v in ellipse)
+    s = np.linspace(0, 2 * math.pi, n, endpoint=False)
+    c, si = math.cos(theta), math.sin(theta)
+    x, y = a * np.cos(s), b * np.sin(s)
+    return np.column_stack([cx + c * x - si * y, cy + si * x + c * y])
+
+
+def _sampson_px(ellipse, pts: np.ndarray) -> np.ndarray:
+    """Approximate geometric distance (px) of points to an ellipse (Sampson)."""
+    C = conic_of_ellipse(ellipse)
+    X = np.column_stack([pts, np.ones(len(pts))])
+    val = np.einsum("ni,ij,nj->n", X, C, X)
+    grad = 2 * (X @ C)[:, :2]
+    return val / np.maximum(np.linalg.norm(grad, axis=1), 1e-12)
+
+
+def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4
+                       ) -> tuple[tuple, np.ndarray]:
+    """Ellipse fit (OpenCV's direct fit) robust to outliers: best-supported of 24 spread
+    6-point subsets, then iterative 3σ trimming.
+
+    Parameters
+    ----------
+    pts : ndarray, shape (N, 2)
+        Boundary points (px), N ≥ 6.
+    min_sigma_px : float
+        Floor of the residual scale used for trimming (px).
+    iterations : int
+        Trimming rounds.
+
+    Returns
+    -------
+    ellipse : tuple of 5 floats
+        ``(cx, cy, a, b, theta)``.
+    inliers : ndarray, shape (N,), bool
+    """
+    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    finite = np.all(np.isfinite(pts), axis=1)
+    keep = finite.copy()
+    if keep.sum() < 6:
+        raise DetectionError(f"ellipse fit: {int(keep.sum())} boundary points, expected at "
+                             f"least 6.")
+    origin = pts[finite].mean(axis=0)  # centred float32 input keeps OpenCV's fit well-posed
+    def fit(mask):
+        box = cv2.fitEllipseDirect((pts[mask] - origin).astype(np.float32))
+        (cx, cy), axes, ang = box
+        return _from_cv_box(((cx + origin[0], cy + origin[1]), axes, ang))
+    # Robust start: deterministic spread subsets (one point per sextant, swept over a sextant)
+    # so that a contiguous outlier arc cannot pull the first fit; the best-supported one wins.
+    idx_f = np.nonzero(finite)[0]
+    order = idx_f[np.argsort(np.arctan2(*(pts[idx_f] - origin).T[::-1]))]
+    n_f = len(order)
+    ell = fit(keep)
+    best_support = np.sum(np.abs(_sampson_px(ell, pts[finite])) < 1.0)
+    if n_f >= 24:
+        for k in range(24):
+            sub = order[(np.round(k * n_f / 144.0 + np.arange(6) * n_f / 6.0).astype(int)) % n_f]
+            sub_mask = np.zeros(len(pts), bool)
+            sub_mask[sub] = True
+            try:
+                cand = fit(sub_mask)
+            except cv2.error:
+                continue
+            if not (np.all(np.isfinite(cand)) and cand[3] > 0):
+                continue
+            support = np.sum(np.abs(_sampson_px(cand, pts[finite])) < 1.0)
+            if support > best_support:
+                ell, best_support = cand, support
+        r0 = np.abs(_sampson_px(ell, pts))
+        keep = finite & (r0 < max(1.0, 3.0 * min_sigma_px))
+        if keep.sum() >= 6:
+            ell = fit(keep)
+        else:
+            keep = finite.copy()
+    for _ in range(iterations):
+        r = np.abs(_sampson_px(ell, pts))
+        sigma = max(min_sigma_px, 1.4826 * float(np.median(r[keep])))
+        new_keep = finite & (r < 3.0 * sigma)
+        if new_keep.sum() < 6 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+        ell = fit(keep)
+    return ell, keep
+
+
+# ============================================================================================
+# candidate regions
+@dataclass
+class _Blob:
+    center: np.ndarray          # (2,) px, full-image coordinates
+    ellipse: tuple              # (cx, cy, a, b, theta) px
+    contour: np.ndarray         # (N, 2) px
+    area: float
+
+
+@dataclass
+class _Candidate:
+    contour: np.ndarray         # (N, 2) outer contour (px)
+    bbox: tuple                 # x, y, w, h
+    blobs: list
+    touches_border: bool
+
+
+def _binaries(u8: np.ndarray):
+    """Several binarisations of the (smoothed) 8-bit image, most useful first: bright = 255."""
+    h, w = u8.shape
+    _, otsu = cv2.threshold(u8, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+    yield otsu
+    for frac in (0.25, 0.5):
+        block = max(int(frac * min(h, w)) | 1, 31)
+        yield cv2.adaptiveThreshold(u8, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY,
+                                    block, -4)
+    levels = np.percentile(u8[::4, ::4], [60, 80, 92, 97])
+    for lv in np.unique(np.round(levels)):
+        if 0 < lv < 255:
+            yield ((u8 > lv) * 255).astype(np.uint8)
+
+
+def _noise_sigma(img: np.ndarray) -> float:
+    """Robust 1σ of pixel noise (image units) from the MAD of a second difference (Immerkær)."""
+    img = np.asarray(img, dtype=np.float64)
+    lap = img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:] - 4 * img[1:-1, 1:-1]
+    return float(1.4826 * np.median(np.abs(lap - np.median(lap))) / math.sqrt(20.0))
+
+
+def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
+                hole_frac_max: float, hole_frac_min: float, major_px: float,
+                min_contrast: float = 6.0) -> list:
+    """Dark elliptical blobs inside a region (ROI arrays; returns full-image coordinates).
+
+    ``min_contrast`` is the smallest hole depth (face minus hole level) accepted, in the units
+    of ``gray_s``.
+    """
+    d_max = max(5.0, hole_frac_max * major_px)
+    k = int(1.6 * d_max + 3) | 1
+    # A square kernel: OpenCV runs rectangular morphology separably (fast); it still fills
+    # every hole smaller than the kernel with the surrounding face level.
+    kernel = np.ones((k, k), np.uint8)
+    roi = gray_s
+    blackhat = cv2.morphologyEx(roi, cv2.MORPH_BLACKHAT, kernel,
+                                borderType=cv2.BORDER_REPLICATE).astype(np.float32)
+    interior = cv2.erode(region_mask, np.ones((3, 3), np.uint8))
+    vals = blackhat[interior > 0]
+    if vals.size < 50:
+        return []
+    top = float(np.percentile(vals, 99.5))
+    if top <= 1.0:
+        return []
+    scaled = np.clip(vals * (255.0 / top), 0, 255).astype(np.uint8)
+    t_otsu, _ = cv2.threshold(scaled.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+    # the threshold sits between the face and the holes: at least half the minimum depth
+    thresh = max(t_otsu * top / 255.0, 0.5 * min_contrast)
+    if top < min_contrast:
+        return []
+    # Only pixels ≥ 2 px inside the region, and thin bridges opened: near the rim a dark side
+    # wall or the background can otherwise merge with a hole that is only a few px from it.
+    # Whatever is still clipped or merged fails the ellipse tests below.
+    deep = cv2.erode(region_mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    dark = ((blackhat > thresh) & (deep > 0)).astype(np.uint8)
+    dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN,
+                            cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))
+    contours, _ = cv2.findContours(dark, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    blobs = []
+    min_axis = max(1.5, 0.5 * hole_frac_min * major_px * 0.2)
+    for c in contours:
+        if len(c) < 6:
+            continue
+        area = cv2.contourArea(c)
+        if area < 8.0:
+            continue
+        pts = c[:, 0, :].astype(np.float64)
+        ell = _from_cv_box(cv2.fitEllipse(c))
+        cx, cy, a, b, _ = ell
+        if b < min_axis or 2 * a > 1.6 * d_max or b < 0.15 * a:
+            continue
+        # fill ratio: the contour encloses the ellipse's area (pixel contour ≈ 1/2 px inside)
+        ell_area = math.pi * (a + 0.5) * (b + 0.5)
+        if not 0.7 < (area + 0.5 * len(c)) / ell_area < 1.3:
+            continue
+        full = (cx + x0, cy + y0, a, b, ell[4])
+        blobs.append(_Blob(np.array([full[0], full[1]]), full, pts + [x0, y0], area))
+    return blobs
+
+
+def _candidates(gray: np.ndarray, flange: FlangeModel):
+    """Yield candidate regions (with their hole-like blobs), binarisation by binarisation.
+
+    Regions are found at half resolution (4× fewer pixels; the face is ≥ 75 px across there);
+    the hole blobs are then segmented at full resolution inside each region.
+    """
+    h, w = gray.shape
+    half = cv2.resize(gray, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    lo, hi = np.percentile(half[::2, ::2], [0.5, 99.8])  # a subsample is plenty for levels
+    scale = 255.0 / max(float(hi - lo), 1e-6)
+    u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(cv2.max(half - lo, 0.0), alpha=scale),
+                               (0, 0), 0.7)
+    d_holes = np.array([hh.diameter for hh in flange.holes])
+    hole_frac_max = float(d_holes.max() / flange.outer_diameter)
+    hole_frac_min = float(d_holes.min() / flange.outer_diameter)
+    min_area_half = 150.0
+    hh_, ww_ = u8_half.shape
+    # Holes must be clearly darker than the face: 8 noise σ (of the full-resolution image) and
+    # 4 % of the image's range, in the stretched units the blobs are found in.
+    noise = _noise_sigma(gray[: min(h, 400), : min(w, 400)])
+    min_contrast = max(8.0 * noise, 0.04 * float(hi - lo)) * scale
+    seen: list[tuple] = []
+    for binary in _binaries(u8_half):
+        # Components first (fast, in C): only regions of plausible size get contours.
+        n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+        big = np.nonzero((stats[1:, cv2.CC_STAT_AREA] >= min_area_half)
+                         & (np.minimum(stats[1:, 2], stats[1:, 3]) >= 8)
+                         & (stats[1:, 2] * stats[1:, 3] <= 0.8 * hh_ * ww_))[0] + 1
+        for lab in big:
+            xh, yh, bwh, bhh, _ = (int(v) for v in stats[lab])
+            key = (xh, yh, bwh, bhh)
+            if any(abs(xh - s[0]) <= 1 and abs(yh - s[1]) <= 1 and abs(bwh - s[2]) <= 2
+                   and abs(bhh - s[3]) <= 2 for s in seen):
+                continue
+            seen.append(key)
+            comp = (labels[yh:yh + bhh, xh:xh + bwh] == lab).astype(np.uint8)
+            contours, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            c_half = max(contours, key=len)[:, 0, :].astype(np.float64) + [xh, yh]
+            # half-res pixel centre i is full-res 2i + 0.5
+            c_full = 2.0 * c_half + 0.5
+            pad = 4
+            x, y = 2 * xh, 2 * yh
+            bw, bh = 2 * bwh + 1, 2 * bhh + 1
+            x0, y0 = max(0, x - pad), max(0, y - pad)
+            x1, y1 = min(w, x + bw + pad), min(h, y + bh + pad)
+            mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            poly = np.round(c_full - [x0, y0]).astype(np.int32)
+            cv2.fillPoly(mask, [poly], 255)
+            roi = cv2.GaussianBlur(cv2.convertScaleAbs(cv2.max(gray[y0:y1, x0:x1] - lo, 0.0),
+                                                       alpha=scale), (0, 0), 1.0)
+            major = float(max(bw, bh))
+            blobs = _find_blobs(roi, mask, x0, y0, hole_frac_max, hole_frac_min, major,
+                                min_contrast)
+            touches = xh <= 1 or yh <= 1 or xh + bwh >= ww_ - 1 or yh + bhh >= hh_ - 1
+            if len(blobs) >= 3 or (blobs and touches):
+                yield _Candidate(c_full, (x, y, bw, bh), blobs, touches)
+
+
+# ============================================================================================
+# pattern assignment
+@dataclass
+class _Match:
+    assignment: tuple           # per model hole: blob index or -1
+    n_matched: int
+    error_mm: float
+    affine: np.ndarray          # (2, 3) model mm -> px
+
+
+def _fit_affine(model_xy: np.ndarray, img_xy: np.ndarray) -> np.ndarray:
+    X = np.column_stack([model_xy, np.ones(len(model_xy))])
+    sol, *_ = np.linalg.lstsq(X, img_xy, rcond=None)
+    return sol.T  # (2, 3)
+
+
+def _affine_error_mm(affine: np.ndarray, model_xy: np.ndarray, img_xy: np.ndarray) -> float:
+    L, t = affine[:, :2], affine[:, 2]
+    back = np.linalg.solve(L, (img_xy - t).T).T
+    return float(np.sqrt(np.mean(np.sum((back - model_xy) ** 2, axis=1))))
+
+
+def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
+                   ) -> tuple[list[_Match], list]:
+    """All distinct hole assignments with ≥ 3 matched holes, best first, and the blobs used
+    (the largest ``max_blobs``); assignments index into that blob list."""
+    holes = flange.holes
+    n = len(holes)
+    model = np.array([[hh.x, hh.y] for hh in holes])
+    radii = np.array([hh.radius for hh in holes])
+    if len(blobs) > max_blobs:
+        blobs = sorted(blobs, key=lambda b: -b.area)[:max_blobs]
+    m = len(blobs)
+    if m < 3:
+        return [], blobs
+    centers = np.array([b.center for b in blobs])
+    blob_a = np.array([b.ellipse[2] for b in blobs])
+    blob_b = np.array([b.ellipse[3] for b in blobs])
+    dists = np.linalg.norm(model[:, None] - model[None], axis=2)
+    spacing = float(np.min(dists[np.triu_indices(n, 1)]))
+    tol_mm = 0.3 * spacing
+
+    # every ordered model triple (non-collinear) against every unordered blob triple
+    mtrip = np.array(list(itertools.permutations(range(n), 3)))
+    M = np.concatenate([model[mtrip], np.ones((len(mtrip), 3, 1))], axis=2)  # (T, 3, 3)
+    area = np.abs(np.linalg.det(M))
+    good = area > 0.05 * spacing ** 2
+    mtrip, M = mtrip[good], M[good]
+    Minv = np.linalg.inv(M)
+    btrip = np.array(list(itertools.combinations(range(m), 3)))
+    U = centers[btrip]  # (B, 3, 2)
+    # affine^T = Minv @ U for every (model triple, blob triple): (T, B, 3, 2)
+    AT = np.einsum("tij,bjk->tbik", Minv, U)
+    L = np.swapaxes(AT[..., :2, :], -1, -2)  # (T, B, 2, 2) linear part
+    det = L[..., 0, 0] * L[..., 1, 1] - L[..., 0, 1] * L[..., 1, 0]
+    sv = np.linalg.svd(L.reshape(-1, 2, 2), compute_uv=False).reshape(L.shape[:2] + (2,))
+    ok = (det < 0) & (sv[..., 1] > 0.15 * sv[..., 0]) & (sv[..., 1] * flange.outer_radius > 10.0)
+    ti, bi = np.nonzero(ok)
+    if ti.size == 0:
+        return [], blobs
+    AT = AT[ti, bi]  # (K, 3, 2)
+    sv = sv[ti, bi]
+    pred = np.einsum("nj,kjd->knd", np.column_stack([model, np.ones(n)]), AT)  # (K, n, 2)
+    # matching tolerance in px from the mm tolerance (conservative: the short axis)
+    tol_px = tol_mm * sv[:, 1]
+    d = np.linalg.norm(pred[:, :, None, :] - centers[None, None, :, :], axis=3)  # (K, n, m)
+    # hole-size consistency: blob semi-axes against the affinity's image of the hole circle
+    pa = radii[None, :, None] * sv[:, None, None, 0]
+    pb = radii[None, :, None] * sv[:, None, None, 1]
+    size_ok = ((blob_a[None, None] > 0.55 * pa) & (blob_a[None, None] < 1.7 * pa)
+               & (blob_b[None, None] > 0.45 * pb) & (blob_b[None, None] < 1.9 * pb + 1.0))
+    d = np.where(size_ok & (d < tol_px[:, None, None]), d, np.inf)
+    nearest = np.argmin(d, axis=2)  # (K, n)
+    has = np.isfinite(np.take_along_axis(d, nearest[..., None], axis=2)[..., 0])
+    assign_all = np.where(has, nearest, -1)
+    # Only the assignments with the most matched holes compete (see _choose).
+    n_has = has.sum(axis=1)
+    if n_has.max() < 3:
+        return [], blobs
+    assign_all = assign_all[n_has == n_has.max()]
+    results: dict[tuple, _Match] = {}
+    for row in np.unique(assign_all, axis=0):
+        assign = tuple(int(v) for v in row)
+        used = [a for a in assign if a >= 0]
+        if len(set(used)) != len(used):
+            continue
+        idx = [j for j in range(n) if assign[j] >= 0]
+        src = model[idx]
+        dst = centers[[assign[j] for j in idx]]
+        aff = _fit_affine(src, dst)
+        if np.linalg.det(aff[:, :2]) >= 0:
+            continue
+        results[assign] = _Match(assign, len(idx), _affine_error_mm(aff, src, dst), aff)
+    return sorted(results.values(), key=lambda r: (-r.n_matched, r.error_mm)), blobs
+
+
+# ============================================================================================
+def _rim_support(affine: np.ndarray, contour: np.ndarray, radius: float) -> float:
+    """Fraction of a region's contour points lying on the rim an assignment predicts."""
+    ell = _outer_from_homography(np.vstack([affine, [0.0, 0.0, 1.0]]), radius)
+    if ell is None:
+        return 0.0
+    d = np.abs(_sampson_px(ell, contour))
+    return float(np.mean(d < 1.5 + 0.03 * ell[2]))
+
+
+def _choose(matches: list, cand: _Candidate, flange: FlangeModel, spacing: float):
+    """Best assignment of one region, and a rival that fits about as well (or None).
+
+    Among the assignments with the most matched holes, those whose residual is close to the
+    smallest one compete; the rim then decides: the assignment whose affinity puts the face rim
+    on the region's contour wins. A rival within 0.25 of its rim support makes it ambiguous
+    (with three holes the affinity fits exactly, so only the rim can tell them apart).
+
+    Returns
+    -------
+    best : _Match
+    rival : _Match or None
+    support : tuple (best support, rival support or nan, error of the best different
+        assignment with as many holes (mm) or inf)
+    """
+    top_n = matches[0].n_matched
+    same = [m for m in matches if m.n_matched == top_n]
+    e0 = same[0].error_mm
+    close = [m for m in same if m.error_mm < max(3.0 * e0, e0 + 0.05 * spacing)]
+    if len(close) == 1:
+        runner_err = same[1].error_mm if len(same) > 1 else math.inf
+        s_best = _rim_support(close[0].affine, cand.contour, flange.outer_radius)
+        return close[0], None, (s_best, math.nan, runner_err)
+    sup = [_rim_support(m.affine, cand.contour, flange.outer_radius) for m in close]
+    order = np.argsort(sup)[::-1]
+    best, second = close[order[0]], close[order[1]]
+    s_best, s_second = sup[order[0]], sup[order[1]]
+    if s_second >= s_best - 0.25:
+        return best, second, (s_best, s_second, second.error_mm)
+    others = [m.error_mm for m in same if m is not best]
+    return best, None, (s_best, s_second, min(others) if others else math.inf)
+
+
+def _homography(model_xy: np.ndarray, img_xy: np.ndarray, affine: np.ndarray) -> np.ndarray:
+    if len(model_xy) >= 4:
+        H, _ = cv2.findHomography(model_xy.astype(np.float64), img_xy.astype(np.float64), 0)
+        if H is not None and np.all(np.isfinite(H)):
+            return H / H[2, 2]
+    return np.vstack([affine, [0.0, 0.0, 1.0]])
+
+
+def _outer_from_homography(H: np.ndarray, radius: float) -> tuple | None:
+    C_model = np.diag([1.0, 1.0, -radius ** 2])
+    Hinv = np.linalg.inv(H)
+    return ellipse_of_conic(Hinv.T @ C_model @ Hinv)
+
+
+def _refine_outer(gray: np.ndarray, predicted: tuple, reach_px: float
+                  ) -> tuple[tuple, np.ndarray]:
+    """Rim ellipse from sub-pixel edges searched within ``±reach_px`` of the predicted ellipse.
+
+    Either polarity is accepted (the side wall may be brighter or darker than the face) and the
+    edge nearest the prediction wins even when weaker (``strong_fraction`` 0.15): beside the
+    face's rim the side wall's silhouette is often the stronger edge. Where no consistent edge
+    is found (a side wall thinner than the blur merges both edges) the prediction itself stands
+    in, so a missing arc cannot let the fit drift.
+    """
+    pts, normals, kappa = ellipse_samples(predicted, spacing_px=1.5, min_count=64)
+    found, strength = subpixel_edges(gray, pts, normals, -reach_px, reach_px, polarity=0,
+                                     strong_fraction=0.15, curvature_px=kappa)
+    ok = np.isfinite(found).all(axis=1)
+    if ok.sum() < 0.3 * len(pts):
+        raise DetectionError(f"the flange rim was not found around its predicted ellipse "
+                             f"({int(ok.sum())} of {len(pts)} edge points).")
+    ok &= strength > 0.1 * np.median(strength[ok])
+    _, inl = fit_ellipse_robust(found[ok])
+    good = ok.copy()
+    good[ok] = inl
+    if good.sum() < 0.3 * len(pts):
+        raise DetectionError(f"the flange rim edge is broken: {int(good.sum())} of {len(pts)} "
+                             f"edge points agree on an ellipse.")
+    ell, _ = fit_ellipse_robust(np.where(good[:, None], found, pts))
+    return ell, found[good]
+
+
+def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
+                  border_margin_px: float = BORDER_MARGIN_PX) -> Detection:
+    """Find the flange face, its holes and their names in one image.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W) or (H, W, 3)
+        Grey or BGR, uint8 or uint16 (or float on a 0–255 scale).
+    camera : CameraModel
+        Used for the image size check.
+    flange : FlangeModel
+        Outer diameter and hole layout (any layout with one pin and ≥ 2 bolts).
+    border_margin_px : float
+        The rim must stay at least this far from the image border.
+
+    Returns
+    -------
+    Detection
+
+    Raises
+    ------
+    DetectionError
+        No flange; the flange cut by the image border; the pin hole or fewer than two bolt holes
+        found; or a hole pattern that does not match the model unambiguously.
+
+    Convention
+    ----------
+    Pixel coordinates with the centre of the top-left pixel at (0, 0); ellipses as in the
+    module docstring.
+    """
+    gray = to_gray(image)
+    camera.check_image_size(gray.shape, "image")
+    h, w = gray.shape
+    n_pins_bolts = f"{len(flange.holes)} holes"
+    holes = flange.holes
+    spacing = float(min(math.hypot(a.x - b.x, a.y - b.y)
+                        for a, b in itertools.combinations(holes, 2)))
+    best = None
+    cut_hint = False
+    for cand in _candidates(gray, flange):
+        matches, blobs = _match_pattern(cand.blobs, flange) if len(cand.blobs) >= 3 else ([], [])
+        if not matches:
+            cut_hint |= cand.touches_border
+            continue
+        top, runner, support = _choose(matches, cand, flange, spacing)
+        key = (top.n_matched, -top.error_mm)
+        if best is None or key > best[0]:
+            best = (key, cand, top, runner, blobs, support)
+        # Every hole matched, tightly and unambiguously: no other region can do better.
+        if top.n_matched == len(holes) and top.error_mm < 0.05 * spacing and runner is None:
+            break
+    if best is None:
+        if cut_hint:
+            raise DetectionError("no complete flange found: the only region holding hole-like "
+                                 "blobs touches the image border (flange cut by the border?).")
+        raise DetectionError(f"no flange found in the image: no bright region holds dark blobs "
+                             f"matching the {n_pins_bolts} of flange '{flange.name}'.")
+    _, cand, top, runner, blobs, support = best
+    if top.error_mm > 0.15 * spacing:
+        raise DetectionError(f"the dark blobs on the flange match its hole pattern poorly "
+                             f"(RMS {top.error_mm:.2f} mm in the flange plane).")
+    runner_err = runner.error_mm if runner is not None else math.inf
+    # With three holes the affinity fits them exactly, so the rim must confirm it, and no
+    # unexplained hole-like blob may sit on the face: a decoy with dark dots is not a flange.
+    need = 0.5 if top.n_matched == 3 else 0.2
+    if not support[0] >= need:
+        raise DetectionError(f"the {top.n_matched} dark blobs matching the hole pattern of "
+                             f"flange '{flange.name}' are not surrounded by its rim (only "
+                             f"{support[0]:.0%} of the region's outline lies on the predicted "
+                             f"rim).")
+    pin_j = next(j for j, hh in enumerate(holes) if hh.role == "pin")
+    if top.assignment[pin_j] < 0 and (runner is None or runner.assignment[pin_j] < 0):
+        raise DetectionError(f"the pin hole '{holes[pin_j].name}' of flange '{flange.name}' was "
+                             f"not found (hidden or covered?); {top.n_matched} other holes were "
+                             f"found, but only the pin fixes the flange's x axis.")
+    if runner is not None:
+        raise DetectionError(f"the hole pattern is ambiguous: two assignments of the "
+                             f"{top.n_matched} holes found on flange '{flange.name}' fit the "
+                             f"image (RMS {top.error_mm:.2f} mm and {runner_err:.2f} mm, rim "
+                             f"support {support[0]:.0%} and {support[1]:.0%}); the pin cannot be "
+                             f"told from the bolts.")
+    if top.n_matched == 3 and len(blobs) > 3:
+        rim = _outer_from_homography(np.vstack([top.affine, [0, 0, 1]]), flange.outer_radius)
+        used = set(top.assignment)
+        extra = [b for k, b in enumerate(blobs) if k not in used
+                 and rim is not None and _sampson_px(rim, b.center[None])[0] < 0]
+        if extra:
+            raise DetectionError(f"only 3 holes of flange '{flange.name}' match and "
+                                 f"{len(extra)} other hole-like blob(s) lie on the face: the "
+                                 f"pattern does not match the flange model.")
+    found = {hh.name: blobs[top.assignment[j]] for j, hh in enumerate(holes)
+             if top.assignment[j] >= 0}
+    missing = tuple(hh.name for j, hh in enumerate(holes) if top.assignment[j] < 0)
+    pin = flange.pin.name
+    if pin not in found:
+        raise DetectionError(f"the pin hole '{pin}' of flange '{flange.name}' was not found "
+                             f"(hidden or covered?); its position fixes the flange's x axis.")
+    n_bolts = sum(1 for hh in flange.bolts if hh.name in found)
+    if n_bolts < 2:
+        raise DetectionError(f"only {n_bolts} bolt hole(s) of flange '{flange.name}' found, "
+                             f"expected at least 2.")
+    idx = [j for j, hh in enumerate(holes) if hh.name in found]
+    model_xy = np.array([[holes[j].x, holes[j].y] for j in idx])
+    img_xy = np.array([found[holes[j].name].center for j in idx])
+    H = _homography(model_xy, img_xy, top.affine)
+    predicted = _outer_from_homography(H, flange.outer_radius)
+    if predicted is None:
+        predicted = _outer_from_homography(np.vstack([top.affine, [0, 0, 1]]), flange.outer_radius)
+    if predicted is None:
+        raise DetectionError("the hole pattern implies no valid rim ellipse.")
+    _check_border(predicted, w, h, border_margin_px + 2.0)
+    # With ≥ 4 holes the homography predicts the rim to < 1 px; an affinity (3 holes) ignores
+    # perspective, which can shift the rim by a few per cent of its size.
+    reach = 2.5 if len(idx) >= 4 else max(4.0, 0.06 * predicted[2])
+    outer, rim_points = _refine_outer(gray, predicted, reach)
+    _check_border(outer, w, h, border_margin_px)
+    contour_points = {"outer": rim_points}
+    hole_ellipses = {}
+    for name, blob in found.items():
+        hole_ellipses[name] = blob.ellipse
+        contour_points[name] = blob.contour
+    return Detection(outer=outer, holes=hole_ellipses, missing=missing,
+                     contour_points=contour_points, gray=gray, model2image=H,
+                     assignment_error_mm=float(top.error_mm), runner_up_error_mm=float(support[2]),
+                     rim_support=float(support[0]))
+
+
+def _check_border(ellipse: tuple, width: int, height: int, margin: float) -> None:
+    pts = ellipse_points(ellipse, 720)
+    x_lo, y_lo = pts.min(axis=0)
+    x_hi, y_hi = pts.max(axis=0)
+    sides = []
+    if x_lo < margin:
+        sides.append("left")
+    if y_lo < margin:
+        sides.append("top")
+    if x_hi > width - 1 - margin:
+        sides.append("right")
+    if y_hi > height - 1 - margin:
+        sides.append("bottom")
+    if sides:
+        raise DetectionError(f"the flange is cut by the image border: its rim reaches within "
+                             f"{margin:.0f} px of the {' and '.join(sides)} edge.")

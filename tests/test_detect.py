@@ -1,0 +1,275 @@
+"""detect_flange on images from flangecal.sim.render, checked against render_truth.
+
+The bulk runs (≥ 30 random renders per kind) use a 640×480 crop of the default sensor with the
+same lens (f = 1600 px), so the flange has its real size in pixels (Ø ≈ 150–290 px) while a
+render costs a quarter of a full frame; a few full 1280×960 frames check the real image size.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from functools import lru_cache
+
+import cv2
+import numpy as np
+import pytest
+
+from flangecal.camera import CameraModel
+from flangecal.errors import DetectionError
+from flangecal.flange import FlangeModel, Hole, paper_flange
+from flangecal.sim.poses import default_camera, sample_flange2cam
+from flangecal.sim.render import RenderOptions, render_flange, render_truth
+from flangecal.vision.detect import (Detection, _sampson_px, conic_of_ellipse, detect_flange,
+                                     ellipse_of_conic, fit_ellipse_robust, to_gray)
+from flangecal.vision.overlay import draw_overlay
+
+N_PER_KIND = 30
+
+
+def crop_camera(width: int = 640, height: int = 480) -> CameraModel:
+    full = default_camera()
+    K = full.K.copy()
+    K[0, 2] = (width - 1) / 2 + 3.7
+    K[1, 2] = (height - 1) / 2 - 2.9
+    return CameraModel(K, full.dist, width, height, source="crop")
+
+
+KINDS = {
+    "thin": (0.0, RenderOptions.realistic()),
+    "thick": (8.0, RenderOptions.thick()),
+    "clutter": (0.0, replace(RenderOptions.realistic(), clutter=12)),
+    "colour": (8.0, replace(RenderOptions.thick(), color=True)),
+}
+# Largest rim error (px) of the coarse ellipse: gamma moves a thin plate's edge by ~0.3 px; a
+# side wall thinner than the blur merges with the rim and can pull it by ~1-2 px.
+RIM_TOL = {"thin": 0.8, "thick": 2.5, "clutter": 0.8, "colour": 2.5}
+
+
+@lru_cache(maxsize=None)
+def scenes(kind: str, n: int = N_PER_KIND, full_size: bool = False):
+    thickness, options = KINDS[kind]
+    camera = default_camera() if full_size else crop_camera()
+    flange = paper_flange(thickness)
+    rng = np.random.default_rng({"thin": 11, "thick": 12, "clutter": 13, "colour": 14}[kind]
+                                + 100 * full_size)
+    out = []
+    for _ in range(n):
+        pose = sample_flange2cam(rng, camera, flange)
+        image = render_flange(camera, flange, pose, options, rng)
+        out.append((image, pose, render_truth(camera, flange, pose)))
+    return camera, flange, out
+
+
+def check_detection(det: Detection, truth: dict, flange: FlangeModel, rim_tol: float) -> None:
+    """Every found hole carries the right name; the rim ellipse lies on the true rim."""
+    centers = truth["centers_px"]
+    for name, ell in det.holes.items():
+        err = math.hypot(ell[0] - centers[name][0], ell[1] - centers[name][1])
+        # far closer to its own true centre than to any other hole (≥ 40 px apart)
+        assert err < 0.35 * ell[3] + 0.5, (name, err)
+        others = [math.hypot(ell[0] - c[0], ell[1] - c[1]) for k, c in centers.items()
+                  if k not in (name, "outer")]
+        assert err < min(others)
+    assert set(det.holes) | set(det.missing) == {h.name for h in flange.holes}
+    assert flange.pin.name in det.holes
+    rim_err = np.abs(_sampson_px(det.outer, truth["outer"])).max()
+    assert rim_err < rim_tol, rim_err
+
+
+@pytest.mark.parametrize("kind", list(KINDS))
+def test_detection_rate_random_renders(kind):
+    camera, flange, items = scenes(kind)
+    for image, _, truth in items:
+        det = detect_flange(image, camera, flange)
+        check_detection(det, truth, flange, RIM_TOL[kind])
+        assert det.missing == ()
+        assert det.gray.shape == image.shape[:2] and det.gray.dtype == np.float64
+        assert det.runner_up_error_mm > det.assignment_error_mm
+
+
+@pytest.mark.parametrize("kind", ["thin", "thick", "clutter", "colour"])
+def test_full_frames(kind):
+    camera, flange, items = scenes(kind, 2, True)
+    for image, _, truth in items:
+        det = detect_flange(image, camera, flange)
+        check_detection(det, truth, flange, RIM_TOL[kind])
+        # contour points are real boundary points of the right contours
+        rim = det.contour_points["outer"]
+        assert len(rim) > 100
+        assert np.median(np.abs(_sampson_px(det.outer, rim))) < 0.5
+        for name in det.holes:
+            pts = det.contour_points[name]
+            assert pts.shape[1] == 2 and len(pts) >= 6
+
+
+def test_uint16_input_and_grey_conversion():
+    camera = crop_camera()
+    flange = paper_flange()
+    rng = np.random.default_rng(5)
+    pose = sample_flange2cam(rng, camera, flange)
+    options = replace(RenderOptions.realistic(), bit_depth=12)
+    image = render_flange(camera, flange, pose, options, rng)
+    assert image.dtype == np.uint16 and image.max() > 255
+    det = detect_flange(image, camera, flange)
+    check_detection(det, render_truth(camera, flange, pose), flange, 0.8)
+    assert det.gray.max() <= 255.0 + 1e-9
+    bgr = np.dstack([np.full((4, 4), 10, np.uint8), np.full((4, 4), 20, np.uint8),
+                     np.full((4, 4), 30, np.uint8)])
+    assert np.allclose(to_gray(bgr), 0.114 * 10 + 0.587 * 20 + 0.299 * 30)
+
+
+# --------------------------------------------------------------------------------------------
+# failures that must be reported, never guessed
+def test_empty_and_decoy_images_raise():
+    camera = crop_camera()
+    flange = paper_flange()
+    rng = np.random.default_rng(2)
+    empty = np.clip(90 + rng.normal(0, 3, (480, 640)), 0, 255).astype(np.uint8)
+    with pytest.raises(DetectionError, match="no flange"):
+        detect_flange(empty, camera, flange)
+    # a bright disc with five dark dots on a regular pentagon: hole-like, but not this pattern
+    decoy = np.full((480, 640), 60.0)
+    cv2.circle(decoy, (320, 240), 110, 200.0, -1, cv2.LINE_AA)
+    for k in range(5):
+        a = 2 * math.pi * k / 5
+        cv2.circle(decoy, (int(320 + 85 * math.cos(a)), int(240 + 85 * math.sin(a))), 12, 30.0,
+                   -1, cv2.LINE_AA)
+    decoy = cv2.GaussianBlur(decoy, (0, 0), 1.0) + rng.normal(0, 2, decoy.shape)
+    with pytest.raises(DetectionError):
+        detect_flange(np.clip(decoy, 0, 255).astype(np.uint8), camera, flange)
+
+
+def _shifted_pose(camera, flange, rng, rim_min_x):
+    """A pose whose rim's leftmost point is at ``rim_min_x`` px (holes all inside)."""
+    pose = sample_flange2cam(rng, camera, flange)
+    for _ in range(6):
+        rim = render_truth(camera, flange, pose)["outer"]
+        z = pose[2, 3]
+        pose = pose.copy()
+        pose[0, 3] -= (rim[:, 0].min() - rim_min_x) * z / camera.K[0, 0]
+    return pose
+
+
+@pytest.mark.parametrize("rim_min_x", [-12.0, 1.0])
+def test_flange_cut_by_border_raises(rim_min_x):
+    camera = crop_camera()
+    flange = paper_flange()
+    pose = _shifted_pose(camera, flange, np.random.default_rng(8), rim_min_x)
+    truth = render_truth(camera, flange, pose)
+    assert truth["outer"][:, 0].min() == pytest.approx(rim_min_x, abs=0.5)
+    image = render_flange(camera, flange, pose, RenderOptions.realistic(),
+                          np.random.default_rng(1))
+    with pytest.raises(DetectionError, match="border"):
+        detect_flange(image, camera, flange)
+
+
+def _cover_holes(image, truth, names, rng):
+    """Paint the named holes over with the surrounding face level (a highlight / a sticker)."""
+    out = image.astype(np.float64).copy()
+    face = truth["face_coverage"] > 0.999
+    for name in names:
+        mask = np.zeros(image.shape[:2], np.uint8)
+        cv2.fillPoly(mask, [np.round(truth[name] * 16).astype(np.int32)], 255, cv2.LINE_8, 4)
+        mask = cv2.dilate(mask, np.ones((7, 7), np.uint8))
+        ring = cv2.dilate(mask, np.ones((15, 15), np.uint8)) & ~mask
+        level = np.median(out[(ring > 0) & face])
+        out[mask > 0] = level + rng.normal(0, 1.5, int((mask > 0).sum()))
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def test_hidden_holes():
+    camera, flange, items = scenes("thin")
+    rng = np.random.default_rng(4)
+    image, _, truth = items[0]
+    # one bolt hidden: still a detection, the bolt is listed as missing
+    det = detect_flange(_cover_holes(image, truth, ["bolt2"], rng), camera, flange)
+    assert det.missing == ("bolt2",)
+    check_detection(det, truth, flange, 0.8)
+    # two bolts hidden: pin + 2 bolts remain, enough
+    det = detect_flange(_cover_holes(image, truth, ["bolt1", "bolt3"], rng), camera, flange)
+    assert set(det.missing) == {"bolt1", "bolt3"}
+    check_detection(det, truth, flange, 0.8)
+    # the pin hidden: the x axis is unknown, a clear error
+    with pytest.raises(DetectionError, match="pin"):
+        detect_flange(_cover_holes(image, truth, ["pin"], rng), camera, flange)
+    # three bolts hidden: pin + 1 bolt is too little
+    with pytest.raises(DetectionError):
+        detect_flange(_cover_holes(image, truth, ["bolt1", "bolt2", "bolt3"], rng), camera,
+                      flange)
+
+
+def _flange(name, pin, bolts, outer=60.0, d_pin=5.0, d_bolt=6.0):
+    holes = [Hole("pin", pin[0], pin[1], d_pin, "pin")]
+    holes += [Hole(f"bolt{k + 1}", r * math.cos(math.radians(a)), r * math.sin(math.radians(a)),
+                   d_bolt, "bolt") for k, (r, a) in enumerate(bolts)]
+    return FlangeModel(name, outer, tuple(holes))
+
+
+def test_generic_flange_layout_and_mirror():
+    # an irregular, chiral layout: the pin inside the bolt circle, bolts unevenly spaced
+    flange = _flange("odd", (13.0, 0.0), [(21, 50), (21, 115), (21, 190), (21, 262)])
+    camera = crop_camera()
+    rng = np.random.default_rng(21)
+    for _ in range(3):
+        pose = sample_flange2cam(rng, camera, flange)
+        image = render_flange(camera, flange, pose, RenderOptions.realistic(), rng)
+        truth = render_truth(camera, flange, pose)
+        check_detection(detect_flange(image, camera, flange), truth, flange, 0.8)
+        # the mirror image shows no possible pose of this flange (it would face away)
+        with pytest.raises(DetectionError):
+            detect_flange(np.ascontiguousarray(image[:, ::-1]), camera, flange)
+
+
+def test_symmetric_layout_is_refused_not_guessed():
+    # six equal holes at 60°: the pin cannot be told from the bolts by geometry
+    flange = _flange("hex", (20.0, 0.0), [(20, 60 * k) for k in range(1, 6)], d_pin=6.0)
+    camera = crop_camera()
+    rng = np.random.default_rng(22)
+    pose = sample_flange2cam(rng, camera, flange)
+    image = render_flange(camera, flange, pose, RenderOptions.realistic(), rng)
+    with pytest.raises(DetectionError, match="ambiguous"):
+        detect_flange(image, camera, flange)
+
+
+# --------------------------------------------------------------------------------------------
+def test_ellipse_helpers_round_trip():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        ell = (rng.uniform(0, 800), rng.uniform(0, 600), rng.uniform(50, 150), 0.0,
+               rng.uniform(0, math.pi))
+        ell = (ell[0], ell[1], ell[2], ell[2] * rng.uniform(0.3, 1.0), ell[4])
+        back = ellipse_of_conic(conic_of_ellipse(ell))
+        assert np.allclose(back[:4], ell[:4], atol=1e-6)
+        if ell[3] < 0.99 * ell[2]:
+            assert abs(((back[4] - ell[4]) + math.pi / 2) % math.pi - math.pi / 2) < 1e-6
+        s = np.linspace(0, 2 * math.pi, 200, endpoint=False)
+        c, si = math.cos(ell[4]), math.sin(ell[4])
+        pts = np.column_stack([ell[0] + c * ell[2] * np.cos(s) - si * ell[3] * np.sin(s),
+                               ell[1] + si * ell[2] * np.cos(s) + c * ell[3] * np.sin(s)])
+        noisy = pts + rng.normal(0, 0.2, pts.shape)
+        radial = (pts[:20] - ell[:2]) / np.linalg.norm(pts[:20] - ell[:2], axis=1)[:, None]
+        noisy[:20] += 15.0 * radial  # a contiguous arc of outliers, 15 px outside
+        fit, inl = fit_ellipse_robust(noisy)
+        assert not inl[:20].any() and inl[20:].mean() > 0.95
+        assert np.abs(_sampson_px(fit, pts)).max() < 0.25
+
+
+def test_overlay_draws_on_a_copy(tmp_path):
+    camera, flange, items = scenes("thick", 2, True)
+    image, pose, _ = items[0]
+    det = detect_flange(image, camera, flange)
+    rejected = det.contour_points["outer"][:10] + 3.0
+    out = draw_overlay(image, camera, flange, pose, detection=det,
+                       edges=det.contour_points["outer"], rejected=rejected)
+    assert out.shape == image.shape + (3,) and out.dtype == np.uint8
+    assert out is not image and np.array_equal(image, items[0][0])
+    diff = np.any(out != cv2.cvtColor(image, cv2.COLOR_GRAY2BGR), axis=2)
+    assert diff.sum() > 2000
+    # the x axis (red) is drawn from the face centre towards the pin
+    center = camera.project(pose[:3, 3][None])[0]
+    pin = camera.project((pose @ [20.0, 0.0, 0.0, 1.0])[:3][None])[0]
+    mid = np.round(0.5 * (center + pin)).astype(int)
+    b, g, r = out[mid[1], mid[0]].astype(int)
+    assert r > 180 and g < 120 and b < 120
+    cv2.imwrite(str(tmp_path / "overlay.png"), out)
