@@ -116,6 +116,39 @@ def test_clipping_at_image_border_windows_and_signed_holes():
                                - per_pixel_reference(hole, shape), atol=1e-12)
 
 
+def _clip_half_plane(P, axis, bound, keep_less):
+    Q = np.roll(P, -1, axis=0)
+    p_in = P[:, axis] <= bound if keep_less else P[:, axis] >= bound
+    q_in = Q[:, axis] <= bound if keep_less else Q[:, axis] >= bound
+    cross = p_in != q_in
+    t = np.where(cross, (bound - P[:, axis]) / np.where(cross, Q[:, axis] - P[:, axis], 1.0), 0.0)
+    out = np.full((len(P), 2, 2), np.nan)
+    out[p_in, 0] = P[p_in]
+    out[cross, 1] = (P + t[:, None] * (Q - P))[cross]
+    out = out.reshape(-1, 2)
+    return out[~np.isnan(out[:, 0])]
+
+
+def test_dense_contour_coverage_is_exact():
+    """Boundary pixels of a real (tilted, distorted, thousands of vertices) contour polygon
+    against a vectorised Sutherland–Hodgman clip of the whole polygon to each pixel."""
+    camera = default_camera()
+    pose = tilted(camera, 45.0, distance=330.0)
+    px = render_truth(camera, paper_flange(), pose)["outer"]
+    cov = polygon_coverage([px], (camera.height, camera.width))
+    ii, jj = np.nonzero((cov > 0) & (cov < 1))
+    assert len(ii) > 1000
+    pick = np.random.default_rng(0).choice(len(ii), 400, replace=False)
+    for i, j in zip(ii[pick], jj[pick]):
+        P = px
+        for axis, bound, keep_less in ((0, j - 0.5, False), (0, j + 0.5, True),
+                                       (1, i - 0.5, False), (1, i + 0.5, True)):
+            P = _clip_half_plane(P, axis, bound, keep_less)
+        assert cov[i, j] == pytest.approx(shoelace_area(P) if len(P) >= 3 else 0.0, abs=1e-9)
+    inside = (cov > 0) & ~((cov > 0) & (cov < 1))
+    np.testing.assert_allclose(cov[inside], 1.0, atol=1e-12)
+
+
 def test_rasteriser_speed_many_vertices():
     ang = np.linspace(0, 2 * np.pi, 20000, endpoint=False)
     discs = [np.column_stack([640 + r * np.cos(ang), 480 + 0.6 * r * np.sin(ang)])
@@ -211,6 +244,48 @@ def test_contour_lies_on_conic_of_circle():
                           np.column_stack([xn, np.ones(len(xn))]))
         grad = 2 * np.hypot(*(np.column_stack([xn, np.ones(len(xn))]) @ C)[:, :2].T)
         assert np.max(np.abs(value / grad)) * camera.K[0, 0] < 1e-6   # px
+
+
+def test_rendered_edges_sit_on_the_true_distorted_contours():
+    """The 50 % crossing of every blurred edge lies on the truth contour, up to the known
+    curvature shift σ²κ/2 towards the centre of curvature (σ large enough that the pixel
+    samples can be interpolated without aliasing)."""
+    camera = default_camera()
+    flange = paper_flange()
+    pose = tilted(camera, 45.0, distance=330.0)
+    sigma = 1.5
+    opts = replace(FLAT, face_level=0.8, background_level=0.1, hole_level=0.1,
+                   hole_wall_level=0.1, blur_sigma_px=sigma)
+    img = render_linear(camera, flange, pose, opts, np.random.default_rng(0))
+    truth = render_truth(camera, flange, pose)
+    r0, c0 = (np.floor(truth["outer"].min(axis=0)) - 12).astype(int)[::-1]
+    coeffs = spline_filter(img[r0:r0 + 400, c0:c0 + 400], order=3)
+    var = sigma ** 2 + 1 / 12   # Gaussian ⊗ pixel box
+    for name in ("outer", "pin", "bolt2"):
+        px = truth[name]
+        idx = np.linspace(0, len(px) - 1, 120).astype(int)
+        # unit normal towards the centre of curvature, and the curvature, from neighbours
+        a, b, c = np.roll(px, 3, axis=0)[idx], px[idx], np.roll(px, -3, axis=0)[idx]
+        ab, bc, ca = (np.hypot(*(p - q).T) for p, q in ((a, b), (b, c), (c, a)))
+        twice_area = np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+        kappa = 2 * twice_area / (ab * bc * ca)
+        inward = 0.5 * (a + c) - b
+        inward /= np.hypot(*inward.T)[:, None]
+        offsets = np.linspace(-4, 4, 321)
+        samples = b[:, None, :] + offsets[None, :, None] * inward[:, None, :]
+        prof = map_coordinates(coeffs, [samples[..., 1] - r0, samples[..., 0] - c0], order=3,
+                               prefilter=False)
+        level = 0.45
+        # the edge: the sign change of (prof - level) nearest to the contour
+        above = prof > level
+        k = np.argmax(above[:, 1:] != above[:, :-1], axis=1)
+        n = np.arange(len(k))
+        frac = (prof[n, k] - level) / (prof[n, k] - prof[n, k + 1])
+        crossing = offsets[k] + frac * (offsets[1] - offsets[0])
+        # residue ≤ 0.01 px: the spline reconstruction of the pixel samples, not the image
+        # (test_dense_contour_coverage_is_exact shows the pixels exact to 1e-9)
+        atol = 0.012 if name == "outer" else 0.025
+        np.testing.assert_allclose(crossing, var * kappa / 2, atol=atol)
 
 
 def test_visible_hole_bottom_is_seen_through_the_opening():

@@ -625,7 +625,8 @@ def _draw_clutter(image, rng, options, keepout, flange_center_px, silhouette_px)
             edge = silhouette_px[rng.integers(len(silhouette_px))]
             out = edge - flange_center_px
             out /= max(float(np.hypot(*out)), 1e-9)
-            reach = options.clutter_gap_px + 3 * options.blur_sigma_px + size * rng.uniform(0.7, 1.4)
+            reach = (options.clutter_gap_px + 3 * options.blur_sigma_px
+                     + size * rng.uniform(0.7, 1.4))
             center = edge + reach * out
         else:
             center = rng.uniform([0, 0], [W - 1, H - 1])
