@@ -196,9 +196,10 @@ def _ellipse_distance(conics, owner, u, v, jac, n_iter):
 
     ``conics`` (K, 3, 3) symmetric, ``owner`` (N,) the conic index of each point, ``u, v`` (N,)
     normalised coordinates, ``jac`` = (j00, j01, j10, j11, a00, a01, a10, a11) per-point
-    components of J = d pixel / d normalised and of J⁻¹.  Returns (signed distance (N,), pixel
-    norm of ∇f (N,) for the conics as given, f (N,)).  Points of conics that are not real
-    ellipses (a wild pose during an optimisation) get the Sampson distance.
+    components of J = d pixel / d normalised and of J⁻¹.  Returns (signed distance (N,), foot
+    point u (N,), foot point v (N,)) in normalised coordinates.  Points of conics that are not
+    real ellipses (a wild pose during an optimisation) get the Sampson distance and themselves as
+    foot point.
     """
     j00, j01, j10, j11, a00, a01, a10, a11 = jac
     C2 = conics[:, :2, :2]
@@ -221,7 +222,7 @@ def _ellipse_distance(conics, owner, u, v, jac, n_iter):
     grad_px = np.sqrt(hx * hx + hy * hy)
     sampson = f_val / grad_px
     if n_iter == 0 or not np.any(ellipse):
-        return sampson, grad_px, f_val
+        return sampson, u, v
     k = np.where(ellipse, kc, -1.0)[owner]
     du = u - np.where(ellipse[:, None], xc, 0.0)[owner, 0]
     dv = v - np.where(ellipse[:, None], xc, 0.0)[owner, 1]
@@ -266,11 +267,20 @@ def _ellipse_distance(conics, owner, u, v, jac, n_iter):
             dF = -2.0 * (q0 * q0 / ta + q1 * q1 / tb)
             t_new = t - F / dF
             t = np.where(np.isfinite(t_new), np.maximum(t_new, lower), t)
+            if not np.any(np.abs(F) > 1e-12):
+                break  # converged everywhere (F is dimensionless)
         r0 = z0 * t / (t + a2)
         r1 = z1 * t / (t + b2)
         dist = np.copysign(np.sqrt(r0 * r0 + r1 * r1), f_val)
-    good = ellipse[owner] & np.isfinite(dist)
-    return np.where(good, dist, sampson), grad_px, f_val
+        # Foot point: w = (I + t S) y, so y = (I + t S)⁻¹ w; back to normalised x_c + J⁻¹ y.
+        m00, m01, m11 = 1 + t * s00, t * s01, 1 + t * s11
+        det_m = m00 * m11 - m01 * m01
+        y0 = (m11 * w0 - m01 * w1) / det_m
+        y1 = (m00 * w1 - m01 * w0) / det_m
+        foot_u = u - du + a00 * y0 + a01 * y1
+        foot_v = v - dv + a10 * y0 + a11 * y1
+    good = ellipse[owner] & np.isfinite(dist) & np.isfinite(foot_u) & np.isfinite(foot_v)
+    return (np.where(good, dist, sampson), np.where(good, foot_u, u), np.where(good, foot_v, v))
 
 
 def signed_pixel_distance(C, points_norm, jac_px_from_norm,
@@ -384,9 +394,9 @@ class PreparedEdges:
                                iterations: int | None = None):
         """Residuals (N,) px and their Jacobian (N, 6) w.r.t. the left pose perturbation.
 
-        The Jacobian is that of the first-order (Sampson) distance, ``∂f/∂δ / |∇f|_px`` — exact
-        on the contour and accurate to O(d/r) off it, which is all Gauss–Newton and the
-        linearised covariance need.  The derivative w.r.t. ``edge_offset_px`` is −1.
+        The Jacobian is that of the geometric distance in the local pixel metric:
+        ``∂f/∂δ / |∇f|_px`` evaluated at each point's foot on the conic (exact for the model
+        of :meth:`residuals`).  The derivative w.r.t. ``edge_offset_px`` is −1.
         """
         if self.n == 0:
             return np.empty(0), np.empty((0, 6))
@@ -395,15 +405,19 @@ class PreparedEdges:
         scale = np.linalg.norm(C, axis=(1, 2))
         Cn = C / scale[:, None, None]
         n_iter = _FOOT_ITERATIONS if iterations is None else max(0, int(iterations))
-        dist, grad_px, _ = _ellipse_distance(Cn, self.owner, self.u, self.v, self.jac, n_iter)
+        dist, foot_u, foot_v = _ellipse_distance(Cn, self.owner, self.u, self.v, self.jac, n_iter)
         side = self.side[self.owner]
         res = side * dist - edge_offset_px
         # f = pᵀ Q p with p = H⁻¹ x̃; for dH = [w]× H + v e₃ᵀ: ∂f/∂w = 2 (q × x̃), ∂f/∂v = −2 p₃ q,
-        # q = H⁻ᵀ Q p  (all for the conic scaled by 1/scale like the distance)
-        xt = np.column_stack([self.u, self.v, np.ones(self.n)])
+        # q = H⁻ᵀ Q p = C x̃ (so ∇f = 2 q[:2]); all at the foot point, conic scaled as above.
+        xt = np.column_stack([foot_u, foot_v, np.ones(self.n)])
         p = xt @ Hinv.T
         Qp = np.einsum("nij,nj->ni", self.plane_conics[self.owner], p)
         q = Qp @ Hinv / scale[self.owner, None]
+        _, _, _, _, a00, a01, a10, a11 = self.jac
+        hx = 2 * (a00 * q[:, 0] + a10 * q[:, 1])
+        hy = 2 * (a01 * q[:, 0] + a11 * q[:, 1])
+        grad_px = np.sqrt(hx * hx + hy * hy)
         dfdw = 2.0 * np.cross(q, xt)
         dfdv = -2.0 * p[:, 2:3] * q
         jac = np.hstack([dfdw, dfdv]) * (side / grad_px)[:, None]

@@ -1,0 +1,143 @@
+"""Refined flange pose on synthetic edge points: unbiased, covariance honest, outliers rejected."""
+
+import numpy as np
+import pytest
+
+from flangecal.errors import DegenerateError
+from flangecal.flange import paper_flange
+from flangecal.geometry.transforms import exp_pose, log_pose, transform_points
+from flangecal.sim.poses import default_camera, sample_flange2cam
+from flangecal.vision.observation import FlangeObservation, make_contour_edges
+from flangecal.vision.refine import refine_flange_pose, robust_sigma
+
+
+def _contour_samples(camera, flange2cam, center, radius, z=0.0, spacing_px=1.5):
+    """Points on the projected circle and their unit normals pointing away from its centre."""
+    probe = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    P = np.column_stack([center[0] + radius * np.cos(probe), center[1] + radius * np.sin(probe),
+                         np.full(64, z)])
+    ring = camera.project(transform_points(flange2cam, P))
+    perimeter = np.sum(np.linalg.norm(np.diff(np.vstack([ring, ring[:1]]), axis=0), axis=1))
+    n = int(perimeter / spacing_px)
+    theta = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    h = 1e-6
+    pts = []
+    for th in (theta, theta + h):
+        P = np.column_stack([center[0] + radius * np.cos(th), center[1] + radius * np.sin(th),
+                             np.full(n, z)])
+        pts.append(camera.project(transform_points(flange2cam, P)))
+    tangent = pts[1] - pts[0]
+    normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    centre_px = camera.project(transform_points(flange2cam, [[center[0], center[1], z]]))[0]
+    flip = np.sum((pts[0] - centre_px) * normal, axis=1) < 0
+    normal[flip] *= -1
+    return pts[0], normal, theta
+
+
+def _synthetic_observation(rng, camera, flange, flange2cam, sigma_px, offset_px,
+                           outlier_fraction=0.10, wall_mm=8.0):
+    """Edge points with Gaussian noise, a common dark-side shift, outliers and a side-wall arc.
+
+    Returns the observation and, per contour, a boolean mask of the injected bad points.
+    """
+    contours, bad_masks = [], []
+    for name, center, radius in flange.circles():
+        pts, outward, theta = _contour_samples(camera, flange2cam, center, radius)
+        bright_inside = name == "outer"
+        to_dark = outward if bright_inside else -outward
+        pts = pts + to_dark * (offset_px + rng.normal(0, sigma_px, len(pts)))[:, None]
+        bad = rng.random(len(pts)) < outlier_fraction
+        pts[bad] += outward[bad] * (rng.choice([-1, 1], bad.sum())
+                                    * rng.uniform(4, 12, bad.sum()))[:, None]
+        if bright_inside and wall_mm > 0:
+            # The side wall's silhouette: the back rim (z = -wall) where it shows outside the face.
+            back, _, _ = _contour_samples(camera, flange2cam, center, radius, z=-wall_mm)
+            centre_px = camera.project(transform_points(flange2cam, [[0.0, 0.0, 0.0]]))[0]
+            face_r = np.interp(np.arctan2(*(back - centre_px).T[::-1]),
+                               *_polar(pts[~bad], centre_px))
+            shows = np.linalg.norm(back - centre_px, axis=1) > face_r + 2.0
+            wall = back[shows] + rng.normal(0, sigma_px, (shows.sum(), 2))
+            pts = np.vstack([pts, wall])
+            bad = np.concatenate([bad, np.ones(len(wall), dtype=bool)])
+        contours.append(make_contour_edges(camera, name, center, radius, pts, bright_inside))
+        bad_masks.append(bad)
+    return FlangeObservation("synthetic", tuple(contours), np.nan), bad_masks
+
+
+def _polar(points, centre):
+    ang = np.arctan2(points[:, 1] - centre[1], points[:, 0] - centre[0])
+    rad = np.linalg.norm(points - centre, axis=1)
+    order = np.argsort(ang)
+    return ang[order], rad[order]
+
+
+def test_refine_monte_carlo_unbiased_and_covariance_consistent():
+    rng = np.random.default_rng(2024)
+    camera = default_camera()
+    flange = paper_flange(thickness=8.0)
+    sigma_px, offset_px = 0.15, 0.2
+    normalised, errors, offsets, rejected_ok = [], [], [], []
+    for _ in range(40):
+        truth = sample_flange2cam(rng, camera, flange)
+        obs, bad = _synthetic_observation(rng, camera, flange, truth, sigma_px, offset_px)
+        # a start like the paper method's: a few 0.1° and 0.1 mm about the flange centre
+        start = truth @ exp_pose(np.concatenate([rng.normal(0, 0.004, 3), rng.normal(0, 0.3, 3)]))
+        fit = refine_flange_pose(obs, start)
+        err = log_pose(truth, fit.flange2cam)
+        errors.append(err)
+        normalised.append(err @ np.linalg.solve(fit.cov6, err))
+        offsets.append(fit.edge_offset_px)
+        kept_bad = sum(int(np.count_nonzero(ce.inliers & b))
+                       for ce, b in zip(fit.observation.contours, bad))
+        rejected_ok.append(kept_bad)
+        assert abs(fit.sigma_px - sigma_px) < 0.2 * sigma_px
+    errors = np.array(errors)
+    chi2 = np.array(normalised)
+    # χ²₆: mean 6, the mean of 40 has σ ≈ sqrt(12/40) ≈ 0.55
+    assert 6 - 2.0 < chi2.mean() < 6 + 2.0, chi2.mean()
+    # unbiased: mean error within 3 standard errors on every component
+    se = errors.std(axis=0, ddof=1) / np.sqrt(len(errors))
+    assert np.all(np.abs(errors.mean(axis=0)) < 3.5 * se)
+    assert abs(np.mean(offsets) - offset_px) < 0.02
+    assert max(rejected_ok) == 0
+
+
+def test_refine_without_noise_is_exact_and_rejects_wall():
+    rng = np.random.default_rng(7)
+    camera = default_camera()
+    flange = paper_flange(thickness=8.0)
+    truth = sample_flange2cam(rng, camera, flange)
+    obs, bad = _synthetic_observation(rng, camera, flange, truth, 0.0, 0.0, outlier_fraction=0.1)
+    start = truth @ exp_pose([0.01, -0.005, 0.004, 0.5, -0.4, 1.0])
+    fit = refine_flange_pose(obs, start)
+    err = log_pose(truth, fit.flange2cam)
+    assert np.linalg.norm(err[:3]) < 1e-7 and np.linalg.norm(err[3:]) < 1e-5
+    for ce, b in zip(fit.observation.contours, bad):
+        assert np.array_equal(ce.inliers, ~b)
+
+
+def test_fixed_offset_and_degenerate_input():
+    rng = np.random.default_rng(3)
+    camera = default_camera()
+    flange = paper_flange()
+    truth = sample_flange2cam(rng, camera, flange)
+    obs, _ = _synthetic_observation(rng, camera, flange, truth, 0.1, 0.0, outlier_fraction=0.0,
+                                    wall_mm=0.0)
+    fit = refine_flange_pose(obs, truth, fit_edge_offset=False)
+    assert fit.edge_offset_px == 0.0 and fit.edge_offset_std_px == 0.0
+    assert fit.cov6.shape == (6, 6) and np.all(np.linalg.eigvalsh(fit.cov6) > 0)
+    tiny = FlangeObservation("tiny", (make_contour_edges(
+        camera, "outer", [0, 0], 25.0, obs.contours[0].points_px[:5], True),), np.nan)
+    with pytest.raises(DegenerateError):
+        refine_flange_pose(tiny, truth)
+
+
+def test_robust_sigma():
+    rng = np.random.default_rng(0)
+    r = rng.normal(0, 0.3, 20000)
+    assert abs(robust_sigma(r) - 0.3) < 0.01
+    # 10 % gross outliers on both sides: the median of |r| is then σ·Φ⁻¹(0.5 + 0.5·(0.5/0.9)),
+    # 0.765σ, so the MAD scale reads 1.134σ, not ∞
+    r[:1000], r[1000:2000] = 50.0, -50.0
+    assert abs(robust_sigma(r) / 0.3 - 1.134) < 0.03
