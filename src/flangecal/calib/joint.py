@@ -15,9 +15,13 @@ free edge offset ``δ_i`` per shot (blur + gamma widen the bright face).
 Parameters of the fit: ``cam2vflange`` (6, free), ``tbase2vbase`` (6: free when estimated,
 Gaussian prior with the tracker's 6×6 covariance when measured, or held fixed when given as a
 matrix without covariance), the reading errors (6 per distinct reading, prior N(0, σ²)) and the
-edge offsets (1 per shot). ``scipy.optimize.least_squares`` (TRF, LSMR) runs on an analytic
-sparse Jacobian: each shot's rows touch only the two global poses and its own nuisances, so the
-cost grows linearly with the number of shots.
+edge offsets (1 per shot). The start comes from a pose-space fit (``scipy.optimize.least_squares``
+on the single-image poses); the edge-point fit is Levenberg–Marquardt on the exact normal
+equations, assembled shot by shot from the analytic Jacobian without ever forming it (each
+shot's rows touch only the two global poses and its own nuisances, so only a 6×6 ``DᵀD`` per shot
+is needed) and solved with a sparse LU — cost linear in the number of shots. (``least_squares``
+with a sparse Jacobian can only use LSMR steps, which needed hundreds of inner iterations per
+step here.)
 
 Covariance: ``(JᵀJ)⁻¹`` of the whitened problem at the optimum, marginal blocks for the two
 poses, mapped to the left perturbation of the estimates ``[rotation vector (rad), translation
@@ -43,6 +47,7 @@ from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.linalg import splu
 from scipy.optimize import least_squares
 
 from ..errors import DegenerateError, InputError
@@ -96,6 +101,58 @@ def exp_pose_jacobian(delta) -> np.ndarray:
     return G
 
 
+def _contour_cache(observation: FlangeObservation) -> list:
+    """Per contour, what the pose Jacobian needs that does not change with the pose:
+    homogeneous inlier points, the pixel→normalised Jacobians ``A = J⁻¹``, the plane conic and
+    the residual sign."""
+    cache = []
+    for ce in observation.contours:
+        sel = ce.inliers
+        x = ce.points_norm[sel]
+        if x.shape[0] == 0:
+            continue
+        cx, cy = ce.center_xy
+        r = ce.radius
+        Q = np.array([[1.0, 0.0, -cx], [0.0, 1.0, -cy], [-cx, -cy, cx * cx + cy * cy - r * r]])
+        cache.append((np.column_stack([x, np.ones(len(x))]), np.linalg.inv(ce.jac_px_from_norm[sel]),
+                      Q, 1.0 if ce.bright_inside else -1.0))
+    return cache
+
+
+def _pose_jacobian_cached(flange2cam, cache) -> np.ndarray:
+    T = np.asarray(flange2cam, dtype=np.float64)
+    Hinv = np.linalg.inv(plane_homography(T))
+    Ms = np.zeros((6, 3, 3))
+    for k in range(3):
+        Ms[k] = skew(np.eye(3)[k])
+        Ms[3 + k, k, :] = Hinv[2]
+    out = []
+    for xh, A, Q, side in cache:
+        C = Hinv.T @ Q @ Hinv
+        C = 0.5 * (C + C.T)
+        C = C / np.linalg.norm(C)
+        dC = -(np.transpose(Ms, (0, 2, 1)) @ C + C @ Ms)  # (6, 3, 3)
+        # Sampson foot point y (as edge_residuals does), then d = (f(y) + g(y)·(x − y)) / |Aᵀg(y)|
+        # differentiated with y held fixed: exact to O(d²/r²).
+        Cx = xh @ C
+        f = np.einsum("ni,ni->n", xh, Cx)
+        h = np.einsum("nij,ni->nj", A, 2.0 * Cx[:, :2])
+        step = np.einsum("nij,nj->ni", A, h) * (f / np.einsum("nj,nj->n", h, h))[:, None]
+        yh = xh.copy()
+        yh[:, :2] -= step
+        Cy = yh @ C
+        gy = 2.0 * Cy[:, :2]
+        num = np.einsum("ni,ni->n", yh, Cy) + np.einsum("ni,ni->n", gy, step)
+        hy = np.einsum("nij,ni->nj", A, gy)
+        hn = np.sqrt(np.einsum("nj,nj->n", hy, hy))
+        dCy = np.einsum("nj,kjl->knl", yh, dC)  # (6, N, 3)
+        dnum = np.einsum("ni,kni->kn", yh, dCy) + 2.0 * np.einsum("kni,ni->kn", dCy[:, :, :2], step)
+        dh = np.einsum("nij,kni->knj", A, 2.0 * dCy[:, :, :2])
+        dd = dnum / hn - num * np.einsum("nj,knj->kn", hy, dh) / hn ** 3
+        out.append(side * dd.T)
+    return np.vstack(out) if out else np.empty((0, 6))
+
+
 def contour_pose_jacobian(flange2cam, observation: FlangeObservation) -> np.ndarray:
     """d(edge residual, px) / d(left perturbation of ``flange2cam``), shape (M, 6), inliers only.
 
@@ -109,50 +166,7 @@ def contour_pose_jacobian(flange2cam, observation: FlangeObservation) -> np.ndar
     ``dH = M H`` (rotation: ``M = [e_k]×``; translation: ``dH = e_k e3ᵀ``, ``M = e_k H⁻¹[2]``) and
     ``dC = −(Mᵀ C + C M)``.
     """
-    T = np.asarray(flange2cam, dtype=np.float64)
-    H = plane_homography(T)
-    Hinv = np.linalg.inv(H)
-    Ms = np.zeros((6, 3, 3))
-    for k in range(3):
-        Ms[k] = skew(np.eye(3)[k])
-        Ms[3 + k, k, :] = Hinv[2]
-    out = []
-    for ce in observation.contours:
-        sel = ce.inliers
-        x = ce.points_norm[sel]
-        if x.shape[0] == 0:
-            continue
-        J = ce.jac_px_from_norm[sel]
-        cx, cy = ce.center_xy
-        r = ce.radius
-        Q = np.array([[1.0, 0.0, -cx], [0.0, 1.0, -cy], [-cx, -cy, cx * cx + cy * cy - r * r]])
-        C = Hinv.T @ Q @ Hinv
-        C = 0.5 * (C + C.T)
-        scale = 1.0 / np.linalg.norm(C)
-        C = C * scale
-        dC = -(np.transpose(Ms, (0, 2, 1)) @ C + C @ Ms)  # (6, 3, 3)
-        A = np.linalg.inv(J)  # (N, 2, 2): normalised from pixel
-        # Sampson foot point y (as edge_residuals does), then d = (f(y) + g(y)·(x − y)) / |Aᵀg(y)|
-        # differentiated with y held fixed: exact to O(d²/r²).
-        xh = np.column_stack([x, np.ones(len(x))])
-        Cx = xh @ C
-        f = np.einsum("ni,ni->n", xh, Cx)
-        h = np.einsum("nij,ni->nj", A, 2.0 * Cx[:, :2])
-        step = np.einsum("nij,nj->ni", A, h) * (f / np.einsum("nj,nj->n", h, h))[:, None]
-        y = x - step
-        yh = np.column_stack([y, np.ones(len(y))])
-        Cy = yh @ C
-        gy = 2.0 * Cy[:, :2]
-        num = np.einsum("ni,ni->n", yh, Cy) + np.einsum("ni,ni->n", gy, step)
-        hy = np.einsum("nij,ni->nj", A, gy)
-        hn = np.sqrt(np.einsum("nj,nj->n", hy, hy))
-        dCy = np.einsum("nj,kjl->knl", yh, dC)  # (6, N, 3)
-        dnum = np.einsum("ni,kni->kn", yh, dCy) + 2.0 * np.einsum("kni,ni->kn", dCy[:, :, :2], step)
-        dh = np.einsum("nij,kni->knj", A, 2.0 * dCy[:, :, :2])
-        dd = dnum / hn - num * np.einsum("nj,knj->kn", hy, dh) / hn ** 3
-        side = 1.0 if ce.bright_inside else -1.0
-        out.append(side * dd.T)
-    return np.vstack(out) if out else np.empty((0, 6))
+    return _pose_jacobian_cached(flange2cam, _contour_cache(observation))
 
 
 # --------------------------------------------------------------------------------------------
@@ -262,6 +276,7 @@ class _Problem:
         self.edge_start = np.concatenate([[0], np.cumsum(self.n_edge)])
         self.n_edge_total = int(self.edge_start[-1])
         self.n_prior = (6 if mode == "prior" else 0) + 6 * (self.n_gt + self.n_gv)
+        self.cache = [_contour_cache(o) for o in self.obs]
 
     # -- state from parameters ---------------------------------------------------------------
     def unpack(self, theta):
@@ -297,37 +312,45 @@ class _Problem:
             out.append(theta[self.iv].ravel())
         return np.concatenate(out)
 
-    def jacobian(self, theta) -> sp.csr_matrix:
-        X, Y, T, V, et, ev, delta = self.unpack(theta)
+    def _shot_blocks(self, theta, state=None):
+        """Per shot: (D (m, 6) whitened pose Jacobian, [(param indices, 6×k chain matrix)])."""
+        X, Y, T, V, et, ev, delta = state if state is not None else self.unpack(theta)
         Xi = invert_transform(X)
         Gx = exp_pose_jacobian(theta[self.ix])
         Gy = exp_pose_jacobian(theta[self.iy]) if self.iy is not None else None
-        rows, cols, vals = [], [], []
-        for i, o in enumerate(self.obs):
-            m = int(self.n_edge[i])
-            if m == 0:
+        Ax = -adjoint(Xi) @ Gx
+        for i in range(self.n):
+            if int(self.n_edge[i]) == 0:
+                yield i, None, []
                 continue
-            r0 = int(self.edge_start[i])
-            Vi_inv = invert_transform(V[i])
-            vbase2cam = Xi @ Vi_inv
+            vbase2cam = Xi @ invert_transform(V[i])
             F = vbase2cam @ Y @ T[i]
-            D = contour_pose_jacobian(F, o) / self.sigma[i]  # (m, 6)
-            blocks = [(self.ix, D @ (-adjoint(Xi)) @ Gx)]
+            D = _pose_jacobian_cached(F, self.cache[i]) / self.sigma[i]
+            chain = [(self.ix, Ax)]
             Ad_vb = adjoint(vbase2cam)
             if self.iy is not None:
-                blocks.append((self.iy, D @ Ad_vb @ Gy))
+                chain.append((self.iy, Ad_vb @ Gy))
             if self.n_gt:
                 Gt = exp_pose_jacobian(et[i]) * self.sig_t[None, :]
-                blocks.append((self.it[self.gt[i]], D @ adjoint(vbase2cam @ Y) @ Gt))
+                chain.append((self.it[self.gt[i]], adjoint(vbase2cam @ Y) @ Gt))
             if self.n_gv:
                 Gv = exp_pose_jacobian(ev[i]) * self.sig_v[None, :]
-                blocks.append((self.iv[self.gv[i]], D @ (-Ad_vb) @ Gv))
+                chain.append((self.iv[self.gv[i]], -Ad_vb @ Gv))
+            yield i, D, chain
+
+    def jacobian(self, theta) -> sp.csr_matrix:
+        """The whitened Jacobian (rows: edge points, then priors), sparse."""
+        rows, cols, vals = [], [], []
+        for i, D, chain in self._shot_blocks(theta):
+            if D is None:
+                continue
+            m = D.shape[0]
+            r0 = int(self.edge_start[i])
+            blocks = [(idx, D @ M) for idx, M in chain]
             blocks.append((self.idelta[i:i + 1], np.full((m, 1), -1.0 / self.sigma[i])))
             for idx, B in blocks:
-                rr = np.repeat(np.arange(r0, r0 + m), len(idx))
-                cc = np.tile(idx, m)
-                rows.append(rr)
-                cols.append(cc)
+                rows.append(np.repeat(np.arange(r0, r0 + m), len(idx)))
+                cols.append(np.tile(idx, m))
                 vals.append(B.ravel())
         r0 = self.n_edge_total
         if self.W is not None:
@@ -346,10 +369,52 @@ class _Problem:
         return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                              shape=(n_rows, self.n_params))
 
-    def sparsity(self) -> sp.csr_matrix:
-        J = self.jacobian(np.zeros(self.n_params))
-        J.data[:] = 1.0
-        return J
+    def normal_equations(self, theta, r) -> tuple[sp.csc_matrix, np.ndarray]:
+        """``JᵀJ`` (sparse, P×P) and ``Jᵀr`` without forming J: per shot only ``DᵀD`` (6×6),
+        ``Dᵀ1`` and ``Dᵀr`` are needed, then the 6×k chain matrices map them to parameters."""
+        rows, cols, vals = [], [], []
+        g = np.zeros(self.n_params)
+
+        def add(ia, ib, B):
+            rows.append(np.repeat(ia, len(ib)))
+            cols.append(np.tile(ib, len(ia)))
+            vals.append(np.asarray(B).ravel())
+
+        for i, D, chain in self._shot_blocks(theta):
+            if D is None:
+                continue
+            ri = r[self.edge_start[i]:self.edge_start[i + 1]]
+            s = 1.0 / self.sigma[i]
+            DtD = D.T @ D
+            Dt1 = -s * D.sum(axis=0)          # Dᵀ j_δ with j_δ = −1/σ
+            Dtr = D.T @ ri
+            idx = np.concatenate([c[0] for c in chain])
+            M = np.hstack([c[1] for c in chain])  # (6, k)
+            add(idx, idx, M.T @ DtD @ M)
+            cross = M.T @ Dt1
+            jd = self.idelta[i:i + 1]
+            add(idx, jd, cross[:, None])
+            add(jd, idx, cross[None, :])
+            add(jd, jd, [[D.shape[0] * s * s]])
+            np.add.at(g, idx, M.T @ Dtr)
+            g[jd] += -s * ri.sum()
+        p0 = self.n_edge_total
+        if self.W is not None:
+            add(self.iy, self.iy, self.W.T @ self.W)
+            np.add.at(g, self.iy, self.W.T @ r[p0:p0 + 6])
+            p0 += 6
+        for idx in (self.it, self.iv):
+            k = idx.size
+            if k:
+                flat = idx.ravel()
+                rows.append(flat)
+                cols.append(flat)
+                vals.append(np.ones(k))
+                g[flat] += r[p0:p0 + k]
+                p0 += k
+        N = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(self.n_params, self.n_params))
+        return N, g
 
 
 def pose_space_estimate(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflange0,
@@ -431,6 +496,86 @@ def pose_space_estimate(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vfl
     sol = least_squares(fun, theta0, jac=jac, method="trf", x_scale="jac", ftol=1e-14,
                         xtol=1e-14, gtol=1e-14, max_nfev=100)
     return state(sol.x)
+
+
+def _solve_scaled(N: sp.csc_matrix, rhs: np.ndarray, damping: float = 0.0) -> np.ndarray:
+    """Solve ``(N + damping·diag(N)) z = rhs`` with Jacobi scaling and a sparse LU."""
+    d = np.asarray(N.diagonal()).copy()
+    d[d <= 0] = 1.0
+    s = 1.0 / np.sqrt(d)
+    Dm = sp.diags(s)
+    Ns = (Dm @ N @ Dm).tocsc()
+    if damping:
+        Ns = Ns + damping * sp.identity(Ns.shape[0], format="csc")
+    lu = splu(Ns)
+    z = lu.solve(rhs * (s[:, None] if rhs.ndim == 2 else s))
+    return z * (s[:, None] if rhs.ndim == 2 else s)
+
+
+def _marginal_covariance(N: sp.csc_matrix, idx: np.ndarray) -> np.ndarray:
+    """``(N⁻¹)[idx, idx]`` by sparse solves; DegenerateError if ``N`` is (near) singular there."""
+    E = np.zeros((N.shape[0], len(idx)))
+    E[idx, np.arange(len(idx))] = 1.0
+    try:
+        Z = _solve_scaled(N, E)
+    except RuntimeError:  # splu: "Factor is exactly singular"
+        Z = np.full_like(E, np.nan)
+    C = Z[idx]
+    C = 0.5 * (C + C.T)
+    diag = np.asarray(N.diagonal())[idx]
+    # scaled covariance ≈ 1/eigenvalue of the scaled information: ≥ 1e10 means singular
+    scaled = C * np.sqrt(np.outer(diag, diag))
+    if not np.all(np.isfinite(C)) or np.linalg.eigvalsh(scaled).max() > 1e10 \
+            or np.linalg.eigvalsh(scaled).min() <= 0:
+        raise DegenerateError("joint estimate: the shots do not determine cam2vflange and "
+                              "tbase2vbase (singular information matrix); add shots with the "
+                              "vision robot rotated about two different axes.")
+    return C
+
+
+def _levenberg_marquardt(prob: "_Problem", theta0: np.ndarray, max_iter: int
+                         ) -> tuple[np.ndarray, np.ndarray, int, str]:
+    """Levenberg–Marquardt on the exact sparse normal equations (Jacobi-scaled damping).
+
+    Converged when no parameter moves by more than 1e-6 of its own 1σ (from the diagonal of the
+    information matrix) or the cost stops decreasing (relative 1e-12).
+    """
+    theta = theta0.copy()
+    r = prob.residuals(theta)
+    if not np.all(np.isfinite(r)):
+        raise DegenerateError("joint estimate: the start values put the model circles far from "
+                              "the edge points (non-finite residuals); check the robot readings "
+                              "and the base link.")
+    cost = 0.5 * float(r @ r)
+    lam = 1e-6
+    nfev = 1
+    message = "maximum number of iterations reached"
+    for _ in range(max_iter):
+        N, g = prob.normal_equations(theta, r)
+        diag = np.asarray(N.diagonal())
+        accepted = False
+        while lam < 1e12:
+            step = -_solve_scaled(N, g, lam)
+            cand = theta + step
+            r_new = prob.residuals(cand)
+            nfev += 1
+            if np.all(np.isfinite(r_new)):
+                cost_new = 0.5 * float(r_new @ r_new)
+                if cost_new <= cost:
+                    accepted = True
+                    break
+            lam *= 10.0
+        if not accepted:
+            message = "no further decrease of the cost"
+            break
+        decrease = cost - cost_new
+        theta, r, cost = cand, r_new, cost_new
+        lam = max(lam / 10.0, 1e-12)
+        if np.max(np.abs(step) * np.sqrt(np.maximum(diag, 0.0))) < 1e-6 or \
+                decrease <= 1e-12 * max(cost, 1e-300):
+            message = "converged"
+            break
+    return theta, r, nfev, message
 
 
 def _check_inputs(observations, tflange2tbase, vflange2vbase, sigma_px):
@@ -522,34 +667,26 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         # level) so the prior stays a proper Gaussian.
         floor = np.diag([1e-12] * 3 + [1e-6] * 3)
         Y_cov = Y_cov + floor
+    Y_start = Y0
     if measured_tflange2cam is not None:
         X0, Y_start = pose_space_estimate(measured_tflange2cam, measured_cov6, T, V, X0, Y0,
                                           base_link, Y_cov)
         if base_link == "free":
-            Y0 = Y_start  # with a prior, the prior mean stays the reference; start there
+            Y0 = Y_start
+    # With a prior, the prior mean stays the reference of the Y parameters.
     prob = _Problem(observations, T, V, X0, Y0, base_link, Y_cov, sig, target_noise, vision_noise)
     theta0 = np.zeros(prob.n_params)
+    if base_link == "prior":
+        theta0[prob.iy] = log_pose(Y_start, Y0)
     if edge_offsets0 is not None:
         d0 = np.asarray(edge_offsets0, dtype=np.float64).reshape(-1)
         theta0[prob.idelta] = np.where(np.isfinite(d0), d0, 0.0)
-    sol = least_squares(prob.residuals, theta0, jac=prob.jacobian, method="trf",
-                        tr_solver="lsmr", x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=1e-10, tr_options={"atol": 1e-14, "btol": 1e-14, "maxiter": 5000},
-                        max_nfev=max_nfev)
-    theta = sol.x
-    J = prob.jacobian(theta)
-    r = prob.residuals(theta)
-    N = (J.T @ J).toarray()
-    # Jacobi-scaled information matrix: rank deficiency means the shots do not determine the free
-    # parameters (e.g. tracker-free without enough motion); scaling removes the unit mix.
-    dscale = 1.0 / np.sqrt(np.maximum(np.diag(N), 1e-300))
-    Ns = N * dscale[:, None] * dscale[None, :]
-    w_eig = np.linalg.eigvalsh(Ns)
-    if w_eig[0] <= 1e-11 * w_eig[-1]:
-        raise DegenerateError("joint estimate: the shots do not determine cam2vflange and "
-                              "tbase2vbase (singular information matrix); add shots with the "
-                              "vision robot rotated about two different axes.")
-    cov = np.linalg.inv(Ns) * dscale[:, None] * dscale[None, :]
-    cov = 0.5 * (cov + cov.T)
+    theta, r, nfev, message = _levenberg_marquardt(prob, theta0, max_nfev)
+    N, _ = prob.normal_equations(theta, r)
+    glob = prob.ix if prob.iy is None else np.concatenate([prob.ix, prob.iy])
+    cov_g = _marginal_covariance(N, glob)
+    cov = np.zeros((prob.n_params, prob.n_params))
+    cov[np.ix_(glob, glob)] = cov_g
     dof = max(prob.n_edge_total - prob.n_params, 1)
     edge_r = r[:prob.n_edge_total]
     variance_factor = float(edge_r @ edge_r / dof)
@@ -563,12 +700,11 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         Gy = exp_pose_jacobian(theta[prob.iy])
         cov_Y = Gy @ cov[np.ix_(prob.iy, prob.iy)] @ Gy.T
         if base_link == "prior":
+            # the same fit with tbase2vbase held fixed: drop its rows and columns
             keep = np.setdiff1d(np.arange(prob.n_params), prob.iy)
-            ds = dscale[keep]
-            cov_fixed = (np.linalg.inv(Ns[np.ix_(keep, keep)]) * ds[:, None] * ds[None, :]
-                         * cov_scale)
+            N_fixed = N[keep][:, keep].tocsc()
             pos = np.searchsorted(keep, prob.ix)
-            cov_X_fixed = Gx @ cov_fixed[np.ix_(pos, pos)] @ Gx.T
+            cov_X_fixed = Gx @ (_marginal_covariance(N_fixed, pos) * cov_scale) @ Gx.T
             cov_X_base = cov_X - cov_X_fixed
     X, Y, Tc, Vc, et, ev, delta = prob.unpack(theta)
     F = prob.poses(theta)
@@ -583,7 +719,7 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         rerr[:, 6:] = theta[prob.iv][prob.gv]
     seconds = time.perf_counter() - t_start
     log.debug("joint estimate: %d shots, %d edge points, %d parameters, %d evaluations, %.2f s, "
-              "variance factor %.3f", prob.n, prob.n_edge_total, prob.n_params, sol.nfev, seconds,
+              "variance factor %.3f", prob.n, prob.n_edge_total, prob.n_params, nfev, seconds,
               variance_factor)
     return JointResult(
         cam2vflange=X, tbase2vbase=Y, cov_cam2vflange=0.5 * (cov_X + cov_X.T),
@@ -592,8 +728,8 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         base_link_mode=base_link, tflange2cam=F, tflange2tbase=Tc, vflange2vbase=Vc,
         reading_errors_sigma=rerr, edge_offsets_px=np.asarray(delta).copy(), rms_px=rms,
         sigma_px=sig, variance_factor=variance_factor, cov_scale=cov_scale,
-        n_points=prob.n_edge_total, nfev=int(sol.nfev), seconds=seconds,
-        message=str(sol.message))
+        n_points=prob.n_edge_total, nfev=int(nfev), seconds=seconds,
+        message=message)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,449 @@
+"""Orchestration: a :class:`~flangecal.calib.session.Session` → a :class:`CalibrationResult`, and
+the ``flangecal.result/1`` document.
+
+Steps: the base link (tracker registration of both robots, a known matrix, or nothing when it is
+estimated); the flange pose in every image; then either
+
+- ``method="paper"``: eq. (1) per calibrate shot and the §2.2.4 fusion (with a known base link),
+  or — tracker-free — the closed-form ``A_i X = Y B_i`` solution (Shah) from the paper's poses;
+- ``method="ml"`` (default): the joint maximum-likelihood fit over all edge points
+  (:mod:`flangecal.calib.joint`), started from the paper fusion (base link known) or from the
+  closed form (tracker-free; after a motion check that names the missing motion);
+
+and finally validation (§3.3) of every ``validate`` shot and the reprojection RMS of every shot
+under the final model.
+
+Convention
+----------
+Transforms ``a2b`` 4×4 in mm; covariances 6×6 over the left perturbation ``[rotvec (rad),
+translation (mm)]``; reported 1σ in degrees and mm (conventions.md).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from ..errors import DegenerateError, DetectionError, InputError
+from ..geometry.transforms import invert_transform, pose_std, rotvec_from_matrix
+from .closure import PaperFusion, paper_fusion
+from .joint import JointResult, adjoint, joint_estimate
+from .session import Session, Shot, read_session
+from .validation import ShotValidation, model_tflange2cam, reprojection_rms_px, validate_shot
+
+log = logging.getLogger(__name__)
+
+RESULT_FORMAT = "flangecal.result/1"
+METHODS = ("ml", "paper")
+#: Tracker-free mode: the vision flange must rotate by at least this much about a second axis.
+MIN_SECOND_AXIS_DEG = 1.0
+
+
+@dataclass(frozen=True)
+class ShotResult:
+    """Per-shot outcome: the single-image pose and the reprojection RMS under the final model."""
+
+    image: str
+    role: str
+    flange2cam: np.ndarray
+    rms_px: float
+    rms_px_single: float
+    edge_offset_px: float
+    missing_holes: tuple = ()
+    weight: float | None = None
+    cam2vflange_eq1: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """Everything ``flangecal calibrate`` reports.
+
+    Parameters
+    ----------
+    method : str
+        ``ml`` or ``paper``.
+    cam2vflange, tbase2vbase : ndarray, shape (4, 4)
+    cov_cam2vflange, cov_tbase2vbase : ndarray, shape (6, 6)
+        Left-perturbation covariances ``[rad, mm]``.
+    base_link_mode : str
+        ``tracker``, ``matrix`` or ``estimate`` (how the session gives ``tbase2vbase``).
+    shots : tuple of ShotResult
+    validation : tuple of ShotValidation
+    cov_cam2vflange_from_base_link : ndarray, shape (6, 6)
+        Part of the hand-eye covariance due to the base link's uncertainty.
+    joint : JointResult or None
+    fusion : PaperFusion or None
+    closed_form : dict or None
+        Tracker-free: ``{"cam2vflange", "tbase2vbase"}`` of the closed-form A X = Y B solution.
+    base_link : object or None
+        The tracker registration (:class:`flangecal.metrology.base_link.BaseLinkResult`).
+    warnings : tuple of str
+    seconds : float
+    """
+
+    method: str
+    cam2vflange: np.ndarray
+    tbase2vbase: np.ndarray
+    cov_cam2vflange: np.ndarray
+    cov_tbase2vbase: np.ndarray
+    base_link_mode: str
+    shots: tuple
+    validation: tuple
+    cov_cam2vflange_from_base_link: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
+    joint: JointResult | None = None
+    fusion: PaperFusion | None = None
+    closed_form: dict | None = None
+    base_link: Any = None
+    warnings: tuple = ()
+    seconds: float = 0.0
+    session_path: str = ""
+    uncertainty: str = ""
+
+
+# --------------------------------------------------------------------------------------------
+def load_image(path: Path):
+    """Read an image as 8-bit grey; InputError naming the file when it is not an image."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise InputError(f"image file '{path}' cannot be read as an image (expected PNG, JPEG, "
+                         f"TIFF or another format OpenCV reads).")
+    return img
+
+
+def default_pose_estimator(shot: Shot, session: Session, method: str):
+    """The flange pose in one image: :func:`flangecal.vision.flange_pose.estimate_flange_pose`."""
+    from ..vision.flange_pose import estimate_flange_pose
+
+    image = load_image(shot.path)
+    session.camera.check_image_size(image.shape, shot.image)
+    try:
+        return estimate_flange_pose(image, session.camera, session.flange,
+                                    method="paper" if method == "paper" else "refined",
+                                    image_name=shot.image)
+    except DetectionError as exc:
+        msg = str(exc)
+        if shot.image not in msg:
+            raise DetectionError(f"image '{shot.image}' (shots line {shot.line}): {msg}") from None
+        raise
+
+
+def tracker_base_link(session: Session):
+    """``tbase2vbase`` and its covariance from the session's two tracker files."""
+    from ..metrology.base_link import base_link
+    from ..metrology.registration import estimate_base2tracker
+    from ..metrology.tracker_io import read_tracker
+    from ..robots.kinematics import read_kinematics
+
+    spec = session.base_link.tracker
+    results = {}
+    for name, path in (("target", spec.target), ("vision", spec.vision)):
+        data = read_tracker(path, session.pose_format)
+        kin = session.robots[name].kinematics
+        if data.q is not None and data.flange2base is None and kin is None:
+            raise InputError(f"session file '{session.path}': tracker file '{path}' has joint "
+                             f"readings only, so field 'robots.{name}.kinematics' is needed "
+                             f"(a kinematics file or a preset such as abb_irb1400).")
+        model = read_kinematics(kin) if (kin is not None and data.q is not None) else None
+        results[name] = estimate_base2tracker(data, model, "points",
+                                              spec.smr_in_flange.get(name))
+    return base_link(results["target"], results["vision"])
+
+
+def check_tracker_free_motion(vflange2vbase: Sequence, images: Sequence[str] = ()) -> None:
+    """Refuse (DegenerateError naming the missing motion) unless A X = Y B can be solved.
+
+    ``cam2vflange`` and ``tbase2vbase`` are both determined only when the vision robot's flange
+    rotates between shots about at least two different axes (the relative rotations
+    ``R_iᵀ R_j`` must span two directions by at least ``MIN_SECOND_AXIS_DEG``), with at least three
+    shots.
+    """
+    V = np.asarray(vflange2vbase, dtype=np.float64).reshape(-1, 4, 4)
+    n = V.shape[0]
+    if n < 3:
+        raise DegenerateError(f"tracker-free calibration (tbase2vbase: estimate) needs at least 3 "
+                              f"calibrate shots with the vision robot in different orientations, "
+                              f"found {n}.")
+    R = V[:, :3, :3]
+    rel = np.concatenate([rotvec_from_matrix(np.swapaxes(R[i:i + 1], 1, 2) @ R[i + 1:])
+                          .reshape(-1, 3) for i in range(n - 1)])
+    angles = np.degrees(np.linalg.norm(rel, axis=1))
+    if angles.max() < MIN_SECOND_AXIS_DEG:
+        raise DegenerateError(f"tracker-free calibration: the vision robot's flange does not rotate "
+                              f"between shots (largest relative rotation {angles.max():.3f}°); "
+                              f"rotate it about two different axes by several degrees.")
+    # Second principal rotation magnitude of the relative rotation vectors (deg).
+    sv = np.degrees(np.linalg.svd(rel, compute_uv=False)) / math.sqrt(len(rel))
+    principal = np.linalg.svd(rel, full_matrices=False)[2][0]
+    axis_vf = np.round(principal, 2).tolist()
+    if sv[1] < MIN_SECOND_AXIS_DEG / 2 or np.max(np.linalg.norm(
+            np.cross(rel, principal), axis=1)) < math.radians(MIN_SECOND_AXIS_DEG):
+        raise DegenerateError(f"tracker-free calibration: all the vision robot's rotations between "
+                              f"shots are about one axis ({axis_vf} in the vision flange frame); "
+                              f"rotate it about a second axis by at least "
+                              f"{MIN_SECOND_AXIS_DEG:g}° (better 10° or more).")
+
+
+def _closed_form(V, T, F, robust: bool = False):
+    from .handeye import dual_robot_poses, solve_axyb
+
+    A, B = dual_robot_poses(V, T, F)
+    # HANDEYE's dual-robot form: A_i X = Y B_i with X = tbase2vbase, Y = cam2vflange.
+    tbase2vbase, cam2vflange = solve_axyb(A, B, method="shah", robust=robust, refine=True)
+    return cam2vflange, tbase2vbase
+
+
+def _paper_covariance(fusion: PaperFusion, poses, T, V, Y, Y_cov, session: Session) -> np.ndarray:
+    """First-order covariance of the fused eq. (1) (the weighted mean of the per-shot values).
+
+    Per shot ``X_i = inv(V_i) Y T_i inv(F_i)``: a left error ``c`` of ``F_i`` moves ``X_i`` by
+    ``−Ad(X_i) c``, of ``T_i`` by ``Ad(inv(V_i) Y) c``, of ``Y`` by ``Ad(inv(V_i)) c``, of ``V_i``
+    by ``−Ad(inv(V_i)) c``. Image and target-reading errors are independent per shot; the base
+    link is common; the vision reading is common to shots taken from one vision pose.
+    """
+    k = fusion.weights / fusion.weights.sum()
+    sig_t = np.diag(session.robots["target"].noise.sigma6() ** 2)
+    sig_v = np.diag(session.robots["vision"].noise.sigma6() ** 2)
+    cov = np.zeros((6, 6))
+    common_Y = np.zeros((6, 6))
+    v_groups: dict[bytes, np.ndarray] = {}
+    for i, p in enumerate(poses):
+        Xi = fusion.per_shot[i]
+        Vi_inv = invert_transform(V[i])
+        a_f = adjoint(Xi)
+        a_t = adjoint(Vi_inv @ Y)
+        a_v = adjoint(Vi_inv)
+        c6 = np.asarray(p.cov6, dtype=np.float64) if getattr(p, "cov6", None) is not None \
+            else np.zeros((6, 6))
+        cov += k[i] ** 2 * (a_f @ c6 @ a_f.T + a_t @ sig_t @ a_t.T)
+        common_Y += k[i] * a_v
+        key = np.round(V[i], 9).tobytes()
+        v_groups[key] = v_groups.get(key, np.zeros((6, 6))) + k[i] * a_v
+    if Y_cov is not None:
+        cov += common_Y @ Y_cov @ common_Y.T
+    for G in v_groups.values():
+        cov += G @ sig_v @ G.T
+    return 0.5 * (cov + cov.T)
+
+
+def calibrate(session: Session | str | Path, method: str = "ml",
+              pose_estimator: Callable | None = None) -> CalibrationResult:
+    """Calibrate ``cam2vflange`` (and ``tbase2vbase``) from a session, and validate.
+
+    Parameters
+    ----------
+    session : Session or path
+        A parsed session or the path of a ``session.yaml``.
+    method : {"ml", "paper"}
+        The joint maximum-likelihood estimate (default) or the paper's chain and fusion.
+    pose_estimator : callable, optional
+        ``f(shot, session, method) -> FlangePose``-like object (attributes ``flange2cam``,
+        ``cov6``, ``observation``, ``edge_offset_px``, ``rms_px``, ``missing_holes``); default
+        reads the image and calls :func:`flangecal.vision.flange_pose.estimate_flange_pose`.
+
+    Returns
+    -------
+    CalibrationResult
+
+    Raises
+    ------
+    InputError, DetectionError, DegenerateError
+        One sentence naming the file / image / field and what was expected.
+    """
+    t0 = time.perf_counter()
+    if method not in METHODS:
+        raise InputError(f"method '{method}' is unknown, expected 'ml' or 'paper'.")
+    if not isinstance(session, Session):
+        session = read_session(session)
+    estimator = pose_estimator or default_pose_estimator
+    warnings: list[str] = []
+    mode = session.base_link.mode
+
+    # -- base link ----------------------------------------------------------------------------
+    link_result = None
+    Y0, Y_cov = None, None
+    if mode == "tracker":
+        link_result = tracker_base_link(session)
+        Y0, Y_cov = link_result.tbase2vbase, link_result.cov
+        warnings += list(getattr(link_result, "warnings", []))
+    elif mode == "matrix":
+        Y0, Y_cov = session.base_link.matrix, session.base_link.cov
+
+    # -- flange poses ---------------------------------------------------------------------------
+    poses = [estimator(s, session, method) for s in session.shots]
+    cal = [i for i, s in enumerate(session.shots) if s.role == "calibrate"]
+    for i, p in enumerate(poses):
+        if getattr(p, "missing_holes", ()):
+            warnings.append(f"image '{session.shots[i].image}': holes not found: "
+                            f"{', '.join(p.missing_holes)}.")
+    F = np.stack([np.asarray(poses[i].flange2cam, dtype=np.float64) for i in cal])
+    T = np.stack([session.shots[i].tflange2tbase for i in cal])
+    V = np.stack([session.shots[i].vflange2vbase for i in cal])
+
+    # -- start / paper result -----------------------------------------------------------------
+    fusion = None
+    closed = None
+    if mode == "estimate":
+        check_tracker_free_motion(V, [session.shots[i].image for i in cal])
+        X_cf, Y_cf = _closed_form(V, T, F)
+        closed = {"cam2vflange": X_cf, "tbase2vbase": Y_cf}
+        X_start, Y_start = X_cf, Y_cf
+    else:
+        fusion = paper_fusion(F, T, V, Y0, session.camera, session.flange.outer_radius)
+        X_start, Y_start = fusion.cam2vflange, Y0
+
+    joint = None
+    cov_X_base = np.zeros((6, 6))
+    if method == "paper":
+        X, Y = X_start, Y_start
+        if mode == "estimate":
+            from .handeye import dual_robot_poses, solve_axyb
+
+            A, B = dual_robot_poses(V, T, F)
+            Yh, Xh, info = solve_axyb(A, B, method="shah", refine=False, return_info=True)
+            X, Y = Xh, Yh
+            closed = {"cam2vflange": X, "tbase2vbase": Y}
+            cov12 = np.asarray(info.get("covariance", np.zeros((12, 12))))
+            cov_Y, cov_X = cov12[:6, :6], cov12[6:, 6:]
+            uncertainty = "closed-form A X = Y B (Shah); covariance from its residuals"
+        else:
+            cov_X = _paper_covariance(fusion, [poses[i] for i in cal], T, V, Y, Y_cov, session)
+            cov_Y = np.zeros((6, 6)) if Y_cov is None else np.asarray(Y_cov)
+            if Y_cov is not None:
+                no_y = _paper_covariance(fusion, [poses[i] for i in cal], T, V, Y, None, session)
+                cov_X_base = cov_X - no_y
+            uncertainty = ("linearised propagation of the single-image covariances, the reading "
+                           "noise and the base link's covariance through eq. (1) and the fusion")
+    else:
+        base_mode = {"estimate": "free", "tracker": "prior",
+                     "matrix": "prior" if Y_cov is not None else "fixed"}[mode]
+        obs = [poses[i].observation for i in cal]
+        if any(o is None for o in obs):
+            raise InputError("the ml method needs the edge observations of every calibrate shot; "
+                             "the pose estimator returned none.")
+        cov6 = None
+        if all(getattr(poses[i], "cov6", None) is not None for i in cal):
+            cov6 = np.stack([np.asarray(poses[i].cov6, dtype=np.float64) for i in cal])
+        joint = joint_estimate(
+            obs, T, V, X_start, Y_start, base_link=base_mode, tbase2vbase_cov=Y_cov,
+            edge_offsets0=[float(poses[i].edge_offset_px) for i in cal],
+            target_noise=session.robots["target"].noise,
+            vision_noise=session.robots["vision"].noise,
+            measured_tflange2cam=F, measured_cov6=cov6)
+        X, Y = joint.cam2vflange, joint.tbase2vbase
+        cov_X, cov_Y = joint.cov_cam2vflange, joint.cov_tbase2vbase
+        cov_X_base = joint.cov_cam2vflange_from_base_link
+        uncertainty = ("linearised covariance (JᵀJ)⁻¹ of the joint edge-point fit, readings' "
+                       "noise and base-link prior included")
+        if joint.cov_scale > 1.0:
+            uncertainty += f", scaled by the variance factor {joint.cov_scale:.2f}"
+        if joint.variance_factor > 4.0:
+            warnings.append(f"the joint fit's edge residuals are {math.sqrt(joint.variance_factor):.1f}× "
+                            f"the single-image noise: the robot readings, the base link or the "
+                            f"flange model disagree with the images.")
+
+    # -- validation and per-shot RMS ------------------------------------------------------------
+    validations = []
+    shots_out = []
+    cal_index = {i: j for j, i in enumerate(cal)}
+    for i, (s, p) in enumerate(zip(session.shots, poses)):
+        model_pose = model_tflange2cam(X, Y, s.tflange2tbase, s.vflange2vbase)
+        delta = float(p.edge_offset_px) if np.isfinite(p.edge_offset_px) else 0.0
+        if joint is not None and i in cal_index:
+            delta = float(joint.edge_offsets_px[cal_index[i]])
+        rms = reprojection_rms_px(p.observation, model_pose, delta) \
+            if p.observation is not None else float("nan")
+        weight = None
+        eq1 = None
+        if fusion is not None and i in cal_index:
+            weight = float(fusion.weights[cal_index[i]])
+            eq1 = fusion.per_shot[cal_index[i]]
+        shots_out.append(ShotResult(s.image, s.role, np.asarray(p.flange2cam), rms,
+                                    float(getattr(p, "rms_px", float("nan"))), delta,
+                                    tuple(getattr(p, "missing_holes", ())), weight, eq1))
+        if s.role == "validate":
+            validations.append(validate_shot(s.image, p.flange2cam, s.tflange2tbase,
+                                             s.vflange2vbase, X, Y))
+    return CalibrationResult(
+        method=method, cam2vflange=X, tbase2vbase=Y, cov_cam2vflange=np.asarray(cov_X),
+        cov_tbase2vbase=np.asarray(cov_Y), base_link_mode=mode, shots=tuple(shots_out),
+        validation=tuple(validations), cov_cam2vflange_from_base_link=cov_X_base, joint=joint,
+        fusion=fusion, closed_form=closed, base_link=link_result, warnings=tuple(warnings),
+        seconds=time.perf_counter() - t0, session_path=str(session.path), uncertainty=uncertainty)
+
+
+# --------------------------------------------------------------------------------------------
+def _std(a2b, cov) -> dict:
+    s = pose_std(a2b, cov)
+    return {"rotation_deg": s["rotation_deg"], "translation_mm": s["translation_mm"],
+            "rotation_deg_xyz": s["rotation_deg_xyz"], "translation_mm_xyz": s["translation_mm_xyz"]}
+
+
+def _finite_or_none(x):
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def result_document(result: CalibrationResult) -> dict:
+    """The ``flangecal.result/1`` document (formats.md), plus documented extra keys.
+
+    Required keys: ``format``, ``cam2vflange``, ``tbase2vbase`` (4×4 lists, mm), ``std``
+    (``{"cam2vflange": {"rotation_deg", "translation_mm"}, "tbase2vbase": {...}}``), ``cov``
+    (6×6 each, ``[rad, mm]`` left perturbation), ``method``, ``shots`` (``image``, ``role``,
+    ``flange2cam``, ``rms_px``), ``validation`` (``image``, ``normal_error_deg``,
+    ``rotation_error_deg``, ``position_error_mm``). Extras: ``base_link`` (how it was obtained),
+    ``uncertainty``, ``cov_convention``, ``cov_cam2vflange_from_base_link``, per-shot
+    ``rms_px_single``, ``edge_offset_px``, ``weight``, ``missing_holes``, ``closed_form``,
+    ``joint`` (fit statistics), ``warnings``, ``seconds``, ``session``.
+    """
+    doc: dict = {
+        "format": RESULT_FORMAT,
+        "method": result.method,
+        "cam2vflange": np.asarray(result.cam2vflange).tolist(),
+        "tbase2vbase": np.asarray(result.tbase2vbase).tolist(),
+        "std": {"cam2vflange": _std(result.cam2vflange, result.cov_cam2vflange),
+                "tbase2vbase": _std(result.tbase2vbase, result.cov_tbase2vbase),
+                "source": "linearised covariance"},
+        "cov": {"cam2vflange": np.asarray(result.cov_cam2vflange).tolist(),
+                "tbase2vbase": np.asarray(result.cov_tbase2vbase).tolist()},
+        "cov_convention": "left perturbation [rotation vector rad, translation mm] in the "
+                          "destination frame: a2b_true = exp(delta) @ a2b",
+        "uncertainty": result.uncertainty,
+        "base_link": result.base_link_mode,
+        "cov_cam2vflange_from_base_link": np.asarray(result.cov_cam2vflange_from_base_link).tolist(),
+        "shots": [],
+        "validation": [],
+        "warnings": list(result.warnings),
+        "seconds": round(float(result.seconds), 3),
+        "session": result.session_path,
+    }
+    for s in result.shots:
+        d = {"image": s.image, "role": s.role, "flange2cam": np.asarray(s.flange2cam).tolist(),
+             "rms_px": _finite_or_none(s.rms_px), "rms_px_single": _finite_or_none(s.rms_px_single),
+             "edge_offset_px": _finite_or_none(s.edge_offset_px),
+             "missing_holes": list(s.missing_holes)}
+        if s.weight is not None:
+            d["weight"] = s.weight
+        if s.cam2vflange_eq1 is not None:
+            d["cam2vflange_eq1"] = np.asarray(s.cam2vflange_eq1).tolist()
+        doc["shots"].append(d)
+    for v in result.validation:
+        doc["validation"].append({"image": v.image, "normal_error_deg": v.normal_error_deg,
+                                  "rotation_error_deg": v.rotation_error_deg,
+                                  "position_error_mm": v.position_error_mm})
+    if result.closed_form is not None:
+        doc["closed_form"] = {k: np.asarray(v).tolist() for k, v in result.closed_form.items()}
+    if result.joint is not None:
+        j = result.joint
+        doc["joint"] = {"n_points": j.n_points, "evaluations": j.nfev,
+                        "seconds": round(j.seconds, 3), "variance_factor": j.variance_factor,
+                        "cov_scale": j.cov_scale, "message": j.message}
+    if result.fusion is not None:
+        doc["fused_normal_cam"] = np.asarray(result.fusion.fused_normal_cam).tolist()
+    return doc

@@ -1,0 +1,128 @@
+"""``flangecal calibrate SESSION [--method ml|paper] [--json] [--out DIR]``.
+
+Calibrates ``cam2vflange`` and ``tbase2vbase`` from a ``session.yaml`` and validates them.
+``--json`` prints only the ``flangecal.result/1`` document on stdout. ``--out DIR`` writes
+``result.json``, ``result.yaml``, the exports and ``report.html`` — all computed first, written
+into a temporary folder beside ``DIR`` and then moved into place, so a failure never leaves a
+half-written output.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .._io import atomic_write_text, dumps_json, to_jsonable
+from ..calib.calibrate import METHODS, CalibrationResult, calibrate, result_document
+from ..errors import InputError
+
+log = logging.getLogger(__name__)
+
+
+def _matrix_lines(T) -> list[str]:
+    return ["  [" + ", ".join(f"{v:11.5f}" for v in row) + "]" for row in np.asarray(T)]
+
+
+def summary_text(result: CalibrationResult, doc: dict) -> str:
+    """Human-readable summary (stdout without ``--json``)."""
+    lines = [f"flangecal calibrate: method {result.method}, base link: {result.base_link_mode}, "
+             f"{sum(s.role == 'calibrate' for s in result.shots)} calibrate / "
+             f"{sum(s.role == 'validate' for s in result.shots)} validate shots, "
+             f"{result.seconds:.1f} s"]
+    for name in ("cam2vflange", "tbase2vbase"):
+        s = doc["std"][name]
+        lines.append(f"{name}  (1σ {s['rotation_deg']:.4f}°, {s['translation_mm']:.4f} mm)")
+        lines += _matrix_lines(getattr(result, name))
+    lines.append("shots:")
+    for s in result.shots:
+        extra = f", weight {s.weight:.4f}" if s.weight is not None else ""
+        lines.append(f"  {s.image:32s} {s.role:9s} RMS {s.rms_px:.3f} px under the model "
+                     f"(single image {s.rms_px_single:.3f} px){extra}")
+    if result.validation:
+        lines.append("validation (predicted vs. read target flange):")
+        for v in result.validation:
+            lines.append(f"  {v.image:32s} normal {v.normal_error_deg:.4f}°, rotation "
+                         f"{v.rotation_error_deg:.4f}°, position {v.position_error_mm:.3f} mm")
+    for w in result.warnings:
+        lines.append(f"warning: {w}")
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(result: CalibrationResult, doc: dict, out_dir: Path) -> list[Path]:
+    """Write result.json, result.yaml, exports and report.html into ``out_dir`` atomically."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"--out '{out_dir}' exists and is not a directory.")
+    parent = out_dir.resolve().parent
+    parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=str(parent)))
+    try:
+        atomic_write_text(tmp / "result.json", dumps_json(doc))
+        atomic_write_text(tmp / "result.yaml",
+                          yaml.safe_dump(to_jsonable(doc), sort_keys=False, allow_unicode=True))
+        try:
+            from ..export import write_exports
+        except ImportError:  # pragma: no cover - the exports module is part of the package
+            write_exports = None
+        if write_exports is not None:
+            write_exports(doc, tmp)
+        try:
+            from ..report.html import write_report
+        except ImportError:  # pragma: no cover
+            write_report = None
+        if write_report is not None:
+            residuals = {}
+            write_report(doc, tmp / "report.html", session=result.session_path,
+                         residuals=residuals or None)
+        written = sorted(p.name for p in tmp.iterdir())
+        if not out_dir.exists():
+            os.replace(tmp, out_dir)
+        else:
+            # Everything exists in full beside DIR; each file is moved in with an atomic rename.
+            for name in written:
+                os.replace(tmp / name, out_dir / name)
+            shutil.rmtree(tmp, ignore_errors=True)
+        return [out_dir / n for n in written]
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def run(args) -> int:
+    result = calibrate(args.session, method=args.method)
+    doc = result_document(result)
+    if args.out:
+        write_outputs(result, doc, Path(args.out))
+    if args.json:
+        sys.stdout.write(dumps_json(doc))
+    else:
+        sys.stdout.write(summary_text(result, doc))
+        if args.out:
+            sys.stdout.write(f"written to {args.out}\n")
+    for w in result.warnings:
+        log.warning("flangecal calibrate: warning: %s", w)
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "calibrate", help="hand-eye cam2vflange and base link tbase2vbase from a session",
+        description="Calibrate the camera on the vision robot's flange (cam2vflange) and the base "
+                    "link (tbase2vbase) from a session.yaml, with uncertainties, and validate "
+                    "them on the session's validate shots.")
+    p.add_argument("session", help="session.yaml (formats.md)")
+    p.add_argument("--method", choices=METHODS, default="ml",
+                   help="ml: joint maximum-likelihood fit over all edge points (default); "
+                        "paper: eq. (1) per shot and the paper's five-pose fusion")
+    p.add_argument("--json", action="store_true",
+                   help="print only the flangecal.result/1 document on stdout")
+    p.add_argument("--out", metavar="DIR",
+                   help="write result.json, result.yaml, exports and report.html into DIR")
+    p.set_defaults(func=run)
