@@ -7,7 +7,7 @@ errors to the true robots to show what an uncalibrated arm does. Errors are geod
 Euclidean (mm); "pred" is the mean linearised 1σ (RMS over axes) the tool reports, to compare
 with the RMS error.
 
-Usage: python benchmarks/tracker_accuracy.py [--seeds N] [--no-docs]
+Usage: python benchmarks/tracker_accuracy.py [--seeds N] [--no-docs] [--robustness N]
 Writes the table into docs/tracker.md between the tracker_accuracy markers.
 """
 
@@ -69,6 +69,41 @@ def run_config(model, noise_scale, sweeps, seeds, dh_sigma=None):
     return {m: np.array(v) for m, v in rows.items()}
 
 
+def robustness(model, n_cells):
+    """Random cells: tracker pose at 1.5-2.5 m in any orientation, random home pose, SMR offset
+    30-150 mm, 10-40 points per sweep, sweeps in either direction; acceptance-level noise.
+    Returns the worst errors per method and the cases beyond the acceptance bounds."""
+    bounds = {"points": (0.006, 0.15, 0.03), "single-axis": (0.02, 0.4, np.inf)}
+    worst = {m: np.zeros(3) for m in bounds}
+    beyond = []
+    for cell in range(n_cells):
+        rng = np.random.default_rng(5000 + cell)
+        direction = rng.normal(size=3)
+        base2tracker = tf.transform_from(tf.random_rotation(rng), direction
+                                         / np.linalg.norm(direction) * rng.uniform(1500, 2500))
+        smr = rng.normal(size=3)
+        smr *= rng.uniform(30, 150) / np.linalg.norm(smr)
+        home = rng.uniform([-30, -10, -10, -60, -60, -90], [30, 30, 30, 60, 60, 90])
+        if abs(home[4]) < 10:  # keep the SMR off the joint-4 axis
+            home[4] = rng.choice([-1, 1]) * rng.uniform(10, 60)
+        n = int(rng.integers(10, 41))
+        starts = (rng.uniform(-60, -20), rng.uniform(-40, -10), rng.uniform(-120, -60))
+        sweeps = {1: (starts[0], 80.0), 3: (starts[1], 60.0), 4: (starts[2], 180.0)}
+        if rng.random() < 0.3:
+            sweeps = {j: (s + span, -span) for j, (s, span) in sweeps.items()}
+        data = simulate_sweeps(rng, model, base2tracker, smr, home, sweeps, n, BASE_NOISE,
+                               JOINT_NOISE)
+        for method, lim in bounds.items():
+            r = estimate_base2tracker(data, model, method)
+            rot, trans = tf.transform_errors(r.base2tracker, base2tracker)
+            err = np.array([rot, trans, np.linalg.norm(r.smr_in_flange - smr)])
+            worst[method] = np.maximum(worst[method], err)
+            if np.any(err > lim):
+                beyond.append((cell, method, n, err, r.std["rotation_deg"],
+                               r.std["translation_mm"]))
+    return worst, beyond
+
+
 def fmt(errors, pred, digits):
     med, p95 = np.median(errors), np.percentile(errors, 95)
     rms = np.sqrt(np.mean(errors ** 2))
@@ -79,8 +114,19 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=25)
     ap.add_argument("--no-docs", action="store_true", help="print only, do not edit the docs")
+    ap.add_argument("--robustness", type=int, default=0, metavar="N",
+                    help="instead of the table: N randomised cells against the acceptance bounds")
     args = ap.parse_args(argv)
     model = read_kinematics("abb_irb1400")
+    if args.robustness:
+        worst, beyond = robustness(model, args.robustness)
+        for method, w in worst.items():
+            print(f"{method}: worst rotation {w[0]:.4f}°, translation {w[1]:.3f} mm, "
+                  f"SMR {w[2]:.3f} mm over {args.robustness} cells")
+        for cell, method, n, err, srot, strans in beyond:
+            print(f"  beyond the bound: cell {cell} {method} ({n} points/sweep): {err[0]:.4f}°, "
+                  f"{err[1]:.3f} mm, SMR {err[2]:.3f} mm (1σ {srot:.4f}°, {strans:.3f} mm)")
+        return 0
     configs = [(0.5, "full", DEFAULT_SWEEPS, None), (1.0, "full", DEFAULT_SWEEPS, None),
                (2.0, "full", DEFAULT_SWEEPS, None), (0.5, "halved", halved(DEFAULT_SWEEPS), None),
                (1.0, "halved", halved(DEFAULT_SWEEPS), None),
