@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import DegenerateError, InputError
 from ..geometry.circle3d import Circle3D, fit_circle_3d
-from ..geometry.transforms import (exp_pose, log_pose, orthonormalize, pose_std, skew,
+from ..geometry.transforms import (exp_pose, log_pose, orthonormalize, pose_std,
                                    transform_from)
 from ..robots.kinematics import KinematicModel
 from .noise import TrackerNoise
@@ -357,6 +357,15 @@ def single_axis(data: TrackerData, model: KinematicModel, noise: TrackerNoise | 
                          tuple(warnings))
 
 
+def _skew_rows(P):
+    """Cross-product matrices (N, 3, 3) of the rows of ``P`` (N, 3)."""
+    S = np.zeros((len(P), 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -P[:, 2], P[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = P[:, 2], -P[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -P[:, 1], P[:, 0]
+    return S
+
+
 def _predict(base2tracker, flange2base, smr):
     x = flange2base[:, :3, :3] @ smr + flange2base[:, :3, 3]
     return x @ base2tracker[:3, :3].T + base2tracker[:3, 3]
@@ -463,7 +472,7 @@ def point_registration(data: TrackerData, model: KinematicModel | None = None,
         e = P - pred
         # d pred / d[ω, v, s] = [-[pred]×, I, R F]
         Jp = np.zeros((N, 3, 9))
-        Jp[:, :, :3] = -np.array([skew(p) for p in pred])
+        Jp[:, :, :3] = -_skew_rows(pred)
         Jp[:, :, 3:6] = np.eye(3)
         Jp[:, :, 6:] = np.einsum("ij,njk->nik", T[:3, :3], F)
         Jp = Jp[:, :, :n_par]
