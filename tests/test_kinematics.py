@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from flangecal.errors import InputError
 from flangecal.geometry import transforms as tf
-from flangecal.robots.kinematics import (DHJoint, KinematicModel, PRESETS, kinematics_from_dict,
+from flangecal.robots.kinematics import (DHJoint, KinematicModel, PRESETS,
                                          read_kinematics)
 
 DATA = (Path(__file__).resolve().parents[2] / "shared" / "data"
