@@ -143,3 +143,14 @@ def test_joint_readings_need_a_model(files, capsys, tmp_path):
     write_tracker_csv(tmp_path / "q.csv", data, include_flange=False)
     code, _, err = _run(capsys, ["tracker", str(tmp_path / "q.csv")])
     assert code == 2 and "--kinematics" in err
+
+
+def test_warnings_go_to_stderr_and_json_stays_clean(tmp_path, capsys):
+    path = _bad_sweeps(tmp_path, "short_arc.csv", sweeps={1: (-40.0, 80.0), 3: (0.0, 12.0),
+                                                          4: (-90.0, 180.0)})
+    code, out, err = _run(capsys, ["tracker", str(path), "--kinematics", "abb_irb1400",
+                                   "--json"])
+    assert code == 0
+    doc = json.loads(out)
+    assert any("sweep 'j3'" in w and "12.0°" in w for w in doc["warnings"])
+    assert "flangecal tracker: warning:" in err and "sweep 'j3'" in err
