@@ -13,8 +13,8 @@ from flangecal.geometry import transforms as tf
 from flangecal.robots.kinematics import (DHJoint, KinematicModel, PRESETS,
                                          read_kinematics)
 
-DATA = (Path(__file__).resolve().parents[2] / "shared" / "data"
-        / "irb1410_robotstudio_poses.csv")
+# A copy of ../shared/data/irb1410_robotstudio_poses.csv (its header names the public source).
+DATA = Path(__file__).resolve().parent / "data" / "irb1410_robotstudio_poses.csv"
 
 
 def _csv():
