@@ -52,7 +52,7 @@ from scipy.optimize import least_squares
 
 from ..errors import DegenerateError, InputError
 from ..geometry.transforms import exp_pose, invert_transform, log_pose, skew
-from ..vision.observation import FlangeObservation, edge_residuals, plane_homography
+from ..vision.observation import FlangeObservation, PreparedEdges, edge_residuals
 from .session import ReadingNoise
 
 log = logging.getLogger(__name__)
@@ -99,74 +99,6 @@ def exp_pose_jacobian(delta) -> np.ndarray:
     G[:3, :3] = Jl
     G[3:, :3] = skew(d[3:]) @ Jl
     return G
-
-
-def _contour_cache(observation: FlangeObservation) -> list:
-    """Per contour, what the pose Jacobian needs that does not change with the pose:
-    homogeneous inlier points, the pixel→normalised Jacobians ``A = J⁻¹``, the plane conic and
-    the residual sign."""
-    cache = []
-    for ce in observation.contours:
-        sel = ce.inliers
-        x = ce.points_norm[sel]
-        if x.shape[0] == 0:
-            continue
-        cx, cy = ce.center_xy
-        r = ce.radius
-        Q = np.array([[1.0, 0.0, -cx], [0.0, 1.0, -cy], [-cx, -cy, cx * cx + cy * cy - r * r]])
-        cache.append((np.column_stack([x, np.ones(len(x))]), np.linalg.inv(ce.jac_px_from_norm[sel]),
-                      Q, 1.0 if ce.bright_inside else -1.0))
-    return cache
-
-
-def _pose_jacobian_cached(flange2cam, cache) -> np.ndarray:
-    T = np.asarray(flange2cam, dtype=np.float64)
-    Hinv = np.linalg.inv(plane_homography(T))
-    Ms = np.zeros((6, 3, 3))
-    for k in range(3):
-        Ms[k] = skew(np.eye(3)[k])
-        Ms[3 + k, k, :] = Hinv[2]
-    out = []
-    for xh, A, Q, side in cache:
-        C = Hinv.T @ Q @ Hinv
-        C = 0.5 * (C + C.T)
-        C = C / np.linalg.norm(C)
-        dC = -(np.transpose(Ms, (0, 2, 1)) @ C + C @ Ms)  # (6, 3, 3)
-        # Sampson foot point y (as edge_residuals does), then d = (f(y) + g(y)·(x − y)) / |Aᵀg(y)|
-        # differentiated with y held fixed: exact to O(d²/r²).
-        Cx = xh @ C
-        f = np.einsum("ni,ni->n", xh, Cx)
-        h = np.einsum("nij,ni->nj", A, 2.0 * Cx[:, :2])
-        step = np.einsum("nij,nj->ni", A, h) * (f / np.einsum("nj,nj->n", h, h))[:, None]
-        yh = xh.copy()
-        yh[:, :2] -= step
-        Cy = yh @ C
-        gy = 2.0 * Cy[:, :2]
-        num = np.einsum("ni,ni->n", yh, Cy) + np.einsum("ni,ni->n", gy, step)
-        hy = np.einsum("nij,ni->nj", A, gy)
-        hn = np.sqrt(np.einsum("nj,nj->n", hy, hy))
-        dCy = np.einsum("nj,kjl->knl", yh, dC)  # (6, N, 3)
-        dnum = np.einsum("ni,kni->kn", yh, dCy) + 2.0 * np.einsum("kni,ni->kn", dCy[:, :, :2], step)
-        dh = np.einsum("nij,kni->knj", A, 2.0 * dCy[:, :, :2])
-        dd = dnum / hn - num * np.einsum("nj,knj->kn", hy, dh) / hn ** 3
-        out.append(side * dd.T)
-    return np.vstack(out) if out else np.empty((0, 6))
-
-
-def contour_pose_jacobian(flange2cam, observation: FlangeObservation) -> np.ndarray:
-    """d(edge residual, px) / d(left perturbation of ``flange2cam``), shape (M, 6), inliers only.
-
-    Rows follow :func:`flangecal.vision.observation.edge_residuals` (contour order, inliers).
-    Analytic derivative of the distance ``edge_residuals`` computes (linearised at the Sampson
-    foot point), with the foot point held fixed: exact to relative order (d/r)².
-
-    Convention
-    ----------
-    With ``H = [r1 r2 t]`` and the image conic ``C = H⁻ᵀ Q H⁻¹``, a left perturbation gives
-    ``dH = M H`` (rotation: ``M = [e_k]×``; translation: ``dH = e_k e3ᵀ``, ``M = e_k H⁻¹[2]``) and
-    ``dC = −(Mᵀ C + C M)``.
-    """
-    return _pose_jacobian_cached(flange2cam, _contour_cache(observation))
 
 
 # --------------------------------------------------------------------------------------------
@@ -276,7 +208,9 @@ class _Problem:
         self.edge_start = np.concatenate([[0], np.cumsum(self.n_edge)])
         self.n_edge_total = int(self.edge_start[-1])
         self.n_prior = (6 if mode == "prior" else 0) + 6 * (self.n_gt + self.n_gv)
-        self.cache = [_contour_cache(o) for o in self.obs]
+        # One measurement model for the single-image fit and this one: PreparedEdges packs the
+        # inlier edge points once and gives residuals with their analytic pose Jacobian.
+        self.prepared = [PreparedEdges(o) for o in self.obs]
 
     # -- state from parameters ---------------------------------------------------------------
     def unpack(self, theta):
@@ -303,7 +237,7 @@ class _Problem:
         out = []
         for i, o in enumerate(self.obs):
             F = Xi @ invert_transform(V[i]) @ Y @ T[i]
-            out.append(edge_residuals(F, o, float(delta[i])) / self.sigma[i])
+            out.append(self.prepared[i].residuals(F, float(delta[i])) / self.sigma[i])
         if self.W is not None:
             out.append(self.W @ theta[self.iy])
         if self.n_gt:
@@ -325,7 +259,7 @@ class _Problem:
                 continue
             vbase2cam = Xi @ invert_transform(V[i])
             F = vbase2cam @ Y @ T[i]
-            D = _pose_jacobian_cached(F, self.cache[i]) / self.sigma[i]
+            D = self.prepared[i].residuals_and_jacobian(F, float(delta[i]))[1] / self.sigma[i]
             chain = [(self.ix, Ax)]
             Ad_vb = adjoint(vbase2cam)
             if self.iy is not None:

@@ -1,0 +1,195 @@
+"""The joint ML estimate on edge points synthesised from the truth of a simulated cell.
+
+The cells come from :func:`flangecal.sim.cell.simulate_cell` (reachable robot poses, readings
+with controller noise); the edge points from :func:`flangecal.calib.joint.synthetic_observation`
+(the measurement model's forward direction). No rendering: fast and exact ground truth.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from flangecal.calib.joint import (_Problem, adjoint, exp_pose_jacobian, joint_estimate,
+                                   pose_space_estimate, synthetic_observation)
+from flangecal.calib.session import ReadingNoise
+from flangecal.errors import DegenerateError
+from flangecal.geometry.transforms import (exp_pose, invert_transform, log_pose,
+                                           matrix_from_rotvec, transform_errors, transform_from)
+from flangecal.sim.cell import ReadingNoise as SimNoise
+from flangecal.sim.cell import simulate_cell
+from flangecal.vision.observation import edge_residuals
+
+SIGMA_PX = 0.1
+POSE_COV = np.diag([math.radians(0.02) ** 2] * 3 + [0.1 ** 2] * 3)  # single-image pose scale
+
+
+def _data(preset, seed, n_cal=None, points_per_px=1.0, delta=0.25):
+    rng = np.random.default_rng(seed)
+    cell = simulate_cell(rng, preset, render=False, n_calibrate=n_cal, n_validate=0)
+    obs, F = [], []
+    for s in cell.shots:
+        obs.append(synthetic_observation(cell.camera, cell.flange, s.tflange2cam, rng, SIGMA_PX,
+                                         delta, points_per_px=points_per_px, image=s.name))
+        # a single-image pose (the start of the fit): the truth with noise of its stated size
+        F.append(exp_pose(rng.multivariate_normal(np.zeros(6), POSE_COV)) @ s.tflange2cam)
+    T = np.stack([s.tflange2tbase_reading for s in cell.shots])
+    V = np.stack([s.vflange2vbase_reading for s in cell.shots])
+    return cell, obs, np.stack(F), T, V, rng
+
+
+def _mahalanobis2(est, truth, cov):
+    e = log_pose(truth, est)  # truth = exp(e) est: the convention's left perturbation
+    return float(e @ np.linalg.solve(cov, e))
+
+
+def test_exp_pose_jacobian_and_adjoint():
+    rng = np.random.default_rng(0)
+    d = rng.normal(scale=0.3, size=6)
+    M = exp_pose(rng.normal(size=6))
+    G = exp_pose_jacobian(d)
+    h = 1e-6
+    for k in range(6):
+        e = np.zeros(6)
+        e[k] = h
+        num = (log_pose(exp_pose(d + e) @ M, exp_pose(d) @ M)
+               - log_pose(exp_pose(d - e) @ M, exp_pose(d) @ M)) / (2 * h)
+        np.testing.assert_allclose(num, G[:, k], atol=1e-7)
+    eps = rng.normal(scale=1e-6, size=6)
+    lhs = M @ exp_pose(eps) @ invert_transform(M)
+    np.testing.assert_allclose(log_pose(lhs, np.eye(4)), adjoint(M) @ eps, rtol=1e-4, atol=1e-11)
+
+
+def test_problem_jacobian_and_normal_equations():
+    cell, obs, F, T, V, rng = _data("paper", 1, n_cal=3)
+    obs, T, V = obs[:3], T[:3], V[:3]
+    Y_cov = np.diag([math.radians(0.003) ** 2] * 3 + [0.03 ** 2] * 3)
+    prob = _Problem(obs, T, V, cell.cam2vflange, cell.tbase2vbase, "prior", Y_cov,
+                    np.full(3, SIGMA_PX), ReadingNoise(), ReadingNoise())
+    theta = rng.normal(scale=1e-5, size=prob.n_params)
+    J = prob.jacobian(theta).toarray()
+    h = 1e-7
+    for k in range(prob.n_params):
+        e = np.zeros(prob.n_params)
+        e[k] = h
+        num = (prob.residuals(theta + e) - prob.residuals(theta - e)) / (2 * h)
+        scale = max(np.abs(num).max(), 1e-9)
+        assert np.abs(num - J[:, k]).max() < 1e-3 * scale + 1e-7, k
+    r = prob.residuals(theta)
+    N, g = prob.normal_equations(theta, r)
+    np.testing.assert_allclose(N.toarray(), J.T @ J, rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-8)
+    # the residuals are edge_residuals of the model pose, over σ
+    X, Y, Tc, Vc, *_ , delta = prob.unpack(theta)
+    F0 = invert_transform(X) @ invert_transform(Vc[0]) @ Y @ Tc[0]
+    np.testing.assert_allclose(r[:obs[0].n_inliers],
+                               edge_residuals(F0, obs[0], delta[0]) / SIGMA_PX, atol=1e-12)
+
+
+def test_paper_layout_with_tracker_prior():
+    """Vision robot still, five coplanar shots, base link from a tracker (Gaussian prior)."""
+    cell, obs, F, T, V, rng = _data("paper", 2)
+    Y_cov = np.diag([math.radians(0.003) ** 2] * 3 + [0.04 ** 2] * 3)
+    Y_tracker = exp_pose(rng.multivariate_normal(np.zeros(6), Y_cov)) @ cell.tbase2vbase
+    X_start = exp_pose([0.003, -0.002, 0.004, 1.5, -1.0, 0.5]) @ cell.cam2vflange  # ~0.3°, 2 mm
+    res = joint_estimate(obs, T, V, X_start, Y_tracker, base_link="prior", tbase2vbase_cov=Y_cov,
+                         edge_offsets0=np.zeros(len(obs)), measured_tflange2cam=F,
+                         measured_cov6=np.stack([POSE_COV] * len(obs)))
+    assert res.message == "converged"
+    rot, pos = transform_errors(res.cam2vflange, cell.cam2vflange)
+    assert rot < 0.02 and pos < 0.25   # the issue's acceptance level
+    # 99.9 % of χ²(6) is 22.5
+    assert _mahalanobis2(res.cam2vflange, cell.cam2vflange, res.cov_cam2vflange) < 22.5
+    assert _mahalanobis2(res.tbase2vbase, cell.tbase2vbase, res.cov_tbase2vbase) < 22.5
+    np.testing.assert_allclose(res.edge_offsets_px, 0.25, atol=0.05)
+    np.testing.assert_allclose(res.rms_px, SIGMA_PX, rtol=0.15)
+    assert 0.8 < res.variance_factor < 1.2
+    # the vision robot stands still, so the images cannot split cam2vflange from tbase2vbase:
+    # the tracker's covariance reaches cam2vflange through Ad(vbase2vflange) unchanged
+    A = adjoint(invert_transform(V[0]))
+    expected = A @ Y_cov @ A.T
+    got = res.cov_cam2vflange_from_base_link
+    assert np.linalg.norm(got - expected) < 0.1 * np.linalg.norm(expected)
+    assert np.linalg.eigvalsh(res.cov_cam2vflange - got).min() > -1e-12
+
+
+def test_tracker_free_covariance_is_calibrated():
+    """Both robots moving, base link free: Monte Carlo over edge and reading noise."""
+    cell = simulate_cell(np.random.default_rng(10), "free", render=False, n_validate=0)
+    noise = ReadingNoise()  # readings drawn with exactly the model's noise level
+    d2x, d2y = [], []
+    for seed in range(8):
+        rng = np.random.default_rng(100 + seed)
+        obs = [synthetic_observation(cell.camera, cell.flange, s.tflange2cam, rng, SIGMA_PX, 0.25,
+                                     points_per_px=0.7) for s in cell.shots]
+        F = np.stack([exp_pose(rng.multivariate_normal(np.zeros(6), POSE_COV)) @ s.tflange2cam
+                      for s in cell.shots])
+        T = np.stack([exp_pose(rng.normal(size=6) * noise.sigma6()) @ s.tflange2tbase
+                      for s in cell.shots])
+        V = np.stack([exp_pose(rng.normal(size=6) * noise.sigma6()) @ s.vflange2vbase
+                      for s in cell.shots])
+        X0 = exp_pose([0.002, 0.001, -0.002, 1.0, 0.5, -0.5]) @ cell.cam2vflange
+        Y0 = exp_pose([0.002, -0.001, 0.001, 2.0, -3.0, 1.0]) @ cell.tbase2vbase
+        res = joint_estimate(obs, T, V, X0, Y0, base_link="free", measured_tflange2cam=F,
+                             measured_cov6=np.stack([POSE_COV] * len(obs)),
+                             target_noise=noise, vision_noise=noise)
+        d2x.append(_mahalanobis2(res.cam2vflange, cell.cam2vflange, res.cov_cam2vflange))
+        d2y.append(_mahalanobis2(res.tbase2vbase, cell.tbase2vbase, res.cov_tbase2vbase))
+        rot, pos = transform_errors(res.cam2vflange, cell.cam2vflange)
+        assert rot < 0.05 and pos < 0.5
+    # mean of 8 χ²(6) values: 6 ± 1.2 (1σ); a covariance off by 2× in variance fails
+    assert 2.5 < np.mean(d2x) < 10.5, d2x
+    assert 2.5 < np.mean(d2y) < 10.5, d2y
+
+
+def test_still_vision_reading_is_shared():
+    """Shots from one vision pose share its reading and hence its error: the hand-eye covariance
+    must contain that reading's noise, which no number of images averages away."""
+    cell, obs, F, T, V, rng = _data("paper", 3)
+    V_same = np.stack([V[0]] * len(V))
+    Y = cell.tbase2vbase
+    T_true = np.stack([invert_transform(Y) @ V[0] @ cell.cam2vflange @ s.tflange2cam
+                       for s in cell.shots])
+    noise = ReadingNoise(0.002, 0.02)
+    res = joint_estimate(obs, T_true, V_same, cell.cam2vflange, Y, base_link="fixed",
+                         measured_tflange2cam=F, target_noise=noise, vision_noise=noise)
+    A = adjoint(invert_transform(V[0]))
+    floor = A @ np.diag(noise.sigma6() ** 2) @ A.T
+    assert np.linalg.eigvalsh(res.cov_cam2vflange - floor).min() > -1e-12
+    assert np.all(res.reading_errors_sigma[:, 6:] == res.reading_errors_sigma[0, 6:])
+
+
+def test_single_axis_vision_motion_is_degenerate():
+    rng = np.random.default_rng(4)
+    from flangecal.camera import CameraModel
+    from flangecal.flange import paper_flange
+
+    cam = CameraModel(np.array([[1600.0, 0, 640], [0, 1600, 480], [0, 0, 1]]), np.zeros(5),
+                      1280, 960)
+    X = transform_from(matrix_from_rotvec([0, 0, math.pi / 2]), [60.0, 1.0, 104.0])
+    Y = transform_from(matrix_from_rotvec([0, 0, math.pi]), [1900.0, 0.0, 0.0])
+    V0 = transform_from(matrix_from_rotvec([0, math.pi / 2, 0]), [750.0, 0.0, 1100.0])
+    obs, T, V, F = [], [], [], []
+    for i in range(5):
+        Vi = V0 @ transform_from(matrix_from_rotvec([0, 0, 0.1 * i]), [0, 0, 0])  # about z only
+        Fi = transform_from(matrix_from_rotvec([math.pi, 0.1 * i, 0.0]), [0.0, 0.0, 360.0])
+        obs.append(synthetic_observation(cam, paper_flange(), Fi, rng, SIGMA_PX))
+        T.append(invert_transform(Y) @ Vi @ X @ Fi)
+        V.append(Vi)
+        F.append(Fi)
+    with pytest.raises(DegenerateError, match="do not determine"):
+        joint_estimate(obs, np.stack(T), np.stack(V), X, Y, base_link="free",
+                       measured_tflange2cam=np.stack(F))
+
+
+def test_pose_space_estimate_recovers_truth():
+    cell, obs, F, T, V, rng = _data("free", 5)
+    F_true = np.stack([s.tflange2cam for s in cell.shots])
+    T_true = np.stack([s.tflange2tbase for s in cell.shots])
+    V_true = np.stack([s.vflange2vbase for s in cell.shots])
+    X0 = exp_pose([0.01, -0.02, 0.01, 5.0, -3.0, 2.0]) @ cell.cam2vflange
+    Y0 = exp_pose([0.01, 0.01, -0.01, 10.0, 5.0, -5.0]) @ cell.tbase2vbase
+    X, Y = pose_space_estimate(F_true, None, T_true, V_true, X0, Y0, "free")
+    assert transform_errors(X, cell.cam2vflange)[0] < 1e-6
+    assert transform_errors(Y, cell.tbase2vbase)[1] < 1e-5
+    assert SimNoise().pose_trans_mm > 0  # the simulator's readings are noisy; the truth is not
