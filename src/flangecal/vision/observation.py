@@ -51,6 +51,11 @@ class ContourEdges:
         True for the outer rim (the bright face is inside the circle), False for holes.
     inliers : ndarray, shape (N,), bool
         Points kept by the fit.
+    offset_weight : ndarray, shape (N,), optional
+        Relative size of the edge offset at each point (default: all 1): the observed edge of
+        point ``i`` is shifted by ``edge_offset_px · offset_weight[i]`` towards the dark side.
+        Blur followed by a gamma curve shifts an edge by an amount that grows with its contrast,
+        so the pipeline sets it from the intensities measured on both sides of each edge.
 
     Convention
     ----------
@@ -65,10 +70,18 @@ class ContourEdges:
     jac_px_from_norm: np.ndarray
     bright_inside: bool
     inliers: np.ndarray
+    offset_weight: np.ndarray | None = None
 
     @property
     def n_points(self) -> int:
         return int(self.points_px.shape[0])
+
+    @property
+    def offset_weights(self) -> np.ndarray:
+        """``offset_weight`` (N,), ones when not set."""
+        if self.offset_weight is None:
+            return np.ones(self.n_points)
+        return np.asarray(self.offset_weight, dtype=np.float64)
 
     def with_inliers(self, inliers) -> "ContourEdges":
         """A copy with another inlier mask (N,) bool."""
@@ -126,7 +139,7 @@ class FlangeObservation:
 
 
 def make_contour_edges(camera: CameraModel, name: str, center_xy, radius: float, points_px,
-                       bright_inside: bool) -> ContourEdges:
+                       bright_inside: bool, offset_weight=None) -> ContourEdges:
     """Build a :class:`ContourEdges` from distorted edge pixels (undistorts, adds Jacobians).
 
     Rows of ``points_px`` that are not finite (``subpixel_edges`` marks missed edges with NaN) or
@@ -146,21 +159,33 @@ def make_contour_edges(camera: CameraModel, name: str, center_xy, radius: float,
         Edge points, distorted pixels.
     bright_inside : bool
         True for the outer rim, False for holes.
+    offset_weight : array_like, shape (N,), optional
+        Relative edge-offset size per point (see :class:`ContourEdges`); rows dropped with the
+        points.
 
     Returns
     -------
     ContourEdges
     """
     px = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
-    px = px[np.all(np.isfinite(px), axis=1)]
+    weight = None if offset_weight is None else np.asarray(offset_weight, np.float64).reshape(-1)
+    if weight is not None and weight.shape[0] != px.shape[0]:
+        raise ValueError(f"contour '{name}': {weight.shape[0]} offset weights for "
+                         f"{px.shape[0]} points.")
+    keep = np.all(np.isfinite(px), axis=1)
+    if weight is not None:
+        keep &= np.isfinite(weight)
+    px = px[keep]
+    weight = None if weight is None else weight[keep]
     norm = camera.undistort(px) if px.shape[0] else np.empty((0, 2))
     ok = np.all(np.isfinite(norm), axis=1)
     px, norm = px[ok], norm[ok]
+    weight = None if weight is None else weight[ok]
     jac = camera.distort_jacobian(norm) if px.shape[0] else np.empty((0, 2, 2))
     return ContourEdges(name=str(name), center_xy=np.asarray(center_xy, dtype=np.float64).reshape(2),
                         radius=float(radius), points_px=px, points_norm=norm,
                         jac_px_from_norm=jac, bright_inside=bool(bright_inside),
-                        inliers=np.ones(px.shape[0], dtype=bool))
+                        inliers=np.ones(px.shape[0], dtype=bool), offset_weight=weight)
 
 
 # --------------------------------------------------------------------------------------------
@@ -353,9 +378,10 @@ class PreparedEdges:
     """
 
     def __init__(self, observation: FlangeObservation, inliers_only: bool = True):
-        u, v, jacs, owner, counts = [], [], [], [], []
+        u, v, jacs, owner, counts, weights = [], [], [], [], [], []
         for i, ce in enumerate(observation.contours):
             sel = ce.inliers if inliers_only else np.ones(ce.n_points, dtype=bool)
+            weights.append(ce.offset_weights[sel])
             u.append(ce.points_norm[sel, 0])
             v.append(ce.points_norm[sel, 1])
             jacs.append(ce.jac_px_from_norm[sel])
@@ -368,6 +394,9 @@ class PreparedEdges:
         self.v = np.concatenate(v) if k else np.empty(0)
         J = np.concatenate(jacs) if k else np.empty((0, 2, 2))
         self.jac = _jacobian_components(J)
+        #: per-point edge-offset weights (N,): the derivative of a residual w.r.t. the offset
+        #: is ``−offset_weight``
+        self.offset_weight = np.concatenate(weights) if k else np.empty(0)
         self.side = np.array([1.0 if ce.bright_inside else -1.0 for ce in observation.contours])
         self.plane_conics = np.array([_plane_conic(ce.center_xy, ce.radius)
                                       for ce in observation.contours]).reshape(k, 3, 3)
@@ -388,7 +417,7 @@ class PreparedEdges:
         C = C / np.linalg.norm(C, axis=(1, 2))[:, None, None]
         n_iter = _FOOT_ITERATIONS if iterations is None else max(0, int(iterations))
         dist, _, _ = _ellipse_distance(C, self.owner, self.u, self.v, self.jac, n_iter)
-        return self.side[self.owner] * dist - edge_offset_px
+        return self.side[self.owner] * dist - edge_offset_px * self.offset_weight
 
     def residuals_and_jacobian(self, flange2cam, edge_offset_px: float = 0.0,
                                iterations: int | None = None):
@@ -396,7 +425,7 @@ class PreparedEdges:
 
         The Jacobian is that of the geometric distance in the local pixel metric:
         ``∂f/∂δ / |∇f|_px`` evaluated at each point's foot on the conic (exact for the model
-        of :meth:`residuals`).  The derivative w.r.t. ``edge_offset_px`` is −1.
+        of :meth:`residuals`).  The derivative w.r.t. ``edge_offset_px`` is ``−offset_weight``.
         """
         if self.n == 0:
             return np.empty(0), np.empty((0, 6))
@@ -407,7 +436,7 @@ class PreparedEdges:
         n_iter = _FOOT_ITERATIONS if iterations is None else max(0, int(iterations))
         dist, foot_u, foot_v = _ellipse_distance(Cn, self.owner, self.u, self.v, self.jac, n_iter)
         side = self.side[self.owner]
-        res = side * dist - edge_offset_px
+        res = side * dist - edge_offset_px * self.offset_weight
         # f = pᵀ Q p with p = H⁻¹ x̃; for dH = [w]× H + v e₃ᵀ: ∂f/∂w = 2 (q × x̃), ∂f/∂v = −2 p₃ q,
         # q = H⁻ᵀ Q p = C x̃ (so ∇f = 2 q[:2]); all at the foot point, conic scaled as above.
         xt = np.column_stack([foot_u, foot_v, np.ones(self.n)])
@@ -432,9 +461,9 @@ def edge_residuals(flange2cam, observation: FlangeObservation, edge_offset_px: f
     (normalised coordinates) is measured in pixels through ``jac_px_from_norm``: the Sampson
     (first-order) distance, refined to the geometric foot-point distance in the local pixel
     metric (:func:`signed_pixel_distance`).  It is signed positive on the dark side of the edge,
-    minus ``edge_offset_px``: a common edge shift towards the dark side caused by blur and gamma
-    (a bright face looks larger), which moves the outer rim out and shrinks the holes, so it is
-    separable from the flange distance.  For many evaluations on the same points, build a
+    minus ``edge_offset_px`` (times each point's ``offset_weight``, 1 by default): a common edge
+    shift towards the dark side caused by blur and gamma (a bright face looks larger), which
+    moves the outer rim out and shrinks the holes, so it is separable from the flange distance.  For many evaluations on the same points, build a
     :class:`PreparedEdges` once.
 
     Parameters

@@ -96,7 +96,7 @@ def _fit(prepared: PreparedEdges, start: np.ndarray, offset0: float, fit_offset:
             T, off = unpack(x)
             res, J6 = prepared.residuals_and_jacobian(T, off)
             if fit_offset:
-                J6 = np.hstack([J6, -np.ones((J6.shape[0], 1))])
+                J6 = np.hstack([J6, -prepared.offset_weight[:, None]])
             cache.update(key=key, res=res, jac=J6)
         return cache["res"], cache["jac"]
 
@@ -215,7 +215,7 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                               f"after outlier rejection.")
     T, offset = _fit(prepared, T, offset, fit_edge_offset, "linear", 1.0, max_nfev)
     res, J6 = prepared.residuals_and_jacobian(T, offset)
-    J = np.hstack([J6, -np.ones((J6.shape[0], 1))]) if fit_edge_offset else J6
+    J = np.hstack([J6, -prepared.offset_weight[:, None]]) if fit_edge_offset else J6
     dof = max(res.size - n_params, 1)
     sigma_ls = float(np.sqrt(np.sum(res ** 2) / dof))
     normal = J.T @ J

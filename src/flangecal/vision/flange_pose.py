@@ -1,0 +1,472 @@
+"""The flange pose of one image: detection → sub-pixel edges → paper pose → refined ML pose.
+
+Pipeline of :func:`estimate_flange_pose`:
+
+1. :func:`flangecal.vision.detect.detect_flange` finds the rim and names the holes.
+2. Sub-pixel edges along the normals of each coarse ellipse, undistorted, give the contours'
+   conics (``fit_conic`` + robust ``refine_conic``) and the paper method's pose
+   (:func:`flangecal.vision.paper_method.paper_flange_pose`).  ``method="paper"`` stops here.
+3. ``method="refined"``: each model circle is projected from the paper pose (dense samples,
+   normals from the projected tangent, pointing from the bright to the dark side); edges are
+   searched along those normals, with the curvature bias of the gradient maximum removed, and
+   the pose + common edge offset are fitted to all of them
+   (:func:`flangecal.vision.refine.refine_flange_pose`).  The edges are then searched again in a
+   tighter window around the refined contours and the fit repeated.
+
+Side wall.  For a flange of ``thickness`` > 0 the cylindrical side wall shows beside part of the
+rim, and its outer silhouette is a second edge near the rim.  From the current pose, each rim
+sample's wall band (the projected wall generator's extent along the rim normal) is predicted;
+the search window stays inside half the band, samples whose band is too narrow to separate the
+two edges at the image blur are dropped, and the polarity is left free (the wall may be brighter
+or darker than the face).
+
+Convention
+----------
+``flange2cam`` maps flange-frame points (mm; z out of the face, x towards the pin) into the
+OpenCV camera frame; ``cov6`` is the camera-frame left-perturbation covariance
+``[rotvec (rad), translation (mm)]`` (``flange2cam_true = exp_pose(δ) @ flange2cam``); reported
+standard deviations are 1σ in degrees and mm from that linearised covariance.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..camera import CameraModel
+from ..errors import DegenerateError, DetectionError, InputError
+from ..flange import FlangeModel
+from ..geometry.conics import fit_conic, refine_conic
+from ..geometry.transforms import translation_cov_from_pose_cov, transform_points
+from .detect import Detection, detect_flange, to_gray
+from .edges import ellipse_samples, subpixel_edges
+from .observation import FlangeObservation, PreparedEdges, make_contour_edges
+from .paper_method import PaperPose, paper_flange_pose
+from .refine import RefinedPose, refine_flange_pose
+
+logger = logging.getLogger(__name__)
+
+METHODS = ("paper", "refined")
+
+#: Arc-length spacing of the edge samples along every contour (px).
+SAMPLE_SPACING_PX = 1.0
+#: Search half-width around the coarse ellipses (detection accuracy) and around the paper pose.
+COARSE_WINDOW_PX = 3.0
+PAPER_WINDOW_PX = 2.5
+#: Second pass: half-width = max(TIGHT_MIN_PX, TIGHT_SIGMAS · σ) around the refined contour.
+TIGHT_MIN_PX = 1.0
+TIGHT_SIGMAS = 5.0
+#: Smallest side-wall band (px) in which the rim and the wall's silhouette can still be told
+#: apart at the image blur.
+MIN_WALL_BAND_PX = 2.5
+#: Gaussian-derivative scale of the edge filter (px).
+EDGE_FILTER_SIGMA_PX = 1.0
+#: Nominal encoding gamma of the edge-offset shape model (sRGB-like; the fitted offset scales
+#: the shape, and goes to 0 for a linear camera).
+NOMINAL_GAMMA = 1 / 2.2
+#: Distance (px) from an edge at which its bright and dark levels are read.
+LEVEL_PROBE_PX = 3.0
+
+
+@dataclass(frozen=True)
+class FlangePose:
+    """Pose of the flange in one image, with its uncertainty.
+
+    Attributes
+    ----------
+    image : str
+        Image name.
+    flange2cam : ndarray, shape (4, 4)
+        Flange pose in the camera frame, mm.
+    cov6 : ndarray, shape (6, 6)
+        Left-perturbation covariance ``[rotvec (rad), translation (mm)]`` of ``flange2cam``,
+        camera frame; NaN for ``method="paper"`` (the paper method has no covariance model).
+    normal_cam : ndarray, shape (3,)
+        Face normal (flange +z, out of the face, towards the camera) in the camera frame.
+    center_cam_mm : ndarray, shape (3,)
+        Flange-frame origin (centre of the face) in the camera frame, mm.
+    std : dict
+        1σ ``{"normal_deg", "center_mm", "spin_deg"}``: tilt of the normal (rotation about the
+        in-plane axes), RMS of the centre's position error, rotation about the normal.
+    rms_px : float
+        RMS edge residual (px) of the points used.
+    alternative : ndarray, shape (4, 4)
+        The paper method's rejected solution (the other circle-pose branch).
+    method : str
+        ``"paper"`` or ``"refined"``.
+    missing_holes : tuple of str
+        Holes the detector did not find (their edges are not used).
+    observation : FlangeObservation
+        Edge points used (with inlier masks).
+    edge_offset_px : float
+        Fitted common edge shift towards the dark side (px); 0 for the paper method.
+    sigma_px : float
+        Edge noise 1σ (px) from the fit; NaN for the paper method.
+    paper : PaperPose or None
+        The paper stage's full result.
+    """
+
+    image: str
+    flange2cam: np.ndarray
+    cov6: np.ndarray
+    normal_cam: np.ndarray
+    center_cam_mm: np.ndarray
+    std: dict
+    rms_px: float
+    alternative: np.ndarray
+    method: str
+    missing_holes: tuple
+    observation: FlangeObservation
+    edge_offset_px: float = 0.0
+    sigma_px: float = float("nan")
+    paper: PaperPose | None = field(default=None, repr=False)
+
+
+def pose_std_deg_mm(flange2cam, cov6) -> dict:
+    """1σ of the normal (deg), the centre (mm, RMS of the 3-D error) and the spin (deg).
+
+    Parameters
+    ----------
+    flange2cam : ndarray, shape (4, 4)
+    cov6 : ndarray, shape (6, 6)
+        Camera-frame left-perturbation covariance ``[rotvec (rad), translation (mm)]``.
+
+    Returns
+    -------
+    dict
+        ``{"normal_deg", "center_mm", "spin_deg"}``; NaN when ``cov6`` is not finite.
+
+    Convention
+    ----------
+    A left rotation ``w`` tilts the normal ``n`` by ``w × n`` (the components of ``w``
+    perpendicular to ``n``) and spins the flange by ``w · n``.
+    """
+    cov6 = np.asarray(cov6, dtype=np.float64)
+    if not np.all(np.isfinite(cov6)):
+        return {"normal_deg": float("nan"), "center_mm": float("nan"), "spin_deg": float("nan")}
+    T = np.asarray(flange2cam, dtype=np.float64)
+    n = T[:3, 2]
+    cov_w = cov6[:3, :3]
+    P = np.eye(3) - np.outer(n, n)
+    normal = np.sqrt(max(np.trace(P @ cov_w @ P), 0.0))
+    spin = np.sqrt(max(float(n @ cov_w @ n), 0.0))
+    cov_t = translation_cov_from_pose_cov(T, cov6)
+    return {"normal_deg": float(np.degrees(normal)),
+            "center_mm": float(np.sqrt(max(np.trace(cov_t), 0.0))),
+            "spin_deg": float(np.degrees(spin))}
+
+
+# --------------------------------------------------------------------------------------------
+# sampling the predicted contours
+def _circle_samples(camera: CameraModel, flange2cam, center_xy, radius: float, z: float = 0.0,
+                    spacing_px: float = SAMPLE_SPACING_PX):
+    """Projected circle samples: angles (M,), points (M, 2) px, outward unit normals (M, 2),
+    signed curvature (M,) 1/px for the outward normals (negative: centre inward)."""
+    T = np.asarray(flange2cam, dtype=np.float64)
+    cx, cy = float(center_xy[0]), float(center_xy[1])
+
+    def project(theta):
+        P = np.column_stack([cx + radius * np.cos(theta), cy + radius * np.sin(theta),
+                             np.full(theta.shape, z)])
+        return camera.project(transform_points(T, P))
+
+    probe = project(np.linspace(0, 2 * np.pi, 48, endpoint=False))
+    perimeter = float(np.sum(np.linalg.norm(np.roll(probe, -1, axis=0) - probe, axis=1)))
+    n = max(48, int(np.ceil(perimeter / spacing_px)))
+    theta = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    h = 1e-4
+    p0, pp, pm = project(theta), project(theta + h), project(theta - h)
+    d1 = (pp - pm) / (2 * h)
+    d2 = (pp - 2 * p0 + pm) / (h * h)
+    speed = np.linalg.norm(d1, axis=1)
+    tangent = d1 / speed[:, None]
+    # rotate the tangent by −90°: with the circle's angle increasing, that is outward when the
+    # image contour runs counter-clockwise in the y-down image, inward otherwise; fix by a test
+    normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+    centre = camera.project(transform_points(T, np.array([[cx, cy, z]])))[0]
+    if np.mean(np.sum((p0 - centre) * normal, axis=1)) < 0:
+        normal = -normal
+    cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    # curvature magnitude; the centre of curvature of a convex contour is inward
+    kappa = np.abs(cross) / speed ** 3
+    return theta, p0, normal, -kappa
+
+
+def _wall_bands(camera: CameraModel, flange2cam, radius: float, thickness: float, theta,
+                points, normals_out) -> np.ndarray:
+    """Width (px) of the side wall visible outside the rim at each rim sample, along the
+    outward normal; 0 where the wall is hidden behind the face."""
+    T = np.asarray(flange2cam, dtype=np.float64)
+    back = np.column_stack([radius * np.cos(theta), radius * np.sin(theta),
+                            np.full(theta.shape, -thickness)])
+    back_px = camera.project(transform_points(T, back))
+    # The wall at angle θ faces the camera when its outward normal points towards the camera
+    # centre (flange frame): (cosθ, sinθ, 0) · (C − P) > 0.
+    cam_in_flange = -T[:3, :3].T @ T[:3, 3]
+    front = np.column_stack([radius * np.cos(theta), radius * np.sin(theta), np.zeros(theta.size)])
+    facing = np.sum(front[:, :2] / radius * (cam_in_flange[None, :2] - front[:, :2]), axis=1) > 0
+    band = np.sum((back_px - points) * normals_out, axis=1)
+    return np.where(facing, np.maximum(band, 0.0), 0.0)
+
+
+@dataclass(frozen=True)
+class _Search:
+    name: str
+    center_xy: np.ndarray
+    radius: float
+    bright_inside: bool
+    points: np.ndarray      # (M, 2) predicted px
+    normals: np.ndarray     # (M, 2) bright → dark
+    curvature: np.ndarray   # (M,) signed for ``normals``
+    lo: np.ndarray          # (M,)
+    hi: np.ndarray          # (M,)
+    polarity: np.ndarray    # (M,) +1 or 0
+
+
+def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, names,
+                        window_px: float, edge_offset_px: float = 0.0) -> list[_Search]:
+    """Edge searches along the predicted contours of ``names`` for the pose ``flange2cam``."""
+    out = []
+    for name, center, radius in flange.circles():
+        if name not in names:
+            continue
+        theta, pts, n_out, k_out = _circle_samples(camera, flange2cam, center, radius)
+        bright_inside = name == "outer"
+        normals = n_out if bright_inside else -n_out
+        curvature = k_out if bright_inside else -k_out
+        # the observed edge sits edge_offset_px towards the dark side: centre the window there
+        pts = pts + edge_offset_px * normals
+        m = len(pts)
+        lo, hi = np.full(m, -window_px), np.full(m, window_px)
+        polarity = np.ones(m)
+        keep = np.ones(m, dtype=bool)
+        if bright_inside and flange.thickness > 0:
+            band = _wall_bands(camera, flange2cam, radius, flange.thickness, theta, pts, n_out)
+            wall = band > 0
+            # window inside half the band (the wall's silhouette is at +band), free polarity
+            hi = np.where(wall, np.minimum(hi, 0.5 * band - 0.25), hi)
+            polarity = np.where(wall, 0.0, polarity)
+            keep = ~wall | (band >= MIN_WALL_BAND_PX)
+            # a band narrower than the blur cannot separate the rim from the silhouette, but
+            # where the wall is nearly edge-on (band ≲ 0.5 px) its edge coincides with the rim
+            keep |= band < 0.5
+            hi = np.where(band < 0.5, window_px, hi)
+            polarity = np.where(band < 0.5, 1.0, polarity)
+        sel = keep & (hi > lo + 0.5)
+        out.append(_Search(name, np.asarray(center, float), float(radius), bright_inside,
+                           pts[sel], normals[sel], curvature[sel], lo[sel], hi[sel],
+                           polarity[sel]))
+    return out
+
+
+def _run_searches(gray, searches: list[_Search]) -> list[np.ndarray]:
+    """Sub-pixel edge points (M_i, 2) per search (NaN rows where none), two polarity groups."""
+    out = []
+    for s in searches:
+        pts = np.full((len(s.points), 2), np.nan)
+        for pol in (1, 0):
+            sel = s.polarity == pol
+            if not sel.any():
+                continue
+            found, _ = subpixel_edges(gray, s.points[sel], s.normals[sel], s.lo[sel], s.hi[sel],
+                                      polarity=pol, smooth_sigma_px=EDGE_FILTER_SIGMA_PX,
+                                      curvature_px=s.curvature[sel])
+            pts[sel] = found
+        out.append(pts)
+    return out
+
+
+def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
+                     iterations: int = 30) -> np.ndarray:
+    """Shift (units of the edge blur σ, towards the dark side) of the gradient maximum of a
+    Gaussian-blurred step after a gamma curve, from its encoded levels on both sides.
+
+    With linear levels ``b`` (bright) and ``a = ρ b`` and encoded intensity ``E = L^γ`` the
+    maximum of ``|dE/dt|`` sits at ``u = t/σ`` solving
+    ``u = (1 − γ)(1 − ρ) φ(u) / (ρ + (1 − ρ)(1 − Φ(u)))``; ``ρ`` is recovered from the encoded
+    levels as ``(A / B)^(1/γ)``.  ``u`` is negative when the "dark" side is in fact the brighter.
+
+    Parameters
+    ----------
+    bright_level, dark_level : array_like, shape (N,)
+        Encoded intensities on the nominally bright and dark sides (> 0).
+    gamma : float
+        Encoding exponent.
+
+    Returns
+    -------
+    ndarray, shape (N,)
+    """
+    from scipy.special import ndtr
+
+    B = np.maximum(np.asarray(bright_level, dtype=np.float64), 1e-6)
+    A = np.maximum(np.asarray(dark_level, dtype=np.float64), 1e-6)
+    rho = (A / B) ** (1.0 / gamma)
+    u = np.zeros_like(rho)
+    k = (1.0 - gamma) * (1.0 - rho)
+    for _ in range(iterations):
+        phi = np.exp(-0.5 * u * u) / np.sqrt(2 * np.pi)
+        u = k * phi / (rho + (1.0 - rho) * (1.0 - ndtr(u)))
+    return u
+
+
+def _sample_gray(gray, points):
+    from scipy.ndimage import map_coordinates
+
+    return map_coordinates(gray, [points[:, 1], points[:, 0]], order=1, mode="nearest")
+
+
+def _observation(camera, gray, searches, edge_points, image_name) -> FlangeObservation:
+    contours, shapes = [], []
+    for s, pts in zip(searches, edge_points):
+        ok = np.all(np.isfinite(pts), axis=1)
+        shape = np.full(len(pts), np.nan)
+        if ok.any():
+            bright = _sample_gray(gray, pts[ok] - LEVEL_PROBE_PX * s.normals[ok])
+            dark = _sample_gray(gray, pts[ok] + LEVEL_PROBE_PX * s.normals[ok])
+            shape[ok] = gamma_edge_shift(bright, dark)
+        shapes.append(shape)
+    finite = np.concatenate([sh[np.isfinite(sh)] for sh in shapes]) if shapes else np.empty(0)
+    # scale so that the fitted offset reads as the median edge shift (px)
+    scale = float(np.median(np.abs(finite))) if finite.size else 1.0
+    scale = scale if scale > 1e-9 else 1.0
+    for s, pts, shape in zip(searches, edge_points, shapes):
+        contours.append(make_contour_edges(camera, s.name, s.center_xy, s.radius, pts,
+                                           s.bright_inside, offset_weight=shape / scale))
+    return FlangeObservation(image_name, tuple(c for c in contours if c.n_points > 0), np.nan)
+
+
+# --------------------------------------------------------------------------------------------
+def _coarse_edges(gray, camera: CameraModel, flange: FlangeModel, det: Detection):
+    """Sub-pixel edges around the detector's coarse ellipses: {name: (N, 2) px}."""
+    out = {}
+    radii = {name: r for name, _, r in flange.circles()}
+    for name in ["outer"] + [h for h in det.holes]:
+        if name not in radii:
+            continue
+        ellipse = det.outer if name == "outer" else det.holes[name]
+        pts, n_out, k_out = ellipse_samples(ellipse, spacing_px=SAMPLE_SPACING_PX)
+        bright_inside = name == "outer"
+        normals = n_out if bright_inside else -n_out
+        curvature = k_out if bright_inside else -k_out
+        # rim of a thick flange: the wall may be brighter or darker than the face
+        polarity = 0 if (bright_inside and flange.thickness > 0) else 1
+        window = min(COARSE_WINDOW_PX, 0.45 * float(ellipse[3]))
+        found, _ = subpixel_edges(gray, pts, normals, -window, window, polarity=polarity,
+                                  smooth_sigma_px=EDGE_FILTER_SIGMA_PX, curvature_px=curvature)
+        found = found[np.all(np.isfinite(found), axis=1)]
+        if len(found) >= 8:
+            out[name] = found
+    return out
+
+
+def _conics_from_edges(camera: CameraModel, edges: dict) -> dict:
+    conics = {}
+    for name, px in edges.items():
+        xn = camera.undistort(px)
+        xn = xn[np.all(np.isfinite(xn), axis=1)]
+        if len(xn) < 8:
+            continue
+        try:
+            C0 = fit_conic(xn)
+            C, _ = refine_conic(xn, C0)
+        except (DegenerateError, InputError, ValueError, np.linalg.LinAlgError):
+            continue
+        conics[name] = C
+    return conics
+
+
+def _paper_stage(gray, camera, flange, det, image_name):
+    edges = _coarse_edges(gray, camera, flange, det)
+    conics = _conics_from_edges(camera, edges)
+    if "outer" not in conics:
+        raise DetectionError(f"image '{image_name}': no sub-pixel edges found on the flange rim.")
+    paper = paper_flange_pose(conics, flange)
+    return paper, edges
+
+
+def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
+                         method: str = "refined", image_name: str = "") -> FlangePose:
+    """Estimate the flange pose in one image.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W) or (H, W, 3)
+        Grey or BGR image (uint8/uint16/float on a 0–255 scale) of the size of ``camera``.
+    camera : CameraModel
+        Intrinsics and distortion.
+    flange : FlangeModel
+        The flange geometry (holes, outer diameter, side-wall thickness).
+    method : {"refined", "paper"}
+        ``"paper"``: the paper's closed-form pose from the contours' conics; ``"refined"``: the
+        robust maximum-likelihood fit of all edge points started from it.
+    image_name : str
+        Used in error messages and stored in the result.
+
+    Returns
+    -------
+    FlangePose
+
+    Raises
+    ------
+    InputError
+        Unknown ``method``, or the image size differs from the intrinsics.
+    DetectionError
+        The flange, its pin or enough bolt holes were not found.
+    DegenerateError
+        Too few edge points for the fit.
+
+    Convention
+    ----------
+    See the module docstring: mm, camera frame, left-perturbation covariance, 1σ in deg/mm.
+    """
+    if method not in METHODS:
+        raise InputError(f"method '{method}' is unknown, expected 'paper' or 'refined'.")
+    name = image_name or "image"
+    gray = to_gray(image)
+    camera.check_image_size(gray.shape, name)
+    try:
+        det = detect_flange(gray, camera, flange)
+    except DetectionError as exc:
+        msg = str(exc)
+        raise DetectionError(msg if name in msg else f"image '{name}': {msg}") from None
+    paper, coarse = _paper_stage(det.gray, camera, flange, det, name)
+    found = ["outer"] + [h for h in det.holes]
+    missing = tuple(det.missing)
+
+    if method == "paper":
+        contours = []
+        circles = {n: (c, r) for n, c, r in flange.circles()}
+        for n, pts in coarse.items():
+            c, r = circles[n]
+            contours.append(make_contour_edges(camera, n, c, r, pts, n == "outer"))
+        obs = FlangeObservation(name, tuple(contours), np.nan)
+        res = PreparedEdges(obs).residuals(paper.flange2cam)
+        T = paper.flange2cam
+        nan6 = np.full((6, 6), np.nan)
+        return FlangePose(image=name, flange2cam=T, cov6=nan6, normal_cam=T[:3, 2].copy(),
+                          center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, nan6),
+                          rms_px=float(np.sqrt(np.mean(res ** 2))) if res.size else float("nan"),
+                          alternative=paper.alternative, method="paper", missing_holes=missing,
+                          observation=obs, edge_offset_px=0.0, paper=paper)
+
+    fit = _refine_from(det.gray, camera, flange, found, paper.flange2cam, 0.0, PAPER_WINDOW_PX,
+                       name)
+    window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
+    fit = _refine_from(det.gray, camera, flange, found, fit.flange2cam, fit.edge_offset_px,
+                       window, name)
+    T = fit.flange2cam
+    return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
+                      center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, fit.cov6),
+                      rms_px=fit.rms_px, alternative=paper.alternative, method="refined",
+                      missing_holes=missing, observation=fit.observation,
+                      edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper)
+
+
+def _refine_from(gray, camera, flange, names, flange2cam, edge_offset_px, window_px,
+                 image_name) -> RefinedPose:
+    searches = _predicted_searches(camera, flange, flange2cam, names, window_px, edge_offset_px)
+    obs = _observation(camera, gray, searches, _run_searches(gray, searches), image_name)
+    return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px)
