@@ -196,19 +196,14 @@ def _circle_samples(camera: CameraModel, flange2cam, center_xy, radius: float, z
 
 def _wall_bands(camera: CameraModel, flange2cam, radius: float, thickness: float, theta,
                 points, normals_out) -> np.ndarray:
-    """Width (px) of the side wall visible outside the rim at each rim sample, along the
-    outward normal; 0 where the wall is hidden behind the face."""
+    """Signed width (px) of the side wall outside the rim at each rim sample, along the outward
+    normal: the projected back-rim point minus the rim point.  Negative where the wall is hidden
+    behind the face (the back rim projects inside it)."""
     T = np.asarray(flange2cam, dtype=np.float64)
     back = np.column_stack([radius * np.cos(theta), radius * np.sin(theta),
                             np.full(theta.shape, -thickness)])
     back_px = camera.project(transform_points(T, back))
-    # The wall at angle θ faces the camera when its outward normal points towards the camera
-    # centre (flange frame): (cosθ, sinθ, 0) · (C − P) > 0.
-    cam_in_flange = -T[:3, :3].T @ T[:3, 3]
-    front = np.column_stack([radius * np.cos(theta), radius * np.sin(theta), np.zeros(theta.size)])
-    facing = np.sum(front[:, :2] / radius * (cam_in_flange[None, :2] - front[:, :2]), axis=1) > 0
-    band = np.sum((back_px - points) * normals_out, axis=1)
-    return np.where(facing, np.maximum(band, 0.0), 0.0)
+    return np.sum((back_px - points) * normals_out, axis=1)
 
 
 @dataclass(frozen=True)
@@ -226,7 +221,8 @@ class _Search:
 
 
 def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, names,
-                        window_px: float, edge_offset_px: float = 0.0) -> list[_Search]:
+                        window_px: float, edge_offset_px: float = 0.0,
+                        band_margin_px: float = 1.0) -> list[_Search]:
     """Edge searches along the predicted contours of ``names`` for the pose ``flange2cam``."""
     out = []
     for name, center, radius in flange.circles():
@@ -244,16 +240,15 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
         keep = np.ones(m, dtype=bool)
         if bright_inside and flange.thickness > 0:
             band = _wall_bands(camera, flange2cam, radius, flange.thickness, theta, pts, n_out)
-            wall = band > 0
-            # window inside half the band (the wall's silhouette is at +band), free polarity
-            hi = np.where(wall, np.minimum(hi, 0.5 * band - 0.25), hi)
-            polarity = np.where(wall, 0.0, polarity)
-            keep = ~wall | (band >= MIN_WALL_BAND_PX)
-            # a band narrower than the blur cannot separate the rim from the silhouette, but
-            # where the wall is nearly edge-on (band ≲ 0.5 px) its edge coincides with the rim
-            keep |= band < 0.5
-            hi = np.where(band < 0.5, window_px, hi)
-            polarity = np.where(band < 0.5, 1.0, polarity)
+            # Three cases, with a margin for the pose's own error: the wall clearly hidden (a
+            # plain face edge), a band wide enough to keep the search inside its first half
+            # (free polarity: the wall may be brighter or darker than the face), or a band so
+            # narrow that the wall's silhouette merges with the rim at the blur (dropped).
+            hidden = band <= -band_margin_px
+            wide = band >= MIN_WALL_BAND_PX + band_margin_px
+            hi = np.where(wide, np.minimum(hi, 0.5 * band - band_margin_px), hi)
+            polarity = np.where(wide, 0.0, polarity)
+            keep = hidden | wide
         sel = keep & (hi > lo + 0.5)
         out.append(_Search(name, np.asarray(center, float), float(radius), bright_inside,
                            pts[sel], normals[sel], curvature[sel], lo[sel], hi[sel],
@@ -378,13 +373,26 @@ def _conics_from_edges(camera: CameraModel, edges: dict) -> dict:
     return conics
 
 
-def _paper_stage(gray, camera, flange, det, image_name):
+def _paper_stage(gray, camera, flange, det, image_name, decide_anyway: bool = False):
+    """Paper pose from sub-pixel conics; returns (PaperPose, coarse edges, undecided flag).
+
+    With ``decide_anyway`` a choice between the two circle-pose solutions that the paper's
+    tests cannot make reliably is forced (``ambiguity_mm = 0``) and flagged, so that the
+    refined fit can try both.
+    """
     edges = _coarse_edges(gray, camera, flange, det)
     conics = _conics_from_edges(camera, edges)
     if "outer" not in conics:
         raise DetectionError(f"image '{image_name}': no sub-pixel edges found on the flange rim.")
-    paper = paper_flange_pose(conics, flange)
-    return paper, edges
+    try:
+        paper = paper_flange_pose(conics, flange)
+        undecided = paper.ambiguous or paper.selection != "pin_distance"
+    except DetectionError as exc:
+        if not decide_anyway or "cannot tell" not in str(exc):
+            raise DetectionError(f"image '{image_name}': {exc}") from None
+        paper = paper_flange_pose(conics, flange, ambiguity_mm=0.0)
+        undecided = True
+    return paper, edges, undecided
 
 
 def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
@@ -432,7 +440,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     except DetectionError as exc:
         msg = str(exc)
         raise DetectionError(msg if name in msg else f"image '{name}': {msg}") from None
-    paper, coarse = _paper_stage(det.gray, camera, flange, det, name)
+    paper, coarse, undecided = _paper_stage(det.gray, camera, flange, det, name,
+                                            decide_anyway=method == "refined")
     found = ["outer"] + [h for h in det.holes]
     missing = tuple(det.missing)
 
@@ -454,19 +463,33 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
 
     fit = _refine_from(det.gray, camera, flange, found, paper.flange2cam, 0.0, PAPER_WINDOW_PX,
                        name)
+    alternative = paper.alternative
+    if undecided:
+        # The paper's tests could not choose reliably: fit both branches, keep the one whose
+        # edges agree better (robust scale of all residuals, then inlier share).
+        other = _refine_from(det.gray, camera, flange, found, paper.alternative, 0.0,
+                             PAPER_WINDOW_PX, name)
+        if _fit_score(other) < _fit_score(fit):
+            fit, alternative = other, paper.flange2cam
     window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
     fit = _refine_from(det.gray, camera, flange, found, fit.flange2cam, fit.edge_offset_px,
-                       window, name)
+                       window, name, band_margin_px=0.75)
     T = fit.flange2cam
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
                       center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, fit.cov6),
-                      rms_px=fit.rms_px, alternative=paper.alternative, method="refined",
+                      rms_px=fit.rms_px, alternative=alternative, method="refined",
                       missing_holes=missing, observation=fit.observation,
                       edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper)
 
 
+def _fit_score(fit: RefinedPose) -> float:
+    """Lower is better: the inlier σ inflated by the share of rejected points."""
+    return fit.sigma_px * fit.n_points / max(fit.n_inliers, 1)
+
+
 def _refine_from(gray, camera, flange, names, flange2cam, edge_offset_px, window_px,
-                 image_name) -> RefinedPose:
-    searches = _predicted_searches(camera, flange, flange2cam, names, window_px, edge_offset_px)
+                 image_name, band_margin_px: float = 1.5) -> RefinedPose:
+    searches = _predicted_searches(camera, flange, flange2cam, names, window_px, edge_offset_px,
+                                   band_margin_px)
     obs = _observation(camera, gray, searches, _run_searches(gray, searches), image_name)
     return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px)

@@ -1,0 +1,128 @@
+"""``flangecal pose``: the flange pose (``flange2cam``) in each image, with its uncertainty."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .._io import atomic_write_bytes, dumps_json
+from ..camera import read_camera
+from ..errors import FlangecalError, InputError
+from ..flange import PRESETS, read_flange
+from ..vision.flange_pose import METHODS, FlangePose, estimate_flange_pose
+
+FORMAT = "flangecal.pose/1"
+
+
+def read_image(path: str) -> np.ndarray:
+    """The image at ``path`` as stored (grey, BGR, 8 or 16 bit); InputError if unreadable."""
+    if not os.path.isfile(path):
+        raise InputError(f"image '{path}' does not exist.")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"image '{path}' could not be read as an image (PNG, TIFF, JPEG, ...).")
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = img[:, :, :3]  # drop alpha
+    return img
+
+
+def pose_entry(name: str, pose: FlangePose | None, error: str | None) -> dict:
+    """One image's entry of the ``flangecal.pose/1`` document."""
+    if pose is None:
+        return {"image": name, "ok": False, "error": error, "flange2cam": None,
+                "normal_cam": None, "center_cam_mm": None,
+                "std": {"normal_deg": None, "center_mm": None, "spin_deg": None},
+                "rms_px": None, "alternative": None, "method": None, "missing_holes": [],
+                "edge_offset_px": None}
+    return {"image": name, "ok": True, "error": None, "flange2cam": pose.flange2cam,
+            "normal_cam": pose.normal_cam, "center_cam_mm": pose.center_cam_mm,
+            "std": dict(pose.std), "rms_px": pose.rms_px, "alternative": pose.alternative,
+            "method": pose.method, "missing_holes": list(pose.missing_holes),
+            "edge_offset_px": pose.edge_offset_px}
+
+
+def _fmt(v, spec: str) -> str:
+    return "—" if v is None or not np.isfinite(v) else format(v, spec)
+
+
+def _table(entries: list[dict]) -> str:
+    head = (f"{'image':<28} {'ok':<3} {'centre x y z (mm)':>28} {'normal x y z':>26} "
+            f"{'σn°':>7} {'σc mm':>7} {'σspin°':>7} {'rms px':>7}  missing")
+    lines = [head, "-" * len(head)]
+    for e in entries:
+        name = e["image"] if len(e["image"]) <= 28 else "…" + e["image"][-27:]
+        if not e["ok"]:
+            lines.append(f"{name:<28} no  {e['error']}")
+            continue
+        c = e["center_cam_mm"]
+        n = e["normal_cam"]
+        s = e["std"]
+        lines.append(f"{name:<28} yes {c[0]:9.3f}{c[1]:9.3f}{c[2]:10.3f} "
+                     f"{n[0]:8.5f}{n[1]:9.5f}{n[2]:9.5f} {_fmt(s['normal_deg'], '7.4f')} "
+                     f"{_fmt(s['center_mm'], '7.4f')} {_fmt(s['spin_deg'], '7.4f')} "
+                     f"{_fmt(e['rms_px'], '7.3f')}  {', '.join(e['missing_holes']) or '-'}")
+    return "\n".join(lines)
+
+
+def _write_overlay(out_dir: str, image_path: str, image, camera, flange, pose) -> None:
+    from ..vision.overlay import draw_overlay
+
+    overlay = draw_overlay(image, camera, flange, pose.flange2cam, edges=pose.observation)
+    ok, buf = cv2.imencode(".png", overlay)
+    if not ok:
+        raise InputError(f"overlay for '{image_path}' could not be encoded as PNG.")
+    atomic_write_bytes(Path(out_dir) / f"{Path(image_path).stem}_overlay.png", buf.tobytes())
+
+
+def run(args) -> int:
+    camera = read_camera(args.camera)
+    flange = read_flange(args.flange)
+    if args.overlay and os.path.exists(args.overlay) and not os.path.isdir(args.overlay):
+        raise InputError(f"--overlay '{args.overlay}' exists and is not a directory.")
+    entries = []
+    for path in args.images:
+        try:
+            image = read_image(path)
+            pose = estimate_flange_pose(image, camera, flange, method=args.method,
+                                        image_name=path)
+        except FlangecalError as exc:
+            entries.append(pose_entry(path, None, str(exc)))
+            continue
+        entries.append(pose_entry(path, pose, None))
+        if args.overlay:
+            _write_overlay(args.overlay, path, image, camera, flange, pose)
+    if args.json:
+        sys.stdout.write(dumps_json({"format": FORMAT, "images": entries}))
+    else:
+        print(_table(entries))
+        print(f"method {args.method}; 1σ from the linearised covariance of the edge fit"
+              if args.method == "refined" else "method paper (no covariance model)")
+    failed = [e for e in entries if not e["ok"]]
+    for e in failed:
+        if args.json:
+            print(f"flangecal pose: {e['error']}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "pose", help="flange pose (flange2cam) in each image",
+        description="Detect the flange in each image and estimate flange2cam (mm, camera frame) "
+                    "with the paper's closed-form method or the refined maximum-likelihood fit "
+                    "of all contour edges (default), with 1σ uncertainties.")
+    p.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
+    p.add_argument("--camera", required=True, metavar="FILE",
+                   help="intrinsics: OpenCV YAML or ROS camera_info")
+    p.add_argument("--flange", required=True, metavar="FILE|PRESET",
+                   help=f"flange YAML or preset ({', '.join(PRESETS)})")
+    p.add_argument("--method", choices=METHODS, default="refined",
+                   help="paper: closed-form from the conics; refined: robust ML fit (default)")
+    p.add_argument("--json", action="store_true",
+                   help=f"one JSON document ({FORMAT}) on stdout")
+    p.add_argument("--overlay", metavar="DIR",
+                   help="write <stem>_overlay.png per image into DIR")
+    p.set_defaults(func=run)
