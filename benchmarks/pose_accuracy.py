@@ -1,0 +1,229 @@
+"""Accuracy of the single-image flange pose: paper method, refined ML fit, plain OpenCV baseline.
+
+Protocol
+--------
+For each scene kind — thin plate (``RenderOptions.realistic()``) and 8 mm side wall in front of
+a wrist body (``RenderOptions.thick()``), each at 1280×960 and 1024×768 with
+``sim.poses.default_camera`` — ``--n`` random poses are drawn (``sample_flange2cam``: 280–520 mm,
+tilt 5–55°), rendered, and the pose is estimated by
+
+- ``paper``: ``estimate_flange_pose(method="paper")`` (the paper's closed form from sub-pixel
+  conics);
+- ``refined``: ``estimate_flange_pose(method="refined")``;
+- ``opencv``: a plain baseline — Otsu threshold, contours, ``cv2.fitEllipse`` of the rim and
+  the five holes, ``cv2.solvePnP`` on the six ellipse centres against the model centres (the
+  pin told by the same geometry rule as the paper flange: the hole whose two neighbours on the
+  pitch circle are nearest; of the two possible hole orders the one with the smaller
+  reprojection error among those that face the camera).
+
+A pose counts as detected when the method returns one, and its pin as correct when its x axis is
+within 30° of the truth's.  Errors over the detected, correct-pin images: normal (angle between
+face normals, deg), centre (Euclidean, mm), spin (rotation about the normal, deg); median and
+95th percentile.
+
+Run ``python benchmarks/pose_accuracy.py [--n N] [--seed S] [--no-docs]``; the table is printed
+and written into ``docs/pose.md`` between the ``pose_accuracy`` markers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from flangecal.errors import FlangecalError
+from flangecal.flange import paper_flange
+from flangecal.geometry.transforms import angle_between_deg, invert_transform
+from flangecal.sim.poses import default_camera, sample_flange2cam
+from flangecal.sim.render import RenderOptions, render_flange
+from flangecal.vision.detect import to_gray
+from flangecal.vision.flange_pose import estimate_flange_pose
+
+START, END = "<!-- pose_accuracy:start -->", "<!-- pose_accuracy:end -->"
+DOC = Path(__file__).resolve().parents[1] / "docs" / "pose.md"
+METHODS = ("paper", "refined", "opencv")
+
+
+def scene_kinds():
+    return [("thin 1280×960", 1280, 960, 0.0, RenderOptions.realistic()),
+            ("thick 1280×960", 1280, 960, 8.0, RenderOptions.thick()),
+            ("thin 1024×768", 1024, 768, 0.0, RenderOptions.realistic()),
+            ("thick 1024×768", 1024, 768, 8.0, RenderOptions.thick())]
+
+
+# --------------------------------------------------------------------------------------------
+def opencv_baseline(image, camera, flange):
+    """flange2cam (4, 4) from Otsu + fitEllipse + solvePnP on ellipse centres, or None."""
+    gray = to_gray(image)
+    u8 = np.clip(gray, 0, 255).astype(np.uint8)
+    _, binary = cv2.threshold(cv2.GaussianBlur(u8, (5, 5), 1.0), 0, 255,
+                              cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if hierarchy is None:
+        return None
+    hierarchy = hierarchy[0]
+    n_holes = len(flange.holes)
+    best = None
+    for i, c in enumerate(contours):
+        if hierarchy[i][3] != -1 or len(c) < 20:
+            continue
+        children, j = [], hierarchy[i][2]
+        while j != -1:
+            if len(contours[j]) >= 6:
+                children.append(contours[j])
+            j = hierarchy[j][0]
+        if len(children) < n_holes:
+            continue
+        children = sorted(children, key=cv2.contourArea, reverse=True)[:n_holes]
+        area = cv2.contourArea(c)
+        if best is None or area > best[0]:
+            best = (area, c, children)
+    if best is None:
+        return None
+    _, rim, holes = best
+    outer = cv2.fitEllipse(rim)
+    centres = np.array([cv2.fitEllipse(h)[0] for h in holes], dtype=np.float64)
+    oc = np.array(outer[0], dtype=np.float64)
+    # angles around the rim centre after mapping the rim ellipse to a circle (affine view)
+    (a2, b2), th = np.array(outer[1]) / 2, math.radians(outer[2])
+    rot = np.array([[math.cos(th), math.sin(th)], [-math.sin(th), math.cos(th)]])
+    local = (centres - oc) @ rot.T / np.array([a2, b2])
+    ang = np.arctan2(local[:, 1], local[:, 0])
+    order = np.argsort(ang)
+    gaps = np.diff(np.concatenate([ang[order], ang[order][:1] + 2 * np.pi]))
+    # hole k (in angular order) has neighbour gaps gaps[k-1] and gaps[k]
+    pin_pos = int(np.argmin(gaps + np.roll(gaps, 1)))
+    model = {h.name: (h.x, h.y) for h in flange.holes}
+    names = [flange.pin.name] + [b.name for b in flange.bolts]
+    model_angles = {n: math.atan2(model[n][1], model[n][0]) % (2 * np.pi) for n in names}
+    ring = sorted(names, key=lambda n: model_angles[n])  # pin first (angle 0), then by angle
+    K, dist = camera.K, camera.dist
+    best_pose = None
+    for direction in (1, -1):
+        img_pts = [oc]
+        obj_pts = [(0.0, 0.0, 0.0)]
+        for k, name in enumerate(ring):
+            idx = order[(pin_pos + direction * k) % n_holes]
+            img_pts.append(centres[idx])
+            obj_pts.append((*model[name], 0.0))
+        obj = np.array(obj_pts, dtype=np.float64)
+        img = np.array(img_pts, dtype=np.float64)
+        ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
+        if not ok:
+            continue
+        ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, rvec, tvec, True,
+                                      flags=cv2.SOLVEPNP_ITERATIVE)
+        R = cv2.Rodrigues(rvec)[0]
+        if float(R[:, 2] @ tvec.ravel()) > 0:
+            continue  # the mirrored hole order fits a flange seen from behind
+        proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+        err = float(np.sqrt(np.mean(np.sum((proj[:, 0] - img) ** 2, axis=1))))
+        if best_pose is None or err < best_pose[0]:
+            T = np.eye(4)
+            T[:3, :3] = cv2.Rodrigues(rvec)[0]
+            T[:3, 3] = tvec.ravel()
+            best_pose = (err, T)
+    return None if best_pose is None else best_pose[1]
+
+
+def pose_errors(est, truth) -> tuple[float, float, float, bool]:
+    """(normal deg, centre mm, spin deg, correct pin) of ``est`` against ``truth``."""
+    normal = angle_between_deg(est[:3, 2], truth[:3, 2])
+    centre = float(np.linalg.norm(est[:3, 3] - truth[:3, 3]))
+    rel = invert_transform(truth) @ est  # est's axes in the true flange frame
+    spin = math.degrees(math.atan2(rel[1, 0], rel[0, 0]))
+    pin_ok = angle_between_deg(est[:3, 0], truth[:3, 0]) < 30.0
+    return normal, centre, abs(spin), pin_ok
+
+
+def run_kind(label, width, height, thickness, options, n, rng):
+    camera = default_camera(width, height)
+    flange = paper_flange(thickness=thickness)
+    rows = {m: [] for m in METHODS}
+    detected = {m: 0 for m in METHODS}
+    pin_ok = {m: 0 for m in METHODS}
+    for _ in range(n):
+        truth = sample_flange2cam(rng, camera, flange)
+        image = render_flange(camera, flange, truth, options, rng)
+        for m in METHODS:
+            try:
+                if m == "opencv":
+                    est = opencv_baseline(image, camera, flange)
+                else:
+                    est = estimate_flange_pose(image, camera, flange, method=m).flange2cam
+            except FlangecalError:
+                est = None
+            if est is None:
+                continue
+            detected[m] += 1
+            ne, ce, se, ok = pose_errors(est, truth)
+            if ok:
+                pin_ok[m] += 1
+                rows[m].append((ne, ce, se))
+    out = []
+    for m in METHODS:
+        e = np.array(rows[m]).reshape(-1, 3)
+        def stat(col, q):
+            return float(np.percentile(e[:, col], q)) if len(e) else float("nan")
+        out.append({"kind": label, "method": m, "n": n, "detected": detected[m] / n,
+                    "pin": pin_ok[m] / max(detected[m], 1),
+                    "normal_med": stat(0, 50), "normal_p95": stat(0, 95),
+                    "centre_med": stat(1, 50), "centre_p95": stat(1, 95),
+                    "spin_med": stat(2, 50), "spin_p95": stat(2, 95)})
+    return out
+
+
+def markdown(results, n, seed, seconds) -> str:
+    lines = [f"Seed {seed}, {n} poses per scene kind, {seconds:.0f} s. Errors over detected "
+             f"images with the right pin; median / 95th percentile.", "",
+             "| scene | method | detected | right pin | normal ° | centre mm | spin ° |",
+             "|---|---|---|---|---|---|---|"]
+    for r in results:
+        lines.append(f"| {r['kind']} | {r['method']} | {100 * r['detected']:.0f} % | "
+                     f"{100 * r['pin']:.0f} % | {r['normal_med']:.4f} / {r['normal_p95']:.4f} | "
+                     f"{r['centre_med']:.4f} / {r['centre_p95']:.4f} | "
+                     f"{r['spin_med']:.4f} / {r['spin_p95']:.4f} |")
+    return "\n".join(lines)
+
+
+def write_doc(text: str, start: str = START, end: str = END, path: Path = DOC) -> None:
+    doc = path.read_text() if path.exists() else ""
+    if start in doc and end in doc:
+        head, rest = doc.split(start, 1)
+        _, tail = rest.split(end, 1)
+        doc = f"{head}{start}\n{text}\n{end}{tail}"
+    else:
+        doc = f"{doc.rstrip()}\n\n{start}\n{text}\n{end}\n"
+    path.write_text(doc)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=100, help="poses per scene kind (default 100)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--kinds", default="all", help="comma-separated scene-kind indices (0-3)")
+    ap.add_argument("--no-docs", action="store_true", help="do not update docs/pose.md")
+    args = ap.parse_args(argv)
+    kinds = scene_kinds()
+    if args.kinds != "all":
+        kinds = [kinds[int(k)] for k in args.kinds.split(",")]
+    t0 = time.perf_counter()
+    results = []
+    for i, (label, w, h, thick, opts) in enumerate(kinds):
+        rng = np.random.default_rng([args.seed, i])
+        results += run_kind(label, w, h, thick, opts, args.n, rng)
+    text = markdown(results, args.n, args.seed, time.perf_counter() - t0)
+    print(text)
+    if not args.no_docs:
+        write_doc(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
