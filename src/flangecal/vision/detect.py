@@ -81,8 +81,8 @@ class Detection:
     runner_up_error_mm : float
         The same for the best *different* assignment with as many holes (inf if none).
     rim_support : float
-        Fraction of the candidate region's outline lying on the rim the assignment predicts
-        (a bright side wall or touching clutter lowers it; below 0.2 the detection is refused).
+        Fraction of the face region's outline lying on the rim the hole assignment predicts
+        (below 0.2, or 0.5 with only three holes, the detection is refused).
     """
 
     outer: tuple
@@ -521,16 +521,21 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
 
 
 # ============================================================================================
-def _rim_support(affine: np.ndarray, contour: np.ndarray, radius: float) -> float:
-    """Fraction of a region's contour points lying on the rim an assignment predicts."""
+def _rim_support(contours: list, affine: np.ndarray, radius: float) -> float:
+    """Largest fraction of a region outline lying on the rim an assignment predicts.
+
+    Several binarisations give several outlines of the same face (with or without the side
+    wall, the wrist or a touching object); the best of them is the evidence. The affinity
+    ignores perspective, hence the tolerance of 1.5 px + 3 % of the semi-major axis.
+    """
     ell = _outer_from_homography(np.vstack([affine, [0.0, 0.0, 1.0]]), radius)
-    if ell is None:
+    if ell is None or not contours:
         return 0.0
-    d = np.abs(_sampson_px(ell, contour))
-    return float(np.mean(d < 1.5 + 0.03 * ell[2]))
+    tol = 1.5 + 0.03 * ell[2]
+    return float(max(np.mean(np.abs(_sampson_px(ell, c)) < tol) for c in contours))
 
 
-def _choose(matches: list, cand: _Candidate, flange: FlangeModel, spacing: float):
+def _choose(matches: list, contours: list, flange: FlangeModel, spacing: float):
     """Best assignment of one region, and a rival that fits about as well (or None).
 
     Among the assignments with the most matched holes, those whose residual is close to the
@@ -551,9 +556,9 @@ def _choose(matches: list, cand: _Candidate, flange: FlangeModel, spacing: float
     close = [m for m in same if m.error_mm < max(3.0 * e0, e0 + 0.05 * spacing)]
     if len(close) == 1:
         runner_err = same[1].error_mm if len(same) > 1 else math.inf
-        s_best = _rim_support(close[0].affine, cand.contour, flange.outer_radius)
+        s_best = _rim_support(contours, close[0].affine, flange.outer_radius)
         return close[0], None, (s_best, math.nan, runner_err)
-    sup = [_rim_support(m.affine, cand.contour, flange.outer_radius) for m in close]
+    sup = [_rim_support(contours, m.affine, flange.outer_radius) for m in close]
     order = np.argsort(sup)[::-1]
     best, second = close[order[0]], close[order[1]]
     s_best, s_second = sup[order[0]], sup[order[1]]
@@ -644,17 +649,22 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
                         for a, b in itertools.combinations(holes, 2)))
     best = None
     cut_hint = False
+    seen = []
     for cand in _candidates(gray, flange):
+        seen.append(cand)
         matches, blobs = _match_pattern(cand.blobs, flange) if len(cand.blobs) >= 3 else ([], [])
         if not matches:
             cut_hint |= cand.touches_border
             continue
-        top, runner, support = _choose(matches, cand, flange, spacing)
+        top = matches[0]
         key = (top.n_matched, -top.error_mm)
         if best is None or key > best[0]:
-            best = (key, cand, top, runner, blobs, support)
-        # Every hole matched, tightly and unambiguously: no other region can do better.
-        if top.n_matched == len(holes) and top.error_mm < 0.05 * spacing and runner is None:
+            best = (key, cand, matches, blobs)
+        # Every hole matched, tightly and with no rival: no other region can do better.
+        if (top.n_matched == len(holes) and top.error_mm < 0.05 * spacing
+                and (len(matches) == 1 or matches[1].n_matched < top.n_matched
+                     or matches[1].error_mm > max(3.0 * top.error_mm,
+                                                  top.error_mm + 0.05 * spacing))):
             break
     if best is None:
         if cut_hint:
@@ -662,7 +672,13 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
                                  "blobs touches the image border (flange cut by the border?).")
         raise DetectionError(f"no flange found in the image: no bright region holds dark blobs "
                              f"matching the {n_pins_bolts} of flange '{flange.name}'.")
-    _, cand, top, runner, blobs, support = best
+    _, cand, matches, blobs = best
+    # the outlines of every region (any binarisation) around these blobs are the rim evidence
+    blob_center = np.mean([b.center for b in blobs], axis=0)
+    outlines = [c.contour for c in seen
+                if c.bbox[0] <= blob_center[0] <= c.bbox[0] + c.bbox[2]
+                and c.bbox[1] <= blob_center[1] <= c.bbox[1] + c.bbox[3]]
+    top, runner, support = _choose(matches, outlines, flange, spacing)
     if top.error_mm > 0.15 * spacing:
         raise DetectionError(f"the dark blobs on the flange match its hole pattern poorly "
                              f"(RMS {top.error_mm:.2f} mm in the flange plane).")

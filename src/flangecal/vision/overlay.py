@@ -161,14 +161,14 @@ def draw_overlay(image, camera: CameraModel, flange: FlangeModel, flange2cam=Non
             P = np.column_stack([center[0] + radius * np.cos(ang), center[1] + radius * np.sin(ang),
                                  np.zeros_like(ang)])
             _polyline(canvas, camera.project(transform_points(T, P)), MODEL, thick, closed=False)
-        # hole labels beside each hole, offset tangentially (counter-clockwise) so that they
-        # stay off the x axis (which runs through the pin) and inside the face
+        # hole labels just outside the rim, in line with their hole as seen from the centre:
+        # unambiguous, and clear of the axes and the edge points on the face
         c_px = camera.project(transform_points(T, np.zeros((1, 3))))[0]
         for hole in flange.holes:
             ctr = np.array([hole.x, hole.y])
             rho = np.linalg.norm(ctr)
-            tangent = np.array([-ctr[1], ctr[0]]) / rho if rho > 1e-9 else np.array([0.0, 1.0])
-            anchor = ctr + tangent * (hole.radius + 0.08 * flange.outer_diameter)
+            radial = ctr / rho if rho > 1e-9 else np.array([0.0, 1.0])
+            anchor = radial * (flange.outer_radius * 1.22)
             p = camera.project(transform_points(T, np.array([[anchor[0], anchor[1], 0.0]])))[0]
             if not np.all(np.isfinite(p)):
                 continue
