@@ -1,0 +1,95 @@
+"""``flangecal pose`` through ``flangecal.cli.main``: JSON document, table, overlays, bad inputs."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from flangecal.cli import main
+from flangecal.flange import paper_flange
+from flangecal.geometry.transforms import angle_between_deg
+from flangecal.sim.poses import default_camera, sample_flange2cam
+from flangecal.sim.render import RenderOptions, render_flange
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    d = tmp_path_factory.mktemp("pose")
+    camera = default_camera()
+    flange = paper_flange()
+    rng = np.random.default_rng(21)
+    truth = sample_flange2cam(rng, camera, flange, tilt_deg=(20, 40))
+    good = d / "good.png"
+    cv2.imwrite(str(good), render_flange(camera, flange, truth, RenderOptions.realistic(), rng))
+    blank = d / "blank.png"
+    cv2.imwrite(str(blank), np.full((camera.height, camera.width), 90, np.uint8))
+    small = d / "small.png"
+    cv2.imwrite(str(small), np.full((480, 640), 90, np.uint8))
+    broken = d / "broken.png"
+    broken.write_bytes(b"not a png")
+    cam = d / "camera.yaml"
+    cam.write_text(camera.to_opencv_yaml())
+    return {"dir": d, "truth": truth, "good": str(good), "blank": str(blank),
+            "small": str(small), "broken": str(broken), "camera": str(cam)}
+
+
+def test_json_document_and_overlay(scene, capsys, tmp_path):
+    out_dir = tmp_path / "ov"
+    code = main(["pose", scene["good"], "--camera", scene["camera"], "--flange", "paper",
+                 "--json", "--overlay", str(out_dir)])
+    assert code == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["format"] == "flangecal.pose/1" and len(doc["images"]) == 1
+    e = doc["images"][0]
+    assert e["ok"] and e["error"] is None and e["method"] == "refined"
+    assert set(e) >= {"image", "ok", "error", "flange2cam", "normal_cam", "center_cam_mm", "std",
+                      "rms_px", "alternative", "method", "missing_holes", "edge_offset_px"}
+    T = np.array(e["flange2cam"])
+    truth = scene["truth"]
+    assert angle_between_deg(T[:3, 2], truth[:3, 2]) < 0.1
+    assert np.linalg.norm(T[:3, 3] - truth[:3, 3]) < 0.3
+    assert np.allclose(e["normal_cam"], T[:3, 2]) and np.allclose(e["center_cam_mm"], T[:3, 3])
+    assert set(e["std"]) == {"normal_deg", "center_mm", "spin_deg"}
+    assert all(v > 0 for v in e["std"].values())
+    overlay = cv2.imread(str(out_dir / "good_overlay.png"))
+    assert overlay is not None and overlay.shape == (960, 1280, 3)
+
+
+def test_paper_method_and_table(scene, capsys):
+    code = main(["pose", scene["good"], "--camera", scene["camera"], "--flange", "paper",
+                 "--method", "paper"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "good.png" in out and "yes" in out and "paper" in out
+
+
+def test_bad_images_give_ok_false(scene, capsys):
+    code = main(["pose", scene["good"], scene["blank"], scene["small"], scene["broken"],
+                 str(scene["dir"] / "missing.png"), "--camera", scene["camera"], "--flange",
+                 "paper", "--json"])
+    captured = capsys.readouterr()
+    assert code != 0
+    entries = json.loads(captured.out)["images"]
+    assert [e["ok"] for e in entries] == [True, False, False, False, False]
+    errors = [e["error"] for e in entries[1:]]
+    assert "blank.png" in errors[0]
+    assert "640×480" in errors[1]
+    assert "could not be read" in errors[2]
+    assert "does not exist" in errors[3]
+    assert all(e["flange2cam"] is None for e in entries[1:])
+    assert "Traceback" not in captured.err
+
+
+def test_bad_camera_or_flange_file(scene, capsys, tmp_path):
+    bad_yaml = tmp_path / "bad.yaml"
+    bad_yaml.write_text("camera_matrix: [1, 2\n")
+    assert main(["pose", scene["good"], "--camera", str(bad_yaml), "--flange", "paper"]) == 2
+    err = capsys.readouterr().err
+    assert "bad.yaml" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert main(["pose", scene["good"], "--camera", str(tmp_path / "none.yaml"),
+                 "--flange", "paper"]) == 2
+    capsys.readouterr()
+    assert main(["pose", scene["good"], "--camera", scene["camera"], "--flange", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert "nope" in err and "Traceback" not in err

@@ -1,0 +1,116 @@
+"""The pose pipeline on rendered images, against the renderer's ground truth.
+
+Tolerances come from the noise: each error must lie within a few of the fit's own predicted 1σ
+plus a model-error allowance (the gamma/blur edge-shift model and the side wall leave up to
+~0.1 mm / 0.03° of bias on these renders, measured by benchmarks/pose_accuracy.py), and the
+paper method must be beaten where the theory says it is weak (the centre's distance).
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from flangecal.errors import DetectionError, InputError
+from flangecal.flange import paper_flange
+from flangecal.geometry.transforms import angle_between_deg, invert_transform
+from flangecal.sim.poses import default_camera, sample_flange2cam
+from flangecal.sim.render import RenderOptions, render_flange
+from flangecal.vision.flange_pose import estimate_flange_pose, pose_std_deg_mm
+
+
+def _errors(est, truth):
+    normal = angle_between_deg(est[:3, 2], truth[:3, 2])
+    centre = float(np.linalg.norm(est[:3, 3] - truth[:3, 3]))
+    rel = invert_transform(truth) @ est
+    spin = abs(np.degrees(np.arctan2(rel[1, 0], rel[0, 0])))
+    return normal, centre, spin
+
+
+def _case(seed, thickness, options, camera=None):
+    rng = np.random.default_rng(seed)
+    camera = camera or default_camera()
+    flange = paper_flange(thickness=thickness)
+    truth = sample_flange2cam(rng, camera, flange, tilt_deg=(20, 45))
+    return camera, flange, truth, render_flange(camera, flange, truth, options, rng)
+
+
+def _check(pose, truth, bias_normal_deg, bias_centre_mm, bias_spin_deg, k=3.0):
+    normal, centre, spin = _errors(pose.flange2cam, truth)
+    s = pose.std
+    assert normal < k * s["normal_deg"] + bias_normal_deg, (normal, s)
+    assert centre < k * s["center_mm"] + bias_centre_mm, (centre, s)
+    assert spin < k * s["spin_deg"] + bias_spin_deg, (spin, s)
+    return normal, centre, spin
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_thin_plate_refined_against_truth(seed):
+    camera, flange, truth, image = _case(seed, 0.0, RenderOptions.realistic())
+    pose = estimate_flange_pose(image, camera, flange, "refined", "thin.png")
+    _check(pose, truth, 0.02, 0.06, 0.01)
+    assert pose.method == "refined" and pose.image == "thin.png" and pose.missing_holes == ()
+    assert 0.02 < pose.rms_px < 0.3 and pose.cov6.shape == (6, 6)
+    # outputs are consistent with the pose
+    np.testing.assert_allclose(pose.normal_cam, pose.flange2cam[:3, 2])
+    np.testing.assert_allclose(pose.center_cam_mm, pose.flange2cam[:3, 3])
+    assert pose.normal_cam @ pose.center_cam_mm < 0  # the face looks at the camera
+    # the paper pose's alternative is the other circle-pose branch: a clearly different normal
+    assert angle_between_deg(pose.alternative[:3, 2], truth[:3, 2]) > 5
+    paper = estimate_flange_pose(image, camera, flange, "paper", "thin.png")
+    assert paper.method == "paper" and np.all(np.isnan(paper.cov6))
+    # the paper method's centre suffers from the edge shift; the refined one removes it
+    assert _errors(paper.flange2cam, truth)[1] > _errors(pose.flange2cam, truth)[1]
+
+
+def test_thick_wall_and_wrist():
+    camera, flange, truth, image = _case(11, 8.0, RenderOptions.thick())
+    pose = estimate_flange_pose(image, camera, flange, "refined")
+    _check(pose, truth, 0.04, 0.1, 0.015)
+
+
+def test_colour_and_strong_distortion():
+    base = default_camera()
+    camera = dataclasses.replace(base, dist=np.array([-0.28, 0.12, 6e-4, -4e-4, -0.02]))
+    options = dataclasses.replace(RenderOptions.realistic(), color=True)
+    camera, flange, truth, image = _case(5, 0.0, options, camera)
+    assert image.ndim == 3
+    pose = estimate_flange_pose(image, camera, flange, "refined")
+    _check(pose, truth, 0.02, 0.06, 0.01)
+
+
+def test_hidden_bolt_hole():
+    camera, flange, truth, _ = _case(6, 0.0, RenderOptions.realistic())
+    # the same flange with bolt3 plugged: the render shows four holes
+    plugged = dataclasses.replace(flange, holes=tuple(h for h in flange.holes
+                                                      if h.name != "bolt3"))
+    image = render_flange(camera, plugged, truth, RenderOptions.realistic(),
+                          np.random.default_rng(6))
+    pose = estimate_flange_pose(image, camera, flange, "refined")
+    assert pose.missing_holes == ("bolt3",)
+    assert "bolt3" not in [c.name for c in pose.observation.contours]
+    _check(pose, truth, 0.03, 0.2, 0.015)
+
+
+def test_bad_inputs():
+    camera, flange, truth, image = _case(3, 0.0, RenderOptions.realistic())
+    with pytest.raises(InputError, match="method"):
+        estimate_flange_pose(image, camera, flange, "magic")
+    with pytest.raises(InputError, match="px"):
+        estimate_flange_pose(image[:-10], camera, flange, "refined", "cut.png")
+    blank = np.full_like(image, 60)
+    with pytest.raises(DetectionError, match="blank.png"):
+        estimate_flange_pose(blank, camera, flange, "refined", "blank.png")
+
+
+def test_pose_std_axes():
+    T = np.eye(4)
+    T[:3, 3] = [0, 0, 400.0]
+    cov = np.diag([1e-6, 4e-6, 9e-6, 0.01, 0.01, 0.04])
+    s = pose_std_deg_mm(T, cov)
+    # normal = +z: tilt from rotations about x and y, spin about z
+    assert s["normal_deg"] == pytest.approx(np.degrees(np.sqrt(5e-6)))
+    assert s["spin_deg"] == pytest.approx(np.degrees(3e-3))
+    # translation of a left perturbation: δt = −[t]× w + v
+    assert s["center_mm"] == pytest.approx(np.sqrt(0.06 + 400.0 ** 2 * 5e-6))
+    assert np.isnan(pose_std_deg_mm(T, np.full((6, 6), np.nan))["normal_deg"])
