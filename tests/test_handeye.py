@@ -190,7 +190,7 @@ def test_refinement_never_worse_than_its_start_on_average():
     errors = {m: [] for m in AXXB_METHODS + AXYB_METHODS + ("refined", "refined_axyb")}
     for _ in range(25):
         X, target2base, G, C = eye_in_hand_cell(rng, sigma_rot_deg=sr, sigma_trans_mm=st)
-        A, B = handeye_motions(G, C, pairs="all")
+        A, B = handeye_motions(G, C, pairs="consecutive")
         for m in AXXB_METHODS:
             errors[m].append(transform_errors(solve_axxb(A, B, method=m, refine=False), X))
         errors["refined"].append(transform_errors(solve_axxb(A, B), X))
@@ -200,11 +200,22 @@ def test_refinement_never_worse_than_its_start_on_average():
             errors[m].append(transform_errors(
                 solve_axyb(C, base2gripper, method=m, refine=False)[1], Y_true))
         errors["refined_axyb"].append(transform_errors(solve_axyb(C, base2gripper)[1], Y_true))
-    mean = {k: np.mean(np.array(v), axis=0) for k, v in errors.items()}
+    def not_worse(refined, start):
+        # paired over the trials: the mean increase of the error must not exceed two standard
+        # errors of the mean difference (Monte Carlo noise), for rotation and translation
+        d = np.array(errors[refined]) - np.array(errors[start])
+        bound = 2.0 * d.std(axis=0, ddof=1) / np.sqrt(d.shape[0])
+        return np.all(d.mean(axis=0) <= bound), d.mean(axis=0), bound
+
     for m in AXXB_METHODS:
-        assert np.all(mean["refined"] <= mean[m]), (m, mean["refined"], mean[m])
+        ok, mean_diff, bound = not_worse("refined", m)
+        assert ok, (m, mean_diff, bound)
     for m in AXYB_METHODS:
-        assert np.all(mean["refined_axyb"] <= mean[m]), (m, mean["refined_axyb"], mean[m])
+        ok, mean_diff, bound = not_worse("refined_axyb", m)
+        assert ok, (m, mean_diff, bound)
+    # and on average the refinement is strictly better than the average closed form
+    classical = np.mean([np.mean(errors[m], axis=0) for m in AXXB_METHODS], axis=0)
+    assert np.all(np.mean(errors["refined"], axis=0) < classical)
 
 
 def test_refined_result_is_independent_of_the_closed_form_start():
@@ -233,22 +244,38 @@ def test_axyb_covariance_is_consistent_with_the_errors():
     assert 12 * 0.65 < np.mean(nees) < 12 * 1.35
 
 
-def test_given_sigma_sets_the_weighting_and_chi2():
+def test_given_noise_model_sets_the_weighting_and_chi2():
     rng = np.random.default_rng(43)
     sr, st = 0.2, 0.2
     _, _, G, C = eye_in_hand_cell(rng, n=20, sigma_rot_deg=sr, sigma_trans_mm=st)
     A, B = handeye_motions(G, C)
-    _, info_est = solve_axxb(A, B, return_info=True)
-    X, info = solve_axxb(A, B, return_info=True,
-                         sigma=(info_est["sigma_rotation_deg"], info_est["sigma_translation_mm"]))
-    # the same noise model as the estimated one: same optimum, χ²_red ≈ 1
-    assert transform_errors(X, solve_axxb(A, B))[0] < 1e-6
-    assert 0.7 < info["chi2_reduced"] < 1.3
-    # a noise model 10× too small in rotation shows up as a large χ²_red
+    X_est, info_est = solve_axxb(A, B, return_info=True)
+    t = info_est["noise_translation_mm"]
+    model = ((info_est["noise_rotation_deg_A"], t), (info_est["noise_rotation_deg_B"], t))
+    X, info = solve_axxb(A, B, return_info=True, sigma=model)
+    # the same noise model as the estimated one: the same optimum, χ²_red ≈ 1
+    rot, trans = transform_errors(X, X_est)
+    assert rot < 1e-6 and trans < 1e-4
+    assert 0.8 < info["chi2_reduced"] < 1.25
+    # a noise model 10× too small shows up as a large χ²_red
     _, info_bad = solve_axxb(A, B, return_info=True,
-                             sigma=(info_est["sigma_rotation_deg"] / 10,
-                                    info_est["sigma_translation_mm"]))
-    assert info_bad["chi2_reduced"] > 5
+                             sigma=(model[0][0] / 10, model[0][1] / 10))
+    assert info_bad["chi2_reduced"] > 20
+
+
+def test_noise_side_matching_the_data_beats_the_other_on_average():
+    # A = world2cam measured (noise on the left), B = base2gripper = inverse of a noisy
+    # controller pose (noise on the right): the matching model should be more accurate
+    rng = np.random.default_rng(44)
+    errors = {("left", "right"): [], ("right", "left"): []}
+    for _ in range(12):
+        cam2gripper, _, G, C = eye_in_hand_cell(rng, sigma_rot_deg=0.2, sigma_trans_mm=0.2)
+        for side in errors:
+            Y = solve_axyb(C, invert_transform(G), noise_side=side)[1]
+            errors[side].append(transform_errors(Y, invert_transform(cam2gripper)))
+    good = np.mean(errors[("left", "right")], axis=0)
+    bad = np.mean(errors[("right", "left")], axis=0)
+    assert np.all(good < bad), (good, bad)
 
 
 # --------------------------------------------------------------------------------------------
@@ -399,6 +426,8 @@ def test_invalid_inputs_raise_input_error():
         solve_axxb(A, B, weights=-np.ones(len(A)))
     with pytest.raises(InputError, match="sigma"):
         solve_axxb(A, B, sigma=(0.1,))
+    with pytest.raises(InputError, match="noise_side"):
+        solve_axxb(A, B, noise_side=("left", "up"))
     bad_row = A.copy()
     bad_row[0, 3, 0] = 1.0
     with pytest.raises(InputError, match="last row"):
@@ -485,8 +514,9 @@ def test_info_reports_residuals_covariance_and_inliers():
     assert info["covariance"].shape == (6, 6)
     np.testing.assert_allclose(info["covariance"], info["covariance"].T)
     assert np.all(np.linalg.eigvalsh(info["covariance"]) > 0)
-    # a relative motion combines 4 noisy poses: residual ≈ 2σ per axis for rotation
-    assert 0.5 * 2 * sr < info["sigma_rotation_deg"] < 2.0 * 2 * sr
+    # a relative motion combines 4 noisy poses: rotation residual ≈ 2σ per axis
+    total = np.hypot(info["noise_rotation_deg_A"], info["noise_rotation_deg_B"])
+    assert 0.5 * 2 * sr < total < 2.0 * 2 * sr
     assert info["std_X"]["rotation_deg"] > 0
     _, _, info_y = solve_axyb(C, invert_transform(G), return_info=True)
     assert info_y["covariance"].shape == (12, 12)

@@ -51,6 +51,7 @@ from ..errors import DegenerateError, InputError
 from ..geometry.transforms import (
     exp_pose,
     invert_transform,
+    log_pose,
     matrix_from_quaternion,
     orthonormalize,
     pose_std,
@@ -135,15 +136,6 @@ def _check_weights(weights, n: int) -> np.ndarray:
     if np.count_nonzero(w) == 0:
         raise InputError("weights are all zero; at least some motions must count.")
     return w
-
-
-def _check_sigma(sigma):
-    if sigma is None:
-        return None
-    s = np.asarray(sigma, dtype=np.float64).reshape(-1)
-    if s.size != 2 or not np.all(np.isfinite(s)) or np.any(s <= 0):
-        raise InputError("sigma must be (rotation_deg, translation_mm), two positive numbers.")
-    return float(np.radians(s[0])), float(s[1])
 
 
 def _split(T: np.ndarray):
@@ -514,34 +506,146 @@ def _axyb_jacobian(A, B, X, Y, rot):
 
 
 # --------------------------------------------------------------------------------------------
-# weighted nonlinear least squares on SE(3)
-def _estimate_sigma(rot, trans, w, n_params_per_channel):
-    """Per-component residual noise (rad, mm) from weighted residuals, dof-corrected."""
-    used = w > 0
-    dof = max(3 * int(np.count_nonzero(used)) - n_params_per_channel, 1)
-    s_r = np.sqrt(np.sum(w[used] * np.sum(rot[used] ** 2, 1)) / (dof * np.mean(w[used])))
-    s_t = np.sqrt(np.sum(w[used] * np.sum(trans[used] ** 2, 1)) / (dof * np.mean(w[used])))
-    return max(s_r, _SIGMA_ROT_FLOOR), max(s_t, _SIGMA_TRANS_FLOOR)
+# weighted nonlinear least squares on SE(3) with an errors-in-variables noise model
+#
+# Noise model: every A_i and every B_i is the true transform perturbed on the left by an
+# isotropic 6-vector [ω (rad), v (mm)], per-axis variances a = σ_Ar², c_A = σ_At² for A and
+# b = σ_Br², c_B = σ_Bt² for B. To first order the residual r_i = [rot; trans] then has
+#   Cov_rr = (a + b) I,   Cov_rt = a [p]x + b [q]x,
+#   Cov_tt = a [p]x [p]xᵀ + b [q]x [q]xᵀ + (c_A + c_B) I,
+# with p = t(A_i X) (the lever arm of A's rotation noise) and q = R_Y t_B (R_X t_B for AX=XB),
+# the lever arm of B's. Only c = c_A + c_B is identifiable; (a, b, c) are estimated by
+# maximum likelihood from the residuals unless given, alternating with the pose update.
+def _check_sigma(sigma):
+    """(a, b, c) variance components from the user's pose-noise model, or None."""
+    if sigma is None:
+        return None
+    s = np.asarray(sigma, dtype=np.float64)
+    if s.shape == (2,):
+        s = np.vstack([s, s])
+    if s.shape != (2, 2) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise InputError("sigma must be (rotation_deg, translation_mm) for both A and B, or "
+                         "((rotation_deg_A, translation_mm_A), (rotation_deg_B, "
+                         "translation_mm_B)), all positive.")
+    ra, rb = np.radians(s[:, 0])
+    return np.array([ra ** 2, rb ** 2, s[0, 1] ** 2 + s[1, 1] ** 2])
 
 
-def _lm(residual_fn, jacobian_fn, state, apply_fn, w, sigma, max_iter=60):
+def _lever_arms(kind, A, B, state, noise_side):
+    """Lever arms of A's and B's rotation noise in the translation residual, each (N, 3).
+
+    ``p = R_A t_X + t_A`` for noise on the left of A (``A_meas = exp(δ) A``), ``R_A t_X``
+    on the right (``A_meas = A exp(δ)``); ``q = R t_B`` (R = R_X for AX=XB, R_Y for AX=YB) on
+    the left of B, 0 on the right.
+    """
+    RA, tA = _split(A)
+    _, tB = _split(B)
+    X = state[0]
+    R2 = X[:3, :3] if kind == "axxb" else state[1][:3, :3]
+    p = RA @ X[:3, 3] + (tA if noise_side[0] == "left" else 0.0)
+    q = tB @ R2.T if noise_side[1] == "left" else np.zeros_like(tB)
+    return p, q
+
+
+def _check_noise_side(noise_side):
+    ok = (isinstance(noise_side, (tuple, list)) and len(noise_side) == 2
+          and all(side in ("left", "right") for side in noise_side))
+    if not ok:
+        raise InputError(f"noise_side {noise_side!r} is not valid, expected a pair of 'left' / "
+                         "'right' for A and B, e.g. ('left', 'right').")
+    return tuple(noise_side)
+
+
+def _residual_cov(P, Q, comps):
+    """(N, 6, 6) residual covariance from the skew matrices of the lever arms (N, 3, 3)."""
+    a, b, c = comps
+    n = P.shape[0]
+    cov = np.zeros((n, 6, 6))
+    cov[:, :3, :3] = (a + b) * np.eye(3)
+    cross = a * P + b * Q
+    cov[:, :3, 3:] = cross
+    cov[:, 3:, :3] = np.swapaxes(cross, 1, 2)
+    cov[:, 3:, 3:] = (a * P @ np.swapaxes(P, 1, 2) + b * Q @ np.swapaxes(Q, 1, 2)
+                      + c * np.eye(3))
+    return cov
+
+
+_COMP_FLOORS = np.array([_SIGMA_ROT_FLOOR ** 2, _SIGMA_ROT_FLOOR ** 2, _SIGMA_TRANS_FLOOR ** 2])
+
+
+def _component_matrices(P, Q):
+    """The (N, 6, 6) matrices M_a, M_b, M_c with Cov = a M_a + b M_b + c M_c."""
+    return (_residual_cov(P, Q, (1.0, 0.0, 0.0)), _residual_cov(P, Q, (0.0, 1.0, 0.0)),
+            _residual_cov(P, Q, (0.0, 0.0, 1.0)))
+
+
+def _update_components(r, J, P, Q, w, comps, tol=1e-10, max_sweeps=500):
+    """Variance components (a, b, c) by Förstner's iterative estimation (REML-type).
+
+    With ``Cov = Σ θ_k M_k``, whitening ``L`` (``Lᵀ L = Cov⁻¹``), ``M̃_k = L M_k Lᵀ``,
+    whitened residuals ``r̃`` and Jacobian ``J̃``, the update is
+    ``θ_k ← θ_k · r̃ᵀ M̃_k r̃ / (tr M̃_k − tr(N⁻¹ J̃ᵀ M̃_k J̃))`` with ``N = J̃ᵀ J̃``: the
+    denominator is the redundancy of component k, so the estimate is unbiased although the
+    parameters absorb translation and rotation residuals unequally. The linear covariance
+    model keeps every update positive; swept to a fixed point.
+
+    ``r`` (N, 6) residuals, ``J`` (N, 6, P) their unwhitened Jacobian.
+    """
+    mats = _component_matrices(P, Q)
+    comps = np.array(comps, dtype=np.float64)
+    for _ in range(max_sweeps):
+        cov = sum(c * M for c, M in zip(comps, mats)) / w[:, None, None]
+        L = np.linalg.inv(np.linalg.cholesky(cov))
+        rw = np.einsum("nij,nj->ni", L, r)
+        Jw = L @ J
+        Jf = Jw.reshape(-1, J.shape[-1])
+        Ninv = np.linalg.pinv(Jf.T @ Jf)
+        new = np.empty(3)
+        JwT = np.swapaxes(Jw, 1, 2)
+        for k, M in enumerate(mats):
+            Mw = L @ (M / w[:, None, None]) @ np.swapaxes(L, 1, 2)
+            num = float(np.sum(rw * (Mw @ rw[..., None])[..., 0]))
+            absorbed = float(np.sum(Ninv * (JwT @ Mw @ Jw).sum(axis=0)))
+            den = np.trace(Mw, axis1=1, axis2=2).sum() - absorbed
+            new[k] = comps[k] * num / max(den, 1e-12 * abs(num) + 1e-300)
+        new = np.maximum(new, _COMP_FLOORS)
+        done = np.all(np.abs(np.log(new / comps)) < tol)
+        comps = new
+        if done:
+            break
+    return comps
+
+
+def _initial_components(rot, trans, w, P, Q):
+    """Moment estimate of (a, b, c) to start the ML search: rotation noise split evenly."""
+    wm = w / np.mean(w)
+    s_r2 = max(np.sum(wm * np.sum(rot ** 2, 1)) / (3 * rot.shape[0]), _SIGMA_ROT_FLOOR ** 2)
+    s_t2 = max(np.sum(wm * np.sum(trans ** 2, 1)) / (3 * trans.shape[0]),
+               _SIGMA_TRANS_FLOOR ** 2)
+    lever2 = np.mean(np.sum(P ** 2, axis=(1, 2)) + np.sum(Q ** 2, axis=(1, 2))) / 6.0
+    return np.array([s_r2 / 2, s_r2 / 2, max(s_t2 - s_r2 / 2 * lever2, 0.1 * s_t2)])
+
+
+def _whitening(cov, w):
+    """Per-item whitening matrices ``W_i`` with ``W_i Cov_i W_iᵀ = I / w_i``."""
+    L = np.linalg.cholesky(cov)
+    return np.linalg.inv(L) * np.sqrt(w)[:, None, None]
+
+
+def _lm(residual_fn, jacobian_fn, state, apply_fn, white, max_iter=60):
     """Levenberg–Marquardt with relinearisation at the current estimate (exact Jacobian at 0).
 
     ``residual_fn(state) -> (rot (N,3), trans (N,3))``; ``jacobian_fn(state, rot) -> (N,6,P)``;
-    ``apply_fn(state, delta) -> state``. Returns the state, final whitened residual vector,
-    whitened Jacobian and the iteration count.
+    ``apply_fn(state, delta) -> state``; ``white`` (N, 6, 6) whitens each residual. Returns
+    the state, final whitened residual vector, whitened Jacobian and the iteration count.
     """
-    sr, st = sigma
-    scale = np.sqrt(w)[:, None]
-    row_scale = np.concatenate([np.full(3, 1.0 / sr), np.full(3, 1.0 / st)])
-
     def whitened(s):
         rot, trans = residual_fn(s)
-        r = np.concatenate([rot, trans], axis=1) * row_scale * scale
+        r = np.einsum("nij,nj->ni", white, np.concatenate([rot, trans], axis=1))
         return rot, r.reshape(-1)
 
     def jacobian(s, rot):
-        J = jacobian_fn(s, rot) * row_scale[None, :, None] * scale[:, :, None]
+        J = white @ jacobian_fn(s, rot)
         return J.reshape(-1, J.shape[-1])
 
     rot, r = whitened(state)
@@ -582,7 +686,13 @@ def _covariance(J):
     return (Vt.T * inv) @ Vt
 
 
-def _refine(kind, A, B, state, w, sigma_user):
+def _state_change(new, old):
+    """Largest rotation (rad) and translation (mm) change between two states."""
+    d = np.array([log_pose(n, o) for n, o in zip(new, old)])
+    return np.abs(d[:, :3]).max(), np.abs(d[:, 3:]).max()
+
+
+def _refine(kind, A, B, state, w, comps_user, noise_side):
     """Refine ``state`` (tuple of transforms) for AX=XB (``kind='axxb'``) or AX=YB."""
     used = w > 0
     Au, Bu, wu = A[used], B[used], w[used]
@@ -595,7 +705,6 @@ def _refine(kind, A, B, state, w, sigma_user):
 
         def apply(s, d):
             return (exp_pose(d[:6]) @ s[0],)
-        p_channel = 3
     else:
         def res_u(s):
             return axyb_residuals(Au, Bu, s[0], s[1])
@@ -605,32 +714,48 @@ def _refine(kind, A, B, state, w, sigma_user):
 
         def apply(s, d):
             return (exp_pose(d[:6]) @ s[0], exp_pose(d[6:]) @ s[1])
-        p_channel = 6
+    n_params = 6 * len(state)
 
-    iterations = 0
-    if sigma_user is not None:
-        sigma = sigma_user
-        state, r, J, iterations = _lm(res_u, jac_u, state, apply, wu, sigma)
+    def skews(s):
+        p, q = _lever_arms(kind, Au, Bu, s, noise_side)
+        return _skew_stack(p), _skew_stack(q)
+
+    def stacked(s):
+        return np.concatenate(res_u(s), axis=1)
+
+    P, Q = skews(state)
+    if comps_user is not None:
+        comps = comps_user
     else:
-        # variance-component estimation: weight each channel by its own residual noise, then
-        # re-estimate the noise at the refined solution and refine again until it settles
-        # (a fixed point: the result does not depend on the closed form it started from)
-        sigma = _estimate_sigma(*res_u(state), wu, p_channel)
-        for _ in range(30):
-            state, r, J, it = _lm(res_u, jac_u, state, apply, wu, sigma)
-            iterations += it
-            new_sigma = _estimate_sigma(*res_u(state), wu, p_channel)
-            settled = (abs(np.log(new_sigma[0] / sigma[0])) < 1e-9
-                       and abs(np.log(new_sigma[1] / sigma[1])) < 1e-9)
-            sigma = new_sigma
-            if settled:
-                break
-        state, r, J, it = _lm(res_u, jac_u, state, apply, wu, sigma)
+        comps = _initial_components(*res_u(state), wu, P, Q)
+        comps = _update_components(stacked(state), jac_u(state, res_u(state)[0]), P, Q, wu,
+                                   comps)
+    # iteratively reweighted: the weights depend on X (lever arms) and on the estimated noise;
+    # alternate pose updates at fixed weights with weight updates until both settle (a fixed
+    # point: the result does not depend on the closed form it started from)
+    iterations = 0
+    for _ in range(40):
+        white = _whitening(_residual_cov(P, Q, comps), wu)
+        new_state, r, J, it = _lm(res_u, jac_u, state, apply, white)
         iterations += it
-    dof = max(r.size - J.shape[1], 1)
+        d_rot, d_trans = _state_change(new_state, state)
+        state = new_state
+        P, Q = skews(state)
+        new_comps = comps
+        if comps_user is None:
+            new_comps = _update_components(stacked(state), jac_u(state, res_u(state)[0]), P, Q,
+                                           wu, comps)
+        settled = (d_rot < 1e-12 and d_trans < 1e-9
+                   and np.all(np.abs(np.log(new_comps / comps)) < 1e-6))
+        comps = new_comps
+        if settled:
+            break
+    white = _whitening(_residual_cov(P, Q, comps), wu)
+    _, r = None, (np.einsum("nij,nj->ni", white, stacked(state))).reshape(-1)
+    J = (white @ jac_u(state, res_u(state)[0])).reshape(-1, n_params)
+    dof = max(r.size - n_params, 1)
     chi2_red = float(r @ r / dof)
-    cov = _covariance(J)
-    return state, {"sigma": sigma, "covariance": cov, "chi2_reduced": chi2_red,
+    return state, {"components": comps, "covariance": _covariance(J), "chi2_reduced": chi2_red,
                    "iterations": iterations}
 
 
@@ -770,7 +895,7 @@ def _inliers(kind, A, B, state, w, m):
     return used & (d2 < _INLIER_CHI2)
 
 
-def _robust_fit(kind, A, B, w, method, rng, n_hyp, refine, sigma):
+def _robust_fit(kind, A, B, w, method, rng, n_hyp, refine, sigma, noise_side):
     """Consensus, then refit on inliers and re-classify until the inlier set is stable."""
     m = 2 if kind == "axxb" else 3
     state = _consensus(kind, A, B, w, rng, n_hyp)
@@ -786,7 +911,7 @@ def _robust_fit(kind, A, B, w, method, rng, n_hyp, refine, sigma):
         else:
             state = _closed_form_axyb(A[used], B[used], wi[used], method)
         if refine:
-            state, info = _refine(kind, A, B, state, wi, sigma)
+            state, info = _refine(kind, A, B, state, wi, sigma, noise_side)
         new_inl = _inliers(kind, A, B, state, w, m)
         if np.array_equal(new_inl, inl):
             break
@@ -817,8 +942,11 @@ def _summary(kind, A, B, state, w, inliers, method_label, refine_info):
         cov = refine_info["covariance"]
         info.update({
             "covariance": cov,
-            "sigma_rotation_deg": float(np.degrees(refine_info["sigma"][0])),
-            "sigma_translation_mm": float(refine_info["sigma"][1]),
+            # the pose-noise model used: per-axis 1σ of A's and B's left perturbations (the
+            # translation noise is split evenly: only the sum of the variances is identifiable)
+            "noise_rotation_deg_A": float(np.degrees(np.sqrt(refine_info["components"][0]))),
+            "noise_rotation_deg_B": float(np.degrees(np.sqrt(refine_info["components"][1]))),
+            "noise_translation_mm": float(np.sqrt(refine_info["components"][2] / 2.0)),
             "chi2_reduced": refine_info["chi2_reduced"],
             "iterations": refine_info["iterations"],
         })
@@ -830,7 +958,8 @@ def _summary(kind, A, B, state, w, inliers, method_label, refine_info):
 
 def solve_axxb(A, B, method: str = "park", robust: bool = False, refine: bool = True,
                weights=None, return_info: bool = False, sigma=None,
-               rng: np.random.Generator | None = None, robust_hypotheses: int = 300):
+               noise_side=("left", "right"), rng: np.random.Generator | None = None,
+               robust_hypotheses: int = 300):
     """Solve ``A_i X = X B_i`` for the rigid transform ``X`` from relative motions.
 
     Parameters
@@ -849,9 +978,12 @@ def solve_axxb(A, B, method: str = "park", robust: bool = False, refine: bool = 
         whitened residual with the scale taken from the median (LMedS), then refit on the
         inliers and re-classify until the inlier set is stable.
     refine : bool
-        Refine by weighted nonlinear least squares over SE(3) (left perturbation, analytic
+        Refine by nonlinear least squares over SE(3) (left perturbation of X, analytic
         Jacobian) of the residuals ``log(R_A R_X R_B^T R_X^T)`` (rad) and
-        ``R_A t_X + t_A - R_X t_B - t_X`` (mm), each divided by its noise ``sigma``.
+        ``R_A t_X + t_A - R_X t_B - t_X`` (mm), each motion's 6-vector whitened by its full
+        covariance propagated from the pose-noise model (``sigma``, ``noise_side``): rotation
+        noise reaches the translation residual through lever arms, so the weighting is
+        errors-in-variables, not a fixed rotation/translation ratio.
     weights : ndarray, shape (N,), optional
         Non-negative relative weight of each motion (inverse relative variance).
     return_info : bool
@@ -859,12 +991,21 @@ def solve_axxb(A, B, method: str = "park", robust: bool = False, refine: bool = 
         ``residual_rotation_deg``/``residual_translation_mm`` (N,), ``residual_rms_deg``,
         ``residual_rms_mm`` (inliers), and after refinement ``covariance`` (6, 6) of X's left
         perturbation ``[rad, mm]``, ``std_X`` (:func:`~flangecal.geometry.transforms.pose_std`),
-        ``sigma_rotation_deg``, ``sigma_translation_mm``, ``chi2_reduced``.
-    sigma : (float, float), optional
-        Noise model of the residual: 1σ per axis of the rotation residual (deg) and of the
-        translation residual (mm); ``sigma[1] / radians(sigma[0])`` is the characteristic
-        length (mm per rad) that trades rotation against translation. ``None`` estimates both
-        from the residuals (variance-component estimation, iterated to convergence).
+        the noise model used (``noise_rotation_deg_A``, ``noise_rotation_deg_B``,
+        ``noise_translation_mm`` per axis, the translation variance split evenly between A
+        and B because only their sum is identifiable) and ``chi2_reduced``.
+    sigma : (float, float) or ((float, float), (float, float)), optional
+        Pose-noise model: per-axis 1σ of the rotation (deg) and translation (mm) perturbation
+        of every ``A_i`` and ``B_i`` (one pair for both, or one pair each). ``None`` estimates
+        the rotation variances of A and B and the summed translation variance by maximum
+        likelihood (variance components, alternated with the pose update to a fixed point, so
+        the result does not depend on the closed form it started from).
+    noise_side : (str, str)
+        Where the noise enters A and B: ``"left"`` for ``A_meas = exp(δ) @ A`` (noise in the
+        destination frame, e.g. a ``target2cam`` measured by the camera), ``"right"`` for
+        ``A_meas = A @ exp(δ)`` (noise in the source frame, e.g. the inverse of a controller
+        pose). The default ``("left", "right")`` fits the motions of :func:`handeye_motions`
+        best in simulation; it only moves the lever arms of the rotation noise.
     rng : numpy.random.Generator, optional
         Source of the random minimal subsets when ``robust`` and there are more than
         ``robust_hypotheses`` pairs; ``None`` uses ``np.random.default_rng(0)`` (reproducible).
@@ -911,20 +1052,21 @@ def solve_axxb(A, B, method: str = "park", robust: bool = False, refine: bool = 
                          f"{', '.join(AXXB_METHODS)}.")
     w = _check_weights(weights, A.shape[0])
     sig = _check_sigma(sigma)
+    side = _check_noise_side(noise_side)
     _check_axxb_motion(A, w)
     label = method
     refine_info = {}
     if robust:
         rng = np.random.default_rng(0) if rng is None else rng
         (X,), inliers, refine_info = _robust_fit("axxb", A, B, w, method, rng,
-                                                 int(robust_hypotheses), refine, sig)
+                                                 int(robust_hypotheses), refine, sig, side)
         label += " robust"
     else:
         used = w > 0
         X = _closed_form_axxb(A[used], B[used], w[used], method)
         inliers = used
         if refine:
-            (X,), refine_info = _refine("axxb", A, B, (X,), w, sig)
+            (X,), refine_info = _refine("axxb", A, B, (X,), w, sig, side)
     if refine:
         label += "+refine"
     if not return_info:
@@ -934,7 +1076,8 @@ def solve_axxb(A, B, method: str = "park", robust: bool = False, refine: bool = 
 
 def solve_axyb(A, B, method: str = "shah", robust: bool = False, refine: bool = True,
                weights=None, return_info: bool = False, sigma=None,
-               rng: np.random.Generator | None = None, robust_hypotheses: int = 300):
+               noise_side=("left", "right"), rng: np.random.Generator | None = None,
+               robust_hypotheses: int = 300):
     """Solve ``A_i X = Y B_i`` for the rigid transforms ``X`` and ``Y`` from absolute poses.
 
     Parameters
@@ -951,6 +1094,11 @@ def solve_axyb(A, B, method: str = "shah", robust: bool = False, refine: bool = 
     robust, refine, weights, sigma, rng, robust_hypotheses
         As in :func:`solve_axxb`; the minimal subsets here are 3 poses (Shah), the residuals
         ``log(R_A R_X R_B^T R_Y^T)`` (rad) and ``R_A t_X + t_A - R_Y t_B - t_Y`` (mm).
+    noise_side : (str, str)
+        As in :func:`solve_axxb`. The default ``("left", "right")`` is the OpenCV form's
+        physics: ``world2cam`` is measured (noise in the camera frame), ``base2gripper`` is the
+        inverse of a controller reading (noise in the base frame). For
+        :func:`dual_robot_poses` use ``("right", "left")``.
     return_info : bool
         Also return the dictionary described in :func:`solve_axxb`; ``covariance`` is (12, 12)
         over ``[δX (rad, mm), δY (rad, mm)]`` and there are ``std_X`` and ``std_Y``.
@@ -989,20 +1137,21 @@ def solve_axyb(A, B, method: str = "shah", robust: bool = False, refine: bool = 
                          f"{', '.join(AXYB_METHODS)}.")
     w = _check_weights(weights, A.shape[0])
     sig = _check_sigma(sigma)
+    side = _check_noise_side(noise_side)
     _check_axyb_motion(A, w)
     label = method
     refine_info = {}
     if robust:
         rng = np.random.default_rng(0) if rng is None else rng
         (X, Y), inliers, refine_info = _robust_fit("axyb", A, B, w, method, rng,
-                                                   int(robust_hypotheses), refine, sig)
+                                                   int(robust_hypotheses), refine, sig, side)
         label += " robust"
     else:
         used = w > 0
         X, Y = _closed_form_axyb(A[used], B[used], w[used], method)
         inliers = used
         if refine:
-            (X, Y), refine_info = _refine("axyb", A, B, (X, Y), w, sig)
+            (X, Y), refine_info = _refine("axyb", A, B, (X, Y), w, sig, side)
     if refine:
         label += "+refine"
     if not return_info:
