@@ -31,7 +31,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..errors import DegenerateError, DetectionError, InputError
-from ..geometry.transforms import invert_transform, pose_std, rotvec_from_matrix
+from ..geometry.transforms import invert_transform, log_pose, pose_std, rotvec_from_matrix
 from .closure import PaperFusion, paper_fusion
 from .joint import JointResult, adjoint, joint_estimate
 from .session import Session, Shot, read_session
@@ -209,6 +209,9 @@ def _paper_covariance(fusion: PaperFusion, poses, T, V, Y, Y_cov, session: Sessi
     link is common; the vision reading is common to shots taken from one vision pose.
     """
     k = fusion.weights / fusion.weights.sum()
+    c6s = [getattr(p, "cov6", None) for p in poses]
+    if any(c is None or not np.all(np.isfinite(c)) for c in c6s):
+        return _empirical_paper_covariance(fusion, V, Y_cov)
     sig_t = np.diag(session.robots["target"].noise.sigma6() ** 2)
     sig_v = np.diag(session.robots["vision"].noise.sigma6() ** 2)
     cov = np.zeros((6, 6))
@@ -220,8 +223,7 @@ def _paper_covariance(fusion: PaperFusion, poses, T, V, Y, Y_cov, session: Sessi
         a_f = adjoint(Xi)
         a_t = adjoint(Vi_inv @ Y)
         a_v = adjoint(Vi_inv)
-        c6 = np.asarray(p.cov6, dtype=np.float64) if getattr(p, "cov6", None) is not None \
-            else np.zeros((6, 6))
+        c6 = np.asarray(p.cov6, dtype=np.float64)
         cov += k[i] ** 2 * (a_f @ c6 @ a_f.T + a_t @ sig_t @ a_t.T)
         common_Y += k[i] * a_v
         key = np.round(V[i], 9).tobytes()
@@ -230,6 +232,29 @@ def _paper_covariance(fusion: PaperFusion, poses, T, V, Y, Y_cov, session: Sessi
         cov += common_Y @ Y_cov @ common_Y.T
     for G in v_groups.values():
         cov += G @ sig_v @ G.T
+    return 0.5 * (cov + cov.T)
+
+
+def _empirical_paper_covariance(fusion: PaperFusion, V, Y_cov) -> np.ndarray:
+    """Covariance of the fused eq. (1) from the scatter of the per-shot values (used when the
+    single-image poses carry no covariance, as the paper's closed-form poses do not).
+
+    The weighted mean of N values with weights ``w`` (Σw = 1) and a common unknown scatter ``S``
+    (estimated from the weighted spread, ``S = Σ w_i e_i e_iᵀ / (1 − Σ w_i²)``) has covariance
+    ``Σ w_i² · S``; the base link's covariance, common to all shots and invisible in the scatter,
+    is added through ``Ad(inv(V))``. NaN with a single shot.
+    """
+    n = len(fusion.per_shot)
+    if n < 2:
+        return np.full((6, 6), np.nan)
+    w = fusion.weights / fusion.weights.sum()
+    E = np.stack([log_pose(Xi, fusion.cam2vflange) for Xi in fusion.per_shot])
+    s2 = float(np.sum(w ** 2))
+    S = (E * w[:, None]).T @ E / max(1.0 - s2, 1e-12)
+    cov = s2 * S
+    if Y_cov is not None:
+        A = sum(wi * adjoint(invert_transform(Vi)) for wi, Vi in zip(w, V))
+        cov = cov + A @ np.asarray(Y_cov) @ A.T
     return 0.5 * (cov + cov.T)
 
 
@@ -307,20 +332,32 @@ def calibrate(session: Session | str | Path, method: str = "ml",
             from .handeye import dual_robot_poses, solve_axyb
 
             A, B = dual_robot_poses(V, T, F)
-            Yh, Xh, info = solve_axyb(A, B, method="shah", refine=False, return_info=True)
-            X, Y = Xh, Yh
+            # HANDEYE's form: A_i X = Y B_i with X = tbase2vbase, Y = cam2vflange.
+            Y, X = solve_axyb(A, B, method="shah", refine=False)
             closed = {"cam2vflange": X, "tbase2vbase": Y}
-            cov12 = np.asarray(info.get("covariance", np.zeros((12, 12))))
+            # Shah's closed form has no covariance of its own: take the one of the pose-space
+            # least-squares solution next to it (same data, linearised).
+            info = solve_axyb(A, B, method="shah", refine=True, return_info=True)[2]
+            cov12 = np.asarray(info.get("covariance", np.full((12, 12), np.nan)))
             cov_Y, cov_X = cov12[:6, :6], cov12[6:, 6:]
-            uncertainty = "closed-form A X = Y B (Shah); covariance from its residuals"
+            uncertainty = ("closed-form A X = Y B (Shah) from the paper's poses; covariance of "
+                           "the pose-space least-squares A X = Y B solution (linearised)")
         else:
             cov_X = _paper_covariance(fusion, [poses[i] for i in cal], T, V, Y, Y_cov, session)
             cov_Y = np.zeros((6, 6)) if Y_cov is None else np.asarray(Y_cov)
             if Y_cov is not None:
                 no_y = _paper_covariance(fusion, [poses[i] for i in cal], T, V, Y, None, session)
                 cov_X_base = cov_X - no_y
-            uncertainty = ("linearised propagation of the single-image covariances, the reading "
-                           "noise and the base link's covariance through eq. (1) and the fusion")
+            if np.all(np.isfinite(cov_X)) and all(
+                    getattr(poses[i], "cov6", None) is not None
+                    and np.all(np.isfinite(poses[i].cov6)) for i in cal):
+                uncertainty = ("linearised propagation of the single-image covariances, the "
+                               "reading noise and the base link's covariance through eq. (1) "
+                               "and the fusion")
+            else:
+                uncertainty = ("scatter of the per-shot eq. (1) values around the fused value "
+                               "(the paper's poses carry no covariance), plus the base link's "
+                               "covariance")
     else:
         base_mode = {"estimate": "free", "tracker": "prior",
                      "matrix": "prior" if Y_cov is not None else "fixed"}[mode]

@@ -106,8 +106,9 @@ def run(args) -> int:
         sys.stdout.write(summary_text(result, doc))
         if args.out:
             sys.stdout.write(f"written to {args.out}\n")
-    for w in result.warnings:
-        log.warning("flangecal calibrate: warning: %s", w)
+    if args.json:  # the text summary already lists them
+        for w in result.warnings:
+            log.warning("flangecal calibrate: warning: %s", w)
     return 0
 
 

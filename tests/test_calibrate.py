@@ -1,0 +1,196 @@
+"""Orchestration and the ``flangecal calibrate`` command.
+
+Fast tests run the whole chain on a simulated cell's truth with synthetic edge observations
+(an injected pose estimator); one end-to-end test renders a small paper-layout session with the
+project's simulator and runs the command line on it.
+"""
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from flangecal import cli
+from flangecal.calib.calibrate import (RESULT_FORMAT, calibrate, check_tracker_free_motion,
+                                       result_document)
+from flangecal.calib.joint import synthetic_observation
+from flangecal.calib.session import BaseLinkSpec, ReadingNoise, RobotSpec, Session, Shot
+from flangecal.errors import DegenerateError
+from flangecal.geometry.transforms import (exp_pose, log_pose, matrix_from_rotvec,
+                                           transform_errors, transform_from)
+from flangecal.sim.cell import simulate_cell
+from flangecal.vision.refine import refine_flange_pose
+
+START_COV = np.diag([math.radians(0.1) ** 2] * 3 + [0.5 ** 2] * 3)
+
+
+@dataclass
+class FakePose:
+    flange2cam: np.ndarray
+    cov6: np.ndarray
+    observation: object
+    edge_offset_px: float
+    rms_px: float
+    missing_holes: tuple = field(default_factory=tuple)
+
+
+def _in_memory(preset, seed, tmp_path, base_link):
+    rng = np.random.default_rng(seed)
+    cell = simulate_cell(rng, preset, render=False)
+    poses, shots = {}, []
+    for s in cell.shots:
+        obs = synthetic_observation(cell.camera, cell.flange, s.tflange2cam, rng, 0.1, 0.25,
+                                    points_per_px=0.8, image=s.name)
+        # the single-image fit of the same edges (the project's refinement), from a start
+        # ~0.1°/0.5 mm off: the closed form and the paper's chain see exactly these poses
+        start = exp_pose(rng.multivariate_normal(np.zeros(6), START_COV)) @ s.tflange2cam
+        fit = refine_flange_pose(obs, start)
+        poses[s.name] = FakePose(fit.flange2cam, fit.cov6, fit.observation, fit.edge_offset_px,
+                                 fit.rms_px)
+        shots.append(Shot(s.name, tmp_path / s.name, s.role, s.tflange2tbase_reading,
+                          s.vflange2vbase_reading))
+    robots = {"target": RobotSpec(None, ReadingNoise(0.002, 0.015)),
+              "vision": RobotSpec(None, ReadingNoise(0.002, 0.015))}
+    session = Session(tmp_path / "session.yaml", cell.camera, cell.flange, "abb", robots,
+                      tuple(shots), base_link)
+    return cell, session, lambda shot, sess, method: poses[shot.image]
+
+
+def test_tracker_free_chain(tmp_path):
+    cell, session, est = _in_memory("free", 1, tmp_path, BaseLinkSpec("estimate"))
+    res = calibrate(session, "ml", pose_estimator=est)
+    assert res.base_link_mode == "estimate" and res.closed_form is not None
+    rx, tx = transform_errors(res.cam2vflange, cell.cam2vflange)
+    ry, ty = transform_errors(res.tbase2vbase, cell.tbase2vbase)
+    for est_, true_, cov_ in ((res.cam2vflange, cell.cam2vflange, res.cov_cam2vflange),
+                              (res.tbase2vbase, cell.tbase2vbase, res.cov_tbase2vbase)):
+        e = log_pose(true_, est_)
+        assert e @ np.linalg.solve(cov_, e) < 22.5  # 99.9 % of χ²(6)
+    assert rx < 0.05 and tx < 0.4 and ry < 0.05 and ty < 0.6
+    # the joint estimate beats the closed form from the same single-image poses
+    cf_x = transform_errors(res.closed_form["cam2vflange"], cell.cam2vflange)
+    cf_y = transform_errors(res.closed_form["tbase2vbase"], cell.tbase2vbase)
+    assert rx < cf_x[0] and ry < cf_y[0]
+    assert len(res.validation) == 2
+    for v in res.validation:
+        assert v.normal_error_deg < 0.05 and v.position_error_mm < 0.5
+    doc = result_document(res)
+    assert doc["format"] == RESULT_FORMAT and doc["method"] == "ml"
+    assert set(doc["std"]["cam2vflange"]) >= {"rotation_deg", "translation_mm"}
+    assert np.array(doc["cov"]["tbase2vbase"]).shape == (6, 6)
+    assert [s["role"] for s in doc["shots"]].count("validate") == 2
+    assert set(doc["validation"][0]) >= {"image", "normal_error_deg", "rotation_error_deg",
+                                         "position_error_mm"}
+    json.dumps(doc, allow_nan=False)
+    # every shot's RMS under the final model stays near the edge noise (readings as read)
+    assert max(s["rms_px"] for s in doc["shots"]) < 0.6
+
+
+def test_known_matrix_with_prior_paper_and_ml(tmp_path):
+    rng = np.random.default_rng(7)
+    cov = np.diag([math.radians(0.003) ** 2] * 3 + [0.03 ** 2] * 3)
+    cell, session, est = _in_memory("paper", 2, tmp_path, None)
+    Y = exp_pose(rng.multivariate_normal(np.zeros(6), cov)) @ cell.tbase2vbase
+    session = Session(session.path, session.camera, session.flange, "abb", session.robots,
+                      session.shots, BaseLinkSpec("matrix", matrix=Y, cov=cov))
+    ml = calibrate(session, "ml", pose_estimator=est)
+    paper = calibrate(session, "paper", pose_estimator=est)
+    rx_ml, tx_ml = transform_errors(ml.cam2vflange, cell.cam2vflange)
+    rx_p, tx_p = transform_errors(paper.cam2vflange, cell.cam2vflange)
+    assert rx_ml < 0.02 and tx_ml < 0.25
+    assert rx_ml < rx_p
+    assert paper.fusion is not None and paper.fusion.normal_aligned
+    assert np.all(np.isfinite(paper.cov_cam2vflange))
+    # the tracker's share of the hand-eye uncertainty is reported and dominates here
+    share = np.trace(ml.cov_cam2vflange_from_base_link[3:, 3:]) / np.trace(ml.cov_cam2vflange[3:, 3:])
+    assert 0.3 < share <= 1.0
+    w = [s.weight for s in paper.shots if s.role == "calibrate"]
+    assert max(w) <= 1.0 and min(w) > 0.0
+
+
+def test_tracker_free_refuses_missing_motion(tmp_path):
+    V0 = transform_from(matrix_from_rotvec([0, math.pi / 2, 0]), [750.0, 0.0, 1100.0])
+    with pytest.raises(DegenerateError, match="at least 3"):
+        check_tracker_free_motion([V0, V0])
+    still = [exp_pose([0, 0, 0, 10.0 * i, 0, 0]) @ V0 for i in range(6)]
+    with pytest.raises(DegenerateError, match="does not rotate"):
+        check_tracker_free_motion(still)
+    one_axis = [V0 @ transform_from(matrix_from_rotvec([0, 0, 0.2 * i]), [0, 0, 0])
+                for i in range(6)]
+    with pytest.raises(DegenerateError, match="about one axis"):
+        check_tracker_free_motion(one_axis)
+    two_axes = one_axis + [V0 @ transform_from(matrix_from_rotvec([0.2, 0, 0]), [0, 0, 0])]
+    check_tracker_free_motion(two_axes)
+    # through calibrate: the paper cell (vision robot still) cannot be solved tracker-free
+    cell, session, est = _in_memory("paper", 3, tmp_path, BaseLinkSpec("estimate"))
+    with pytest.raises(DegenerateError, match="vision robot"):
+        calibrate(session, "ml", pose_estimator=est)
+
+
+# --------------------------------------------------------------------------------------------
+# end to end: rendered session, the command line
+@pytest.fixture(scope="module")
+def rendered_session(tmp_path_factory):
+    from flangecal.sim.session_writer import write_session
+
+    root = tmp_path_factory.mktemp("paper_session")
+    cell = simulate_cell(np.random.default_rng(5), "paper", seed=5)
+    write_session(cell, root)
+    return root / "session.yaml", cell
+
+
+def _run(capsys, *argv):
+    code = cli.main(list(map(str, argv)))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_cli_end_to_end(rendered_session, tmp_path, capsys):
+    session, cell = rendered_session
+    out_dir = tmp_path / "out"
+    code, out, err = _run(capsys, "calibrate", session, "--json", "--out", out_dir)
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["format"] == RESULT_FORMAT and doc["base_link"] == "tracker"
+    X = np.array(doc["cam2vflange"])
+    rx, tx = transform_errors(X, cell.cam2vflange)
+    ry, ty = transform_errors(np.array(doc["tbase2vbase"]), cell.tbase2vbase)
+    assert rx < 0.05 and tx < 0.3 and ry < 0.01 and ty < 0.2
+    assert all(v["normal_error_deg"] < 0.05 for v in doc["validation"])
+    for name in ("result.json", "result.yaml", "report.html"):
+        assert (out_dir / name).is_file()
+    assert json.loads((out_dir / "result.json").read_text())["cam2vflange"] == doc["cam2vflange"]
+    assert yaml.safe_load((out_dir / "result.yaml").read_text())["format"] == RESULT_FORMAT
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out.")]  # no temp left
+    # the paper's method on the same session, human-readable output
+    code, out, err = _run(capsys, "calibrate", session, "--method", "paper")
+    assert code == 0, err
+    assert "method paper" in out and "validation" in out
+
+
+def test_cli_bad_input_is_one_line_and_writes_nothing(rendered_session, tmp_path, capsys):
+    session, _ = rendered_session
+    code, out, err = _run(capsys, "calibrate", tmp_path / "missing.yaml", "--out", tmp_path / "o")
+    assert code == 2 and out == "" and err.count("\n") == 1 and "does not exist" in err
+    assert not (tmp_path / "o").exists()
+    # a copy of the session whose first image shows no flange: DetectionError, nothing written
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    src = session.parent
+    for p in src.rglob("*"):
+        if p.is_file():
+            dst = copy / p.relative_to(src)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            dst.write_bytes(p.read_bytes())
+    first = sorted((copy / "images").glob("*.png"))[0]
+    img = cv2.imread(str(first), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(first), np.zeros_like(img))
+    code, out, err = _run(capsys, "calibrate", copy / "session.yaml", "--out", tmp_path / "o2")
+    assert code == 3 and err.count("\n") == 1 and first.name in err
+    assert "Traceback" not in err
+    assert not (tmp_path / "o2").exists()
