@@ -194,3 +194,18 @@ def test_cli_bad_input_is_one_line_and_writes_nothing(rendered_session, tmp_path
     assert code == 3 and err.count("\n") == 1 and first.name in err
     assert "Traceback" not in err
     assert not (tmp_path / "o2").exists()
+
+
+def test_inconsistent_shot_is_flagged(tmp_path):
+    cell, session, est = _in_memory("paper", 4, tmp_path, None)
+    shots = list(session.shots)
+    bad = shots[2]
+    # a 1 mm error in one target reading (a typo, a robot that had not settled)
+    shots[2] = Shot(bad.image, bad.path, bad.role, exp_pose([0, 0, 0, 1.0, 0, 0]) @ bad.tflange2tbase,
+                    bad.vflange2vbase, 4)
+    session = Session(session.path, session.camera, session.flange, "abb", session.robots,
+                      tuple(shots), BaseLinkSpec("matrix", matrix=cell.tbase2vbase, cov=None))
+    res = calibrate(session, "ml", pose_estimator=est)
+    flagged = [w for w in res.warnings if bad.image in w]
+    assert flagged and "line 4" in flagged[0]
+    assert not [w for w in res.warnings if shots[0].image in w]

@@ -408,12 +408,43 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         if s.role == "validate":
             validations.append(validate_shot(s.image, p.flange2cam, s.tflange2tbase,
                                              s.vflange2vbase, X, Y))
+    if joint is not None:
+        warnings += _consistency_warnings(joint, [session.shots[i] for i in cal],
+                                          [poses[i] for i in cal])
     return CalibrationResult(
         method=method, cam2vflange=X, tbase2vbase=Y, cov_cam2vflange=np.asarray(cov_X),
         cov_tbase2vbase=np.asarray(cov_Y), base_link_mode=mode, shots=tuple(shots_out),
         validation=tuple(validations), cov_cam2vflange_from_base_link=cov_X_base, joint=joint,
         fusion=fusion, closed_form=closed, base_link=link_result, warnings=tuple(warnings),
         seconds=time.perf_counter() - t0, session_path=str(session.path), uncertainty=uncertainty)
+
+
+#: A shot is flagged when the joint model reprojects it this many times worse than its own fit.
+SHOT_RMS_RATIO_WARN = 3.0
+#: ... and the model RMS exceeds this (px).
+SHOT_RMS_WARN_PX = 0.5
+#: A fitted reading error beyond this many σ of the reading noise is flagged.
+READING_SIGMA_WARN = 5.0
+
+
+def _consistency_warnings(joint: JointResult, shots: Sequence[Shot], poses) -> list[str]:
+    """Shots that the joint model does not explain: a wrong reading, a moved camera, a bad image."""
+    out = []
+    for j, (s, p) in enumerate(zip(shots, poses)):
+        single = float(getattr(p, "rms_px", float("nan")))
+        rms = float(joint.rms_px[j])
+        if np.isfinite(single) and rms > SHOT_RMS_WARN_PX and rms > SHOT_RMS_RATIO_WARN * single:
+            out.append(f"image '{s.image}' (shots line {s.line}): the calibrated chain reprojects "
+                       f"its flange with RMS {rms:.2f} px against {single:.2f} px for the image "
+                       f"alone; its robot readings or its flange pose disagree with the other "
+                       f"shots.")
+        for k, robot in ((0, "target"), (6, "vision")):
+            z = float(np.max(np.abs(joint.reading_errors_sigma[j, k:k + 6])))
+            if z > READING_SIGMA_WARN:
+                out.append(f"image '{s.image}' (shots line {s.line}): the {robot} robot's reading "
+                           f"needed a correction of {z:.1f}σ of its noise "
+                           f"(robots.{robot}.noise); check the reading or the noise level.")
+    return out
 
 
 # --------------------------------------------------------------------------------------------
