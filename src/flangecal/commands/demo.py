@@ -88,10 +88,11 @@ def run_demo(seed: int = 1, out_dir: str | Path | None = None, force: bool = Fal
         seconds["simulate"] = time.perf_counter() - t0
         session = read_session(root / "session" / "session.yaml")
 
+        poses = _PoseCache(pose_estimator)
         results = {}
         for method in ("paper", "ml"):
             t = time.perf_counter()
-            results[method] = calibrate(session, method=method, pose_estimator=pose_estimator)
+            results[method] = calibrate(session, method=method, pose_estimator=poses)
             seconds[method] = time.perf_counter() - t
         docs = {m: result_document(r) for m, r in results.items()}
 
@@ -114,7 +115,7 @@ def run_demo(seed: int = 1, out_dir: str | Path | None = None, force: bool = Fal
         seconds["total"] = time.perf_counter() - t0
 
         if out_dir is not None:
-            _write_outputs(root, results, docs, truth, cell)
+            _write_outputs(root, session, results, docs, truth, cell, poses)
             atomic_write_text(root / "demo.json", dumps_json(_document(seed, rows, truth, docs, seconds)))
         return _document(seed, rows, truth, docs, seconds)
     finally:
@@ -195,8 +196,43 @@ def format_table(doc: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_outputs(root: Path, results: dict, docs: dict, truth: dict, cell) -> None:
-    """Result files, exports and a report (with the truth and overlays) per method."""
+class _PoseCache:
+    """The calibration's pose estimator, remembering each shot's flange pose (and its edges)."""
+
+    def __init__(self, estimator=None):
+        from ..calib.calibrate import default_pose_estimator
+
+        self.estimator = estimator or default_pose_estimator
+        self.poses: dict = {}
+
+    def __call__(self, shot, session, method):
+        key = (shot.image, method)
+        if key not in self.poses:
+            self.poses[key] = self.estimator(shot, session, method)
+        return self.poses[key]
+
+
+def _residuals(session, result, poses: _PoseCache, method: str) -> dict:
+    """Edge residuals (px) of every shot under the calibrated chain (readings → model pose)."""
+    from ..calib.validation import model_tflange2cam
+    from ..vision.observation import edge_residuals
+
+    out = {}
+    for shot, res in zip(session.shots, result.shots):
+        pose = poses.poses.get((shot.image, method))
+        obs = getattr(pose, "observation", None)
+        if obs is None:
+            continue
+        model = model_tflange2cam(result.cam2vflange, result.tbase2vbase, shot.tflange2tbase,
+                                  shot.vflange2vbase)
+        offset = res.edge_offset_px if np.isfinite(res.edge_offset_px) else 0.0
+        out[shot.image] = edge_residuals(model, obs, offset)
+    return out
+
+
+def _write_outputs(root: Path, session, results: dict, docs: dict, truth: dict, cell,
+                   poses: _PoseCache) -> None:
+    """Result files, exports and a report (with the truth, residuals, overlays) per method."""
     from ..report.html import write_report
     from .calibrate import write_outputs
 
@@ -206,6 +242,7 @@ def _write_outputs(root: Path, results: dict, docs: dict, truth: dict, cell) -> 
         write_outputs(res, docs[method], out)
         write_report(docs[method], out / "report.html", session=res.session_path, truth=truth,
                      overlays=overlays, title=f"flangecal demo — method {method}",
+                     residuals=_residuals(session, res, poses, method),
                      paper_validation_deg=PAPER["validation_fused_deg"],
                      overlay_caption="The flange contours predicted by the ml calibration "
                                      "through both robots' readings (not fitted to the image), "
