@@ -45,6 +45,7 @@ def test_demo_end_to_end(demo_run, capsys):
         assert result["format"] == "flangecal.result/1" and result["method"] == method
         report = (out / method / "report.html").read_text()
         assert "Against the ground truth" in report and "data:image/jpeg;base64," in report
+        assert "Edge residuals per shot" in report and "single-image RMS" in report
         assert (out / method / "flangecal_cell.mod").is_file()
     assert seconds < 120  # the demo itself, without writing, is timed in docs/demo.md
 

@@ -304,24 +304,32 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
     # ---- shots -----------------------------------------------------------------------------
     if shots:
         rows = []
+        single = any(s.get("rms_px_single") is not None for s in shots)
         for s in shots:
             role = s.get("role", "calibrate")
             dist, tilt = _shot_geometry(s)
             rms = s.get("rms_px")
             cls = "bad" if rms is not None and float(rms) > RMS_WARN_PX else ""
+            extra = f"<td>{_f(s.get('rms_px_single'), 3)}</td>" if single else ""
             rows.append(f"<tr><td>{_esc(s.get('image'))}</td><td class='l'><span class='pill "
                         f"{_esc(role)}'>{_esc(role)}</span></td><td class='{cls}'>"
-                        f"{_f(rms, 3)}</td><td>{dist}</td><td>{tilt}</td></tr>")
+                        f"{_f(rms, 3)}</td>{extra}<td>{dist}</td><td>{tilt}</td></tr>")
         fig, ax = plots.new_figure(1, 7.0, 2.5)
         plots.plot_shot_rms(ax, shots)
         parts.append("<section><h2>Shots</h2><table><tr><th>image</th><th class='l'>role</th>"
-                     "<th>edge RMS (px)</th><th>distance (mm)</th><th>tilt (°)</th></tr>"
+                     "<th>edge RMS (px)</th>"
+                     + ("<th>single-image RMS (px)</th>" if single else "")
+                     + "<th>distance (mm)</th><th>tilt (°)</th></tr>"
                      + "".join(rows) + "</table>"
                      f"<figure><img src='{plots.figure_data_uri(fig)}' alt='RMS per shot'>"
                      "</figure><p class='note'>Edge RMS: the image distance between each "
-                     "sub-pixel edge point and the projected model circle at the fitted pose. "
-                     "Distance: camera to flange centre; tilt: flange normal against the viewing "
-                     "ray.</p></section>")
+                     "sub-pixel edge point and the model circles projected with the pose the "
+                     "calibration predicts from the robots' readings (so it includes the "
+                     "readings' noise)"
+                     + ("; single-image RMS: the same for the pose fitted to that image alone"
+                        if single else "")
+                     + ". Distance: camera to flange centre; tilt: flange normal against the "
+                     "viewing ray.</p></section>")
 
     if residuals:
         names = list(residuals)
@@ -336,7 +344,10 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
                                  str(name).rsplit("/", 1)[-1])
         for k in range(len(names), nrows * ncols):
             axs[k // ncols][k % ncols].set_visible(False)
-        parts.append("<section><h2>Edge residuals per shot</h2>"
+        parts.append("<section><h2>Edge residuals per shot</h2><p class='note'>Signed distance "
+                     "of every edge point (outer rim first, then the holes) to its model circle "
+                     "under the calibrated chain; a smooth wave along a contour is a pose "
+                     "offset, not noise.</p>"
                      f"<figure><img src='{plots.figure_data_uri(fig)}' alt='edge residuals'>"
                      "</figure></section>")
 
