@@ -490,11 +490,25 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     # matching tolerance in px from the mm tolerance (conservative: the short axis)
     tol_px = tol_mm * sv[:, 1]
     d = np.linalg.norm(pred[:, :, None, :] - centers[None, None, :, :], axis=3)  # (K, n, m)
-    # hole-size consistency: blob semi-axes against the affinity's image of the hole circle
-    pa = radii[None, :, None] * sv[:, None, None, 0]
-    pb = radii[None, :, None] * sv[:, None, None, 1]
-    size_ok = ((blob_a[None, None] > 0.55 * pa) & (blob_a[None, None] < 1.7 * pa)
-               & (blob_b[None, None] > 0.45 * pb) & (blob_b[None, None] < 1.9 * pb + 1.0))
+    # Hole shape consistency: the blob's ellipse must match the affinity's image of the hole
+    # circle in size, elongation and orientation. With Σ the ellipses' second-moment matrices
+    # (+0.7² px² so that pixel-sized errors of small blobs do not count), the eigenvalues of
+    # Σ_blob⁻¹ Σ_pred are the squared axis ratios along the principal directions; each must lie
+    # within a factor 2.2 (axes within ~1.5×). Crescents of a side wall or the dark gap beside
+    # the rim are elongated the wrong way and fail this.
+    Lk = np.swapaxes(AT[:, :2, :], 1, 2)  # (K, 2, 2) linear part, model mm -> px
+    LLt = Lk @ np.swapaxes(Lk, 1, 2)
+    slack = 0.49 * np.eye(2)
+    sig_pred = radii[None, :, None, None] ** 2 * LLt[:, None] + slack  # (K, n, 2, 2)
+    th = np.array([b.ellipse[4] for b in blobs])
+    rot = np.stack([np.stack([np.cos(th), -np.sin(th)], -1), np.stack([np.sin(th), np.cos(th)], -1)], -2)
+    sig_blob = rot @ (np.stack([blob_a ** 2, blob_b ** 2], -1)[..., None] * np.swapaxes(rot, 1, 2)) + slack
+    M = np.einsum("mij,knjl->knmil", np.linalg.inv(sig_blob), sig_pred)  # (K, n, m, 2, 2)
+    tr = M[..., 0, 0] + M[..., 1, 1]
+    dt = M[..., 0, 0] * M[..., 1, 1] - M[..., 0, 1] * M[..., 1, 0]
+    disc = np.sqrt(np.maximum(tr * tr / 4 - dt, 0.0))
+    lam_hi, lam_lo = tr / 2 + disc, tr / 2 - disc
+    size_ok = (lam_hi < 2.2) & (lam_lo > 1 / 2.2)
     d = np.where(size_ok & (d < tol_px[:, None, None]), d, np.inf)
     nearest = np.argmin(d, axis=2)  # (K, n)
     has = np.isfinite(np.take_along_axis(d, nearest[..., None], axis=2)[..., 0])
