@@ -751,7 +751,7 @@ def _refine(kind, A, B, state, w, comps_user, noise_side):
         if settled:
             break
     white = _whitening(_residual_cov(P, Q, comps), wu)
-    _, r = None, (np.einsum("nij,nj->ni", white, stacked(state))).reshape(-1)
+    r = np.einsum("nij,nj->ni", white, stacked(state)).reshape(-1)
     J = (white @ jac_u(state, res_u(state)[0])).reshape(-1, n_params)
     dof = max(r.size - n_params, 1)
     chi2_red = float(r @ r / dof)
@@ -1037,8 +1037,9 @@ def solve_axxb(A, B, method: str = "park", robust: bool = False, refine: bool = 
     the mean normalised squared error is ~10 instead of 6 for consecutive pairs (σ ~1.3× too
     small) and ~50 for all pairs (σ ~3× too small). For an uncertainty, prefer
     :func:`solve_axyb` on the absolute poses, whose covariance is consistent. Tsai's method is
-    singular for a rotation of X near 180°. cv2 equivalent: ``cv2.calibrateHandEye(R_gripper2base, t_gripper2base, R_target2cam,
-    t_target2cam, method=cv2.CALIB_HAND_EYE_PARK)`` on the absolute poses equals
+    singular for a rotation of X near 180°. cv2 equivalent:
+    ``cv2.calibrateHandEye(R_gripper2base, t_gripper2base, R_target2cam, t_target2cam,
+    method=cv2.CALIB_HAND_EYE_PARK)`` on the absolute poses equals
     ``solve_axxb(*handeye_motions(gripper2base, target2cam, pairs="all"), method="park",
     refine=False)``.
     """
@@ -1279,7 +1280,9 @@ def dual_robot_poses(vflange2vbase, tflange2tbase, tflange2cam):
     The paper's chain ``cam2vflange = vbase2vflange @ tbase2vbase @ tflange2tbase @
     cam2tflange`` (conventions.md) rearranges to ``vbase2vflange_i @ tbase2vbase = cam2vflange
     @ tbase2cam_i``, i.e. ``A_i X = Y B_i``; both sides are ``tbase2vflange_i``, so the
-    residuals are expressed in the vision flange frame.
+    residuals are expressed in the vision flange frame. ``A`` inverts a controller reading
+    (noise on its right) and ``B`` starts with the camera measurement (noise on its left):
+    call ``solve_axyb(A, B, noise_side=("right", "left"))``.
     """
     V = _check_stack(vflange2vbase, "vflange2vbase")
     T = _check_stack(tflange2tbase, "tflange2tbase")
