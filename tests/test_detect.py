@@ -199,6 +199,30 @@ def test_hidden_holes():
                       flange)
 
 
+@pytest.mark.parametrize("kind", ["thin", "thick"])
+def test_random_hidden_holes_never_misassigned(kind):
+    # Random holes painted over on the cached scenes: either the right names (and the hidden
+    # ones listed as missing) or a DetectionError, never a wrong assignment.
+    camera, flange, items = scenes(kind)
+    names = [h.name for h in flange.holes]
+    rng = np.random.default_rng(31 if kind == "thin" else 32)
+    solvable = solved = 0
+    for image, _, truth in items:
+        hide = list(rng.choice(names, size=int(rng.integers(1, 4)), replace=False))
+        covered = _cover_holes(image, truth, hide, rng)
+        expect = "pin" not in hide and sum(h != "pin" for h in hide) <= 2
+        solvable += expect
+        try:
+            det = detect_flange(covered, camera, flange)
+        except DetectionError:
+            continue
+        assert expect, f"hidden {hide} but detected {sorted(det.holes)}"
+        check_detection(det, truth, flange, RIM_TOL[kind] + 1.0)
+        assert set(det.missing) == set(hide)
+        solved += 1
+    assert solved >= 0.85 * solvable
+
+
 def _flange(name, pin, bolts, outer=60.0, d_pin=5.0, d_bolt=6.0):
     holes = [Hole("pin", pin[0], pin[1], d_pin, "pin")]
     holes += [Hole(f"bolt{k + 1}", r * math.cos(math.radians(a)), r * math.sin(math.radians(a)),

@@ -597,7 +597,7 @@ def _outer_from_homography(H: np.ndarray, radius: float) -> tuple | None:
 
 
 def _refine_outer(gray: np.ndarray, predicted: tuple, reach_px: float
-                  ) -> tuple[tuple, np.ndarray]:
+                  ) -> tuple[tuple, np.ndarray, float]:
     """Rim ellipse from sub-pixel edges searched within ``±reach_px`` of the predicted ellipse.
 
     Either polarity is accepted (the side wall may be brighter or darker than the face) and the
@@ -606,22 +606,32 @@ def _refine_outer(gray: np.ndarray, predicted: tuple, reach_px: float
     is found (a side wall thinner than the blur merges both edges) the prediction itself stands
     in, so a missing arc cannot let the fit drift.
     """
-    pts, normals, kappa = ellipse_samples(predicted, spacing_px=1.5, min_count=64)
-    found, strength = subpixel_edges(gray, pts, normals, -reach_px, reach_px, polarity=0,
-                                     strong_fraction=0.15, curvature_px=kappa)
-    ok = np.isfinite(found).all(axis=1)
-    if ok.sum() < 0.3 * len(pts):
-        raise DetectionError(f"the flange rim was not found around its predicted ellipse "
-                             f"({int(ok.sum())} of {len(pts)} edge points).")
-    ok &= strength > 0.1 * np.median(strength[ok])
-    _, inl = fit_ellipse_robust(found[ok])
-    good = ok.copy()
-    good[ok] = inl
-    if good.sum() < 0.3 * len(pts):
-        raise DetectionError(f"the flange rim edge is broken: {int(good.sum())} of {len(pts)} "
-                             f"edge points agree on an ellipse.")
-    ell, _ = fit_ellipse_robust(np.where(good[:, None], found, pts))
-    return ell, found[good]
+    ell = predicted
+    rim = np.empty((0, 2))
+    for it in range(3):
+        pts, normals, kappa = ellipse_samples(ell, spacing_px=1.5, min_count=64)
+        found, strength = subpixel_edges(gray, pts, normals, -reach_px, reach_px, polarity=0,
+                                         strong_fraction=0.15, curvature_px=kappa)
+        ok = np.isfinite(found).all(axis=1)
+        if ok.sum() < 0.3 * len(pts):
+            raise DetectionError(f"the flange rim was not found around its predicted ellipse "
+                                 f"({int(ok.sum())} of {len(pts)} edge points).")
+        ok &= strength > 0.1 * np.median(strength[ok])
+        _, inl = fit_ellipse_robust(found[ok])
+        good = ok.copy()
+        good[ok] = inl
+        if good.sum() < 0.3 * len(pts):
+            raise DetectionError(f"the flange rim edge is broken: {int(good.sum())} of "
+                                 f"{len(pts)} edge points agree on an ellipse.")
+        new = fit_ellipse_robust(np.where(good[:, None], found, pts))[0]
+        rim = found[good]
+        # Arcs where the search found no consistent edge kept the previous ellipse; search
+        # again around the new one (it moved towards the edges found elsewhere).
+        moved = np.abs(_sampson_px(new, ellipse_points(ell, 90))).max()
+        ell = new
+        if good.mean() > 0.95 or moved < 0.3:
+            break
+    return ell, rim, float(good.mean())
 
 
 def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
@@ -747,9 +757,32 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
         raise DetectionError("the hole pattern implies no valid rim ellipse.")
     _check_border(predicted, w, h, border_margin_px + 2.0)
     # With ≥ 4 holes the homography predicts the rim to < 1 px; an affinity (3 holes) ignores
-    # perspective, which can shift the rim by a few per cent of its size.
-    reach = 2.5 if len(idx) >= 4 else max(4.0, 0.06 * predicted[2])
-    outer, rim_points = _refine_outer(gray, predicted, reach)
+    # perspective, which can shift the rim by up to ~8 % of its size at close range and strong
+    # tilt. Then the region outlines near the predicted rim are fitted first (a face outline
+    # follows the rim wherever no side wall or object touches it), and the edge search starts
+    # from that ellipse.
+    if len(idx) >= 4:
+        outer, rim_points, _ = _refine_outer(gray, predicted, 2.5)
+    else:
+        starts = [(predicted, max(4.0, 0.06 * predicted[2]))]
+        tol = 2.0 + 0.1 * predicted[2]
+        near = [c[np.abs(_sampson_px(predicted, c)) < tol] for c in outlines]
+        near = [c for c in near if len(c) >= 20]
+        if near:
+            ell_a, inl_a = fit_ellipse_robust(max(near, key=len), min_sigma_px=0.7)
+            if inl_a.sum() >= 20 and abs(ell_a[2] - predicted[2]) < 0.15 * predicted[2]:
+                starts.append((ell_a, 4.0))
+        tries = []
+        last_error = DetectionError("the flange rim was not found around its predicted ellipse.")
+        for start, reach in starts:
+            try:
+                tries.append(_refine_outer(gray, start, reach))
+            except DetectionError as exc:
+                last_error = exc
+        if not tries:
+            raise last_error
+        # the start whose edge search explains most of the rim wins
+        outer, rim_points, _ = max(tries, key=lambda t: t[2])
     _check_border(outer, w, h, border_margin_px)
     contour_points = {"outer": rim_points}
     hole_ellipses = {}
