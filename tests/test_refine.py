@@ -8,7 +8,7 @@ from flangecal.flange import paper_flange
 from flangecal.geometry.transforms import exp_pose, log_pose, transform_points
 from flangecal.sim.poses import default_camera, sample_flange2cam
 from flangecal.vision.observation import FlangeObservation, make_contour_edges
-from flangecal.vision.refine import refine_flange_pose, robust_sigma
+from flangecal.vision.refine import noise_correlation_factor, refine_flange_pose, robust_sigma
 
 
 def _contour_samples(camera, flange2cam, center, radius, z=0.0, spacing_px=1.5):
@@ -141,3 +141,12 @@ def test_robust_sigma():
     # 0.765σ, so the MAD scale reads 1.134σ, not ∞
     r[:1000], r[1000:2000] = 50.0, -50.0
     assert abs(robust_sigma(r) / 0.3 - 1.134) < 0.03
+
+
+def test_noise_correlation_factor():
+    rng = np.random.default_rng(4)
+    white = [rng.normal(size=4000) for _ in range(3)]
+    assert 1.0 <= noise_correlation_factor(white) < 1.1
+    # a moving average of 4 white samples: ρ_k = (4 − k)/4, factor 1 + 2·(3+2+1)/4 = 4
+    smooth = [np.convolve(rng.normal(size=20000), np.ones(4) / 4, mode="valid")]
+    assert abs(noise_correlation_factor(smooth) - 4.0) < 0.3

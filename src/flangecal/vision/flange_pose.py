@@ -38,7 +38,7 @@ import numpy as np
 from ..camera import CameraModel
 from ..errors import DegenerateError, DetectionError, InputError
 from ..flange import FlangeModel
-from ..geometry.conics import fit_conic, refine_conic
+from ..geometry.conics import fit_conic, refine_conic, sampson_distance
 from ..geometry.transforms import translation_cov_from_pose_cov, transform_points
 from .detect import Detection, detect_flange, to_gray
 from .edges import ellipse_samples, subpixel_edges
@@ -66,8 +66,10 @@ EDGE_FILTER_SIGMA_PX = 1.0
 #: Nominal encoding gamma of the edge-offset shape model (sRGB-like; the fitted offset scales
 #: the shape, and goes to 0 for a linear camera).
 NOMINAL_GAMMA = 1 / 2.2
-#: Distance (px) from an edge at which its bright and dark levels are read.
+#: Distance (px) from an edge at which its bright and dark levels are read (and 1, 2 px further).
 LEVEL_PROBE_PX = 3.0
+#: Moving-average length (samples along the contour) of the edge-shift shape.
+LEVEL_SMOOTH_SAMPLES = 9
 
 
 @dataclass(frozen=True)
@@ -307,6 +309,15 @@ def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
     return u
 
 
+def _circular_smooth(values: np.ndarray, length: int) -> np.ndarray:
+    """Moving average over a closed contour (wraps around)."""
+    n = values.size
+    if n < 2 * length or length <= 1:
+        return values
+    pad = np.concatenate([values[-length:], values, values[:length]])
+    return np.convolve(pad, np.ones(length) / length, mode="same")[length:-length]
+
+
 def _sample_gray(gray, points):
     from scipy.ndimage import map_coordinates
 
@@ -319,9 +330,13 @@ def _observation(camera, gray, searches, edge_points, image_name) -> FlangeObser
         ok = np.all(np.isfinite(pts), axis=1)
         shape = np.full(len(pts), np.nan)
         if ok.any():
-            bright = _sample_gray(gray, pts[ok] - LEVEL_PROBE_PX * s.normals[ok])
-            dark = _sample_gray(gray, pts[ok] + LEVEL_PROBE_PX * s.normals[ok])
-            shape[ok] = gamma_edge_shift(bright, dark)
+            # levels averaged over a few pixels along the normal, then smoothed along the
+            # contour (they vary slowly; single-pixel reads would add their noise to the model)
+            bright = np.mean([_sample_gray(gray, pts[ok] - d * s.normals[ok])
+                              for d in LEVEL_PROBE_PX + np.arange(3)], axis=0)
+            dark = np.mean([_sample_gray(gray, pts[ok] + d * s.normals[ok])
+                            for d in LEVEL_PROBE_PX + np.arange(3)], axis=0)
+            shape[ok] = _circular_smooth(gamma_edge_shift(bright, dark), LEVEL_SMOOTH_SAMPLES)
         shapes.append(shape)
     finite = np.concatenate([sh[np.isfinite(sh)] for sh in shapes]) if shapes else np.empty(0)
     # scale so that the fitted offset reads as the median edge shift (px)
@@ -357,7 +372,13 @@ def _coarse_edges(gray, camera: CameraModel, flange: FlangeModel, det: Detection
     return out
 
 
-def _conics_from_edges(camera: CameraModel, edges: dict) -> dict:
+def _conics_from_edges(camera: CameraModel, edges: dict, geometric: bool = True) -> dict:
+    """Conics (normalised coordinates) of the sub-pixel edges of each contour.
+
+    ``geometric``: robust orthogonal-distance refinement (``refine_conic``), for the paper
+    method's result.  Otherwise an algebraic fit with three rounds of 3.5σ (MAD) Sampson-distance
+    rejection: enough to start the refined fit, at a fraction of the cost.
+    """
     conics = {}
     for name, px in edges.items():
         xn = camera.undistort(px)
@@ -365,8 +386,19 @@ def _conics_from_edges(camera: CameraModel, edges: dict) -> dict:
         if len(xn) < 8:
             continue
         try:
-            C0 = fit_conic(xn)
-            C, _ = refine_conic(xn, C0)
+            C = fit_conic(xn)
+            if geometric:
+                C, _ = refine_conic(xn, C)
+            else:
+                keep = np.ones(len(xn), dtype=bool)
+                for _ in range(3):
+                    d = sampson_distance(C, xn)
+                    scale = 1.4826 * np.median(np.abs(d[keep])) + 1e-12
+                    new = np.abs(d) < 3.5 * scale
+                    if new.sum() < 8 or np.array_equal(new, keep):
+                        break
+                    keep = new
+                    C = fit_conic(xn[keep])
         except (DegenerateError, InputError, ValueError, np.linalg.LinAlgError):
             continue
         conics[name] = C
@@ -381,7 +413,7 @@ def _paper_stage(gray, camera, flange, det, image_name, decide_anyway: bool = Fa
     refined fit can try both.
     """
     edges = _coarse_edges(gray, camera, flange, det)
-    conics = _conics_from_edges(camera, edges)
+    conics = _conics_from_edges(camera, edges, geometric=not decide_anyway)
     if "outer" not in conics:
         raise DetectionError(f"image '{image_name}': no sub-pixel edges found on the flange rim.")
     try:
@@ -473,7 +505,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
             fit, alternative = other, paper.flange2cam
     window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
     fit = _refine_from(det.gray, camera, flange, found, fit.flange2cam, fit.edge_offset_px,
-                       window, name, band_margin_px=0.75)
+                       window, name, band_margin_px=0.75, warm_start=True)
     T = fit.flange2cam
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
                       center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, fit.cov6),
@@ -488,8 +520,11 @@ def _fit_score(fit: RefinedPose) -> float:
 
 
 def _refine_from(gray, camera, flange, names, flange2cam, edge_offset_px, window_px,
-                 image_name, band_margin_px: float = 1.5) -> RefinedPose:
+                 image_name, band_margin_px: float = 1.5, warm_start: bool = False
+                 ) -> RefinedPose:
     searches = _predicted_searches(camera, flange, flange2cam, names, window_px, edge_offset_px,
                                    band_margin_px)
     obs = _observation(camera, gray, searches, _run_searches(gray, searches), image_name)
-    return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px)
+    # from an already refined pose the residual scale is right at once: no graduated warm-up
+    return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px,
+                              max_warmup=0 if warm_start else 6)

@@ -4,7 +4,10 @@ Minimises, over the 6-DoF pose ``flange2cam`` (left perturbation around the star
 edge offset δ (px), the robust sum of squared pixel distances of every edge point to its
 projected model circle (:func:`flangecal.vision.observation.edge_residuals`).  Outliers are
 rejected iteratively at ``reject_sigma`` times a MAD scale; the final estimate is the plain
-least-squares fit of the inliers, so its linearised covariance ``σ² (JᵀJ)⁻¹`` describes it.
+least-squares fit of the inliers, so its linearised covariance ``σ² (JᵀJ)⁻¹`` describes it —
+inflated by the measured serial correlation of the residuals along each contour (neighbouring
+edge points share noise through the blur and the edge filter; on rendered images the variance
+factor is 3–4).
 
 Convention
 ----------
@@ -42,7 +45,8 @@ class RefinedPose:
         Refined pose, mm.
     cov6 : ndarray, shape (6, 6)
         Covariance of the left perturbation ``[rotvec (rad), translation (mm)]`` of
-        ``flange2cam`` (camera frame), ``σ² (JᵀJ)⁻¹`` at the optimum, edge offset marginalised.
+        ``flange2cam`` (camera frame), ``noise_correlation · σ² (JᵀJ)⁻¹`` at the optimum, edge
+        offset marginalised.
     edge_offset_px : float
         Common edge shift towards the dark side (px); 0 when not fitted.
     edge_offset_std_px : float
@@ -57,6 +61,10 @@ class RefinedPose:
         Edge points in the observation, and those kept.
     rounds : int
         Rejection rounds run.
+    noise_correlation : float
+        Variance inflation ``1 + 2 Σ ρ_k`` applied to the covariance for the correlation of the
+        residuals of neighbouring edge points along each contour (blur and the edge filter make
+        neighbours share noise); 1 for independent noise.
     """
 
     flange2cam: np.ndarray
@@ -69,6 +77,45 @@ class RefinedPose:
     n_points: int
     n_inliers: int
     rounds: int
+    noise_correlation: float = 1.0
+
+
+def noise_correlation_factor(residuals_by_contour, max_lag: int = 10) -> float:
+    """Variance inflation of a mean of serially correlated residuals, pooled over contours.
+
+    For each contour's residual sequence (in order along the contour) the autocorrelations
+    ``ρ_k`` are summed up to the first non-positive one (Geyer's initial positive sequence, at
+    most ``max_lag``); the factor ``1 + 2 Σ ρ_k`` is averaged with the contours' point counts as
+    weights.  Independent residuals give ≈ 1.
+
+    Parameters
+    ----------
+    residuals_by_contour : sequence of ndarray, shape (N_i,)
+
+    Returns
+    -------
+    float
+        ≥ 1.
+    """
+    num, den = 0.0, 0
+    for r in residuals_by_contour:
+        r = np.asarray(r, dtype=np.float64)
+        n = r.size
+        if n < 8:
+            continue
+        r = r - r.mean()
+        var = float(np.mean(r * r))
+        if var <= 0:
+            continue
+        total = 0.0
+        for k in range(1, min(max_lag, n // 4) + 1):
+            rho = float(np.mean(r[:-k] * r[k:])) / var
+            if rho <= 0:
+                break
+            total += rho
+        num += n * (1.0 + 2.0 * total)
+        den += n
+    return max(num / den, 1.0) if den else 1.0
 
 
 def robust_sigma(residuals) -> float:
@@ -111,8 +158,9 @@ def _fit(prepared: PreparedEdges, start: np.ndarray, offset0: float, fit_offset:
     x0 = np.zeros(7 if fit_offset else 6)
     if fit_offset:
         x0[6] = offset0
+    # tolerances far below the noise: 1e-9 relative is ~4e-7 mm at 400 mm
     sol = least_squares(fun, x0, jac=jac, loss=loss, f_scale=f_scale, method="trf",
-                        x_scale="jac", max_nfev=max_nfev, xtol=1e-10, ftol=1e-10, gtol=1e-10)
+                        x_scale="jac", max_nfev=max_nfev, xtol=1e-9, ftol=1e-9, gtol=1e-9)
     T, off = unpack(sol.x)
     return T, float(off)
 
@@ -121,7 +169,7 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                        init_edge_offset_px: float = 0.0, fit_edge_offset: bool = True,
                        loss: str = "huber", huber_k: float = 1.5, reject_sigma: float = 3.5,
                        max_rounds: int = 6, min_sigma_px: float = 0.01, max_nfev: int = 30,
-                       max_warmup: int = 6) -> RefinedPose:
+                       max_warmup: int = 6, account_correlation: bool = True) -> RefinedPose:
     """Robust maximum-likelihood flange pose from the edge points of one image.
 
     Parameters
@@ -148,6 +196,9 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         Function evaluations per least-squares fit.
     max_warmup : int
         Maximum graduated-scale Cauchy fits before the rejection rounds.
+    account_correlation : bool
+        Inflate the covariance by :func:`noise_correlation_factor` of the inlier residuals
+        (which must then be stored in order along each contour, as the pipeline does).
 
     Returns
     -------
@@ -227,11 +278,14 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     except np.linalg.LinAlgError:
         raise DegenerateError(f"image '{observation.image}': the edge points do not constrain the "
                               f"flange pose (singular normal equations).") from None
-    cov = 0.5 * (cov + cov.T)
+    # neighbouring edge points share noise (blur, edge filter): inflate for the correlation
+    per_contour = np.split(res, np.cumsum(prepared.counts)[:-1])
+    corr = noise_correlation_factor(per_contour) if account_correlation else 1.0
+    cov = corr * 0.5 * (cov + cov.T)
     final_obs = current.with_inliers(masks, sigma_px=sigma_ls)
     return RefinedPose(flange2cam=T, cov6=cov[:6, :6],
                        edge_offset_px=offset if fit_edge_offset else float(init_edge_offset_px),
                        edge_offset_std_px=float(np.sqrt(cov[6, 6])) if fit_edge_offset else 0.0,
                        rms_px=float(np.sqrt(np.mean(res ** 2))), sigma_px=sigma_ls,
                        observation=final_obs, n_points=all_points.n,
-                       n_inliers=int(prepared.n), rounds=rounds)
+                       n_inliers=int(prepared.n), rounds=rounds, noise_correlation=corr)

@@ -1,0 +1,78 @@
+"""Time per 1280×960 image of the flange pose, per method (paper, refined) and for detection.
+
+``--n`` rendered thin-plate images (``RenderOptions.realistic()``, random poses) are each
+processed ``--repeat`` times after one warm-up call; the median and 95th percentile of the
+wall-clock time per image are printed and written into ``docs/pose.md`` between the
+``pose_speed`` markers.  The numbers depend on the machine and on its load: the table records
+the load average seen during the run.
+
+Run ``python benchmarks/pose_speed.py [--n N] [--repeat R] [--no-docs]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+from flangecal.flange import paper_flange
+from flangecal.sim.poses import default_camera, sample_flange2cam
+from flangecal.sim.render import RenderOptions, render_flange
+from flangecal.vision.detect import detect_flange
+from flangecal.vision.flange_pose import estimate_flange_pose
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from pose_accuracy import write_doc  # noqa: E402
+
+START, END = "<!-- pose_speed:start -->", "<!-- pose_speed:end -->"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=20, help="images (default 20)")
+    ap.add_argument("--repeat", type=int, default=3, help="timed runs per image (default 3)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-docs", action="store_true")
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    camera = default_camera(1280, 960)
+    flange = paper_flange()
+    images = []
+    for _ in range(args.n):
+        truth = sample_flange2cam(rng, camera, flange)
+        images.append(render_flange(camera, flange, truth, RenderOptions.realistic(), rng))
+    tasks = {"detect only": lambda im: detect_flange(im, camera, flange),
+             "paper": lambda im: estimate_flange_pose(im, camera, flange, "paper"),
+             "refined": lambda im: estimate_flange_pose(im, camera, flange, "refined")}
+    load0 = os.getloadavg()[0]
+    rows = []
+    for name, fn in tasks.items():
+        fn(images[0])
+        times = []
+        for im in images:
+            per = []
+            for _ in range(args.repeat):
+                t0 = time.perf_counter()
+                fn(im)
+                per.append(time.perf_counter() - t0)
+            times.append(min(per))  # the least disturbed run of this image
+        times = np.array(times) * 1e3
+        rows.append((name, float(np.median(times)), float(np.percentile(times, 95))))
+    load1 = os.getloadavg()[0]
+    lines = [f"{args.n} images 1280×960, best of {args.repeat} runs each; {platform.processor() or platform.machine()}, "
+             f"{os.cpu_count()} CPUs, load average {load0:.1f} → {load1:.1f} during the run.", "",
+             "| method | median ms | p95 ms |", "|---|---|---|"]
+    lines += [f"| {n} | {m:.1f} | {p:.1f} |" for n, m, p in rows]
+    text = "\n".join(lines)
+    print(text)
+    if not args.no_docs:
+        write_doc(text, START, END)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
