@@ -6,31 +6,39 @@ for all samples at once (vectorised; ~3000 samples take a few ms).
 
 Method
 ------
-1. The image is cropped to the samples' bounding box and its gradient is computed with sampled
+1. The image is cropped to the samples' reach and its gradient is computed with sampled
    Gaussian-derivative kernels of scale ``smooth_sigma_px`` (float64).
 2. Coarse search: the directional derivative ``g(t) = ∇I(p + t·n)·n`` is sampled at
-   ``step_px`` (≤ 0.25 px) over ``[search_min_px, search_max_px]`` with bilinear interpolation of
-   the gradient images. The edge strength is ``−g`` for polarity +1 (intensity falls along the
-   normal), ``+g`` for −1 and ``|g|`` for 0. Among the local maxima of the strength inside the
-   range whose strength is at least ``strong_fraction`` × the strongest one, the one nearest
-   to ``t = 0`` (the predicted position) is taken.
-3. Fine location: the gradient images are interpolated bicubically (Keys, a = −0.5) at
+   ``step_px`` (≤ 0.25 px) over ``[search_min_px, search_max_px]`` by bilinear interpolation of
+   the gradient images (``cv2.remap``; its 1/32-px position quantisation is irrelevant here).
+   The edge strength is ``−g`` for polarity +1 (intensity falls along the normal), ``+g`` for
+   −1 and ``|g|`` for 0. Among the strict local maxima inside the interval whose strength is at
+   least ``strong_fraction`` × the strongest one, the one nearest ``t = 0`` (the prediction)
+   is taken.
+3. Fine location: the gradient images are interpolated with exact cubic B-splines (float64) at
    ``t₀ − h, t₀, t₀ + h`` and the vertex of the parabola through the three strengths is taken,
-   re-centred until it moves less than 1e-3 px. Because the sampled profile is the smooth
-   Gaussian-derivative response (not a finite difference of a bilinear profile), the vertex is
-   not pulled towards pixel centres: on blurred straight steps the location is unbiased to
-   better than 0.01 px for blur σ 0.5–1.5 px (tests/test_edges.py).
+   re-centred until it moves less than 1e-3 px, i.e. the maximum of the smooth interpolated
+   derivative profile. Because that profile is smooth (not a finite difference of a bilinear
+   profile, and not cubic convolution, which pulls maxima of axis-aligned edges towards pixel
+   centres by up to 0.075 px), the result is nearly free of pixel locking.
+
+Measured on blurred steps rendered independently (tests/test_edges.py): straight edges,
+σ 0.5–1.5 px, mean error < 0.002 px, worst sub-pixel-phase error 0.016 px (axis-aligned, σ
+0.5–0.7 px; < 0.003 px at oblique angles); with 2 DN noise on a 160 DN step the 1σ scatter is
+0.02–0.05 px per point.
 
 Bias on curved edges
 --------------------
-The gradient maximum of a blurred circle of radius ``r`` lies ``≈ σ²/(2r)`` *towards the centre
-of curvature*, where ``σ²`` is the total variance of the edge profile (optics blur + pixel area
-1/12 px² + the derivative filter ``smooth_sigma_px²``). For a Ø6 mm hole seen at 20–40 px
-radius this is 0.02–0.1 px, not negligible for metrology, so when the caller passes the signed
+The gradient maximum of a blurred circle of radius ``r`` lies ``σ²/(2r)`` *towards the centre
+of curvature*, where ``σ²`` is the total variance of the edge profile (optics blur + pixel
+area 1/12 px² + the derivative filter ``smooth_sigma_px²``); measured: within 2 % of that
+formula for r ≥ 10 px. A Ø6 mm hole at 280–520 mm with f = 1600 px has r ≈ 9–17 px, so the bias
+is 0.04–0.18 px — not negligible for metrology. When the caller passes the signed
 ``curvature_px`` of each sample the bias is removed: ``σ²`` is measured from the width of the
-derivative peaks (median over all samples, or given as ``edge_sigma_px``) and every point moves
-by ``κ·σ²/2`` away from its centre of curvature. Tests check the residual bias on discs of
-radius 3–150 px.
+derivative peaks (median over all samples; or given as ``edge_sigma_px``) and every point
+moves by ``κσ²/2`` away from its centre of curvature. Residual after correction: < 0.005 px
+for r ≥ 10 px; at r = 5 px +0.007…+0.04 px and at r = 3 px +0.03…+0.23 px (the formula is a
+first-order expansion in σ/r), so contours below ~5 px radius should not be trusted to 0.05 px.
 
 Convention
 ----------
@@ -93,27 +101,6 @@ def gaussian_gradient(gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.nd
     return gx, gy
 
 
-def _bilinear(images: tuple[np.ndarray, ...], x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
-    """Bilinear interpolation of several same-size images at points (x, y) (any shape)."""
-    h, w = images[0].shape
-    xc = np.clip(x, 0.0, w - 1.000001)
-    yc = np.clip(y, 0.0, h - 1.000001)
-    x0 = np.floor(xc).astype(np.intp)
-    y0 = np.floor(yc).astype(np.intp)
-    fx = xc - x0
-    fy = yc - y0
-    i00 = y0 * w + x0
-    out = []
-    for img in images:
-        flat = img.ravel()
-        v00 = flat[i00]
-        v01 = flat[i00 + 1]
-        v10 = flat[i00 + w]
-        v11 = flat[i00 + w + 1]
-        out.append((v00 * (1 - fx) + v01 * fx) * (1 - fy) + (v10 * (1 - fx) + v11 * fx) * fy)
-    return out
-
-
 def _remap_bilinear(gx: np.ndarray, gy: np.ndarray, x: np.ndarray, y: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Bilinear samples of two images at (x, y) (2-D arrays) with ``cv2.remap`` (float32)."""
@@ -126,17 +113,6 @@ def _remap_bilinear(gx: np.ndarray, gy: np.ndarray, x: np.ndarray, y: np.ndarray
         out[r0:r0 + rows] = cv2.remap(both, mx[r0:r0 + rows], my[r0:r0 + rows], cv2.INTER_LINEAR,
                                       borderMode=cv2.BORDER_REPLICATE)
     return out[..., 0].astype(np.float64), out[..., 1].astype(np.float64)
-
-
-def _keys_weights(f: np.ndarray) -> np.ndarray:
-    """Keys cubic-convolution weights (a = −0.5) for taps −1, 0, 1, 2 at fraction f; (..., 4)."""
-    f2 = f * f
-    f3 = f2 * f
-    w_m1 = -0.5 * f3 + f2 - 0.5 * f
-    w_0 = 1.5 * f3 - 2.5 * f2 + 1.0
-    w_1 = -1.5 * f3 + 2.0 * f2 + 0.5 * f
-    w_2 = 0.5 * f3 - 0.5 * f2
-    return np.stack([w_m1, w_0, w_1, w_2], axis=-1)
 
 
 def _bspline3_weights(f: np.ndarray) -> np.ndarray:
@@ -155,10 +131,12 @@ def _spline_coefficients(img: np.ndarray) -> np.ndarray:
 
 def _bicubic(images: tuple[np.ndarray, ...], x: np.ndarray, y: np.ndarray,
              weights=_bspline3_weights) -> list[np.ndarray]:
-    """Cubic interpolation (4×4 taps) of same-size images at points (x, y) (1-D arrays).
+    """Cubic B-spline interpolation (4×4 taps) at points (x, y) (1-D arrays) of same-size
+    images given as spline coefficients (:func:`_spline_coefficients`).
 
-    With the default B-spline weights ``images`` must be spline coefficients
-    (:func:`_spline_coefficients`); with :func:`_keys_weights` they are the pixel values.
+    Cubic convolution (Keys, a = −0.5) on the pixel values instead pulls the gradient maxima
+    of axis-aligned edges towards pixel centres by up to 0.075 px; the exact B-spline
+    interpolant brings that below 0.02 px.
     """
     h, w = images[0].shape
     xc = np.clip(x, 1.0, w - 3.000001)
