@@ -379,6 +379,9 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         cov_X_base = joint.cov_cam2vflange_from_base_link
         uncertainty = ("linearised covariance (JᵀJ)⁻¹ of the joint edge-point fit, readings' "
                        "noise and base-link prior included")
+        if joint.image_error_factor > 1.0:
+            uncertainty += (f"; images down-weighted by the factor {joint.image_error_factor:.2f} "
+                            f"estimated from the shots' consistency with the chain")
         if joint.cov_scale > 1.0:
             uncertainty += f", scaled by the variance factor {joint.cov_scale:.2f}"
         if joint.variance_factor > 4.0:
@@ -423,13 +426,21 @@ def calibrate(session: Session | str | Path, method: str = "ml",
 SHOT_RMS_RATIO_WARN = 3.0
 #: ... and the model RMS exceeds this (px).
 SHOT_RMS_WARN_PX = 0.5
+#: A shot whose single-image pose is this far from the chain (Mahalanobis², 99.99 % of χ²(6)).
+SHOT_DISCREPANCY_WARN = 27.9
 #: A fitted reading error beyond this many σ of the reading noise is flagged.
 READING_SIGMA_WARN = 5.0
 
 
 def _consistency_warnings(joint: JointResult, shots: Sequence[Shot], poses) -> list[str]:
     """Shots that the joint model does not explain: a wrong reading, a moved camera, a bad image."""
+    from .joint import MAX_IMAGE_ERROR_FACTOR
+
     out = []
+    if joint.image_error_factor >= MAX_IMAGE_ERROR_FACTOR * (1 - 1e-9):
+        out.append(f"the shots disagree with the chain far beyond their noise (image error "
+                   f"factor at its limit {MAX_IMAGE_ERROR_FACTOR:g}): a wrong robot reading, a "
+                   f"camera that moved on its flange, or a wrong base link.")
     for j, (s, p) in enumerate(zip(shots, poses)):
         single = float(getattr(p, "rms_px", float("nan")))
         rms = float(joint.rms_px[j])
@@ -438,6 +449,11 @@ def _consistency_warnings(joint: JointResult, shots: Sequence[Shot], poses) -> l
                        f"its flange with RMS {rms:.2f} px against {single:.2f} px for the image "
                        f"alone; its robot readings or its flange pose disagree with the other "
                        f"shots.")
+        m = float(joint.shot_discrepancy[j])
+        if np.isfinite(m) and m > SHOT_DISCREPANCY_WARN:
+            out.append(f"image '{s.image}' (shots line {s.line}): its flange pose disagrees with "
+                       f"the calibrated chain by {math.sqrt(m):.1f}σ (readings' noise and the "
+                       f"image's own uncertainty); check this shot's robot readings and image.")
         for k, robot in ((0, "target"), (6, "vision")):
             z = float(np.max(np.abs(joint.reading_errors_sigma[j, k:k + 6])))
             if z > READING_SIGMA_WARN:
@@ -510,6 +526,8 @@ def result_document(result: CalibrationResult) -> dict:
     if result.joint is not None:
         j = result.joint
         doc["joint"] = {"n_points": j.n_points, "evaluations": j.nfev,
+                        "image_error_factor": j.image_error_factor,
+                        "shot_discrepancy": [_finite_or_none(m) for m in j.shot_discrepancy],
                         "seconds": round(j.seconds, 3), "variance_factor": j.variance_factor,
                         "cov_scale": j.cov_scale, "message": j.message}
     if result.fusion is not None:

@@ -58,6 +58,11 @@ from .session import ReadingNoise
 log = logging.getLogger(__name__)
 
 BASE_LINK_MODES = ("free", "prior", "fixed")
+#: Median of the χ² distribution with 6 degrees of freedom.
+CHI2_6_MEDIAN = 5.348
+#: Largest automatic image-error factor: beyond it the shots are inconsistent (a wrong reading,
+#: a moved camera, a wrong base link), which down-weighting every image would only hide.
+MAX_IMAGE_ERROR_FACTOR = 4.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -125,7 +130,12 @@ class JointResult:
     edge_offsets_px, rms_px, sigma_px : ndarray, shape (N,)
         Per-shot edge offset δ, edge-residual RMS under the model, and the σ used.
     variance_factor : float
-        A-posteriori variance factor of the edge residuals (χ²/dof).
+        A-posteriori variance factor of the edge residuals (χ²/dof, with the σ used).
+    image_error_factor : float
+        The factor ``k`` applied to every shot's edge σ (see :func:`joint_estimate`).
+    shot_discrepancy : ndarray, shape (N,)
+        Per shot, the squared Mahalanobis distance (χ²(6)-like, with ``k``) of its single-image
+        pose from the chain; NaN without single-image poses. Large values flag a wrong shot.
     cov_scale : float
         The factor applied to the covariance, ``max(1, variance_factor)``.
     n_points : int
@@ -149,6 +159,8 @@ class JointResult:
     sigma_px: np.ndarray
     variance_factor: float
     cov_scale: float
+    image_error_factor: float
+    shot_discrepancy: np.ndarray
     n_points: int
     nfev: int
     seconds: float
@@ -512,6 +524,57 @@ def _levenberg_marquardt(prob: "_Problem", theta0: np.ndarray, max_iter: int
     return theta, r, nfev, message
 
 
+def _image_error_factor(tflange2cam, cov6, T, V, X, Y, target_noise, vision_noise,
+                        n_global: int) -> tuple[float, np.ndarray, np.ndarray]:
+    """``k ≥ 1`` such that the shots' discrepancies from the chain scatter as modelled.
+
+    ``d_i = log(model_i · measured_i⁻¹)`` is the discrepancy of shot *i*'s single-image pose
+    from the chain, ``C_i`` its covariance, ``R_i`` the readings' noise mapped to the camera
+    frame; ``m_i(k) = d_iᵀ (R_i + k² C_i)⁻¹ d_i``. ``k`` makes the median of ``m_i`` equal to
+    the median of χ²(6) scaled by the redundancy ``(6N − n_global)/6N`` — the median, so that a
+    single wrong shot is flagged by its large ``m_i`` instead of down-weighting every image.
+
+    Returns
+    -------
+    k : float
+    S : ndarray, shape (N, 6, 6)
+        ``R_i + k² C_i``.
+    m : ndarray, shape (N,)
+        ``m_i(k)``.
+    """
+    F = np.asarray(tflange2cam, dtype=np.float64).reshape(-1, 4, 4)
+    n = F.shape[0]
+    Xi = invert_transform(X)
+    d, R = [], []
+    st = np.diag(target_noise.sigma6() ** 2) if target_noise is not None else np.zeros((6, 6))
+    sv = np.diag(vision_noise.sigma6() ** 2) if vision_noise is not None else np.zeros((6, 6))
+    for i in range(n):
+        vb2c = Xi @ invert_transform(V[i])
+        d.append(log_pose(vb2c @ Y @ T[i], F[i]))
+        At, Av = adjoint(vb2c @ Y), adjoint(vb2c)
+        R.append(At @ st @ At.T + Av @ sv @ Av.T)
+    d, R = np.array(d), np.array(R)
+
+    def mahal(k):
+        S = R + k * k * cov6
+        return np.array([di @ np.linalg.solve(Si, di) for di, Si in zip(d, S)])
+
+    redundancy = 6 * n - n_global
+    if redundancy <= 0:
+        return 1.0, R + cov6, mahal(1.0)
+    target = CHI2_6_MEDIAN * redundancy / (6.0 * n)
+    k = 1.0
+    if np.median(mahal(1.0)) > target:
+        lo, hi = 0.0, math.log(MAX_IMAGE_ERROR_FACTOR)
+        if np.median(mahal(math.exp(hi))) > target:
+            lo = hi
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if np.median(mahal(math.exp(mid))) > target else (lo, mid)
+        k = math.exp(hi)
+    return k, R + k * k * cov6, mahal(k)
+
+
 def _check_inputs(observations, tflange2tbase, vflange2vbase, sigma_px):
     n = len(observations)
     T = np.asarray(tflange2tbase, dtype=np.float64).reshape(-1, 4, 4)
@@ -542,7 +605,7 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
                    target_noise: ReadingNoise | None = ReadingNoise(),
                    vision_noise: ReadingNoise | None = ReadingNoise(),
                    measured_tflange2cam=None, measured_cov6=None,
-                   max_nfev: int = 50) -> JointResult:
+                   image_error_factor="auto", max_nfev: int = 50) -> JointResult:
     """One maximum-likelihood fit over the edge points of all calibrate shots.
 
     Parameters
@@ -571,6 +634,15 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         to within the noise (the edge residuals are only meaningful within a few pixels).
     measured_cov6 : array_like, shape (N, 6, 6), optional
         Their covariances.
+    image_error_factor : "auto" or float
+        Factor ``k ≥ 1`` by which the images are trusted less than their edge noise says (every
+        shot's σ is multiplied by ``k``, i.e. its pose information divided by ``k²``). ``"auto"``
+        (default, needs ``measured_tflange2cam`` and ``measured_cov6``) estimates it from the
+        consistency of the shots with the chain: the single-image poses minus the chain's
+        prediction must scatter as their covariances plus the readings' noise say (median
+        Mahalanobis distance = median of χ²(6), scaled by the redundancy), else the images carry
+        unmodelled per-image errors (flange machining, edge bias) and are down-weighted
+        accordingly; 1 trusts the edge noise as it is.
     max_nfev : int
         Iteration limit of the solver.
 
@@ -602,11 +674,29 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         floor = np.diag([1e-12] * 3 + [1e-6] * 3)
         Y_cov = Y_cov + floor
     Y_start = Y0
+    k_img = 1.0
+    shot_m = np.full(len(observations), np.nan)
+    if image_error_factor != "auto":
+        k_img = float(image_error_factor)
+        if not np.isfinite(k_img) or k_img < 1.0:
+            raise InputError(f"joint estimate: image_error_factor is {image_error_factor!r}, "
+                             f"expected 'auto' or a number >= 1.")
     if measured_tflange2cam is not None:
         X0, Y_start = pose_space_estimate(measured_tflange2cam, measured_cov6, T, V, X0, Y0,
                                           base_link, Y_cov)
+        if image_error_factor == "auto" and measured_cov6 is not None:
+            C6 = np.asarray(measured_cov6, dtype=np.float64).reshape(-1, 6, 6)
+            n_glob = 12 if base_link == "free" else 6
+            for _ in range(2):
+                k_img, S, _ = _image_error_factor(measured_tflange2cam, C6, T, V, X0, Y_start,
+                                                  target_noise, vision_noise, n_glob)
+                X0, Y_start = pose_space_estimate(measured_tflange2cam, S, T, V, X0, Y0,
+                                                  base_link, Y_cov)
+            k_img, _, shot_m = _image_error_factor(measured_tflange2cam, C6, T, V, X0, Y_start,
+                                                   target_noise, vision_noise, n_glob)
         if base_link == "free":
             Y0 = Y_start
+    sig = sig * k_img
     # With a prior, the prior mean stays the reference of the Y parameters.
     prob = _Problem(observations, T, V, X0, Y0, base_link, Y_cov, sig, target_noise, vision_noise)
     theta0 = np.zeros(prob.n_params)
@@ -662,6 +752,7 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         base_link_mode=base_link, tflange2cam=F, tflange2tbase=Tc, vflange2vbase=Vc,
         reading_errors_sigma=rerr, edge_offsets_px=np.asarray(delta).copy(), rms_px=rms,
         sigma_px=sig, variance_factor=variance_factor, cov_scale=cov_scale,
+        image_error_factor=k_img, shot_discrepancy=shot_m,
         n_points=prob.n_edge_total, nfev=int(nfev), seconds=seconds,
         message=message)
 
