@@ -34,6 +34,7 @@ def doc():
     shots.append({"image": "images/check_06.png", "role": "validate",
                   "flange2cam": _T([2.3, 0, 0], [0, 0, 370.0]).tolist(), "rms_px": 0.15})
     return {"format": "flangecal.result/1", "method": "ml", "cam2vflange": cam.tolist(),
+            "base_link": "tracker", "joint": {"n_points": 1234, "variance_factor": 1.1},
             "tbase2vbase": base.tolist(),
             "std": {"cam2vflange": {"rotation_deg": 0.0042, "translation_mm": 0.125},
                     "tbase2vbase": {"rotation_deg": 0.0021, "translation_mm": 0.2}},
@@ -89,6 +90,7 @@ def test_report_is_self_contained_and_complete(tmp_path, doc):
     assert "0.050</td>" in text and "0.0100</td>" in text
     assert "images/check_06.png" in text and "0.0210" in text
     assert "No validation shots" not in text
+    assert "base link: laser tracker" in text and "1234 edge points" in text
     assert list((tmp_path / "out").iterdir()) == [path]  # no temporary file left behind
 
 

@@ -179,6 +179,25 @@ def _truth_rows(doc: dict, truth: Mapping) -> str:
             "<th>1σ (mm)</th></tr>" + "".join(rows) + "</table>")
 
 
+_BASE_LINK = {"tracker": "laser tracker (both robots' sweeps), refined within its covariance by ml",
+              "matrix": "given matrix", "estimate": "estimated from the shots (A X = Y B)"}
+
+
+def _fit_facts(doc: dict) -> str:
+    """A short line of how the result was obtained (method, base link, fit statistics)."""
+    facts = [f"method <b>{_esc(doc.get('method', '?'))}</b>"]
+    if doc.get("base_link"):
+        facts.append("base link: " + _esc(_BASE_LINK.get(doc["base_link"], doc["base_link"])))
+    joint = doc.get("joint") or {}
+    if joint.get("n_points"):
+        facts.append(f"{int(joint['n_points'])} edge points")
+    if joint.get("variance_factor") is not None:
+        facts.append(f"variance factor {float(joint['variance_factor']):.2f}")
+    if doc.get("seconds") is not None:
+        facts.append(f"{float(doc['seconds']):.1f} s")
+    return "<p class='note'>" + " · ".join(facts) + "</p>"
+
+
 def _shot_geometry(shot: dict) -> tuple[str, str]:
     T = shot.get("flange2cam")
     if T is None:
@@ -280,6 +299,7 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
     parts.append("</div>")
     if truth:
         parts.append(_truth_rows(doc, truth))
+    parts.append(_fit_facts(doc))
     parts.append("</section>")
 
     # ---- validation ------------------------------------------------------------------------
