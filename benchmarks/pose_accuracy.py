@@ -142,16 +142,16 @@ def pose_errors(est, truth) -> tuple[float, float, float, bool]:
     return normal, centre, abs(spin), pin_ok
 
 
-def run_kind(label, width, height, thickness, options, n, rng):
+def run_kind(label, width, height, thickness, options, n, rng, methods=METHODS):
     camera = default_camera(width, height)
     flange = paper_flange(thickness=thickness)
-    rows = {m: [] for m in METHODS}
-    detected = {m: 0 for m in METHODS}
-    pin_ok = {m: 0 for m in METHODS}
+    rows = {m: [] for m in methods}
+    detected = {m: 0 for m in methods}
+    pin_ok = {m: 0 for m in methods}
     for _ in range(n):
         truth = sample_flange2cam(rng, camera, flange)
         image = render_flange(camera, flange, truth, options, rng)
-        for m in METHODS:
+        for m in methods:
             try:
                 if m == "opencv":
                     est = opencv_baseline(image, camera, flange)
@@ -167,7 +167,7 @@ def run_kind(label, width, height, thickness, options, n, rng):
                 pin_ok[m] += 1
                 rows[m].append((ne, ce, se))
     out = []
-    for m in METHODS:
+    for m in methods:
         e = np.array(rows[m]).reshape(-1, 3)
         def stat(col, q):
             return float(np.percentile(e[:, col], q)) if len(e) else float("nan")
@@ -208,6 +208,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=100, help="poses per scene kind (default 100)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--kinds", default="all", help="comma-separated scene-kind indices (0-3)")
+    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
     ap.add_argument("--no-docs", action="store_true", help="do not update docs/pose.md")
     args = ap.parse_args(argv)
     kinds = scene_kinds()
@@ -217,7 +218,7 @@ def main(argv=None) -> int:
     results = []
     for i, (label, w, h, thick, opts) in enumerate(kinds):
         rng = np.random.default_rng([args.seed, i])
-        results += run_kind(label, w, h, thick, opts, args.n, rng)
+        results += run_kind(label, w, h, thick, opts, args.n, rng, args.methods.split(","))
     text = markdown(results, args.n, args.seed, time.perf_counter() - t0)
     print(text)
     if not args.no_docs:

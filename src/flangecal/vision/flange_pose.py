@@ -196,14 +196,18 @@ def _circle_samples(camera: CameraModel, flange2cam, center_xy, radius: float, z
     return theta, p0, normal, -kappa
 
 
-def _wall_bands(camera: CameraModel, flange2cam, radius: float, thickness: float, theta,
+def _wall_bands(camera: CameraModel, flange2cam, center_xy, radius: float, depth: float, theta,
                 points, normals_out) -> np.ndarray:
-    """Signed width (px) of the side wall outside the rim at each rim sample, along the outward
-    normal: the projected back-rim point minus the rim point.  Negative where the wall is hidden
-    behind the face (the back rim projects inside it)."""
+    """Signed image length (px) along the outward normal of the cylinder wall below each circle
+    sample: the projection of the generator from z = 0 to z = −depth, minus the sample.
+
+    For the outer rim a positive value is the side wall showing outside the face; for a hole a
+    negative value is its inner wall showing inside the hole (a crescent).
+    """
     T = np.asarray(flange2cam, dtype=np.float64)
-    back = np.column_stack([radius * np.cos(theta), radius * np.sin(theta),
-                            np.full(theta.shape, -thickness)])
+    cx, cy = float(center_xy[0]), float(center_xy[1])
+    back = np.column_stack([cx + radius * np.cos(theta), cy + radius * np.sin(theta),
+                            np.full(theta.shape, -depth)])
     back_px = camera.project(transform_points(T, back))
     return np.sum((back_px - points) * normals_out, axis=1)
 
@@ -240,16 +244,24 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
         lo, hi = np.full(m, -window_px), np.full(m, window_px)
         polarity = np.ones(m)
         keep = np.ones(m, dtype=bool)
-        if bright_inside and flange.thickness > 0:
-            band = _wall_bands(camera, flange2cam, radius, flange.thickness, theta, pts, n_out)
-            # Three cases, with a margin for the pose's own error: the wall clearly hidden (a
-            # plain face edge), a band wide enough to keep the search inside its first half
-            # (free polarity: the wall may be brighter or darker than the face), or a band so
-            # narrow that the wall's silhouette merges with the rim at the blur (dropped).
+        # A cylinder wall beside the contour shows a second edge of its own: the flange's side
+        # wall outside the rim (thickness > 0), a hole's inner wall inside it (its depth is not
+        # in the model; at least the hole's diameter is assumed).  Three cases per sample, with
+        # a margin for the pose's own error: the wall clearly hidden (a plain edge), a band
+        # wide enough to keep the search inside its first half, or a band so narrow that the
+        # two edges merge at the blur (dropped).  Beside the side wall the polarity is left free
+        # (the wall may be brighter or darker than the face).
+        depth = flange.thickness if bright_inside else max(2.0 * radius, flange.thickness)
+        if depth > 0:
+            rim = pts - edge_offset_px * normals
+            band = _wall_bands(camera, flange2cam, center, radius, depth, theta, rim, n_out)
+            if not bright_inside:
+                band = -band  # along the inward (bright → dark) normal
             hidden = band <= -band_margin_px
             wide = band >= MIN_WALL_BAND_PX + band_margin_px
             hi = np.where(wide, np.minimum(hi, 0.5 * band - band_margin_px), hi)
-            polarity = np.where(wide, 0.0, polarity)
+            if bright_inside:
+                polarity = np.where(wide, 0.0, polarity)
             keep = hidden | wide
         sel = keep & (hi > lo + 0.5)
         out.append(_Search(name, np.asarray(center, float), float(radius), bright_inside,
@@ -505,7 +517,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
             fit, alternative = other, paper.flange2cam
     window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
     fit = _refine_from(det.gray, camera, flange, found, fit.flange2cam, fit.edge_offset_px,
-                       window, name, band_margin_px=0.75, warm_start=True)
+                       window, name, band_margin_px=0.5, warm_start=True)
     T = fit.flange2cam
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
                       center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, fit.cov6),
@@ -520,7 +532,7 @@ def _fit_score(fit: RefinedPose) -> float:
 
 
 def _refine_from(gray, camera, flange, names, flange2cam, edge_offset_px, window_px,
-                 image_name, band_margin_px: float = 1.5, warm_start: bool = False
+                 image_name, band_margin_px: float = 1.0, warm_start: bool = False
                  ) -> RefinedPose:
     searches = _predicted_searches(camera, flange, flange2cam, names, window_px, edge_offset_px,
                                    band_margin_px)
