@@ -236,7 +236,8 @@ def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4
     n_f = len(order)
     ell = fit(keep)
     best_support = np.sum(np.abs(_sampson_px(ell, pts[finite])) < 1.0)
-    if n_f >= 24:
+    # the subsets are only needed when the plain fit leaves many points off the ellipse
+    if n_f >= 24 and best_support < 0.9 * n_f:
         for k in range(24):
             sub = order[(np.round(k * n_f / 144.0 + np.arange(6) * n_f / 6.0).astype(int)) % n_f]
             sub_mask = np.zeros(len(pts), bool)
@@ -304,7 +305,7 @@ def _noise_sigma(img: np.ndarray) -> float:
     """Robust 1σ of pixel noise (image units) from the MAD of a second difference (Immerkær)."""
     img = np.asarray(img, dtype=np.float64)
     lap = img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:] - 4 * img[1:-1, 1:-1]
-    return float(1.4826 * np.median(np.abs(lap - np.median(lap))) / math.sqrt(20.0))
+    return float(1.4826 * np.median(np.abs(lap)) / math.sqrt(20.0))
 
 
 def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
@@ -385,7 +386,8 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
     hh_, ww_ = u8_half.shape
     # Holes must be clearly darker than the face: 8 noise σ (of the full-resolution image) and
     # 4 % of the image's range, in the stretched units the blobs are found in.
-    noise = _noise_sigma(gray[: min(h, 400), : min(w, 400)])
+    cy, cx = h // 2, w // 2
+    noise = _noise_sigma(gray[max(0, cy - 128): cy + 128, max(0, cx - 128): cx + 128])
     min_contrast = max(8.0 * noise, 0.04 * float(hi - lo)) * scale
     seen: list[tuple] = []
     for binary in _binaries(u8_half):
