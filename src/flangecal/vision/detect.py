@@ -69,8 +69,9 @@ class Detection:
     missing : tuple of str
         Model holes that were not found (hidden, cut, covered by a highlight).
     contour_points : dict of str to ndarray, shape (N, 2)
-        Boundary points (px): ``"outer"`` are edge points on the rim (sub-pixel, inliers of the
-        rim fit), holes are the threshold contour of each blob (pixel-accurate).
+        Boundary points (px) behind each ellipse: sub-pixel edge points (inliers of the fit,
+        curvature-bias corrected) for the rim and the holes; for a hole whose edge could not be
+        traced all round (partly covered) its pixel-accurate threshold contour instead.
     gray : ndarray, shape (H, W), float64
         The grey image used (0–255 scale; see :func:`to_gray`).
     model2image : ndarray, shape (3, 3)
@@ -636,6 +637,30 @@ def _refine_outer(gray: np.ndarray, predicted: tuple, reach_px: float
     return ell, rim, float(good.mean())
 
 
+def _refine_hole(gray: np.ndarray, blob: _Blob) -> tuple[tuple, np.ndarray]:
+    """Hole ellipse from sub-pixel edges around its blob (face bright outside, hole dark).
+
+    Normals point into the hole (bright to dark, polarity +1) and the search stays within
+    ±(1 px + 15 % of the short axis) of the blob's ellipse, so the visible inner wall's lower
+    edge (inside the opening) is not taken. Falls back to the blob's threshold contour when
+    fewer than 60 % of the samples agree on an ellipse (a partly covered hole).
+    """
+    a, b = blob.ellipse[2], blob.ellipse[3]
+    pts, normals, kappa = ellipse_samples(blob.ellipse, spacing_px=1.0, min_count=32)
+    reach = 1.0 + 0.15 * b
+    found, strength = subpixel_edges(gray, pts, -normals, -reach, reach, polarity=1,
+                                     curvature_px=-kappa)
+    ok = np.isfinite(found).all(axis=1)
+    if ok.sum() >= 0.6 * len(pts):
+        ok &= strength > 0.3 * np.median(strength[ok])
+        if ok.sum() >= 0.6 * len(pts):
+            ell, inl = fit_ellipse_robust(found[ok], min_sigma_px=0.15)
+            if (inl.sum() >= 0.6 * len(pts) and abs(ell[2] - a) < 0.25 * a + 1.0
+                    and abs(ell[3] - b) < 0.25 * b + 1.0):
+                return ell, found[ok][inl]
+    return blob.ellipse, blob.contour
+
+
 def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
                   border_margin_px: float = BORDER_MARGIN_PX) -> Detection:
     """Find the flange face, its holes and their names in one image.
@@ -789,8 +814,9 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     contour_points = {"outer": rim_points}
     hole_ellipses = {}
     for name, blob in found.items():
-        hole_ellipses[name] = blob.ellipse
-        contour_points[name] = blob.contour
+        ell, pts = _refine_hole(gray, blob)
+        hole_ellipses[name] = ell
+        contour_points[name] = pts
     return Detection(outer=outer, holes=hole_ellipses, missing=missing,
                      contour_points=contour_points, gray=gray, model2image=H,
                      assignment_error_mm=float(top.error_mm), runner_up_error_mm=float(support[2]),
