@@ -379,9 +379,10 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         cov_X_base = joint.cov_cam2vflange_from_base_link
         uncertainty = ("linearised covariance (JᵀJ)⁻¹ of the joint edge-point fit, readings' "
                        "noise and base-link prior included")
-        if joint.image_error_factor > 1.0:
-            uncertainty += (f"; images down-weighted by the factor {joint.image_error_factor:.2f} "
-                            f"estimated from the shots' consistency with the chain")
+        if joint.image_pose_sigma is not None:
+            r_deg, t_mm = joint.image_pose_sigma
+            uncertainty += (f"; per-image pose error {r_deg:.4f}° / {t_mm:.4f} mm (1σ, estimated "
+                            f"from the shots' consistency with the chain)")
         if joint.cov_scale > 1.0:
             uncertainty += f", scaled by the variance factor {joint.cov_scale:.2f}"
         if joint.variance_factor > 4.0:
@@ -426,21 +427,19 @@ def calibrate(session: Session | str | Path, method: str = "ml",
 SHOT_RMS_RATIO_WARN = 3.0
 #: ... and the model RMS exceeds this (px).
 SHOT_RMS_WARN_PX = 0.5
-#: A shot whose single-image pose is this far from the chain (Mahalanobis², 99.99 % of χ²(6)).
-SHOT_DISCREPANCY_WARN = 27.9
+#: A shot whose single-image pose is this far from the chain (Mahalanobis², 99.9 % of χ²(6)).
+SHOT_DISCREPANCY_WARN = 22.5
 #: A fitted reading error beyond this many σ of the reading noise is flagged.
 READING_SIGMA_WARN = 5.0
 
 
 def _consistency_warnings(joint: JointResult, shots: Sequence[Shot], poses) -> list[str]:
     """Shots that the joint model does not explain: a wrong reading, a moved camera, a bad image."""
-    from .joint import MAX_IMAGE_ERROR_FACTOR
-
     out = []
-    if joint.image_error_factor >= MAX_IMAGE_ERROR_FACTOR * (1 - 1e-9):
-        out.append(f"the shots disagree with the chain far beyond their noise (image error "
-                   f"factor at its limit {MAX_IMAGE_ERROR_FACTOR:g}): a wrong robot reading, a "
-                   f"camera that moved on its flange, or a wrong base link.")
+    if joint.image_pose_capped:
+        out.append("the shots disagree with the chain far beyond their noise (per-image pose "
+                   "error at its limit): a wrong robot reading, a camera that moved on its "
+                   "flange, or a wrong base link.")
     for j, (s, p) in enumerate(zip(shots, poses)):
         single = float(getattr(p, "rms_px", float("nan")))
         rms = float(joint.rms_px[j])
@@ -526,7 +525,9 @@ def result_document(result: CalibrationResult) -> dict:
     if result.joint is not None:
         j = result.joint
         doc["joint"] = {"n_points": j.n_points, "evaluations": j.nfev,
-                        "image_error_factor": j.image_error_factor,
+                        "image_pose_sigma": (None if j.image_pose_sigma is None else
+                                             {"rotation_deg": j.image_pose_sigma[0],
+                                              "translation_mm": j.image_pose_sigma[1]}),
                         "shot_discrepancy": [_finite_or_none(m) for m in j.shot_discrepancy],
                         "seconds": round(j.seconds, 3), "variance_factor": j.variance_factor,
                         "cov_scale": j.cov_scale, "message": j.message}

@@ -58,11 +58,9 @@ from .session import ReadingNoise
 log = logging.getLogger(__name__)
 
 BASE_LINK_MODES = ("free", "prior", "fixed")
-#: Median of the χ² distribution with 6 degrees of freedom.
-CHI2_6_MEDIAN = 5.348
-#: Largest automatic image-error factor: beyond it the shots are inconsistent (a wrong reading,
-#: a moved camera, a wrong base link), which down-weighting every image would only hide.
-MAX_IMAGE_ERROR_FACTOR = 4.0
+#: Median of χ²(3) divided by its mean (3): a median of squared 3-vectors ÷ this estimates the mean.
+CHI2_3_MEDIAN_OVER_3 = 2.366 / 3.0
+
 
 
 # --------------------------------------------------------------------------------------------
@@ -131,8 +129,11 @@ class JointResult:
         Per-shot edge offset δ, edge-residual RMS under the model, and the σ used.
     variance_factor : float
         A-posteriori variance factor of the edge residuals (χ²/dof, with the σ used).
-    image_error_factor : float
-        The factor ``k`` applied to every shot's edge σ (see :func:`joint_estimate`).
+    image_pose_sigma : tuple or None
+        ``(rotation_deg, translation_mm)``: 1σ of the per-image pose error used (see
+        :func:`joint_estimate`), None when not modelled.
+    image_pose_capped : bool
+        Whether the automatic estimate hit its limit (inconsistent shots).
     shot_discrepancy : ndarray, shape (N,)
         Per shot, the squared Mahalanobis distance (χ²(6)-like, with ``k``) of its single-image
         pose from the chain; NaN without single-image poses. Large values flag a wrong shot.
@@ -159,7 +160,8 @@ class JointResult:
     sigma_px: np.ndarray
     variance_factor: float
     cov_scale: float
-    image_error_factor: float
+    image_pose_sigma: tuple | None
+    image_pose_capped: bool
     shot_discrepancy: np.ndarray
     n_points: int
     nfev: int
@@ -186,7 +188,7 @@ class _Problem:
     """Parameter layout, residuals and the sparse Jacobian of the joint fit."""
 
     def __init__(self, observations, T_read, V_read, X0, Y0, mode, Y_cov, sigma_px,
-                 target_noise, vision_noise):
+                 target_noise, vision_noise, image_pose_sigma=None):
         self.obs = list(observations)
         self.n = len(self.obs)
         self.T_read, self.V_read = T_read, V_read
@@ -209,6 +211,13 @@ class _Problem:
         off += 6 * self.n_gt
         self.iv = off + np.arange(6 * self.n_gv).reshape(-1, 6)
         off += 6 * self.n_gv
+        # per-shot image pose error ε_i (right perturbation of tflange2cam, flange frame), in σ
+        # units: the unmodelled error of each image's pose (flange machining, edge bias)
+        self.sig_img = None if image_pose_sigma is None else np.asarray(image_pose_sigma, float)
+        self.ie = np.empty((0, 6), dtype=int)
+        if self.sig_img is not None:
+            self.ie = off + np.arange(6 * self.n).reshape(-1, 6)
+            off += 6 * self.n
         self.idelta = off + np.arange(self.n)
         self.n_params = off + self.n
         self.W = None
@@ -219,7 +228,7 @@ class _Problem:
         self.n_edge = np.array([o.n_inliers for o in self.obs])
         self.edge_start = np.concatenate([[0], np.cumsum(self.n_edge)])
         self.n_edge_total = int(self.edge_start[-1])
-        self.n_prior = (6 if mode == "prior" else 0) + 6 * (self.n_gt + self.n_gv)
+        self.n_prior = (6 if mode == "prior" else 0) + 6 * (self.n_gt + self.n_gv) + self.ie.size
         # One measurement model for the single-image fit and this one: PreparedEdges packs the
         # inlier edge points once and gives residuals with their analytic pose Jacobian.
         self.prepared = [PreparedEdges(o) for o in self.obs]
@@ -238,17 +247,27 @@ class _Problem:
         V = np.stack([exp_pose(ev[i]) @ self.V_read[i] for i in range(self.n)])
         return X, Y, T, V, et, ev, theta[self.idelta]
 
+    def _eps(self, theta, i):
+        if self.sig_img is None:
+            return None
+        return theta[self.ie[i]] * self.sig_img
+
+    def _image_pose(self, F, theta, i):
+        e = self._eps(theta, i)
+        return F if e is None else F @ exp_pose(e)
+
     def poses(self, theta):
         X, Y, T, V, *_ = self.unpack(theta)
         Xi = invert_transform(X)
-        return np.stack([Xi @ invert_transform(V[i]) @ Y @ T[i] for i in range(self.n)])
+        return np.stack([self._image_pose(Xi @ invert_transform(V[i]) @ Y @ T[i], theta, i)
+                         for i in range(self.n)])
 
     def residuals(self, theta) -> np.ndarray:
         X, Y, T, V, et, ev, delta = self.unpack(theta)
         Xi = invert_transform(X)
         out = []
         for i, o in enumerate(self.obs):
-            F = Xi @ invert_transform(V[i]) @ Y @ T[i]
+            F = self._image_pose(Xi @ invert_transform(V[i]) @ Y @ T[i], theta, i)
             out.append(self.prepared[i].residuals(F, float(delta[i])) / self.sigma[i])
         if self.W is not None:
             out.append(self.W @ theta[self.iy])
@@ -256,6 +275,8 @@ class _Problem:
             out.append(theta[self.it].ravel())
         if self.n_gv:
             out.append(theta[self.iv].ravel())
+        if self.ie.size:
+            out.append(theta[self.ie].ravel())
         return np.concatenate(out)
 
     def _shot_blocks(self, theta, state=None):
@@ -270,9 +291,16 @@ class _Problem:
                 yield i, None, []
                 continue
             vbase2cam = Xi @ invert_transform(V[i])
-            F = vbase2cam @ Y @ T[i]
+            F_chain = vbase2cam @ Y @ T[i]
+            F = self._image_pose(F_chain, theta, i)
             D = self.prepared[i].residuals_and_jacobian(F, float(delta[i]))[1] / self.sigma[i]
+            # ε acts on the right: F = F_chain exp(ε) = exp(Ad(F_chain) ε') F_chain; the chain
+            # parameters' left perturbations of F_chain are left perturbations of F too
             chain = [(self.ix, Ax)]
+            if self.sig_img is not None:
+                e = self._eps(theta, i)
+                # F_chain exp(ε + dε) = exp(Ad(F_chain) G(ε) dε) F, G the exp_pose Jacobian
+                chain.append((self.ie[i], adjoint(F_chain) @ (exp_pose_jacobian(e) * self.sig_img[None, :])))
             Ad_vb = adjoint(vbase2cam)
             if self.iy is not None:
                 chain.append((self.iy, Ad_vb @ Gy))
@@ -304,7 +332,7 @@ class _Problem:
             cols.append(np.tile(self.iy, 6))
             vals.append(self.W.ravel())
             r0 += 6
-        for idx in (self.it, self.iv):
+        for idx in (self.it, self.iv, self.ie):
             k = idx.size
             if k:
                 rows.append(np.arange(r0, r0 + k))
@@ -349,7 +377,7 @@ class _Problem:
             add(self.iy, self.iy, self.W.T @ self.W)
             np.add.at(g, self.iy, self.W.T @ r[p0:p0 + 6])
             p0 += 6
-        for idx in (self.it, self.iv):
+        for idx in (self.it, self.iv, self.ie):
             k = idx.size
             if k:
                 flat = idx.ravel()
@@ -524,55 +552,67 @@ def _levenberg_marquardt(prob: "_Problem", theta0: np.ndarray, max_iter: int
     return theta, r, nfev, message
 
 
-def _image_error_factor(tflange2cam, cov6, T, V, X, Y, target_noise, vision_noise,
-                        n_global: int) -> tuple[float, np.ndarray, np.ndarray]:
-    """``k ≥ 1`` such that the shots' discrepancies from the chain scatter as modelled.
+#: Upper limits of the automatic per-image pose error (flange frame): beyond them the shots are
+#: inconsistent (a wrong reading, a moved camera, a wrong base link), which down-weighting every
+#: image would only hide.
+MAX_IMAGE_POSE_SIGMA = (math.radians(0.1), 0.5)
 
-    ``d_i = log(model_i · measured_i⁻¹)`` is the discrepancy of shot *i*'s single-image pose
-    from the chain, ``C_i`` its covariance, ``R_i`` the readings' noise mapped to the camera
-    frame; ``m_i(k) = d_iᵀ (R_i + k² C_i)⁻¹ d_i``. ``k`` makes the median of ``m_i`` equal to
-    the median of χ²(6) scaled by the redundancy ``(6N − n_global)/6N`` — the median, so that a
-    single wrong shot is flagged by its large ``m_i`` instead of down-weighting every image.
+
+def _image_pose_noise(tflange2cam, cov6, T, V, X, Y, target_noise, vision_noise,
+                      n_global: int):
+    """Per-image pose error σ (rotation rad, translation mm; flange frame) by moments.
+
+    ``e_i`` (flange frame, right perturbation) is the discrepancy of shot *i*'s single-image pose
+    from the chain; its covariance is the image's own ``C_i`` plus the readings' noise ``R_i``
+    (both mapped to the flange frame) plus the unmodelled ``diag(σ_r² I, σ_t² I)``. The two
+    variances follow from ``|e_rot,i|² ≈ ρ (tr C'_rot,i + tr R'_rot,i + 3σ_r²)`` (likewise for the
+    translation; ``ρ = (6N − n_global)/6N`` the redundancy) by the median over the shots, robust
+    to a wrong shot, which then shows in its Mahalanobis distance ``m_i``.
 
     Returns
     -------
-    k : float
+    sigma6 : ndarray, shape (6,)
+        ``[σ_r]*3 + [σ_t]*3``.
     S : ndarray, shape (N, 6, 6)
-        ``R_i + k² C_i``.
+        Camera-frame covariance of each discrepancy (for the pose-space fit).
     m : ndarray, shape (N,)
-        ``m_i(k)``.
+        Squared Mahalanobis distance of each discrepancy.
+    capped : bool
+        Whether a limit of ``MAX_IMAGE_POSE_SIGMA`` was reached.
     """
     F = np.asarray(tflange2cam, dtype=np.float64).reshape(-1, 4, 4)
     n = F.shape[0]
     Xi = invert_transform(X)
-    d, R = [], []
     st = np.diag(target_noise.sigma6() ** 2) if target_noise is not None else np.zeros((6, 6))
     sv = np.diag(vision_noise.sigma6() ** 2) if vision_noise is not None else np.zeros((6, 6))
+    e, base, Ads = [], [], []
     for i in range(n):
         vb2c = Xi @ invert_transform(V[i])
-        d.append(log_pose(vb2c @ Y @ T[i], F[i]))
+        chain = vb2c @ Y @ T[i]
+        e.append(log_pose(invert_transform(chain) @ F[i], np.eye(4)))
         At, Av = adjoint(vb2c @ Y), adjoint(vb2c)
-        R.append(At @ st @ At.T + Av @ sv @ Av.T)
-    d, R = np.array(d), np.array(R)
-
-    def mahal(k):
-        S = R + k * k * cov6
-        return np.array([di @ np.linalg.solve(Si, di) for di, Si in zip(d, S)])
-
-    redundancy = 6 * n - n_global
-    if redundancy <= 0:
-        return 1.0, R + cov6, mahal(1.0)
-    target = CHI2_6_MEDIAN * redundancy / (6.0 * n)
-    k = 1.0
-    if np.median(mahal(1.0)) > target:
-        lo, hi = 0.0, math.log(MAX_IMAGE_ERROR_FACTOR)
-        if np.median(mahal(math.exp(hi))) > target:
-            lo = hi
-        for _ in range(50):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if np.median(mahal(math.exp(mid))) > target else (lo, mid)
-        k = math.exp(hi)
-    return k, R + k * k * cov6, mahal(k)
+        A_inv = adjoint(invert_transform(chain))
+        base.append(A_inv @ (cov6[i] + At @ st @ At.T + Av @ sv @ Av.T) @ A_inv.T)
+        Ads.append(adjoint(chain))
+    e, base = np.array(e), np.array(base)
+    rho = max(6 * n - n_global, 1) / (6.0 * n)
+    s2 = []
+    for sl in (slice(0, 3), slice(3, 6)):
+        # per shot: squared discrepancy beyond what the image and the readings explain; the
+        # median (÷ the median of χ²(3)/3) so that one wrong shot stands out instead of inflating
+        # the noise of all
+        excess = np.sum(e[:, sl] ** 2, axis=1) / rho - np.array([np.trace(b[sl, sl]) for b in base])
+        s2.append(max(float(np.median(excess)), 0.0) / (3.0 * CHI2_3_MEDIAN_OVER_3))
+    sr, stt = math.sqrt(s2[0]), math.sqrt(s2[1])
+    capped = sr > MAX_IMAGE_POSE_SIGMA[0] or stt > MAX_IMAGE_POSE_SIGMA[1]
+    sr, stt = min(sr, MAX_IMAGE_POSE_SIGMA[0]), min(stt, MAX_IMAGE_POSE_SIGMA[1])
+    # keep a tiny floor so the prior stays proper (1 µrad, 0.1 µm)
+    sigma6 = np.array([max(sr, 1e-6)] * 3 + [max(stt, 1e-4)] * 3)
+    Sig = np.diag(sigma6 ** 2)
+    S_flange = base + Sig[None]
+    m = np.array([ei @ np.linalg.solve(Si, ei) for ei, Si in zip(e, S_flange)])
+    S_cam = np.array([A @ Sf @ A.T for A, Sf in zip(Ads, S_flange)])
+    return sigma6, S_cam, m, capped
 
 
 def _check_inputs(observations, tflange2tbase, vflange2vbase, sigma_px):
@@ -605,7 +645,7 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
                    target_noise: ReadingNoise | None = ReadingNoise(),
                    vision_noise: ReadingNoise | None = ReadingNoise(),
                    measured_tflange2cam=None, measured_cov6=None,
-                   image_error_factor="auto", max_nfev: int = 50) -> JointResult:
+                   image_pose_noise="auto", max_nfev: int = 50) -> JointResult:
     """One maximum-likelihood fit over the edge points of all calibrate shots.
 
     Parameters
@@ -634,15 +674,13 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         to within the noise (the edge residuals are only meaningful within a few pixels).
     measured_cov6 : array_like, shape (N, 6, 6), optional
         Their covariances.
-    image_error_factor : "auto" or float
-        Factor ``k ≥ 1`` by which the images are trusted less than their edge noise says (every
-        shot's σ is multiplied by ``k``, i.e. its pose information divided by ``k²``). ``"auto"``
-        (default, needs ``measured_tflange2cam`` and ``measured_cov6``) estimates it from the
-        consistency of the shots with the chain: the single-image poses minus the chain's
-        prediction must scatter as their covariances plus the readings' noise say (median
-        Mahalanobis distance = median of χ²(6), scaled by the redundancy), else the images carry
-        unmodelled per-image errors (flange machining, edge bias) and are down-weighted
-        accordingly; 1 trusts the edge noise as it is.
+    image_pose_noise : "auto", None or (rotation_deg, translation_mm)
+        1σ of an unmodelled error of each image's flange pose (right perturbation, flange frame;
+        flange machining, edge bias), a per-shot nuisance with this prior. ``"auto"`` (default;
+        needs ``measured_tflange2cam`` and ``measured_cov6``) estimates the two values by moments
+        from the shots' discrepancies with the chain beyond the images' own covariances and the
+        readings' noise (zero when the shots agree; capped at ``MAX_IMAGE_POSE_SIGMA``). None:
+        the images' edge noise is the whole story.
     max_nfev : int
         Iteration limit of the solver.
 
@@ -674,31 +712,34 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         floor = np.diag([1e-12] * 3 + [1e-6] * 3)
         Y_cov = Y_cov + floor
     Y_start = Y0
-    k_img = 1.0
     shot_m = np.full(len(observations), np.nan)
-    if image_error_factor != "auto":
-        k_img = float(image_error_factor)
-        if not np.isfinite(k_img) or k_img < 1.0:
-            raise InputError(f"joint estimate: image_error_factor is {image_error_factor!r}, "
-                             f"expected 'auto' or a number >= 1.")
+    sig_img = None
+    capped = False
+    if image_pose_noise not in ("auto", None):
+        rd, tm = (float(v) for v in image_pose_noise)
+        if not (np.isfinite(rd) and np.isfinite(tm) and rd > 0 and tm > 0):
+            raise InputError(f"joint estimate: image_pose_noise is {image_pose_noise!r}, expected "
+                             f"'auto', None or (rotation_deg, translation_mm) > 0.")
+        sig_img = np.array([math.radians(rd)] * 3 + [tm] * 3)
     if measured_tflange2cam is not None:
         X0, Y_start = pose_space_estimate(measured_tflange2cam, measured_cov6, T, V, X0, Y0,
                                           base_link, Y_cov)
-        if image_error_factor == "auto" and measured_cov6 is not None:
+        if image_pose_noise == "auto" and measured_cov6 is not None:
             C6 = np.asarray(measured_cov6, dtype=np.float64).reshape(-1, 6, 6)
             n_glob = 12 if base_link == "free" else 6
             for _ in range(2):
-                k_img, S, _ = _image_error_factor(measured_tflange2cam, C6, T, V, X0, Y_start,
-                                                  target_noise, vision_noise, n_glob)
+                sig_img, S, shot_m, capped = _image_pose_noise(
+                    measured_tflange2cam, C6, T, V, X0, Y_start, target_noise, vision_noise,
+                    n_glob)
                 X0, Y_start = pose_space_estimate(measured_tflange2cam, S, T, V, X0, Y0,
                                                   base_link, Y_cov)
-            k_img, _, shot_m = _image_error_factor(measured_tflange2cam, C6, T, V, X0, Y_start,
-                                                   target_noise, vision_noise, n_glob)
+            sig_img, _, shot_m, capped = _image_pose_noise(
+                measured_tflange2cam, C6, T, V, X0, Y_start, target_noise, vision_noise, n_glob)
         if base_link == "free":
             Y0 = Y_start
-    sig = sig * k_img
     # With a prior, the prior mean stays the reference of the Y parameters.
-    prob = _Problem(observations, T, V, X0, Y0, base_link, Y_cov, sig, target_noise, vision_noise)
+    prob = _Problem(observations, T, V, X0, Y0, base_link, Y_cov, sig, target_noise, vision_noise,
+                    image_pose_sigma=sig_img)
     theta0 = np.zeros(prob.n_params)
     if base_link == "prior":
         theta0[prob.iy] = log_pose(Y_start, Y0)
@@ -752,7 +793,9 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         base_link_mode=base_link, tflange2cam=F, tflange2tbase=Tc, vflange2vbase=Vc,
         reading_errors_sigma=rerr, edge_offsets_px=np.asarray(delta).copy(), rms_px=rms,
         sigma_px=sig, variance_factor=variance_factor, cov_scale=cov_scale,
-        image_error_factor=k_img, shot_discrepancy=shot_m,
+        image_pose_sigma=(None if sig_img is None else
+                          (math.degrees(float(sig_img[0])), float(sig_img[3]))),
+        image_pose_capped=bool(capped), shot_discrepancy=shot_m,
         n_points=prob.n_edge_total, nfev=int(nfev), seconds=seconds,
         message=message)
 
