@@ -80,7 +80,7 @@ def test_free_layout(free_cell):
     cell = free_cell
     _check_reachable_and_consistent(cell)
     cal = [s for s in cell.shots if s.role == "calibrate"]
-    assert len(cal) == 12 and cell.estimate_tbase2vbase and cell.tracker_target is None
+    assert len(cal) == 12 and cell.estimate_tbase2vbase and len(cell.tracker_target) == 90
     cam2vbase = np.array([s.vflange2vbase @ cell.cam2vflange for s in cal])
     # the camera's orientation varies by about ±12° about at least two independent axes
     rel = np.array([log_pose(T, cam2vbase[0])[:3] for T in cam2vbase[1:]])

@@ -17,6 +17,7 @@ from flangecal.geometry.transforms import POSE_FORMATS, log_pose, transform_from
 from flangecal.metrology.tracker_io import read_tracker
 from flangecal.robots.kinematics import read_kinematics
 from flangecal.sim.cell import ReadingNoise, simulate_cell
+from flangecal.sim.render import RenderOptions
 from flangecal.sim.session_writer import read_truth, shots_csv_rows, write_session
 
 
@@ -89,7 +90,7 @@ def test_free_session_estimates_the_base_link(tmp_path):
     paths = write_session(cell, tmp_path / "free", pose_format="ur")
     session = read_session(paths["session"])
     assert session.base_link.mode == "estimate" and session.pose_format == "ur"
-    assert "tracker_target" not in paths and not (tmp_path / "free" / "tracker_target.csv").exists()
+    assert "tracker" not in paths["session"].read_text()  # the sweeps are written but unused
     truth = json.loads(paths["truth"].read_text())
     assert truth["pose_format"] == "ur" and len(truth["shots"]) == 3
     with pytest.raises(InputError, match="render=False"):
@@ -100,3 +101,21 @@ def test_bad_shot_count_is_refused(tmp_path, capsys):
     assert main(["simulate", "--out", str(tmp_path / "x"), "--shots", "0"]) == InputError.exit_code
     assert "--shots is 0" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_known_matrix_base_link(tmp_path):
+    cell = simulate_cell(np.random.default_rng(10), "paper", RenderOptions.clean(), n_calibrate=2,
+                         n_validate=0, seed=10)
+    paths = write_session(cell, tmp_path / "m", base_link="matrix")
+    session = read_session(paths["session"])
+    truth = read_truth(paths["truth"])
+    assert session.base_link.mode == "matrix" and truth["base_link"] == "matrix"
+    np.testing.assert_allclose(session.base_link.matrix, truth["tbase2vbase_given"], atol=1e-9)
+    # the survey error is drawn with the stated 1σ (0.005°, 0.05 mm per axis): within 6σ
+    d = log_pose(session.base_link.matrix, truth["tbase2vbase"])
+    assert 0 < np.abs(d[:3]).max() < math.radians(6 * 0.005) and 0 < np.abs(d[3:]).max() < 6 * 0.05
+    np.testing.assert_allclose(np.sqrt(np.diag(session.base_link.cov)),
+                               [math.radians(0.005)] * 3 + [0.05] * 3)
+    assert paths["tracker_target"].is_file()  # always written, even when not used
+    with pytest.raises(InputError, match="base_link"):
+        write_session(cell, tmp_path / "n", base_link="guess")

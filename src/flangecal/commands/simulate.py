@@ -24,8 +24,10 @@ def run(args) -> int:
     options = getattr(RenderOptions, args.images)()
     cell = simulate_cell(np.random.default_rng(args.seed), args.preset, options, seed=args.seed,
                          n_calibrate=args.shots, n_validate=args.validate)
-    paths = write_session(cell, args.out, pose_format=args.pose_format, force=args.force)
+    paths = write_session(cell, args.out, pose_format=args.pose_format, force=args.force,
+                          base_link=args.base_link)
     elapsed = time.perf_counter() - t0
+    base_link = args.base_link or ("estimate" if cell.estimate_tbase2vbase else "tracker")
     if args.json:
         sys.stdout.write(dumps_json({
             "format": "flangecal.simulate/1", "out": str(args.out), "preset": args.preset,
@@ -35,8 +37,10 @@ def run(args) -> int:
         n_cal = sum(1 for s in cell.shots if s.role == "calibrate")
         print(f"wrote {paths['session']}: {args.preset} cell, {n_cal} calibrate + "
               f"{len(cell.shots) - n_cal} validate shots"
-              + (", tracker files for both robots" if "tracker_target" in paths else
-                 ", tbase2vbase to be estimated") + f", ground truth in {paths['truth']}"
+              + {"tracker": ", tbase2vbase from the tracker files",
+                 "matrix": ", tbase2vbase given as a surveyed matrix",
+                 "estimate": ", tbase2vbase to be estimated"}[base_link]
+              + f", ground truth in {paths['truth']}"
               f" ({elapsed:.1f} s)")
         print(f"next: flangecal calibrate {paths['session']}")
     return 0
@@ -61,6 +65,10 @@ def register(subparsers) -> None:
     p.add_argument("--images", choices=("clean", "realistic", "thick"), default="thick",
                    help="image realism preset of flangecal.sim.render (default thick: 8 mm side "
                         "wall, wrist, clutter, noise)")
+    p.add_argument("--base-link", choices=("tracker", "matrix", "estimate"), default=None,
+                   help="how session.yaml obtains tbase2vbase (default: tracker for paper, "
+                        "estimate for free; matrix: the truth with a 0.005°/0.05 mm survey "
+                        "error, given with its 1σ)")
     p.add_argument("--force", action="store_true", help="overwrite files in a non-empty DIR")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.set_defaults(func=run)

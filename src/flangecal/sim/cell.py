@@ -147,11 +147,11 @@ class SimulatedCell:
     smr_in_tflange, smr_in_vflange : ndarray, shape (3,)
         True tracker-sphere centres in each flange frame, mm.
     shots : tuple of SimShot
-    tracker_target, tracker_vision : object or None
-        Simulated tracker sweeps (:func:`flangecal.sim.tracker.simulate_sweeps`); None when the
-        preset is tracker-free.
+    tracker_target, tracker_vision : flangecal.metrology.tracker_io.TrackerData
+        Simulated tracker sweeps of each robot (:func:`flangecal.sim.tracker.simulate_sweeps`),
+        joints 1, 3, 4 over 80°, 60°, 180°.
     estimate_tbase2vbase : bool
-        True for a tracker-free session (``tbase2vbase: {estimate: true}``).
+        True for the tracker-free preset: its session says ``tbase2vbase: {estimate: true}``.
     noise : ReadingNoise
     seed : int or None
         The seed the generator came from, if known (recorded in truth.json).
@@ -413,10 +413,9 @@ def simulate_cell(rng: np.random.Generator, preset: str = "paper", render_option
                              vflange2vbase_reading=_reading(rng, vflange2vbase, noise),
                              tflange2cam=tflange2cam, image=image))
 
-    tracker_target = tracker_vision = None
-    if preset == "paper":
-        tracker_target = _sweeps(rng, kin, tbase2tracker, smr_in_tflange, noise)
-        tracker_vision = _sweeps(rng, kin, vbase2tracker, smr_in_vflange, noise)
+    # the tracker sweeps are cheap: every cell has them, a session may leave them out
+    tracker_target = _sweeps(rng, kin, tbase2tracker, smr_in_tflange, noise)
+    tracker_vision = _sweeps(rng, kin, vbase2tracker, smr_in_vflange, noise)
 
     return SimulatedCell(preset=preset, camera=camera, flange=flange,
                          kinematics_name="abb_irb1400", kinematics=kin,

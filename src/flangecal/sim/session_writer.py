@@ -9,8 +9,8 @@ The folder is what a user would bring from a real cell, plus the ground truth::
       camera.yaml            OpenCV FileStorage intrinsics
       flange.yaml            flange geometry
       abb_irb1400.yaml       kinematic model of both robots (the preset, written out)
-      tracker_target.csv     laser-tracker sweeps with q1..q6 and f_* readings (tracker presets)
-      tracker_vision.csv
+      tracker_target.csv     laser-tracker sweeps with q1..q6 and f_* readings (always written;
+      tracker_vision.csv     session.yaml names them when the base link comes from the tracker)
       truth.json             everything the simulation knows (flangecal.truth/1)
 
 Convention
@@ -56,9 +56,29 @@ def check_output_dir(out_dir: str | os.PathLike, force: bool) -> Path:
     return out
 
 
+#: 1σ per axis of the "known" base link written for ``base_link="matrix"`` (an earlier survey).
+KNOWN_BASE_LINK_STD = {"rotation_deg": 0.005, "translation_mm": 0.05}
+BASE_LINK_MODES = ("tracker", "matrix", "estimate")
+
+
+def known_base_link(cell: SimulatedCell, rng: np.random.Generator) -> np.ndarray:
+    """The true ``tbase2vbase`` with the error of an earlier survey (:data:`KNOWN_BASE_LINK_STD`,
+    left perturbation)."""
+    from ..geometry.transforms import exp_pose
+
+    s = KNOWN_BASE_LINK_STD
+    delta = np.concatenate([rng.normal(scale=np.radians(s["rotation_deg"]), size=3),
+                            rng.normal(scale=s["translation_mm"], size=3)])
+    return exp_pose(delta) @ cell.tbase2vbase
+
+
 def session_yaml_text(cell: SimulatedCell, pose_format: str, kinematics_file: str,
-                      with_tracker: bool) -> str:
-    """The ``session.yaml`` of a simulated cell (paths relative to the session folder)."""
+                      base_link: str, known_tbase2vbase=None) -> str:
+    """The ``session.yaml`` of a simulated cell (paths relative to the session folder).
+
+    ``base_link`` is ``tracker`` (the two tracker files), ``matrix`` (``known_tbase2vbase`` with
+    its 1σ) or ``estimate`` (tracker-free).
+    """
     noise = {"rotation_deg": float(cell.noise.pose_rot_deg),
              "translation_mm": float(cell.noise.pose_trans_mm)}
     doc = {
@@ -70,16 +90,19 @@ def session_yaml_text(cell: SimulatedCell, pose_format: str, kinematics_file: st
                    "vision": {"kinematics": kinematics_file, "noise": dict(noise)}},
         "shots": "shots.csv",
     }
-    if with_tracker:
+    if base_link == "tracker":
         doc["tbase2vbase"] = {"tracker": {"target": "tracker_target.csv",
                                           "vision": "tracker_vision.csv",
                                           "smr_in_flange": None}}
+    elif base_link == "matrix":
+        doc["tbase2vbase"] = {"matrix": [[float(v) for v in row] for row in known_tbase2vbase],
+                              "std": dict(KNOWN_BASE_LINK_STD)}
     else:
         doc["tbase2vbase"] = {"estimate": True}
     header = (f"# Simulated {cell.preset} cell written by flangecal simulate"
               + (f" (seed {cell.seed})" if cell.seed is not None else "") + ".\n"
               "# robots.*.noise: 1σ of the flange-pose readings (the simulated level).\n")
-    return header + yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
+    return header + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=120)
 
 
 def shots_csv_rows(cell: SimulatedCell, pose_format: str) -> tuple[list[str], list[list[str]]]:
@@ -95,7 +118,8 @@ def shots_csv_rows(cell: SimulatedCell, pose_format: str) -> tuple[list[str], li
 
 
 def write_session(cell: SimulatedCell, out_dir: str | os.PathLike, pose_format: str = "abb",
-                  force: bool = False) -> dict[str, Path]:
+                  force: bool = False, base_link: str | None = None,
+                  rng: np.random.Generator | None = None) -> dict[str, Path]:
     """Write ``cell`` as a session folder (every file written atomically).
 
     Parameters
@@ -108,6 +132,13 @@ def write_session(cell: SimulatedCell, out_dir: str | os.PathLike, pose_format: 
         How the readings are written in ``shots.csv`` and the tracker files.
     force : bool
         Overwrite the files of a non-empty folder.
+    base_link : {"tracker", "matrix", "estimate"}, optional
+        How the session obtains ``tbase2vbase`` (formats.md): the tracker files (default for a
+        tracker preset), a known matrix — the truth with the error of an earlier survey, written
+        with its 1σ (:data:`KNOWN_BASE_LINK_STD`) — or estimated from the shots (default for the
+        ``free`` preset). The tracker files are written in every case.
+    rng : numpy.random.Generator, optional
+        Draws the known matrix's error (``base_link="matrix"``); default seeded from the cell.
 
     Returns
     -------
@@ -116,6 +147,10 @@ def write_session(cell: SimulatedCell, out_dir: str | os.PathLike, pose_format: 
         "tracker_target", "tracker_vision"}`` → paths (tracker entries only with a tracker).
     """
     pose_fields(pose_format)  # validates the name
+    base_link = base_link or ("estimate" if cell.estimate_tbase2vbase else "tracker")
+    if base_link not in BASE_LINK_MODES:
+        raise InputError(f"write_session: base_link '{base_link}' is unknown, expected one of "
+                         f"{', '.join(BASE_LINK_MODES)}.")
     if any(s.image is None for s in cell.shots):
         raise InputError("write_session: the cell was simulated without images (render=False).")
     out = check_output_dir(out_dir, force)
@@ -144,19 +179,30 @@ def write_session(cell: SimulatedCell, out_dir: str | os.PathLike, pose_format: 
                       f"# kinematic model of both simulated robots ({cell.kinematics_name})\n"
                       + yaml.safe_dump(cell.kinematics.to_dict(), sort_keys=False))
 
-    with_tracker = cell.tracker_target is not None and not cell.estimate_tbase2vbase
-    if with_tracker:
+    if cell.tracker_target is not None:
         from .tracker import write_tracker_csv
 
         for robot, data in (("target", cell.tracker_target), ("vision", cell.tracker_vision)):
             p = out / f"tracker_{robot}.csv"
             write_tracker_csv(p, data, pose_format)
             paths[f"tracker_{robot}"] = p
+    elif base_link == "tracker":
+        raise InputError("write_session: base_link 'tracker' needs the cell's tracker sweeps.")
+    known = None
+    if base_link == "matrix":
+        rng = rng if rng is not None else np.random.default_rng(
+            [cell.seed if cell.seed is not None else 0, 7])
+        known = known_base_link(cell, rng)
 
     paths["session"] = out / SESSION_FILE
-    atomic_write_text(paths["session"], session_yaml_text(cell, pose_format, kin_file, with_tracker))
+    atomic_write_text(paths["session"],
+                      session_yaml_text(cell, pose_format, kin_file, base_link, known))
     truth = cell.truth()
     truth["pose_format"] = pose_format
+    truth["base_link"] = base_link
+    if known is not None:
+        truth["tbase2vbase_given"] = known
+        truth["tbase2vbase_given_std"] = dict(KNOWN_BASE_LINK_STD)
     paths["truth"] = out / TRUTH_FILE
     atomic_write_text(paths["truth"], dumps_json(truth))
     log.debug("wrote session %s (%d shots)", out, len(cell.shots))
