@@ -14,8 +14,11 @@ free edge offset ``δ_i`` per shot (blur + gamma widen the bright face).
 
 Parameters of the fit: ``cam2vflange`` (6, free), ``tbase2vbase`` (6: free when estimated,
 Gaussian prior with the tracker's 6×6 covariance when measured, or held fixed when given as a
-matrix without covariance), the reading errors (6 per distinct reading, prior N(0, σ²)) and the
-edge offsets (1 per shot). The start comes from a pose-space fit (``scipy.optimize.least_squares``
+matrix without covariance), the reading errors (6 per distinct reading, prior N(0, σ²)), the
+edge offsets (1 per shot) and, per shot, an unmodelled error of the image's flange pose (6, a
+right perturbation in the flange frame, prior ``diag(σ_r², σ_t²)`` estimated from the shots'
+consistency with the chain: edge points that fit a biased pose perfectly well — flange
+machining, edge bias of a thick or dirty flange — cannot reveal the bias, the other shots can). The start comes from a pose-space fit (``scipy.optimize.least_squares``
 on the single-image poses); the edge-point fit is Levenberg–Marquardt on the exact normal
 equations, assembled shot by shot from the analytic Jacobian without ever forming it (each
 shot's rows touch only the two global poses and its own nuisances, so only a 6×6 ``DᵀD`` per shot
