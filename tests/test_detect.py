@@ -297,3 +297,14 @@ def test_overlay_draws_on_a_copy(tmp_path):
     b, g, r = out[mid[1], mid[0]].astype(int)
     assert r > 180 and g < 120 and b < 120
     cv2.imwrite(str(tmp_path / "overlay.png"), out)
+
+
+def test_to_bgr8_conversions():
+    from flangecal.vision.overlay import to_bgr8
+    grey16 = np.array([[0, 4095]], np.uint16)
+    assert to_bgr8(grey16).tolist() == [[[0, 0, 0], [255, 255, 255]]]
+    bgr = np.zeros((2, 2, 3), np.uint8)
+    bgr[..., 2] = 200
+    out = to_bgr8(bgr)
+    assert out is not bgr and out[0, 0].tolist() == [0, 0, 200]
+    assert to_bgr8(np.full((2, 2), 300.0)).max() == 255

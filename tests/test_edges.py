@@ -166,3 +166,20 @@ def test_speed_3000_samples():
     assert np.isfinite(found).all()
     # a few ms on a desktop core; generous bound for loaded CI machines
     assert elapsed < 0.15
+
+
+def test_ellipse_samples_geometry():
+    a, b, theta = 80.0, 30.0, 0.4
+    pts, normals, kappa = ellipse_samples((100.0, 50.0, a, b, theta), spacing_px=1.0)
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)
+    # points lie on the ellipse and normals point outwards
+    c, s = np.cos(theta), np.sin(theta)
+    local = (pts - [100.0, 50.0]) @ np.array([[c, -s], [s, c]])
+    assert np.allclose((local[:, 0] / a) ** 2 + (local[:, 1] / b) ** 2, 1.0)
+    assert np.all(np.einsum("ij,ij->i", normals, pts - [100.0, 50.0]) > 0)
+    # curvature at the vertices: a/b² at the ends of the major axis, b/a² of the minor one
+    assert -kappa.min() == pytest.approx(a / b ** 2, rel=1e-3)
+    assert -kappa.max() == pytest.approx(b / a ** 2, rel=1e-3)
+    # spacing close to the requested arc length
+    steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    assert 0.9 < steps.mean() <= 1.01

@@ -56,7 +56,7 @@ __all__ = ["Detection", "detect_flange", "to_gray", "ellipse_points", "conic_of_
 BORDER_MARGIN_PX = 3.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Detection:
     """Coarse image of a flange: rim and hole ellipses, hole names, boundary points.
 
