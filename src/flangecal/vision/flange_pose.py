@@ -271,20 +271,28 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
 
 
 def _run_searches(gray, searches: list[_Search]) -> list[np.ndarray]:
-    """Sub-pixel edge points (M_i, 2) per search (NaN rows where none), two polarity groups."""
-    out = []
-    for s in searches:
-        pts = np.full((len(s.points), 2), np.nan)
-        for pol in (1, 0):
-            sel = s.polarity == pol
-            if not sel.any():
-                continue
-            found, _ = subpixel_edges(gray, s.points[sel], s.normals[sel], s.lo[sel], s.hi[sel],
-                                      polarity=pol, smooth_sigma_px=EDGE_FILTER_SIGMA_PX,
-                                      curvature_px=s.curvature[sel])
-            pts[sel] = found
-        out.append(pts)
-    return out
+    """Sub-pixel edge points (M_i, 2) per search (NaN rows where none).
+
+    All contours are searched in one call per polarity (one gradient image of the flange's
+    bounding box instead of one per contour).
+    """
+    if not searches:
+        return []
+    pts = np.vstack([s.points for s in searches])
+    normals = np.vstack([s.normals for s in searches])
+    curvature = np.concatenate([s.curvature for s in searches])
+    lo = np.concatenate([s.lo for s in searches])
+    hi = np.concatenate([s.hi for s in searches])
+    polarity = np.concatenate([s.polarity for s in searches])
+    found = np.full(pts.shape, np.nan)
+    for pol in (1, 0):
+        sel = polarity == pol
+        if not sel.any():
+            continue
+        found[sel], _ = subpixel_edges(gray, pts[sel], normals[sel], lo[sel], hi[sel],
+                                       polarity=pol, smooth_sigma_px=EDGE_FILTER_SIGMA_PX,
+                                       curvature_px=curvature[sel])
+    return np.split(found, np.cumsum([len(s.points) for s in searches])[:-1])
 
 
 def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
@@ -539,4 +547,4 @@ def _refine_from(gray, camera, flange, names, flange2cam, edge_offset_px, window
     obs = _observation(camera, gray, searches, _run_searches(gray, searches), image_name)
     # from an already refined pose the residual scale is right at once: no graduated warm-up
     return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px,
-                              max_warmup=0 if warm_start else 6)
+                              max_warmup=0 if warm_start else 4, max_rounds=4)
