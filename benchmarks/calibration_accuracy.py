@@ -62,7 +62,8 @@ START, END = "<!-- calibration_accuracy:start -->", "<!-- calibration_accuracy:e
 
 #: Robot-reading noise levels (1σ per axis): the simulation default (IRB 1400 repeatability) and 4×.
 READING_LEVELS = {"1×": 1.0, "4×": 4.0}
-CV2_AXYB = [("Shah", cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH), ("Li", cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI)]
+CV2_AXYB = [("Shah", cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH),
+            ("Li", cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI)]
 CV2_AXXB = [("Tsai", cv2.CALIB_HAND_EYE_TSAI), ("Park", cv2.CALIB_HAND_EYE_PARK),
             ("Daniilidis", cv2.CALIB_HAND_EYE_DANIILIDIS)]
 
@@ -96,7 +97,8 @@ def redraw_readings(session, cell, factor: float, rng: np.random.Generator):
     sr, st = math.radians(noise.pose_rot_deg), noise.pose_trans_mm
 
     def reading(T):
-        return exp_pose(np.concatenate([rng.normal(scale=sr, size=3), rng.normal(scale=st, size=3)])) @ T
+        delta = np.concatenate([rng.normal(scale=sr, size=3), rng.normal(scale=st, size=3)])
+        return exp_pose(delta) @ T
 
     shots = tuple(dataclasses.replace(s, tflange2tbase=reading(c.tflange2tbase),
                                       vflange2vbase=reading(c.vflange2vbase))
@@ -154,7 +156,8 @@ def run_cell(preset: str, seed: int, image_level: str, render_options, workdir: 
                 r = calibrate(session, method=method, pose_estimator=poses)
                 sols[method] = (r.cam2vflange, r.tbase2vbase)
             except Exception as exc:  # a failure is a result of the benchmark, not a crash
-                print(f"  {preset} seed {seed} {image_level} {level} {method}: {exc}", file=sys.stderr)
+                print(f"  {preset} seed {seed} {image_level} {level} {method}: {exc}",
+                      file=sys.stderr)
                 rows.append({"preset": preset, "seed": seed, "image": image_level,
                              "reading": level, "method": method, "failed": True})
             timing[method] = time.perf_counter() - t
@@ -178,7 +181,8 @@ def summarise(rows: list[dict]) -> str:
         k = (r["preset"], r["image"], r["reading"], r["method"])
         if k not in keys:
             keys.append(k)
-    lines = ["| preset | image noise | reading noise | method | n | cam2vflange rot (°) median / p95 "
+    lines = ["| preset | image noise | reading noise | method | n "
+             "| cam2vflange rot (°) median / p95 "
              "| cam2vflange trans (mm) median / p95 | tbase2vbase rot (°) median / p95 "
              "| tbase2vbase trans (mm) median / p95 |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -229,7 +233,8 @@ def main(argv=None) -> int:
     elapsed = time.perf_counter() - t0
     table = summarise(rows)
     noise = ReadingNoise()
-    block = (f"Simulated cells (`flangecal.sim.cell`), {args.seeds} seeds per preset and image-noise "
+    block = (f"Simulated cells (`flangecal.sim.cell`), {args.seeds} seeds per preset and "
+             f"image-noise "
              f"level, errors against the truth. Reading noise 1× = {noise.pose_rot_deg}° and "
              f"{noise.pose_trans_mm} mm (1σ per axis) on every robot reading. Produced by "
              f"`python benchmarks/calibration_accuracy.py --seeds {args.seeds}` in "

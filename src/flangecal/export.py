@@ -295,7 +295,8 @@ def urscript_text(result_doc: dict) -> str:
     ``tbase2vbase`` (the target base as a feature in the vision robot's base).
     """
     tr = _result_transforms(result_doc)
-    return ("# flangecal calibration: URScript poses p[x, y, z, rx, ry, rz] (m, rotation vector rad)\n"
+    return ("# flangecal calibration: URScript poses p[x, y, z, rx, ry, rz] "
+            "(m, rotation vector rad)\n"
             f"global fc_camera_tcp = {_ur_pose(tr['cam2vflange'])}\n"
             f"global fc_target_base = {_ur_pose(tr['tbase2vbase'])}\n")
 

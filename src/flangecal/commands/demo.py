@@ -102,7 +102,8 @@ def run_demo(seed: int = 1, out_dir: str | Path | None = None, force: bool = Fal
         # the paper's single-image result: eq. (1) of the central shot (its Fig. 7 position 1)
         single_X = paper.shots[0].cam2vflange_eq1
         columns = {}
-        for key, res, X in (("paper_single", paper, single_X), ("paper_fused", paper, paper.cam2vflange),
+        for key, res, X in (("paper_single", paper, single_X),
+                            ("paper_fused", paper, paper.cam2vflange),
                             ("ml", results["ml"], results["ml"].cam2vflange)):
             f2c = {s.image: s.flange2cam for s in res.shots}
             rx, tx = transform_errors(X, X_true) if X is not None else (np.nan, np.nan)
@@ -116,7 +117,8 @@ def run_demo(seed: int = 1, out_dir: str | Path | None = None, force: bool = Fal
 
         if out_dir is not None:
             _write_outputs(root, session, results, docs, truth, cell, poses)
-            atomic_write_text(root / "demo.json", dumps_json(_document(seed, rows, truth, docs, seconds)))
+            atomic_write_text(root / "demo.json",
+                              dumps_json(_document(seed, rows, truth, docs, seconds)))
         return _document(seed, rows, truth, docs, seconds)
     finally:
         if cleanup is not None:
@@ -170,7 +172,8 @@ def _table_rows(columns: dict, docs: dict) -> list[dict]:
 
 def format_table(doc: dict) -> str:
     """The demo's one table, as fixed-width text."""
-    head = ("quantity", "paper 1 image", "paper fused", "ml (joint)", "paper published 1 image / fused")
+    head = ("quantity", "paper 1 image", "paper fused", "ml (joint)",
+            "paper published 1 image / fused")
     w = (40, 14, 13, 12, 34)
 
     def num(x, unit):
@@ -189,7 +192,8 @@ def format_table(doc: dict) -> str:
         lines.append("  ".join(cells).rstrip())
     s = doc["seconds"]
     lines.append("")
-    lines.append(f"simulated paper cell, seed {doc['seed']}: errors against the simulation's truth; "
+    lines.append(f"simulated paper cell, seed {doc['seed']}: errors against the simulation's "
+                 f"truth; "
                  f"the paper's figures are from its own (real) cell.")
     lines.append(f"time: simulate {s['simulate']:.1f} s, paper {s['paper']:.1f} s, "
                  f"ml {s['ml']:.1f} s, total {s['total']:.1f} s")

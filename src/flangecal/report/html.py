@@ -148,7 +148,8 @@ def _auto_warnings(doc: dict) -> list[str]:
     bad = [s for s in shots if s.get("rms_px") is not None and float(s["rms_px"]) > RMS_WARN_PX]
     for s in bad:
         out.append(f"Shot {s.get('image')} has an edge RMS of {float(s['rms_px']):.2f} px "
-                   f"(> {RMS_WARN_PX} px): blur, glare or a mis-detected contour; check its overlay.")
+                   f"(> {RMS_WARN_PX} px): blur, glare or a mis-detected contour; check its "
+                   f"overlay.")
     if not doc.get("validation"):
         out.append("No validation shots: the result has not been checked on poses it was not "
                    "fitted to. Add two or more shots with role 'validate'.")
@@ -390,7 +391,8 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
                   "covariance [rotation vector rad, translation mm].")
     if covs:
         parts.append("<section><h2>Uncertainty</h2>"
-                     f"<p class='note'>How it was obtained: {_esc(how.rstrip('. '))}. 1σ values are the RMS "
+                     f"<p class='note'>How it was obtained: {_esc(how.rstrip('. '))}. "
+                     "1σ values are the RMS "
                      "over the three axes. Ellipses: 1σ, 2σ, 3σ of the translation.</p>")
         for k, C in covs.items():
             T = np.asarray(doc[k], dtype=np.float64)

@@ -48,7 +48,8 @@ def image_data_uri(image: np.ndarray, max_width: int = 480) -> str:
         img = np.clip(img, 0, 255).astype(np.uint8)
     h, w = img.shape[:2]
     if w > max_width:
-        img = cv2.resize(img, (max_width, int(round(h * max_width / w))), interpolation=cv2.INTER_AREA)
+        img = cv2.resize(img, (max_width, int(round(h * max_width / w))),
+                         interpolation=cv2.INTER_AREA)
     ok, data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 88])
     if not ok:  # pragma: no cover - OpenCV always encodes uint8 images
         raise RuntimeError("JPEG encoding of an overlay failed")

@@ -1,4 +1,4 @@
-"""A simulated dual-robot cell with complete ground truth: the generator behind ``simulate``/``demo``.
+"""A simulated dual-robot cell with complete ground truth, behind ``simulate`` and ``demo``.
 
 Two ABB IRB 1400 arms face each other. The **vision robot** carries a camera on its flange
 (``cam2vflange``); the **target robot** shows its bare flange to that camera. Every shot is a
@@ -208,8 +208,8 @@ def solve_ik(kinematics, flange2base, q_seed_deg, limits_deg=IRB1400_LIMITS_DEG,
              tol_mm: float = 1e-7) -> np.ndarray | None:
     """Joint values (degrees) whose forward kinematics reach ``flange2base``, or None.
 
-    A bounded Levenberg–Marquardt-style least-squares fit of the pose error (rotation vector
-    scaled by 1000 mm/rad, translation mm) from ``q_seed_deg``, within the axis ranges.
+    A bounded trust-region least-squares fit of the pose error (rotation vector scaled by
+    1000 mm/rad, translation mm) from ``q_seed_deg``, within the axis ranges.
 
     Parameters
     ----------
@@ -256,7 +256,8 @@ def _reading(rng: np.random.Generator, true_pose, noise: ReadingNoise) -> np.nda
     return _perturbed(rng, true_pose, noise.pose_rot_deg, noise.pose_trans_mm)
 
 
-def _flange_in_image(camera: CameraModel, flange: FlangeModel, flange2cam, margin_px: float) -> bool:
+def _flange_in_image(camera: CameraModel, flange: FlangeModel, flange2cam,
+                     margin_px: float) -> bool:
     """True when the whole outer rim (and the side wall) projects inside the image with margin."""
     ang = np.linspace(0, 2 * np.pi, 72, endpoint=False)
     r = flange.outer_radius
@@ -365,13 +366,14 @@ def simulate_cell(rng: np.random.Generator, preset: str = "paper", render_option
     cam2vflange = _perturbed(rng, PAPER_CAM2VFLANGE, 1.0, 2.0)
     # target base ≈ 1.9 m in front of the vision base, turned to face it
     tbase2vbase = transform_from(
-        matrix_from_rotvec([0, 0, math.pi]) @ matrix_from_rotvec(rng.normal(scale=math.radians(1.5), size=3)),
+        matrix_from_rotvec([0, 0, math.pi])
+        @ matrix_from_rotvec(rng.normal(scale=math.radians(1.5), size=3)),
         [1900.0 + rng.normal(scale=20.0), rng.normal(scale=30.0), rng.normal(scale=15.0)])
     # tracker ≈ 2 m from both robots, beside the cell, z roughly up
     tracker2vbase = transform_from(
         matrix_from_rotvec([0, 0, rng.uniform(-math.pi, math.pi)])
         @ matrix_from_rotvec(rng.normal(scale=math.radians(0.5), size=3)),
-        [950.0 + rng.normal(scale=50.0), -2000.0 + rng.normal(scale=50.0), 200.0 + rng.normal(scale=30.0)])
+        [950.0, -2000.0, 200.0] + rng.normal(scale=[50.0, 50.0, 30.0]))
     vbase2tracker = invert_transform(tracker2vbase)
     tbase2tracker = vbase2tracker @ tbase2vbase
     smr_in_tflange = np.array([35.0, -25.0, 60.0]) + rng.normal(scale=3.0, size=3)
@@ -386,7 +388,7 @@ def simulate_cell(rng: np.random.Generator, preset: str = "paper", render_option
         raise RuntimeError("simulated vision robot home pose is out of reach")  # a design bug
     q_target_seed = np.array([0.0, 20.0, 10.0, 0.0, 0.0, 0.0])
 
-    plans: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = []  # role, q_v, vflange2vbase, tflange2cam
+    plans: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = []  # role, q_v, q_t, tflange2cam
     if preset == "paper":
         plans += _paper_plan(rng, kin, camera, flange, cam2vflange, tbase2vbase, q_vision_home,
                              q_target_seed, n_cal, n_validate, distance_mm)
@@ -474,12 +476,14 @@ def _paper_plan(rng, kin, camera, flange, cam2vflange, tbase2vbase, q_vision, q_
         elev = math.radians(40.0 + 5.0 * j)
         for _ in range(200):
             normal_tbase = np.array([math.cos(elev), 0.0, math.sin(elev)])
-            normal_tbase = matrix_from_rotvec([0, 0, math.radians(rng.uniform(-8, 8))]) @ normal_tbase
+            azimuth = matrix_from_rotvec([0, 0, math.radians(rng.uniform(-8, 8))])
+            normal_tbase = azimuth @ normal_tbase
             normal_cam = cam2tbase[:3, :3].T @ normal_tbase
             if normal_cam[2] > -0.3:
                 raise RuntimeError("validation normal faces away from the camera")  # design bug
             spot = c + half * rng.uniform(-0.3, 0.3, size=2)
-            center = _ray_plane(camera, spot, [0, 0, distance_mm + rng.uniform(-20, 20)], [0, 0, 1.0])
+            center = _ray_plane(camera, spot, [0, 0, distance_mm + rng.uniform(-20, 20)],
+                                [0, 0, 1.0])
             R = _facing_rotation(normal_cam, rng.uniform(-math.pi, math.pi))
             tflange2cam = transform_from(R, center)
             if not _flange_in_image(camera, flange, tflange2cam, 20.0):
@@ -514,12 +518,15 @@ def _free_plan(rng, kin, camera, flange, cam2vflange, tbase2vbase, q_vision_home
             continue
         tilt = rng.uniform(15.0, 45.0)
         normal = _normal_tilted(tilt, rng.uniform(-180, 180))
-        spot = camera.K[:2, 2] + np.array([camera.width, camera.height]) * rng.uniform(-0.25, 0.25, 2)
+        size = np.array([camera.width, camera.height])
+        spot = camera.K[:2, 2] + size * rng.uniform(-0.25, 0.25, 2)
         center = _ray_plane(camera, spot, [0, 0, rng.uniform(300.0, 450.0)], [0, 0, 1.0])
-        tflange2cam = transform_from(_facing_rotation(normal, rng.uniform(-math.pi, math.pi)), center)
+        R = _facing_rotation(normal, rng.uniform(-math.pi, math.pi))
+        tflange2cam = transform_from(R, center)
         if not _flange_in_image(camera, flange, tflange2cam, 20.0):
             continue
-        q_t = _target_joints(kin, tflange2cam, kin.flange2base(q_v), cam2vflange, tbase2vbase, q_seed)
+        q_t = _target_joints(kin, tflange2cam, kin.flange2base(q_v), cam2vflange, tbase2vbase,
+                             q_seed)
         if q_t is None:
             continue
         role = "calibrate" if len(plans) < n_cal else "validate"
