@@ -28,7 +28,6 @@ and written into ``docs/pose.md`` between the ``pose_accuracy`` markers.
 from __future__ import annotations
 
 import argparse
-import itertools
 import math
 import sys
 import time

@@ -63,7 +63,8 @@ def main(argv=None) -> int:
         times = np.array(times) * 1e3
         rows.append((name, float(np.median(times)), float(np.percentile(times, 95))))
     load1 = os.getloadavg()[0]
-    lines = [f"{args.n} images 1280×960, best of {args.repeat} runs each; {platform.processor() or platform.machine()}, "
+    cpu = platform.processor() or platform.machine()
+    lines = [f"{args.n} images 1280×960, best of {args.repeat} runs each; {cpu}, "
              f"{os.cpu_count()} CPUs, load average {load0:.1f} → {load1:.1f} during the run.", "",
              "| method | median ms | p95 ms |", "|---|---|---|"]
     lines += [f"| {n} | {m:.1f} | {p:.1f} |" for n, m, p in rows]

@@ -114,3 +114,18 @@ def test_pose_std_axes():
     # translation of a left perturbation: δt = −[t]× w + v
     assert s["center_mm"] == pytest.approx(np.sqrt(0.06 + 400.0 ** 2 * 5e-6))
     assert np.isnan(pose_std_deg_mm(T, np.full((6, 6), np.nan))["normal_deg"])
+
+
+def test_gamma_edge_shift_matches_numerical_profile():
+    from scipy.special import ndtr
+
+    from flangecal.vision.flange_pose import gamma_edge_shift
+
+    t = np.linspace(-4, 4, 160001)  # units of σ, bright side at negative t
+    for b, a, gamma in [(0.8, 0.15, 1 / 2.2), (0.72, 0.05, 1 / 2.2), (0.5, 0.4, 0.6),
+                        (0.3, 0.7, 1 / 2.2), (0.8, 0.1, 1.0)]:
+        encoded = (a + (b - a) * (1 - ndtr(t))) ** gamma
+        slope = np.abs(np.gradient(encoded, t))
+        expected = t[np.argmax(slope)]
+        got = gamma_edge_shift(b ** gamma, a ** gamma, gamma)
+        assert abs(got - expected) < 1e-3, (b, a, gamma, got, expected)

@@ -128,3 +128,22 @@ def test_prepared_jacobian_matches_finite_differences():
     # Sampson-level derivative: exact on the contour, O(d/r) off it (points within 0.2 px)
     scale = np.abs(numeric).max(axis=0)
     assert np.max(np.abs(jac - numeric) / scale) < 0.02
+
+
+def test_offset_weights_scale_the_edge_offset():
+    camera = default_camera()
+    flange = paper_flange()
+    flange2cam = sample_flange2cam(np.random.default_rng(9), camera, flange)
+    name, center, radius = flange.circles()[1]
+    pts = _dense_contour(camera, flange2cam, center, radius, 41)[:-1]
+    weights = np.linspace(0.5, 1.5, len(pts))
+    weights[3] = np.nan  # dropped with its point
+    ce = make_contour_edges(camera, name, center, radius, pts, False, offset_weight=weights)
+    assert ce.n_points == len(pts) - 1
+    obs = FlangeObservation("t", (ce,), np.nan)
+    res = edge_residuals(flange2cam, obs, edge_offset_px=0.3)
+    np.testing.assert_allclose(res, -0.3 * np.delete(weights, 3), atol=1e-6)
+    prepared = PreparedEdges(obs)
+    np.testing.assert_allclose(prepared.offset_weight, np.delete(weights, 3))
+    with pytest.raises(ValueError):
+        make_contour_edges(camera, name, center, radius, pts, False, offset_weight=weights[:5])

@@ -182,7 +182,8 @@ def make_contour_edges(camera: CameraModel, name: str, center_xy, radius: float,
     px, norm = px[ok], norm[ok]
     weight = None if weight is None else weight[ok]
     jac = camera.distort_jacobian(norm) if px.shape[0] else np.empty((0, 2, 2))
-    return ContourEdges(name=str(name), center_xy=np.asarray(center_xy, dtype=np.float64).reshape(2),
+    center = np.asarray(center_xy, dtype=np.float64).reshape(2)
+    return ContourEdges(name=str(name), center_xy=center,
                         radius=float(radius), points_px=px, points_norm=norm,
                         jac_px_from_norm=jac, bright_inside=bool(bright_inside),
                         inliers=np.ones(px.shape[0], dtype=bool), offset_weight=weight)
@@ -463,8 +464,8 @@ def edge_residuals(flange2cam, observation: FlangeObservation, edge_offset_px: f
     metric (:func:`signed_pixel_distance`).  It is signed positive on the dark side of the edge,
     minus ``edge_offset_px`` (times each point's ``offset_weight``, 1 by default): a common edge
     shift towards the dark side caused by blur and gamma (a bright face looks larger), which
-    moves the outer rim out and shrinks the holes, so it is separable from the flange distance.  For many evaluations on the same points, build a
-    :class:`PreparedEdges` once.
+    moves the outer rim out and shrinks the holes, so it is separable from the flange distance.
+    For many evaluations on the same points, build a :class:`PreparedEdges` once.
 
     Parameters
     ----------
