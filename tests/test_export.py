@@ -32,7 +32,9 @@ def result_doc():
     tbase2vbase = _T(Rotation.from_euler("ZYX", [179.3, -12.0, 3.5], degrees=True).as_matrix(),
                      [1702.5, -31.25, 4.0])
     return {"format": "flangecal.result/1", "cam2vflange": cam2vflange.tolist(),
-            "tbase2vbase": tbase2vbase.tolist(), "method": "ml"}
+            "tbase2vbase": tbase2vbase.tolist(), "method": "ml",
+            "std": {"cam2vflange": {"rotation_deg": 0.0061, "translation_mm": 0.059},
+                    "tbase2vbase": {"rotation_deg": 0.0013, "translation_mm": 0.029}}}
 
 
 def _from_m_xyzw(xyz_m, q_xyzw) -> np.ndarray:
@@ -127,6 +129,14 @@ def test_every_export_round_trips(tmp_path, result_doc):
         m = re.search(var + r" = p\[([^\]]+)\]", ur)
         v = [float(s) for s in m.group(1).split(",")]
         _check(_T(Rotation.from_rotvec(v[3:]).as_matrix(), np.array(v[:3]) * 1000.0), ref)
+
+    # every commented format says where the numbers come from, with their 1σ
+    for name in names:
+        if not name.endswith(".csv"):
+            text = names[name].read_text()
+            assert "method ml" in text and "cam2vflange 1 sigma 0.0061 deg / 0.059 mm" in text, name
+            if name.endswith((".mod", ".dat", ".script")):
+                text.encode("ascii")  # controllers read Latin-1/ASCII files
 
     # plain CSV matrices
     _check(np.loadtxt(names["cam2vflange.csv"], delimiter=","), cam)

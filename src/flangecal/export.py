@@ -79,6 +79,21 @@ def _result_transforms(result_doc: dict) -> dict[str, np.ndarray]:
     return out
 
 
+def provenance(result_doc: dict) -> str:
+    """One ASCII line saying where the numbers come from: version, method, 1σ of each result."""
+    from . import __version__
+
+    parts = [f"flangecal {__version__}, method {result_doc.get('method', '?')}"]
+    std = result_doc.get("std") or {}
+    for key in ("cam2vflange", "tbase2vbase"):
+        s = std.get(key) or {}
+        r, t = s.get("rotation_deg"), s.get("translation_mm")
+        if r is not None and t is not None:
+            # ASCII only: robot controllers read their files as Latin-1 or plain ASCII
+            parts.append(f"{key} 1 sigma {float(r):.4f} deg / {float(t):.3f} mm")
+    return "; ".join(parts)
+
+
 def ros_pose(a2b) -> tuple[np.ndarray, np.ndarray]:
     """Translation in metres and quaternion ``(x, y, z, w)`` (ROS order) of ``a2b`` (mm).
 
@@ -119,6 +134,7 @@ def ros1_launch_text(result_doc: dict, frames: FrameNames = FrameNames()) -> str
     """
     tr = _result_transforms(result_doc)
     lines = ['<?xml version="1.0"?>',
+             f"<!-- {provenance(result_doc)} -->",
              "<!-- flangecal calibration: static tf of the calibrated cell.",
              "     args = x y z (metres) qx qy qz qw (ROS order) parent_frame child_frame -->",
              "<launch>"]
@@ -155,6 +171,7 @@ def ros2_launch_text(result_doc: dict, frames: FrameNames = FrameNames()) -> str
             "        ),")
     return ('"""flangecal calibration: static tf of the calibrated cell (metres, quaternion '
             'x y z w)."""\n'
+            f"# {provenance(result_doc)}\n"
             "from launch import LaunchDescription\n"
             "from launch_ros.actions import Node\n\n\n"
             "def generate_launch_description():\n"
@@ -164,7 +181,8 @@ def ros2_launch_text(result_doc: dict, frames: FrameNames = FrameNames()) -> str
 def ros_yaml_text(result_doc: dict, frames: FrameNames = FrameNames()) -> str:
     """A plain YAML list of static transforms (parent, child, translation m, rotation xyzw)."""
     tr = _result_transforms(result_doc)
-    lines = ["# flangecal calibration as static transforms: the pose of child_frame_id in",
+    lines = [f"# {provenance(result_doc)}",
+             "# flangecal calibration as static transforms: the pose of child_frame_id in",
              "# frame_id; translation in metres, rotation quaternion in ROS order (x, y, z, w).",
              "transforms:"]
     for name, parent, child, T in _links(tr, frames):
@@ -190,6 +208,7 @@ def easy_handeye_text(result_doc: dict, frames: FrameNames = FrameNames()) -> st
     xyz, q = ros_pose(tr["cam2vflange"])
     vals = dict(zip(("x", "y", "z", "qx", "qy", "qz", "qw"), (*xyz, *q)))
     return ("# flangecal hand-eye result in easy_handeye's format (metres, quaternion x y z w)\n"
+            f"# {provenance(result_doc)}\n"
             "eye_on_hand: true\n"
             f"robot_base_frame: {frames.vision_base}\n"
             f"robot_effector_frame: {frames.vision_flange}\n"
@@ -203,6 +222,7 @@ def easy_handeye2_text(result_doc: dict, frames: FrameNames = FrameNames()) -> s
     tr = _result_transforms(result_doc)
     xyz, q = ros_pose(tr["cam2vflange"])
     return ("# flangecal hand-eye result in easy_handeye2's format (metres, quaternion x y z w)\n"
+            f"# {provenance(result_doc)}\n"
             "parameters:\n"
             "  name: flangecal\n"
             "  calibration_type: eye_in_hand\n"
@@ -250,6 +270,7 @@ def rapid_module_text(result_doc: dict, tool_mass_kg: float = 1.0,
             "  ! flangecal calibration. tCamera: camera optical frame in tool0 (mm, quaternion\n"
             "  ! q1..q4 scalar first). Set the tool load (mass kg, centre of gravity mm).\n"
             "  ! wobjTargetBase: target robot base in the vision robot's base/world frame.\n"
+            f"  ! {provenance(result_doc)}\n"
             f"  PERS tooldata tCamera:=[TRUE,{_rapid_pose(tr['cam2vflange'])},"
             f"[{_num(tool_mass_kg)},[{cog}],[1,0,0,0],0,0,0]];\n"
             f"  PERS wobjdata wobjTargetBase:=[FALSE,TRUE,\"\",{_rapid_pose(tr['tbase2vbase'])},"
@@ -276,6 +297,7 @@ def kuka_dat_text(result_doc: dict) -> str:
     return ("&ACCESS RVP\n"
             "DEFDAT FLANGECAL_CELL PUBLIC\n"
             ";flangecal calibration: mm, degrees, R = Rz(A) Ry(B) Rx(C)\n"
+            f";{provenance(result_doc)}\n"
             f"DECL GLOBAL FRAME FC_CAMERA_TOOL={_kuka_frame(tr['cam2vflange'])}\n"
             f"DECL GLOBAL FRAME FC_TARGET_BASE={_kuka_frame(tr['tbase2vbase'])}\n"
             "ENDDAT\n")
@@ -297,6 +319,7 @@ def urscript_text(result_doc: dict) -> str:
     tr = _result_transforms(result_doc)
     return ("# flangecal calibration: URScript poses p[x, y, z, rx, ry, rz] "
             "(m, rotation vector rad)\n"
+            f"# {provenance(result_doc)}\n"
             f"global fc_camera_tcp = {_ur_pose(tr['cam2vflange'])}\n"
             f"global fc_target_base = {_ur_pose(tr['tbase2vbase'])}\n")
 
