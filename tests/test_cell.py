@@ -107,6 +107,20 @@ def test_reading_noise_statistics():
     assert np.abs(deltas[:, 3:].mean(axis=0)).max() < 4 * noise.pose_trans_mm / math.sqrt(len(deltas))
 
 
+def test_reading_noise_in_the_flange_frame():
+    noise = ReadingNoise(pose_rot_deg=0.01, pose_trans_mm=0.05, pose_frame="flange")
+    cell = simulate_cell(np.random.default_rng(4), "free", render=False, noise=noise,
+                         n_calibrate=30, n_validate=0)
+    # inv(true) @ reading = exp(δ) in the flange frame: its translation is δ_t itself, not
+    # enlarged by the rotation acting about the base origin ≈ 1 m away
+    deltas = np.array([log_pose(invert_transform(s.tflange2tbase) @ s.tflange2tbase_reading,
+                                np.eye(4)) for s in cell.shots])
+    assert 0.8 * noise.pose_trans_mm < deltas[:, 3:].std() < 1.2 * noise.pose_trans_mm
+    assert 0.8 * noise.pose_rot_deg < np.degrees(deltas[:, :3].std()) < 1.2 * noise.pose_rot_deg
+    with pytest.raises(InputError, match="pose_frame"):
+        ReadingNoise(pose_frame="tool")
+
+
 def test_tracker_sweeps_measure_the_smr(paper_cell):
     cell = paper_cell
     kin = read_kinematics("abb_irb1400")

@@ -24,8 +24,9 @@ Convention
 Transforms are ``a2b`` 4×4 matrices in mm (conventions.md). For every shot
 ``tflange2cam = inv(cam2vflange) @ inv(vflange2vbase) @ tbase2vbase @ tflange2tbase`` with the
 *true* flange poses; ``*_reading`` are what the controllers report,
-``reading = exp_pose(δ) @ true`` with δ ~ N(0, diag(σ_rot², σ_rot², σ_rot², σ_t², σ_t², σ_t²)).
-Joint values are in degrees, as the controller reports them.
+``reading = exp_pose(δ) @ true`` with δ ~ N(0, diag(σ_rot², σ_rot², σ_rot², σ_t², σ_t², σ_t²))
+(``ReadingNoise.pose_frame="flange"``: ``reading = true @ exp_pose(δ)``). Joint values are in
+degrees, as the controller reports them.
 """
 
 from __future__ import annotations
@@ -75,6 +76,12 @@ class ReadingNoise:
         Per-joint 1σ of the joint readings logged with the tracker points (degrees).
     tracker_mm, tracker_mm_per_m : float
         Laser-tracker point noise, 1σ per axis: ``tracker_mm + tracker_mm_per_m · range_m``.
+    pose_frame : {"base", "flange"}
+        Where the reading error acts: ``base`` (default) ``reading = exp(δ) @ true``, the left
+        perturbation of conventions.md that the joint estimate assumes (a rotation about the
+        base's origin, like a joint-1 error, also moves the flange); ``flange``
+        ``reading = true @ exp(δ)``, an error about the flange itself (repeatability as a data
+        sheet states it).
     """
 
     pose_rot_deg: float = 0.002
@@ -82,6 +89,12 @@ class ReadingNoise:
     joint_deg: float = 0.0005
     tracker_mm: float = 0.010
     tracker_mm_per_m: float = 0.003
+    pose_frame: str = "base"
+
+    def __post_init__(self) -> None:
+        if self.pose_frame not in ("base", "flange"):
+            raise InputError(f"ReadingNoise.pose_frame is '{self.pose_frame}', expected 'base' or "
+                             f"'flange'.")
 
     def scaled(self, factor: float) -> "ReadingNoise":
         """All robot-reading noise levels multiplied by ``factor`` (tracker noise unchanged)."""
@@ -194,7 +207,8 @@ class SimulatedCell:
                       "pose_trans_mm": self.noise.pose_trans_mm,
                       "joint_deg": self.noise.joint_deg,
                       "tracker_mm": self.noise.tracker_mm,
-                      "tracker_mm_per_m": self.noise.tracker_mm_per_m},
+                      "tracker_mm_per_m": self.noise.tracker_mm_per_m,
+                      "pose_frame": self.noise.pose_frame},
             "shots": [{"image": s.name, "role": s.role, "tflange2cam": s.tflange2cam,
                        "tflange2tbase": s.tflange2tbase, "vflange2vbase": s.vflange2vbase,
                        "q_target_deg": s.q_target_deg, "q_vision_deg": s.q_vision_deg}
@@ -253,6 +267,9 @@ def _perturbed(rng: np.random.Generator, a2b, rot_deg: float, trans_mm: float) -
 
 
 def _reading(rng: np.random.Generator, true_pose, noise: ReadingNoise) -> np.ndarray:
+    if noise.pose_frame == "flange":
+        # true @ exp(δ) = (exp(δ) acting on the identity) expressed in the flange frame
+        return true_pose @ _perturbed(rng, np.eye(4), noise.pose_rot_deg, noise.pose_trans_mm)
     return _perturbed(rng, true_pose, noise.pose_rot_deg, noise.pose_trans_mm)
 
 
