@@ -80,7 +80,8 @@ class CalibrationResult:
     joint : JointResult or None
     fusion : PaperFusion or None
     closed_form : dict or None
-        Tracker-free: ``{"cam2vflange", "tbase2vbase"}`` of the closed-form A X = Y B solution.
+        Tracker-free: ``{"cam2vflange", "tbase2vbase"}`` of the closed-form A X = Y B solution
+        (Shah, no refinement) from the single-image poses, for comparison.
     base_link : object or None
         The tracker registration (:class:`flangecal.metrology.base_link.BaseLinkResult`).
     warnings : tuple of str
@@ -191,12 +192,14 @@ def check_tracker_free_motion(vflange2vbase: Sequence, images: Sequence[str] = (
                               f"{MIN_SECOND_AXIS_DEG:g}° (better 10° or more).")
 
 
-def _closed_form(V, T, F, robust: bool = False):
+def _closed_form(V, T, F, refine: bool):
+    """``(cam2vflange, tbase2vbase)`` from ``A_i X = Y B_i`` on the single-image poses (Shah's
+    closed form; with ``refine`` HANDEYE's pose-space least squares after it)."""
     from .handeye import dual_robot_poses, solve_axyb
 
     A, B = dual_robot_poses(V, T, F)
     # HANDEYE's dual-robot form: A_i X = Y B_i with X = tbase2vbase, Y = cam2vflange.
-    tbase2vbase, cam2vflange = solve_axyb(A, B, method="shah", robust=robust, refine=True)
+    tbase2vbase, cam2vflange = solve_axyb(A, B, method="shah", refine=refine)
     return cam2vflange, tbase2vbase
 
 
@@ -317,9 +320,9 @@ def calibrate(session: Session | str | Path, method: str = "ml",
     closed = None
     if mode == "estimate":
         check_tracker_free_motion(V, [session.shots[i].image for i in cal])
-        X_cf, Y_cf = _closed_form(V, T, F)
+        X_cf, Y_cf = _closed_form(V, T, F, refine=False)
         closed = {"cam2vflange": X_cf, "tbase2vbase": Y_cf}
-        X_start, Y_start = X_cf, Y_cf
+        X_start, Y_start = _closed_form(V, T, F, refine=True)
     else:
         fusion = paper_fusion(F, T, V, Y0, session.camera, session.flange.outer_radius)
         X_start, Y_start = fusion.cam2vflange, Y0

@@ -51,6 +51,7 @@ from typing import Sequence
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
+from scipy.stats import chi2 as chi2_dist
 from scipy.optimize import least_squares
 
 from ..errors import DegenerateError, InputError
@@ -137,6 +138,9 @@ class JointResult:
         :func:`joint_estimate`), None when not modelled.
     image_pose_capped : bool
         Whether the automatic estimate hit its limit (inconsistent shots).
+    noise_correlation : ndarray, shape (N,)
+        Per shot, the variance inflation for the serial correlation of its edge residuals
+        (:func:`flangecal.vision.refine.noise_correlation_factor`); ``sigma_px`` includes it.
     shot_discrepancy : ndarray, shape (N,)
         Per shot, the squared Mahalanobis distance (χ²(6)-like, with ``k``) of its single-image
         pose from the chain; NaN without single-image poses. Large values flag a wrong shot.
@@ -166,6 +170,7 @@ class JointResult:
     image_pose_sigma: tuple | None
     image_pose_capped: bool
     shot_discrepancy: np.ndarray
+    noise_correlation: np.ndarray
     n_points: int
     nfev: int
     seconds: float
@@ -572,9 +577,12 @@ def _image_pose_noise(tflange2cam, cov6, T, V, X, Y, target_noise, vision_noise,
     translation; ``ρ = (6N − n_global)/6N`` the redundancy) by the median over the shots, robust
     to a wrong shot, which then shows in its Mahalanobis distance ``m_i``.
 
+    The term is only added when the discrepancies are significant: ``Σ m_i`` without it above the
+    99 % point of χ²(6N − n_global); otherwise ``sigma6`` is None.
+
     Returns
     -------
-    sigma6 : ndarray, shape (6,)
+    sigma6 : ndarray, shape (6,) or None
         ``[σ_r]*3 + [σ_t]*3``.
     S : ndarray, shape (N, 6, 6)
         Camera-frame covariance of each discrepancy (for the pose-space fit).
@@ -598,7 +606,13 @@ def _image_pose_noise(tflange2cam, cov6, T, V, X, Y, target_noise, vision_noise,
         base.append(A_inv @ (cov6[i] + At @ st @ At.T + Av @ sv @ Av.T) @ A_inv.T)
         Ads.append(adjoint(chain))
     e, base = np.array(e), np.array(base)
-    rho = max(6 * n - n_global, 1) / (6.0 * n)
+    m0 = np.array([ei @ np.linalg.solve(bi, ei) for ei, bi in zip(e, base)])
+    dof = max(6 * n - n_global, 1)
+    if float(np.sum(m0)) <= chi2_dist.ppf(0.99, dof):
+        # the shots agree with the chain within their own noise: no extra error term
+        S_cam = np.array([A @ b @ A.T for A, b in zip(Ads, base)])
+        return None, S_cam, m0, False
+    rho = dof / (6.0 * n)
     s2 = []
     for sl in (slice(0, 3), slice(3, 6)):
         # per shot: squared discrepancy beyond what the image and the readings explain; the
@@ -750,6 +764,22 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         d0 = np.asarray(edge_offsets0, dtype=np.float64).reshape(-1)
         theta0[prob.idelta] = np.where(np.isfinite(d0), d0, 0.0)
     theta, r, nfev, message = _levenberg_marquardt(prob, theta0, max_nfev)
+    # Neighbouring edge points share noise (blur, edge filter): inflate each shot's σ by the
+    # serial correlation of its residuals along the contours at the optimum, as the single-image
+    # fit inflates its covariance, so both agree on what one image knows; then refit.
+    from ..vision.refine import noise_correlation_factor
+
+    corr = np.ones(prob.n)
+    for i in range(prob.n):
+        ri = r[prob.edge_start[i]:prob.edge_start[i + 1]] * prob.sigma[i]
+        counts = prob.prepared[i].counts
+        parts = np.split(ri, np.cumsum(counts)[:-1]) if len(counts) else []
+        corr[i] = max(1.0, float(noise_correlation_factor(parts)))
+    if np.any(corr > 1.0 + 1e-9):
+        prob.sigma = prob.sigma * np.sqrt(corr)
+        sig = prob.sigma
+        theta, r, nfev2, message = _levenberg_marquardt(prob, theta, max_nfev)
+        nfev += nfev2
     N, _ = prob.normal_equations(theta, r)
     glob = prob.ix if prob.iy is None else np.concatenate([prob.ix, prob.iy])
     cov_g = _marginal_covariance(N, glob)
@@ -798,7 +828,7 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         sigma_px=sig, variance_factor=variance_factor, cov_scale=cov_scale,
         image_pose_sigma=(None if sig_img is None else
                           (math.degrees(float(sig_img[0])), float(sig_img[3]))),
-        image_pose_capped=bool(capped), shot_discrepancy=shot_m,
+        image_pose_capped=bool(capped), shot_discrepancy=shot_m, noise_correlation=corr,
         n_points=prob.n_edge_total, nfev=int(nfev), seconds=seconds,
         message=message)
 
