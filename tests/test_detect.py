@@ -43,7 +43,7 @@ KINDS = {
 }
 # Largest rim error (px) of the coarse ellipse: gamma moves a thin plate's edge by ~0.3 px; a
 # side wall thinner than the blur merges with the rim and can pull it by ~1-2 px.
-RIM_TOL = {"thin": 0.8, "thick": 2.5, "clutter": 0.8, "colour": 2.5}
+RIM_TOL = {"thin": 0.8, "thick": 1.5, "clutter": 0.8, "colour": 1.5}
 
 
 @lru_cache(maxsize=None)

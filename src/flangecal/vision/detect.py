@@ -599,7 +599,7 @@ def _outer_from_homography(H: np.ndarray, radius: float) -> tuple | None:
     return ellipse_of_conic(Hinv.T @ C_model @ Hinv)
 
 
-def _refine_outer(gray: np.ndarray, predicted: tuple, reach_px: float
+def _refine_outer(gray: np.ndarray, predicted: tuple, reach_px: float, passes: int = 1
                   ) -> tuple[tuple, np.ndarray, float]:
     """Rim ellipse from sub-pixel edges searched within ``±reach_px`` of the predicted ellipse.
 
@@ -607,11 +607,13 @@ def _refine_outer(gray: np.ndarray, predicted: tuple, reach_px: float
     edge nearest the prediction wins even when weaker (``strong_fraction`` 0.15): beside the
     face's rim the side wall's silhouette is often the stronger edge. Where no consistent edge
     is found (a side wall thinner than the blur merges both edges) the prediction itself stands
-    in, so a missing arc cannot let the fit drift.
+    in, so a missing arc cannot let the fit drift. With ``passes`` > 1 the search is repeated
+    around the new ellipse (for a rough start); a good start uses one pass, since repeating
+    would let a merged side-wall edge walk the rim outwards.
     """
     ell = predicted
     rim = np.empty((0, 2))
-    for it in range(3):
+    for _ in range(passes):
         pts, normals, kappa = ellipse_samples(ell, spacing_px=1.5, min_count=64)
         found, strength = subpixel_edges(gray, pts, normals, -reach_px, reach_px, polarity=0,
                                          strong_fraction=0.15, curvature_px=kappa)
@@ -773,9 +775,13 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     if n_bolts < 2:
         raise DetectionError(f"only {n_bolts} bolt hole(s) of flange '{flange.name}' found, "
                              f"expected at least 2.")
+    # sub-pixel hole ellipses first: their centres give the model→image homography
+    hole_ellipses, hole_points = {}, {}
+    for name, blob in found.items():
+        hole_ellipses[name], hole_points[name] = _refine_hole(gray, blob)
     idx = [j for j, hh in enumerate(holes) if hh.name in found]
     model_xy = np.array([[holes[j].x, holes[j].y] for j in idx])
-    img_xy = np.array([found[holes[j].name].center for j in idx])
+    img_xy = np.array([hole_ellipses[holes[j].name][:2] for j in idx])
     H = _homography(model_xy, img_xy, top.affine)
     predicted = _outer_from_homography(H, flange.outer_radius)
     if predicted is None:
@@ -783,13 +789,14 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     if predicted is None:
         raise DetectionError("the hole pattern implies no valid rim ellipse.")
     _check_border(predicted, w, h, border_margin_px + 2.0)
-    # With ≥ 4 holes the homography predicts the rim to < 1 px; an affinity (3 holes) ignores
+    # With ≥ 4 holes the homography of the sub-pixel hole centres predicts the rim to ~0.5 px
+    # (search ±1.5 px, which also keeps a side-wall silhouette out); an affinity (3 holes) ignores
     # perspective, which can shift the rim by up to ~8 % of its size at close range and strong
     # tilt. Then the region outlines near the predicted rim are fitted first (a face outline
     # follows the rim wherever no side wall or object touches it), and the edge search starts
     # from that ellipse.
     if len(idx) >= 4:
-        outer, rim_points, _ = _refine_outer(gray, predicted, 2.5)
+        outer, rim_points, _ = _refine_outer(gray, predicted, 1.5)
     else:
         starts = [(predicted, max(4.0, 0.06 * predicted[2]))]
         tol = 2.0 + 0.1 * predicted[2]
@@ -803,7 +810,7 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
         last_error = DetectionError("the flange rim was not found around its predicted ellipse.")
         for start, reach in starts:
             try:
-                tries.append(_refine_outer(gray, start, reach))
+                tries.append(_refine_outer(gray, start, reach, passes=3))
             except DetectionError as exc:
                 last_error = exc
         if not tries:
@@ -811,12 +818,7 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
         # the start whose edge search explains most of the rim wins
         outer, rim_points, _ = max(tries, key=lambda t: t[2])
     _check_border(outer, w, h, border_margin_px)
-    contour_points = {"outer": rim_points}
-    hole_ellipses = {}
-    for name, blob in found.items():
-        ell, pts = _refine_hole(gray, blob)
-        hole_ellipses[name] = ell
-        contour_points[name] = pts
+    contour_points = {"outer": rim_points, **hole_points}
     return Detection(outer=outer, holes=hole_ellipses, missing=missing,
                      contour_points=contour_points, gray=gray, model2image=H,
                      assignment_error_mm=float(top.error_mm), runner_up_error_mm=float(support[2]),
