@@ -351,6 +351,10 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     inside = (t0 >= lo[sel] - 1e-6) & (t0 <= hi[sel] + 1e-6)
     s_final = strengths_at(t0)
     good = inside & (s_final > 0) & (s_final > min_strength)
+    # within 2 px of the image border the filters see replicated pixels: no reliable edge
+    fin = q + t0[:, None] * nn + origin
+    good &= ((fin[:, 0] >= 2) & (fin[:, 0] <= width - 3) & (fin[:, 1] >= 2)
+             & (fin[:, 1] <= height - 3))
 
     if curvature_px is not None:
         kappa = np.broadcast_to(np.asarray(curvature_px, dtype=np.float64), (m,))[idx_ok][sel]
