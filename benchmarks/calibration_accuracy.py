@@ -209,8 +209,8 @@ def write_doc(block: str) -> None:
         post = rest.split(END, 1)[1]
         text = pre + START + "\n" + block + "\n" + END + post
     else:
-        text = (text.rstrip("\n") + "\n\n## Accuracy on simulated cells\n\n" + START + "\n" + block
-                + "\n" + END + "\n")
+        text = (text.rstrip("\n") + "\n\n## Benchmark: paper vs. ml vs. OpenCV over seeds and "
+                "noise levels\n\n" + START + "\n" + block + "\n" + END + "\n")
     DOC.write_text(text, encoding="utf-8")
 
 
