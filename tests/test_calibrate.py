@@ -8,7 +8,6 @@ project's simulator and runs the command line on it.
 import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -108,7 +107,8 @@ def test_known_matrix_with_prior_paper_and_ml(tmp_path):
     assert paper.fusion is not None and paper.fusion.normal_aligned
     assert np.all(np.isfinite(paper.cov_cam2vflange))
     # the tracker's share of the hand-eye uncertainty is reported and dominates here
-    share = np.trace(ml.cov_cam2vflange_from_base_link[3:, 3:]) / np.trace(ml.cov_cam2vflange[3:, 3:])
+    share = (np.trace(ml.cov_cam2vflange_from_base_link[3:, 3:])
+             / np.trace(ml.cov_cam2vflange[3:, 3:]))
     assert 0.3 < share <= 1.0
     w = [s.weight for s in paper.shots if s.role == "calibrate"]
     assert max(w) <= 1.0 and min(w) > 0.0
@@ -202,8 +202,8 @@ def test_inconsistent_shot_is_flagged(tmp_path):
     shots = list(session.shots)
     bad = shots[2]
     # a 1 mm error in one target reading (a typo, a robot that had not settled)
-    shots[2] = Shot(bad.image, bad.path, bad.role, exp_pose([0, 0, 0, 1.0, 0, 0]) @ bad.tflange2tbase,
-                    bad.vflange2vbase, 4)
+    moved = exp_pose([0, 0, 0, 1.0, 0, 0]) @ bad.tflange2tbase
+    shots[2] = Shot(bad.image, bad.path, bad.role, moved, bad.vflange2vbase, 4)
     session = Session(session.path, session.camera, session.flange, "abb", session.robots,
                       tuple(shots), BaseLinkSpec("matrix", matrix=cell.tbase2vbase, cov=None))
     res = calibrate(session, "ml", pose_estimator=est)

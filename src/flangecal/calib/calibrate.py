@@ -35,7 +35,7 @@ from ..geometry.transforms import invert_transform, log_pose, pose_std, rotvec_f
 from .closure import PaperFusion, paper_fusion
 from .joint import JointResult, adjoint, joint_estimate
 from .session import Session, Shot, read_session
-from .validation import ShotValidation, model_tflange2cam, reprojection_rms_px, validate_shot
+from .validation import model_tflange2cam, reprojection_rms_px, validate_shot
 
 log = logging.getLogger(__name__)
 
@@ -177,8 +177,8 @@ def check_tracker_free_motion(vflange2vbase: Sequence, images: Sequence[str] = (
                           .reshape(-1, 3) for i in range(n - 1)])
     angles = np.degrees(np.linalg.norm(rel, axis=1))
     if angles.max() < MIN_SECOND_AXIS_DEG:
-        raise DegenerateError(f"tracker-free calibration: the vision robot's flange does not rotate "
-                              f"between shots (largest relative rotation {angles.max():.3f}°); "
+        raise DegenerateError(f"tracker-free calibration: the vision robot's flange does not "
+                              f"rotate between shots (largest relative rotation {angles.max():.3f}°); "
                               f"rotate it about two different axes by several degrees.")
     # Second principal rotation magnitude of the relative rotation vectors (deg).
     sv = np.degrees(np.linalg.svd(rel, compute_uv=False)) / math.sqrt(len(rel))
@@ -389,7 +389,8 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         if joint.cov_scale > 1.0:
             uncertainty += f", scaled by the variance factor {joint.cov_scale:.2f}"
         if joint.variance_factor > 4.0:
-            warnings.append(f"the joint fit's edge residuals are {math.sqrt(joint.variance_factor):.1f}× "
+            ratio = math.sqrt(joint.variance_factor)
+            warnings.append(f"the joint fit's edge residuals are {ratio:.1f}× "
                             f"the single-image noise: the robot readings, the base link or the "
                             f"flange model disagree with the images.")
 
@@ -469,7 +470,8 @@ def _consistency_warnings(joint: JointResult, shots: Sequence[Shot], poses) -> l
 def _std(a2b, cov) -> dict:
     s = pose_std(a2b, cov)
     return {"rotation_deg": s["rotation_deg"], "translation_mm": s["translation_mm"],
-            "rotation_deg_xyz": s["rotation_deg_xyz"], "translation_mm_xyz": s["translation_mm_xyz"]}
+            "rotation_deg_xyz": s["rotation_deg_xyz"],
+            "translation_mm_xyz": s["translation_mm_xyz"]}
 
 
 def _finite_or_none(x):
@@ -502,7 +504,8 @@ def result_document(result: CalibrationResult) -> dict:
                           "destination frame: a2b_true = exp(delta) @ a2b",
         "uncertainty": result.uncertainty,
         "base_link": result.base_link_mode,
-        "cov_cam2vflange_from_base_link": np.asarray(result.cov_cam2vflange_from_base_link).tolist(),
+        "cov_cam2vflange_from_base_link":
+            np.asarray(result.cov_cam2vflange_from_base_link).tolist(),
         "shots": [],
         "validation": [],
         "warnings": list(result.warnings),

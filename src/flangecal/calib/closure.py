@@ -71,7 +71,8 @@ def cam2vflange_from_shot(tflange2cam, tflange2tbase, vflange2vbase, tbase2vbase
 
 
 def gaussian_sigma_px(width: int) -> float:
-    """σ (px) of the isotropic Gaussian with ``F(W/2, 0) = 0.04 F(0, 0)``: ``(W/2)/sqrt(2 ln 25)``."""
+    """σ (px) of the isotropic Gaussian with ``F(W/2, 0) = 0.04 F(0, 0)``:
+    ``(W/2)/sqrt(2 ln 25)``."""
     return 0.5 * float(width) / math.sqrt(-2.0 * math.log(EDGE_WEIGHT_RATIO))
 
 

@@ -18,7 +18,9 @@ matrix without covariance), the reading errors (6 per distinct reading, prior N(
 edge offsets (1 per shot) and, per shot, an unmodelled error of the image's flange pose (6, a
 right perturbation in the flange frame, prior ``diag(σ_r², σ_t²)`` estimated from the shots'
 consistency with the chain: edge points that fit a biased pose perfectly well — flange
-machining, edge bias of a thick or dirty flange — cannot reveal the bias, the other shots can). The start comes from a pose-space fit (``scipy.optimize.least_squares``
+machining, edge bias of a thick or dirty flange — cannot reveal the bias, the other shots can).
+
+The start comes from a pose-space fit (``scipy.optimize.least_squares``
 on the single-image poses); the edge-point fit is Levenberg–Marquardt on the exact normal
 equations, assembled shot by shot from the analytic Jacobian without ever forming it (each
 shot's rows touch only the two global poses and its own nuisances, so only a 6×6 ``DᵀD`` per shot
@@ -308,7 +310,8 @@ class _Problem:
             if self.sig_img is not None:
                 e = self._eps(theta, i)
                 # F_chain exp(ε + dε) = exp(Ad(F_chain) G(ε) dε) F, G the exp_pose Jacobian
-                chain.append((self.ie[i], adjoint(F_chain) @ (exp_pose_jacobian(e) * self.sig_img[None, :])))
+                G_e = exp_pose_jacobian(e) * self.sig_img[None, :]
+                chain.append((self.ie[i], adjoint(F_chain) @ G_e))
             Ad_vb = adjoint(vbase2cam)
             if self.iy is not None:
                 chain.append((self.iy, Ad_vb @ Gy))
@@ -648,7 +651,8 @@ def _check_inputs(observations, tflange2tbase, vflange2vbase, sigma_px):
     if np.any(bad):
         i = int(np.nonzero(bad)[0][0])
         raise InputError(f"joint estimate: shot '{observations[i].image}' has edge noise "
-                         f"sigma_px = {s[i]}, expected a positive number from its single-image fit.")
+                         f"sigma_px = {s[i]}, expected a positive number from its single-image "
+                         f"fit.")
     for i, o in enumerate(observations):
         if o.n_inliers < 6:
             raise DegenerateError(f"joint estimate: shot '{o.image}' has {o.n_inliers} inlier edge "

@@ -116,7 +116,8 @@ class BaseLinkSpec:
     """How ``tbase2vbase`` is obtained: ``mode`` is ``tracker``, ``matrix`` or ``estimate``.
 
     ``matrix`` is the known ``tbase2vbase`` (mode ``matrix``); ``cov`` its optional 6×6
-    left-perturbation covariance (None: held fixed); ``tracker`` the tracker files (mode ``tracker``).
+    left-perturbation covariance (None: held fixed); ``tracker`` the tracker files (mode
+    ``tracker``).
     """
 
     mode: str

@@ -37,7 +37,8 @@ def model_tflange2cam(cam2vflange, tbase2vbase, tflange2tbase, vflange2vbase) ->
     """The flange pose the model predicts in the camera:
     ``inv(cam2vflange) @ inv(vflange2vbase) @ tbase2vbase @ tflange2tbase`` (4, 4)."""
     return (invert_transform(cam2vflange) @ invert_transform(vflange2vbase)
-            @ np.asarray(tbase2vbase, dtype=np.float64) @ np.asarray(tflange2tbase, dtype=np.float64))
+            @ np.asarray(tbase2vbase, dtype=np.float64)
+            @ np.asarray(tflange2tbase, dtype=np.float64))
 
 
 def predict_tflange2tbase(tflange2cam, vflange2vbase, cam2vflange, tbase2vbase) -> np.ndarray:
