@@ -248,8 +248,9 @@ def _read_base_link(doc: dict, root: Path, where: str) -> BaseLinkSpec:
         cov = None
         if node.get("cov") is not None:
             cov = finite_array(node["cov"], where, "tbase2vbase.cov", (6, 6))
-            if np.abs(cov - cov.T).max() > 1e-9 * max(1.0, np.abs(cov).max()) or \
-                    np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() < 0:
+            scale = max(float(np.abs(cov).max()), 1e-300)
+            if np.abs(cov - cov.T).max() > 1e-9 * scale or \
+                    np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() < -1e-12 * scale:
                 raise InputError(f"{where}: field 'tbase2vbase.cov' must be a symmetric positive "
                                  f"semi-definite 6×6 matrix ([rad, mm] left perturbation).")
         elif node.get("std") is not None:
