@@ -96,12 +96,14 @@ def test_report_is_self_contained_and_complete(tmp_path, doc):
 
 def test_report_warns_visibly(tmp_path, doc):
     doc["shots"][2]["rms_px"] = 2.5
+    doc["shots"][0]["weight"] = 0.9686
     doc["validation"] = []
     doc["warnings"] = ["tracker registration χ² is high"]
     text = write_report(doc, tmp_path / "r.html").read_text()
     box = re.search(r"<div class='warn'>(.*?)</div>", text, re.S).group(1)
     assert "shot_03" in box and "2.50 px" in box
     assert "No validation shots" in box and "χ² is high" in box
+    assert "fusion weight" in text and "0.9686" in text
 
 
 def test_report_refuses_a_bad_document(tmp_path, doc):

@@ -326,12 +326,15 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
     if shots:
         rows = []
         single = any(s.get("rms_px_single") is not None for s in shots)
+        weighted = any(s.get("weight") is not None for s in shots)
         for s in shots:
             role = s.get("role", "calibrate")
             dist, tilt = _shot_geometry(s)
             rms = s.get("rms_px")
             cls = "bad" if rms is not None and float(rms) > RMS_WARN_PX else ""
             extra = f"<td>{_f(s.get('rms_px_single'), 3)}</td>" if single else ""
+            if weighted:
+                extra += f"<td>{_f(s.get('weight'), 4)}</td>"
             rows.append(f"<tr><td>{_esc(s.get('image'))}</td><td class='l'><span class='pill "
                         f"{_esc(role)}'>{_esc(role)}</span></td><td class='{cls}'>"
                         f"{_f(rms, 3)}</td>{extra}<td>{dist}</td><td>{tilt}</td></tr>")
@@ -340,6 +343,7 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
         parts.append("<section><h2>Shots</h2><table><tr><th>image</th><th class='l'>role</th>"
                      "<th>edge RMS (px)</th>"
                      + ("<th>single-image RMS (px)</th>" if single else "")
+                     + ("<th>fusion weight</th>" if weighted else "")
                      + "<th>distance (mm)</th><th>tilt (°)</th></tr>"
                      + "".join(rows) + "</table>"
                      f"<figure><img src='{plots.figure_data_uri(fig)}' alt='RMS per shot'>"
@@ -349,6 +353,8 @@ def write_report(result_doc: dict, path: str | os.PathLike, session: Any = None,
                      "readings' noise)"
                      + ("; single-image RMS: the same for the pose fitted to that image alone"
                         if single else "")
+                     + ("; fusion weight: the paper's Gaussian weight of the image position "
+                        "(§2.2.4)" if weighted else "")
                      + ". Distance: camera to flange centre; tilt: flange normal against the "
                      "viewing ray.</p></section>")
 
