@@ -31,7 +31,8 @@ def run(args) -> int:
     if args.json:
         sys.stdout.write(dumps_json({
             "format": "flangecal.simulate/1", "out": str(args.out), "preset": args.preset,
-            "seed": args.seed, "session": paths["session"], "truth": paths["truth"],
+            "seed": args.seed, "base_link": base_link, "pose_format": args.pose_format,
+            "session": paths["session"], "truth": paths["truth"],
             "shots": len(cell.shots), "seconds": elapsed}))
     else:
         n_cal = sum(1 for s in cell.shots if s.role == "calibrate")
