@@ -13,6 +13,9 @@ def test_atomic_write_leaves_no_temp_and_replaces(tmp_path):
     _io.atomic_write_text(p, "two")
     assert p.read_text() == "two"
     assert os.listdir(p.parent) == ["out.json"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert p.stat().st_mode & 0o777 == 0o666 & ~umask
 
 
 def test_csv_reader_reports_line_numbers(tmp_path):
