@@ -147,8 +147,9 @@ def _bicubic(images: tuple[np.ndarray, ...], x: np.ndarray, y: np.ndarray,
     wy = weights(yc - y0)
     offs = np.arange(-1, 3)
     idx = (y0[:, None, None] + offs[None, :, None]) * w + (x0[:, None, None] + offs[None, None, :])
-    wgt = wy[:, :, None] * wx[:, None, :]  # (N, 4, 4)
-    return [np.einsum("nij,nij->n", img.ravel()[idx], wgt) for img in images]
+    wgt = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 16)
+    flat_idx = idx.reshape(-1, 16)
+    return [(img.ravel()[flat_idx] * wgt).sum(axis=1) for img in images]
 
 
 # --------------------------------------------------------------------------------------------
@@ -336,7 +337,8 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
 
     active = np.arange(len(sel))
     three = np.array([-h, 0.0, h])
-    for _ in range(4):
+    s_final = np.zeros(len(sel))
+    for _ in range(3):  # converges to < 1e-3 px in two steps from the coarse peak
         ta = t0[active]
         sm, sc, sp = strengths_at(ta[:, None] + three[None, :], active).T
         curv = sm - 2.0 * sc + sp
@@ -344,12 +346,13 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
             delta = np.where(curv < 0, 0.5 * h * (sm - sp) / curv, 0.0)
         delta = np.clip(delta, -h, h)
         t0[active] = ta + delta
+        # strength at the vertex of the parabola (the peak value)
+        s_final[active] = sc - 0.25 * (sm - sp) * delta / h
         active = active[np.abs(delta) >= 1e-3]
         if active.size == 0:
             break
     # Keep only edges that stayed inside the requested interval.
     inside = (t0 >= lo[sel] - 1e-6) & (t0 <= hi[sel] + 1e-6)
-    s_final = strengths_at(t0)
     good = inside & (s_final > 0) & (s_final > min_strength)
     # within 2 px of the image border the filters see replicated pixels: no reliable edge
     fin = q + t0[:, None] * nn + origin
@@ -359,8 +362,10 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     if curvature_px is not None:
         kappa = np.broadcast_to(np.asarray(curvature_px, dtype=np.float64), (m,))[idx_ok][sel]
         if edge_sigma_px is None:
-            s_pm = strengths_at(t0[:, None] + np.array([-1.0, 1.0])[None, :])
-            var = _peak_variance(s_pm[:, 0], s_final, s_pm[:, 1], good)
+            # the median width needs only a few hundred peaks
+            sub = np.nonzero(good)[0][:: max(1, int(good.sum()) // 400)]
+            s_pm = strengths_at(t0[sub][:, None] + np.array([-1.0, 1.0])[None, :], sub)
+            var = _peak_variance(s_pm[:, 0], s_final[sub], s_pm[:, 1], np.ones(len(sub), bool))
         else:
             var = float(edge_sigma_px) ** 2
         # The gradient maximum sits σ²κ/2 towards the centre of curvature: move it back.
