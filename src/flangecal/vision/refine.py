@@ -33,6 +33,10 @@ logger = logging.getLogger(__name__)
 
 #: 1.4826 · MAD is σ for Gaussian data.
 MAD_TO_SIGMA = 1.4826
+#: Relative tolerances of least_squares: the warm-up and rejection rounds only need to be close
+#: (1e-6 of a 400 mm pose is 4e-4 mm, far below the noise); the final fit is converged tightly.
+_ROUND_TOL = 1e-6
+_FINAL_TOL = 1e-10
 
 
 @dataclass(frozen=True)
@@ -128,7 +132,7 @@ def robust_sigma(residuals) -> float:
 
 
 def _fit(prepared: PreparedEdges, start: np.ndarray, offset0: float, fit_offset: bool,
-         loss: str, f_scale: float, max_nfev: int) -> tuple[np.ndarray, float]:
+         loss: str, f_scale: float, max_nfev: int, tol: float = 1e-9) -> tuple[np.ndarray, float]:
     """One least-squares fit on the packed points; returns (flange2cam, offset)."""
 
     def unpack(x):
@@ -158,9 +162,8 @@ def _fit(prepared: PreparedEdges, start: np.ndarray, offset0: float, fit_offset:
     x0 = np.zeros(7 if fit_offset else 6)
     if fit_offset:
         x0[6] = offset0
-    # tolerances far below the noise: 1e-9 relative is ~4e-7 mm at 400 mm
     sol = least_squares(fun, x0, jac=jac, loss=loss, f_scale=f_scale, method="trf",
-                        x_scale="jac", max_nfev=max_nfev, xtol=1e-9, ftol=1e-9, gtol=1e-9)
+                        x_scale="jac", max_nfev=max_nfev, xtol=tol, ftol=tol, gtol=tol)
     T, off = unpack(sol.x)
     return T, float(off)
 
@@ -231,7 +234,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     prepared = PreparedEdges(observation.with_inliers(masks))
     sigma = max(robust_sigma(all_points.residuals(T, offset)[start_mask]), min_sigma_px)
     for _ in range(max_warmup):
-        T_new, off_new = _fit(prepared, T, offset, fit_edge_offset, "cauchy", sigma, max_nfev)
+        T_new, off_new = _fit(prepared, T, offset, fit_edge_offset, "cauchy", sigma, max_nfev,
+                              _ROUND_TOL)
         sigma_new = max(robust_sigma(prepared.residuals(T_new, off_new)), min_sigma_px)
         if not sigma_new < sigma:
             break
@@ -246,7 +250,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         if prepared.n < 2 * n_params:
             raise DegenerateError(f"image '{observation.image}': only {prepared.n} edge points "
                                   f"left after outlier rejection.")
-        T, offset = _fit(prepared, T, offset, fit_edge_offset, loss, huber_k * sigma, max_nfev)
+        T, offset = _fit(prepared, T, offset, fit_edge_offset, loss, huber_k * sigma, max_nfev,
+                         _ROUND_TOL)
         r_all = all_points.residuals(T, offset)
         inl = np.concatenate(masks)
         sigma = max(robust_sigma(r_all[inl]) if inl.any() else robust_sigma(r_all), min_sigma_px)
@@ -264,7 +269,7 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     if prepared.n < 2 * n_params:
         raise DegenerateError(f"image '{observation.image}': only {prepared.n} edge points left "
                               f"after outlier rejection.")
-    T, offset = _fit(prepared, T, offset, fit_edge_offset, "linear", 1.0, max_nfev)
+    T, offset = _fit(prepared, T, offset, fit_edge_offset, "linear", 1.0, max_nfev, _FINAL_TOL)
     res, J6 = prepared.residuals_and_jacobian(T, offset)
     J = np.hstack([J6, -prepared.offset_weight[:, None]]) if fit_edge_offset else J6
     dof = max(res.size - n_params, 1)
