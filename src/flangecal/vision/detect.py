@@ -639,28 +639,47 @@ def _refine_outer(gray: np.ndarray, predicted: tuple, reach_px: float, passes: i
     return ell, rim, float(good.mean())
 
 
-def _refine_hole(gray: np.ndarray, blob: _Blob) -> tuple[tuple, np.ndarray]:
-    """Hole ellipse from sub-pixel edges around its blob (face bright outside, hole dark).
+def _refine_holes(gray: np.ndarray, blobs: dict) -> tuple[dict, dict]:
+    """Hole ellipses from sub-pixel edges around their blobs (face bright outside, hole dark).
 
-    Normals point into the hole (bright to dark, polarity +1) and the search stays within
+    Normals point into each hole (bright to dark, polarity +1) and the search stays within
     ±(1 px + 15 % of the short axis) of the blob's ellipse, so the visible inner wall's lower
-    edge (inside the opening) is not taken. Falls back to the blob's threshold contour when
-    fewer than 60 % of the samples agree on an ellipse (a partly covered hole).
+    edge (inside the opening) is not taken; all holes go through one :func:`subpixel_edges`
+    call. A hole falls back to its blob's threshold contour when fewer than 60 % of its samples
+    agree on an ellipse (a partly covered hole).
+
+    Returns
+    -------
+    ellipses, points : dict of str to ellipse tuple / ndarray (N, 2)
     """
-    a, b = blob.ellipse[2], blob.ellipse[3]
-    pts, normals, kappa = ellipse_samples(blob.ellipse, spacing_px=1.0, min_count=32)
-    reach = 1.0 + 0.15 * b
+    names = list(blobs)
+    parts = [ellipse_samples(blobs[n].ellipse, spacing_px=1.0, min_count=32) for n in names]
+    reach = np.concatenate([np.full(len(p[0]), 1.0 + 0.15 * blobs[n].ellipse[3])
+                            for n, p in zip(names, parts)])
+    pts = np.vstack([p[0] for p in parts])
+    normals = np.vstack([p[1] for p in parts])
+    kappa = np.concatenate([p[2] for p in parts])
     found, strength = subpixel_edges(gray, pts, -normals, -reach, reach, polarity=1,
                                      curvature_px=-kappa)
-    ok = np.isfinite(found).all(axis=1)
-    if ok.sum() >= 0.6 * len(pts):
-        ok &= strength > 0.3 * np.median(strength[ok])
-        if ok.sum() >= 0.6 * len(pts):
-            ell, inl = fit_ellipse_robust(found[ok], min_sigma_px=0.15)
-            if (inl.sum() >= 0.6 * len(pts) and abs(ell[2] - a) < 0.25 * a + 1.0
-                    and abs(ell[3] - b) < 0.25 * b + 1.0):
-                return ell, found[ok][inl]
-    return blob.ellipse, blob.contour
+    ellipses, points = {}, {}
+    start = 0
+    for n, p in zip(names, parts):
+        blob = blobs[n]
+        a, b = blob.ellipse[2], blob.ellipse[3]
+        f, st = found[start:start + len(p[0])], strength[start:start + len(p[0])]
+        start += len(p[0])
+        ellipses[n], points[n] = blob.ellipse, blob.contour
+        ok = np.isfinite(f).all(axis=1)
+        if ok.sum() < 0.6 * len(f):
+            continue
+        ok &= st > 0.3 * np.median(st[ok])
+        if ok.sum() < 0.6 * len(f):
+            continue
+        ell, inl = fit_ellipse_robust(f[ok], min_sigma_px=0.15)
+        if (inl.sum() >= 0.6 * len(f) and abs(ell[2] - a) < 0.25 * a + 1.0
+                and abs(ell[3] - b) < 0.25 * b + 1.0):
+            ellipses[n], points[n] = ell, f[ok][inl]
+    return ellipses, points
 
 
 def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
@@ -776,9 +795,7 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
         raise DetectionError(f"only {n_bolts} bolt hole(s) of flange '{flange.name}' found, "
                              f"expected at least 2.")
     # sub-pixel hole ellipses first: their centres give the model→image homography
-    hole_ellipses, hole_points = {}, {}
-    for name, blob in found.items():
-        hole_ellipses[name], hole_points[name] = _refine_hole(gray, blob)
+    hole_ellipses, hole_points = _refine_holes(gray, found)
     idx = [j for j, hh in enumerate(holes) if hh.name in found]
     model_xy = np.array([[holes[j].x, holes[j].y] for j in idx])
     img_xy = np.array([hole_ellipses[holes[j].name][:2] for j in idx])
