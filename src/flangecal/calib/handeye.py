@@ -579,35 +579,53 @@ def _component_matrices(P, Q):
             _residual_cov(P, Q, (0.0, 0.0, 1.0)))
 
 
-def _update_components(r, J, P, Q, w, comps, tol=1e-10, max_sweeps=500):
-    """Variance components (a, b, c) by Förstner's iterative estimation (REML-type).
+def _update_components(r, J, P, Q, w, comps, tol=1e-10, max_sweeps=100):
+    """Variance components (a, b, c) by REML Fisher scoring (Förstner's estimator).
 
     With ``Cov = Σ θ_k M_k``, whitening ``L`` (``Lᵀ L = Cov⁻¹``), ``M̃_k = L M_k Lᵀ``,
-    whitened residuals ``r̃`` and Jacobian ``J̃``, the update is
-    ``θ_k ← θ_k · r̃ᵀ M̃_k r̃ / (tr M̃_k − tr(N⁻¹ J̃ᵀ M̃_k J̃))`` with ``N = J̃ᵀ J̃``: the
-    denominator is the redundancy of component k, so the estimate is unbiased although the
-    parameters absorb translation and rotation residuals unequally. The linear covariance
-    model keeps every update positive; swept to a fixed point.
+    whitened residuals ``r̃`` and Jacobian ``J̃``, ``N = J̃ᵀ J̃`` and ``T_k = J̃ᵀ M̃_k J̃``:
+    the REML score is ``g_k = ½ (r̃ᵀ M̃_k r̃ − tr M̃_k + tr N⁻¹ T_k)`` and the expected
+    information ``F_kl = ½ (tr M̃_k M̃_l − 2 tr N⁻¹ J̃ᵀ M̃_k M̃_l J̃ + tr N⁻¹ T_k N⁻¹ T_l)``,
+    all sums over the block-diagonal items (O(N p²)). The ``tr N⁻¹ …`` terms are the
+    residual degrees of freedom the parameters absorb, so the estimate is unbiased although
+    they absorb translation and rotation residuals unequally. A scoring step that would make
+    a component non-positive is replaced by the multiplicative (always positive) step
+    ``θ_k ← θ_k · r̃ᵀ M̃_k r̃ / (tr M̃_k − tr N⁻¹ T_k)``.
 
     ``r`` (N, 6) residuals, ``J`` (N, 6, P) their unwhitened Jacobian.
     """
     mats = _component_matrices(P, Q)
     comps = np.array(comps, dtype=np.float64)
+    inv_w = 1.0 / w[:, None, None]
     for _ in range(max_sweeps):
-        cov = sum(c * M for c, M in zip(comps, mats)) / w[:, None, None]
+        cov = sum(c * M for c, M in zip(comps, mats)) * inv_w
         L = np.linalg.inv(np.linalg.cholesky(cov))
+        Lt = np.swapaxes(L, 1, 2)
         rw = np.einsum("nij,nj->ni", L, r)
         Jw = L @ J
+        JwT = np.swapaxes(Jw, 1, 2)
         Jf = Jw.reshape(-1, J.shape[-1])
         Ninv = np.linalg.pinv(Jf.T @ Jf)
-        new = np.empty(3)
-        JwT = np.swapaxes(Jw, 1, 2)
-        for k, M in enumerate(mats):
-            Mw = L @ (M / w[:, None, None]) @ np.swapaxes(L, 1, 2)
-            num = float(np.sum(rw * (Mw @ rw[..., None])[..., 0]))
-            absorbed = float(np.sum(Ninv * (JwT @ Mw @ Jw).sum(axis=0)))
-            den = np.trace(Mw, axis1=1, axis2=2).sum() - absorbed
-            new[k] = comps[k] * num / max(den, 1e-12 * abs(num) + 1e-300)
+        Mw = [L @ (M * inv_w) @ Lt for M in mats]
+        MJ = [Mk @ Jw for Mk in Mw]                      # (N, 6, P)
+        T = [(JwT @ MJk).sum(axis=0) for MJk in MJ]      # (P, P)
+        quad = np.array([np.sum(rw * (Mk @ rw[..., None])[..., 0]) for Mk in Mw])
+        tr_m = np.array([np.trace(Mk, axis1=1, axis2=2).sum() for Mk in Mw])
+        tr_nt = np.array([np.sum(Ninv * Tk.T) for Tk in T])
+        g = 0.5 * (quad - tr_m + tr_nt)
+        F = np.empty((3, 3))
+        for k in range(3):
+            for m in range(k, 3):
+                t1 = np.sum(Mw[k] * np.swapaxes(Mw[m], 1, 2))
+                t2 = np.sum(Ninv * (np.swapaxes(MJ[k], 1, 2) @ MJ[m]).sum(axis=0).T)
+                t3 = np.sum((Ninv @ T[k]) * (Ninv @ T[m]).T)
+                F[k, m] = F[m, k] = 0.5 * (t1 - 2.0 * t2 + t3)
+        try:
+            new = comps + np.linalg.solve(F, g)
+        except np.linalg.LinAlgError:
+            new = np.full(3, -1.0)
+        if np.any(new <= _COMP_FLOORS):
+            new = comps * quad / np.maximum(tr_m - tr_nt, 1e-12 * np.abs(quad) + 1e-300)
         new = np.maximum(new, _COMP_FLOORS)
         done = np.all(np.abs(np.log(new / comps)) < tol)
         comps = new
