@@ -2,7 +2,8 @@
 
 ``--n`` rendered thin-plate images (``RenderOptions.realistic()``, random poses) are each
 processed ``--repeat`` times after one warm-up call; the median and 95th percentile of the
-wall-clock time per image are printed and written into ``docs/pose.md`` between the
+wall-clock time and of the process CPU time (less sensitive to a loaded machine) per image are
+printed and written into ``docs/pose.md`` between the
 ``pose_speed`` markers.  The numbers depend on the machine and on its load: the table records
 the load average seen during the run.
 
@@ -52,22 +53,27 @@ def main(argv=None) -> int:
     rows = []
     for name, fn in tasks.items():
         fn(images[0])
-        times = []
+        times, cpu_times = [], []
         for im in images:
-            per = []
+            per, per_cpu = [], []
             for _ in range(args.repeat):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 fn(im)
                 per.append(time.perf_counter() - t0)
+                per_cpu.append(time.process_time() - c0)
             times.append(min(per))  # the least disturbed run of this image
+            cpu_times.append(min(per_cpu))
         times = np.array(times) * 1e3
-        rows.append((name, float(np.median(times)), float(np.percentile(times, 95))))
+        cpu_times = np.array(cpu_times) * 1e3
+        rows.append((name, float(np.median(times)), float(np.percentile(times, 95)),
+                     float(np.median(cpu_times)), float(np.percentile(cpu_times, 95))))
     load1 = os.getloadavg()[0]
     cpu = platform.processor() or platform.machine()
     lines = [f"{args.n} images 1280×960, best of {args.repeat} runs each; {cpu}, "
              f"{os.cpu_count()} CPUs, load average {load0:.1f} → {load1:.1f} during the run.", "",
-             "| method | median ms | p95 ms |", "|---|---|---|"]
-    lines += [f"| {n} | {m:.1f} | {p:.1f} |" for n, m, p in rows]
+             "| method | wall median ms | wall p95 ms | CPU median ms | CPU p95 ms |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {n} | {m:.1f} | {p:.1f} | {cm:.1f} | {cp:.1f} |" for n, m, p, cm, cp in rows]
     text = "\n".join(lines)
     print(text)
     if not args.no_docs:

@@ -13,12 +13,19 @@ Pipeline of :func:`estimate_flange_pose`:
    (:func:`flangecal.vision.refine.refine_flange_pose`).  The edges are then searched again in a
    tighter window around the refined contours and the fit repeated.
 
-Side wall.  For a flange of ``thickness`` > 0 the cylindrical side wall shows beside part of the
-rim, and its outer silhouette is a second edge near the rim.  From the current pose, each rim
-sample's wall band (the projected wall generator's extent along the rim normal) is predicted;
-the search window stays inside half the band, samples whose band is too narrow to separate the
-two edges at the image blur are dropped, and the polarity is left free (the wall may be brighter
-or darker than the face).
+Walls.  For a flange of ``thickness`` > 0 the cylindrical side wall shows beside part of the
+rim, and its outer silhouette is a second edge near the rim; likewise each hole's inner wall
+shows as a crescent inside the hole (its depth is not in the model: at least one diameter is
+assumed).  From the current pose, each sample's wall band (the projected wall generator's
+extent along the normal) is predicted; the search window stays inside half the band, samples
+whose band is too narrow to separate the two edges at the image blur are dropped, and beside
+the side wall the polarity is left free (the wall may be brighter or darker than the face).
+
+Edge offset.  Blur followed by a gamma curve shifts every edge towards its dark side, by an
+amount that grows with the edge's contrast.  Each point's share of the fitted offset
+(``ContourEdges.offset_weight``) is the shift of a blurred step after a gamma-1/2.2 curve with
+the intensities measured on both sides of that edge (:func:`gamma_edge_shift`), normalised to a
+median of 1; the scalar offset itself is fitted with the pose (≈ 0 for a linear camera).
 
 Convention
 ----------
