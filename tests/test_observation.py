@@ -11,7 +11,7 @@ from flangecal.vision.observation import (FlangeObservation, PreparedEdges, edge
                                           circle_conic_normalised)
 
 
-def _dense_contour(camera, flange2cam, center, radius, n=60001):
+def _dense_contour(camera, flange2cam, center, radius, n=20001):
     theta = np.linspace(0.0, 2 * np.pi, n)
     P = np.column_stack([center[0] + radius * np.cos(theta), center[1] + radius * np.sin(theta),
                          np.zeros(n)])
@@ -20,15 +20,15 @@ def _dense_contour(camera, flange2cam, center, radius, n=60001):
 
 def _brute_distance(dense, points):
     """Distance from each point to the polyline through the dense projected contour."""
-    out = np.empty(len(points))
-    seg_a, seg_b = dense[:-1], dense[1:]
-    d_ab = seg_b - seg_a
-    len2 = np.sum(d_ab * d_ab, axis=1)
-    for i, p in enumerate(points):
-        near = np.argsort(np.sum((seg_a - p) ** 2, axis=1))[:4]
-        s = np.clip(np.sum((p - seg_a[near]) * d_ab[near], axis=1) / len2[near], 0, 1)
-        out[i] = np.min(np.linalg.norm(seg_a[near] + s[:, None] * d_ab[near] - p, axis=1))
-    return out
+    from scipy.spatial import cKDTree
+
+    _, nearest = cKDTree(dense[:-1]).query(points, k=4)
+    seg_a = dense[nearest]
+    d_ab = dense[np.minimum(nearest + 1, len(dense) - 1)] - seg_a
+    len2 = np.maximum(np.sum(d_ab * d_ab, axis=2), 1e-30)
+    s = np.clip(np.sum((points[:, None, :] - seg_a) * d_ab, axis=2) / len2, 0, 1)
+    foot = seg_a + s[..., None] * d_ab
+    return np.min(np.linalg.norm(foot - points[:, None, :], axis=2), axis=1)
 
 
 def _offset_points(rng, dense, n, max_offset):
