@@ -129,3 +129,30 @@ def test_gamma_edge_shift_matches_numerical_profile():
         expected = t[np.argmax(slope)]
         got = gamma_edge_shift(b ** gamma, a ** gamma, gamma)
         assert abs(got - expected) < 1e-3, (b, a, gamma, got, expected)
+
+
+def test_undecided_paper_choice_is_settled_by_the_refined_fit(monkeypatch):
+    """When the paper's tests cannot choose, both branches are refined and the better kept —
+    even if the forced paper choice is the wrong branch."""
+    import flangecal.vision.flange_pose as fp_module
+    from flangecal.vision.paper_method import paper_flange_pose
+
+    camera, flange, truth, image = _case(4, 0.0, RenderOptions.realistic())
+    calls = []
+
+    def undecided(conics, flange, **kwargs):
+        calls.append(kwargs)
+        if not kwargs:
+            raise DetectionError("paper flange pose: the |OO1| test cannot tell the two "
+                                 "solutions apart.")
+        good = paper_flange_pose(conics, flange, **kwargs)
+        # hand the refined stage the wrong branch first
+        return dataclasses.replace(good, flange2cam=good.alternative, alternative=good.flange2cam)
+
+    monkeypatch.setattr(fp_module, "paper_flange_pose", undecided)
+    pose = estimate_flange_pose(image, camera, flange, "refined")
+    assert calls == [{}, {"ambiguity_mm": 0.0}]
+    _check(pose, truth, 0.02, 0.06, 0.01)
+    assert angle_between_deg(pose.alternative[:3, 2], truth[:3, 2]) > 5
+    with pytest.raises(DetectionError, match="cannot tell"):
+        estimate_flange_pose(image, camera, flange, "paper")
