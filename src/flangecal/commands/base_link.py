@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
-
 from .._io import dumps_json
 from ..errors import InputError
 from ..metrology.base_link import base_link
 from ..robots.kinematics import PRESETS
-from .tracker import add_estimation_options, estimate_from_file, format_matrix, summary_lines
+from .tracker import (add_estimation_options, estimate_from_file, format_matrix, smr_from_args,
+                      summary_lines)
 
 
 def run(args) -> int:
@@ -19,8 +18,8 @@ def run(args) -> int:
         raise InputError(f"--kinematics given {len(kin)} times, expected once (both robots) or "
                          f"twice (target, then vision).")
     kin_target, kin_vision = kin[0], kin[-1]
-    smr_t = None if args.smr_target is None else np.asarray(args.smr_target, float)
-    smr_v = None if args.smr_vision is None else np.asarray(args.smr_vision, float)
+    smr_t = smr_from_args(args.smr_target, "--smr-target")
+    smr_v = smr_from_args(args.smr_vision, "--smr-vision")
     target = estimate_from_file(args.target_file, kin_target, args, smr_t)
     vision = estimate_from_file(args.vision_file, kin_vision, args, smr_v)
     result = base_link(target, vision)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .._io import atomic_write_text, dumps_json
+from ..errors import InputError
 from ..geometry.transforms import invert_transform, transform_errors
 
 log = logging.getLogger(__name__)
@@ -277,6 +278,8 @@ def _overlays(cell, result) -> dict:
 
 
 def run(args) -> int:
+    if args.seed < 0:
+        raise InputError(f"--seed is {args.seed}, expected a non-negative integer.")
     doc = run_demo(seed=args.seed, out_dir=args.out, force=args.force)
     if args.json:
         sys.stdout.write(dumps_json(doc))

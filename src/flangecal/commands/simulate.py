@@ -19,6 +19,8 @@ def run(args) -> int:
     if args.shots is not None and args.shots < 1 or args.validate < 0:
         raise InputError(f"--shots is {args.shots} and --validate {args.validate}, expected at "
                          f"least one calibrate shot and no negative count.")
+    if args.seed < 0:
+        raise InputError(f"--seed is {args.seed}, expected a non-negative integer.")
     check_output_dir(args.out, args.force)  # refuse before spending seconds on rendering
     t0 = time.perf_counter()
     options = getattr(RenderOptions, args.images)()

@@ -8,6 +8,7 @@ import sys
 import numpy as np
 
 from .._io import dumps_json
+from ..errors import InputError
 from ..metrology.noise import TrackerNoise
 from ..metrology.registration import METHODS, TrackerResult, estimate_base2tracker
 from ..metrology.tracker_io import read_tracker
@@ -29,7 +30,28 @@ def add_estimation_options(p: argparse.ArgumentParser) -> None:
 
 
 def noise_from_args(args) -> TrackerNoise:
-    return TrackerNoise(args.noise[0], args.noise[1], args.joint_noise)
+    """The tracker noise model of ``--noise A B`` and ``--joint-noise``; InputError naming the
+    option (argparse's ``type=float`` lets ``nan`` and negative values through)."""
+    a, b = args.noise
+    if not (np.isfinite([a, b]).all() and a >= 0 and b >= 0 and a + b > 0):
+        raise InputError(f"--noise is {a:g} {b:g}, expected two non-negative numbers A (mm) and "
+                         f"B (mm/m), not both zero.")
+    if not (np.isfinite(args.joint_noise) and args.joint_noise >= 0):
+        raise InputError(f"--joint-noise is {args.joint_noise:g}, expected a non-negative number "
+                         f"of degrees.")
+    return TrackerNoise(a, b, args.joint_noise)
+
+
+def smr_from_args(values, option: str) -> np.ndarray | None:
+    """A known SMR offset ``--smr X Y Z`` (mm) or None; InputError naming ``option`` unless
+    finite."""
+    if values is None:
+        return None
+    smr = np.asarray(values, dtype=np.float64)
+    if not np.all(np.isfinite(smr)):
+        raise InputError(f"{option} is {' '.join(f'{v:g}' for v in smr)}, expected three finite "
+                         f"numbers (mm, SMR centre in the flange frame).")
+    return smr
 
 
 def estimate_from_file(path, kinematics, args, smr) -> TrackerResult:
@@ -60,7 +82,7 @@ def summary_lines(name: str, r: TrackerResult) -> list[str]:
 
 
 def run(args) -> int:
-    smr = None if args.smr is None else np.asarray(args.smr, float)
+    smr = smr_from_args(args.smr, "--smr")
     result = estimate_from_file(args.file, args.kinematics, args, smr)
     for w in result.warnings:
         print(f"flangecal tracker: warning: {w}", file=sys.stderr)

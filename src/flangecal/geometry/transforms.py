@@ -28,6 +28,9 @@ POSE_FORMATS: dict[str, tuple[str, ...]] = {
 }
 
 QUATERNION_NORM_TOL = 1e-3
+#: A ``ur`` reading farther than this from the base (metres) is millimetres written by mistake:
+#: UR arms reach under 2 m, and a flange within 0.1 m of the base is no real pose either.
+UR_MAX_TRANSLATION_M = 100.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -221,7 +224,9 @@ def transform_from_pose(values: Sequence[float] | Mapping[str, float], pose_form
     ``abb``: x y z mm, q1..q4 = (w, x, y, z); ``kuka``: x y z mm, A B C deg with
     ``R = Rz(A) Ry(B) Rx(C)``; ``ur``: x y z **metres**, rotation vector (rad); ``matrix``: the
     top three rows of the 4×4, row-major, mm. A quaternion whose norm is off by more than 1e-3 is
-    an error; smaller deviations are normalised.
+    an error; smaller deviations are normalised. A ``ur`` position farther than
+    ``UR_MAX_TRANSLATION_M`` from the base (millimetres by mistake) or a rotation vector longer
+    than 2π (degrees by mistake) is an error.
     """
     fields = pose_fields(pose_format)
     if isinstance(values, Mapping):
@@ -243,6 +248,15 @@ def transform_from_pose(values: Sequence[float] | Mapping[str, float], pose_form
     if pose_format == "kuka":
         return transform_from(matrix_from_euler_zyx_deg(*v[3:6]), v[:3])
     if pose_format == "ur":
+        # Unit slips, not rounding: UR reports metres and a rotation vector of norm <= pi rad.
+        if np.linalg.norm(v[:3]) > UR_MAX_TRANSLATION_M:
+            raise InputError(f"{where}: position x y z is {np.linalg.norm(v[:3]):.4g} m from "
+                             f"the base, expected metres for pose_format 'ur' (millimetres by "
+                             f"mistake?).")
+        if np.linalg.norm(v[3:6]) > 2.0 * np.pi:
+            raise InputError(f"{where}: rotation vector rx ry rz has norm "
+                             f"{np.linalg.norm(v[3:6]):.4g}, expected radians (at most pi) for "
+                             f"pose_format 'ur' (degrees by mistake?).")
         return transform_from(matrix_from_rotvec(v[3:6]), v[:3] * 1000.0)
     # matrix
     M = np.vstack([v.reshape(3, 4), [0, 0, 0, 1]])

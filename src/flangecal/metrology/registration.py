@@ -122,11 +122,15 @@ class TrackerResult:
 
 
 # --------------------------------------------------------------------------------------------
+def _check_joint_columns(data: TrackerData, model: KinematicModel | None) -> None:
+    if model is not None and data.q is not None and data.q.shape[1] != model.n_joints:
+        raise InputError(f"{data.source}: {data.q.shape[1]} joint columns but kinematic model "
+                         f"'{model.name}' has {model.n_joints} joints.")
+
+
 def _flange_poses(data: TrackerData, model: KinematicModel | None) -> np.ndarray:
     if model is not None and data.q is not None:
-        if data.q.shape[1] != model.n_joints:
-            raise InputError(f"{data.source}: {data.q.shape[1]} joint columns but kinematic model "
-                             f"'{model.name}' has {model.n_joints} joints.")
+        _check_joint_columns(data, model)
         return model.flange2base(data.q)
     if data.flange2base is not None:
         return data.flange2base
@@ -154,6 +158,7 @@ def fit_sweep_circles(data: TrackerData, noise: TrackerNoise | None = None,
     :class:`DegenerateError` naming it.
     """
     noise = noise or TrackerNoise()
+    _check_joint_columns(data, model)  # before the model sees the readings
     sig = _point_sigmas(data, model, noise, np.zeros(3))
     circles, warnings = [], []
     for label, joint, idx in data.sweeps():

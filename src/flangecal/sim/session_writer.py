@@ -53,6 +53,17 @@ def check_output_dir(out_dir: str | os.PathLike, force: bool) -> Path:
     if out.is_dir() and any(out.iterdir()) and not force:
         raise InputError(f"output directory '{out}' is not empty; choose another one or pass "
                          f"--force to overwrite its files.")
+    # The folder (or the nearest existing folder above it) must take new files: refuse here,
+    # before any rendering, rather than fail half-way through writing.
+    anchor = out.absolute()
+    while not anchor.exists():
+        anchor = anchor.parent
+    if not anchor.is_dir():
+        raise InputError(f"output '{out}' cannot be created: '{anchor}' is a file, expected a "
+                         f"directory.")
+    if not os.access(anchor, os.W_OK | os.X_OK):
+        raise InputError(f"output '{out}' cannot be created: directory '{anchor}' is not "
+                         f"writable.")
     return out
 
 

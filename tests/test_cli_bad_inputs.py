@@ -1,0 +1,813 @@
+"""Bad input through every subcommand of ``flangecal.cli.main``: one sentence, non-zero exit.
+
+The project brief: a missing file, a malformed YAML/CSV, a NaN, a non-unit quaternion, an image
+with no flange, degenerate motion gets one clear sentence (file, field, what was expected) and a
+non-zero exit status — never a traceback, never a silent identity matrix, never a half-written
+output. Each case below corrupts a copy of one good simulated session (built once per module)
+and checks, through the CLI entry point in-process:
+
+- ``main`` returns (no exception escapes: that would be a traceback) a non-zero status, the
+  documented one (2 input, 3 detection, 4 degenerate data; ``pose`` 1 for failed images);
+- stderr holds exactly one line, ``flangecal <command>: ...``, one sentence ending in a full
+  stop, naming the file and the field / line / option and what was expected;
+- stdout is empty, or (``--json``) one valid JSON document;
+- no output (``--out``, ``--overlay``) exists afterwards, not even a temporary file beside it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from flangecal.cli import main
+from flangecal.geometry.transforms import (POSE_FORMATS, matrix_from_quaternion,
+                                          pose_from_transform, quaternion_from_matrix,
+                                          transform_from_pose)
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Outcome:
+    code: int
+    out: str
+    err: str
+    exception: BaseException | None = None
+
+
+def run_cli(argv: list[str]) -> Outcome:
+    """``flangecal.cli.main(argv)`` with stdout/stderr captured; an escaping exception is kept."""
+    out, err = io.StringIO(), io.StringIO()
+    exc = None
+    # Log records reach stderr as in a real run (main's basicConfig: INFO and up, on stderr).
+    root = logging.getLogger()
+    handler = logging.StreamHandler(err)
+    handler.setLevel(logging.INFO)
+    level = root.level
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main([str(a) for a in argv])
+            except SystemExit as e:  # argparse
+                code = e.code if isinstance(e.code, int) else 1
+            except Exception as e:  # noqa: BLE001 - a traceback in a real run
+                code, exc = -1, e
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(level)
+    return Outcome(code, out.getvalue(), err.getvalue(), exc)
+
+
+@dataclass
+class Case:
+    """One corruption: ``build(d)`` edits the session copy ``d`` and returns the argv."""
+
+    id: str
+    build: Callable[[Path], list]
+    code: int | None  # None: any non-zero status
+    must: tuple = ()  # substrings the message must contain (file name, field, expectation)
+    outputs: tuple = ("result", "ov", "sim_out", "demo_out")  # must not exist afterwards
+    json_out: bool = True  # stdout must be empty or one JSON document
+    extra: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# Editing helpers (all on the copy ``d`` of the good session).
+class _PlainLoader(yaml.SafeLoader):
+    """SafeLoader reading OpenCV's ``!!opencv-matrix`` as a plain mapping."""
+
+
+_PlainLoader.add_constructor("tag:yaml.org,2002:opencv-matrix",
+                             lambda ld, node: ld.construct_mapping(node, deep=True))
+
+
+def _yaml_edit(d: Path, name: str, fn: Callable[[dict], object]) -> None:
+    p = d / name
+    text = p.read_text()
+    if text.startswith("%YAML"):
+        text = text.split("\n", 1)[1]
+    # The OpenCV camera file has !!opencv-matrix tags: keep them as plain mappings.
+    doc = yaml.load(text, Loader=_PlainLoader)  # noqa: S506 - a SafeLoader
+    new = fn(doc)
+    p.write_text(yaml.safe_dump(doc if new is None else new, sort_keys=False))
+
+
+def _session(fn: Callable[[dict], object]) -> Callable[[Path], None]:
+    return lambda d: _yaml_edit(d, "session.yaml", fn)
+
+
+def _keys(path: str) -> list:
+    """``"holes.0.role"`` -> ``["holes", 0, "role"]`` (integers index lists)."""
+    return [int(k) if k.isdigit() else k for k in path.split(".")]
+
+
+def _set(path: str, value) -> Callable[[dict], None]:
+    keys = _keys(path)
+
+    def fn(doc: dict) -> None:
+        node = doc
+        for k in keys[:-1]:
+            node = node[k]
+        node[keys[-1]] = value
+    return fn
+
+
+def _delete(path: str) -> Callable[[dict], None]:
+    keys = _keys(path)
+
+    def fn(doc: dict) -> None:
+        node = doc
+        for k in keys[:-1]:
+            node = node[k]
+        del node[keys[-1]]
+    return fn
+
+
+def _write(name: str, text: str) -> Callable[[Path], None]:
+    return lambda d: (d / name).write_text(text)
+
+
+def _csv_cell(name: str, row: int, column: str, value: str) -> Callable[[Path], None]:
+    """Set one cell (``row`` 0 = the first data row) of a CSV."""
+    def fn(d: Path) -> None:
+        lines = (d / name).read_text().splitlines()
+        header = lines[0].split(",")
+        cells = lines[row + 1].split(",")
+        cells[header.index(column)] = value
+        lines[row + 1] = ",".join(cells)
+        (d / name).write_text("\n".join(lines) + "\n")
+    return fn
+
+
+def _csv_lines(name: str, fn: Callable[[list], list]) -> Callable[[Path], None]:
+    def edit(d: Path) -> None:
+        lines = (d / name).read_text().splitlines()
+        (d / name).write_text("\n".join(fn(lines)) + "\n")
+    return edit
+
+
+def _drop_column(name: str, column: str) -> Callable[[Path], None]:
+    def fn(lines: list) -> list:
+        i = lines[0].split(",").index(column)
+        return [",".join(c for k, c in enumerate(line.split(",")) if k != i) for line in lines]
+    return _csv_lines(name, fn)
+
+
+def _tracker_rows(name: str, keep: Callable[[list, list], bool]) -> Callable[[Path], None]:
+    """Keep the header and the data rows for which ``keep(header, cells)`` is true."""
+    def fn(lines: list) -> list:
+        header = lines[0].split(",")
+        return [lines[0]] + [line for line in lines[1:] if keep(header, line.split(","))]
+    return _csv_lines(name, fn)
+
+
+def _flat_sweep(name: str, sweep: str) -> Callable[[Path], None]:
+    """Every row of ``sweep`` a copy of its first row: the joint did not move."""
+    def fn(lines: list) -> list:
+        header = lines[0].split(",")
+        first = None
+        out = [lines[0]]
+        for line in lines[1:]:
+            cells = line.split(",")
+            if cells[header.index("sweep")] == sweep:
+                first = first or line
+                line = first
+            out.append(line)
+        return out
+    return _csv_lines(name, fn)
+
+
+def _image(name: str, make: Callable[[np.ndarray], np.ndarray]) -> Callable[[Path], None]:
+    def fn(d: Path) -> None:
+        p = d / "images" / name
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        assert cv2.imwrite(str(p), make(img))
+    return fn
+
+
+def _no_flange(img: np.ndarray) -> np.ndarray:
+    """A textured image without any flange: smooth noise around the image's mean grey."""
+    rng = np.random.default_rng(5)
+    noise = cv2.GaussianBlur(rng.normal(0, 40, img.shape[:2]), (0, 0), 6)
+    return np.clip(float(img.mean()) + 3 * noise, 0, 255).astype(np.uint8)
+
+
+def _vision_rotations(axis_mode: str) -> Callable[[Path], None]:
+    """Rewrite the vision robot's readings (abb): ``still`` = the paper's fixed vision robot
+    already; ``one_axis`` = rotations about the flange z axis only (10° apart)."""
+    def fn(d: Path) -> None:
+        lines = (d / "shots.csv").read_text().splitlines()
+        header = lines[0].split(",")
+        qi = [header.index(f"v_q{k}") for k in range(1, 5)]
+        out = [lines[0]]
+        for k, line in enumerate(lines[1:]):
+            cells = line.split(",")
+            R = matrix_from_quaternion(np.array([float(cells[i]) for i in qi]))
+            a = np.radians(10.0 * k)
+            Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+            q = quaternion_from_matrix(R @ Rz)
+            for i, v in zip(qi, q):
+                cells[i] = f"{v:.12f}"
+            out.append(",".join(cells))
+        (d / "shots.csv").write_text("\n".join(out) + "\n")
+    return fn
+
+
+def _rewrite_shots(d: Path, pose_format: str, edit=None) -> None:
+    """Rewrite ``shots.csv`` (abb) in ``pose_format``; ``edit(values)`` may spoil the values."""
+    _yaml_edit(d, "session.yaml", _set("pose_format", pose_format))
+    for name in ("tracker_target.csv", "tracker_vision.csv"):  # keep joint readings only
+        for f in POSE_FORMATS["abb"]:
+            _drop_column(name, f"f_{f}")(d)
+    lines = (d / "shots.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    fields = POSE_FORMATS[pose_format]
+    out = [",".join(["image", "role"] + [f"{p}_{f}" for p in "tv" for f in fields])]
+    for line in lines[1:]:
+        row = dict(zip(header, line.split(",")))
+        cells = [row["image"], row["role"]]
+        for p in "tv":
+            T = transform_from_pose([float(row[f"{p}_{f}"]) for f in POSE_FORMATS["abb"]], "abb")
+            values = np.asarray(pose_from_transform(T, pose_format), float)
+            if edit is not None:
+                edit(values)
+            cells += [f"{v:.12g}" for v in values]
+        out.append(",".join(cells))
+    (d / "shots.csv").write_text("\n".join(out) + "\n")
+
+
+def _ur_in_mm(d: Path) -> None:
+    """pose_format ``ur`` with the translations left in mm by mistake."""
+    _rewrite_shots(d, "ur", lambda v: v.__setitem__(slice(0, 3), v[:3] * 1000.0))
+
+
+def _ur_in_degrees(d: Path) -> None:
+    """pose_format ``ur`` with the rotation vectors written in degrees by mistake."""
+    _rewrite_shots(d, "ur", lambda v: v.__setitem__(slice(3, 6), np.degrees(v[3:6])))
+
+
+def _as_matrix_format(d: Path) -> None:
+    _rewrite_shots(d, "matrix")
+
+
+def _as_kuka_format(d: Path) -> None:
+    _rewrite_shots(d, "kuka")
+
+
+def _identity_readings(name: str) -> Callable[[Path], None]:
+    """Every flange pose reading f_* the identity (a controller reporting zeros)."""
+    def fn(d: Path) -> None:
+        for k, v in enumerate(("0", "0", "0", "1", "0", "0", "0")):
+            field_name = "f_" + POSE_FORMATS["abb"][k]
+            n_rows = len((d / name).read_text().splitlines()) - 1
+            for row in range(n_rows):
+                _csv_cell(name, row, field_name, v)(d)
+    return fn
+
+
+def _seq(*fns: Callable[[Path], None]) -> Callable[[Path], None]:
+    def fn(d: Path) -> None:
+        for f in fns:
+            f(d)
+    return fn
+
+
+# ---------------------------------------------------------------------------------------------
+# The argv of each command on the session copy ``d``.
+def calibrate(edit: Callable[[Path], None] | None = None, *extra) -> Callable[[Path], list]:
+    def build(d: Path) -> list:
+        if edit:
+            edit(d)
+        return ["calibrate", d / "session.yaml", "--json", "--out", d / "result", *extra]
+    return build
+
+
+def pose(edit=None, images=("shot_01.png",), camera="camera.yaml", flange="flange.yaml",
+         *extra) -> Callable[[Path], list]:
+    def build(d: Path) -> list:
+        if edit:
+            edit(d)
+        return ["pose", *[d / "images" / i for i in images], "--camera", d / camera, "--flange",
+                flange if flange == "paper" else d / flange, "--json", "--overlay", d / "ov",
+                *extra]
+    return build
+
+
+def tracker(edit=None, file="tracker_target.csv", kinematics="abb_irb1400.yaml",
+            *extra) -> Callable[[Path], list]:
+    def build(d: Path) -> list:
+        if edit:
+            edit(d)
+        kin = [] if kinematics is None else ["--kinematics", kinematics if
+                                              not kinematics.endswith(".yaml") else d / kinematics]
+        return ["tracker", d / file, *kin, "--json", *extra]
+    return build
+
+
+def base_link(edit=None, kinematics=("abb_irb1400.yaml",), *extra) -> Callable[[Path], list]:
+    def build(d: Path) -> list:
+        if edit:
+            edit(d)
+        kin = []
+        for k in kinematics:
+            kin += ["--kinematics", d / k if k.endswith(".yaml") else k]
+        return ["base-link", d / "tracker_target.csv", d / "tracker_vision.csv", *kin, "--json",
+                *extra]
+    return build
+
+
+def _under_file(build: Callable[[Path], list]) -> Callable[[Path], list]:
+    """The argv of ``build`` after creating the regular file ``afile`` (an --out parent)."""
+    def fn(d: Path) -> list:
+        (d / "afile").write_text("not a folder\n")
+        return build(d)
+    return fn
+
+
+def _touch_file(name: str) -> Callable[[Path], None]:
+    def fn(d: Path) -> None:
+        (d / name).write_text("not a folder\n")
+    return fn
+
+
+def _nonempty_dir(name: str) -> Callable[[Path], None]:
+    def fn(d: Path) -> None:
+        (d / name).mkdir()
+        (d / name / "keep.txt").write_text("user data\n")
+    return fn
+
+
+def simulate(edit=None, out="sim_out", *extra) -> Callable[[Path], list]:
+    def build(d: Path) -> list:
+        if edit:
+            edit(d)
+        return ["simulate", "--out", d / out, "--images", "clean", "--shots", "1",
+                "--validate", "0", "--json", *extra]
+    return build
+
+
+def demo(edit=None, out="demo_out", *extra) -> Callable[[Path], list]:
+    def build(d: Path) -> list:
+        if edit:
+            edit(d)
+        return ["demo", "--out", d / out, "--json", *extra]
+    return build
+
+
+TRACKER_FLANGE_ONLY = _seq(*[_drop_column("tracker_target.csv", f"q{k}") for k in range(1, 7)])
+NONUNIT_Q = "0.61"  # t_q1 0.6026 -> 0.61: quaternion norm off by ~5e-3 (> 1e-3)
+
+
+CASES = [
+    # --- calibrate: the session file itself -------------------------------------------------
+    Case("calibrate/session-missing", lambda d: ["calibrate", d / "nope.yaml", "--json"], 2,
+         ("nope.yaml", "does not exist")),
+    Case("calibrate/session-is-dir", lambda d: ["calibrate", d / "images", "--json"], 2,
+         ("images", "directory")),
+    Case("calibrate/session-yaml-syntax", calibrate(_write("session.yaml", "format: [a, b\n")),
+         2, ("session.yaml", "YAML")),
+    Case("calibrate/session-yaml-list", calibrate(_write("session.yaml", "- camera.yaml\n")),
+         2, ("session.yaml", "mapping")),
+    Case("calibrate/session-empty", calibrate(_write("session.yaml", "")), 2,
+         ("session.yaml", "mapping")),
+    Case("calibrate/session-not-utf8", calibrate(lambda d: (d / "session.yaml").write_bytes(
+        b"\xff\xfe\x00camera: \x9c\n")), 2, ("session.yaml",)),
+    Case("calibrate/format-version", calibrate(_session(_set("format", "flangecal.session/2"))),
+         2, ("session.yaml", "format", "flangecal.session/1")),
+    Case("calibrate/format-not-string", calibrate(_session(_set("format", 1))), 2,
+         ("session.yaml", "format", "flangecal.session/1")),
+    Case("calibrate/missing-camera-field", calibrate(_session(_delete("camera"))), 2,
+         ("session.yaml", "camera")),
+    Case("calibrate/missing-shots-field", calibrate(_session(_delete("shots"))), 2,
+         ("session.yaml", "shots")),
+    Case("calibrate/camera-path-wrong", calibrate(_session(_set("camera", "cam.yaml"))), 2,
+         ("session.yaml", "camera", "cam.yaml")),
+    Case("calibrate/camera-path-number", calibrate(_session(_set("camera", 3))), 2,
+         ("session.yaml", "camera")),
+    Case("calibrate/flange-path-wrong", calibrate(_session(_set("flange", "flang.yaml"))), 2,
+         ("session.yaml", "flange", "flang.yaml")),
+    Case("calibrate/shots-path-wrong", calibrate(_session(_set("shots", "shot.csv"))), 2,
+         ("session.yaml", "shots", "shot.csv")),
+    Case("calibrate/tracker-path-wrong",
+         calibrate(_session(_set("tbase2vbase.tracker.target", "t.csv"))), 2,
+         ("session.yaml", "tbase2vbase.tracker.target", "t.csv")),
+    Case("calibrate/kinematics-path-wrong",
+         calibrate(_session(_set("robots.target.kinematics", "irb.yaml"))), 2,
+         ("session.yaml", "robots.target.kinematics", "irb.yaml")),
+    Case("calibrate/kinematics-preset-unknown",
+         calibrate(_session(_set("robots.target.kinematics", "abb_irb9999"))), 2,
+         ("abb_irb9999", "preset")),
+    Case("calibrate/pose-format-unknown", calibrate(_session(_set("pose_format", "fanuc"))), 2,
+         ("session.yaml", "pose_format", "fanuc")),
+    Case("calibrate/robots-not-mapping", calibrate(_session(_set("robots", [1, 2]))), 2,
+         ("session.yaml", "robots")),
+    Case("calibrate/noise-negative",
+         calibrate(_session(_set("robots.vision.noise.rotation_deg", -1))), 2,
+         ("session.yaml", "robots.vision.noise.rotation_deg")),
+    Case("calibrate/noise-nan",
+         calibrate(_session(_set("robots.vision.noise.translation_mm", float("nan")))), 2,
+         ("session.yaml", "robots.vision.noise.translation_mm")),
+    Case("calibrate/tbase2vbase-missing", calibrate(_session(_delete("tbase2vbase"))), 2,
+         ("session.yaml", "tbase2vbase")),
+    Case("calibrate/tbase2vbase-none", calibrate(_session(_set("tbase2vbase", {}))), 2,
+         ("session.yaml", "tbase2vbase", "exactly one")),
+    Case("calibrate/tbase2vbase-two",
+         calibrate(_session(_set("tbase2vbase.estimate", True))), 2,
+         ("session.yaml", "tbase2vbase", "exactly one")),
+    Case("calibrate/tbase2vbase-list", calibrate(_session(_set("tbase2vbase", ["tracker"]))), 2,
+         ("session.yaml", "tbase2vbase")),
+    Case("calibrate/estimate-not-true",
+         calibrate(_session(_set("tbase2vbase", {"estimate": "yes"}))), 2,
+         ("session.yaml", "tbase2vbase.estimate")),
+    Case("calibrate/matrix-shape",
+         calibrate(_session(_set("tbase2vbase", {"matrix": [[1, 0, 0], [0, 1, 0]]}))), 2,
+         ("session.yaml", "tbase2vbase.matrix", "4×4")),
+    Case("calibrate/matrix-nan", calibrate(_session(_set("tbase2vbase", {"matrix": [
+        [1, 0, 0, float("nan")], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}))), 2,
+         ("session.yaml", "tbase2vbase.matrix")),
+    Case("calibrate/matrix-not-rigid", calibrate(_session(_set("tbase2vbase", {"matrix": [
+        [2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}))), 2,
+         ("session.yaml", "tbase2vbase.matrix")),
+    Case("calibrate/matrix-text", calibrate(_session(_set("tbase2vbase", {"matrix": "eye"}))),
+         2, ("session.yaml", "tbase2vbase.matrix")),
+    Case("calibrate/smr-wrong-length",
+         calibrate(_session(_set("tbase2vbase.tracker.smr_in_flange", [1, 2]))), 2,
+         ("session.yaml", "smr_in_flange")),
+    # --- calibrate: camera file -------------------------------------------------------------
+    Case("calibrate/camera-yaml-syntax", calibrate(_write("camera.yaml", "image_width: [\n")),
+         2, ("camera.yaml", "YAML")),
+    Case("calibrate/camera-missing-K",
+         calibrate(lambda d: _yaml_edit(d, "camera.yaml", _delete("camera_matrix"))), 2,
+         ("camera.yaml", "camera_matrix")),
+    Case("calibrate/camera-K-nan",
+         calibrate(lambda d: _yaml_edit(d, "camera.yaml", _set(
+             "camera_matrix.data", [float("nan"), 0, 640, 0, 1600, 480, 0, 0, 1]))), 2,
+         ("camera.yaml", "camera_matrix")),
+    Case("calibrate/camera-K-singular",
+         calibrate(lambda d: _yaml_edit(d, "camera.yaml", _set(
+             "camera_matrix.data", [0, 0, 640, 0, 0, 480, 0, 0, 1]))), 2,
+         ("camera.yaml", "camera_matrix")),
+    Case("calibrate/camera-dist-3",
+         calibrate(lambda d: _yaml_edit(d, "camera.yaml", _set(
+             "distortion_coefficients", {"rows": 1, "cols": 3, "dt": "d", "data": [0, 0, 0]}))),
+         2, ("camera.yaml", "distortion_coefficients", "4, 5, 8, 12")),
+    Case("calibrate/camera-width-negative",
+         calibrate(lambda d: _yaml_edit(d, "camera.yaml", _set("image_width", -1280))), 2,
+         ("camera.yaml", "image_width")),
+    # --- calibrate: flange file -------------------------------------------------------------
+    Case("calibrate/flange-yaml-list", calibrate(_write("flange.yaml", "- 50\n")), 2,
+         ("flange.yaml", "mapping")),
+    Case("calibrate/flange-no-pin",
+         calibrate(lambda d: _yaml_edit(d, "flange.yaml", _set("holes.0.role", "bolt"))), 2,
+         ("flange.yaml", "pin")),
+    Case("calibrate/flange-missing-diameter",
+         calibrate(lambda d: _yaml_edit(d, "flange.yaml", _delete("outer_diameter"))), 2,
+         ("flange.yaml", "outer_diameter")),
+    Case("calibrate/flange-hole-nan",
+         calibrate(lambda d: _yaml_edit(d, "flange.yaml", _set("holes.1.x", float("nan")))), 2,
+         ("flange.yaml", "x")),
+    Case("calibrate/flange-units-inch",
+         calibrate(lambda d: _yaml_edit(d, "flange.yaml", _set("units", "inch"))), 2,
+         ("flange.yaml", "units", "mm")),
+    # --- calibrate: shots.csv ---------------------------------------------------------------
+    Case("calibrate/shots-missing-column", calibrate(_drop_column("shots.csv", "v_q4")), 2,
+         ("shots.csv", "v_q4")),
+    Case("calibrate/shots-extra-field", calibrate(_csv_lines(
+        "shots.csv", lambda ls: ls[:2] + [ls[2] + ",7"] + ls[3:])), 2,
+         ("shots.csv", "line 3", "fields")),
+    Case("calibrate/shots-text-number", calibrate(_csv_cell("shots.csv", 1, "t_x", "8l2.3")), 2,
+         ("shots.csv", "line 3", "t_x", "number")),
+    Case("calibrate/shots-nan", calibrate(_csv_cell("shots.csv", 0, "v_z", "nan")), 2,
+         ("shots.csv", "line 2", "v_z", "finite")),
+    Case("calibrate/shots-inf", calibrate(_csv_cell("shots.csv", 2, "t_q3", "inf")), 2,
+         ("shots.csv", "line 4", "t_q3", "finite")),
+    Case("calibrate/shots-empty-cell", calibrate(_csv_cell("shots.csv", 0, "t_y", "")), 2,
+         ("shots.csv", "line 2", "t_y", "number")),
+    Case("calibrate/shots-empty-file", calibrate(_write("shots.csv", "")), 2,
+         ("shots.csv", "empty")),
+    Case("calibrate/shots-header-only", calibrate(_csv_lines("shots.csv", lambda ls: ls[:1])),
+         2, ("shots.csv", "row")),
+    Case("calibrate/shots-unknown-role", calibrate(_csv_cell("shots.csv", 0, "role", "train")),
+         2, ("shots.csv", "line 2", "role", "calibrate")),
+    Case("calibrate/shots-no-calibrate-role", calibrate(_csv_lines("shots.csv", lambda ls: [
+        ls[0]] + [line.replace(",calibrate,", ",validate,") for line in ls[1:]])), 2,
+         ("shots.csv", "calibrate")),
+    Case("calibrate/shots-nonunit-quaternion",
+         calibrate(_csv_cell("shots.csv", 0, "t_q1", NONUNIT_Q)), 2,
+         ("shots.csv", "line 2", "quaternion")),
+    Case("calibrate/shots-zero-quaternion", calibrate(_seq(*[
+        _csv_cell("shots.csv", 0, f"v_q{k}", "0") for k in range(1, 5)])), 2,
+         ("shots.csv", "line 2", "quaternion")),
+    Case("calibrate/shots-image-missing",
+         calibrate(_csv_cell("shots.csv", 0, "image", "images/shot_99.png")), 2,
+         ("shots.csv", "line 2", "shot_99.png", "does not exist")),
+    Case("calibrate/shots-image-twice",
+         calibrate(_csv_cell("shots.csv", 1, "image", "images/shot_01.png")), 2,
+         ("shots.csv", "line 3", "shot_01.png", "twice")),
+    Case("calibrate/shots-duplicate-header", calibrate(_csv_lines("shots.csv", lambda ls: [
+        ls[0].replace("t_x", "t_y", 1)] + ls[1:])), 2, ("shots.csv", "duplicate")),
+    Case("calibrate/ur-pose-in-mm", calibrate(_ur_in_mm), 2,
+         ("shots.csv", "line 2", "metres")),
+    Case("calibrate/ur-rotvec-in-degrees", calibrate(_ur_in_degrees), 2,
+         ("shots.csv", "line 2", "radians")),
+    Case("calibrate/matrix-pose-not-rigid", calibrate(_seq(_as_matrix_format, _csv_cell(
+        "shots.csv", 1, "v_m00", "1.5"))), 2, ("shots.csv", "line 3", "rotation")),
+    Case("calibrate/kuka-text", calibrate(_seq(_as_kuka_format, _csv_cell(
+        "shots.csv", 0, "t_b", "12,5"))), 2, ("shots.csv", "line 2", "fields")),
+    Case("calibrate/kinematics-needed", calibrate(_seq(
+        _session(_delete("robots")), *[_drop_column(n, f"f_{f}") for n in (
+            "tracker_target.csv", "tracker_vision.csv") for f in POSE_FORMATS["abb"]])), 2,
+         ("session.yaml", "robots.target.kinematics")),
+    Case("calibrate/estimate-two-shots", calibrate(_seq(
+        _session(_set("tbase2vbase", {"estimate": True})),
+        _csv_lines("shots.csv", lambda ls: ls[:3]))), 4, ("at least 3",)),
+    # --- calibrate: images ------------------------------------------------------------------
+    Case("calibrate/image-wrong-size",
+         calibrate(_image("shot_02.png", lambda im: cv2.resize(im, (640, 480)))), 2,
+         ("shot_02.png", "640×480", "1280×960")),
+    Case("calibrate/image-not-an-image",
+         calibrate(lambda d: (d / "images" / "shot_03.png").write_bytes(b"not an image at all")),
+         2, ("shot_03.png", "image")),
+    Case("calibrate/image-black", calibrate(_image("shot_01.png", lambda im: im * 0)), 3,
+         ("shot_01.png",)),
+    Case("calibrate/image-no-flange", calibrate(_image("check_06.png", _no_flange)), 3,
+         ("check_06.png",)),
+    # --- calibrate: tracker and kinematics files ----------------------------------------------
+    Case("calibrate/tracker-missing-column",
+         calibrate(_drop_column("tracker_vision.csv", "z")), 2,
+         ("tracker_vision.csv", "z")),
+    Case("calibrate/tracker-nan", calibrate(_csv_cell("tracker_target.csv", 3, "q2", "NaN")), 2,
+         ("tracker_target.csv", "line 5", "q2", "finite")),
+    Case("calibrate/tracker-header-only",
+         calibrate(_csv_lines("tracker_target.csv", lambda ls: ls[:1])), 2,
+         ("tracker_target.csv", "rows")),
+    Case("calibrate/tracker-one-sweep", calibrate(_tracker_rows(
+        "tracker_vision.csv", lambda h, c: c[h.index("sweep")] == "j1")), 4,
+         ("tracker_vision.csv",)),
+    Case("calibrate/kinematics-wrong-convention",
+         calibrate(lambda d: _yaml_edit(d, "abb_irb1400.yaml", _set("convention", "dh")))
+         , 2, ("abb_irb1400.yaml", "convention", "modified_dh")),
+    Case("calibrate/kinematics-missing-joint",
+         calibrate(lambda d: _yaml_edit(d, "abb_irb1400.yaml", _delete("joints.5"))),
+         2, ("tracker_target.csv", "6 joint columns", "'abb_irb1400' has 5 joints")),
+    # --- calibrate: degenerate motion (tracker-free) ------------------------------------------
+    Case("calibrate/estimate-vision-still",
+         calibrate(_session(_set("tbase2vbase", {"estimate": True}))), 4,
+         ("vision robot", "rotate")),
+    Case("calibrate/estimate-one-axis",
+         calibrate(_seq(_session(_set("tbase2vbase", {"estimate": True})),
+                        _vision_rotations("one_axis"))), 4,
+         ("vision robot", "one axis")),
+    # --- calibrate: output ------------------------------------------------------------------
+    Case("calibrate/out-is-file", calibrate(_touch_file("result")), 2, ("result", "directory"),
+         outputs=("result/result.json",)),
+    # --- pose -------------------------------------------------------------------------------
+    Case("pose/camera-missing", pose(camera="cam.yaml"), 2, ("cam.yaml", "does not exist")),
+    Case("pose/camera-yaml-list", pose(_write("camera.yaml", "- 1\n- 2\n")), 2,
+         ("camera.yaml", "mapping")),
+    Case("pose/camera-missing-width",
+         pose(lambda d: _yaml_edit(d, "camera.yaml", _delete("image_width"))), 2,
+         ("camera.yaml", "image_width")),
+    Case("pose/flange-missing", pose(flange="flang.yaml"), 2, ("flang.yaml",)),
+    Case("pose/flange-two-pins",
+         pose(lambda d: _yaml_edit(d, "flange.yaml", _set("holes.2.role", "pin"))), 2,
+         ("flange.yaml", "pin")),
+    Case("pose/flange-yaml-syntax", pose(_write("flange.yaml", "holes: {a: 1\n")), 2,
+         ("flange.yaml", "YAML")),
+    Case("pose/overlay-is-file", lambda d: _touch_file("ovf")(d) or [
+        "pose", d / "images" / "shot_01.png", "--camera", d / "camera.yaml", "--flange",
+        "paper", "--json", "--overlay", d / "ovf"], 2, ("ovf", "directory")),
+    Case("pose/image-missing", pose(images=("shot_99.png",)), None,
+         ("shot_99.png", "does not exist")),
+    Case("pose/image-not-an-image", pose(lambda d: (d / "images" / "shot_01.png").write_bytes(
+        b"not an image at all")), None, ("shot_01.png", "image")),
+    Case("pose/image-wrong-size",
+         pose(_image("shot_01.png", lambda im: cv2.resize(im, (640, 480)))), None,
+         ("shot_01.png", "640×480", "1280×960")),
+    Case("pose/image-black", pose(_image("shot_01.png", lambda im: im * 0)), None,
+         ("shot_01.png",)),
+    Case("pose/image-no-flange", pose(_image("shot_01.png", _no_flange)), None,
+         ("shot_01.png",)),
+    Case("pose/one-good-one-black", pose(_image("shot_02.png", lambda im: im * 0), (
+        "shot_01.png", "shot_02.png")), None, ("shot_02.png",),
+         outputs=("ov/shot_02_overlay.png",)),
+    # --- tracker ----------------------------------------------------------------------------
+    Case("tracker/file-missing", tracker(file="nope.csv"), 2, ("nope.csv", "does not exist")),
+    Case("tracker/empty-file", tracker(_write("tracker_target.csv", "\n")), 2,
+         ("tracker_target.csv", "empty")),
+    Case("tracker/header-only", tracker(_csv_lines("tracker_target.csv", lambda ls: ls[:1])), 2,
+         ("tracker_target.csv", "rows")),
+    Case("tracker/missing-column", tracker(_drop_column("tracker_target.csv", "sweep")), 2,
+         ("tracker_target.csv", "sweep")),
+    Case("tracker/extra-field", tracker(_csv_lines(
+        "tracker_target.csv", lambda ls: ls[:5] + [ls[5] + ",1.0"] + ls[6:])), 2,
+         ("tracker_target.csv", "line 6", "fields")),
+    Case("tracker/text-in-number", tracker(_csv_cell("tracker_target.csv", 0, "x", "abc")), 2,
+         ("tracker_target.csv", "line 2", "'x'", "number")),
+    Case("tracker/nan", tracker(_csv_cell("tracker_target.csv", 7, "y", "nan")), 2,
+         ("tracker_target.csv", "line 9", "'y'", "finite")),
+    Case("tracker/inf-joint", tracker(_csv_cell("tracker_target.csv", 7, "q1", "-inf")), 2,
+         ("tracker_target.csv", "line 9", "q1", "finite")),
+    Case("tracker/joint-out-of-range", tracker(_csv_cell("tracker_target.csv", 0, "joint", "9")),
+         2, ("tracker_target.csv", "line 2", "joint")),
+    Case("tracker/nonunit-quaternion",
+         tracker(_csv_cell("tracker_target.csv", 2, "f_q1", "0.34"), kinematics=None), 2,
+         ("tracker_target.csv", "line 4", "quaternion")),
+    Case("tracker/one-sweep", tracker(_tracker_rows(
+        "tracker_target.csv", lambda h, c: c[h.index("sweep")] == "j1")), 4,
+         ("tracker_target.csv",)),
+    Case("tracker/one-sweep-single-axis", tracker(_tracker_rows(
+        "tracker_target.csv", lambda h, c: c[h.index("sweep")] == "j1"),
+        "tracker_target.csv", "abb_irb1400.yaml", "--method", "single-axis"), 4,
+         ("tracker_target.csv",)),
+    Case("tracker/short-sweep-single-axis", tracker(_tracker_rows(
+        "tracker_target.csv", lambda h, c: c[h.index("sweep")] != "j1" or float(
+            c[h.index("q1")]) < -38),
+        "tracker_target.csv", "abb_irb1400.yaml", "--method", "single-axis"), 4,
+         ("tracker_target.csv", "j1")),
+    Case("tracker/flat-sweep-single-axis", tracker(_flat_sweep("tracker_target.csv", "j1"),
+                                                   "tracker_target.csv", "abb_irb1400.yaml",
+                                                   "--method", "single-axis"), 4,
+         ("tracker_target.csv", "j1")),
+    Case("tracker/two-points", tracker(_csv_lines("tracker_target.csv", lambda ls: ls[:3])), 4,
+         ("tracker_target.csv", "j1", "at least")),
+    Case("tracker/robot-never-moved", tracker(_csv_lines(
+        "tracker_target.csv", lambda ls: ls[:1] + [ls[1]] * 40)), 4, ("tracker_target.csv",)),
+    Case("tracker/flange-only-never-moved", tracker(_seq(TRACKER_FLANGE_ONLY, _csv_lines(
+        "tracker_target.csv", lambda ls: ls[:1] + [ls[1]] * 40)), kinematics=None), 4,
+         ("tracker_target.csv",)),
+    Case("tracker/joint-only-no-kinematics",
+         tracker(_seq(*[_drop_column("tracker_target.csv", f"f_{f}") for f in
+                        ("x", "y", "z", "q1", "q2", "q3", "q4")]), kinematics=None), 2,
+         ("tracker_target.csv", "kinematic")),
+    Case("tracker/kinematics-missing", tracker(kinematics="irb.yaml"), 2,
+         ("irb.yaml", "does not exist")),
+    Case("tracker/kinematics-preset-unknown", tracker(kinematics="kuka_kr6"), 2,
+         ("kuka_kr6", "preset")),
+    Case("tracker/kinematics-wrong-convention",
+         tracker(lambda d: _yaml_edit(d, "abb_irb1400.yaml", _set("convention", "craig"))), 2,
+         ("abb_irb1400.yaml", "convention", "modified_dh")),
+    Case("tracker/kinematics-missing-joint",
+         tracker(lambda d: _yaml_edit(d, "abb_irb1400.yaml", _delete("joints.5"))),
+         2, ("tracker_target.csv", "6 joint columns", "'abb_irb1400' has 5 joints")),
+    Case("tracker/kinematics-missing-field",
+         tracker(lambda d: _yaml_edit(d, "abb_irb1400.yaml", _delete("joints.2.d"))), 2,
+         ("abb_irb1400.yaml", "joints[2].d")),
+    Case("tracker/kinematics-nan", tracker(lambda d: _yaml_edit(
+        d, "abb_irb1400.yaml", _set("joints.1.a", float("nan")))), 2,
+         ("abb_irb1400.yaml", "joints[1].a")),
+    Case("tracker/smr-nan", tracker(None, "tracker_target.csv", "abb_irb1400.yaml",
+                                    "--smr", "nan", "0", "0"), 2, ("--smr", "finite")),
+    Case("tracker/noise-negative", tracker(None, "tracker_target.csv", "abb_irb1400.yaml",
+                                           "--noise", "-0.01", "0.003"), 2, ("--noise",)),
+    Case("tracker/joint-noise-nan", tracker(None, "tracker_target.csv", "abb_irb1400.yaml",
+                                            "--joint-noise", "nan"), 2, ("--joint-noise",)),
+    Case("tracker/flange-only-nonunit",
+         tracker(_seq(TRACKER_FLANGE_ONLY, _csv_cell("tracker_target.csv", 4, "f_q4", "-0.2")),
+                 kinematics=None), 2, ("tracker_target.csv", "line 6", "quaternion")),
+    Case("tracker/flange-readings-identity", tracker(_seq(TRACKER_FLANGE_ONLY, _identity_readings(
+        "tracker_target.csv")), kinematics=None), 4, ("tracker_target.csv",)),
+    # --- base-link --------------------------------------------------------------------------
+    Case("base-link/vision-missing",
+         base_link(lambda d: (d / "tracker_vision.csv").unlink()), 2,
+         ("tracker_vision.csv", "does not exist")),
+    Case("base-link/smr-vision-inf", base_link(None, ("abb_irb1400",), "--smr-vision", "0",
+                                               "inf", "30"), 2, ("--smr-vision", "finite")),
+    Case("base-link/kinematics-three-times",
+         base_link(None, ("abb_irb1400", "abb_irb1400", "abb_irb1400")), 2, ("--kinematics",)),
+    Case("base-link/vision-nan", base_link(_csv_cell("tracker_vision.csv", 10, "z", "nan")), 2,
+         ("tracker_vision.csv", "line 12", "'z'", "finite")),
+    Case("base-link/vision-one-sweep", base_link(_tracker_rows(
+        "tracker_vision.csv", lambda h, c: c[h.index("sweep")] == "j3")), 4,
+         ("tracker_vision.csv",)),
+    Case("base-link/target-malformed-csv",
+         base_link(_write("tracker_target.csv", 'sweep,joint,x,y,z\n"j1,1,2,3,4\n')), 2,
+         ("tracker_target.csv",)),
+    Case("base-link/kinematics-list", base_link(_write("abb_irb1400.yaml", "- 1\n")), 2,
+         ("abb_irb1400.yaml", "mapping")),
+    # --- simulate ---------------------------------------------------------------------------
+    Case("simulate/out-is-file", simulate(_touch_file("sim_out")), 2, ("sim_out",),
+         outputs=("sim_out/session.yaml",)),
+    Case("simulate/out-nonempty", simulate(_nonempty_dir("sim_out")), 2,
+         ("sim_out", "--force"), outputs=("sim_out/session.yaml", "sim_out/images")),
+    Case("simulate/out-under-file", _under_file(lambda d: [
+        "simulate", "--out", d / "afile" / "sim", "--images", "clean", "--json"]), 2,
+         ("afile",), outputs=("afile/sim",)),
+    Case("simulate/shots-zero", lambda d: ["simulate", "--out", d / "sim_out", "--shots", "0",
+                                           "--json"], 2, ("--shots",)),
+    Case("simulate/validate-negative", lambda d: ["simulate", "--out", d / "sim_out",
+                                                  "--validate", "-1", "--json"], 2,
+         ("--validate",)),
+    Case("simulate/seed-negative", lambda d: ["simulate", "--out", d / "sim_out", "--seed",
+                                              "-1", "--json"], 2, ("--seed",)),
+    # --- demo -------------------------------------------------------------------------------
+    Case("demo/out-is-file", demo(_touch_file("demo_out")), 2, ("demo_out",),
+         outputs=("demo_out/demo.json",)),
+    Case("demo/out-nonempty", demo(_nonempty_dir("demo_out")), 2, ("demo_out", "--force"),
+         outputs=("demo_out/session", "demo_out/demo.json")),
+    Case("demo/out-under-file", _under_file(lambda d: [
+        "demo", "--out", d / "afile" / "demo", "--json"]), 2, ("afile",),
+         outputs=("afile/demo",)),
+    Case("demo/seed-negative", lambda d: ["demo", "--seed", "-1", "--json"], 2, ("--seed",)),
+]
+
+
+def _text(build: Callable[[Path], list]) -> Callable[[Path], list]:
+    """The same argv without ``--json``: the human summary must not be printed either."""
+    return lambda d: [a for a in build(d) if a != "--json"]
+
+
+CASES += [
+    Case("calibrate/text/shots-nan", _text(calibrate(_csv_cell("shots.csv", 0, "v_z", "nan"))),
+         2, ("shots.csv", "line 2", "v_z")),
+    Case("calibrate/text/image-black", _text(calibrate(_image("shot_04.png", lambda im: im * 0))),
+         3, ("shot_04.png",)),
+    Case("tracker/text/one-sweep", _text(tracker(_tracker_rows(
+        "tracker_target.csv", lambda h, c: c[h.index("sweep")] == "j4"))), 4,
+         ("tracker_target.csv",)),
+    Case("base-link/text/target-missing-column",
+         _text(base_link(_drop_column("tracker_target.csv", "x"))), 2,
+         ("tracker_target.csv", "'x'")),
+    Case("simulate/text/out-nonempty", _text(simulate(_nonempty_dir("sim_out"))), 2,
+         ("sim_out", "--force"), outputs=("sim_out/session.yaml",)),
+    Case("demo/text/out-is-file", _text(demo(_touch_file("demo_out"))), 2, ("demo_out",),
+         outputs=("demo_out/demo.json",)),
+]
+
+
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def good_session(tmp_path_factory) -> Path:
+    """One good simulated paper session (clean images: cheapest to render and to measure)."""
+    d = tmp_path_factory.mktemp("good") / "session"
+    r = run_cli(["simulate", "--out", d, "--preset", "paper", "--seed", "3", "--images",
+                 "clean", "--json"])
+    assert r.code == 0 and r.exception is None, r.err
+    return d
+
+
+def check(case: Case, d: Path, r: Outcome) -> list[str]:
+    """The problems with outcome ``r`` of ``case`` run on the session copy ``d`` (empty: fine)."""
+    problems = []
+    if r.exception is not None:
+        problems.append(f"traceback: {type(r.exception).__name__}: {r.exception}")
+        return problems
+    if "Traceback" in r.err:
+        problems.append("traceback on stderr")
+    if r.code == 0 or (case.code is not None and r.code != case.code):
+        problems.append(f"exit status {r.code}, expected {case.code or 'non-zero'}")
+    lines = [line for line in r.err.splitlines() if line.strip()]
+    if len(lines) != 1:
+        problems.append(f"{len(lines)} lines on stderr, expected one")
+    msg = lines[-1] if lines else ""
+    if lines and not msg.startswith("flangecal "):
+        problems.append("message does not start with 'flangecal <command>'")
+    if lines and not msg.rstrip().endswith("."):
+        problems.append("message is not one sentence ending in a full stop")
+    for s in case.must:
+        if s.lower() not in msg.lower():
+            problems.append(f"message lacks {s!r}")
+    if r.out.strip() and not case.id.startswith("pose/"):
+        problems.append("stdout is not empty")  # no result, no half-printed summary
+    elif r.out.strip():
+        # pose: one document, each failed image with ok false and no matrix (no identity)
+        try:
+            doc = json.loads(r.out)
+        except ValueError:
+            problems.append("stdout is not one JSON document")
+        else:
+            failed = [e for e in doc.get("images", []) if not e["ok"]]
+            if doc.get("format") != "flangecal.pose/1" or not failed or any(
+                    e["flange2cam"] is not None or not e["error"] for e in failed):
+                problems.append("pose document does not report the failed image as failed")
+    for name in case.outputs:
+        if (d / name).exists():
+            problems.append(f"output '{name}' exists")
+    leftovers = [p.name for p in d.rglob(".*") if p.name.startswith((".result", ".ov",
+                                                                      ".sim", ".demo"))]
+    if leftovers:
+        problems.append(f"temporary files left: {leftovers}")
+    return problems
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_bad_input(case: Case, good_session: Path, tmp_path: Path, capfd) -> None:
+    d = tmp_path / "session"
+    shutil.copytree(good_session, d)
+    capfd.readouterr()
+    r = run_cli(case.build(d))
+    r.err += capfd.readouterr().err  # what C code (OpenCV) wrote to the stderr descriptor
+    problems = check(case, d, r)
+    assert not problems, f"{case.id}: {problems}\nstderr: {r.err}\nstdout: {r.out[:500]}"
