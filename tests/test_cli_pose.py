@@ -93,3 +93,13 @@ def test_bad_camera_or_flange_file(scene, capsys, tmp_path):
     assert main(["pose", scene["good"], "--camera", scene["camera"], "--flange", "nope"]) == 2
     err = capsys.readouterr().err
     assert "nope" in err and "Traceback" not in err
+
+
+def test_corrupt_png_gives_one_sentence(scene, capfd, tmp_path):
+    bad = tmp_path / "corrupt.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40)
+    code = main(["pose", str(bad), "--camera", scene["camera"], "--flange", "paper", "--json"])
+    captured = capfd.readouterr()
+    assert code == 1
+    lines = [line for line in captured.err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("flangecal pose:") and "corrupt.png" in lines[0]

@@ -22,7 +22,14 @@ def read_image(path: str) -> np.ndarray:
     """The image at ``path`` as stored (grey, BGR, 8 or 16 bit); InputError if unreadable."""
     if not os.path.isfile(path):
         raise InputError(f"image '{path}' does not exist.")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    # OpenCV logs its own complaint about a corrupt file on stderr; the sentence below is ours
+    log = cv2.utils.logging
+    level = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_SILENT)
+    try:
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    finally:
+        log.setLogLevel(level)
     if img is None:
         raise InputError(f"image '{path}' could not be read as an image (PNG, TIFF, JPEG, ...).")
     if img.ndim == 3 and img.shape[2] == 4:
@@ -103,8 +110,7 @@ def run(args) -> int:
               if args.method == "refined" else "method paper (no covariance model)")
     failed = [e for e in entries if not e["ok"]]
     for e in failed:
-        if args.json:
-            print(f"flangecal pose: {e['error']}", file=sys.stderr)
+        print(f"flangecal pose: {e['error']}", file=sys.stderr)
     return 1 if failed else 0
 
 
