@@ -20,6 +20,7 @@ import contextlib
 import io
 import json
 import logging
+import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -334,6 +335,17 @@ def _under_file(build: Callable[[Path], list]) -> Callable[[Path], list]:
         (d / "afile").write_text("not a folder\n")
         return build(d)
     return fn
+
+
+def _unwritable(d: Path) -> Path:
+    """A folder no new file can be created in: read-only for a user, ``/proc`` for root (whom
+    permissions do not stop)."""
+    if hasattr(os, "geteuid") and os.geteuid() == 0:
+        return Path("/proc")
+    ro = d / "read_only"
+    ro.mkdir()
+    ro.chmod(0o555)
+    return ro
 
 
 def _touch_file(name: str) -> Callable[[Path], None]:
@@ -705,11 +717,21 @@ CASES = [
     Case("simulate/out-under-file", _under_file(lambda d: [
         "simulate", "--out", d / "afile" / "sim", "--images", "clean", "--json"]), 2,
          ("afile",), outputs=("afile/sim",)),
+    Case("simulate/out-unwritable", lambda d: ["simulate", "--out", _unwritable(d) / "sim",
+                                               "--json"], 2, ("not writable",)),
+    Case("demo/out-unwritable", lambda d: ["demo", "--out", _unwritable(d) / "demo", "--json"], 2,
+         ("not writable",)),
     Case("simulate/shots-zero", lambda d: ["simulate", "--out", d / "sim_out", "--shots", "0",
                                            "--json"], 2, ("--shots",)),
     Case("simulate/validate-negative", lambda d: ["simulate", "--out", d / "sim_out",
                                                   "--validate", "-1", "--json"], 2,
          ("--validate",)),
+    Case("simulate/paper-estimate", lambda d: ["simulate", "--out", d / "sim_out", "--preset",
+                                               "paper", "--base-link", "estimate", "--json"], 2,
+         ("--base-link estimate", "--preset free")),
+    Case("simulate/free-two-shots", lambda d: ["simulate", "--out", d / "sim_out", "--preset",
+                                               "free", "--shots", "2", "--json"], 2,
+         ("--shots", "at least 3")),
     Case("simulate/seed-negative", lambda d: ["simulate", "--out", d / "sim_out", "--seed",
                                               "-1", "--json"], 2, ("--seed",)),
     # --- demo -------------------------------------------------------------------------------

@@ -122,6 +122,30 @@ def finite_array(value: Any, where: str, field: str, shape: tuple | None = None)
     return arr
 
 
+def check_writable_dir(path: str | os.PathLike, what: str) -> Path:
+    """``path`` as a folder that exists or can be created, checked before any work is done.
+
+    InputError naming ``what`` (e.g. ``"--out"``) when ``path`` is a file, or the nearest
+    existing folder above it is a file or not writable (probed with a temporary folder, removed
+    again; nothing else is created).
+    """
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{what} '{out}' exists and is not a directory.")
+    anchor = out.absolute()
+    while not anchor.exists():
+        anchor = anchor.parent
+    if not anchor.is_dir():
+        raise InputError(f"{what} '{out}' cannot be created: '{anchor}' is a file, expected a "
+                         f"directory.")
+    try:  # a real probe: os.access says yes to root on read-only mounts and /proc
+        os.rmdir(tempfile.mkdtemp(prefix=".flangecal-probe-", dir=str(anchor)))
+    except OSError as exc:
+        raise InputError(f"{what} '{out}' cannot be created: directory '{anchor}' is not "
+                         f"writable ({exc.strerror}).") from None
+    return out
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write a file atomically: a temporary file beside it, then a rename."""
     p = Path(path)

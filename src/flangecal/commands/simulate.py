@@ -16,11 +16,22 @@ from ..sim.session_writer import check_output_dir, write_session
 
 
 def run(args) -> int:
-    if args.shots is not None and args.shots < 1 or args.validate < 0:
-        raise InputError(f"--shots is {args.shots} and --validate {args.validate}, expected at "
-                         f"least one calibrate shot and no negative count.")
+    if args.shots is not None and args.shots < 1:
+        raise InputError(f"--shots is {args.shots}, expected at least one calibrate shot.")
+    if args.validate < 0:
+        raise InputError(f"--validate is {args.validate}, expected zero or more validation "
+                         f"shots.")
     if args.seed < 0:
         raise InputError(f"--seed is {args.seed}, expected a non-negative integer.")
+    # A tracker-free session must be solvable: refuse one that calibrate can only reject.
+    if args.base_link == "estimate" and args.preset == "paper":
+        raise InputError("--base-link estimate with --preset paper: the paper cell's vision "
+                         "robot stays still, so tbase2vbase cannot be estimated from its shots; "
+                         "expected --preset free or --base-link tracker or matrix.")
+    if (args.base_link or ("estimate" if args.preset == "free" else "tracker")) == "estimate" \
+            and args.shots is not None and args.shots < 3:
+        raise InputError(f"--shots is {args.shots}, expected at least 3 for a tracker-free "
+                         f"session (tbase2vbase estimated from the vision robot's rotations).")
     check_output_dir(args.out, args.force)  # refuse before spending seconds on rendering
     t0 = time.perf_counter()
     options = getattr(RenderOptions, args.images)()

@@ -30,7 +30,8 @@ import cv2
 import numpy as np
 import yaml
 
-from .._io import atomic_write_bytes, atomic_write_text, dumps_json, write_csv
+from .._io import (atomic_write_bytes, atomic_write_text, check_writable_dir, dumps_json,
+                   write_csv)
 from ..errors import InputError
 from ..geometry.transforms import pose_fields, pose_from_transform
 from .cell import SimulatedCell
@@ -47,23 +48,11 @@ def _fmt(v: float) -> str:
 
 def check_output_dir(out_dir: str | os.PathLike, force: bool) -> Path:
     """The output folder, refusing a non-empty one unless ``force`` (InputError)."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"output '{out}' exists and is not a directory.")
+    # Refused here, before any rendering, rather than half-way through writing.
+    out = check_writable_dir(out_dir, "output")
     if out.is_dir() and any(out.iterdir()) and not force:
         raise InputError(f"output directory '{out}' is not empty; choose another one or pass "
                          f"--force to overwrite its files.")
-    # The folder (or the nearest existing folder above it) must take new files: refuse here,
-    # before any rendering, rather than fail half-way through writing.
-    anchor = out.absolute()
-    while not anchor.exists():
-        anchor = anchor.parent
-    if not anchor.is_dir():
-        raise InputError(f"output '{out}' cannot be created: '{anchor}' is a file, expected a "
-                         f"directory.")
-    if not os.access(anchor, os.W_OK | os.X_OK):
-        raise InputError(f"output '{out}' cannot be created: directory '{anchor}' is not "
-                         f"writable.")
     return out
 
 
