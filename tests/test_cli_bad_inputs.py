@@ -605,6 +605,8 @@ CASES = [
          ("shot_99.png", "does not exist")),
     Case("pose/image-not-an-image", pose(lambda d: (d / "images" / "shot_01.png").write_bytes(
         b"not an image at all")), None, ("shot_01.png", "image")),
+    Case("pose/image-truncated-png", pose(lambda d: (d / "images" / "shot_01.png").write_bytes(
+        b"\x89PNG\r\n\x1a\n")), None, ("shot_01.png", "image")),
     Case("pose/image-wrong-size",
          pose(_image("shot_01.png", lambda im: cv2.resize(im, (640, 480)))), None,
          ("shot_01.png", "640×480", "1280×960")),
