@@ -369,9 +369,23 @@ def _observation(camera, gray, searches, edge_points, image_name) -> FlangeObser
     # scale so that the fitted offset reads as the median edge shift (px)
     scale = float(np.median(np.abs(finite))) if finite.size else 1.0
     scale = scale if scale > 1e-9 else 1.0
-    for s, pts, shape in zip(searches, edge_points, shapes):
+    # undistort all contours' points in one call (the lens model's Newton iterations are the
+    # cost), then split
+    all_px = np.vstack(edge_points) if edge_points else np.empty((0, 2))
+    ok = np.all(np.isfinite(all_px), axis=1)
+    all_norm = np.full(all_px.shape, np.nan)
+    if ok.any():
+        all_norm[ok] = camera.undistort(all_px[ok])
+    good = np.all(np.isfinite(all_norm), axis=1)
+    all_jac = np.full((len(all_px), 2, 2), np.nan)
+    if good.any():
+        all_jac[good] = camera.distort_jacobian(all_norm[good])
+    bounds = np.cumsum([len(p) for p in edge_points])[:-1]
+    for s, pts, shape, norm, jac in zip(searches, edge_points, shapes, np.split(all_norm, bounds),
+                                        np.split(all_jac, bounds)):
         contours.append(make_contour_edges(camera, s.name, s.center_xy, s.radius, pts,
-                                           s.bright_inside, offset_weight=shape / scale))
+                                           s.bright_inside, offset_weight=shape / scale,
+                                           points_norm=norm, jac_px_from_norm=jac))
     return FlangeObservation(image_name, tuple(c for c in contours if c.n_points > 0), np.nan)
 
 

@@ -139,7 +139,8 @@ class FlangeObservation:
 
 
 def make_contour_edges(camera: CameraModel, name: str, center_xy, radius: float, points_px,
-                       bright_inside: bool, offset_weight=None) -> ContourEdges:
+                       bright_inside: bool, offset_weight=None, points_norm=None,
+                       jac_px_from_norm=None) -> ContourEdges:
     """Build a :class:`ContourEdges` from distorted edge pixels (undistorts, adds Jacobians).
 
     Rows of ``points_px`` that are not finite (``subpixel_edges`` marks missed edges with NaN) or
@@ -162,26 +163,39 @@ def make_contour_edges(camera: CameraModel, name: str, center_xy, radius: float,
     offset_weight : array_like, shape (N,), optional
         Relative edge-offset size per point (see :class:`ContourEdges`); rows dropped with the
         points.
+    points_norm, jac_px_from_norm : array_like, shapes (N, 2) and (N, 2, 2), optional
+        ``camera.undistort(points_px)`` and ``camera.distort_jacobian`` of it when the caller
+        has already computed them (for many contours at once); rows dropped with the points.
 
     Returns
     -------
     ContourEdges
     """
     px = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+    n = px.shape[0]
     weight = None if offset_weight is None else np.asarray(offset_weight, np.float64).reshape(-1)
-    if weight is not None and weight.shape[0] != px.shape[0]:
-        raise ValueError(f"contour '{name}': {weight.shape[0]} offset weights for "
-                         f"{px.shape[0]} points.")
+    if weight is not None and weight.shape[0] != n:
+        raise ValueError(f"contour '{name}': {weight.shape[0]} offset weights for {n} points.")
+    norm = None if points_norm is None else np.asarray(points_norm, np.float64).reshape(-1, 2)
+    jac = None if jac_px_from_norm is None else np.asarray(jac_px_from_norm,
+                                                           np.float64).reshape(-1, 2, 2)
+    if (norm is not None and norm.shape[0] != n) or (jac is not None and jac.shape[0] != n):
+        raise ValueError(f"contour '{name}': points_norm / jac_px_from_norm rows differ from "
+                         f"the {n} points.")
     keep = np.all(np.isfinite(px), axis=1)
     if weight is not None:
         keep &= np.isfinite(weight)
-    px = px[keep]
+    if norm is None:
+        norm = np.full((n, 2), np.nan)
+        if keep.any():
+            norm[keep] = camera.undistort(px[keep])
+    keep &= np.all(np.isfinite(norm), axis=1)
+    px, norm = px[keep], norm[keep]
     weight = None if weight is None else weight[keep]
-    norm = camera.undistort(px) if px.shape[0] else np.empty((0, 2))
-    ok = np.all(np.isfinite(norm), axis=1)
-    px, norm = px[ok], norm[ok]
-    weight = None if weight is None else weight[ok]
-    jac = camera.distort_jacobian(norm) if px.shape[0] else np.empty((0, 2, 2))
+    if jac is None:
+        jac = camera.distort_jacobian(norm) if px.shape[0] else np.empty((0, 2, 2))
+    else:
+        jac = jac[keep]
     center = np.asarray(center_xy, dtype=np.float64).reshape(2)
     return ContourEdges(name=str(name), center_xy=center,
                         radius=float(radius), points_px=px, points_norm=norm,
