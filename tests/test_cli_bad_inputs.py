@@ -699,6 +699,15 @@ CASES = [
          ("tracker_vision.csv", "does not exist")),
     Case("base-link/smr-vision-inf", base_link(None, ("abb_irb1400",), "--smr-vision", "0",
                                                "inf", "30"), 2, ("--smr-vision", "finite")),
+    Case("base-link/same-file-twice", lambda d: [
+        "base-link", d / "tracker_target.csv", d / "tracker_target.csv", "--kinematics",
+        "abb_irb1400", "--json"], 2, ("tracker_target.csv", "same measurements")),
+    Case("base-link/copied-file", base_link(lambda d: shutil.copy(
+        d / "tracker_target.csv", d / "tracker_vision.csv"), ("abb_irb1400",)), 2,
+         ("tracker_target.csv", "tracker_vision.csv", "same measurements")),
+    Case("calibrate/tracker-same-file-twice",
+         calibrate(_session(_set("tbase2vbase.tracker.vision", "tracker_target.csv"))), 2,
+         ("tracker_target.csv", "same measurements")),
     Case("base-link/kinematics-three-times",
          base_link(None, ("abb_irb1400", "abb_irb1400", "abb_irb1400")), 2, ("--kinematics",)),
     Case("base-link/vision-nan", base_link(_csv_cell("tracker_vision.csv", 10, "z", "nan")), 2,

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import InputError
 from ..geometry.transforms import invert_transform, pose_std, skew
 from .registration import TrackerResult
 
@@ -78,6 +79,16 @@ class BaseLinkResult:
 
 
 def base_link(target: TrackerResult, vision: TrackerResult) -> BaseLinkResult:
-    """``tbase2vbase`` from the target and the vision robot's tracker results."""
+    """``tbase2vbase`` from the target and the vision robot's tracker results.
+
+    Raises InputError when both results come from the same measurements (one tracker file given
+    for both robots), which would give a meaningless identity ``tbase2vbase``.
+    """
+    if target.residuals.shape == vision.residuals.shape and \
+            np.array_equal(target.base2tracker, vision.base2tracker) and \
+            np.array_equal(target.residuals, vision.residuals):
+        raise InputError(f"the target robot's {target.source} and the vision robot's "
+                         f"{vision.source} hold the same measurements, expected each robot's own "
+                         f"tracker sweeps (the same file given twice?).")
     T, cov = compose_base_link(target.base2tracker, target.cov, vision.base2tracker, vision.cov)
     return BaseLinkResult(T, cov, target, vision)

@@ -76,6 +76,8 @@ class TrackerResult:
     chi2_per_dof : float
         Weighted residual sum of squares per degree of freedom (≈ 1 when the noise model fits).
     warnings : tuple of str
+    source : str
+        Where the measurements came from (the tracker file), for messages.
     """
 
     base2tracker: np.ndarray
@@ -89,6 +91,7 @@ class TrackerResult:
     chi2_per_dof: float
     smr_fixed: bool = False
     warnings: tuple = field(default=())
+    source: str = "tracker data"
 
     @property
     def rms_mm(self) -> float:
@@ -359,7 +362,7 @@ def single_axis(data: TrackerData, model: KinematicModel, noise: TrackerNoise | 
     chi2 = float(np.sum((residuals / sig[:, None]) ** 2) / max(3 * len(data) - 9, 1))
     return TrackerResult(base2tracker, cov_full[:6, :6], s, cov_full[6:, 6:], cov_full[:6, 6:],
                          "single-axis", tuple(circles), residuals, chi2, smr_fixed,
-                         tuple(warnings))
+                         tuple(warnings), data.source)
 
 
 def _skew_rows(P):
@@ -545,7 +548,7 @@ def point_registration(data: TrackerData, model: KinematicModel | None = None,
     else:
         smr_cov, cross = cov[6:, 6:], cov[:6, 6:]
     return TrackerResult(T, cov_pose, s, smr_cov, cross, "points", tuple(circles), e, chi2,
-                         smr_fixed, tuple(warnings))
+                         smr_fixed, tuple(warnings), data.source)
 
 
 #: Tolerances of :func:`check_readings`.
