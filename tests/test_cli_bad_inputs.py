@@ -7,10 +7,13 @@ output. Each case below corrupts a copy of one good simulated session (built onc
 and checks, through the CLI entry point in-process:
 
 - ``main`` returns (no exception escapes: that would be a traceback) a non-zero status, the
-  documented one (2 input, 3 detection, 4 degenerate data; ``pose`` 1 for failed images);
-- stderr holds exactly one line, ``flangecal <command>: ...``, one sentence ending in a full
-  stop, naming the file and the field / line / option and what was expected;
-- stdout is empty, or (``--json``) one valid JSON document;
+  documented one (2 input, 3 detection, 4 degenerate data; ``pose``: any non-zero status for
+  failed images);
+- stderr — Python's and the descriptor C code (OpenCV) writes to — holds exactly one line,
+  ``flangecal <command>: ...``, one sentence ending in a full stop, naming the file and the
+  field / line / option and what was expected;
+- stdout is empty (no result, no half-printed summary; so no silent identity matrix either), or
+  for ``pose --json`` one document reporting the failed image with ``ok: false`` and no matrix;
 - no output (``--out``, ``--overlay``) exists afterwards, not even a temporary file beside it.
 """
 
