@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
-from flangecal.vision.edges import ellipse_samples, gaussian_gradient, subpixel_edges
+from flangecal.vision.edges import EdgeField, ellipse_samples, gaussian_gradient, subpixel_edges
 
 LOW, HIGH = 40.0, 200.0
 FILTER_SIGMA = 1.0  # the default smooth_sigma_px of subpixel_edges
@@ -150,6 +150,30 @@ def test_strength_is_gradient_magnitude_and_inputs_checked():
         subpixel_edges(img, pts, np.tile(n, (3, 1)), -3, 3, polarity=2)
     found, _ = subpixel_edges(img, np.array([[np.nan, 1.0]]), n[None], -3, 3)
     assert np.all(np.isnan(found))
+
+
+def test_edge_field_same_edges_as_the_image():
+    """A precomputed EdgeField gives the image's edges; searches it does not cover fall back."""
+    rng = np.random.default_rng(11)
+    img = disc_image(160, 80.3, 79.6, 30.0, 1.1) + rng.normal(0, 2.0, (160, 160))
+    pts, nrm, kap = ellipse_samples((80.3, 79.6, 30.0, 30.0, 0.0), spacing_px=1.0)
+    pts = pts + rng.uniform(-1.0, 1.0, (len(pts), 1)) * nrm
+    plain, s_plain = subpixel_edges(img, pts, nrm, -3, 3, 1, curvature_px=kap)
+    whole = EdgeField(img)
+    near = EdgeField(img, roi=(40, 40, 121, 121))   # just the disc's neighbourhood
+    part = EdgeField(img, roi=(0, 0, 80, 160))      # covers only the left half: falls back
+    assert near.covers(0, 0, 1, 1) is False and whole.covers(0, 0, 160, 160)
+    assert np.isfinite(plain).all()
+    for field in (whole, near, part):
+        found, strength = subpixel_edges(field, pts, nrm, -3, 3, 1, curvature_px=kap)
+        # only the replicated-border context of the filters differs (≥ 8 px away)
+        assert np.max(np.abs(found - plain)) < 1e-6
+        assert np.allclose(strength, s_plain, rtol=1e-6)
+    # another filter scale ignores the field's gradient
+    wide, _ = subpixel_edges(near, pts, nrm, -3, 3, 1, smooth_sigma_px=1.5)
+    wide_ref, _ = subpixel_edges(img, pts, nrm, -3, 3, 1, smooth_sigma_px=1.5)
+    assert np.array_equal(np.isnan(wide), np.isnan(wide_ref))
+    assert np.nanmax(np.abs(wide - wide_ref)) < 1e-9
 
 
 def test_speed_3000_samples():

@@ -58,7 +58,7 @@ import numpy as np
 from ..camera import CameraModel
 from ..errors import DetectionError, InputError
 from ..flange import FlangeModel
-from .edges import ellipse_samples, subpixel_edges
+from .edges import EdgeField, ellipse_samples, subpixel_edges
 
 logger = logging.getLogger(__name__)
 
@@ -97,6 +97,9 @@ class Detection:
     rim_support : float
         Fraction of the face region's outline lying on the rim the hole assignment predicts
         (below 0.2, or 0.5 with only three holes, the detection is refused).
+    edge_field : EdgeField or None
+        The gradient of ``gray`` over the flange's bounding box (+ margin), as used for the
+        sub-pixel edges here; pass it to :func:`subpixel_edges` instead of ``gray`` to reuse it.
     """
 
     outer: tuple
@@ -108,6 +111,7 @@ class Detection:
     assignment_error_mm: float = 0.0
     runner_up_error_mm: float = math.inf
     rim_support: float = math.nan
+    edge_field: EdgeField | None = field(default=None, repr=False)
 
 
 # ============================================================================================
@@ -612,8 +616,8 @@ def _outer_from_homography(H: np.ndarray, radius: float) -> tuple | None:
     return ellipse_of_conic(Hinv.T @ C_model @ Hinv)
 
 
-def _refine_outer(gray: np.ndarray, predicted: tuple, reach_px: float, passes: int = 1
-                  ) -> tuple[tuple, np.ndarray, float]:
+def _refine_outer(gray: np.ndarray | EdgeField, predicted: tuple, reach_px: float,
+                  passes: int = 1) -> tuple[tuple, np.ndarray, float]:
     """Rim ellipse from sub-pixel edges searched within ``±reach_px`` of the predicted ellipse.
 
     Either polarity is accepted (the side wall may be brighter or darker than the face) and the
@@ -652,7 +656,7 @@ def _refine_outer(gray: np.ndarray, predicted: tuple, reach_px: float, passes: i
     return ell, rim, float(good.mean())
 
 
-def _refine_holes(gray: np.ndarray, blobs: dict) -> tuple[dict, dict]:
+def _refine_holes(gray: np.ndarray | EdgeField, blobs: dict) -> tuple[dict, dict]:
     """Hole ellipses from sub-pixel edges around their blobs (face bright outside, hole dark).
 
     Normals point into each hole (bright to dark, polarity +1) and the search stays within
@@ -807,8 +811,12 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     if n_bolts < 2:
         raise DetectionError(f"only {n_bolts} bolt hole(s) of flange '{flange.name}' found, "
                              f"expected at least 2.")
+    # One gradient of the flange's neighbourhood serves every sub-pixel search below (and the
+    # pose stages after detection): the affinity's rim, grown for its perspective error (up to
+    # ~8 % of the size) plus the rim search reach, side-wall bands and search windows.
+    edge_field = _flange_edge_field(gray, top.affine, flange.outer_radius)
     # sub-pixel hole ellipses first: their centres give the model→image homography
-    hole_ellipses, hole_points = _refine_holes(gray, found)
+    hole_ellipses, hole_points = _refine_holes(edge_field, found)
     idx = [j for j, hh in enumerate(holes) if hh.name in found]
     model_xy = np.array([[holes[j].x, holes[j].y] for j in idx])
     img_xy = np.array([hole_ellipses[holes[j].name][:2] for j in idx])
@@ -826,7 +834,7 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     # follows the rim wherever no side wall or object touches it), and the edge search starts
     # from that ellipse.
     if len(idx) >= 4:
-        outer, rim_points, _ = _refine_outer(gray, predicted, 1.5)
+        outer, rim_points, _ = _refine_outer(edge_field, predicted, 1.5)
     else:
         starts = [(predicted, max(4.0, 0.06 * predicted[2]))]
         tol = 2.0 + 0.1 * predicted[2]
@@ -840,7 +848,7 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
         last_error = DetectionError("the flange rim was not found around its predicted ellipse.")
         for start, reach in starts:
             try:
-                tries.append(_refine_outer(gray, start, reach, passes=3))
+                tries.append(_refine_outer(edge_field, start, reach, passes=3))
             except DetectionError as exc:
                 last_error = exc
         if not tries:
@@ -852,7 +860,20 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     return Detection(outer=outer, holes=hole_ellipses, missing=missing,
                      contour_points=contour_points, gray=gray, model2image=H,
                      assignment_error_mm=float(top.error_mm), runner_up_error_mm=float(support[2]),
-                     rim_support=float(support[0]))
+                     rim_support=float(support[0]), edge_field=edge_field)
+
+
+def _flange_edge_field(gray: np.ndarray, affine: np.ndarray, outer_radius: float) -> EdgeField:
+    """:class:`EdgeField` of ``gray`` over the rim the hole affinity predicts, grown by 12 % of
+    its major semi-axis + 16 px (the whole image if the affinity implies no ellipse)."""
+    rim = _outer_from_homography(np.vstack([affine, [0.0, 0.0, 1.0]]), outer_radius)
+    if rim is None or not np.all(np.isfinite(rim)):
+        return EdgeField(gray)
+    pts = ellipse_points(rim, 180)
+    grow = 0.12 * rim[2] + 16.0
+    lo = np.floor(pts.min(axis=0) - grow)
+    hi = np.ceil(pts.max(axis=0) + grow) + 1
+    return EdgeField(gray, roi=(int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1])))
 
 
 def _check_border(ellipse: tuple, width: int, height: int, margin: float) -> None:

@@ -57,7 +57,7 @@ from scipy import ndimage
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["subpixel_edges", "ellipse_samples", "gaussian_gradient"]
+__all__ = ["subpixel_edges", "ellipse_samples", "gaussian_gradient", "EdgeField"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -101,10 +101,10 @@ def gaussian_gradient(gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.nd
     return gx, gy
 
 
-def _remap_bilinear(gx: np.ndarray, gy: np.ndarray, x: np.ndarray, y: np.ndarray
+def _remap_bilinear(both: np.ndarray, x: np.ndarray, y: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear samples of two images at (x, y) (2-D arrays) with ``cv2.remap`` (float32)."""
-    both = np.dstack([gx, gy]).astype(np.float32)
+    """Bilinear samples at (x, y) (2-D arrays) of a two-channel float32 image ``both``
+    (H, W, 2) with ``cv2.remap``."""
     mx = x.astype(np.float32)
     my = y.astype(np.float32)
     out = np.empty(x.shape + (2,), dtype=np.float32)
@@ -153,6 +153,118 @@ def _bicubic(images: tuple[np.ndarray, ...], x: np.ndarray, y: np.ndarray,
 
 
 # --------------------------------------------------------------------------------------------
+class EdgeField:
+    """A grey image with its Gaussian-derivative gradient over a region, computed once.
+
+    Several :func:`subpixel_edges` calls on the same part of one image (the holes, the rim,
+    the passes of a pose fit) then share one gradient and one set of spline coefficients
+    instead of filtering the image again each time.  Searches that reach outside the region
+    fall back to filtering their own crop of the image, so the region only affects speed.
+
+    Parameters
+    ----------
+    gray : ndarray, shape (H, W)
+        Grey image (used as float64; not copied: do not modify it while the field is in use).
+    smooth_sigma_px : float
+        Scale of the Gaussian-derivative filter (px); a call with another scale does not use
+        the field's gradient.
+    roi : tuple of int, optional
+        ``(x0, y0, x1, y1)``: the pixel region (x1, y1 exclusive) the searches will touch,
+        filter support not included (it is added).  Default: the whole image.
+
+    Convention
+    ----------
+    Pixel coordinates with the centre of the top-left pixel at (0, 0), x right, y down.
+    """
+
+    def __init__(self, gray, smooth_sigma_px: float = 1.0, roi=None):
+        img = np.asarray(gray)
+        if img.ndim != 2:
+            raise ValueError(f"gray has shape {img.shape}, expected a 2-D grey image (H, W).")
+        self.gray = img
+        self.sigma = float(smooth_sigma_px)
+        height, width = img.shape
+        if roi is None:
+            roi = (0, 0, width, height)
+        margin = _filter_margin(self.sigma)
+        x0, y0 = max(0, int(roi[0]) - margin), max(0, int(roi[1]) - margin)
+        x1, y1 = min(width, int(roi[2]) + margin), min(height, int(roi[3]) + margin)
+        #: the filtered crop ``(x0, y0, x1, y1)`` (x1, y1 exclusive)
+        self.crop = (x0, y0, max(x0, x1), max(y0, y1))
+        self._grad = None
+        self._coef = None
+        self._packed = None
+
+    def covers(self, x0: int, y0: int, x1: int, y1: int) -> bool:
+        """True when the crop ``[x0, x1) × [y0, y1)`` lies inside the filtered region."""
+        c = self.crop
+        return c[0] <= x0 and c[1] <= y0 and x1 <= c[2] and y1 <= c[3]
+
+    def _gradient(self):
+        if self._grad is None:
+            x0, y0, x1, y1 = self.crop
+            self._grad = gaussian_gradient(self.gray[y0:y1, x0:x1], self.sigma)
+        return self._grad
+
+    def _coefficients(self):
+        if self._coef is None:
+            gx, gy = self._gradient()
+            self._coef = (_spline_coefficients(gx), _spline_coefficients(gy))
+        return self._coef
+
+    def _float32_pair(self):
+        if self._packed is None:
+            gx, gy = self._gradient()
+            self._packed = np.dstack([gx, gy]).astype(np.float32)
+        return self._packed
+
+
+def _filter_margin(sigma: float) -> int:
+    """Pixels of context a search crop keeps beyond the searched positions."""
+    return int(np.ceil(4.0 * max(sigma, 0.5))) + 4
+
+
+class _CropView:
+    """Gradient, spline coefficients and packed float32 gradient of one search crop, either
+    sliced from an :class:`EdgeField` or computed for the crop alone (lazily)."""
+
+    def __init__(self, img, sigma, x0, y0, x1, y1, field=None):
+        self.img, self.sigma, self.box, self.field = img, sigma, (x0, y0, x1, y1), field
+        self._grad = self._coef = self._packed = None
+
+    def _slice(self, arr):
+        fx0, fy0 = self.field.crop[:2]
+        x0, y0, x1, y1 = self.box
+        return arr[y0 - fy0:y1 - fy0, x0 - fx0:x1 - fx0]
+
+    def gradient(self):
+        if self._grad is None:
+            if self.field is not None:
+                self._grad = tuple(self._slice(g) for g in self.field._gradient())
+            else:
+                x0, y0, x1, y1 = self.box
+                self._grad = gaussian_gradient(self.img[y0:y1, x0:x1], self.sigma)
+        return self._grad
+
+    def coefficients(self):
+        if self._coef is None:
+            if self.field is not None:
+                # contiguous: the interpolation indexes the flattened array
+                self._coef = tuple(np.ascontiguousarray(self._slice(c))
+                                   for c in self.field._coefficients())
+            else:
+                self._coef = tuple(_spline_coefficients(g) for g in self.gradient())
+        return self._coef
+
+    def packed(self):
+        if self._packed is None:
+            if self.field is not None:
+                self._packed = np.ascontiguousarray(self._slice(self.field._float32_pair()))
+            else:
+                self._packed = np.dstack(self.gradient()).astype(np.float32)
+        return self._packed
+
+
 def ellipse_samples(ellipse, spacing_px: float = 1.5, min_count: int = 24
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points, outward unit normals and signed curvature sampled on an image ellipse.
@@ -203,8 +315,9 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
 
     Parameters
     ----------
-    gray : ndarray, shape (H, W)
-        Grey image (uint8, uint16 or float); used as float64.
+    gray : ndarray, shape (H, W), or EdgeField
+        Grey image (uint8, uint16 or float); used as float64.  An :class:`EdgeField` of it
+        reuses the gradient already computed over its region (same result, less time).
     samples_px : ndarray, shape (M, 2)
         Predicted edge positions (px).
     normals_px : ndarray, shape (M, 2)
@@ -245,9 +358,12 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     ----------
     Pixel coordinates with the centre of the top-left pixel at (0, 0) (OpenCV), x right, y down.
     """
-    img = np.asarray(gray)
+    field = gray if isinstance(gray, EdgeField) else None
+    img = field.gray if field is not None else np.asarray(gray)
     if img.ndim != 2:
         raise ValueError(f"gray has shape {img.shape}, expected a 2-D grey image (H, W).")
+    if field is not None and abs(field.sigma - float(smooth_sigma_px)) > 1e-12:
+        field = None  # another filter scale: the field's gradient does not apply
     samples = np.asarray(samples_px, dtype=np.float64).reshape(-1, 2)
     normals = np.asarray(normals_px, dtype=np.float64).reshape(-1, 2)
     m = samples.shape[0]
@@ -275,14 +391,19 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     # Crop to the region the searches can touch (+ filter support) so the gradient is cheap.
     height, width = img.shape
     reach = np.maximum(np.abs(lo), np.abs(hi)) + 2.0
-    margin = int(np.ceil(4.0 * max(smooth_sigma_px, 0.5))) + 4
+    margin = _filter_margin(smooth_sigma_px)
     ext_lo = np.floor((p0 - reach[:, None]).min(axis=0)).astype(int) - margin
     ext_hi = np.ceil((p0 + reach[:, None]).max(axis=0)).astype(int) + margin
-    x0, y0 = max(0, ext_lo[0]), max(0, ext_lo[1])
-    x1, y1 = min(width, ext_hi[0] + 1), min(height, ext_hi[1] + 1)
+    x0, y0 = int(max(0, ext_lo[0])), int(max(0, ext_lo[1]))
+    x1, y1 = int(min(width, ext_hi[0] + 1)), int(min(height, ext_hi[1] + 1))
     if x1 - x0 < 5 or y1 - y0 < 5:
         return points_out, strength_out
-    gx, gy = gaussian_gradient(img[y0:y1, x0:x1], smooth_sigma_px)
+    if field is not None and not field.covers(x0, y0, x1, y1):
+        field = None
+    # The crop's values come from a field filtered over a larger region when one covers it
+    # (same filter; only the replicated border context differs, ≥ 8 px from any search).
+    view = _CropView(img, smooth_sigma_px, x0, y0, x1, y1, field)
+    gx, gy = view.gradient()
     origin = np.array([x0, y0], dtype=np.float64)
     q0 = p0 - origin
     sign = -1.0 if polarity == 1 else 1.0
@@ -300,7 +421,7 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     inside_img = (px >= 0) & (py >= 0) & (px <= gx.shape[1] - 1) & (py <= gx.shape[0] - 1)
     # The coarse stage only needs the peak to ±h/2, so OpenCV's fast bilinear remap (which
     # quantises positions to 1/32 px) is good enough here; the fine stage is float64 throughout.
-    dx, dy = _remap_bilinear(gx, gy, px, py)
+    dx, dy = _remap_bilinear(view.packed(), px, py)
     s = strength_of(dx, dy, nrm[:, None, :])
     in_range = (t[None, :] >= lo[:, None] - 1e-9) & (t[None, :] <= hi[:, None] + 1e-9) & inside_img
     s_masked = np.where(in_range, s, -np.inf)
@@ -324,7 +445,7 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     # ---- fine location: parabola vertex on spline-interpolated strengths, re-centred.
     # Cubic-convolution (Keys) interpolation pulls the maxima of axis-aligned edges towards
     # pixel centres by up to 0.075 px; exact cubic B-spline interpolation removes that.
-    cx_, cy_ = _spline_coefficients(gx), _spline_coefficients(gy)
+    cx_, cy_ = view.coefficients()
 
     def strengths_at(tt, rows=slice(None)):
         """Strengths at offsets ``tt`` (n,) or (n, k) of the selected rows."""
