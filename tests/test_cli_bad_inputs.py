@@ -396,7 +396,9 @@ CASES = [
     Case("calibrate/session-yaml-list", calibrate(_write("session.yaml", "- camera.yaml\n")),
          2, ("session.yaml", "mapping")),
     Case("calibrate/session-empty", calibrate(_write("session.yaml", "")), 2,
-         ("session.yaml", "mapping")),
+         ("session.yaml", "empty", "mapping")),
+    Case("calibrate/session-comments-only", calibrate(_write("session.yaml", "# nothing\n")), 2,
+         ("session.yaml", "empty", "mapping")),
     Case("calibrate/session-not-utf8", calibrate(lambda d: (d / "session.yaml").write_bytes(
         b"\xff\xfe\x00camera: \x9c\n")), 2, ("session.yaml",)),
     Case("calibrate/format-version", calibrate(_session(_set("format", "flangecal.session/2"))),

@@ -65,6 +65,8 @@ def load_yaml(path: str | os.PathLike, what: str) -> dict:
         where = f" at line {mark.line + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or "invalid syntax"
         raise InputError(f"{what} file '{path}' is not valid YAML{where}: {problem}.") from None
+    if data is None:
+        raise InputError(f"{what} file '{path}' is empty, expected a YAML mapping.")
     if not isinstance(data, dict):
         raise InputError(f"{what} file '{path}' must contain a YAML mapping, found {type(data).__name__}.")
     return data
