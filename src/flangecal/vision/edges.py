@@ -130,26 +130,31 @@ def _spline_coefficients(img: np.ndarray) -> np.ndarray:
 
 
 def _bicubic(images: tuple[np.ndarray, ...], x: np.ndarray, y: np.ndarray,
-             weights=_bspline3_weights) -> list[np.ndarray]:
+             weights=_bspline3_weights, clip=None) -> list[np.ndarray]:
     """Cubic B-spline interpolation (4×4 taps) at points (x, y) (1-D arrays) of same-size
-    images given as spline coefficients (:func:`_spline_coefficients`).
+    C-contiguous images given as spline coefficients (:func:`_spline_coefficients`).
+
+    ``clip`` ``(x_lo, y_lo, x_hi, y_hi)`` bounds the positions (default: the whole image, one
+    pixel in from the top-left and three from the bottom-right, so all 16 taps exist).
 
     Cubic convolution (Keys, a = −0.5) on the pixel values instead pulls the gradient maxima
     of axis-aligned edges towards pixel centres by up to 0.075 px; the exact B-spline
     interpolant brings that below 0.02 px.
     """
     h, w = images[0].shape
-    xc = np.clip(x, 1.0, w - 3.000001)
-    yc = np.clip(y, 1.0, h - 3.000001)
+    if clip is None:
+        clip = (1.0, 1.0, w - 3.000001, h - 3.000001)
+    xc = np.clip(x, clip[0], clip[2])
+    yc = np.clip(y, clip[1], clip[3])
     x0 = np.floor(xc).astype(np.intp)
     y0 = np.floor(yc).astype(np.intp)
     wx = weights(xc - x0)  # (N, 4)
     wy = weights(yc - y0)
-    offs = np.arange(-1, 3)
-    idx = (y0[:, None, None] + offs[None, :, None]) * w + (x0[:, None, None] + offs[None, None, :])
+    # flat index of the top-left tap plus the 16 fixed tap offsets
+    taps = (np.arange(4)[:, None] * w + np.arange(4)[None, :]).ravel()
+    flat_idx = ((y0 - 1) * w + (x0 - 1))[:, None] + taps[None, :]
     wgt = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 16)
-    flat_idx = idx.reshape(-1, 16)
-    return [(img.ravel()[flat_idx] * wgt).sum(axis=1) for img in images]
+    return [np.einsum("nk,nk->n", np.take(img.ravel(), flat_idx), wgt) for img in images]
 
 
 # --------------------------------------------------------------------------------------------
@@ -226,43 +231,52 @@ def _filter_margin(sigma: float) -> int:
 
 class _CropView:
     """Gradient, spline coefficients and packed float32 gradient of one search crop, either
-    sliced from an :class:`EdgeField` or computed for the crop alone (lazily)."""
+    read from an :class:`EdgeField` (its arrays, with the crop's offset in them: no copies) or
+    computed for the crop alone (lazily)."""
 
     def __init__(self, img, sigma, x0, y0, x1, y1, field=None):
         self.img, self.sigma, self.box, self.field = img, sigma, (x0, y0, x1, y1), field
         self._grad = self._coef = self._packed = None
-
-    def _slice(self, arr):
-        fx0, fy0 = self.field.crop[:2]
-        x0, y0, x1, y1 = self.box
-        return arr[y0 - fy0:y1 - fy0, x0 - fx0:x1 - fx0]
+        #: offset (x, y) of the crop's origin in the arrays returned below
+        self.offset = ((x0 - field.crop[0], y0 - field.crop[1]) if field is not None
+                       else (0, 0))
 
     def gradient(self):
+        """(gx, gy) of the crop itself (views)."""
         if self._grad is None:
             if self.field is not None:
-                self._grad = tuple(self._slice(g) for g in self.field._gradient())
+                ox, oy = self.offset
+                x0, y0, x1, y1 = self.box
+                self._grad = tuple(g[oy:oy + y1 - y0, ox:ox + x1 - x0]
+                                   for g in self.field._gradient())
             else:
                 x0, y0, x1, y1 = self.box
                 self._grad = gaussian_gradient(self.img[y0:y1, x0:x1], self.sigma)
         return self._grad
 
     def coefficients(self):
+        """Spline coefficients (cx, cy) of the arrays holding the crop at ``offset``."""
         if self._coef is None:
             if self.field is not None:
-                # contiguous: the interpolation indexes the flattened array
-                self._coef = tuple(np.ascontiguousarray(self._slice(c))
-                                   for c in self.field._coefficients())
+                self._coef = self.field._coefficients()
             else:
                 self._coef = tuple(_spline_coefficients(g) for g in self.gradient())
         return self._coef
 
     def packed(self):
+        """float32 (H, W, 2) gradient of the arrays holding the crop at ``offset``."""
         if self._packed is None:
             if self.field is not None:
-                self._packed = np.ascontiguousarray(self._slice(self.field._float32_pair()))
+                self._packed = self.field._float32_pair()
             else:
                 self._packed = np.dstack(self.gradient()).astype(np.float32)
         return self._packed
+
+    def clip(self):
+        """Interpolation bounds of the crop in the coefficient arrays' coordinates."""
+        ox, oy = self.offset
+        x0, y0, x1, y1 = self.box
+        return (ox + 1.0, oy + 1.0, ox + (x1 - x0) - 3.000001, oy + (y1 - y0) - 3.000001)
 
 
 def ellipse_samples(ellipse, spacing_px: float = 1.5, min_count: int = 24
@@ -421,7 +435,7 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     inside_img = (px >= 0) & (py >= 0) & (px <= gx.shape[1] - 1) & (py <= gx.shape[0] - 1)
     # The coarse stage only needs the peak to ±h/2, so OpenCV's fast bilinear remap (which
     # quantises positions to 1/32 px) is good enough here; the fine stage is float64 throughout.
-    dx, dy = _remap_bilinear(view.packed(), px, py)
+    dx, dy = _remap_bilinear(view.packed(), px + view.offset[0], py + view.offset[1])
     s = strength_of(dx, dy, nrm[:, None, :])
     in_range = (t[None, :] >= lo[:, None] - 1e-9) & (t[None, :] <= hi[:, None] + 1e-9) & inside_img
     s_masked = np.where(in_range, s, -np.inf)
@@ -446,13 +460,15 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     # Cubic-convolution (Keys) interpolation pulls the maxima of axis-aligned edges towards
     # pixel centres by up to 0.075 px; exact cubic B-spline interpolation removes that.
     cx_, cy_ = view.coefficients()
+    crop_clip = view.clip()
 
     def strengths_at(tt, rows=slice(None)):
         """Strengths at offsets ``tt`` (n,) or (n, k) of the selected rows."""
         tt = np.asarray(tt)
         t2 = tt.reshape(tt.shape[0], -1)
         pts = q[rows][:, None, :] + t2[:, :, None] * nn[rows][:, None, :]
-        ddx, ddy = _bicubic((cx_, cy_), pts[..., 0].ravel(), pts[..., 1].ravel())
+        ddx, ddy = _bicubic((cx_, cy_), pts[..., 0].ravel() + view.offset[0],
+                            pts[..., 1].ravel() + view.offset[1], clip=crop_clip)
         nrep = np.repeat(nn[rows], t2.shape[1], axis=0)
         return strength_of(ddx, ddy, nrep).reshape(tt.shape)
 
