@@ -840,6 +840,25 @@ def check(case: Case, d: Path, r: Outcome) -> list[str]:
     return problems
 
 
+# image reading and output folders of calibrate and pose
+CASES += [
+    Case("calibrate/image-truncated-png",
+         calibrate(lambda d: (d / "images" / "shot_03.png").write_bytes(b"\x89PNG\r\n\x1a\n")),
+         2, ("shot_03.png", "image")),
+    Case("pose/image-truncated-png", pose(lambda d: (d / "images" / "shot_01.png").write_bytes(
+        b"\x89PNG\r\n\x1a\n")), None, ("shot_01.png", "image")),
+    Case("calibrate/out-under-file", _under_file(lambda d: [
+        "calibrate", d / "session.yaml", "--json", "--out", d / "afile" / "result"]), 2,
+         ("afile",), outputs=("afile/result",)),
+    Case("calibrate/out-unwritable", lambda d: [
+        "calibrate", d / "session.yaml", "--json", "--out", "/proc/flangecal_result"], 2,
+         ("/proc",), outputs=()),
+    Case("pose/overlay-under-file", _under_file(lambda d: [
+        "pose", d / "images" / "shot_01.png", "--camera", d / "camera.yaml", "--flange", "paper",
+        "--json", "--overlay", d / "afile" / "ov"]), 2, ("afile",), outputs=("afile/ov",)),
+]
+
+
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_bad_input(case: Case, good_session: Path, tmp_path: Path, capfd) -> None:
     d = tmp_path / "session"

@@ -100,6 +100,13 @@ def test_corrupt_png_gives_one_sentence(scene, capfd, tmp_path):
     bad.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40)
     code = main(["pose", str(bad), "--camera", scene["camera"], "--flange", "paper", "--json"])
     captured = capfd.readouterr()
-    assert code == 1
+    assert code == 2  # an input error (README: 2 input, 3 detection)
     lines = [line for line in captured.err.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("flangecal pose:") and "corrupt.png" in lines[0]
+
+
+def test_image_without_flange_exits_with_the_detection_status(scene, capfd):
+    code = main(["pose", scene["blank"], "--camera", scene["camera"], "--flange", "paper",
+                 "--json"])
+    doc = json.loads(capfd.readouterr().out)
+    assert code == 3 and doc["images"][0]["ok"] is False and doc["images"][0]["flange2cam"] is None

@@ -110,13 +110,9 @@ class CalibrationResult:
 # --------------------------------------------------------------------------------------------
 def load_image(path: Path):
     """Read an image as 8-bit grey; InputError naming the file when it is not an image."""
-    import cv2
+    from ..vision.imageio import read_image
 
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise InputError(f"image file '{path}' cannot be read as an image (expected PNG, JPEG, "
-                         f"TIFF or another format OpenCV reads).")
-    return img
+    return read_image(path, grayscale=True)
 
 
 def default_pose_estimator(shot: Shot, session: Session, method: str):

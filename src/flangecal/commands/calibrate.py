@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .._io import atomic_write_text, dumps_json, to_jsonable
+from .._io import atomic_write_text, check_writable_dir, dumps_json, to_jsonable
 from ..calib.calibrate import METHODS, CalibrationResult, calibrate, result_document
 from ..errors import InputError
 
@@ -96,6 +96,8 @@ def write_outputs(result: CalibrationResult, doc: dict, out_dir: Path) -> list[P
 
 
 def run(args) -> int:
+    if args.out:  # before any work: a bad --out must not cost a whole calibration
+        check_writable_dir(args.out, "--out")
     result = calibrate(args.session, method=args.method)
     doc = result_document(result)
     if args.out:

@@ -2,39 +2,20 @@
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .._io import atomic_write_bytes, dumps_json
+from .._io import atomic_write_bytes, check_writable_dir, dumps_json
 from ..camera import read_camera
 from ..errors import FlangecalError, InputError
 from ..flange import PRESETS, read_flange
 from ..vision.flange_pose import METHODS, FlangePose, estimate_flange_pose
+from ..vision.imageio import read_image
 
 FORMAT = "flangecal.pose/1"
-
-
-def read_image(path: str) -> np.ndarray:
-    """The image at ``path`` as stored (grey, BGR, 8 or 16 bit); InputError if unreadable."""
-    if not os.path.isfile(path):
-        raise InputError(f"image '{path}' does not exist.")
-    # OpenCV logs its own complaint about a corrupt file on stderr; the sentence below is ours
-    log = cv2.utils.logging
-    level = log.getLogLevel()
-    log.setLogLevel(log.LOG_LEVEL_SILENT)
-    try:
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    finally:
-        log.setLogLevel(level)
-    if img is None:
-        raise InputError(f"image '{path}' could not be read as an image (PNG, TIFF, JPEG, ...).")
-    if img.ndim == 3 and img.shape[2] == 4:
-        img = img[:, :, :3]  # drop alpha
-    return img
 
 
 def pose_entry(name: str, pose: FlangePose | None, error: str | None) -> dict:
@@ -88,9 +69,10 @@ def _write_overlay(out_dir: str, image_path: str, image, camera, flange, pose) -
 def run(args) -> int:
     camera = read_camera(args.camera)
     flange = read_flange(args.flange)
-    if args.overlay and os.path.exists(args.overlay) and not os.path.isdir(args.overlay):
-        raise InputError(f"--overlay '{args.overlay}' exists and is not a directory.")
+    if args.overlay:
+        check_writable_dir(args.overlay, "--overlay")
     entries = []
+    exit_code = 0
     for path in args.images:
         try:
             image = read_image(path)
@@ -98,6 +80,7 @@ def run(args) -> int:
                                         image_name=path)
         except FlangecalError as exc:
             entries.append(pose_entry(path, None, str(exc)))
+            exit_code = exit_code or exc.exit_code  # the first failure's kind: 2 input, 3 detection
             continue
         entries.append(pose_entry(path, pose, None))
         if args.overlay:
@@ -111,7 +94,7 @@ def run(args) -> int:
     failed = [e for e in entries if not e["ok"]]
     for e in failed:
         print(f"flangecal pose: {e['error']}", file=sys.stderr)
-    return 1 if failed else 0
+    return exit_code
 
 
 def register(subparsers) -> None:
