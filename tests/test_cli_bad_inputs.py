@@ -840,6 +840,21 @@ def check(case: Case, d: Path, r: Outcome) -> list[str]:
     return problems
 
 
+# a gross error in the data (a mistyped reading): no result, exit 5, naming the shot
+def _typo_t_x(d: Path) -> None:
+    lines = (d / "shots.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[2].split(",")
+    cells[header.index("t_x")] = str(float(cells[header.index("t_x")]) + 50.0)
+    lines[2] = ",".join(cells)
+    (d / "shots.csv").write_text("\n".join(lines) + "\n")
+
+
+CASES += [
+    Case("calibrate/reading-typo-50mm", calibrate(_typo_t_x), 5,
+         ("shot_02.png", "shots line 3", "--allow-inconsistent")),
+]
+
 # image reading and output folders of calibrate and pose
 CASES += [
     Case("calibrate/image-truncated-png",
@@ -868,3 +883,13 @@ def test_bad_input(case: Case, good_session: Path, tmp_path: Path, capfd) -> Non
     r.err += capfd.readouterr().err  # what C code (OpenCV) wrote to the stderr descriptor
     problems = check(case, d, r)
     assert not problems, f"{case.id}: {problems}\nstderr: {r.err}\nstdout: {r.out[:500]}"
+
+
+def test_allow_inconsistent_returns_the_result_with_the_reason(good_session, tmp_path):
+    d = tmp_path / "session"
+    shutil.copytree(good_session, d)
+    _typo_t_x(d)
+    r = run_cli(["calibrate", d / "session.yaml", "--json", "--allow-inconsistent"])
+    assert r.code == 0
+    doc = json.loads(r.out)
+    assert any("--allow-inconsistent" in w and "shot_02.png" in w for w in doc["warnings"])

@@ -29,3 +29,10 @@ class DegenerateError(FlangecalError, ValueError):
     """The data cannot determine the requested quantity (too little or degenerate motion, ...)."""
 
     exit_code = 4
+
+
+class InconsistentDataError(FlangecalError):
+    """The inputs contradict each other far beyond their noise (e.g. a mistyped robot reading):
+    any result would be wrong, so none is returned unless the user insists."""
+
+    exit_code = 5

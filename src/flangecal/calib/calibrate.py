@@ -30,7 +30,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ..errors import DegenerateError, DetectionError, InputError
+from ..errors import DegenerateError, DetectionError, InconsistentDataError, InputError
 from ..geometry.transforms import invert_transform, log_pose, pose_std, rotvec_from_matrix
 from .closure import PaperFusion, paper_fusion
 from .joint import JointResult, adjoint, joint_estimate
@@ -258,7 +258,8 @@ def _empirical_paper_covariance(fusion: PaperFusion, V, Y_cov) -> np.ndarray:
 
 
 def calibrate(session: Session | str | Path, method: str = "ml",
-              pose_estimator: Callable | None = None) -> CalibrationResult:
+              pose_estimator: Callable | None = None,
+              allow_inconsistent: bool = False) -> CalibrationResult:
     """Calibrate ``cam2vflange`` (and ``tbase2vbase``) from a session, and validate.
 
     Parameters
@@ -271,6 +272,9 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         ``f(shot, session, method) -> FlangePose``-like object (attributes ``flange2cam``,
         ``cov6``, ``observation``, ``edge_offset_px``, ``rms_px``, ``missing_holes``); default
         reads the image and calls :func:`flangecal.vision.flange_pose.estimate_flange_pose`.
+    allow_inconsistent : bool
+        Return a result (with warnings) even when a shot contradicts the chain by more than
+        ``SHOT_GROSS_SIGMA`` (``ml`` only); by default that raises InconsistentDataError.
 
     Returns
     -------
@@ -278,7 +282,7 @@ def calibrate(session: Session | str | Path, method: str = "ml",
 
     Raises
     ------
-    InputError, DetectionError, DegenerateError
+    InputError, DetectionError, DegenerateError, InconsistentDataError
         One sentence naming the file / image / field and what was expected.
     """
     t0 = time.perf_counter()
@@ -415,6 +419,8 @@ def calibrate(session: Session | str | Path, method: str = "ml",
     if joint is not None:
         warnings += _consistency_warnings(joint, [session.shots[i] for i in cal],
                                           [poses[i] for i in cal])
+        _refuse_gross_inconsistency(joint, [session.shots[i] for i in cal], session,
+                                    allow_inconsistent, warnings)
     return CalibrationResult(
         method=method, cam2vflange=X, tbase2vbase=Y, cov_cam2vflange=np.asarray(cov_X),
         cov_tbase2vbase=np.asarray(cov_Y), base_link_mode=mode, shots=tuple(shots_out),
@@ -431,6 +437,30 @@ SHOT_RMS_WARN_PX = 0.5
 SHOT_DISCREPANCY_WARN = 22.5
 #: A fitted reading error beyond this many σ of the reading noise is flagged.
 READING_SIGMA_WARN = 5.0
+
+
+#: A shot this many σ (√Mahalanobis²) from the chain is a gross error, not noise: no result.
+SHOT_GROSS_SIGMA = 30.0
+
+
+def _refuse_gross_inconsistency(joint: JointResult, shots: Sequence[Shot], session: Session,
+                                allow: bool, warnings: list[str]) -> None:
+    """Raise InconsistentDataError when the worst shot is a gross error (a mistyped reading, a
+    wrong pose_format, a wrong base link): the fitted transforms would be wrong by millimetres."""
+    m = np.asarray(joint.shot_discrepancy, dtype=np.float64)
+    if m.size == 0 or not np.any(np.isfinite(m)):
+        return
+    j = int(np.nanargmax(m))
+    z = math.sqrt(max(float(m[j]), 0.0))
+    if z <= SHOT_GROSS_SIGMA:
+        return
+    s = shots[j]
+    msg = (f"image '{s.image}' (shots line {s.line}) disagrees with the calibrated chain by "
+           f"{z:.0f}σ of the readings' and the image's noise, far beyond noise: check its robot "
+           f"readings (pose_format '{session.pose_format}'), the base link and the image")
+    if not allow:
+        raise InconsistentDataError(msg + ", or pass --allow-inconsistent to get a result anyway.")
+    warnings.append(msg + "; the result was written because --allow-inconsistent was given.")
 
 
 def _consistency_warnings(joint: JointResult, shots: Sequence[Shot], poses) -> list[str]:

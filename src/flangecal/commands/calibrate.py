@@ -98,7 +98,8 @@ def write_outputs(result: CalibrationResult, doc: dict, out_dir: Path) -> list[P
 def run(args) -> int:
     if args.out:  # before any work: a bad --out must not cost a whole calibration
         check_writable_dir(args.out, "--out")
-    result = calibrate(args.session, method=args.method)
+    result = calibrate(args.session, method=args.method,
+                       allow_inconsistent=args.allow_inconsistent)
     doc = result_document(result)
     if args.out:
         write_outputs(result, doc, Path(args.out))
@@ -126,6 +127,9 @@ def register(subparsers) -> None:
                         "paper: eq. (1) per shot and the paper's five-pose fusion")
     p.add_argument("--json", action="store_true",
                    help="print only the flangecal.result/1 document on stdout")
+    p.add_argument("--allow-inconsistent", action="store_true",
+                   help="return a result even when a shot contradicts the chain far beyond its "
+                        "noise (default: refuse, exit status 5)")
     p.add_argument("--out", metavar="DIR",
                    help="write result.json, result.yaml, exports and report.html into DIR")
     p.set_defaults(func=run)
