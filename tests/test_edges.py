@@ -176,6 +176,29 @@ def test_edge_field_same_edges_as_the_image():
     assert np.nanmax(np.abs(wide - wide_ref)) < 1e-9
 
 
+def test_gradient_filters_match_gradient_and_spline_prefilter():
+    """The one-pass float32 FIR equals the float64 gradient followed by scipy's exact B-spline
+    prefilter (an independent recursive implementation) away from the crop border."""
+    from scipy.ndimage import spline_filter
+
+    from flangecal.vision.edges import _gradient_filters
+
+    rng = np.random.default_rng(5)
+    img = disc_image(96, 47.2, 48.9, 25.0, 1.2) + rng.normal(0, 2.0, (96, 96))
+    packed, cx, cy = _gradient_filters(img, FILTER_SIGMA)
+    gx, gy = gaussian_gradient(img, FILTER_SIGMA)
+    inner = (slice(16, -16), slice(16, -16))
+    scale = np.abs(gx).max()
+    assert np.abs(packed[..., 0] - gx).max() < 1e-5 * scale
+    assert np.abs(packed[..., 1] - gy).max() < 1e-5 * scale
+    for got, g in ((cx, gx), (cy, gy)):
+        ref = spline_filter(g, order=3, mode="mirror", output=np.float64)
+        assert np.abs(got[inner] - ref[inner]).max() < 1e-5 * scale
+        # and they interpolate: the B-spline [1, 4, 1] / 6 of the coefficients is the gradient
+        back = cv2.sepFilter2D(got, cv2.CV_64F, np.array([1, 4, 1]) / 6, np.array([1, 4, 1]) / 6)
+        assert np.abs(back[inner] - g[inner]).max() < 1e-5 * scale
+
+
 def test_speed_3000_samples():
     rng = np.random.default_rng(3)
     img = np.full((960, 1280), 60.0)

@@ -129,8 +129,14 @@ def to_gray(image) -> np.ndarray:
     Returns
     -------
     gray : ndarray, shape (H, W), float64
+        A new array, except for a float64 (H, W) input, which is returned itself (after the
+        finiteness check): the pipeline converts once and passes the result on.
     """
     img = np.asarray(image)
+    if img.ndim == 2 and img.dtype == np.float64:
+        if not np.all(np.isfinite(img)):
+            raise InputError("image contains NaN or infinite values.")
+        return img
     if img.ndim == 3 and img.shape[2] in (3, 4):
         b, g, r = (img[:, :, k].astype(np.float64) for k in range(3))
         gray = 0.114 * b + 0.587 * g + 0.299 * r

@@ -6,8 +6,10 @@ for all samples at once (vectorised; ~3000 samples take a few ms).
 
 Method
 ------
-1. The image is cropped to the samples' reach and its gradient is computed with sampled
-   Gaussian-derivative kernels of scale ``smooth_sigma_px`` (float64).
+1. The image is cropped to the samples' reach (or a precomputed :class:`EdgeField` covering it
+   is used) and its gradient is computed with sampled Gaussian-derivative kernels of scale
+   ``smooth_sigma_px``, together with the gradient's cubic B-spline coefficients (one
+   separable float32 FIR each; see :func:`_gradient_filters`).
 2. Coarse search: the directional derivative ``g(t) = ∇I(p + t·n)·n`` is sampled at
    ``step_px`` (≤ 0.25 px) over ``[search_min_px, search_max_px]`` by bilinear interpolation of
    the gradient images (``cv2.remap``; its 1/32-px position quantisation is irrelevant here).
@@ -15,7 +17,8 @@ Method
    −1 and ``|g|`` for 0. Among the strict local maxima inside the interval whose strength is at
    least ``strong_fraction`` × the strongest one, the one nearest ``t = 0`` (the prediction)
    is taken.
-3. Fine location: the gradient images are interpolated with exact cubic B-splines (float64) at
+3. Fine location: the gradient images are interpolated with exact cubic B-splines (float64
+   arithmetic on the coefficients) at
    ``t₀ − h, t₀, t₀ + h`` and the vertex of the parabola through the three strengths is taken,
    re-centred until it moves less than 1e-3 px, i.e. the maximum of the smooth interpolated
    derivative profile. Because that profile is smooth (not a finite difference of a bilinear
@@ -53,7 +56,6 @@ import logging
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 logger = logging.getLogger(__name__)
 
@@ -101,6 +103,44 @@ def gaussian_gradient(gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.nd
     return gx, gy
 
 
+#: Pole of the cubic B-spline interpolation prefilter (the inverse of [1, 4, 1] / 6).
+_SPLINE_POLE = np.sqrt(3.0) - 2.0
+#: Half-length of its truncated impulse response √3·z^|k|: |z|^13 ≈ 4e-8.
+_SPLINE_FIR_RADIUS = 12
+
+
+def _gradient_filters(gray: np.ndarray, sigma: float):
+    """Gaussian-derivative gradient of an image and the cubic B-spline coefficients of it.
+
+    Returns ``(packed, cx, cy)``: ``packed`` (H, W, 2) float32 ``[gx, gy]`` (as
+    :func:`gaussian_gradient`) for the coarse search, and the interpolation coefficients of
+    ``gx`` and ``gy`` (H, W) float64 for the fine location.
+
+    The coefficients come from one separable FIR each: the derivative and smoothing kernels
+    convolved with the B-spline prefilter's impulse response ``√3 z^|k|`` (``z = √3 − 2``,
+    truncated at 4e-8), which is the prefilter applied to the gradient (the filters commute);
+    only the border handling differs, within ~12 px of the crop's edge, where no search runs.
+    The filtering runs in float32 (OpenCV's fast path, 5–10× faster than float64): its
+    rounding, ~1e-6 of the gradient, is far below the 8-bit quantisation of the image itself.
+    """
+    img = np.ascontiguousarray(gray, dtype=np.float32)
+    if sigma <= 0:
+        g = np.array([1.0])
+        d = np.array([0.5, 0.0, -0.5])
+    else:
+        g, d = _gaussian_kernels(sigma)
+    k = np.arange(-_SPLINE_FIR_RADIUS, _SPLINE_FIR_RADIUS + 1)
+    pre = np.sqrt(3.0) * _SPLINE_POLE ** np.abs(k)
+    gd, gg = np.convolve(d, pre), np.convolve(g, pre)
+    border = cv2.BORDER_REPLICATE
+    packed = np.empty(img.shape + (2,), dtype=np.float32)
+    packed[..., 0] = cv2.sepFilter2D(img, cv2.CV_32F, d, g, borderType=border)
+    packed[..., 1] = cv2.sepFilter2D(img, cv2.CV_32F, g, d, borderType=border)
+    cx = cv2.sepFilter2D(img, cv2.CV_32F, gd, gg, borderType=border).astype(np.float64)
+    cy = cv2.sepFilter2D(img, cv2.CV_32F, gg, gd, borderType=border).astype(np.float64)
+    return packed, cx, cy
+
+
 def _remap_bilinear(both: np.ndarray, x: np.ndarray, y: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Bilinear samples at (x, y) (2-D arrays) of a two-channel float32 image ``both``
@@ -124,15 +164,10 @@ def _bspline3_weights(f: np.ndarray) -> np.ndarray:
                      (-3.0 * f3 + 3.0 * f2 + 3.0 * f + 1.0) / 6.0, f3 / 6.0], axis=-1)
 
 
-def _spline_coefficients(img: np.ndarray) -> np.ndarray:
-    """Cubic B-spline interpolation coefficients of an image (exact interpolation at pixels)."""
-    return ndimage.spline_filter(img, order=3, mode="mirror", output=np.float64)
-
-
 def _bicubic(images: tuple[np.ndarray, ...], x: np.ndarray, y: np.ndarray,
              weights=_bspline3_weights, clip=None) -> list[np.ndarray]:
     """Cubic B-spline interpolation (4×4 taps) at points (x, y) (1-D arrays) of same-size
-    C-contiguous images given as spline coefficients (:func:`_spline_coefficients`).
+    C-contiguous images given as spline coefficients (:func:`_gradient_filters`).
 
     ``clip`` ``(x_lo, y_lo, x_hi, y_hi)`` bounds the positions (default: the whole image, one
     pixel in from the top-left and three from the bottom-right, so all 16 taps exist).
@@ -196,32 +231,19 @@ class EdgeField:
         x1, y1 = min(width, int(roi[2]) + margin), min(height, int(roi[3]) + margin)
         #: the filtered crop ``(x0, y0, x1, y1)`` (x1, y1 exclusive)
         self.crop = (x0, y0, max(x0, x1), max(y0, y1))
-        self._grad = None
-        self._coef = None
-        self._packed = None
+        self._filtered = None
 
     def covers(self, x0: int, y0: int, x1: int, y1: int) -> bool:
         """True when the crop ``[x0, x1) × [y0, y1)`` lies inside the filtered region."""
         c = self.crop
         return c[0] <= x0 and c[1] <= y0 and x1 <= c[2] and y1 <= c[3]
 
-    def _gradient(self):
-        if self._grad is None:
+    def _filters(self):
+        """``(packed, cx, cy)`` of :func:`_gradient_filters` over the crop (computed once)."""
+        if self._filtered is None:
             x0, y0, x1, y1 = self.crop
-            self._grad = gaussian_gradient(self.gray[y0:y1, x0:x1], self.sigma)
-        return self._grad
-
-    def _coefficients(self):
-        if self._coef is None:
-            gx, gy = self._gradient()
-            self._coef = (_spline_coefficients(gx), _spline_coefficients(gy))
-        return self._coef
-
-    def _float32_pair(self):
-        if self._packed is None:
-            gx, gy = self._gradient()
-            self._packed = np.dstack([gx, gy]).astype(np.float32)
-        return self._packed
+            self._filtered = _gradient_filters(self.gray[y0:y1, x0:x1], self.sigma)
+        return self._filtered
 
 
 def _filter_margin(sigma: float) -> int:
@@ -230,50 +252,22 @@ def _filter_margin(sigma: float) -> int:
 
 
 class _CropView:
-    """Gradient, spline coefficients and packed float32 gradient of one search crop, either
-    read from an :class:`EdgeField` (its arrays, with the crop's offset in them: no copies) or
-    computed for the crop alone (lazily)."""
+    """Packed float32 gradient and spline coefficients holding one search crop: the arrays of
+    an :class:`EdgeField` (with the crop's offset in them: no copies), or computed for the crop
+    alone."""
 
     def __init__(self, img, sigma, x0, y0, x1, y1, field=None):
-        self.img, self.sigma, self.box, self.field = img, sigma, (x0, y0, x1, y1), field
-        self._grad = self._coef = self._packed = None
-        #: offset (x, y) of the crop's origin in the arrays returned below
-        self.offset = ((x0 - field.crop[0], y0 - field.crop[1]) if field is not None
-                       else (0, 0))
-
-    def gradient(self):
-        """(gx, gy) of the crop itself (views)."""
-        if self._grad is None:
-            if self.field is not None:
-                ox, oy = self.offset
-                x0, y0, x1, y1 = self.box
-                self._grad = tuple(g[oy:oy + y1 - y0, ox:ox + x1 - x0]
-                                   for g in self.field._gradient())
-            else:
-                x0, y0, x1, y1 = self.box
-                self._grad = gaussian_gradient(self.img[y0:y1, x0:x1], self.sigma)
-        return self._grad
-
-    def coefficients(self):
-        """Spline coefficients (cx, cy) of the arrays holding the crop at ``offset``."""
-        if self._coef is None:
-            if self.field is not None:
-                self._coef = self.field._coefficients()
-            else:
-                self._coef = tuple(_spline_coefficients(g) for g in self.gradient())
-        return self._coef
-
-    def packed(self):
-        """float32 (H, W, 2) gradient of the arrays holding the crop at ``offset``."""
-        if self._packed is None:
-            if self.field is not None:
-                self._packed = self.field._float32_pair()
-            else:
-                self._packed = np.dstack(self.gradient()).astype(np.float32)
-        return self._packed
+        self.box = (x0, y0, x1, y1)
+        if field is not None:
+            self.packed, self.cx, self.cy = field._filters()
+            #: offset (x, y) of the crop's origin in the arrays
+            self.offset = (x0 - field.crop[0], y0 - field.crop[1])
+        else:
+            self.packed, self.cx, self.cy = _gradient_filters(img[y0:y1, x0:x1], sigma)
+            self.offset = (0, 0)
 
     def clip(self):
-        """Interpolation bounds of the crop in the coefficient arrays' coordinates."""
+        """Interpolation bounds of the crop in the arrays' coordinates."""
         ox, oy = self.offset
         x0, y0, x1, y1 = self.box
         return (ox + 1.0, oy + 1.0, ox + (x1 - x0) - 3.000001, oy + (y1 - y0) - 3.000001)
@@ -417,7 +411,7 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     # The crop's values come from a field filtered over a larger region when one covers it
     # (same filter; only the replicated border context differs, ≥ 8 px from any search).
     view = _CropView(img, smooth_sigma_px, x0, y0, x1, y1, field)
-    gx, gy = view.gradient()
+    crop_h, crop_w = y1 - y0, x1 - x0
     origin = np.array([x0, y0], dtype=np.float64)
     q0 = p0 - origin
     sign = -1.0 if polarity == 1 else 1.0
@@ -432,10 +426,10 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     t = t_lo + h * np.arange(nt)
     px = q0[:, 0:1] + t[None, :] * nrm[:, 0:1]
     py = q0[:, 1:2] + t[None, :] * nrm[:, 1:2]
-    inside_img = (px >= 0) & (py >= 0) & (px <= gx.shape[1] - 1) & (py <= gx.shape[0] - 1)
+    inside_img = (px >= 0) & (py >= 0) & (px <= crop_w - 1) & (py <= crop_h - 1)
     # The coarse stage only needs the peak to ±h/2, so OpenCV's fast bilinear remap (which
     # quantises positions to 1/32 px) is good enough here; the fine stage is float64 throughout.
-    dx, dy = _remap_bilinear(view.packed(), px + view.offset[0], py + view.offset[1])
+    dx, dy = _remap_bilinear(view.packed, px + view.offset[0], py + view.offset[1])
     s = strength_of(dx, dy, nrm[:, None, :])
     in_range = (t[None, :] >= lo[:, None] - 1e-9) & (t[None, :] <= hi[:, None] + 1e-9) & inside_img
     s_masked = np.where(in_range, s, -np.inf)
@@ -459,7 +453,7 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     # ---- fine location: parabola vertex on spline-interpolated strengths, re-centred.
     # Cubic-convolution (Keys) interpolation pulls the maxima of axis-aligned edges towards
     # pixel centres by up to 0.075 px; exact cubic B-spline interpolation removes that.
-    cx_, cy_ = view.coefficients()
+    cx_, cy_ = view.cx, view.cy
     crop_clip = view.clip()
 
     def strengths_at(tt, rows=slice(None)):
