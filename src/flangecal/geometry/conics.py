@@ -301,12 +301,11 @@ def fit_conic(points, weights=None) -> np.ndarray:
     N = _normalizing_transform(P, w)
     Pn = P @ N[:2, :2].T + N[:2, 2]
     x, y = Pn[:, 0], Pn[:, 1]
-    sw = np.sqrt(w)[:, None]
-    D1 = np.column_stack([x * x, x * y, y * y]) * sw
-    D2 = np.column_stack([x, y, np.ones_like(x)]) * sw
-    S1 = D1.T @ D1
-    S2 = D1.T @ D2
-    S3 = D2.T @ D2
+    # one weighted design matrix [x², xy, y², x, y, 1]; everything below works on its 6×6
+    # scatter matrix (the per-point work is one product)
+    D = np.column_stack([x * x, x * y, y * y, x, y, np.ones_like(x)]) * np.sqrt(w)[:, None]
+    S = D.T @ D
+    S1, S2, S3 = S[:3, :3], S[:3, 3:], S[3:, 3:]
     if np.linalg.cond(S3) > 1e12:
         raise DegenerateError("cannot fit an ellipse: the points are collinear.")
     T = -np.linalg.solve(S3, S2.T)
@@ -322,22 +321,21 @@ def fit_conic(points, weights=None) -> np.ndarray:
     if candidates.size == 0:
         raise DegenerateError("cannot fit an ellipse to the points (no elliptic solution).")
     # Theory gives exactly one candidate; with exact data rounding may admit more, so keep the
-    # one of least algebraic cost for the unit constraint.
+    # one of least algebraic cost aᵀ S a for the unit constraint.
     costs = []
     for k in candidates:
         a1 = evecs[:, k] / np.sqrt(constraint[k])
-        a2 = T @ a1
-        costs.append(np.sum((D1 @ a1 + D2 @ a2) ** 2))
+        a = np.concatenate([a1, T @ a1])
+        costs.append(float(a @ S @ a))
     k = candidates[int(np.argmin(costs))]
     a1 = evecs[:, k]
     a2 = T @ a1
     A, B, Cc = a1
-    D, E, F = a2
-    C_n = np.array([[A, B / 2, D / 2], [B / 2, Cc, E / 2], [D / 2, E / 2, F]])
+    D_, E, F = a2
+    C_n = np.array([[A, B / 2, D_ / 2], [B / 2, Cc, E / 2], [D_ / 2, E / 2, F]])
     # Non-elliptic data (e.g. a hyperbola branch): the constrained fit is forced to an ellipse
     # that fits far worse than the free conic, which then is not an ellipse.
-    D = np.hstack([D1, D2])
-    free = np.linalg.eigh(D.T @ D)[1][:, 0]
+    free = np.linalg.eigh(S)[1][:, 0]
     A_f, B_f, C_f = free[:3]
     if 4 * A_f * C_f - B_f ** 2 <= 0:
         rms_ellipse = _sampson_rms(C_n, Pn, w)
