@@ -398,7 +398,10 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
     the hole blobs are then segmented at full resolution inside each region.
     """
     h, w = gray.shape
-    half = cv2.resize(gray, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    # 2×2 pixel means: for an exact halving, bilinear sampling at the half-pixel offsets is the
+    # same average as INTER_AREA (to rounding) and OpenCV runs it ~3× faster
+    half = cv2.resize(gray[:2 * (h // 2), :2 * (w // 2)], (w // 2, h // 2),
+                      interpolation=cv2.INTER_LINEAR)
     lo, hi = np.percentile(half[::2, ::2], [0.5, 99.8])  # a subsample is plenty for levels
     scale = 255.0 / max(float(hi - lo), 1e-6)
     u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(cv2.max(half - lo, 0.0), alpha=scale),
