@@ -4,7 +4,8 @@ against sampled perturbations and against Monte-Carlo repetitions of the whole p
 import numpy as np
 
 from flangecal.geometry import transforms as tf
-from flangecal.metrology.base_link import adjoint, base_link, compose_base_link
+from flangecal.geometry.transforms import adjoint
+from flangecal.metrology.base_link import base_link, compose_base_link
 from flangecal.metrology.registration import estimate_base2tracker
 from flangecal.robots.kinematics import read_kinematics
 from flangecal.sim.tracker import dual_robot_cell, simulate_sweeps

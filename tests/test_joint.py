@@ -10,9 +10,10 @@ import math
 import numpy as np
 import pytest
 
-from flangecal.calib.joint import (_Problem, adjoint, exp_pose_jacobian, joint_estimate,
+from flangecal.calib.joint import (_Problem, exp_pose_jacobian, joint_estimate,
                                    pose_space_estimate, synthetic_observation)
 from flangecal.calib.session import ReadingNoise
+from flangecal.geometry.transforms import adjoint
 from flangecal.errors import DegenerateError
 from flangecal.geometry.transforms import (exp_pose, invert_transform, log_pose,
                                            matrix_from_rotvec, transform_errors, transform_from)

@@ -31,9 +31,9 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..errors import DegenerateError, DetectionError, InconsistentDataError, InputError
-from ..geometry.transforms import invert_transform, log_pose, pose_std, rotvec_from_matrix
+from ..geometry.transforms import adjoint, invert_transform, log_pose, pose_std, rotvec_from_matrix
 from .closure import PaperFusion, paper_fusion
-from .joint import JointResult, adjoint, joint_estimate
+from .joint import JointResult, joint_estimate
 from .session import Session, Shot, read_session
 from .validation import model_tflange2cam, reprojection_rms_px, validate_shot
 

@@ -57,7 +57,7 @@ from scipy.stats import chi2 as chi2_dist
 from scipy.optimize import least_squares
 
 from ..errors import DegenerateError, InputError
-from ..geometry.transforms import exp_pose, invert_transform, log_pose, skew
+from ..geometry.transforms import adjoint, exp_pose, invert_transform, log_pose, skew
 from ..vision.observation import FlangeObservation, PreparedEdges, edge_residuals
 from .session import ReadingNoise
 
@@ -71,20 +71,6 @@ CHI2_3_MEDIAN_OVER_3 = 2.366 / 3.0
 
 # --------------------------------------------------------------------------------------------
 # small Lie-group helpers (left perturbations, [w, v] order)
-def adjoint(a2b) -> np.ndarray:
-    """6×6 adjoint of ``a2b`` for ``[w, v]`` left perturbations: ``a2b exp(ε) = exp(Ad ε) a2b``.
-
-    ``Ad = [[R, 0], [[t]× R, R]]``.
-    """
-    T = np.asarray(a2b, dtype=np.float64)
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.zeros((6, 6))
-    out[:3, :3] = R
-    out[3:, 3:] = R
-    out[3:, :3] = skew(t) @ R
-    return out
-
-
 def _left_jacobian_so3(w) -> np.ndarray:
     """``Exp(w + dw) = Exp(J_l(w) dw) Exp(w)`` to first order."""
     w = np.asarray(w, dtype=np.float64)

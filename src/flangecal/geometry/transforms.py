@@ -151,6 +151,21 @@ def log_pose(a2b_true, a2b_est) -> np.ndarray:
     return np.concatenate([rotvec_from_matrix(D[:3, :3]), D[:3, 3]])
 
 
+def adjoint(a2b) -> np.ndarray:
+    """6×6 adjoint of ``a2b`` for ``[w, v]`` left perturbations: ``a2b exp(ε) = exp(Ad ε) a2b``.
+
+    ``Ad = [[R, 0], [[t]× R, R]]``; it carries a perturbation (or covariance, ``Ad C Adᵀ``) given
+    in frame ``a`` into frame ``b``.
+    """
+    T = np.asarray(a2b, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.zeros((6, 6))
+    out[:3, :3] = R
+    out[3:, 3:] = R
+    out[3:, :3] = skew(t) @ R
+    return out
+
+
 def translation_cov_from_pose_cov(a2b, cov6) -> np.ndarray:
     """3×3 covariance of the translation of ``a2b`` from its 6×6 left-perturbation covariance.
 

@@ -15,21 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.transforms import invert_transform, pose_std, skew
+from ..geometry.transforms import adjoint, invert_transform, pose_std
 from .registration import TrackerResult
 
 FORMAT = "flangecal.base_link/1"
-
-
-def adjoint(a2b) -> np.ndarray:
-    """Adjoint (6, 6) of ``a2b`` for ``[ω, v]`` twists: ``a2b @ exp(ξ) @ b2a = exp(Ad ξ)``."""
-    T = np.asarray(a2b, dtype=np.float64)
-    R, p = T[:3, :3], T[:3, 3]
-    Ad = np.zeros((6, 6))
-    Ad[:3, :3] = R
-    Ad[3:, 3:] = R
-    Ad[3:, :3] = skew(p) @ R
-    return Ad
 
 
 def compose_base_link(tbase2tracker, tbase_cov, vbase2tracker, vbase_cov):
