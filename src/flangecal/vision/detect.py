@@ -31,7 +31,9 @@ Pipeline (OpenCV for the coarse stage)
    centres (an affinity for three holes) predicts the rim to ≈ 0.5 px; the rim edge is searched
    ±1.5 px around that prediction, either polarity (a side wall may be brighter or darker than
    the face), and fitted robustly, with the prediction standing in where no edge is found, so
-   neither a side wall's silhouette nor a neighbouring object can pull it.
+   neither a side wall's silhouette nor a neighbouring object can pull it. One gradient of the
+   flange's neighbourhood (:class:`~flangecal.vision.edges.EdgeField`, kept as
+   ``Detection.edge_field`` for the pose stages) serves all these searches.
 
 Measured on sim.render images (1280×960, f = 1600 px): 400/400 random cluttered scenes
 (thin, thick + wrist, bright wall, 2-px clutter gaps) detected with the right pin; rim within
