@@ -156,3 +156,25 @@ def test_undecided_paper_choice_is_settled_by_the_refined_fit(monkeypatch):
     assert angle_between_deg(pose.alternative[:3, 2], truth[:3, 2]) > 5
     with pytest.raises(DetectionError, match="cannot tell"):
         estimate_flange_pose(image, camera, flange, "paper")
+
+
+def test_confident_wrong_branch_near_frontal_view_is_corrected():
+    """A near-frontal thick-flange view (tilt ≈ 6°, 1024×768) where the paper's pin-distance
+    test confidently picks the wrong circle-pose branch (≈ 12.6° normal error): the two
+    branches are close, so both are refined and the right one is kept."""
+    camera, flange = default_camera(1024, 768), paper_flange(thickness=8.0)
+    truth = np.array([[-0.42405027508717624, -0.88187228309282284, 0.20611317403587309,
+                       -91.599738750129617],
+                      [-0.90329100164804133, 0.42822824772198209, -0.026190345447108770,
+                       -41.751234539009964],
+                      [-0.065166943615366346, -0.19728619861919550, -0.97817760416716704,
+                       481.03273044318649],
+                      [0.0, 0.0, 0.0, 1.0]])
+    image = render_flange(camera, flange, truth, RenderOptions.thick(), np.random.default_rng(0))
+    pose = estimate_flange_pose(image, camera, flange, "refined")
+    assert pose.paper.selection == "pin_distance" and not pose.paper.ambiguous
+    assert angle_between_deg(pose.paper.flange2cam[:3, 2], truth[:3, 2]) > 5
+    # the near-frontal normal is weak: 1σ ≈ 0.3° here; the wrong branch is 12° away
+    normal_err = angle_between_deg(pose.normal_cam, truth[:3, 2])
+    assert normal_err < 4 * pose.std["normal_deg"] and normal_err < 1.5, normal_err
+    assert np.linalg.norm(pose.center_cam_mm - truth[:3, 3]) < 1.0

@@ -46,7 +46,8 @@ from ..camera import CameraModel
 from ..errors import DegenerateError, DetectionError, InputError
 from ..flange import FlangeModel
 from ..geometry.conics import fit_conic, refine_conic, sampson_distance
-from ..geometry.transforms import translation_cov_from_pose_cov, transform_points
+from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_cov,
+                                   transform_points)
 from .detect import Detection, detect_flange, to_gray
 from .edges import ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, make_contour_edges
@@ -68,6 +69,9 @@ TIGHT_SIGMAS = 5.0
 #: Smallest side-wall band (px) in which the rim and the wall's silhouette can still be told
 #: apart at the image blur.
 MIN_WALL_BAND_PX = 2.5
+#: Below this angle (deg) between the two circle-pose solutions' normals (a view within about
+#: half of it of the face normal) the paper's pin-distance test is weak: both are refined.
+CLOSE_BRANCHES_DEG = 25.0
 #: Gaussian-derivative scale of the edge filter (px).
 EDGE_FILTER_SIGMA_PX = 1.0
 #: Nominal encoding gamma of the edge-offset shape model (sRGB-like; the fitted offset scales
@@ -537,9 +541,14 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     fit = _refine_from(det.gray, camera, flange, found, paper.flange2cam, 0.0, PAPER_WINDOW_PX,
                        name)
     alternative = paper.alternative
-    if undecided:
-        # The paper's tests could not choose reliably: fit both branches, keep the one whose
-        # edges agree better (robust scale of all residuals, then inlier share).
+    # Near a frontal view the two branches are only about twice the tilt apart and the paper's
+    # pin-distance test can pick the wrong one with confidence (seen on rendered 1024×768
+    # thick-flange views at 6° tilt: 12° normal error).  There, and when the paper's tests
+    # could not choose, both branches are fitted and the one whose edges agree better (robust
+    # scale of all residuals, then inlier share) is kept.
+    close = angle_between_deg(paper.flange2cam[:3, 2], paper.alternative[:3, 2]) \
+        < CLOSE_BRANCHES_DEG
+    if undecided or close:
         other = _refine_from(det.gray, camera, flange, found, paper.alternative, 0.0,
                              PAPER_WINDOW_PX, name)
         if _fit_score(other) < _fit_score(fit):
