@@ -974,6 +974,20 @@ def _summary(kind, A, B, state, w, inliers, method_label, refine_info):
     return info
 
 
+def _check_problem(A, B, method, methods, problem: str, noun: str, weights, sigma, noise_side):
+    """Validated ``(A, B, weights, sigma, noise_side)`` of an AX=XB / AX=YB call."""
+    A = _check_stack(A, "A")
+    B = _check_stack(B, "B")
+    if A.shape[0] != B.shape[0]:
+        raise InputError(f"A has {A.shape[0]} {noun} but B has {B.shape[0]}; expected one B "
+                         "per A.")
+    if method not in methods:
+        raise InputError(f"method '{method}' is unknown for {problem}, expected one of "
+                         f"{', '.join(methods)}.")
+    return (A, B, _check_weights(weights, A.shape[0]), _check_sigma(sigma),
+            _check_noise_side(noise_side))
+
+
 def solve_axxb(A, B, method: str = "park", robust: bool = False, refine: bool = True,
                weights=None, return_info: bool = False, sigma=None,
                noise_side=("left", "right"), rng: np.random.Generator | None = None,
@@ -1061,17 +1075,8 @@ def solve_axxb(A, B, method: str = "park", robust: bool = False, refine: bool = 
     ``solve_axxb(*handeye_motions(gripper2base, target2cam, pairs="all"), method="park",
     refine=False)``.
     """
-    A = _check_stack(A, "A")
-    B = _check_stack(B, "B")
-    if A.shape[0] != B.shape[0]:
-        raise InputError(f"A has {A.shape[0]} motions but B has {B.shape[0]}; expected one B "
-                         "per A.")
-    if method not in AXXB_METHODS:
-        raise InputError(f"method '{method}' is unknown for AX=XB, expected one of "
-                         f"{', '.join(AXXB_METHODS)}.")
-    w = _check_weights(weights, A.shape[0])
-    sig = _check_sigma(sigma)
-    side = _check_noise_side(noise_side)
+    A, B, w, sig, side = _check_problem(A, B, method, AXXB_METHODS, "AX=XB", "motions",
+                                        weights, sigma, noise_side)
     _check_axxb_motion(A, w)
     label = method
     refine_info = {}
@@ -1146,17 +1151,8 @@ def solve_axyb(A, B, method: str = "shah", robust: bool = False, refine: bool = 
     t_base2gripper, method=cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH)`` returns ``(R_X, t_X, R_Y,
     t_Y)`` of ``solve_axyb(world2cam, base2gripper, method="shah", refine=False)``.
     """
-    A = _check_stack(A, "A")
-    B = _check_stack(B, "B")
-    if A.shape[0] != B.shape[0]:
-        raise InputError(f"A has {A.shape[0]} poses but B has {B.shape[0]}; expected one B "
-                         "per A.")
-    if method not in AXYB_METHODS:
-        raise InputError(f"method '{method}' is unknown for AX=YB, expected one of "
-                         f"{', '.join(AXYB_METHODS)}.")
-    w = _check_weights(weights, A.shape[0])
-    sig = _check_sigma(sigma)
-    side = _check_noise_side(noise_side)
+    A, B, w, sig, side = _check_problem(A, B, method, AXYB_METHODS, "AX=YB", "poses",
+                                        weights, sigma, noise_side)
     _check_axyb_motion(A, w)
     label = method
     refine_info = {}
