@@ -425,8 +425,13 @@ def _conics_from_edges(camera: CameraModel, edges: dict, geometric: bool = True)
     rejection: enough to start the refined fit, at a fraction of the cost.
     """
     conics = {}
-    for name, px in edges.items():
-        xn = camera.undistort(px)
+    # one undistortion call for all contours (its Newton iterations are the cost), then split
+    names = list(edges)
+    if not names:
+        return conics
+    all_norm = camera.undistort(np.vstack([edges[n] for n in names]))
+    split = np.split(all_norm, np.cumsum([len(edges[n]) for n in names])[:-1])
+    for name, xn in zip(names, split):
         xn = xn[np.all(np.isfinite(xn), axis=1)]
         if len(xn) < 8:
             continue
@@ -517,7 +522,10 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     except DetectionError as exc:
         msg = str(exc)
         raise DetectionError(msg if name in msg else f"image '{name}': {msg}") from None
-    paper, coarse, undecided = _paper_stage(det.gray, camera, flange, det, name,
+    # the detector's gradient field of the flange region serves every edge search (same
+    # result as filtering the grey image again, a fraction of the time)
+    edge_src = det.edge_field if det.edge_field is not None else det.gray
+    paper, coarse, undecided = _paper_stage(edge_src, camera, flange, det, name,
                                             decide_anyway=method == "refined")
     found = ["outer"] + [h for h in det.holes]
     missing = tuple(det.missing)
@@ -538,8 +546,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                           alternative=paper.alternative, method="paper", missing_holes=missing,
                           observation=obs, edge_offset_px=0.0, paper=paper)
 
-    fit = _refine_from(det.gray, camera, flange, found, paper.flange2cam, 0.0, PAPER_WINDOW_PX,
-                       name)
+    fit = _refine_from(det.gray, edge_src, camera, flange, found, paper.flange2cam, 0.0,
+                       PAPER_WINDOW_PX, name)
     alternative = paper.alternative
     # Near a frontal view the two branches are only about twice the tilt apart and the paper's
     # pin-distance test can pick the wrong one with confidence (seen on rendered 1024×768
@@ -549,13 +557,13 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     close = angle_between_deg(paper.flange2cam[:3, 2], paper.alternative[:3, 2]) \
         < CLOSE_BRANCHES_DEG
     if undecided or close:
-        other = _refine_from(det.gray, camera, flange, found, paper.alternative, 0.0,
+        other = _refine_from(det.gray, edge_src, camera, flange, found, paper.alternative, 0.0,
                              PAPER_WINDOW_PX, name)
         if _fit_score(other) < _fit_score(fit):
             fit, alternative = other, paper.flange2cam
     window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
-    fit = _refine_from(det.gray, camera, flange, found, fit.flange2cam, fit.edge_offset_px,
-                       window, name, band_margin_px=0.5, warm_start=True)
+    fit = _refine_from(det.gray, edge_src, camera, flange, found, fit.flange2cam,
+                       fit.edge_offset_px, window, name, band_margin_px=0.5, warm_start=True)
     T = fit.flange2cam
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
                       center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, fit.cov6),
@@ -569,12 +577,12 @@ def _fit_score(fit: RefinedPose) -> float:
     return fit.sigma_px * fit.n_points / max(fit.n_inliers, 1)
 
 
-def _refine_from(gray, camera, flange, names, flange2cam, edge_offset_px, window_px,
+def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_px, window_px,
                  image_name, band_margin_px: float = 1.0, warm_start: bool = False
                  ) -> RefinedPose:
     searches = _predicted_searches(camera, flange, flange2cam, names, window_px, edge_offset_px,
                                    band_margin_px)
-    obs = _observation(camera, gray, searches, _run_searches(gray, searches), image_name)
+    obs = _observation(camera, gray, searches, _run_searches(edge_src, searches), image_name)
     # from an already refined pose the residual scale is right at once: no graduated warm-up
     return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px,
                               max_warmup=0 if warm_start else 4, max_rounds=4)
