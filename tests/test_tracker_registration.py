@@ -137,6 +137,9 @@ def test_too_few_sweeps_are_named():
     with pytest.raises(DegenerateError, match="too few sweeps") as exc:
         single_axis(data, MODEL)
     assert "'j1'" in str(exc.value) and "'j3'" in str(exc.value)
+    with pytest.raises(DegenerateError, match="too few sweeps") as exc:
+        estimate_base2tracker(data, MODEL, "points")
+    assert "'j1'" in str(exc.value) and "'j3'" in str(exc.value)
 
 
 def test_too_short_sweep_is_named():

@@ -125,6 +125,9 @@ class TrackerResult:
 
 
 # --------------------------------------------------------------------------------------------
+#: Fewest single-joint sweeps the point-based estimate accepts (general poses: any number).
+MIN_SWEEPS_POINTS = 3
+
 def _check_joint_columns(data: TrackerData, model: KinematicModel | None) -> None:
     if model is not None and data.q is not None and data.q.shape[1] != model.n_joints:
         raise InputError(f"{data.source}: {data.q.shape[1]} joint columns but kinematic model "
@@ -454,7 +457,15 @@ def point_registration(data: TrackerData, model: KinematicModel | None = None,
     N = len(P)
     smr_fixed = smr_in_flange is not None
     n_par = 6 if smr_fixed else 9
-    labels = ", ".join(f"'{s}' (joint {j})" for s, j, _ in data.sweeps())
+    sweeps = data.sweeps()
+    labels = ", ".join(f"'{s}' (joint {j})" for s, j, _ in sweeps)
+    if sweeps and all(j > 0 for _, j, _ in sweeps) and len(sweeps) < MIN_SWEEPS_POINTS:
+        # Two single-joint circles can pin the fit down, but leave nothing to check the model
+        # or the SMR mounting against; the paper sweeps three joints (1, 3, 4).
+        raise DegenerateError(f"{data.source}: too few sweeps for the point-based estimate: "
+                              f"found {labels}; it needs at least {MIN_SWEEPS_POINTS} "
+                              f"single-joint sweeps (the paper's joints 1, 3 and 4) or general "
+                              f"poses (empty joint column).")
     if 3 * N <= n_par:
         raise DegenerateError(f"{data.source}: {N} points are too few to determine base2tracker"
                               f"{'' if smr_fixed else ' and the SMR offset'}.")
