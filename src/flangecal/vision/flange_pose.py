@@ -66,6 +66,10 @@ PAPER_WINDOW_PX = 2.5
 #: Second pass: half-width = max(TIGHT_MIN_PX, TIGHT_SIGMAS · σ) around the refined contour.
 TIGHT_MIN_PX = 1.0
 TIGHT_SIGMAS = 5.0
+#: Sample spacing (px) of the first pass around the paper pose: it only has to bring the pose
+#: within the tight pass's window and pick the branch, so every second sample is enough (the
+#: tight pass, which gives the result and its covariance, uses all of them).
+FIRST_PASS_SPACING_PX = 2.0
 #: Smallest side-wall band (px) in which the rim and the wall's silhouette can still be told
 #: apart at the image blur.
 MIN_WALL_BAND_PX = 2.5
@@ -239,13 +243,15 @@ class _Search:
 
 def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, names,
                         window_px: float, edge_offset_px: float = 0.0,
-                        band_margin_px: float = 1.0) -> list[_Search]:
+                        band_margin_px: float = 1.0,
+                        spacing_px: float = SAMPLE_SPACING_PX) -> list[_Search]:
     """Edge searches along the predicted contours of ``names`` for the pose ``flange2cam``."""
     out = []
     for name, center, radius in flange.circles():
         if name not in names:
             continue
-        theta, pts, n_out, k_out = _circle_samples(camera, flange2cam, center, radius)
+        theta, pts, n_out, k_out = _circle_samples(camera, flange2cam, center, radius,
+                                                   spacing_px=spacing_px)
         bright_inside = name == "outer"
         normals = n_out if bright_inside else -n_out
         curvature = k_out if bright_inside else -k_out
@@ -547,7 +553,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                           observation=obs, edge_offset_px=0.0, paper=paper)
 
     fit = _refine_from(det.gray, edge_src, camera, flange, found, paper.flange2cam, 0.0,
-                       PAPER_WINDOW_PX, name)
+                       PAPER_WINDOW_PX, name, spacing_px=FIRST_PASS_SPACING_PX)
     alternative = paper.alternative
     # Near a frontal view the two branches are only about twice the tilt apart and the paper's
     # pin-distance test can pick the wrong one with confidence (seen on rendered 1024×768
@@ -558,7 +564,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
         < CLOSE_BRANCHES_DEG
     if undecided or close:
         other = _refine_from(det.gray, edge_src, camera, flange, found, paper.alternative, 0.0,
-                             PAPER_WINDOW_PX, name)
+                             PAPER_WINDOW_PX, name, spacing_px=FIRST_PASS_SPACING_PX)
         if _fit_score(other) < _fit_score(fit):
             fit, alternative = other, paper.flange2cam
     window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
@@ -578,10 +584,10 @@ def _fit_score(fit: RefinedPose) -> float:
 
 
 def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_px, window_px,
-                 image_name, band_margin_px: float = 1.0, warm_start: bool = False
-                 ) -> RefinedPose:
+                 image_name, band_margin_px: float = 1.0, warm_start: bool = False,
+                 spacing_px: float = SAMPLE_SPACING_PX) -> RefinedPose:
     searches = _predicted_searches(camera, flange, flange2cam, names, window_px, edge_offset_px,
-                                   band_margin_px)
+                                   band_margin_px, spacing_px)
     obs = _observation(camera, gray, searches, _run_searches(edge_src, searches), image_name)
     # from an already refined pose the residual scale is right at once: no graduated warm-up
     return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px,
