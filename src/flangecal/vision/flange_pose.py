@@ -70,6 +70,9 @@ TIGHT_SIGMAS = 5.0
 #: within the tight pass's window and pick the branch, so every second sample is enough (the
 #: tight pass, which gives the result and its covariance, uses all of them).
 FIRST_PASS_SPACING_PX = 2.0
+#: Cauchy warm-up fits and rejection rounds (at most) of the first pass.
+FIRST_PASS_WARMUP = 2
+FIRST_PASS_ROUNDS = 2
 #: Smallest side-wall band (px) in which the rim and the wall's silhouette can still be told
 #: apart at the image blur.
 MIN_WALL_BAND_PX = 2.5
@@ -589,6 +592,9 @@ def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_
     searches = _predicted_searches(camera, flange, flange2cam, names, window_px, edge_offset_px,
                                    band_margin_px, spacing_px)
     obs = _observation(camera, gray, searches, _run_searches(edge_src, searches), image_name)
-    # from an already refined pose the residual scale is right at once: no graduated warm-up
+    # from an already refined pose the residual scale is right at once: no graduated warm-up.
+    # The first pass only has to bring the pose into the tight pass's window (which rejects
+    # outliers again on all points): a short warm-up and two rejection rounds suffice.
     return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px,
-                              max_warmup=0 if warm_start else 4, max_rounds=4)
+                              max_warmup=0 if warm_start else FIRST_PASS_WARMUP,
+                              max_rounds=4 if warm_start else FIRST_PASS_ROUNDS)
