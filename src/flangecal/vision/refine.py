@@ -131,6 +131,31 @@ def robust_sigma(residuals) -> float:
     return float(MAD_TO_SIGMA * np.median(np.abs(r - np.median(r))))
 
 
+def _robust_residuals(res: np.ndarray, loss: str, f_scale: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals ``z`` (N,) with ``z² = c² ρ(r²/c²)`` (scipy's loss convention) and ``dz/dr``."""
+    c = float(f_scale)
+    s = (res / c) ** 2
+    if loss == "huber":
+        rho = np.where(s <= 1.0, s, 2.0 * np.sqrt(s) - 1.0)
+        drho = np.where(s <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(s, 1.0)))
+    elif loss == "cauchy":
+        rho, drho = np.log1p(s), 1.0 / (1.0 + s)
+    elif loss == "soft_l1":
+        rho, drho = 2.0 * (np.sqrt(1.0 + s) - 1.0), 1.0 / np.sqrt(1.0 + s)
+    elif loss == "arctan":
+        rho, drho = np.arctan(s), 1.0 / (1.0 + s * s)
+    else:
+        raise ValueError(f"loss '{loss}' is unknown, expected 'linear', 'huber', 'cauchy', "
+                         f"'soft_l1' or 'arctan'.")
+    # z = sign(r) c √ρ, dz/dr = ρ'(s) (|r|/c) / √ρ → 1 as r → 0 (ρ ≈ s there)
+    small = s < 1e-12
+    root = np.sqrt(np.where(small, 1.0, rho))
+    z = np.where(small, res, np.sign(res) * c * root)
+    dz = np.where(small, 1.0, drho * np.sqrt(s) / root)
+    return z, dz
+
+
 def _fit(prepared: PreparedEdges, start: np.ndarray, offset0: float, fit_offset: bool,
          loss: str, f_scale: float, max_nfev: int, tol: float = 1e-9) -> tuple[np.ndarray, float]:
     """One least-squares fit on the packed points; returns (flange2cam, offset)."""
@@ -152,18 +177,25 @@ def _fit(prepared: PreparedEdges, start: np.ndarray, offset0: float, fit_offset:
         return cache["res"], cache["jac"]
 
     def fun(x):
-        return evaluate(x)[0]
+        res = evaluate(x)[0]
+        return res if loss == "linear" else _robust_residuals(res, loss, f_scale)[0]
 
     def jac(x):
         # d/dx of exp(x) @ start ≈ the left perturbation at the current iterate (x stays small;
         # the SO(3) left-Jacobian factor only changes the convergence rate, not the optimum)
-        return evaluate(x)[1]
+        res, J = evaluate(x)
+        if loss == "linear":
+            return J
+        return _robust_residuals(res, loss, f_scale)[1][:, None] * J
 
     x0 = np.zeros(7 if fit_offset else 6)
     if fit_offset:
         x0[6] = offset0
-    sol = least_squares(fun, x0, jac=jac, loss=loss, f_scale=f_scale, method="trf",
-                        x_scale="jac", max_nfev=max_nfev, xtol=tol, ftol=tol, gtol=tol)
+    # MINPACK's Levenberg–Marquardt on the residuals mapped so that their squares are the
+    # robust loss: the same objective as scipy's robust "trf", at a fraction of its per-call
+    # overhead (the fits are small: 7 parameters, a few thousand points)
+    sol = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac",
+                        max_nfev=max_nfev, xtol=tol, ftol=tol, gtol=tol)
     T, off = unpack(sol.x)
     return T, float(off)
 
