@@ -345,7 +345,12 @@ def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
     k = (1.0 - gamma) * (1.0 - rho)
     for _ in range(iterations):
         phi = np.exp(-0.5 * u * u) / np.sqrt(2 * np.pi)
-        u = k * phi / (rho + (1.0 - rho) * (1.0 - ndtr(u)))
+        u_new = k * phi / (rho + (1.0 - rho) * (1.0 - ndtr(u)))
+        # a contraction: stop once it no longer moves (usually well before ``iterations``)
+        done = u_new.size == 0 or float(np.max(np.abs(u_new - u))) < 1e-12
+        u = u_new
+        if done:
+            break
     return u
 
 
@@ -366,16 +371,26 @@ def _sample_gray(gray, points):
 
 def _observation(camera, gray, searches, edge_points, image_name) -> FlangeObservation:
     contours, shapes = [], []
-    for s, pts in zip(searches, edge_points):
-        ok = np.all(np.isfinite(pts), axis=1)
+    # levels averaged over a few pixels along the normal, then smoothed along the contour
+    # (they vary slowly; single-pixel reads would add their noise to the model); all probes of
+    # all contours are read in one interpolation call
+    oks = [np.all(np.isfinite(pts), axis=1) for pts in edge_points]
+    found_pts = [pts[ok] for pts, ok in zip(edge_points, oks)]
+    found_normals = [s.normals[ok] for s, ok in zip(searches, oks)]
+    probe_d = np.concatenate([-(LEVEL_PROBE_PX + np.arange(3)), LEVEL_PROBE_PX + np.arange(3)])
+    levels = []
+    if found_pts and sum(len(p) for p in found_pts):
+        P = np.vstack(found_pts)
+        N = np.vstack(found_normals)
+        probes = P[None, :, :] + probe_d[:, None, None] * N[None, :, :]  # (6, M, 2)
+        values = _sample_gray(gray, probes.reshape(-1, 2)).reshape(len(probe_d), len(P))
+        levels = np.split(values, np.cumsum([len(p) for p in found_pts])[:-1], axis=1)
+    for i, pts in enumerate(edge_points):
+        ok = oks[i]
         shape = np.full(len(pts), np.nan)
         if ok.any():
-            # levels averaged over a few pixels along the normal, then smoothed along the
-            # contour (they vary slowly; single-pixel reads would add their noise to the model)
-            bright = np.mean([_sample_gray(gray, pts[ok] - d * s.normals[ok])
-                              for d in LEVEL_PROBE_PX + np.arange(3)], axis=0)
-            dark = np.mean([_sample_gray(gray, pts[ok] + d * s.normals[ok])
-                            for d in LEVEL_PROBE_PX + np.arange(3)], axis=0)
+            bright = levels[i][:3].mean(axis=0)
+            dark = levels[i][3:].mean(axis=0)
             shape[ok] = _circular_smooth(gamma_edge_shift(bright, dark), LEVEL_SMOOTH_SAMPLES)
         shapes.append(shape)
     finite = np.concatenate([sh[np.isfinite(sh)] for sh in shapes]) if shapes else np.empty(0)
