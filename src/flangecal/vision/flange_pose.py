@@ -441,6 +441,20 @@ def _coarse_edges(gray, camera: CameraModel, flange: FlangeModel, det: Detection
     return out
 
 
+def _detector_edges(flange: FlangeModel, det: Detection) -> dict:
+    """The detector's sub-pixel contour points of the model's circles: {name: (N, 2) px}."""
+    radii = {name for name, _, _ in flange.circles()}
+    out = {}
+    for name, pts in det.contour_points.items():
+        if name not in radii or pts is None:
+            continue
+        pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if len(pts) >= 8:
+            out[name] = pts
+    return out
+
+
 def _conics_from_edges(camera: CameraModel, edges: dict, geometric: bool = True) -> dict:
     """Conics (normalised coordinates) of the sub-pixel edges of each contour.
 
@@ -486,7 +500,12 @@ def _paper_stage(gray, camera, flange, det, image_name, decide_anyway: bool = Fa
     tests cannot make reliably is forced (``ambiguity_mm = 0``) and flagged, so that the
     refined fit can try both.
     """
-    edges = _coarse_edges(gray, camera, flange, det)
+    if decide_anyway:
+        # the refined fit only needs a start: the detector's own sub-pixel contour points
+        # (found on the same gradient) serve, without searching the contours again
+        edges = _detector_edges(flange, det)
+    else:
+        edges = _coarse_edges(gray, camera, flange, det)
     conics = _conics_from_edges(camera, edges, geometric=not decide_anyway)
     if "outer" not in conics:
         raise DetectionError(f"image '{image_name}': no sub-pixel edges found on the flange rim.")
