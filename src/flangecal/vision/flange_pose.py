@@ -197,7 +197,8 @@ def _circle_samples(camera: CameraModel, flange2cam, center_xy, radius: float, z
     n = max(48, int(np.ceil(perimeter / spacing_px)))
     theta = np.linspace(0, 2 * np.pi, n, endpoint=False)
     h = 1e-4
-    p0, pp, pm = project(theta), project(theta + h), project(theta - h)
+    # one projection call for the samples and both finite-difference neighbours
+    p0, pp, pm = np.split(project(np.concatenate([theta, theta + h, theta - h])), 3)
     d1 = (pp - pm) / (2 * h)
     d2 = (pp - 2 * p0 + pm) / (h * h)
     speed = np.linalg.norm(d1, axis=1)
