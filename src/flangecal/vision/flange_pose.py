@@ -71,8 +71,8 @@ TIGHT_SIGMAS = 5.0
 #: tight pass, which gives the result and its covariance, uses all of them).
 FIRST_PASS_SPACING_PX = 2.0
 #: Cauchy warm-up fits and rejection rounds (at most) of the first pass.
-FIRST_PASS_WARMUP = 2
-FIRST_PASS_ROUNDS = 2
+FIRST_PASS_WARMUP = 1
+FIRST_PASS_ROUNDS = 1
 #: Smallest side-wall band (px) in which the rim and the wall's silhouette can still be told
 #: apart at the image blur.
 MIN_WALL_BAND_PX = 2.5
@@ -629,7 +629,7 @@ def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_
     obs = _observation(camera, gray, searches, _run_searches(edge_src, searches), image_name)
     # from an already refined pose the residual scale is right at once: no graduated warm-up.
     # The first pass only has to bring the pose into the tight pass's window (which rejects
-    # outliers again on all points): a short warm-up and two rejection rounds suffice.
+    # outliers again on all points): one warm-up fit and one rejection round suffice.
     return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px,
                               max_warmup=0 if warm_start else FIRST_PASS_WARMUP,
                               max_rounds=4 if warm_start else FIRST_PASS_ROUNDS)
