@@ -416,6 +416,7 @@ class PreparedEdges:
         self.plane_conics = np.array([_plane_conic(ce.center_xy, ce.radius)
                                       for ce in observation.contours]).reshape(k, 3, 3)
         self.n = int(self.u.size)
+        self._owner_plane_conics = None
 
     def _conics(self, flange2cam):
         Hinv = np.linalg.inv(plane_homography(flange2cam))
@@ -456,13 +457,19 @@ class PreparedEdges:
         # q = H⁻ᵀ Q p = C x̃ (so ∇f = 2 q[:2]); all at the foot point, conic scaled as above.
         xt = np.column_stack([foot_u, foot_v, np.ones(self.n)])
         p = xt @ Hinv.T
-        Qp = np.einsum("nij,nj->ni", self.plane_conics[self.owner], p)
+        if self._owner_plane_conics is None:
+            # per-point plane conics, gathered once (the same for every evaluation)
+            self._owner_plane_conics = self.plane_conics[self.owner]
+        Qp = np.einsum("nij,nj->ni", self._owner_plane_conics, p)
         q = Qp @ Hinv / scale[self.owner, None]
         _, _, _, _, a00, a01, a10, a11 = self.jac
         hx = 2 * (a00 * q[:, 0] + a10 * q[:, 1])
         hy = 2 * (a01 * q[:, 0] + a11 * q[:, 1])
         grad_px = np.sqrt(hx * hx + hy * hy)
-        dfdw = 2.0 * np.cross(q, xt)
+        # 2 (q × x̃) with x̃ = (u, v, 1), written out (np.cross's generic path is slow)
+        q0, q1, q2 = q[:, 0], q[:, 1], q[:, 2]
+        dfdw = 2.0 * np.column_stack([q1 - q2 * foot_v, q2 * foot_u - q0,
+                                      q0 * foot_v - q1 * foot_u])
         dfdv = -2.0 * p[:, 2:3] * q
         jac = np.hstack([dfdw, dfdv]) * (side / grad_px)[:, None]
         return res, jac
