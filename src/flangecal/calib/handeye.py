@@ -1078,24 +1078,9 @@ def solve_axxb(A, B, method: str = "park", robust: bool = False, refine: bool = 
     A, B, w, sig, side = _check_problem(A, B, method, AXXB_METHODS, "AX=XB", "motions",
                                         weights, sigma, noise_side)
     _check_axxb_motion(A, w)
-    label = method
-    refine_info = {}
-    if robust:
-        rng = np.random.default_rng(0) if rng is None else rng
-        (X,), inliers, refine_info = _robust_fit("axxb", A, B, w, method, rng,
-                                                 int(robust_hypotheses), refine, sig, side)
-        label += " robust"
-    else:
-        used = w > 0
-        X = _closed_form_axxb(A[used], B[used], w[used], method)
-        inliers = used
-        if refine:
-            (X,), refine_info = _refine("axxb", A, B, (X,), w, sig, side)
-    if refine:
-        label += "+refine"
-    if not return_info:
-        return X
-    return X, _summary("axxb", A, B, (X,), w, inliers, label, refine_info)
+    (X,), info = _solve("axxb", A, B, w, method, robust, refine, sig, side, rng,
+                        robust_hypotheses, return_info)
+    return (X, info) if return_info else X
 
 
 def solve_axyb(A, B, method: str = "shah", robust: bool = False, refine: bool = True,
@@ -1154,24 +1139,37 @@ def solve_axyb(A, B, method: str = "shah", robust: bool = False, refine: bool = 
     A, B, w, sig, side = _check_problem(A, B, method, AXYB_METHODS, "AX=YB", "poses",
                                         weights, sigma, noise_side)
     _check_axyb_motion(A, w)
+    (X, Y), info = _solve("axyb", A, B, w, method, robust, refine, sig, side, rng,
+                          robust_hypotheses, return_info)
+    return (X, Y, info) if return_info else (X, Y)
+
+
+def _solve(kind: str, A, B, w, method: str, robust: bool, refine: bool, sig, side, rng,
+           robust_hypotheses: int, with_info: bool):
+    """The unknowns of ``kind`` ("axxb": (X,), "axyb": (X, Y)) and, if ``with_info``, the info
+    summary (else None): a robust consensus fit, or the closed form on the weighted motions,
+    each optionally refined."""
     label = method
     refine_info = {}
     if robust:
         rng = np.random.default_rng(0) if rng is None else rng
-        (X, Y), inliers, refine_info = _robust_fit("axyb", A, B, w, method, rng,
-                                                   int(robust_hypotheses), refine, sig, side)
+        unknowns, inliers, refine_info = _robust_fit(kind, A, B, w, method, rng,
+                                                     int(robust_hypotheses), refine, sig, side)
         label += " robust"
     else:
         used = w > 0
-        X, Y = _closed_form_axyb(A[used], B[used], w[used], method)
+        closed_form = _closed_form_axxb if kind == "axxb" else _closed_form_axyb
+        unknowns = closed_form(A[used], B[used], w[used], method)
+        unknowns = (unknowns,) if kind == "axxb" else tuple(unknowns)
         inliers = used
         if refine:
-            (X, Y), refine_info = _refine("axyb", A, B, (X, Y), w, sig, side)
+            unknowns, refine_info = _refine(kind, A, B, unknowns, w, sig, side)
     if refine:
         label += "+refine"
-    if not return_info:
-        return X, Y
-    return X, Y, _summary("axyb", A, B, (X, Y), w, inliers, label, refine_info)
+    unknowns = tuple(unknowns)
+    if not with_info:
+        return unknowns, None
+    return unknowns, _summary(kind, A, B, unknowns, w, inliers, label, refine_info)
 
 
 # --------------------------------------------------------------------------------------------
