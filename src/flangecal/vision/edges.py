@@ -76,6 +76,13 @@ def _gaussian_kernels(sigma: float) -> tuple[np.ndarray, np.ndarray]:
     return g, d
 
 
+def _smoothing_and_derivative_kernels(sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Separable (smoothing, derivative) kernels: Gaussian ones, or a central difference at 0."""
+    if sigma <= 0:
+        return np.array([1.0]), np.array([0.5, 0.0, -0.5])
+    return _gaussian_kernels(sigma)
+
+
 def gaussian_gradient(gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
     """Image gradient ``(dI/dx, dI/dy)`` by Gaussian-derivative filtering, float64.
 
@@ -92,11 +99,7 @@ def gaussian_gradient(gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.nd
         Intensity change per pixel along +x (right) and +y (down).
     """
     img = np.ascontiguousarray(gray, dtype=np.float64)
-    if sigma <= 0:
-        g = np.array([1.0])
-        d = np.array([0.5, 0.0, -0.5])
-    else:
-        g, d = _gaussian_kernels(sigma)
+    g, d = _smoothing_and_derivative_kernels(sigma)
     # cv2 filters are correlations: dst(x) = Σ k[i] src(x + i − r), so d (odd, −k·g) gives +dI/dx.
     gx = cv2.sepFilter2D(img, cv2.CV_64F, d, g, borderType=cv2.BORDER_REPLICATE)
     gy = cv2.sepFilter2D(img, cv2.CV_64F, g, d, borderType=cv2.BORDER_REPLICATE)
@@ -124,11 +127,7 @@ def _gradient_filters(gray: np.ndarray, sigma: float):
     rounding, ~1e-6 of the gradient, is far below the 8-bit quantisation of the image itself.
     """
     img = np.ascontiguousarray(gray, dtype=np.float32)
-    if sigma <= 0:
-        g = np.array([1.0])
-        d = np.array([0.5, 0.0, -0.5])
-    else:
-        g, d = _gaussian_kernels(sigma)
+    g, d = _smoothing_and_derivative_kernels(sigma)
     k = np.arange(-_SPLINE_FIR_RADIUS, _SPLINE_FIR_RADIUS + 1)
     pre = np.sqrt(3.0) * _SPLINE_POLE ** np.abs(k)
     gd, gg = np.convolve(d, pre), np.convolve(g, pre)
