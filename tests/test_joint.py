@@ -87,6 +87,32 @@ def test_problem_jacobian_and_normal_equations():
                                edge_residuals(F0, obs[0], delta[0]) / SIGMA_PX, atol=1e-12)
 
 
+def test_jacobian_uses_the_per_point_offset_weights():
+    """Each point's share of the edge offset (``offset_weight``, from its edge contrast) enters
+    the residual as ``−δ·w``: the Jacobian and the normal equations must carry the same ``w``."""
+    import dataclasses
+
+    cell, obs, F, T, V, rng = _data("free", 2, n_cal=3)
+    obs = [dataclasses.replace(o, contours=tuple(
+        dataclasses.replace(c, offset_weight=rng.uniform(0.4, 1.9, c.n_points))
+        for c in o.contours)) for o in obs[:3]]
+    prob = _Problem(obs, T[:3], V[:3], cell.cam2vflange, cell.tbase2vbase, "free", None,
+                    np.full(3, SIGMA_PX), ReadingNoise(), ReadingNoise())
+    theta = rng.normal(scale=1e-5, size=prob.n_params)
+    theta[prob.idelta] = [0.2, 0.35, 0.5]
+    J = prob.jacobian(theta).toarray()
+    h = 1e-7
+    for k in prob.idelta:
+        e = np.zeros(prob.n_params)
+        e[k] = h
+        num = (prob.residuals(theta + e) - prob.residuals(theta - e)) / (2 * h)
+        assert np.abs(num - J[:, k]).max() < 1e-6 * np.abs(num).max(), k
+    r = prob.residuals(theta)
+    N, g = prob.normal_equations(theta, r)
+    np.testing.assert_allclose(N.toarray(), J.T @ J, rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-8)
+
+
 def test_paper_layout_with_tracker_prior():
     """Vision robot still, five coplanar shots, base link from a tracker (Gaussian prior)."""
     cell, obs, F, T, V, rng = _data("paper", 2)

@@ -318,7 +318,9 @@ class _Problem:
             m = D.shape[0]
             r0 = int(self.edge_start[i])
             blocks = [(idx, D @ M) for idx, M in chain]
-            blocks.append((self.idelta[i:i + 1], np.full((m, 1), -1.0 / self.sigma[i])))
+            # the offset moves each point by its own weight (edge contrast, gamma): ∂r/∂δ = −w/σ
+            w_off = self.prepared[i].offset_weight
+            blocks.append((self.idelta[i:i + 1], (-w_off / self.sigma[i])[:, None]))
             for idx, B in blocks:
                 rows.append(np.repeat(np.arange(r0, r0 + m), len(idx)))
                 cols.append(np.tile(idx, m))
@@ -357,7 +359,9 @@ class _Problem:
             ri = r[self.edge_start[i]:self.edge_start[i + 1]]
             s = 1.0 / self.sigma[i]
             DtD = D.T @ D
-            Dt1 = -s * D.sum(axis=0)          # Dᵀ j_δ with j_δ = −1/σ
+            # Dᵀ j_δ with j_δ = −w/σ: each point's share of the edge offset (its weight)
+            w_off = self.prepared[i].offset_weight
+            Dt1 = -s * (D.T @ w_off)
             Dtr = D.T @ ri
             idx = np.concatenate([c[0] for c in chain])
             M = np.hstack([c[1] for c in chain])  # (6, k)
@@ -366,9 +370,9 @@ class _Problem:
             jd = self.idelta[i:i + 1]
             add(idx, jd, cross[:, None])
             add(jd, idx, cross[None, :])
-            add(jd, jd, [[D.shape[0] * s * s]])
+            add(jd, jd, [[float(w_off @ w_off) * s * s]])
             np.add.at(g, idx, M.T @ Dtr)
-            g[jd] += -s * ri.sum()
+            g[jd] += -s * float(w_off @ ri)
         p0 = self.n_edge_total
         if self.W is not None:
             add(self.iy, self.iy, self.W.T @ self.W)
