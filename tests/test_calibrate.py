@@ -38,16 +38,23 @@ class FakePose:
     missing_holes: tuple = field(default_factory=tuple)
 
 
-def _in_memory(preset, seed, tmp_path, base_link):
+def _in_memory(preset, seed, tmp_path, base_link, spun=()):
+    """``spun``: indices of shots whose image shows the flange turned by 3° about its normal
+    (edges and single-image pose agree with each other, not with the robots: an image whose
+    fit locked onto a wrong spin)."""
     rng = np.random.default_rng(seed)
     cell = simulate_cell(rng, preset, render=False)
     poses, shots = {}, []
-    for s in cell.shots:
-        obs = synthetic_observation(cell.camera, cell.flange, s.tflange2cam, rng, 0.1, 0.25,
+    for k, s in enumerate(cell.shots):
+        seen = s.tflange2cam
+        if k in spun:
+            seen = s.tflange2cam @ transform_from(matrix_from_rotvec([0, 0, math.radians(3.0)]),
+                                                  [0.0, 0.0, 0.0])
+        obs = synthetic_observation(cell.camera, cell.flange, seen, rng, 0.1, 0.25,
                                     points_per_px=0.8, image=s.name)
         # the single-image fit of the same edges (the project's refinement), from a start
         # ~0.1°/0.5 mm off: the closed form and the paper's chain see exactly these poses
-        start = exp_pose(rng.multivariate_normal(np.zeros(6), START_COV)) @ s.tflange2cam
+        start = exp_pose(rng.multivariate_normal(np.zeros(6), START_COV)) @ seen
         fit = refine_flange_pose(obs, start)
         poses[s.name] = FakePose(fit.flange2cam, fit.cov6, fit.observation, fit.edge_offset_px,
                                  fit.rms_px)
@@ -210,3 +217,45 @@ def test_inconsistent_shot_is_flagged(tmp_path):
     flagged = [w for w in res.warnings if bad.image in w]
     assert flagged and "line 4" in flagged[0]
     assert not [w for w in res.warnings if shots[0].image in w]
+
+
+def test_tracker_free_wrong_image_pose_is_left_out(tmp_path):
+    """One of 12 shots with a single-image pose 3° off in spin: the leave-one-out test finds it,
+    the fit runs without it and is as accurate as on clean data, and the warning names it."""
+    spun = 5
+    cell, session, est = _in_memory("free", 1, tmp_path, BaseLinkSpec("estimate"), spun=(spun,))
+    bad = session.shots[spun]
+    res = calibrate(session, "ml", pose_estimator=est)
+    assert res.excluded_shots == (bad.image,)
+    assert [s.image for s in res.shots if s.excluded] == [bad.image]
+    msg = [w for w in res.warnings if bad.image in w and "left out" in w]
+    spin = float(msg[0].split("spin about the normal ")[1].split("°")[0])
+    assert abs(spin - 3.0) < 0.05
+    rx, tx = transform_errors(res.cam2vflange, cell.cam2vflange)
+    ry, ty = transform_errors(res.tbase2vbase, cell.tbase2vbase)
+    assert rx < 0.05 and tx < 0.4 and ry < 0.05 and ty < 0.6  # the clean-data bounds above
+    for est_, true_, cov_ in ((res.cam2vflange, cell.cam2vflange, res.cov_cam2vflange),
+                              (res.tbase2vbase, cell.tbase2vbase, res.cov_tbase2vbase)):
+        e = log_pose(true_, est_)
+        assert e @ np.linalg.solve(cov_, e) < 22.5  # 99.9 % of χ²(6)
+    doc = result_document(res)
+    assert doc["screening"]["excluded"] == [bad.image]
+    assert doc["shots"][spun]["excluded"] is True
+    # the shot's own sigma against the others: far beyond the threshold; the others below it
+    z = np.array(doc["screening"]["leave_one_out_sigma"])
+    cal = [k for k, s in enumerate(session.shots) if s.role == "calibrate"]
+    assert z[cal.index(spun)] > 10 * doc["screening"]["outlier_threshold_sigma"]
+    assert np.sum(z > doc["screening"]["outlier_threshold_sigma"]) == 1
+
+
+def test_too_many_inconsistent_shots_are_refused(tmp_path):
+    """Four of 12 shots wrong (more than a quarter): no result unless --allow-inconsistent."""
+    from flangecal.errors import InconsistentDataError
+
+    cell, session, est = _in_memory("free", 1, tmp_path, BaseLinkSpec("estimate"),
+                                    spun=(1, 4, 7, 10))
+    with pytest.raises(InconsistentDataError, match="cannot be reconciled"):
+        calibrate(session, "ml", pose_estimator=est)
+    res = calibrate(session, "ml", pose_estimator=est, allow_inconsistent=True)
+    assert len(res.excluded_shots) == 3
+    assert any("cannot be reconciled" in w and "--allow-inconsistent" in w for w in res.warnings)

@@ -33,7 +33,8 @@ import numpy as np
 from ..errors import DegenerateError, DetectionError, InconsistentDataError, InputError
 from ..geometry.transforms import adjoint, invert_transform, log_pose, pose_std, rotvec_from_matrix
 from .closure import PaperFusion, paper_fusion
-from .joint import JointResult, joint_estimate
+from .joint import (MIN_SHOTS_AFTER_EXCLUSION, SHOT_OUTLIER_M2, JointResult, ShotScreening,
+                    joint_estimate, screen_shots)
 from .session import Session, Shot, read_session
 from .validation import model_tflange2cam, reprojection_rms_px, validate_shot
 
@@ -58,6 +59,7 @@ class ShotResult:
     missing_holes: tuple = ()
     weight: float | None = None
     cam2vflange_eq1: np.ndarray | None = None
+    excluded: bool = False
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,11 @@ class CalibrationResult:
         (Shah, no refinement) from the single-image poses, for comparison.
     base_link : object or None
         The tracker registration (:class:`flangecal.metrology.base_link.BaseLinkResult`).
+    screening : ShotScreening or None
+        ``ml``: the leave-one-out test of the calibrate shots (:func:`screen_shots`); None when
+        it did not run (fewer than ``MIN_SHOTS_AFTER_EXCLUSION + 1`` calibrate shots).
+    excluded_shots : tuple of str
+        Calibrate images left out of the joint fit as inconsistent with the others.
     warnings : tuple of str
     seconds : float
     """
@@ -101,6 +108,8 @@ class CalibrationResult:
     fusion: PaperFusion | None = None
     closed_form: dict | None = None
     base_link: Any = None
+    screening: ShotScreening | None = None
+    excluded_shots: tuple = ()
     warnings: tuple = ()
     seconds: float = 0.0
     session_path: str = ""
@@ -328,6 +337,10 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         X_start, Y_start = fusion.cam2vflange, Y0
 
     joint = None
+    screening = None
+    used = cal
+    excluded_shots: tuple = ()
+    excluded_idx: set = set()
     cov_X_base = np.zeros((6, 6))
     if method == "paper":
         X, Y = X_start, Y_start
@@ -371,12 +384,31 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         cov6 = None
         if all(getattr(poses[i], "cov6", None) is not None for i in cal):
             cov6 = np.stack([np.asarray(poses[i].cov6, dtype=np.float64) for i in cal])
+        keep = np.ones(len(cal), dtype=bool)
+        if cov6 is not None and np.all(np.isfinite(cov6)) \
+                and len(cal) > MIN_SHOTS_AFTER_EXCLUSION:
+            screening = screen_shots(F, cov6, T, V, X_start, Y_start, base_link=base_mode,
+                                     tbase2vbase_cov=Y_cov,
+                                     target_noise=session.robots["target"].noise,
+                                     vision_noise=session.robots["vision"].noise)
+            warnings += _screening_messages(screening, [session.shots[i] for i in cal],
+                                            allow_inconsistent)
+            keep = screening.keep
+            if not keep.all():
+                X_start = screening.cam2vflange
+                if mode == "estimate":
+                    Y_start = screening.tbase2vbase
+                    check_tracker_free_motion(V[keep])
+        used = [i for i, k in zip(cal, keep) if k]
+        excluded_idx = {i for i, k in zip(cal, keep) if not k}
+        excluded_shots = tuple(session.shots[i].image for i in sorted(excluded_idx))
         joint = joint_estimate(
-            obs, T, V, X_start, Y_start, base_link=base_mode, tbase2vbase_cov=Y_cov,
-            edge_offsets0=[float(poses[i].edge_offset_px) for i in cal],
+            [o for o, k in zip(obs, keep) if k], T[keep], V[keep], X_start, Y_start,
+            base_link=base_mode, tbase2vbase_cov=Y_cov,
+            edge_offsets0=[float(poses[i].edge_offset_px) for i in used],
             target_noise=session.robots["target"].noise,
             vision_noise=session.robots["vision"].noise,
-            measured_tflange2cam=F, measured_cov6=cov6)
+            measured_tflange2cam=F[keep], measured_cov6=None if cov6 is None else cov6[keep])
         X, Y = joint.cam2vflange, joint.tbase2vbase
         cov_X, cov_Y = joint.cov_cam2vflange, joint.cov_tbase2vbase
         cov_X_base = joint.cov_cam2vflange_from_base_link
@@ -398,11 +430,12 @@ def calibrate(session: Session | str | Path, method: str = "ml",
     validations = []
     shots_out = []
     cal_index = {i: j for j, i in enumerate(cal)}
+    joint_index = {i: j for j, i in enumerate(used)}
     for i, (s, p) in enumerate(zip(session.shots, poses)):
         model_pose = model_tflange2cam(X, Y, s.tflange2tbase, s.vflange2vbase)
         delta = float(p.edge_offset_px) if np.isfinite(p.edge_offset_px) else 0.0
-        if joint is not None and i in cal_index:
-            delta = float(joint.edge_offsets_px[cal_index[i]])
+        if joint is not None and i in joint_index:
+            delta = float(joint.edge_offsets_px[joint_index[i]])
         rms = reprojection_rms_px(p.observation, model_pose, delta) \
             if p.observation is not None else float("nan")
         weight = None
@@ -412,20 +445,22 @@ def calibrate(session: Session | str | Path, method: str = "ml",
             eq1 = fusion.per_shot[cal_index[i]]
         shots_out.append(ShotResult(s.image, s.role, np.asarray(p.flange2cam), rms,
                                     float(getattr(p, "rms_px", float("nan"))), delta,
-                                    tuple(getattr(p, "missing_holes", ())), weight, eq1))
+                                    tuple(getattr(p, "missing_holes", ())), weight, eq1,
+                                    excluded=i in excluded_idx))
         if s.role == "validate":
             validations.append(validate_shot(s.image, p.flange2cam, s.tflange2tbase,
                                              s.vflange2vbase, X, Y))
     if joint is not None:
-        warnings += _consistency_warnings(joint, [session.shots[i] for i in cal],
-                                          [poses[i] for i in cal])
-        _refuse_gross_inconsistency(joint, [session.shots[i] for i in cal], session,
+        warnings += _consistency_warnings(joint, [session.shots[i] for i in used],
+                                          [poses[i] for i in used])
+        _refuse_gross_inconsistency(joint, [session.shots[i] for i in used], session,
                                     allow_inconsistent, warnings)
     return CalibrationResult(
         method=method, cam2vflange=X, tbase2vbase=Y, cov_cam2vflange=np.asarray(cov_X),
         cov_tbase2vbase=np.asarray(cov_Y), base_link_mode=mode, shots=tuple(shots_out),
         validation=tuple(validations), cov_cam2vflange_from_base_link=cov_X_base, joint=joint,
-        fusion=fusion, closed_form=closed, base_link=link_result, warnings=tuple(warnings),
+        fusion=fusion, closed_form=closed, base_link=link_result, screening=screening,
+        excluded_shots=excluded_shots, warnings=tuple(warnings),
         seconds=time.perf_counter() - t0, session_path=str(session.path), uncertainty=uncertainty)
 
 
@@ -461,6 +496,42 @@ def _refuse_gross_inconsistency(joint: JointResult, shots: Sequence[Shot], sessi
     if not allow:
         raise InconsistentDataError(msg + ", or pass --allow-inconsistent to get a result anyway.")
     warnings.append(msg + "; the result was written because --allow-inconsistent was given.")
+
+
+def _describe_discrepancy(e) -> str:
+    """``spin … °, tilt … °, position … mm`` of a flange-frame discrepancy ``[rotvec, mm]``."""
+    return (f"spin about the normal {math.degrees(abs(float(e[2]))):.3f}°, tilt "
+            f"{math.degrees(float(np.hypot(e[0], e[1]))):.3f}°, position "
+            f"{float(np.linalg.norm(e[3:])):.3f} mm")
+
+
+def _screening_messages(screening: ShotScreening, shots: Sequence[Shot],
+                        allow: bool) -> list[str]:
+    """Warnings for the shots the leave-one-out test excluded; InconsistentDataError when more
+    shots disagree than can be left out (unless ``allow``)."""
+    out = []
+    n_kept = int(np.count_nonzero(screening.keep))
+    for j in screening.excluded:
+        s = shots[j]
+        z = math.sqrt(max(float(screening.discrepancy_m2[j]), 0.0))
+        out.append(f"image '{s.image}' (shots line {s.line}) was left out of the calibration: its "
+                   f"flange pose disagrees with the chain fitted to the other {n_kept} shots by "
+                   f"{z:.1f}σ ({_describe_discrepancy(screening.discrepancy[j])}); check its "
+                   f"image and its robot readings.")
+    if screening.unresolved:
+        bad = [j for j in np.argsort(-screening.discrepancy_m2)
+               if screening.keep[j] and screening.discrepancy_m2[j] > SHOT_OUTLIER_M2]
+        names = ", ".join(f"'{shots[j].image}' (line {shots[j].line}, "
+                          f"{math.sqrt(float(screening.discrepancy_m2[j])):.0f}σ)" for j in bad)
+        msg = (f"the calibrate shots cannot be reconciled: after leaving out "
+               f"{len(screening.excluded)} of {len(shots)} shots, {names} still disagree with "
+               f"the others beyond noise; check the robot readings (pose_format), the base link "
+               f"and the images")
+        if not allow:
+            raise InconsistentDataError(msg + ", or pass --allow-inconsistent to get a result "
+                                              "anyway.")
+        out.append(msg + "; the result was written because --allow-inconsistent was given.")
+    return out
 
 
 def _consistency_warnings(joint: JointResult, shots: Sequence[Shot], poses) -> list[str]:
@@ -543,6 +614,8 @@ def result_document(result: CalibrationResult) -> dict:
              "rms_px": _finite_or_none(s.rms_px), "rms_px_single": _finite_or_none(s.rms_px_single),
              "edge_offset_px": _finite_or_none(s.edge_offset_px),
              "missing_holes": list(s.missing_holes)}
+        if s.excluded:
+            d["excluded"] = True
         if s.weight is not None:
             d["weight"] = s.weight
         if s.cam2vflange_eq1 is not None:
@@ -563,6 +636,13 @@ def result_document(result: CalibrationResult) -> dict:
                         "shot_discrepancy": [_finite_or_none(m) for m in j.shot_discrepancy],
                         "seconds": round(j.seconds, 3), "variance_factor": j.variance_factor,
                         "cov_scale": j.cov_scale, "message": j.message}
+    if result.screening is not None:
+        sc = result.screening
+        doc["screening"] = {
+            "excluded": list(result.excluded_shots),
+            "outlier_threshold_sigma": math.sqrt(SHOT_OUTLIER_M2),
+            "leave_one_out_sigma": [math.sqrt(max(float(m), 0.0))
+                                    for m in sc.discrepancy_m2]}
     if result.fusion is not None:
         doc["fused_normal_cam"] = np.asarray(result.fusion.fused_normal_cam).tolist()
     return doc

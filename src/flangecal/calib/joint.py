@@ -393,8 +393,8 @@ class _Problem:
 
 
 def pose_space_estimate(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflange0,
-                        tbase2vbase0, base_link: str = "prior", tbase2vbase_cov=None
-                        ) -> tuple[np.ndarray, np.ndarray]:
+                        tbase2vbase0, base_link: str = "prior", tbase2vbase_cov=None,
+                        return_whitened: bool = False):
     """Weighted least squares of the chain in pose space (the start of the edge-point fit).
 
     Each shot's measured flange pose is treated as a Gaussian measurement of the model pose,
@@ -416,9 +416,15 @@ def pose_space_estimate(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vfl
     base_link : {"prior", "free", "fixed"}
     tbase2vbase_cov : ndarray, shape (6, 6), optional
 
+    return_whitened : bool
+        Also return the whitened residuals and Jacobian at the solution (for leave-one-out
+        statistics, :func:`screen_shots`).
+
     Returns
     -------
     cam2vflange, tbase2vbase : ndarray, shape (4, 4)
+    residuals, jacobian : ndarray, shapes (6N [+6],) and (6N [+6], P)
+        Only with ``return_whitened``: rows ``6i:6i+6`` belong to shot ``i`` (then the prior).
     """
     F = np.asarray(tflange2cam, dtype=np.float64).reshape(-1, 4, 4)
     T = np.asarray(tflange2tbase, dtype=np.float64).reshape(-1, 4, 4)
@@ -470,6 +476,8 @@ def pose_space_estimate(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vfl
     theta0 = np.zeros(12 if free_y else 6)
     sol = least_squares(fun, theta0, jac=jac, method="trf", x_scale="jac", ftol=1e-14,
                         xtol=1e-14, gtol=1e-14, max_nfev=100)
+    if return_whitened:
+        return (*state(sol.x), fun(sol.x), jac(sol.x))
     return state(sol.x)
 
 
@@ -623,6 +631,166 @@ def _image_pose_noise(tflange2cam, cov6, T, V, X, Y, target_noise, vision_noise,
     m = np.array([ei @ np.linalg.solve(Si, ei) for ei, Si in zip(e, S_flange)])
     S_cam = np.array([A @ Sf @ A.T for A, Sf in zip(Ads, S_flange)])
     return sigma6, S_cam, m, capped
+
+
+#: A shot is excluded when its single-image pose disagrees with the chain fitted to the *other*
+#: shots beyond this squared Mahalanobis distance (χ²(6) at 1 − 10⁻⁴, 5.3σ): the leave-one-out
+#: ("deleted") residual, so that the wrong shot cannot pull the chain towards itself.
+SHOT_OUTLIER_M2 = float(chi2_dist.ppf(1.0 - 1e-4, 6))
+#: Shots are only excluded automatically when at least this many remain: the other shots must
+#: outvote the wrong one and still estimate the per-image pose error by their median.
+MIN_SHOTS_AFTER_EXCLUSION = 8
+#: ... and at most this share of the calibrate shots (beyond it the data are not reconciled).
+MAX_EXCLUDED_SHARE = 0.25
+
+
+@dataclass(frozen=True)
+class ShotScreening:
+    """Outcome of :func:`screen_shots`.
+
+    Attributes
+    ----------
+    keep : ndarray of bool, shape (N,)
+        Shots used by the joint fit.
+    excluded : tuple of int
+        Excluded shots, in the order they were found.
+    discrepancy_m2 : ndarray, shape (N,)
+        Per shot, the squared Mahalanobis distance of its single-image pose from the chain
+        fitted without it (kept shots: leave-one-out on the final set; excluded shots: against
+        the final set), with the readings' noise, its own covariance and the per-image pose
+        error of the kept shots.
+    discrepancy : ndarray, shape (N, 6)
+        Per shot, that discrepancy as a right perturbation of its single-image pose in the flange
+        frame ``[rotvec (rad), translation (mm)]``: ``[2]`` is the spin about the normal,
+        ``[:2]`` the tilt, ``[3:]`` the position.
+    unresolved : bool
+        True when shots beyond :data:`SHOT_OUTLIER_M2` remain but excluding them would leave
+        fewer than :data:`MIN_SHOTS_AFTER_EXCLUSION` shots or more than
+        :data:`MAX_EXCLUDED_SHARE` excluded: the data cannot be reconciled automatically.
+    cam2vflange, tbase2vbase : ndarray, shape (4, 4)
+        Pose-space estimate from the kept shots.
+    """
+
+    keep: np.ndarray
+    excluded: tuple
+    discrepancy_m2: np.ndarray
+    discrepancy: np.ndarray
+    unresolved: bool
+    cam2vflange: np.ndarray
+    tbase2vbase: np.ndarray
+
+
+def _flange_discrepancy(F, T, V, X, Y) -> tuple[np.ndarray, np.ndarray]:
+    """Right perturbation ``e`` of the single-image pose from the chain (flange frame) and the
+    adjoint that maps it to the camera-frame left perturbation."""
+    chain = invert_transform(X) @ invert_transform(V) @ Y @ T
+    return log_pose(invert_transform(chain) @ F, np.eye(4)), adjoint(chain)
+
+
+def screen_shots(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflange0, tbase2vbase0, *,
+                 base_link: str = "free", tbase2vbase_cov=None,
+                 target_noise: ReadingNoise | None = ReadingNoise(),
+                 vision_noise: ReadingNoise | None = ReadingNoise(),
+                 min_keep: int = MIN_SHOTS_AFTER_EXCLUSION,
+                 max_excluded_share: float = MAX_EXCLUDED_SHARE) -> ShotScreening:
+    """Find calibrate shots whose single-image pose contradicts the others (leave-one-out).
+
+    One wrong single-image pose (a spin that locked onto the wrong hole pattern, a badly lit
+    image) pulls every least-squares fit towards itself, and then its own residual looks
+    moderate while every other shot's looks inflated. The test therefore uses each shot's
+    *deleted* residual: the pose-space fit (:func:`pose_space_estimate`, covariances = the image's
+    own + the readings' noise + the per-image pose error of :func:`_image_pose_noise`, estimated
+    by the median over the shots) is linearised at its optimum, and with the whitened Jacobian
+    ``J`` the leave-one-out residual of shot ``i`` has the squared Mahalanobis distance
+    ``r_iᵀ (I − H_ii)⁻¹ r_i`` (``H = J (JᵀJ)⁻¹ Jᵀ``, its 6×6 block; exact for a linear model).
+    The worst shot beyond :data:`SHOT_OUTLIER_M2` is excluded, everything is refitted, and the
+    test repeats — at most ``max_excluded_share`` of the shots and never below ``min_keep``
+    kept shots.
+
+    Parameters
+    ----------
+    tflange2cam : array_like, shape (N, 4, 4)
+        Single-image flange poses.
+    cov6 : array_like, shape (N, 6, 6)
+        Their covariances (camera frame, left perturbation).
+    tflange2tbase, vflange2vbase : array_like, shape (N, 4, 4)
+        The readings.
+    cam2vflange0, tbase2vbase0 : ndarray, shape (4, 4)
+        Start values (``tbase2vbase0`` is the prior mean for ``base_link="prior"``).
+    base_link : {"free", "prior", "fixed"}
+    tbase2vbase_cov : ndarray, shape (6, 6), optional
+        Needed for ``prior``.
+    target_noise, vision_noise : ReadingNoise or None
+    min_keep : int
+    max_excluded_share : float
+
+    Returns
+    -------
+    ShotScreening
+    """
+    F = np.asarray(tflange2cam, dtype=np.float64).reshape(-1, 4, 4)
+    C6 = np.asarray(cov6, dtype=np.float64).reshape(-1, 6, 6)
+    T = np.asarray(tflange2tbase, dtype=np.float64).reshape(-1, 4, 4)
+    V = np.asarray(vflange2vbase, dtype=np.float64).reshape(-1, 4, 4)
+    n = F.shape[0]
+    n_glob = 12 if base_link == "free" else 6
+    Y_cov = None
+    if base_link == "prior":
+        Y_cov = np.asarray(tbase2vbase_cov, dtype=np.float64).reshape(6, 6)
+        Y_cov = 0.5 * (Y_cov + Y_cov.T) + np.diag([1e-12] * 3 + [1e-6] * 3)
+    keep = np.ones(n, dtype=bool)
+    excluded: list[int] = []
+    X, Y = np.asarray(cam2vflange0, dtype=np.float64), np.asarray(tbase2vbase0, dtype=np.float64)
+    Y_ref = Y
+    max_excluded = int(math.floor(max_excluded_share * n))
+    unresolved = False
+    while True:
+        idx = np.nonzero(keep)[0]
+        X, Y = pose_space_estimate(F[idx], C6[idx], T[idx], V[idx], X, Y if base_link == "free"
+                                   else Y_ref, base_link, Y_cov)
+        sig6, S, _, _ = _image_pose_noise(F[idx], C6[idx], T[idx], V[idx], X, Y, target_noise,
+                                          vision_noise, n_glob)
+        X, Y, r, J = pose_space_estimate(F[idx], S, T[idx], V[idx], X,
+                                         Y if base_link == "free" else Y_ref, base_link, Y_cov,
+                                         return_whitened=True)
+        # leave-one-out (deleted) residuals from the hat matrix of the whitened linearisation
+        JtJ_inv = np.linalg.pinv(J.T @ J)
+        m_loo = np.empty(len(idx))
+        for k in range(len(idx)):
+            Jk = J[6 * k:6 * k + 6]
+            H_kk = Jk @ JtJ_inv @ Jk.T
+            rk = r[6 * k:6 * k + 6]
+            m_loo[k] = float(rk @ np.linalg.solve(np.eye(6) - H_kk, rk))
+        worst = int(np.argmax(m_loo))
+        if m_loo[worst] <= SHOT_OUTLIER_M2:
+            break
+        if len(idx) - 1 < min_keep or len(excluded) + 1 > max_excluded:
+            unresolved = True
+            break
+        keep[idx[worst]] = False
+        excluded.append(int(idx[worst]))
+    # every shot against the final kept set: kept ones by their deleted residual, excluded ones
+    # directly (the chain does not contain them)
+    Sig = np.zeros((6, 6)) if sig6 is None else np.diag(sig6 ** 2)
+    st = np.diag(target_noise.sigma6() ** 2) if target_noise is not None else np.zeros((6, 6))
+    sv = np.diag(vision_noise.sigma6() ** 2) if vision_noise is not None else np.zeros((6, 6))
+    m2 = np.empty(n)
+    disc = np.empty((n, 6))
+    pos = {int(i): k for k, i in enumerate(idx)}
+    for i in range(n):
+        e, Ad = _flange_discrepancy(F[i], T[i], V[i], X, Y)
+        disc[i] = e
+        if i in pos:
+            m2[i] = m_loo[pos[i]]
+            continue
+        Xi = invert_transform(X)
+        vb2c = Xi @ invert_transform(V[i])
+        At, Av = adjoint(vb2c @ Y), adjoint(vb2c)
+        A_inv = np.linalg.inv(Ad)
+        base = A_inv @ (C6[i] + At @ st @ At.T + Av @ sv @ Av.T) @ A_inv.T + Sig
+        m2[i] = float(e @ np.linalg.solve(base, e))
+    return ShotScreening(keep=keep, excluded=tuple(excluded), discrepancy_m2=m2,
+                         discrepancy=disc, unresolved=unresolved, cam2vflange=X, tbase2vbase=Y)
 
 
 def _check_inputs(observations, tflange2tbase, vflange2vbase, sigma_px):
