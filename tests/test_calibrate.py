@@ -259,3 +259,72 @@ def test_too_many_inconsistent_shots_are_refused(tmp_path):
     res = calibrate(session, "ml", pose_estimator=est, allow_inconsistent=True)
     assert len(res.excluded_shots) == 3
     assert any("cannot be reconciled" in w and "--allow-inconsistent" in w for w in res.warnings)
+
+
+def _with_readings(session, cell, declared, exact=False):
+    """The session with the robots' declared noise replaced (and exact readings if asked)."""
+    shots = tuple(Shot(s.image, s.path, s.role,
+                       c.tflange2tbase if exact else s.tflange2tbase,
+                       c.vflange2vbase if exact else s.vflange2vbase, s.line)
+                  for s, c in zip(session.shots, cell.shots))
+    robots = {k: RobotSpec(None, declared) for k in ("target", "vision")}
+    return Session(session.path, session.camera, session.flange, "abb", robots, shots,
+                   session.base_link)
+
+
+@pytest.mark.parametrize("factor", [0.25, 4.0])
+def test_misdeclared_reading_noise_is_estimated(tmp_path, factor):
+    """Readings with 0.002° / 0.015 mm noise declared 4× too small or too large: the fit uses
+    what the shots show (the combined factor within 2× of the truth) and is as accurate as with
+    the right declaration."""
+    cell, session, est = _in_memory("free", 1, tmp_path, BaseLinkSpec("estimate"))
+    right = calibrate(session, "ml", pose_estimator=est)
+    wrong = calibrate(_with_readings(session, cell, ReadingNoise(0.002 * factor,
+                                                                 0.015 * factor)),
+                      "ml", pose_estimator=est)
+    declared_only = calibrate(_with_readings(session, cell, ReadingNoise(0.002 * factor,
+                                                                         0.015 * factor)),
+                              "ml", pose_estimator=est, reading_noise="declared")
+    # the two robots' factors are not separable from 12 shots; their combination is
+    a_t, a_v = wrong.joint.reading_noise_scale
+    effective = factor * math.sqrt(0.5 * (a_t ** 2 + a_v ** 2))
+    assert 0.5 < effective < 2.0, (a_t, a_v)
+    for res in (right, wrong):
+        rx, tx = transform_errors(res.cam2vflange, cell.cam2vflange)
+        assert rx < 0.05 and tx < 0.4
+        e = log_pose(cell.cam2vflange, res.cam2vflange)
+        assert e @ np.linalg.solve(res.cov_cam2vflange, e) < 22.5
+    if factor > 1:
+        # a declaration 4× too large taken at its word throws the images' information away:
+        # a 3× larger stated σ and a larger error (too small a declaration is caught by the
+        # per-image pose error term either way)
+        s_wrong = np.sqrt(np.trace(declared_only.cov_cam2vflange[3:, 3:]))
+        s_est = np.sqrt(np.trace(wrong.cov_cam2vflange[3:, 3:]))
+        assert s_wrong / s_est > 1.5
+        assert transform_errors(wrong.cam2vflange, cell.cam2vflange)[1] < \
+            transform_errors(declared_only.cam2vflange, cell.cam2vflange)[1]
+
+
+def test_exact_readings_are_recognised(tmp_path):
+    """Readings without noise but the default declaration: the shots show that the readings are
+    far better than declared, and the images' precise lateral positions then fix the
+    transforms several times better than the declaration allows."""
+    cell, session, est = _in_memory("free", 1, tmp_path, BaseLinkSpec("estimate"))
+    exact = _with_readings(session, cell, ReadingNoise(0.002, 0.015), exact=True)
+    res = calibrate(exact, "ml", pose_estimator=est)
+    ref = calibrate(exact, "ml", pose_estimator=est, reading_noise="declared")
+    assert max(res.joint.reading_noise_scale) < 0.3
+    rx, tx = transform_errors(res.cam2vflange, cell.cam2vflange)
+    rx_ref, tx_ref = transform_errors(ref.cam2vflange, cell.cam2vflange)
+    ry, ty = transform_errors(res.tbase2vbase, cell.tbase2vbase)
+    ry_ref, ty_ref = transform_errors(ref.tbase2vbase, cell.tbase2vbase)
+    assert tx < 0.5 * tx_ref and ty < ty_ref
+    for c_est, c_ref in ((res.cov_cam2vflange, ref.cov_cam2vflange),
+                         (res.cov_tbase2vbase, ref.cov_tbase2vbase)):
+        assert np.trace(c_ref[3:, 3:]) > 4.0 * np.trace(c_est[3:, 3:])  # σ at least 2× smaller
+    for est_, true_, cov_ in ((res.cam2vflange, cell.cam2vflange, res.cov_cam2vflange),
+                              (res.tbase2vbase, cell.tbase2vbase, res.cov_tbase2vbase)):
+        e = log_pose(true_, est_)
+        assert e @ np.linalg.solve(cov_, e) < 22.5
+    doc = result_document(res)
+    assert doc["joint"]["reading_noise_scale"]["target"] == res.joint.reading_noise_scale[0]

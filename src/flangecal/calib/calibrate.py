@@ -268,7 +268,8 @@ def _empirical_paper_covariance(fusion: PaperFusion, V, Y_cov) -> np.ndarray:
 
 def calibrate(session: Session | str | Path, method: str = "ml",
               pose_estimator: Callable | None = None,
-              allow_inconsistent: bool = False) -> CalibrationResult:
+              allow_inconsistent: bool = False,
+              reading_noise: str = "estimate") -> CalibrationResult:
     """Calibrate ``cam2vflange`` (and ``tbase2vbase``) from a session, and validate.
 
     Parameters
@@ -284,6 +285,10 @@ def calibrate(session: Session | str | Path, method: str = "ml",
     allow_inconsistent : bool
         Return a result (with warnings) even when a shot contradicts the chain by more than
         ``SHOT_GROSS_SIGMA`` (``ml`` only); by default that raises InconsistentDataError.
+    reading_noise : {"estimate", "declared"}
+        ``ml``: scale each moving robot's declared reading noise by the factor the shots support
+        (default; :func:`flangecal.calib.joint.noise_components`, with 9 or more calibrate
+        shots), or use the session's ``robots.*.noise`` as given.
 
     Returns
     -------
@@ -408,12 +413,21 @@ def calibrate(session: Session | str | Path, method: str = "ml",
             edge_offsets0=[float(poses[i].edge_offset_px) for i in used],
             target_noise=session.robots["target"].noise,
             vision_noise=session.robots["vision"].noise,
-            measured_tflange2cam=F[keep], measured_cov6=None if cov6 is None else cov6[keep])
+            measured_tflange2cam=F[keep], measured_cov6=None if cov6 is None else cov6[keep],
+            reading_noise=reading_noise)
         X, Y = joint.cam2vflange, joint.tbase2vbase
         cov_X, cov_Y = joint.cov_cam2vflange, joint.cov_tbase2vbase
         cov_X_base = joint.cov_cam2vflange_from_base_link
         uncertainty = ("linearised covariance (JᵀJ)⁻¹ of the joint edge-point fit, readings' "
                        "noise and base-link prior included")
+        a_t, a_v = joint.reading_noise_scale
+        if (a_t, a_v) != (1.0, 1.0) or joint.image_sigma_scale != 1.0:
+            tn, vn = joint.target_noise, joint.vision_noise
+            uncertainty += (f"; reading noise estimated from the shots: target "
+                            f"{tn.rotation_deg:.2g}° / {tn.translation_mm:.2g} mm ({a_t:.2g}× "
+                            f"declared), vision {vn.rotation_deg:.2g}° / "
+                            f"{vn.translation_mm:.2g} mm ({a_v:.2g}× declared); single-image σ "
+                            f"× {joint.image_sigma_scale:.2f}")
         if joint.image_pose_sigma is not None:
             r_deg, t_mm = joint.image_pose_sigma
             uncertainty += (f"; per-image pose error {r_deg:.4f}° / {t_mm:.4f} mm (1σ, estimated "
@@ -635,7 +649,15 @@ def result_document(result: CalibrationResult) -> dict:
                                               "translation_mm": j.image_pose_sigma[1]}),
                         "shot_discrepancy": [_finite_or_none(m) for m in j.shot_discrepancy],
                         "seconds": round(j.seconds, 3), "variance_factor": j.variance_factor,
-                        "cov_scale": j.cov_scale, "message": j.message}
+                        "cov_scale": j.cov_scale, "message": j.message,
+                        "reading_noise_scale": {"target": j.reading_noise_scale[0],
+                                                "vision": j.reading_noise_scale[1]},
+                        "reading_noise_used": {
+                            k: (None if nz is None else {"rotation_deg": nz.rotation_deg,
+                                                         "translation_mm": nz.translation_mm})
+                            for k, nz in (("target", j.target_noise),
+                                          ("vision", j.vision_noise))},
+                        "image_sigma_scale": j.image_sigma_scale}
     if result.screening is not None:
         sc = result.screening
         doc["screening"] = {

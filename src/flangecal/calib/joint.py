@@ -57,7 +57,8 @@ from scipy.stats import chi2 as chi2_dist
 from scipy.optimize import least_squares
 
 from ..errors import DegenerateError, InputError
-from ..geometry.transforms import adjoint, exp_pose, invert_transform, log_pose, skew
+from ..geometry.transforms import (adjoint, exp_pose, invert_transform, log_pose,
+                                   rotvec_from_matrix, skew)
 from ..vision.observation import FlangeObservation, PreparedEdges, edge_residuals
 from .session import ReadingNoise
 
@@ -134,6 +135,15 @@ class JointResult:
         pose from the chain; NaN without single-image poses. Large values flag a wrong shot.
     cov_scale : float
         The factor applied to the covariance, ``max(1, variance_factor)``.
+    reading_noise_scale : tuple of float
+        ``(target, vision)``: the factor on each robot's declared reading σ that the fit used
+        (estimated from the shots, :func:`noise_components`; 1.0 when declared or not
+        identifiable).
+    image_sigma_scale : float
+        Factor (≥ 1) applied to every shot's edge σ: how much more the single-image poses
+        scatter about the chain than their own covariances say (:func:`noise_components`).
+    target_noise, vision_noise : ReadingNoise or None
+        The reading noise the fit used (declared × factor).
     n_points : int
     nfev : int
     seconds : float
@@ -159,6 +169,10 @@ class JointResult:
     image_pose_capped: bool
     shot_discrepancy: np.ndarray
     noise_correlation: np.ndarray
+    reading_noise_scale: tuple
+    image_sigma_scale: float
+    target_noise: ReadingNoise | None
+    vision_noise: ReadingNoise | None
     n_points: int
     nfev: int
     seconds: float
@@ -633,6 +647,238 @@ def _image_pose_noise(tflange2cam, cov6, T, V, X, Y, target_noise, vision_noise,
     return sigma6, S_cam, m, capped
 
 
+#: The reading-noise scale factor estimated from the shots is kept within these bounds (× the
+#: declared σ): below 1 % the readings' printed decimals are the limit anyway, beyond 20× the
+#: shots are inconsistent rather than noisy (reported as corrected readings).
+READING_SCALE_BOUNDS = (0.01, 20.0)
+#: Upper bound of the factor on the single-image covariances (their σ × ≤ 3).
+IMAGE_COV_SCALE_MAX = 9.0
+#: Floors of the per-image pose error (1 µrad, 0.1 µm) that keep its prior proper.
+IMAGE_POSE_SIGMA_FLOOR = (1e-6, 1e-4)
+
+
+@dataclass(frozen=True)
+class NoiseComponents:
+    """Variance components of the shots' discrepancies from the chain (:func:`noise_components`).
+
+    Attributes
+    ----------
+    image_sigma_scale : float
+        Estimated factor (≥ 1) on the single-image σ (their covariances × its square).
+    target_scale, vision_scale : float
+        Estimated factor on each robot's declared reading σ (1.0 when not estimated).
+    estimated : tuple of bool
+        Whether each factor (target, vision) was estimated: only for a robot whose every shot
+        has its own reading (a robot that stands still shares one reading error, which the
+        shots cannot see: it moves ``cam2vflange`` as a whole).
+    image_pose_sigma6 : ndarray, shape (6,) or None
+        Per-image pose error ``[σ_r]*3 + [σ_t]*3`` (flange frame), None when not significant.
+    capped : bool
+        The per-image pose error reached ``MAX_IMAGE_POSE_SIGMA``.
+    discrepancy_m2 : ndarray, shape (N,)
+        Each shot's squared Mahalanobis distance from the chain under the estimated components.
+    cam2vflange, tbase2vbase : ndarray, shape (4, 4)
+        The pose-space estimate weighted with them.
+    """
+
+    image_sigma_scale: float
+    target_scale: float
+    vision_scale: float
+    estimated: tuple
+    image_pose_sigma6: np.ndarray | None
+    capped: bool
+    discrepancy_m2: np.ndarray
+    cam2vflange: np.ndarray
+    tbase2vbase: np.ndarray
+
+
+#: The noise levels are estimated by REML (reading-noise factors included) only from at least this
+#: many shots — as many as the leave-one-out screening needs, which removes wrong shots first
+#: (a Gaussian likelihood is not robust to them); fewer shots keep the median moment estimate.
+MIN_SHOTS_FOR_READING_NOISE = 9
+#: ... for a robot that moves: its readings' orientations span at least this (deg).
+MIN_ROTATION_SPAN_DEG = 1.0
+#: 1σ of the log-normal prior of each factor around the declaration (a data-sheet value is
+#: trusted to within about 4×): without information in the shots the factor stays near 1.
+READING_SCALE_PRIOR_LOG_SIGMA = math.log(4.0)
+
+
+def _moves(readings) -> bool:
+    """Whether every shot has its own reading and the orientations span ``MIN_ROTATION_SPAN_DEG``."""
+    R = np.asarray(readings, dtype=np.float64)
+    if len(R) < 2 or int(_groups(R).max()) + 1 != len(R):
+        return False
+    rel = [np.linalg.norm(rotvec_from_matrix(R[0, :3, :3].T @ Ri[:3, :3])) for Ri in R[1:]]
+    return math.degrees(max(rel)) >= MIN_ROTATION_SPAN_DEG
+
+
+def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflange0,
+                     tbase2vbase0, *, base_link: str = "free", tbase2vbase_cov=None,
+                     target_noise: ReadingNoise | None = ReadingNoise(),
+                     vision_noise: ReadingNoise | None = ReadingNoise(),
+                     estimate_reading_noise: bool = True, rounds: int = 3) -> NoiseComponents:
+    """Restricted maximum likelihood (REML) of the noise levels behind the shots' discrepancies.
+
+    Shot *i*'s discrepancy ``e_i`` (single-image pose against the chain, flange frame) has the
+    covariance ``S_i = C_i + a_t² R_t,i + a_v² R_v,i + diag(σ_r² I, σ_t² I)``: the image's own
+    ``C_i``, both robots' declared reading noise mapped through the chain (``R``) scaled by
+    factors ``a``, and an unmodelled per-image pose error. The declared reading noise is a
+    data-sheet guess; the shots measure it: the image fixes the flange's lateral position to a
+    few µm while a reading error of 0.002° moves it by ~0.03 mm at arm's length, so a
+    declaration 4× too large would throw most of the images' information away (and 4× too small
+    would over-trust the readings). The four levels maximise the restricted likelihood
+    ``−½ Σ (log det S_i + e_iᵀ S_i⁻¹ e_i) − ½ log det(Σ G_iᵀ S_i⁻¹ G_i)`` (``G_i`` the
+    discrepancy's Jacobian w.r.t. the global poses; the last term accounts for the fitted
+    ``cam2vflange``/``tbase2vbase``), alternating with the pose-space fit weighted by ``S``.
+
+    A robot that stands still (one reading for all shots) keeps its declared noise: its common
+    error is invisible in the discrepancies. ``a`` stays within :data:`READING_SCALE_BOUNDS`, the
+    per-image σ within ``MAX_IMAGE_POSE_SIGMA``; the per-image term is dropped (None) when the
+    shots agree with the chain without it (``Σ m_i`` below the 99 % point of χ²).
+
+    Parameters
+    ----------
+    tflange2cam, cov6 : array_like, shapes (N, 4, 4), (N, 6, 6)
+        Single-image poses and covariances (camera frame).
+    tflange2tbase, vflange2vbase : array_like, shape (N, 4, 4)
+    cam2vflange0, tbase2vbase0 : ndarray, shape (4, 4)
+        Start (``tbase2vbase0`` is the prior mean for ``prior``).
+    base_link : {"free", "prior", "fixed"}
+    tbase2vbase_cov : ndarray, shape (6, 6), optional
+    target_noise, vision_noise : ReadingNoise or None
+        Declared reading noise (None: exact readings, no factor).
+    estimate_reading_noise : bool
+        False keeps the declared reading noise (only the per-image term is estimated).
+    rounds : int
+        Alternations of the variance estimate and the pose-space fit.
+
+    Returns
+    -------
+    NoiseComponents
+    """
+    from scipy.optimize import minimize
+
+    F = np.asarray(tflange2cam, dtype=np.float64).reshape(-1, 4, 4)
+    C6 = np.asarray(cov6, dtype=np.float64).reshape(-1, 6, 6)
+    T = np.asarray(tflange2tbase, dtype=np.float64).reshape(-1, 4, 4)
+    V = np.asarray(vflange2vbase, dtype=np.float64).reshape(-1, 4, 4)
+    n = F.shape[0]
+    Y_cov = None
+    if base_link == "prior":
+        Y_cov = np.asarray(tbase2vbase_cov, dtype=np.float64).reshape(6, 6)
+        Y_cov = 0.5 * (Y_cov + Y_cov.T) + np.diag([1e-12] * 3 + [1e-6] * 3)
+    Y_ref = np.asarray(tbase2vbase0, dtype=np.float64)
+    X, Y = np.asarray(cam2vflange0, dtype=np.float64), Y_ref
+    st = np.diag(target_noise.sigma6() ** 2) if target_noise is not None else None
+    sv = np.diag(vision_noise.sigma6() ** 2) if vision_noise is not None else None
+    enough = n >= MIN_SHOTS_FOR_READING_NOISE
+    moving_t = st is not None and enough and _moves(T)
+    moving_v = sv is not None and enough and _moves(V)
+    still_v = sv is not None and int(_groups(V).max()) == 0
+    still_t = st is not None and int(_groups(T).max()) == 0
+    fit_t = estimate_reading_noise and moving_t
+    fit_v = estimate_reading_noise and moving_v
+    n_glob = 12 if base_link == "free" else 6
+    lo_r, lo_t = IMAGE_POSE_SIGMA_FLOOR
+    hi_r, hi_t = MAX_IMAGE_POSE_SIGMA
+    lo_a, hi_a = READING_SCALE_BOUNDS
+    # log a_t, log a_v, log σ_r, log σ_t, log c
+    params = np.array([0.0, 0.0, math.log(1e-4), math.log(1e-3), 0.0])
+    sig6 = None
+    capped = False
+    m = np.full(n, np.nan)
+    for _ in range(max(1, rounds)):
+        Xi = invert_transform(X)
+        e = np.empty((n, 6))
+        Cf, Rt, Rv, G = (np.zeros((n, 6, 6)) for _ in range(4))
+        G = np.zeros((n, 6, n_glob))
+        for i in range(n):
+            vb2c = Xi @ invert_transform(V[i])
+            chain = vb2c @ Y @ T[i]
+            e[i] = log_pose(invert_transform(chain) @ F[i], np.eye(4))
+            A_inv = adjoint(invert_transform(chain))
+            Cf[i] = A_inv @ C6[i] @ A_inv.T
+            if st is not None and not still_t:
+                At = A_inv @ adjoint(vb2c @ Y)
+                Rt[i] = At @ st @ At.T
+            if sv is not None and not still_v:
+                Av = A_inv @ adjoint(vb2c)
+                Rv[i] = Av @ sv @ Av.T
+            # the chain's left perturbations (camera frame) seen in the flange frame
+            G[i, :, :6] = -A_inv @ adjoint(Xi)
+            if n_glob == 12:
+                G[i, :, 6:] = A_inv @ adjoint(vb2c)
+        prior_info = None
+        if base_link == "prior":
+            prior_info = np.zeros((n_glob, n_glob))  # the prior constrains Y, not X: no term
+
+        def covariances(p):
+            a_t = math.exp(p[0]) if fit_t else 1.0
+            a_v = math.exp(p[1]) if fit_v else 1.0
+            d = np.array([math.exp(2 * p[2])] * 3 + [math.exp(2 * p[3])] * 3)
+            return math.exp(2 * p[4]) * Cf + a_t ** 2 * Rt + a_v ** 2 * Rv + np.diag(d)[None]
+
+        def objective(p):
+            S = covariances(p)
+            L = np.linalg.cholesky(S)
+            logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)))
+            w = np.linalg.solve(S, e[:, :, None])[:, :, 0]
+            quad = float(np.sum(w * e))
+            info = np.einsum("nij,njk->ik", np.transpose(G, (0, 2, 1)),
+                             np.linalg.solve(S, G))
+            if prior_info is not None:
+                info = info + prior_info
+            sign, logdet_info = np.linalg.slogdet(info)
+            # log-normal prior of the reading factors around the declaration
+            prior = sum((p[k] / READING_SCALE_PRIOR_LOG_SIGMA) ** 2
+                        for k, on in ((0, fit_t), (1, fit_v)) if on)
+            return 0.5 * (logdet + quad + prior + (logdet_info if sign > 0 else 1e30))
+
+        bounds = [(math.log(lo_a), math.log(hi_a)) if fit_t else (0.0, 0.0),
+                  (math.log(lo_a), math.log(hi_a)) if fit_v else (0.0, 0.0),
+                  (math.log(lo_r), math.log(hi_r)), (math.log(lo_t), math.log(hi_t)),
+                  (0.0, math.log(IMAGE_COV_SCALE_MAX))]
+        best = None
+        # the likelihood can have a second mode (readings vs. image error); start from both ends
+        for start in (params,
+                      np.array([0.0, 0.0, math.log(lo_r * 10), math.log(lo_t * 10), 0.0]),
+                      np.array([math.log(0.1) if fit_t else 0.0,
+                                math.log(0.1) if fit_v else 0.0, math.log(hi_r / 4),
+                                math.log(hi_t / 4), math.log(2.0)])):
+            sol = minimize(objective, np.clip(start, [b[0] for b in bounds],
+                                              [b[1] for b in bounds]),
+                           method="L-BFGS-B", bounds=bounds)
+            if best is None or sol.fun < best.fun:
+                best = sol
+        params = best.x
+        S = covariances(params)
+        sr, stt = math.exp(params[2]), math.exp(params[3])
+        capped = sr >= hi_r * 0.999 or stt >= hi_t * 0.999
+        # is the per-image term needed at all? (the shots agree with the chain without it)
+        S0 = S - np.diag([sr ** 2] * 3 + [stt ** 2] * 3)[None]  # c² C + readings
+        m0 = np.einsum("ni,ni->n", e, np.linalg.solve(S0, e[:, :, None])[:, :, 0])
+        if float(np.sum(m0)) <= chi2_dist.ppf(0.99, max(6 * n - n_glob, 1)):
+            sig6, S_use, m = None, S0, m0
+        else:
+            sig6 = np.array([sr] * 3 + [stt] * 3)
+            S_use = S
+            m = np.einsum("ni,ni->n", e, np.linalg.solve(S, e[:, :, None])[:, :, 0])
+        # camera-frame covariances for the pose-space fit
+        S_cam = np.empty_like(S_use)
+        for i in range(n):
+            chain = Xi @ invert_transform(V[i]) @ Y @ T[i]
+            Ad = adjoint(chain)
+            S_cam[i] = Ad @ S_use[i] @ Ad.T
+        X, Y = pose_space_estimate(F, S_cam, T, V, X, Y if base_link == "free" else Y_ref,
+                                   base_link, Y_cov)
+    return NoiseComponents(
+        image_sigma_scale=math.exp(params[4]),
+        target_scale=math.exp(params[0]) if fit_t else 1.0,
+        vision_scale=math.exp(params[1]) if fit_v else 1.0, estimated=(fit_t, fit_v),
+        image_pose_sigma6=sig6, capped=bool(capped), discrepancy_m2=m, cam2vflange=X,
+        tbase2vbase=Y)
+
+
 #: A shot is excluded when its single-image pose disagrees with the chain fitted to the *other*
 #: shots beyond this squared Mahalanobis distance (χ²(6) at 1 − 10⁻⁴, 5.3σ): the leave-one-out
 #: ("deleted") residual, so that the wrong shot cannot pull the chain towards itself.
@@ -824,7 +1070,8 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
                    target_noise: ReadingNoise | None = ReadingNoise(),
                    vision_noise: ReadingNoise | None = ReadingNoise(),
                    measured_tflange2cam=None, measured_cov6=None,
-                   image_pose_noise="auto", max_nfev: int = 50) -> JointResult:
+                   image_pose_noise="auto", reading_noise: str = "estimate",
+                   max_nfev: int = 50) -> JointResult:
     """One maximum-likelihood fit over the edge points of all calibrate shots.
 
     Parameters
@@ -860,6 +1107,10 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         from the shots' discrepancies with the chain beyond the images' own covariances and the
         readings' noise (zero when the shots agree; capped at ``MAX_IMAGE_POSE_SIGMA``). None:
         the images' edge noise is the whole story.
+    reading_noise : {"estimate", "declared"}
+        With ``image_pose_noise="auto"``: ``estimate`` (default) scales each moving robot's
+        declared reading noise by the factor the shots' discrepancies support
+        (:func:`noise_components`, REML); ``declared`` uses the declaration as given.
     max_nfev : int
         Iteration limit of the solver.
 
@@ -890,7 +1141,12 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         # level) so the prior stays a proper Gaussian.
         floor = np.diag([1e-12] * 3 + [1e-6] * 3)
         Y_cov = Y_cov + floor
+    if reading_noise not in ("estimate", "declared"):
+        raise InputError(f"joint estimate: reading_noise is {reading_noise!r}, expected "
+                         f"'estimate' or 'declared'.")
     Y_start = Y0
+    reading_scale = (1.0, 1.0)
+    image_scale = 1.0
     shot_m = np.full(len(observations), np.nan)
     sig_img = None
     capped = False
@@ -903,8 +1159,14 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
     if measured_tflange2cam is not None:
         X0, Y_start = pose_space_estimate(measured_tflange2cam, measured_cov6, T, V, X0, Y0,
                                           base_link, Y_cov)
-        if image_pose_noise == "auto" and measured_cov6 is not None:
-            C6 = np.asarray(measured_cov6, dtype=np.float64).reshape(-1, 6, 6)
+        C6 = None if measured_cov6 is None else \
+            np.asarray(measured_cov6, dtype=np.float64).reshape(-1, 6, 6)
+        use_reml = (reading_noise == "estimate" and len(observations) >= MIN_SHOTS_FOR_READING_NOISE
+                    and ((target_noise is not None and _moves(T))
+                         or (vision_noise is not None and _moves(V))))
+        if image_pose_noise == "auto" and C6 is not None and not use_reml:
+            # few shots: the moment estimate by the median, robust to one wrong shot (which the
+            # leave-one-out screening cannot outvote with so few), readings as declared
             n_glob = 12 if base_link == "free" else 6
             for _ in range(2):
                 sig_img, S, shot_m, capped = _image_pose_noise(
@@ -914,6 +1176,21 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
                                                   base_link, Y_cov)
             sig_img, _, shot_m, capped = _image_pose_noise(
                 measured_tflange2cam, C6, T, V, X0, Y_start, target_noise, vision_noise, n_glob)
+        elif image_pose_noise == "auto" and C6 is not None:
+            comp = noise_components(measured_tflange2cam, C6, T, V, X0,
+                                    Y_start if base_link == "free" else Y0,
+                                    base_link=base_link, tbase2vbase_cov=Y_cov,
+                                    target_noise=target_noise, vision_noise=vision_noise,
+                                    estimate_reading_noise=reading_noise == "estimate")
+            X0, Y_start = comp.cam2vflange, comp.tbase2vbase
+            sig_img, shot_m, capped = comp.image_pose_sigma6, comp.discrepancy_m2, comp.capped
+            reading_scale = (comp.target_scale, comp.vision_scale)
+            image_scale = comp.image_sigma_scale
+            sig = sig * image_scale
+            if target_noise is not None:
+                target_noise = target_noise.scaled(comp.target_scale)
+            if vision_noise is not None:
+                vision_noise = vision_noise.scaled(comp.vision_scale)
         if base_link == "free":
             Y0 = Y_start
     # With a prior, the prior mean stays the reference of the Y parameters.
@@ -991,6 +1268,9 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         image_pose_sigma=(None if sig_img is None else
                           (math.degrees(float(sig_img[0])), float(sig_img[3]))),
         image_pose_capped=bool(capped), shot_discrepancy=shot_m, noise_correlation=corr,
+        reading_noise_scale=tuple(float(a) for a in reading_scale),
+        image_sigma_scale=float(image_scale),
+        target_noise=target_noise, vision_noise=vision_noise,
         n_points=prob.n_edge_total, nfev=int(nfev), seconds=seconds,
         message=message)
 

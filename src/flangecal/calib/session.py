@@ -65,6 +65,10 @@ class ReadingNoise:
         """Per-component 1σ of the 6-vector perturbation ``[rad, rad, rad, mm, mm, mm]``."""
         return np.array([math.radians(self.rotation_deg)] * 3 + [self.translation_mm] * 3)
 
+    def scaled(self, factor: float) -> "ReadingNoise":
+        """Both levels multiplied by ``factor``."""
+        return ReadingNoise(self.rotation_deg * float(factor), self.translation_mm * float(factor))
+
 
 @dataclass(frozen=True)
 class RobotSpec:
