@@ -49,6 +49,7 @@ from flangecal.geometry.transforms import (
     exp_pose,
     invert_transform,
     orthonormalize,
+    log_pose,
     transform_errors,
     transform_from,
 )
@@ -60,8 +61,10 @@ ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "calibration.md"
 START, END = "<!-- calibration_accuracy:start -->", "<!-- calibration_accuracy:end -->"
 
-#: Robot-reading noise levels (1σ per axis): the simulation default (IRB 1400 repeatability) and 4×.
-READING_LEVELS = {"1×": 1.0, "4×": 4.0}
+#: Robot-reading noise levels (1σ per axis): exact readings (noise 0, the default 1× declared, as a
+#: user who copies the data sheet would), the simulation default (IRB 1400 repeatability) and 4×
+#: (declared as drawn).
+READING_LEVELS = {"0 (1× declared)": 0.0, "1×": 1.0, "4×": 4.0}
 CV2_AXYB = [("Shah", cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH),
             ("Li", cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI)]
 CV2_AXXB = [("Tsai", cv2.CALIB_HAND_EYE_TSAI), ("Park", cv2.CALIB_HAND_EYE_PARK),
@@ -92,8 +95,10 @@ class CachedPoses:
 
 
 def redraw_readings(session, cell, factor: float, rng: np.random.Generator):
-    """The session with both robots' readings redrawn at ``factor`` × the simulated noise."""
+    """The session with both robots' readings redrawn at ``factor`` × the simulated noise,
+    declared at that level (exact readings, ``factor`` 0, are declared at 1×)."""
     noise = cell.noise.scaled(factor)
+    declared = cell.noise.scaled(factor if factor > 0 else 1.0)
     sr, st = math.radians(noise.pose_rot_deg), noise.pose_trans_mm
 
     def reading(T):
@@ -103,7 +108,8 @@ def redraw_readings(session, cell, factor: float, rng: np.random.Generator):
     shots = tuple(dataclasses.replace(s, tflange2tbase=reading(c.tflange2tbase),
                                       vflange2vbase=reading(c.vflange2vbase))
                   for s, c in zip(session.shots, cell.shots))
-    spec = SessionNoise(rotation_deg=noise.pose_rot_deg, translation_mm=noise.pose_trans_mm)
+    spec = SessionNoise(rotation_deg=declared.pose_rot_deg,
+                        translation_mm=declared.pose_trans_mm)
     robots = {k: RobotSpec(v.kinematics, spec) for k, v in session.robots.items()}
     return dataclasses.replace(session, shots=shots, robots=robots)
 
@@ -150,11 +156,17 @@ def run_cell(preset: str, seed: int, image_level: str, render_options, workdir: 
         session = redraw_readings(base, cell, factor, np.random.default_rng(10_000 + seed))
         sols = {}
         timing = {}
+        nees = {}
+        excluded = {}
         for method in ("paper", "ml"):
             t = time.perf_counter()
             try:
                 r = calibrate(session, method=method, pose_estimator=poses)
                 sols[method] = (r.cam2vflange, r.tbase2vbase)
+                nees[method] = (mahalanobis2(r.cam2vflange, cell.cam2vflange, r.cov_cam2vflange),
+                                mahalanobis2(r.tbase2vbase, cell.tbase2vbase, r.cov_tbase2vbase))
+                if r.excluded_shots:
+                    excluded[method] = len(r.excluded_shots)
             except Exception as exc:  # a failure is a result of the benchmark, not a crash
                 print(f"  {preset} seed {seed} {image_level} {level} {method}: {exc}",
                       file=sys.stderr)
@@ -166,12 +178,25 @@ def run_cell(preset: str, seed: int, image_level: str, render_options, workdir: 
         for name, (X, Y) in sols.items():
             rx, tx = transform_errors(X, cell.cam2vflange)
             ry, ty = transform_errors(Y, cell.tbase2vbase)
+            nx, ny = nees.get(name, (float("nan"), float("nan")))
             rows.append({"preset": preset, "seed": seed, "image": image_level, "reading": level,
                          "method": name, "X_rot_deg": rx, "X_trans_mm": tx, "Y_rot_deg": ry,
-                         "Y_trans_mm": ty, "seconds": timing.get(name, float("nan"))})
+                         "Y_trans_mm": ty, "X_nees": nx, "Y_nees": ny,
+                         "excluded": excluded.get(name, 0),
+                         "seconds": timing.get(name, float("nan"))})
     print(f"  {preset:5s} seed {seed} {image_level:8s}: simulate+write {t_sim:.1f} s, "
           f"total {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return rows
+
+
+def mahalanobis2(est, truth, cov) -> float:
+    """Squared Mahalanobis distance of the error (NEES; χ²(6) for an honest covariance), NaN
+    without a usable covariance (a fixed base link has a zero one)."""
+    cov = np.asarray(cov, dtype=np.float64)
+    if not np.all(np.isfinite(cov)) or np.linalg.matrix_rank(cov) < 6:
+        return float("nan")
+    e = log_pose(truth, est)
+    return float(e @ np.linalg.solve(cov, e))
 
 
 def summarise(rows: list[dict]) -> str:
@@ -184,8 +209,9 @@ def summarise(rows: list[dict]) -> str:
     lines = ["| preset | image noise | reading noise | method | n "
              "| cam2vflange rot (°) median / p95 "
              "| cam2vflange trans (mm) median / p95 | tbase2vbase rot (°) median / p95 "
-             "| tbase2vbase trans (mm) median / p95 |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| tbase2vbase trans (mm) median / p95 | NEES cam2vflange / tbase2vbase (median) "
+             "| shots left out |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for k in keys:
         every = [r for r in rows if (r["preset"], r["image"], r["reading"], r["method"]) == k]
         sel = [r for r in every if not r.get("failed")]
@@ -197,8 +223,15 @@ def summarise(rows: list[dict]) -> str:
             v = np.array([r[field] for r in sel])
             return f"{np.median(v):.{nd}f} / {np.percentile(v, 95):.{nd}f}"
         n = f"{len(sel)}" + (f" ({failed} failed)" if failed else "")
+
+        def nees(field):
+            v = np.array([r.get(field, np.nan) for r in sel], dtype=float)
+            v = v[np.isfinite(v)]
+            return f"{np.median(v):.1f}" if v.size else "—"
+        n_excl = sum(int(r.get("excluded", 0)) for r in sel)
         lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {n} | {mp('X_rot_deg', 4)} | "
-                     f"{mp('X_trans_mm', 3)} | {mp('Y_rot_deg', 4)} | {mp('Y_trans_mm', 3)} |")
+                     f"{mp('X_trans_mm', 3)} | {mp('Y_rot_deg', 4)} | {mp('Y_trans_mm', 3)} | "
+                     f"{nees('X_nees')} / {nees('Y_nees')} | {n_excl if k[3] == 'ml' else '—'} |")
     return "\n".join(lines)
 
 
@@ -233,12 +266,24 @@ def main(argv=None) -> int:
     elapsed = time.perf_counter() - t0
     table = summarise(rows)
     noise = ReadingNoise()
-    block = (f"Simulated cells (`flangecal.sim.cell`), {args.seeds} seeds per preset and "
-             f"image-noise "
-             f"level, errors against the truth. Reading noise 1× = {noise.pose_rot_deg}° and "
-             f"{noise.pose_trans_mm} mm (1σ per axis) on every robot reading. Produced by "
-             f"`python benchmarks/calibration_accuracy.py --seeds {args.seeds}` in "
-             f"{elapsed / 60:.1f} min.\n\n" + table)
+    block = (f"### Monte Carlo: paper method vs. joint ML vs. OpenCV "
+             f"(`benchmarks/calibration_accuracy.py`)\n\n"
+             f"Simulated cells (`flangecal.sim.cell`; images rendered with the render preset of "
+             f"each image-noise level, flange poses from this project's vision), {args.seeds} "
+             f"seeds per preset and image-noise level, errors against the truth. Reading noise "
+             f"1× = {noise.pose_rot_deg}° and {noise.pose_trans_mm} mm (1σ per axis, left "
+             f"perturbation in the robot base) on every robot reading, redrawn per level and "
+             f"declared as drawn; `0 (1× declared)`: exact readings with the 1× declaration (a "
+             f"session that copies the data sheet). `paper` is eq. (1) + the five-pose fusion "
+             f"with the tracker (`paper` preset) and the closed-form A X = Y B (Shah) on the "
+             f"paper method's poses (`free` preset); the OpenCV rows are "
+             f"`cv2.calibrateRobotWorldHandEye` (Shah, Li; world = the target base) and "
+             f"`cv2.calibrateHandEye` (Tsai, Park, Daniilidis; `tbase2vbase` then averaged over "
+             f"the shots), fed with the refined flange poses. NEES: squared Mahalanobis distance "
+             f"of the error under the reported covariance (median; 5.35 for an honest one). "
+             f"Shots left out: total over the seeds (`ml`'s leave-one-out screening). Produced "
+             f"by `python benchmarks/calibration_accuracy.py --seeds {args.seeds}` in "
+             f"{elapsed / 60:.1f} min on 2 shared cores.\n\n" + table)
     print(table)
     if not args.no_docs:
         write_doc(block)
