@@ -179,6 +179,10 @@ def test_cli_end_to_end(rendered_session, tmp_path, capsys):
     code, out, err = _run(capsys, "calibrate", session, "--method", "paper")
     assert code == 0, err
     assert "method paper" in out and "validation" in out
+    # the declared reading noise as given: the summary says what was used
+    code, out, err = _run(capsys, "calibrate", session, "--reading-noise", "declared")
+    assert code == 0, err
+    assert "reading noise used" in out and "(1× declared)" in out
 
 
 def test_cli_bad_input_is_one_line_and_writes_nothing(rendered_session, tmp_path, capsys):

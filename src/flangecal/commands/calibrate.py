@@ -43,8 +43,17 @@ def summary_text(result: CalibrationResult, doc: dict) -> str:
     lines.append("shots:")
     for s in result.shots:
         extra = f", weight {s.weight:.4f}" if s.weight is not None else ""
+        if s.excluded:
+            extra += ", LEFT OUT (inconsistent with the other shots)"
         lines.append(f"  {s.image:32s} {s.role:9s} RMS {s.rms_px:.3f} px under the model "
                      f"(single image {s.rms_px_single:.3f} px){extra}")
+    j = result.joint
+    if j is not None and j.target_noise is not None and j.vision_noise is not None:
+        lines.append(f"reading noise used (1σ per axis): target {j.target_noise.rotation_deg:.2g}° "
+                     f"/ {j.target_noise.translation_mm:.2g} mm ({j.reading_noise_scale[0]:.2g}× "
+                     f"declared), vision {j.vision_noise.rotation_deg:.2g}° / "
+                     f"{j.vision_noise.translation_mm:.2g} mm ({j.reading_noise_scale[1]:.2g}× "
+                     f"declared)")
     if result.validation:
         lines.append("validation (predicted vs. read target flange):")
         for v in result.validation:
@@ -99,7 +108,8 @@ def run(args) -> int:
     if args.out:  # before any work: a bad --out must not cost a whole calibration
         check_writable_dir(args.out, "--out")
     result = calibrate(args.session, method=args.method,
-                       allow_inconsistent=args.allow_inconsistent)
+                       allow_inconsistent=args.allow_inconsistent,
+                       reading_noise=args.reading_noise)
     doc = result_document(result)
     if args.out:
         write_outputs(result, doc, Path(args.out))
@@ -130,6 +140,9 @@ def register(subparsers) -> None:
     p.add_argument("--allow-inconsistent", action="store_true",
                    help="return a result even when a shot contradicts the chain far beyond its "
                         "noise (default: refuse, exit status 5)")
+    p.add_argument("--reading-noise", choices=("estimate", "declared"), default="estimate",
+                   help="ml: scale the session's robots.*.noise by what the shots show "
+                        "(default, with 9 or more calibrate shots), or use it as declared")
     p.add_argument("--out", metavar="DIR",
                    help="write result.json, result.yaml, exports and report.html into DIR")
     p.set_defaults(func=run)
