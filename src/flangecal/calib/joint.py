@@ -778,6 +778,10 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
     still_t = st is not None and int(_groups(T).max()) == 0
     fit_t = estimate_reading_noise and moving_t
     fit_v = estimate_reading_noise and moving_v
+    # With both robots moving, their reading errors reach the shots through similar lever arms
+    # and the shots cannot split them (estimated separately, one factor ran to its bound in
+    # half the sessions): one common factor on both declarations, which keep their ratio.
+    tied = fit_t and fit_v
     n_glob = 12 if base_link == "free" else 6
     lo_r, lo_t = IMAGE_POSE_SIGMA_FLOOR
     hi_r, hi_t = MAX_IMAGE_POSE_SIGMA
@@ -814,7 +818,7 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
 
         def covariances(p):
             a_t = math.exp(p[0]) if fit_t else 1.0
-            a_v = math.exp(p[1]) if fit_v else 1.0
+            a_v = math.exp(p[0] if tied else p[1]) if fit_v else 1.0
             d = np.array([math.exp(2 * p[2])] * 3 + [math.exp(2 * p[3])] * 3)
             return math.exp(2 * p[4]) * Cf + a_t ** 2 * Rt + a_v ** 2 * Rv + np.diag(d)[None]
 
@@ -831,38 +835,52 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
             sign, logdet_info = np.linalg.slogdet(info)
             # log-normal prior of the reading factors around the declaration
             prior = sum((p[k] / READING_SCALE_PRIOR_LOG_SIGMA) ** 2
-                        for k, on in ((0, fit_t), (1, fit_v)) if on)
+                        for k, on in ((0, fit_t or fit_v), (1, fit_v and not tied)) if on)
             return 0.5 * (logdet + quad + prior + (logdet_info if sign > 0 else 1e30))
 
-        bounds = [(math.log(lo_a), math.log(hi_a)) if fit_t else (0.0, 0.0),
-                  (math.log(lo_a), math.log(hi_a)) if fit_v else (0.0, 0.0),
-                  (math.log(lo_r), math.log(hi_r)), (math.log(lo_t), math.log(hi_t)),
-                  (0.0, math.log(IMAGE_COV_SCALE_MAX))]
-        best = None
-        # the likelihood can have a second mode (readings vs. image error); start from both ends
-        for start in (params,
-                      np.array([0.0, 0.0, math.log(lo_r * 10), math.log(lo_t * 10), 0.0]),
-                      np.array([math.log(0.1) if fit_t else 0.0,
-                                math.log(0.1) if fit_v else 0.0, math.log(hi_r / 4),
-                                math.log(hi_t / 4), math.log(2.0)])):
-            sol = minimize(objective, np.clip(start, [b[0] for b in bounds],
-                                              [b[1] for b in bounds]),
-                           method="L-BFGS-B", bounds=bounds)
-            if best is None or sol.fun < best.fun:
-                best = sol
-        params = best.x
-        S = covariances(params)
-        sr, stt = math.exp(params[2]), math.exp(params[3])
-        capped = sr >= hi_r * 0.999 or stt >= hi_t * 0.999
-        # is the per-image term needed at all? (the shots agree with the chain without it)
-        S0 = S - np.diag([sr ** 2] * 3 + [stt ** 2] * 3)[None]  # c² C + readings
+        a_bounds = [(math.log(lo_a), math.log(hi_a)) if fit_t else (0.0, 0.0),
+                    (math.log(lo_a), math.log(hi_a)) if fit_v and not tied else (0.0, 0.0)]
+        c_bound = (0.0, math.log(IMAGE_COV_SCALE_MAX))
+
+        def optimise(bounds, starts):
+            best = None
+            for start in starts:
+                sol = minimize(objective, np.clip(start, [b[0] for b in bounds],
+                                                  [b[1] for b in bounds]),
+                               method="L-BFGS-B", bounds=bounds)
+                if best is None or sol.fun < best.fun:
+                    best = sol
+            return best.x
+
+        # first without the additive per-image term (its σ at the floor): the readings and the
+        # image scale alone; the term is added only when the shots need it, and then all five
+        # levels are re-estimated together (otherwise a term that is dropped afterwards would
+        # have taken its share of the variance from the readings)
+        floor_r, floor_t = math.log(lo_r), math.log(lo_t)
+        restricted = optimise(a_bounds + [(floor_r, floor_r), (floor_t, floor_t), c_bound],
+                              (np.array([params[0], params[1], floor_r, floor_t, params[4]]),
+                               np.array([math.log(0.1) if fit_t else 0.0,
+                                         math.log(0.1) if fit_v else 0.0, floor_r, floor_t,
+                                         math.log(2.0)])))
+        S0 = covariances(restricted)
         m0 = np.einsum("ni,ni->n", e, np.linalg.solve(S0, e[:, :, None])[:, :, 0])
         if float(np.sum(m0)) <= chi2_dist.ppf(0.99, max(6 * n - n_glob, 1)):
-            sig6, S_use, m = None, S0, m0
+            params, sig6, S_use, m, capped = restricted, None, S0, m0, False
         else:
+            # the likelihood can have a second mode (readings vs. image error): start from both
+            params = optimise(a_bounds + [(math.log(lo_r), math.log(hi_r)),
+                                          (math.log(lo_t), math.log(hi_t)), c_bound],
+                              (restricted,
+                               np.array([restricted[0], restricted[1], math.log(lo_r * 10),
+                                         math.log(lo_t * 10), restricted[4]]),
+                               np.array([math.log(0.1) if fit_t else 0.0,
+                                         math.log(0.1) if fit_v else 0.0, math.log(hi_r / 4),
+                                         math.log(hi_t / 4), math.log(2.0)])))
+            sr, stt = math.exp(params[2]), math.exp(params[3])
+            capped = sr >= hi_r * 0.999 or stt >= hi_t * 0.999
             sig6 = np.array([sr] * 3 + [stt] * 3)
-            S_use = S
-            m = np.einsum("ni,ni->n", e, np.linalg.solve(S, e[:, :, None])[:, :, 0])
+            S_use = covariances(params)
+            m = np.einsum("ni,ni->n", e, np.linalg.solve(S_use, e[:, :, None])[:, :, 0])
         # camera-frame covariances for the pose-space fit
         S_cam = np.empty_like(S_use)
         for i in range(n):
@@ -874,7 +892,8 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
     return NoiseComponents(
         image_sigma_scale=math.exp(params[4]),
         target_scale=math.exp(params[0]) if fit_t else 1.0,
-        vision_scale=math.exp(params[1]) if fit_v else 1.0, estimated=(fit_t, fit_v),
+        vision_scale=math.exp(params[0] if tied else params[1]) if fit_v else 1.0,
+        estimated=(fit_t, fit_v),
         image_pose_sigma6=sig6, capped=bool(capped), discrepancy_m2=m, cam2vflange=X,
         tbase2vbase=Y)
 
