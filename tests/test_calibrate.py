@@ -276,13 +276,20 @@ def _with_readings(session, cell, declared, exact=False):
                    session.base_link)
 
 
+@pytest.fixture(scope="module")
+def free_cell(tmp_path_factory):
+    """The tracker-free cell of seed 1 (synthetic edges) and its calibration as declared."""
+    cell, session, est = _in_memory("free", 1, tmp_path_factory.mktemp("free"),
+                                    BaseLinkSpec("estimate"))
+    return cell, session, est, calibrate(session, "ml", pose_estimator=est)
+
+
 @pytest.mark.parametrize("factor", [0.25, 4.0])
-def test_misdeclared_reading_noise_is_estimated(tmp_path, factor):
+def test_misdeclared_reading_noise_is_estimated(free_cell, factor):
     """Readings with 0.002° / 0.015 mm noise declared 4× too small or too large: the fit uses
     what the shots show (the combined factor within 2× of the truth) and is as accurate as with
     the right declaration."""
-    cell, session, est = _in_memory("free", 1, tmp_path, BaseLinkSpec("estimate"))
-    right = calibrate(session, "ml", pose_estimator=est)
+    cell, session, est, right = free_cell
     wrong = calibrate(_with_readings(session, cell, ReadingNoise(0.002 * factor,
                                                                  0.015 * factor)),
                       "ml", pose_estimator=est)
@@ -309,11 +316,11 @@ def test_misdeclared_reading_noise_is_estimated(tmp_path, factor):
             transform_errors(declared_only.cam2vflange, cell.cam2vflange)[1]
 
 
-def test_exact_readings_are_recognised(tmp_path):
+def test_exact_readings_are_recognised(free_cell):
     """Readings without noise but the default declaration: the shots show that the readings are
     far better than declared, and the images' precise lateral positions then fix the
     transforms several times better than the declaration allows."""
-    cell, session, est = _in_memory("free", 1, tmp_path, BaseLinkSpec("estimate"))
+    cell, session, est, _ = free_cell
     exact = _with_readings(session, cell, ReadingNoise(0.002, 0.015), exact=True)
     res = calibrate(exact, "ml", pose_estimator=est)
     ref = calibrate(exact, "ml", pose_estimator=est, reading_noise="declared")
