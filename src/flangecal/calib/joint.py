@@ -651,8 +651,9 @@ def _image_pose_noise(tflange2cam, cov6, T, V, X, Y, target_noise, vision_noise,
 #: declared σ): below 1 % the readings' printed decimals are the limit anyway, beyond 20× the
 #: shots are inconsistent rather than noisy (reported as corrected readings).
 READING_SCALE_BOUNDS = (0.01, 20.0)
-#: Upper bound of the factor on the single-image covariances (their σ × ≤ 3).
-IMAGE_COV_SCALE_MAX = 9.0
+#: Upper bound of the factor on the single-image σ (their covariances × ≤ 9); reaching it is
+#: reported like the per-image pose error at its cap (inconsistent shots).
+IMAGE_SIGMA_SCALE_MAX = 3.0
 #: Floors of the per-image pose error (1 µrad, 0.1 µm) that keep its prior proper.
 IMAGE_POSE_SIGMA_FLOOR = (1e-6, 1e-4)
 
@@ -674,7 +675,8 @@ class NoiseComponents:
     image_pose_sigma6 : ndarray, shape (6,) or None
         Per-image pose error ``[σ_r]*3 + [σ_t]*3`` (flange frame), None when not significant.
     capped : bool
-        The per-image pose error reached ``MAX_IMAGE_POSE_SIGMA``.
+        The per-image pose error reached ``MAX_IMAGE_POSE_SIGMA`` or the image scale
+        ``IMAGE_SIGMA_SCALE_MAX``.
     discrepancy_m2 : ndarray, shape (N,)
         Each shot's squared Mahalanobis distance from the chain under the estimated components.
     cam2vflange, tbase2vbase : ndarray, shape (4, 4)
@@ -840,7 +842,7 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
 
         a_bounds = [(math.log(lo_a), math.log(hi_a)) if fit_t else (0.0, 0.0),
                     (math.log(lo_a), math.log(hi_a)) if fit_v and not tied else (0.0, 0.0)]
-        c_bound = (0.0, math.log(IMAGE_COV_SCALE_MAX))
+        c_bound = (0.0, math.log(IMAGE_SIGMA_SCALE_MAX))
 
         def optimise(bounds, starts):
             best = None
@@ -865,7 +867,8 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
         S0 = covariances(restricted)
         m0 = np.einsum("ni,ni->n", e, np.linalg.solve(S0, e[:, :, None])[:, :, 0])
         if float(np.sum(m0)) <= chi2_dist.ppf(0.99, max(6 * n - n_glob, 1)):
-            params, sig6, S_use, m, capped = restricted, None, S0, m0, False
+            params, sig6, S_use, m = restricted, None, S0, m0
+            capped = math.exp(params[4]) >= 0.999 * IMAGE_SIGMA_SCALE_MAX
         else:
             # the likelihood can have a second mode (readings vs. image error): start from both
             params = optimise(a_bounds + [(math.log(lo_r), math.log(hi_r)),
@@ -877,7 +880,8 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
                                          math.log(0.1) if fit_v else 0.0, math.log(hi_r / 4),
                                          math.log(hi_t / 4), math.log(2.0)])))
             sr, stt = math.exp(params[2]), math.exp(params[3])
-            capped = sr >= hi_r * 0.999 or stt >= hi_t * 0.999
+            capped = (sr >= hi_r * 0.999 or stt >= hi_t * 0.999
+                      or math.exp(params[4]) >= 0.999 * IMAGE_SIGMA_SCALE_MAX)
             sig6 = np.array([sr] * 3 + [stt] * 3)
             S_use = covariances(params)
             m = np.einsum("ni,ni->n", e, np.linalg.solve(S_use, e[:, :, None])[:, :, 0])
