@@ -598,8 +598,10 @@ def result_document(result: CalibrationResult) -> dict:
     ``flange2cam``, ``rms_px``), ``validation`` (``image``, ``normal_error_deg``,
     ``rotation_error_deg``, ``position_error_mm``). Extras: ``base_link`` (how it was obtained),
     ``uncertainty``, ``cov_convention``, ``cov_cam2vflange_from_base_link``, per-shot
-    ``rms_px_single``, ``edge_offset_px``, ``weight``, ``missing_holes``, ``closed_form``,
-    ``joint`` (fit statistics), ``warnings``, ``seconds``, ``session``.
+    ``rms_px_single``, ``edge_offset_px``, ``weight``, ``missing_holes``, ``excluded`` (a shot left
+    out by the screening), ``closed_form``, ``joint`` (fit statistics, the reading noise used and
+    its factor on the declaration, the single-image σ scale), ``screening`` (left-out images and
+    every calibrate shot's leave-one-out σ), ``warnings``, ``seconds``, ``session``.
     """
     doc: dict = {
         "format": RESULT_FORMAT,
