@@ -1126,10 +1126,13 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
     image_pose_noise : "auto", None or (rotation_deg, translation_mm)
         1σ of an unmodelled error of each image's flange pose (right perturbation, flange frame;
         flange machining, edge bias), a per-shot nuisance with this prior. ``"auto"`` (default;
-        needs ``measured_tflange2cam`` and ``measured_cov6``) estimates the two values by moments
-        from the shots' discrepancies with the chain beyond the images' own covariances and the
-        readings' noise (zero when the shots agree; capped at ``MAX_IMAGE_POSE_SIGMA``). None:
-        the images' edge noise is the whole story.
+        needs ``measured_tflange2cam`` and ``measured_cov6``) estimates the two values from the
+        shots' discrepancies with the chain beyond the images' own covariances and the readings'
+        noise (zero when the shots agree; capped at ``MAX_IMAGE_POSE_SIGMA``): with at least
+        ``MIN_SHOTS_FOR_READING_NOISE`` shots and a moving robot by REML together with the
+        reading-noise factor and the single-image σ scale (:func:`noise_components`), otherwise
+        by moments with the median over the shots. None: the images' edge noise is the whole
+        story.
     reading_noise : {"estimate", "declared"}
         With ``image_pose_noise="auto"``: ``estimate`` (default) scales each moving robot's
         declared reading noise by the factor the shots' discrepancies support
