@@ -220,3 +220,32 @@ def test_pose_space_estimate_recovers_truth():
     assert transform_errors(X, cell.cam2vflange)[0] < 1e-6
     assert transform_errors(Y, cell.tbase2vbase)[1] < 1e-5
     assert SimNoise().pose_trans_mm > 0  # the simulator's readings are noisy; the truth is not
+
+
+@pytest.mark.parametrize("true_factor", [0.25, 1.0, 3.0])
+def test_noise_components_recover_the_reading_noise_level(true_factor):
+    """Single-image poses with their stated covariance, readings with ``true_factor`` × the
+    declared noise (both robots): the REML factor recovers it (40 shots: relative 1σ ≈ 10 %),
+    the image scale stays 1 and no per-image term is added."""
+    from flangecal.calib.joint import noise_components
+
+    rng = np.random.default_rng(11)
+    cell = simulate_cell(rng, "free", render=False, n_calibrate=40, n_validate=0,
+                         noise=SimNoise(pose_rot_deg=0.0, pose_trans_mm=0.0))
+    declared = ReadingNoise(0.002, 0.015)
+    # an image covariance shaped like a real one: tilt 0.02°, spin 0.01°, along the ray 0.05 mm,
+    # lateral 5 µm (camera frame, the ray ≈ the optical axis)
+    C = np.diag([math.radians(0.02) ** 2, math.radians(0.02) ** 2, math.radians(0.01) ** 2,
+                 0.005 ** 2, 0.005 ** 2, 0.05 ** 2])
+    F, T, V = [], [], []
+    for s in cell.shots:
+        F.append(exp_pose(rng.multivariate_normal(np.zeros(6), C)) @ s.tflange2cam)
+        T.append(exp_pose(rng.normal(size=6) * declared.sigma6() * true_factor) @ s.tflange2tbase)
+        V.append(exp_pose(rng.normal(size=6) * declared.sigma6() * true_factor) @ s.vflange2vbase)
+    comp = noise_components(np.stack(F), np.stack([C] * len(F)), np.stack(T), np.stack(V),
+                            cell.cam2vflange, cell.tbase2vbase, base_link="free",
+                            target_noise=declared, vision_noise=declared)
+    assert comp.estimated == (True, True)
+    assert abs(math.log(comp.target_scale / true_factor)) < math.log(1.35)
+    assert comp.vision_scale == comp.target_scale  # one common factor for two moving robots
+    assert comp.image_sigma_scale < 1.2 and comp.image_pose_sigma6 is None and not comp.capped
