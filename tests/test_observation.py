@@ -11,10 +11,10 @@ from flangecal.vision.observation import (FlangeObservation, PreparedEdges, edge
                                           circle_conic_normalised)
 
 
-def _dense_contour(camera, flange2cam, center, radius, n=20001):
+def _dense_contour(camera, flange2cam, center, radius, n=20001, z=0.0):
     theta = np.linspace(0.0, 2 * np.pi, n)
     P = np.column_stack([center[0] + radius * np.cos(theta), center[1] + radius * np.sin(theta),
-                         np.zeros(n)])
+                         np.full(n, z)])
     return camera.project(transform_points(flange2cam, P))
 
 
@@ -147,3 +147,58 @@ def test_offset_weights_scale_the_edge_offset():
     np.testing.assert_allclose(prepared.offset_weight, np.delete(weights, 3))
     with pytest.raises(ValueError):
         make_contour_edges(camera, name, center, radius, pts, False, offset_weight=weights[:5])
+
+
+def test_back_rim_plane_distance_and_jacobian():
+    """A circle in the plane z = −t (the side wall's back rim) against brute force on its own
+    projection, and its Jacobian (per-contour homographies) against finite differences."""
+    rng = np.random.default_rng(21)
+    camera = default_camera(1024, 768)
+    flange = paper_flange(thickness=8.0)
+    worst_face_model = 0.0
+    for _ in range(6):
+        flange2cam = sample_flange2cam(rng, camera, flange)
+        dense = _dense_contour(camera, flange2cam, (0.0, 0.0), 25.0, z=-8.0)
+        pts = _offset_points(rng, dense, 40, 2.0)
+        truth = _brute_distance(dense, pts)
+        back = make_contour_edges(camera, "outer_wall", (0.0, 0.0), 25.0, pts, True,
+                                  plane_z_mm=-8.0)
+        assert back.plane_z_mm == -8.0
+        res = edge_residuals(flange2cam, FlangeObservation("t", (back,), np.nan))
+        np.testing.assert_allclose(np.abs(res), truth, atol=1e-3)
+        # the same points against the face's circle are not on it: the plane matters
+        face = make_contour_edges(camera, "outer", (0.0, 0.0), 25.0, pts, True)
+        res_face = edge_residuals(flange2cam, FlangeObservation("t", (face,), np.nan))
+        worst_face_model = max(worst_face_model, float(np.max(np.abs(res_face - res))))
+        C = circle_conic_normalised(flange2cam, (0.0, 0.0), 25.0, z_mm=-8.0)
+        d = signed_pixel_distance(C, back.points_norm, back.jac_px_from_norm)
+        np.testing.assert_allclose(d, res, atol=1e-9)
+    assert worst_face_model > 0.5
+
+    # mixed planes in one packed observation: face rim, a hole and the back rim
+    flange2cam = sample_flange2cam(rng, camera, flange)
+    contours = []
+    for name, center, radius, z in (("outer", (0.0, 0.0), 25.0, 0.0),
+                                    ("pin", (19.0, 0.0), 3.0, 0.0),
+                                    ("outer_wall", (0.0, 0.0), 25.0, -8.0)):
+        dense = _dense_contour(camera, flange2cam, center, radius, 201, z=z)[:-1]
+        contours.append(make_contour_edges(camera, name, center, radius,
+                                           dense + rng.normal(0, 0.05, dense.shape),
+                                           name != "pin", plane_z_mm=z))
+    obs = FlangeObservation("t", tuple(contours), np.nan)
+    prepared = PreparedEdges(obs)
+    res, jac = prepared.residuals_and_jacobian(flange2cam, 0.1)
+    np.testing.assert_allclose(res, prepared.residuals(flange2cam, 0.1), atol=1e-12)
+    np.testing.assert_allclose(res, edge_residuals(flange2cam, obs, 0.1), atol=1e-12)
+    # each contour alone gives the same residuals (the per-contour planes are kept apart)
+    alone = np.concatenate([edge_residuals(flange2cam, FlangeObservation("t", (c,), np.nan),
+                                           0.1) for c in contours])
+    np.testing.assert_allclose(res, alone, atol=1e-9)
+    numeric = np.empty_like(jac)
+    for k in range(6):
+        step = np.zeros(6)
+        step[k] = 1e-3 if k >= 3 else 1e-6
+        numeric[:, k] = (prepared.residuals(exp_pose(step) @ flange2cam)
+                         - prepared.residuals(exp_pose(-step) @ flange2cam)) / (2 * step[k])
+    scale = np.abs(numeric).max(axis=0)
+    assert np.max(np.abs(jac - numeric) / scale) < 0.02

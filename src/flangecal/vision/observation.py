@@ -56,6 +56,10 @@ class ContourEdges:
         point ``i`` is shifted by ``edge_offset_px · offset_weight[i]`` towards the dark side.
         Blur followed by a gamma curve shifts an edge by an amount that grows with its contrast,
         so the pipeline sets it from the intensities measured on both sides of each edge.
+    plane_z_mm : float
+        Flange-frame z of the circle's plane (default 0: the face).  The back rim of the side
+        wall (z = −thickness), where it forms the flange's silhouette beside the face, is
+        observed as a contour of its own.
 
     Convention
     ----------
@@ -71,6 +75,7 @@ class ContourEdges:
     bright_inside: bool
     inliers: np.ndarray
     offset_weight: np.ndarray | None = None
+    plane_z_mm: float = 0.0
 
     @property
     def n_points(self) -> int:
@@ -140,7 +145,7 @@ class FlangeObservation:
 
 def make_contour_edges(camera: CameraModel, name: str, center_xy, radius: float, points_px,
                        bright_inside: bool, offset_weight=None, points_norm=None,
-                       jac_px_from_norm=None) -> ContourEdges:
+                       jac_px_from_norm=None, plane_z_mm: float = 0.0) -> ContourEdges:
     """Build a :class:`ContourEdges` from distorted edge pixels (undistorts, adds Jacobians).
 
     Rows of ``points_px`` that are not finite (``subpixel_edges`` marks missed edges with NaN) or
@@ -166,6 +171,8 @@ def make_contour_edges(camera: CameraModel, name: str, center_xy, radius: float,
     points_norm, jac_px_from_norm : array_like, shapes (N, 2) and (N, 2, 2), optional
         ``camera.undistort(points_px)`` and ``camera.distort_jacobian`` of it when the caller
         has already computed them (for many contours at once); rows dropped with the points.
+    plane_z_mm : float
+        Flange-frame z of the circle's plane (0: the face; see :class:`ContourEdges`).
 
     Returns
     -------
@@ -200,15 +207,19 @@ def make_contour_edges(camera: CameraModel, name: str, center_xy, radius: float,
     return ContourEdges(name=str(name), center_xy=center,
                         radius=float(radius), points_px=px, points_norm=norm,
                         jac_px_from_norm=jac, bright_inside=bool(bright_inside),
-                        inliers=np.ones(px.shape[0], dtype=bool), offset_weight=weight)
+                        inliers=np.ones(px.shape[0], dtype=bool), offset_weight=weight,
+                        plane_z_mm=float(plane_z_mm))
 
 
 # --------------------------------------------------------------------------------------------
-def plane_homography(flange2cam) -> np.ndarray:
-    """``H`` (3, 3) mapping flange-plane points ``(x, y, 1)`` (mm) to homogeneous normalised
-    image points: ``[r1 r2 t]`` of ``flange2cam``."""
+def plane_homography(flange2cam, z_mm: float = 0.0) -> np.ndarray:
+    """``H`` (3, 3) mapping points ``(x, y, 1)`` (mm) of the flange-frame plane ``z = z_mm``
+    to homogeneous normalised image points: ``[r1 r2 t + z_mm r3]`` of ``flange2cam``.
+
+    Under a left perturbation ``[w, v]`` of ``flange2cam`` it moves as
+    ``dH = [w]× H + v e₃ᵀ`` for every ``z_mm``."""
     T = np.asarray(flange2cam, dtype=np.float64)
-    return np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]])
+    return np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3] + z_mm * T[:3, 2]])
 
 
 def _plane_conic(center_xy, radius: float) -> np.ndarray:
@@ -217,15 +228,17 @@ def _plane_conic(center_xy, radius: float) -> np.ndarray:
                      [-cx, -cy, cx * cx + cy * cy - radius * radius]])
 
 
-def circle_conic_normalised(flange2cam, center_xy, radius: float) -> np.ndarray:
+def circle_conic_normalised(flange2cam, center_xy, radius: float,
+                            z_mm: float = 0.0) -> np.ndarray:
     """Image conic ``C`` (3, 3) in normalised coordinates of the circle (centre, radius) in the
-    flange plane z = 0, with the sign fixed so that ``xᵀ C x > 0`` outside the circle.
+    flange-frame plane z = ``z_mm`` (0: the face), with the sign fixed so that ``xᵀ C x > 0``
+    outside the circle.
 
     ``C = H⁻ᵀ Q H⁻¹`` with ``Q`` the plane conic ``|p − c|² − r²``; a homogeneous image point
     ``x = H p / s`` gives ``xᵀ C x = (pᵀ Q p) / s²``, so the sign of the plane conic survives.
     Scaled to unit Frobenius norm (a positive factor) for conditioning.
     """
-    Hinv = np.linalg.inv(plane_homography(flange2cam))
+    Hinv = np.linalg.inv(plane_homography(flange2cam, z_mm))
     C = Hinv.T @ _plane_conic(center_xy, radius) @ Hinv
     C = 0.5 * (C + C.T)
     return C / np.linalg.norm(C)
@@ -415,10 +428,22 @@ class PreparedEdges:
         self.side = np.array([1.0 if ce.bright_inside else -1.0 for ce in observation.contours])
         self.plane_conics = np.array([_plane_conic(ce.center_xy, ce.radius)
                                       for ce in observation.contours]).reshape(k, 3, 3)
+        #: flange-frame z of each contour's plane (K,); all 0 unless a side-wall back rim
+        #: is observed, which then needs one plane homography per contour
+        self.plane_z = np.array([ce.plane_z_mm for ce in observation.contours], dtype=np.float64)
+        self._multi_plane = bool(np.any(self.plane_z != 0.0))
         self.n = int(self.u.size)
         self._owner_plane_conics = None
 
     def _conics(self, flange2cam):
+        if self._multi_plane:
+            # one homography per contour plane: [r1 r2 t + z r3]
+            T = np.asarray(flange2cam, dtype=np.float64)
+            H = np.repeat(plane_homography(T)[None], len(self.plane_z), axis=0)
+            H[:, :, 2] += self.plane_z[:, None] * T[:3, 2][None, :]
+            Hinv = np.linalg.inv(H)
+            C = np.einsum("kji,kjl,klm->kim", Hinv, self.plane_conics, Hinv)
+            return Hinv, 0.5 * (C + np.transpose(C, (0, 2, 1)))
         Hinv = np.linalg.inv(plane_homography(flange2cam))
         C = np.einsum("ji,kjl,lm->kim", Hinv, self.plane_conics, Hinv)
         return Hinv, 0.5 * (C + np.transpose(C, (0, 2, 1)))
@@ -456,12 +481,18 @@ class PreparedEdges:
         # f = pᵀ Q p with p = H⁻¹ x̃; for dH = [w]× H + v e₃ᵀ: ∂f/∂w = 2 (q × x̃), ∂f/∂v = −2 p₃ q,
         # q = H⁻ᵀ Q p = C x̃ (so ∇f = 2 q[:2]); all at the foot point, conic scaled as above.
         xt = np.column_stack([foot_u, foot_v, np.ones(self.n)])
-        p = xt @ Hinv.T
         if self._owner_plane_conics is None:
             # per-point plane conics, gathered once (the same for every evaluation)
             self._owner_plane_conics = self.plane_conics[self.owner]
-        Qp = np.einsum("nij,nj->ni", self._owner_plane_conics, p)
-        q = Qp @ Hinv / scale[self.owner, None]
+        if self._multi_plane:
+            Hinv_n = Hinv[self.owner]
+            p = np.einsum("nij,nj->ni", Hinv_n, xt)
+            Qp = np.einsum("nij,nj->ni", self._owner_plane_conics, p)
+            q = np.einsum("nj,nji->ni", Qp, Hinv_n) / scale[self.owner, None]
+        else:
+            p = xt @ Hinv.T
+            Qp = np.einsum("nij,nj->ni", self._owner_plane_conics, p)
+            q = Qp @ Hinv / scale[self.owner, None]
         _, _, _, _, a00, a01, a10, a11 = self.jac
         hx = 2 * (a00 * q[:, 0] + a10 * q[:, 1])
         hy = 2 * (a01 * q[:, 0] + a11 * q[:, 1])
