@@ -16,7 +16,9 @@ from flangecal.flange import paper_flange
 from flangecal.geometry.transforms import angle_between_deg, invert_transform
 from flangecal.sim.poses import default_camera, sample_flange2cam
 from flangecal.sim.render import RenderOptions, render_flange
-from flangecal.vision.flange_pose import estimate_flange_pose, pose_std_deg_mm
+from flangecal.vision import flange_pose
+from flangecal.vision.flange_pose import WALL_CONTOUR, estimate_flange_pose, pose_std_deg_mm
+from flangecal.vision.observation import FlangeObservation, PreparedEdges, edge_residuals
 
 
 def _errors(est, truth):
@@ -178,3 +180,47 @@ def test_confident_wrong_branch_near_frontal_view_is_corrected():
     normal_err = angle_between_deg(pose.normal_cam, truth[:3, 2])
     assert normal_err < 4 * pose.std["normal_deg"] and normal_err < 1.5, normal_err
     assert np.linalg.norm(pose.center_cam_mm - truth[:3, 3]) < 1.0
+
+
+def _tilted_thick_case(seed, options):
+    camera, flange = default_camera(1024, 768), paper_flange(thickness=8.0)
+    rng = np.random.default_rng(seed)
+    truth = sample_flange2cam(rng, camera, flange, tilt_deg=(35, 50))
+    return camera, flange, truth, render_flange(camera, flange, truth, options, rng)
+
+
+def test_side_wall_back_rim_is_observed_as_its_own_contour():
+    """At 35–50° tilt the side wall shows as a band of > 8 px beside the rim: its back rim
+    (z = −thickness, the flange's silhouette there) is a contour of the observation, and its
+    edge points lie on the true back rim."""
+    camera, flange, truth, image = _tilted_thick_case(2, RenderOptions.thick())
+    pose = estimate_flange_pose(image, camera, flange)
+    wall = pose.observation.contour(WALL_CONTOUR)
+    assert wall.plane_z_mm == -8.0 and wall.bright_inside
+    assert np.count_nonzero(wall.inliers) >= 100
+    # against the true pose (an independent path): on the back rim, not on the face's rim
+    on_back = edge_residuals(truth, FlangeObservation("t", (wall,), np.nan), pose.edge_offset_px)
+    assert abs(np.mean(on_back)) < 0.05 and np.sqrt(np.mean(on_back ** 2)) < 0.25
+    face = dataclasses.replace(wall, plane_z_mm=0.0)
+    on_face = edge_residuals(truth, FlangeObservation("t", (face,), np.nan), pose.edge_offset_px)
+    assert np.mean(on_face) > 5.0
+    _check(pose, truth, 0.04, 0.1, 0.015)
+    # the joint calibration's packed model evaluates the same residuals
+    packed = PreparedEdges(pose.observation).residuals(pose.flange2cam, pose.edge_offset_px)
+    np.testing.assert_allclose(packed, edge_residuals(pose.flange2cam, pose.observation,
+                                                      pose.edge_offset_px), atol=1e-12)
+
+
+def test_side_wall_contour_that_disagrees_is_dropped(monkeypatch):
+    """A side wall 0.5 mm shorter than the flange model says (a chamfer, a worn or wrongly
+    specified thickness): its back rim is not where the model puts it, so the contour is
+    dropped and the pose comes from the face alone."""
+    options = dataclasses.replace(RenderOptions.thick(), thickness=7.5)
+    camera, flange, truth, image = _tilted_thick_case(2, options)
+    pose = estimate_flange_pose(image, camera, flange)
+    assert WALL_CONTOUR not in [c.name for c in pose.observation.contours]
+    _check(pose, truth, 0.04, 0.2, 0.015)
+    # without the check the contour would be there, mostly rejected
+    monkeypatch.setattr(flange_pose, "_check_wall_contour", lambda fit: fit)
+    unchecked = estimate_flange_pose(image, camera, flange).observation.contour(WALL_CONTOUR)
+    assert np.count_nonzero(unchecked.inliers) < 0.5 * unchecked.n_points

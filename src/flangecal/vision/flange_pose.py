@@ -20,6 +20,10 @@ assumed).  From the current pose, each sample's wall band (the projected wall ge
 extent along the normal) is predicted; the search window stays inside half the band, samples
 whose band is too narrow to separate the two edges at the image blur are dropped, and beside
 the side wall the polarity is left free (the wall may be brighter or darker than the face).
+In the tight pass the wall's far edge, the back rim (z = −thickness) where it forms the
+silhouette in a band of ≥ ``WALL_CONTOUR_MIN_BAND_PX``, is observed as a contour of its own
+(``WALL_CONTOUR``); it is dropped again when it disagrees with the rest
+(:func:`_check_wall_contour`).
 
 Edge offset.  Blur followed by a gamma curve shifts every edge towards its dark side, by an
 amount that grows with the edge's contrast.  Each point's share of the fitted offset
@@ -50,7 +54,7 @@ from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_
                                    transform_points)
 from .detect import Detection, detect_flange, to_gray
 from .edges import ellipse_samples, subpixel_edges
-from .observation import FlangeObservation, PreparedEdges, make_contour_edges
+from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
 from .paper_method import PaperPose, paper_flange_pose
 from .refine import RefinedPose, refine_flange_pose
 
@@ -76,6 +80,22 @@ FIRST_PASS_ROUNDS = 1
 #: Smallest side-wall band (px) in which the rim and the wall's silhouette can still be told
 #: apart at the image blur.
 MIN_WALL_BAND_PX = 2.5
+#: Name of the contour of the side wall's back rim (z = −thickness) where it forms the
+#: flange's silhouette beside the face.
+WALL_CONTOUR = "outer_wall"
+#: Smallest band (px) beside the rim in which the back rim is observed as a contour of its own
+#: (its edge separated from the rim at the blur, its wall-side level read inside the band).
+WALL_CONTOUR_MIN_BAND_PX = 8.0
+#: Fewest back-rim samples (per px of spacing) for the wall contour to be searched at all.
+WALL_CONTOUR_MIN_SAMPLES = 40
+#: The wall contour is dropped (and the pose fitted again without it) when fewer than this
+#: share of its points are inliers, or when the mean of its inlier residuals exceeds
+#: WALL_CONSISTENCY_SIGMAS standard errors (serial correlation included) plus
+#: WALL_CONSISTENCY_FLOOR_PX: a chamfer, a wall that is not a cylinder of the flange's radius and
+#: thickness, or a wall merging into the wrist must not bias the pose.
+WALL_MIN_INLIER_SHARE = 0.5
+WALL_CONSISTENCY_SIGMAS = 4.0
+WALL_CONSISTENCY_FLOOR_PX = 0.05
 #: Below this angle (deg) between the two circle-pose solutions' normals (a view within about
 #: half of it of the face normal) the paper's pin-distance test is weak: both are refined.
 CLOSE_BRANCHES_DEG = 25.0
@@ -243,13 +263,18 @@ class _Search:
     lo: np.ndarray          # (M,)
     hi: np.ndarray          # (M,)
     polarity: np.ndarray    # (M,) +1 or 0
+    plane_z: float = 0.0    # flange-frame z of the circle (−thickness: the wall's back rim)
+    inner_probe: np.ndarray | None = None  # (M,) distance (px) of the bright-side level probe
 
 
 def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, names,
                         window_px: float, edge_offset_px: float = 0.0,
                         band_margin_px: float = 1.0,
-                        spacing_px: float = SAMPLE_SPACING_PX) -> list[_Search]:
-    """Edge searches along the predicted contours of ``names`` for the pose ``flange2cam``."""
+                        spacing_px: float = SAMPLE_SPACING_PX,
+                        wall_contour: bool = False) -> list[_Search]:
+    """Edge searches along the predicted contours of ``names`` for the pose ``flange2cam``
+    (with ``wall_contour``, also along the side wall's back rim where it shows beside the
+    face: :func:`_wall_contour_search`)."""
     out = []
     for name, center, radius in flange.circles():
         if name not in names:
@@ -288,7 +313,42 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
         out.append(_Search(name, np.asarray(center, float), float(radius), bright_inside,
                            pts[sel], normals[sel], curvature[sel], lo[sel], hi[sel],
                            polarity[sel]))
+        if bright_inside and wall_contour and flange.thickness > 0:
+            wall = _wall_contour_search(camera, flange, flange2cam, center, radius, window_px,
+                                        band_margin_px, spacing_px)
+            if wall is not None:
+                out.append(wall)
     return out
+
+
+def _wall_contour_search(camera: CameraModel, flange: FlangeModel, flange2cam, center_xy,
+                         radius: float, window_px: float, band_margin_px: float,
+                         spacing_px: float) -> _Search | None:
+    """Edge search along the back rim (z = −thickness) where the side wall shows beside the
+    face in a band of at least ``WALL_CONTOUR_MIN_BAND_PX``, or None.
+
+    There the back rim is the flange's silhouette (the convex hull of both rims), an edge from
+    the wall to whatever lies behind: polarity free, nominal bright side the wall (inside), the
+    search kept to the outer half of the band, the wall's level read inside the band.
+    """
+    z = -float(flange.thickness)
+    theta, pts, n_out, k_out = _circle_samples(camera, flange2cam, center_xy, radius, z=z,
+                                               spacing_px=spacing_px)
+    T = np.asarray(flange2cam, dtype=np.float64)
+    cx, cy = float(center_xy[0]), float(center_xy[1])
+    front = camera.project(transform_points(T, np.column_stack(
+        [cx + radius * np.cos(theta), cy + radius * np.sin(theta), np.zeros(theta.shape)])))
+    # the band along the back rim's outward normal: from the face rim out to the back rim
+    band = np.sum((pts - front) * n_out, axis=1)
+    sel = band >= WALL_CONTOUR_MIN_BAND_PX + band_margin_px
+    if np.count_nonzero(sel) * spacing_px < WALL_CONTOUR_MIN_SAMPLES:
+        return None
+    band = band[sel]
+    lo = -np.minimum(window_px, 0.5 * band - band_margin_px)
+    hi = np.full(band.shape, float(window_px))
+    return _Search(WALL_CONTOUR, np.array([cx, cy]), float(radius), True, pts[sel], n_out[sel],
+                   k_out[sel], lo, hi, np.zeros(band.shape), plane_z=z,
+                   inner_probe=np.minimum(LEVEL_PROBE_PX, 0.3 * band))
 
 
 def _run_searches(gray, searches: list[_Search]) -> list[np.ndarray]:
@@ -378,13 +438,20 @@ def _observation(camera, gray, searches, edge_points, image_name) -> FlangeObser
     oks = [np.all(np.isfinite(pts), axis=1) for pts in edge_points]
     found_pts = [pts[ok] for pts, ok in zip(edge_points, oks)]
     found_normals = [s.normals[ok] for s, ok in zip(searches, oks)]
-    probe_d = np.concatenate([-(LEVEL_PROBE_PX + np.arange(3)), LEVEL_PROBE_PX + np.arange(3)])
+    # the bright side at 3, 4, 5 px (scaled down for the back rim, whose bright side is the
+    # wall band), the dark side at 3, 4, 5 px
+    steps = np.array([1.0, 4.0 / 3.0, 5.0 / 3.0])
     levels = []
     if found_pts and sum(len(p) for p in found_pts):
         P = np.vstack(found_pts)
         N = np.vstack(found_normals)
-        probes = P[None, :, :] + probe_d[:, None, None] * N[None, :, :]  # (6, M, 2)
-        values = _sample_gray(gray, probes.reshape(-1, 2)).reshape(len(probe_d), len(P))
+        inner = np.concatenate([(np.full(len(s.points), LEVEL_PROBE_PX) if s.inner_probe is None
+                                 else s.inner_probe)[ok] for s, ok in zip(searches, oks)])
+        probe_d = np.concatenate([-steps[:, None] * inner[None, :],
+                                  np.broadcast_to(LEVEL_PROBE_PX * steps[:, None],
+                                                  (3, len(P)))])  # (6, M)
+        probes = P[None, :, :] + probe_d[:, :, None] * N[None, :, :]  # (6, M, 2)
+        values = _sample_gray(gray, probes.reshape(-1, 2)).reshape(6, len(P))
         levels = np.split(values, np.cumsum([len(p) for p in found_pts])[:-1], axis=1)
     for i, pts in enumerate(edge_points):
         ok = oks[i]
@@ -414,7 +481,8 @@ def _observation(camera, gray, searches, edge_points, image_name) -> FlangeObser
                                         np.split(all_jac, bounds)):
         contours.append(make_contour_edges(camera, s.name, s.center_xy, s.radius, pts,
                                            s.bright_inside, offset_weight=shape / scale,
-                                           points_norm=norm, jac_px_from_norm=jac))
+                                           points_norm=norm, jac_px_from_norm=jac,
+                                           plane_z_mm=s.plane_z))
     return FlangeObservation(image_name, tuple(c for c in contours if c.n_points > 0), np.nan)
 
 
@@ -607,13 +675,36 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
             fit, alternative = other, paper.flange2cam
     window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
     fit = _refine_from(det.gray, edge_src, camera, flange, found, fit.flange2cam,
-                       fit.edge_offset_px, window, name, band_margin_px=0.5, warm_start=True)
+                       fit.edge_offset_px, window, name, band_margin_px=0.5, warm_start=True,
+                       wall_contour=True)
+    fit = _check_wall_contour(fit)
     T = fit.flange2cam
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
                       center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, fit.cov6),
                       rms_px=fit.rms_px, alternative=alternative, method="refined",
                       missing_holes=missing, observation=fit.observation,
                       edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper)
+
+
+def _check_wall_contour(fit: RefinedPose) -> RefinedPose:
+    """``fit``, or the fit again without the side wall's back-rim contour when that contour
+    does not agree with the rest (see ``WALL_MIN_INLIER_SHARE``, ``WALL_CONSISTENCY_SIGMAS``)."""
+    obs = fit.observation
+    if not any(c.name == WALL_CONTOUR for c in obs.contours):
+        return fit
+    wall = obs.contour(WALL_CONTOUR)
+    res = edge_residuals(fit.flange2cam, FlangeObservation(obs.image, (wall,), obs.sigma_px),
+                         fit.edge_offset_px)
+    if res.size >= 2 and res.size >= WALL_MIN_INLIER_SHARE * wall.n_points:
+        std_err = float(np.std(res)) * np.sqrt(fit.noise_correlation / res.size)
+        if abs(float(np.mean(res))) <= (WALL_CONSISTENCY_SIGMAS * std_err
+                                        + WALL_CONSISTENCY_FLOOR_PX):
+            return fit
+    logger.debug("image '%s': side-wall contour inconsistent with the face, dropped", obs.image)
+    rest = FlangeObservation(obs.image, tuple(c for c in obs.contours if c.name != WALL_CONTOUR),
+                             np.nan)
+    return refine_flange_pose(rest, fit.flange2cam, init_edge_offset_px=fit.edge_offset_px,
+                              max_warmup=0, max_rounds=4)
 
 
 def _fit_score(fit: RefinedPose) -> float:
@@ -623,9 +714,9 @@ def _fit_score(fit: RefinedPose) -> float:
 
 def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_px, window_px,
                  image_name, band_margin_px: float = 1.0, warm_start: bool = False,
-                 spacing_px: float = SAMPLE_SPACING_PX) -> RefinedPose:
+                 spacing_px: float = SAMPLE_SPACING_PX, wall_contour: bool = False) -> RefinedPose:
     searches = _predicted_searches(camera, flange, flange2cam, names, window_px, edge_offset_px,
-                                   band_margin_px, spacing_px)
+                                   band_margin_px, spacing_px, wall_contour)
     obs = _observation(camera, gray, searches, _run_searches(edge_src, searches), image_name)
     # from an already refined pose the residual scale is right at once: no graduated warm-up.
     # The first pass only has to bring the pose into the tight pass's window (which rejects
