@@ -21,13 +21,17 @@ within 30° of the truth's.  Errors over the detected, correct-pin images: norma
 face normals, deg), centre (Euclidean, mm), spin (rotation about the normal, deg); median and
 95th percentile.
 
-Run ``python benchmarks/pose_accuracy.py [--n N] [--seed S] [--no-docs]``; the table is printed
-and written into ``docs/pose.md`` between the ``pose_accuracy`` markers.
+Run ``python benchmarks/pose_accuracy.py [--n N] [--seed S] [--kinds 1,3] [--no-docs]``; the table
+is printed and (for the full default run) written into ``docs/pose.md`` between the
+``pose_accuracy`` markers; a subset of kinds reproduces the full run's rows.  For
+robustness checks, ``--wall-level``, ``--wall-shading`` and ``--wrist-level`` replace those
+radiances of the thick scene kinds (the face is 0.72; the table is then only printed).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -209,18 +213,31 @@ def main(argv=None) -> int:
     ap.add_argument("--kinds", default="all", help="comma-separated scene-kind indices (0-3)")
     ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
     ap.add_argument("--no-docs", action="store_true", help="do not update docs/pose.md")
+    ap.add_argument("--wall-level", type=float, help="side-wall radiance of the thick kinds")
+    ap.add_argument("--wall-shading", type=float, help="side-wall shading of the thick kinds")
+    ap.add_argument("--wrist-level", type=float, help="wrist-body radiance of the thick kinds")
     args = ap.parse_args(argv)
-    kinds = scene_kinds()
+    kinds = list(enumerate(scene_kinds()))
+    overrides = {name: value for name, value in (("wall_level", args.wall_level),
+                                                 ("wall_shading", args.wall_shading),
+                                                 ("wrist_level", args.wrist_level))
+                 if value is not None}
+    if overrides:
+        kinds = [(i, (label + " " + " ".join(f"{k}={v:g}" for k, v in overrides.items()), w,
+                      h, thick, dataclasses.replace(opts, **overrides)) if thick > 0
+                  else (label, w, h, thick, opts)) for i, (label, w, h, thick, opts) in kinds]
     if args.kinds != "all":
         kinds = [kinds[int(k)] for k in args.kinds.split(",")]
     t0 = time.perf_counter()
     results = []
-    for i, (label, w, h, thick, opts) in enumerate(kinds):
+    # each kind keeps its own random stream, so that a subset reproduces the full run's rows
+    for i, (label, w, h, thick, opts) in kinds:
         rng = np.random.default_rng([args.seed, i])
         results += run_kind(label, w, h, thick, opts, args.n, rng, args.methods.split(","))
     text = markdown(results, args.n, args.seed, time.perf_counter() - t0)
     print(text)
-    if not args.no_docs:
+    # only the full default run goes into the docs
+    if not (args.no_docs or overrides or args.kinds != "all"):
         write_doc(text)
     return 0
 

@@ -438,18 +438,17 @@ def _observation(camera, gray, searches, edge_points, image_name) -> FlangeObser
     oks = [np.all(np.isfinite(pts), axis=1) for pts in edge_points]
     found_pts = [pts[ok] for pts, ok in zip(edge_points, oks)]
     found_normals = [s.normals[ok] for s, ok in zip(searches, oks)]
-    # the bright side at 3, 4, 5 px (scaled down for the back rim, whose bright side is the
-    # wall band), the dark side at 3, 4, 5 px
-    steps = np.array([1.0, 4.0 / 3.0, 5.0 / 3.0])
+    # levels at d, d + 1, d + 2 px (d = LEVEL_PROBE_PX) on both sides; on the bright side of
+    # the back rim, which is the wall band, d is smaller and the steps scale with it
+    steps = np.arange(3.0)[:, None] / LEVEL_PROBE_PX
     levels = []
     if found_pts and sum(len(p) for p in found_pts):
         P = np.vstack(found_pts)
         N = np.vstack(found_normals)
         inner = np.concatenate([(np.full(len(s.points), LEVEL_PROBE_PX) if s.inner_probe is None
                                  else s.inner_probe)[ok] for s, ok in zip(searches, oks)])
-        probe_d = np.concatenate([-steps[:, None] * inner[None, :],
-                                  np.broadcast_to(LEVEL_PROBE_PX * steps[:, None],
-                                                  (3, len(P)))])  # (6, M)
+        outer = np.full(len(P), LEVEL_PROBE_PX)
+        probe_d = np.concatenate([-(inner + steps * inner), outer + steps * outer])  # (6, M)
         probes = P[None, :, :] + probe_d[:, :, None] * N[None, :, :]  # (6, M, 2)
         values = _sample_gray(gray, probes.reshape(-1, 2)).reshape(6, len(P))
         levels = np.split(values, np.cumsum([len(p) for p in found_pts])[:-1], axis=1)
