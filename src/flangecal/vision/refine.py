@@ -9,6 +9,16 @@ inflated by the measured serial correlation of the residuals along each contour 
 edge points share noise through the blur and the edge filter; on rendered images the variance
 factor is 3–4).
 
+Every fit is a Levenberg–Marquardt iteration on the manifold (Gauss–Newton steps of the left
+perturbation, damped only when a step fails to lower the cost), on the residuals mapped so that
+their squares are the robust loss, with the analytic Jacobian of
+:class:`~flangecal.vision.observation.PreparedEdges`.  It stops when the Gauss–Newton step left
+(or the last step's χ² gain) is below a fraction of the estimate's own standard deviation
+(Mahalanobis length): 10⁻³ σ for the final fit, 10⁻² σ for the rejection rounds and 0.3 σ for
+the warm-up, which only has to reach the robust fits' basin.  All points are evaluated at every
+step, so the last evaluation of a fit also gives the residuals for the next rejection step and
+the start of the next fit.
+
 Convention
 ----------
 ``flange2cam`` maps flange-frame points (mm) into the OpenCV camera frame.  The covariance is
@@ -23,7 +33,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from ..errors import DegenerateError
 from ..geometry.transforms import exp_pose
@@ -33,10 +42,13 @@ logger = logging.getLogger(__name__)
 
 #: 1.4826 · MAD is σ for Gaussian data.
 MAD_TO_SIGMA = 1.4826
-#: Relative tolerances of least_squares: the warm-up and rejection rounds only need to be close
-#: (1e-6 of a 400 mm pose is 4e-4 mm, far below the noise); the final fit is converged tightly.
-_ROUND_TOL = 1e-6
-_FINAL_TOL = 1e-10
+#: Convergence of the fits: they stop when the Gauss–Newton step left is below this many
+#: standard deviations of the estimate (Mahalanobis length).  The warm-up and rejection rounds
+#: only set the inlier set and the start of the next fit; the final fit, which is the estimate,
+#: is converged far below its own noise.
+_WARMUP_TOL_SIGMA = 0.3
+_ROUND_TOL_SIGMA = 1e-2
+_FINAL_TOL_SIGMA = 1e-3
 
 
 @dataclass(frozen=True)
@@ -156,48 +168,83 @@ def _robust_residuals(res: np.ndarray, loss: str, f_scale: float
     return z, dz
 
 
-def _fit(prepared: PreparedEdges, start: np.ndarray, offset0: float, fit_offset: bool,
-         loss: str, f_scale: float, max_nfev: int, tol: float = 1e-9) -> tuple[np.ndarray, float]:
-    """One least-squares fit on the packed points; returns (flange2cam, offset)."""
+def _objective(res: np.ndarray, jac: np.ndarray, mask: np.ndarray, loss: str, f_scale: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Mapped residuals ``z`` (M,) and their Jacobian (M, p) on the rows of ``mask``, with
+    ``½ Σ z²`` the robust cost (scipy's loss convention, scale ``f_scale``)."""
+    r, J = res[mask], jac[mask]
+    if loss == "linear":
+        return r, J
+    z, dz = _robust_residuals(r, loss, f_scale)
+    return z, J * dz[:, None]
 
-    def unpack(x):
-        return exp_pose(x[:6]) @ start, (x[6] if fit_offset else offset0)
 
-    cache: dict = {}
+def _fit(evaluate, mask: np.ndarray, T: np.ndarray, offset: float, res: np.ndarray,
+         jac: np.ndarray, fit_offset: bool, loss: str, f_scale: float, max_nfev: int,
+         tol_sigma: float) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """Levenberg–Marquardt fit of the pose (and offset) to the rows ``mask`` of all points.
 
-    def evaluate(x):
-        # least_squares asks for fun and jac at the same x: compute both once
-        key = x.tobytes()
-        if cache.get("key") != key:
-            T, off = unpack(x)
-            res, J6 = prepared.residuals_and_jacobian(T, off)
-            if fit_offset:
-                J6 = np.hstack([J6, -prepared.offset_weight[:, None]])
-            cache.update(key=key, res=res, jac=J6)
-        return cache["res"], cache["jac"]
-
-    def fun(x):
-        res = evaluate(x)[0]
-        return res if loss == "linear" else _robust_residuals(res, loss, f_scale)[0]
-
-    def jac(x):
-        # d/dx of exp(x) @ start ≈ the left perturbation at the current iterate (x stays small;
-        # the SO(3) left-Jacobian factor only changes the convergence rate, not the optimum)
-        res, J = evaluate(x)
-        if loss == "linear":
-            return J
-        return _robust_residuals(res, loss, f_scale)[1][:, None] * J
-
-    x0 = np.zeros(7 if fit_offset else 6)
-    if fit_offset:
-        x0[6] = offset0
-    # MINPACK's Levenberg–Marquardt on the residuals mapped so that their squares are the
-    # robust loss: the same objective as scipy's robust "trf", at a fraction of its per-call
-    # overhead (the fits are small: 7 parameters, a few thousand points)
-    sol = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac",
-                        max_nfev=max_nfev, xtol=tol, ftol=tol, gtol=tol)
-    T, off = unpack(sol.x)
-    return T, float(off)
+    ``evaluate(T, offset)`` returns the residuals (N,) and Jacobian (N, p) of all points at a
+    pose (the Jacobian is that of the left perturbation at ``T``: each accepted step moves
+    ``T ← exp_pose(δ) T`` and the problem is linearised afresh there); ``res, jac`` are its
+    values at the start.  Stops when the Gauss–Newton step left is below ``tol_sigma`` standard
+    deviations of the estimate (Mahalanobis length ``√(δᵀ JᵀJ δ) / s``, ``s²`` the residual
+    variance of the fitted rows): the returned pose is then that close to the optimum, which
+    costs no further evaluation.  Returns ``(T, offset, res, jac)`` at the result.
+    """
+    n_par = jac.shape[1]
+    z, Jz = _objective(res, jac, mask, loss, f_scale)
+    cost = 0.5 * float(z @ z)
+    dof = max(z.size - n_par, 1)
+    # λ = 0 is the plain Gauss–Newton step: the pose is strongly correlated (tilt against
+    # lateral shift), so any fixed damping would shorten its weak directions and slow
+    # convergence; damping starts only when a step fails to lower the cost
+    lam, nu = 0.0, 2.0
+    nfev = 0
+    while nfev < max_nfev:
+        A = Jz.T @ Jz
+        g = Jz.T @ z
+        diag = np.maximum(np.diag(A), 1e-12 * max(float(np.max(np.diag(A))), 1e-300))
+        try:
+            gn = np.linalg.solve(A + 1e-12 * np.diag(diag), -g)
+        except np.linalg.LinAlgError:
+            gn = np.linalg.lstsq(A, -g, rcond=None)[0]
+        # Mahalanobis length² of the remaining Gauss–Newton step (δᵀAδ = −gᵀδ), in units of
+        # the residual variance: the estimate's own uncertainty
+        var = max(2.0 * cost / dof, 1e-300)
+        if -float(g @ gn) < tol_sigma ** 2 * var:
+            break
+        while nfev < max_nfev:
+            step = np.linalg.solve(A + lam * np.diag(diag), -g) if lam > 0 else gn
+            T_new = exp_pose(step[:6]) @ T
+            off_new = offset + step[6] if fit_offset else offset
+            res_new, jac_new = evaluate(T_new, off_new)
+            nfev += 1
+            z_new, Jz_new = _objective(res_new, jac_new, mask, loss, f_scale)
+            cost_new = 0.5 * float(z_new @ z_new)
+            predicted = -(float(g @ step) + 0.5 * float(step @ A @ step))
+            if np.isfinite(cost_new) and cost_new < cost:
+                ratio = (cost - cost_new) / predicted if predicted > 0 else 0.0
+                # the step improved χ² by less than tol²: converged as far as the noise goes
+                # (with a robust loss far from the optimum, Gauss–Newton creeps: stop there)
+                settled = 2.0 * (cost - cost_new) < tol_sigma ** 2 * var
+                # Nielsen's damping update: shrink λ by up to 3× on a good model fit, back to
+                # Gauss–Newton once it is negligible
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+                lam = 0.0 if lam < 1e-6 else lam
+                nu = 2.0
+                T, offset, res, jac, z, Jz, cost = (T_new, off_new, res_new, jac_new, z_new,
+                                                    Jz_new, cost_new)
+                if settled:
+                    return T, float(offset), res, jac
+                break
+            lam = max(lam * nu, 1e-3)
+            nu *= 2.0
+            if lam > 1e12:  # no descent left at any damping: at the optimum to rounding
+                return T, float(offset), res, jac
+        else:
+            break
+    return T, float(offset), res, jac
 
 
 def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
@@ -218,7 +265,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     fit_edge_offset : bool
         Estimate the common edge offset δ with the pose.
     loss : {"huber", "cauchy", "soft_l1", "arctan"}
-        Robust loss of the rejection rounds (scipy's ``least_squares``), scale ``huber_k · σ``.
+        Robust loss of the rejection rounds (``scipy.optimize.least_squares`` names and
+        convention), scale ``huber_k · σ``.
     huber_k : float
         Robust-loss scale in units of the MAD σ.
     reject_sigma : float
@@ -249,61 +297,62 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     See the module docstring: ``flange2cam`` maps flange-frame mm to the camera frame; ``cov6``
     is the camera-frame left-perturbation covariance ``[rotvec rad, mm]``.
     """
-    start = np.asarray(init_flange2cam, dtype=np.float64).copy()
     n_params = 7 if fit_edge_offset else 6
-    masks = [c.inliers.copy() for c in observation.contours]
+    # One packing of all points serves every fit: each fit works on the rows of its inlier
+    # mask, and its last evaluation (all points, at its result) gives the residuals for the
+    # next rejection step and the start of the next fit, so no pose is evaluated twice.
     all_points = PreparedEdges(observation, inliers_only=False)
     if all_points.n < 2 * n_params:
         raise DegenerateError(f"image '{observation.image}': {all_points.n} edge points, expected "
                               f"at least {2 * n_params} for a pose fit.")
+    offset_column = -all_points.offset_weight[:, None]
+
+    def evaluate(T, off):
+        res, J6 = all_points.residuals_and_jacobian(T, off)
+        return res, (np.hstack([J6, offset_column]) if fit_edge_offset else J6)
+
     offset = float(init_edge_offset_px)
-    T = start
+    T = np.asarray(init_flange2cam, dtype=np.float64).copy()
+    res, jac = evaluate(T, offset)
+    mask = np.concatenate([c.inliers for c in observation.contours])
     # Graduated warm-up: Cauchy fits (redescending influence, so a one-sided cluster such as
     # the side wall's silhouette cannot drag the pose) at the MAD scale of the current residuals,
     # re-estimated after each fit until it stops shrinking.  The start's own model error
     # inflates the first scale; a Huber fit at that scale would be nearly least squares.
-    start_mask = np.concatenate(masks)
-    prepared = PreparedEdges(observation.with_inliers(masks))
-    sigma = max(robust_sigma(all_points.residuals(T, offset)[start_mask]), min_sigma_px)
+    sigma = max(robust_sigma(res[mask]), min_sigma_px)
     for _ in range(max_warmup):
-        T_new, off_new = _fit(prepared, T, offset, fit_edge_offset, "cauchy", sigma, max_nfev,
-                              _ROUND_TOL)
-        sigma_new = max(robust_sigma(prepared.residuals(T_new, off_new)), min_sigma_px)
+        fit = _fit(evaluate, mask, T, offset, res, jac, fit_edge_offset, "cauchy", sigma,
+                   max_nfev, _WARMUP_TOL_SIGMA)
+        sigma_new = max(robust_sigma(fit[2][mask]), min_sigma_px)
         if not sigma_new < sigma:
             break
-        T, offset, shrink = T_new, off_new, sigma_new / sigma
+        (T, offset, res, jac), shrink = fit, sigma_new / sigma
         sigma = sigma_new
         if shrink > 0.9:
             break
     rounds = 0
     for rounds in range(1, max_rounds + 1):
-        current = observation.with_inliers(masks)
-        prepared = PreparedEdges(current)
-        if prepared.n < 2 * n_params:
-            raise DegenerateError(f"image '{observation.image}': only {prepared.n} edge points "
-                                  f"left after outlier rejection.")
-        T, offset = _fit(prepared, T, offset, fit_edge_offset, loss, huber_k * sigma, max_nfev,
-                         _ROUND_TOL)
-        r_all = all_points.residuals(T, offset)
-        inl = np.concatenate(masks)
-        sigma = max(robust_sigma(r_all[inl]) if inl.any() else robust_sigma(r_all), min_sigma_px)
-        new = np.abs(r_all) < reject_sigma * sigma
-        new_masks = np.split(new, np.cumsum(all_points.counts)[:-1])
-        changed = any(np.any(a != b) for a, b in zip(new_masks, masks))
-        masks = [m.copy() for m in new_masks]
+        if np.count_nonzero(mask) < 2 * n_params:
+            raise DegenerateError(f"image '{observation.image}': only {np.count_nonzero(mask)} "
+                                  f"edge points left after outlier rejection.")
+        T, offset, res, jac = _fit(evaluate, mask, T, offset, res, jac, fit_edge_offset, loss,
+                                   huber_k * sigma, max_nfev, _ROUND_TOL_SIGMA)
+        sigma = max(robust_sigma(res[mask]) if mask.any() else robust_sigma(res), min_sigma_px)
+        new = np.abs(res) < reject_sigma * sigma
+        changed = not np.array_equal(new, mask)
+        mask = new
         logger.debug("round %d: sigma %.4f px, %d/%d inliers", rounds, sigma, int(new.sum()),
                      all_points.n)
         if not changed:
             break
     # Final: plain least squares of the inliers, so that σ²(JᵀJ)⁻¹ is its covariance.
-    current = observation.with_inliers(masks)
-    prepared = PreparedEdges(current)
-    if prepared.n < 2 * n_params:
-        raise DegenerateError(f"image '{observation.image}': only {prepared.n} edge points left "
+    n_inliers = int(np.count_nonzero(mask))
+    if n_inliers < 2 * n_params:
+        raise DegenerateError(f"image '{observation.image}': only {n_inliers} edge points left "
                               f"after outlier rejection.")
-    T, offset = _fit(prepared, T, offset, fit_edge_offset, "linear", 1.0, max_nfev, _FINAL_TOL)
-    res, J6 = prepared.residuals_and_jacobian(T, offset)
-    J = np.hstack([J6, -prepared.offset_weight[:, None]]) if fit_edge_offset else J6
+    T, offset, res_all, jac_all = _fit(evaluate, mask, T, offset, res, jac, fit_edge_offset,
+                                       "linear", 1.0, max_nfev, _FINAL_TOL_SIGMA)
+    res, J = res_all[mask], jac_all[mask]
     dof = max(res.size - n_params, 1)
     sigma_ls = float(np.sqrt(np.sum(res ** 2) / dof))
     normal = J.T @ J
@@ -315,14 +364,16 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     except np.linalg.LinAlgError:
         raise DegenerateError(f"image '{observation.image}': the edge points do not constrain the "
                               f"flange pose (singular normal equations).") from None
+    masks = np.split(mask, np.cumsum(all_points.counts)[:-1])
+    counts = [int(np.count_nonzero(m)) for m in masks]
     # neighbouring edge points share noise (blur, edge filter): inflate for the correlation
-    per_contour = np.split(res, np.cumsum(prepared.counts)[:-1])
+    per_contour = np.split(res, np.cumsum(counts)[:-1])
     corr = noise_correlation_factor(per_contour) if account_correlation else 1.0
     cov = corr * 0.5 * (cov + cov.T)
-    final_obs = current.with_inliers(masks, sigma_px=sigma_ls)
+    final_obs = observation.with_inliers(masks, sigma_px=sigma_ls)
     return RefinedPose(flange2cam=T, cov6=cov[:6, :6],
                        edge_offset_px=offset if fit_edge_offset else float(init_edge_offset_px),
                        edge_offset_std_px=float(np.sqrt(cov[6, 6])) if fit_edge_offset else 0.0,
                        rms_px=float(np.sqrt(np.mean(res ** 2))), sigma_px=sigma_ls,
                        observation=final_obs, n_points=all_points.n,
-                       n_inliers=int(prepared.n), rounds=rounds, noise_correlation=corr)
+                       n_inliers=n_inliers, rounds=rounds, noise_correlation=corr)
