@@ -100,13 +100,23 @@ class CameraModel:
 
     def distort_jacobian(self, xn, h: float = 1e-7) -> np.ndarray:
         """d(pixel)/d(normalised), shape (N, 2, 2), by central differences (the model is smooth)."""
+        return self._distort_and_jacobian(xn, h, with_value=False)[1]
+
+    def _distort_and_jacobian(self, xn, h: float = 1e-7, with_value: bool = True):
+        """``distort(xn)`` (or None) and :meth:`distort_jacobian`, from one :meth:`distort`
+        call on all the shifted points stacked (the per-call overhead is the cost)."""
         xn = np.asarray(xn, dtype=np.float64).reshape(-1, 2)
-        J = np.empty((xn.shape[0], 2, 2))
-        for j in range(2):
-            e = np.zeros(2)
-            e[j] = h
-            J[:, :, j] = (self.distort(xn + e) - self.distort(xn - e)) / (2 * h)
-        return J
+        n = xn.shape[0]
+        shifts = [np.array([h, 0.0]), np.array([-h, 0.0]), np.array([0.0, h]),
+                  np.array([0.0, -h])]
+        stacked = [xn + e for e in shifts]
+        if with_value:
+            stacked.append(xn)
+        out = self.distort(np.concatenate(stacked))
+        J = np.empty((n, 2, 2))
+        J[:, :, 0] = (out[:n] - out[n:2 * n]) / (2 * h)
+        J[:, :, 1] = (out[2 * n:3 * n] - out[3 * n:4 * n]) / (2 * h)
+        return (out[4 * n:] if with_value else None), J
 
     def pinhole_normalize(self, px) -> np.ndarray:
         """``K⁻¹`` applied to pixels (no distortion removed)."""
@@ -131,9 +141,12 @@ class CameraModel:
             idx = np.nonzero(active)[0]
             if idx.size == 0:
                 break
-            r = self.distort(xn[idx]) - px[idx]
-            J = self.distort_jacobian(xn[idx])
-            step = np.linalg.solve(J, r[:, :, None])[:, :, 0]
+            value, J = self._distort_and_jacobian(xn[idx])
+            r = value - px[idx]
+            # the 2×2 Newton systems solved in closed form
+            det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+            step = np.stack([J[:, 1, 1] * r[:, 0] - J[:, 0, 1] * r[:, 1],
+                             J[:, 0, 0] * r[:, 1] - J[:, 1, 0] * r[:, 0]], axis=1) / det[:, None]
             xn[idx] -= step
             done = np.abs(r).max(axis=1) < tol_px
             active[idx[done]] = False
