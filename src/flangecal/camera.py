@@ -72,6 +72,7 @@ class CameraModel:
         object.__setattr__(self, "height", int(self.height))
         object.__setattr__(self, "_dist14", full)
         object.__setattr__(self, "_tilt", _tilt_matrix(full[12], full[13]) if d.size == 14 else None)
+        object.__setattr__(self, "_rational_or_prism", bool(np.any(full[5:12] != 0)))
 
     def _where(self) -> str:
         return f" '{self.source}'" if self.source else ""
@@ -89,9 +90,16 @@ class CameraModel:
         r2 = x * x + y * y
         r4 = r2 * r2
         r6 = r4 * r2
-        radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
-        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
-        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
+        if self._rational_or_prism:
+            radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
+            xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
+        else:
+            # the usual 5-coefficient model: the same arithmetic without the terms that are
+            # exactly 0 (denominator 1, no thin prism), so the same bits at half the calls
+            radial = 1 + k1 * r2 + k2 * r4 + k3 * r6
+            xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
         if self._tilt is not None:
             v = np.stack([xd, yd, np.ones_like(xd)], axis=1) @ self._tilt.T
             xd, yd = v[:, 0] / v[:, 2], v[:, 1] / v[:, 2]

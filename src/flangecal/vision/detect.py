@@ -510,7 +510,12 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     AT = np.einsum("tij,bjk->tbik", Minv, U)
     L = np.swapaxes(AT[..., :2, :], -1, -2)  # (T, B, 2, 2) linear part
     det = L[..., 0, 0] * L[..., 1, 1] - L[..., 0, 1] * L[..., 1, 0]
-    sv = np.linalg.svd(L.reshape(-1, 2, 2), compute_uv=False).reshape(L.shape[:2] + (2,))
+    # singular values of the 2×2 linear parts in closed form (σ₁² + σ₂² = ‖L‖², σ₁σ₂ = |det|)
+    frob2 = np.sum(L * L, axis=(-2, -1))
+    s_max = np.sqrt(0.5 * (frob2 + np.sqrt(np.maximum(frob2 * frob2 - 4.0 * det * det, 0.0))))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_min = np.where(s_max > 0, np.abs(det) / s_max, 0.0)
+    sv = np.stack([s_max, s_min], axis=-1)
     ok = (det < 0) & (sv[..., 1] > 0.15 * sv[..., 0]) & (sv[..., 1] * flange.outer_radius > 10.0)
     ti, bi = np.nonzero(ok)
     if ti.size == 0:
@@ -742,6 +747,11 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     """
     gray = to_gray(image)
     camera.check_image_size(gray.shape, "image")
+    return _detect_gray(gray, flange, border_margin_px)
+
+
+def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float) -> Detection:
+    """:func:`detect_flange` on an already converted and size-checked grey image."""
     h, w = gray.shape
     n_pins_bolts = f"{len(flange.holes)} holes"
     holes = flange.holes

@@ -48,7 +48,7 @@ from ..flange import FlangeModel
 from ..geometry.conics import fit_conic, refine_conic, sampson_distance
 from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_cov,
                                    transform_points)
-from .detect import Detection, detect_flange, to_gray
+from .detect import BORDER_MARGIN_PX, Detection, _detect_gray, to_gray
 from .edges import ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, make_contour_edges
 from .paper_method import PaperPose, paper_flange_pose
@@ -562,7 +562,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     gray = to_gray(image)
     camera.check_image_size(gray.shape, name)
     try:
-        det = detect_flange(gray, camera, flange)
+        # the grey image is converted and checked once (detect_flange would repeat it)
+        det = _detect_gray(gray, flange, BORDER_MARGIN_PX)
     except DetectionError as exc:
         msg = str(exc)
         raise DetectionError(msg if name in msg else f"image '{name}': {msg}") from None

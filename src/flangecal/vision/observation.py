@@ -231,41 +231,49 @@ def circle_conic_normalised(flange2cam, center_xy, radius: float) -> np.ndarray:
     return C / np.linalg.norm(C)
 
 
-def _ellipse_distance(conics, owner, u, v, jac, n_iter):
+def _ellipse_distance(conics, owner, u, v, jac, n_iter, t_start=None):
     """Vectorised core of the signed pixel distance for points of several ellipses.
 
     ``conics`` (K, 3, 3) symmetric, ``owner`` (N,) the conic index of each point, ``u, v`` (N,)
     normalised coordinates, ``jac`` = (j00, j01, j10, j11, a00, a01, a10, a11) per-point
-    components of J = d pixel / d normalised and of J⁻¹.  Returns (signed distance (N,), foot
-    point u (N,), foot point v (N,)) in normalised coordinates.  Points of conics that are not
-    real ellipses (a wild pose during an optimisation) get the Sampson distance and themselves as
+    components of J = d pixel / d normalised and of J⁻¹.  ``t_start`` (N,), optional: a start
+    for each point's root ``t`` below, e.g. from an evaluation at a nearby pose (any start
+    converges to the same root; a good one in fewer steps).
+
+    Returns ``(signed distance (N,), foot point u (N,), foot point v (N,), t (N,) or None,
+    coefficients (6, N))`` in normalised coordinates, the coefficients being the entries
+    ``C₀₀, C₀₁, C₁₁, C₀₂, C₁₂, C₂₂`` of each point's conic.  Points of conics that are not real
+    ellipses (a wild pose during an optimisation) get the Sampson distance and themselves as
     foot point.
     """
     j00, j01, j10, j11, a00, a01, a10, a11 = jac
-    C2 = conics[:, :2, :2]
-    lin = conics[:, :2, 2]
-    det_c = C2[:, 0, 0] * C2[:, 1, 1] - C2[:, 0, 1] ** 2
+    # per-conic quantities first (K values each), then one gather of all of them per point
+    ca_k, cb_k, cc_k = conics[:, 0, 0], conics[:, 0, 1], conics[:, 1, 1]
+    lu_k, lv_k, c22_k = conics[:, 0, 2], conics[:, 1, 2], conics[:, 2, 2]
+    det_c = ca_k * cc_k - cb_k * cb_k
     with np.errstate(divide="ignore", invalid="ignore"):
-        xc = -np.stack([C2[:, 1, 1] * lin[:, 0] - C2[:, 0, 1] * lin[:, 1],
-                        C2[:, 0, 0] * lin[:, 1] - C2[:, 0, 1] * lin[:, 0]], axis=1) / det_c[:, None]
-    kc = conics[:, 2, 2] + np.sum(lin * xc, axis=1)
-    # f > 0 outside and a bounded inside: C₂ positive definite and k < 0
-    ellipse = (det_c > 0) & (C2[:, 0, 0] > 0) & (kc < 0) & np.all(np.isfinite(xc), axis=1)
-    ca, cb, cc = C2[owner, 0, 0], C2[owner, 0, 1], C2[owner, 1, 1]
-    # f and ∇f from the conic directly (valid for any conic)
-    lu, lv = lin[owner, 0], lin[owner, 1]
-    gx = 2 * (ca * u + cb * v + lu)
-    gy = 2 * (cb * u + cc * v + lv)
-    f_val = ca * u * u + 2 * cb * u * v + cc * v * v + 2 * lu * u + 2 * lv * v + conics[owner, 2, 2]
-    hx = a00 * gx + a10 * gy  # Aᵀ ∇f: the gradient in pixels
+        xc_k = -(cc_k * lu_k - cb_k * lv_k) / det_c
+        yc_k = -(ca_k * lv_k - cb_k * lu_k) / det_c
+        kc = c22_k + lu_k * xc_k + lv_k * yc_k
+        # f > 0 outside and a bounded inside: C₂ positive definite and k < 0
+        ellipse_k = (det_c > 0) & (ca_k > 0) & (kc < 0) & np.isfinite(xc_k) & np.isfinite(yc_k)
+        rows = np.stack([ca_k, cb_k, cc_k, lu_k, lv_k, c22_k, np.where(ellipse_k, xc_k, 0.0),
+                         np.where(ellipse_k, yc_k, 0.0), np.where(ellipse_k, -1.0 / kc, 1.0),
+                         ellipse_k.astype(np.float64)])
+    per_point = np.take(rows, owner, axis=1)
+    ca, cb, cc, lu, lv, c22, xc, yc, inv_k, ellipse = per_point
+    coefficients = per_point[:6]
+    # f and ½∇f from the conic directly (valid for any conic)
+    gx = ca * u + cb * v + lu
+    gy = cb * u + cc * v + lv
+    f_val = u * (gx + lu) + v * (gy + lv) + c22
+    hx = a00 * gx + a10 * gy  # ½ Aᵀ ∇f: half the gradient in pixels
     hy = a01 * gx + a11 * gy
-    grad_px = np.sqrt(hx * hx + hy * hy)
-    sampson = f_val / grad_px
-    if n_iter == 0 or not np.any(ellipse):
-        return sampson, u, v
-    k = np.where(ellipse, kc, -1.0)[owner]
-    du = u - np.where(ellipse[:, None], xc, 0.0)[owner, 0]
-    dv = v - np.where(ellipse[:, None], xc, 0.0)[owner, 1]
+    sampson = f_val / (2.0 * np.sqrt(hx * hx + hy * hy))
+    if n_iter == 0 or not ellipse_k.any():
+        return sampson, u, v, None, coefficients
+    du = u - xc
+    dv = v - yc
     # pixel-scaled coordinates w = J Δ; the ellipse is wᵀ S w = 1, S = Aᵀ C₂ A / (−k)
     w0 = j00 * du + j01 * dv
     w1 = j10 * du + j11 * dv
@@ -273,54 +281,66 @@ def _ellipse_distance(conics, owner, u, v, jac, n_iter):
     t01 = ca * a01 + cb * a11
     t10 = cb * a00 + cc * a10
     t11 = cb * a01 + cc * a11
-    s00 = (a00 * t00 + a10 * t10) / -k
-    s01 = (a00 * t01 + a10 * t11) / -k
-    s11 = (a01 * t01 + a11 * t11) / -k
+    s00 = (a00 * t00 + a10 * t10) * inv_k
+    s01 = (a00 * t01 + a10 * t11) * inv_k
+    s11 = (a01 * t01 + a11 * t11) * inv_k
     half_tr = 0.5 * (s00 + s11)
-    rad = np.hypot(0.5 * (s00 - s11), s01)
+    half_diff = 0.5 * (s00 - s11)
+    rad = np.sqrt(half_diff * half_diff + s01 * s01)
     s_small, s_large = half_tr - rad, half_tr + rad
     # Squared components along the minor (large eigenvalue) and major axes without trig:
     # z1² = wᵀ(S − s_small I)w / (2 rad); its cancellation error is harmless when the ellipse is
     # nearly a circle because the split then hardly changes F.
     ww = w0 * w0 + w1 * w1
     wsw = s00 * w0 * w0 + 2 * s01 * w0 * w1 + s11 * w1 * w1
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         z1sq = np.where(rad > 0, (wsw - s_small * ww) / (2 * rad), 0.0)
         z1sq = np.clip(z1sq, 0.0, ww)
-        z0 = np.sqrt(ww - z1sq)
+        z0sq = ww - z1sq
+        z0 = np.sqrt(z0sq)
         z1 = np.sqrt(z1sq)
         a2, b2 = 1.0 / s_small, 1.0 / s_large
-        a_, b_ = np.sqrt(a2), np.sqrt(b2)
-        az0, bz1 = a_ * z0, b_ * z1
+        az0sq, bz1sq = a2 * z0sq, b2 * z1sq
         # Eberly: foot y_i = a_i² z_i / (t + a_i²), t the root of the convex decreasing
         # F(t) = Σ (a_i z_i / (t + a_i²))² − 1 on (−b², ∞).  Start at the first-order root
-        # t ≈ d / |S z| (d the Sampson distance), kept above a lower bound of the root (F ≥ 0
-        # there); Newton from the right of the root lands on its left, then climbs monotonically.
-        lower = np.maximum(-b2 + b_ * z1, -a2 + a_ * z0)
-        t = sampson / np.sqrt((s_small * z0) ** 2 + (s_large * z1) ** 2)
+        # t ≈ d / |S z| (d the Sampson distance), or at ``t_start``, kept above a lower bound of
+        # the root (F ≥ 0 there); Newton from the right of the root lands on its left, then
+        # climbs monotonically.
+        lower = np.maximum(-b2 + np.sqrt(b2) * z1, -a2 + np.sqrt(a2) * z0)
+        t = sampson / np.sqrt(s_small * s_small * z0sq + s_large * s_large * z1sq)
         t = np.where(np.isfinite(t) & (t > lower), t, lower)
+        if t_start is not None:
+            # per point, the given start where it lies left of the root or just right of it
+            # (F ≥ −1e-3: Newton climbs monotonically from the left; from far right a step may
+            # land near the pole −b² and crawl) and nearer to it than the first-order start
+            t_warm = np.where(np.isfinite(t_start) & (t_start > lower), t_start, lower)
+            f_first = az0sq / (t + a2) ** 2 + bz1sq / (t + b2) ** 2 - 1.0
+            f_warm = az0sq / (t_warm + a2) ** 2 + bz1sq / (t_warm + b2) ** 2 - 1.0
+            t = np.where((f_warm >= -1e-3) & (np.abs(f_warm) < np.abs(f_first)), t_warm, t)
         for _ in range(n_iter):
-            ta, tb = t + a2, t + b2
-            q0 = az0 / ta
-            q1 = bz1 / tb
-            F = q0 * q0 + q1 * q1 - 1.0
-            dF = -2.0 * (q0 * q0 / ta + q1 * q1 / tb)
-            t_new = t - F / dF
+            ia = 1.0 / (t + a2)
+            ib = 1.0 / (t + b2)
+            qa = az0sq * ia * ia
+            qb = bz1sq * ib * ib
+            F = qa + qb - 1.0
+            # Newton step with F' = −2 (qa / (t + a²) + qb / (t + b²))
+            t_new = t + 0.5 * F / (qa * ia + qb * ib)
             t = np.where(np.isfinite(t_new), np.maximum(t_new, lower), t)
-            if not np.any(np.abs(F) > 1e-12):
+            if not np.abs(F).max() > 1e-12:
                 break  # converged everywhere (F is dimensionless)
         r0 = z0 * t / (t + a2)
         r1 = z1 * t / (t + b2)
         dist = np.copysign(np.sqrt(r0 * r0 + r1 * r1), f_val)
         # Foot point: w = (I + t S) y, so y = (I + t S)⁻¹ w; back to normalised x_c + J⁻¹ y.
         m00, m01, m11 = 1 + t * s00, t * s01, 1 + t * s11
-        det_m = m00 * m11 - m01 * m01
-        y0 = (m11 * w0 - m01 * w1) / det_m
-        y1 = (m00 * w1 - m01 * w0) / det_m
-        foot_u = u - du + a00 * y0 + a01 * y1
-        foot_v = v - dv + a10 * y0 + a11 * y1
-    good = ellipse[owner] & np.isfinite(dist) & np.isfinite(foot_u) & np.isfinite(foot_v)
-    return (np.where(good, dist, sampson), np.where(good, foot_u, u), np.where(good, foot_v, v))
+        inv_det = 1.0 / (m00 * m11 - m01 * m01)
+        y0 = (m11 * w0 - m01 * w1) * inv_det
+        y1 = (m00 * w1 - m01 * w0) * inv_det
+        foot_u = xc + a00 * y0 + a01 * y1
+        foot_v = yc + a10 * y0 + a11 * y1
+    good = (ellipse > 0) & np.isfinite(dist) & np.isfinite(foot_u) & np.isfinite(foot_v)
+    return (np.where(good, dist, sampson), np.where(good, foot_u, u), np.where(good, foot_v, v),
+            t, coefficients)
 
 
 def signed_pixel_distance(C, points_norm, jac_px_from_norm,
@@ -360,9 +380,9 @@ def signed_pixel_distance(C, points_norm, jac_px_from_norm,
     flip = -1.0 if C[0, 0] + C[1, 1] < 0 else 1.0
     n_iter = _FOOT_ITERATIONS if iterations is None else max(0, int(iterations))
     jac = _jacobian_components(J)
-    dist, _, _ = _ellipse_distance((flip * C)[None], np.zeros(x.shape[0], dtype=np.intp),
-                                   np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1]),
-                                   jac, n_iter)
+    dist = _ellipse_distance((flip * C)[None], np.zeros(x.shape[0], dtype=np.intp),
+                             np.ascontiguousarray(x[:, 0]), np.ascontiguousarray(x[:, 1]),
+                             jac, n_iter)[0]
     return flip * dist
 
 
@@ -416,24 +436,37 @@ class PreparedEdges:
         self.plane_conics = np.array([_plane_conic(ce.center_xy, ce.radius)
                                       for ce in observation.contours]).reshape(k, 3, 3)
         self.n = int(self.u.size)
-        self._owner_plane_conics = None
+        self._side = self.side[self.owner]
+        #: each point's root of the foot-point equation at the last evaluated pose: the start
+        #: of the next evaluation (a fit's poses are close, so the Newton steps converge in one
+        #: or two steps instead of four to six; the root itself does not depend on the start)
+        self._t_last = None
 
     def _conics(self, flange2cam):
+        """``(H⁻¹, normalised image conics (K, 3, 3))`` of the contours for ``flange2cam``,
+        each scaled to unit Frobenius norm (a positive factor: the sign convention survives)."""
         Hinv = np.linalg.inv(plane_homography(flange2cam))
-        C = np.einsum("ji,kjl,lm->kim", Hinv, self.plane_conics, Hinv)
-        return Hinv, 0.5 * (C + np.transpose(C, (0, 2, 1)))
+        C = Hinv.T @ self.plane_conics @ Hinv
+        C = 0.5 * (C + np.transpose(C, (0, 2, 1)))
+        return Hinv, C / np.sqrt(np.sum(C * C, axis=(1, 2)))[:, None, None]
+
+    def _distance(self, flange2cam, iterations):
+        Hinv, C = self._conics(flange2cam)
+        n_iter = _FOOT_ITERATIONS if iterations is None else max(0, int(iterations))
+        warm = self._t_last if n_iter == _FOOT_ITERATIONS else None
+        dist, foot_u, foot_v, t, coef = _ellipse_distance(C, self.owner, self.u, self.v,
+                                                          self.jac, n_iter, warm)
+        if n_iter == _FOOT_ITERATIONS and t is not None:
+            self._t_last = t
+        return Hinv, dist, foot_u, foot_v, coef
 
     def residuals(self, flange2cam, edge_offset_px: float = 0.0,
                   iterations: int | None = None) -> np.ndarray:
         """Residuals (N,) px of the packed points for ``flange2cam``."""
         if self.n == 0:
             return np.empty(0)
-        _, C = self._conics(flange2cam)
-        # unit scale per conic (a positive factor: the sign convention survives)
-        C = C / np.linalg.norm(C, axis=(1, 2))[:, None, None]
-        n_iter = _FOOT_ITERATIONS if iterations is None else max(0, int(iterations))
-        dist, _, _ = _ellipse_distance(C, self.owner, self.u, self.v, self.jac, n_iter)
-        return self.side[self.owner] * dist - edge_offset_px * self.offset_weight
+        dist = self._distance(flange2cam, iterations)[1]
+        return self._side * dist - edge_offset_px * self.offset_weight
 
     def residuals_and_jacobian(self, flange2cam, edge_offset_px: float = 0.0,
                                iterations: int | None = None):
@@ -446,33 +479,29 @@ class PreparedEdges:
         if self.n == 0:
             return np.empty(0), np.empty((0, 6))
         T = np.asarray(flange2cam, dtype=np.float64)
-        Hinv, C = self._conics(T)
-        scale = np.linalg.norm(C, axis=(1, 2))
-        Cn = C / scale[:, None, None]
-        n_iter = _FOOT_ITERATIONS if iterations is None else max(0, int(iterations))
-        dist, foot_u, foot_v = _ellipse_distance(Cn, self.owner, self.u, self.v, self.jac, n_iter)
-        side = self.side[self.owner]
-        res = side * dist - edge_offset_px * self.offset_weight
+        Hinv, dist, foot_u, foot_v, coef = self._distance(T, iterations)
+        res = self._side * dist - edge_offset_px * self.offset_weight
         # f = pᵀ Q p with p = H⁻¹ x̃; for dH = [w]× H + v e₃ᵀ: ∂f/∂w = 2 (q × x̃), ∂f/∂v = −2 p₃ q,
         # q = H⁻ᵀ Q p = C x̃ (so ∇f = 2 q[:2]); all at the foot point, conic scaled as above.
-        xt = np.column_stack([foot_u, foot_v, np.ones(self.n)])
-        p = xt @ Hinv.T
-        if self._owner_plane_conics is None:
-            # per-point plane conics, gathered once (the same for every evaluation)
-            self._owner_plane_conics = self.plane_conics[self.owner]
-        Qp = np.einsum("nij,nj->ni", self._owner_plane_conics, p)
-        q = Qp @ Hinv / scale[self.owner, None]
+        ca, cb, cc, lu, lv, c22 = coef
+        q0 = ca * foot_u + cb * foot_v + lu
+        q1 = cb * foot_u + cc * foot_v + lv
+        q2 = lu * foot_u + lv * foot_v + c22
+        p2 = Hinv[2, 0] * foot_u + Hinv[2, 1] * foot_v + Hinv[2, 2]
         _, _, _, _, a00, a01, a10, a11 = self.jac
-        hx = 2 * (a00 * q[:, 0] + a10 * q[:, 1])
-        hy = 2 * (a01 * q[:, 0] + a11 * q[:, 1])
-        grad_px = np.sqrt(hx * hx + hy * hy)
-        # 2 (q × x̃) with x̃ = (u, v, 1), written out (np.cross's generic path is slow)
-        q0, q1, q2 = q[:, 0], q[:, 1], q[:, 2]
-        dfdw = 2.0 * np.column_stack([q1 - q2 * foot_v, q2 * foot_u - q0,
-                                      q0 * foot_v - q1 * foot_u])
-        dfdv = -2.0 * p[:, 2:3] * q
-        jac = np.hstack([dfdw, dfdv]) * (side / grad_px)[:, None]
-        return res, jac
+        hx = a00 * q0 + a10 * q1  # ½ |∇f|_px components
+        hy = a01 * q0 + a11 * q1
+        scale = self._side / np.sqrt(hx * hx + hy * hy)
+        # columns ∂f/∂δ / |∇f|_px, the common factor 2 cancelled; q × x̃ written out
+        jac = np.empty((6, self.n))
+        np.multiply(q1 - q2 * foot_v, scale, out=jac[0])
+        np.multiply(q2 * foot_u - q0, scale, out=jac[1])
+        np.multiply(q0 * foot_v - q1 * foot_u, scale, out=jac[2])
+        p2 = -p2 * scale
+        np.multiply(p2, q0, out=jac[3])
+        np.multiply(p2, q1, out=jac[4])
+        np.multiply(p2, q2, out=jac[5])
+        return res, jac.T
 
 
 def edge_residuals(flange2cam, observation: FlangeObservation, edge_offset_px: float = 0.0,
