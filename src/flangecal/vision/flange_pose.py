@@ -192,8 +192,18 @@ def _circle_samples(camera: CameraModel, flange2cam, center_xy, radius: float, z
                              np.full(theta.shape, z)])
         return camera.project(transform_points(T, P))
 
-    probe = project(np.linspace(0, 2 * np.pi, 48, endpoint=False))
-    perimeter = float(np.sum(np.linalg.norm(np.roll(probe, -1, axis=0) - probe, axis=1)))
+    # one projection call for the perimeter probe and the centre (the per-call overhead of the
+    # lens model is the cost here)
+    P = np.zeros((49, 3))
+    probe_theta = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    P[:48, 0] = cx + radius * np.cos(probe_theta)
+    P[:48, 1] = cy + radius * np.sin(probe_theta)
+    P[48, :2] = cx, cy
+    P[:, 2] = z
+    probe = camera.project(transform_points(T, P))
+    centre = probe[48]
+    ring = np.vstack([probe[:48], probe[:1]])
+    perimeter = float(np.sum(np.sqrt(np.sum(np.diff(ring, axis=0) ** 2, axis=1))))
     n = max(48, int(np.ceil(perimeter / spacing_px)))
     theta = np.linspace(0, 2 * np.pi, n, endpoint=False)
     h = 1e-4
@@ -206,7 +216,6 @@ def _circle_samples(camera: CameraModel, flange2cam, center_xy, radius: float, z
     # rotate the tangent by −90°: with the circle's angle increasing, that is outward when the
     # image contour runs counter-clockwise in the y-down image, inward otherwise; fix by a test
     normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
-    centre = camera.project(transform_points(T, np.array([[cx, cy, z]])))[0]
     if np.mean(np.sum((p0 - centre) * normal, axis=1)) < 0:
         normal = -normal
     cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
