@@ -154,41 +154,28 @@ def _remap_bilinear(both: np.ndarray, x: np.ndarray, y: np.ndarray
     return out[..., 0].astype(np.float64), out[..., 1].astype(np.float64)
 
 
-def _bspline3_weights(f: np.ndarray) -> np.ndarray:
-    """Cubic B-spline weights for taps −1, 0, 1, 2 at fraction f; shape (..., 4)."""
-    g = 1.0 - f
-    f2 = f * f
-    f3 = f2 * f
-    return np.stack([g * g * g / 6.0, (3.0 * f3 - 6.0 * f2 + 4.0) / 6.0,
-                     (-3.0 * f3 + 3.0 * f2 + 3.0 * f + 1.0) / 6.0, f3 / 6.0], axis=-1)
-
-
 def _bicubic(images: tuple[np.ndarray, ...], x: np.ndarray, y: np.ndarray,
-             weights=_bspline3_weights, clip=None) -> list[np.ndarray]:
+             clip=None) -> list[np.ndarray]:
     """Cubic B-spline interpolation (4×4 taps) at points (x, y) (1-D arrays) of same-size
-    C-contiguous images given as spline coefficients (:func:`_gradient_filters`).
+    images given as spline coefficients (:func:`_gradient_filters`).
 
     ``clip`` ``(x_lo, y_lo, x_hi, y_hi)`` bounds the positions (default: the whole image, one
-    pixel in from the top-left and three from the bottom-right, so all 16 taps exist).
+    pixel in from the top-left and three from the bottom-right, so all 16 taps exist).  The
+    sums run in ``scipy.ndimage.map_coordinates`` (order 3 on the given coefficients, no
+    prefilter: the taps ⌊x⌋−1 … ⌊x⌋+2 with the cubic B-spline weights), compiled code.
 
     Cubic convolution (Keys, a = −0.5) on the pixel values instead pulls the gradient maxima
     of axis-aligned edges towards pixel centres by up to 0.075 px; the exact B-spline
     interpolant brings that below 0.02 px.
     """
+    from scipy.ndimage import map_coordinates
+
     h, w = images[0].shape
     if clip is None:
         clip = (1.0, 1.0, w - 3.000001, h - 3.000001)
-    xc = np.clip(x, clip[0], clip[2])
-    yc = np.clip(y, clip[1], clip[3])
-    x0 = np.floor(xc).astype(np.intp)
-    y0 = np.floor(yc).astype(np.intp)
-    wx = weights(xc - x0)  # (N, 4)
-    wy = weights(yc - y0)
-    # flat index of the top-left tap plus the 16 fixed tap offsets
-    taps = (np.arange(4)[:, None] * w + np.arange(4)[None, :]).ravel()
-    flat_idx = ((y0 - 1) * w + (x0 - 1))[:, None] + taps[None, :]
-    wgt = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 16)
-    return [np.einsum("nk,nk->n", np.take(img.ravel(), flat_idx), wgt) for img in images]
+    coords = np.stack([np.clip(y, clip[1], clip[3]), np.clip(x, clip[0], clip[2])])
+    return [map_coordinates(img, coords, order=3, prefilter=False, mode="nearest")
+            for img in images]
 
 
 # --------------------------------------------------------------------------------------------
