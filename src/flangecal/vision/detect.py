@@ -539,9 +539,12 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     th = np.array([b.ellipse[4] for b in blobs])
     rot = np.stack([np.stack([np.cos(th), -np.sin(th)], -1), np.stack([np.sin(th), np.cos(th)], -1)], -2)
     sig_blob = rot @ (np.stack([blob_a ** 2, blob_b ** 2], -1)[..., None] * np.swapaxes(rot, 1, 2)) + slack
-    M = np.einsum("mij,knjl->knmil", np.linalg.inv(sig_blob), sig_pred)  # (K, n, m, 2, 2)
-    tr = M[..., 0, 0] + M[..., 1, 1]
-    dt = M[..., 0, 0] * M[..., 1, 1] - M[..., 0, 1] * M[..., 1, 0]
+    # trace and determinant of M = Σ_blob⁻¹ Σ_pred for every (K, n, m) without forming M:
+    # tr(AB) = Σ A_ij B_ji, det(AB) = det A · det B
+    inv_blob = np.linalg.inv(sig_blob)
+    tr = np.einsum("mij,knji->knm", inv_blob, sig_pred)
+    dt = (np.linalg.det(sig_pred)[:, :, None]
+          * (1.0 / (sig_blob[:, 0, 0] * sig_blob[:, 1, 1] - sig_blob[:, 0, 1] * sig_blob[:, 1, 0])))
     disc = np.sqrt(np.maximum(tr * tr / 4 - dt, 0.0))
     lam_hi, lam_lo = tr / 2 + disc, tr / 2 - disc
     size_ok = (lam_hi < 2.2) & (lam_lo > 1 / 2.2)

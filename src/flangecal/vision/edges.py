@@ -446,11 +446,12 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
         """Strengths at offsets ``tt`` (n,) or (n, k) of the selected rows."""
         tt = np.asarray(tt)
         t2 = tt.reshape(tt.shape[0], -1)
-        pts = q[rows][:, None, :] + t2[:, :, None] * nn[rows][:, None, :]
-        ddx, ddy = _bicubic((cx_, cy_), pts[..., 0].ravel() + view.offset[0],
-                            pts[..., 1].ravel() + view.offset[1], clip=crop_clip)
-        nrep = np.repeat(nn[rows], t2.shape[1], axis=0)
-        return strength_of(ddx, ddy, nrep).reshape(tt.shape)
+        qr, nr = q[rows], nn[rows]
+        nx, ny = nr[:, 0:1], nr[:, 1:2]
+        ddx, ddy = _bicubic((cx_, cy_), (qr[:, 0:1] + view.offset[0] + t2 * nx).ravel(),
+                            (qr[:, 1:2] + view.offset[1] + t2 * ny).ravel(), clip=crop_clip)
+        g = ddx.reshape(t2.shape) * nx + ddy.reshape(t2.shape) * ny
+        return (np.abs(g) if polarity == 0 else sign * g).reshape(tt.shape)
 
     active = np.arange(len(sel))
     three = np.array([-h, 0.0, h])
