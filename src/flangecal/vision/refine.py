@@ -169,14 +169,20 @@ def _robust_residuals(res: np.ndarray, loss: str, f_scale: float
 
 
 def _objective(res: np.ndarray, jac: np.ndarray, mask: np.ndarray, loss: str, f_scale: float
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """Mapped residuals ``z`` (M,) and their Jacobian (M, p) on the rows of ``mask``, with
-    ``½ Σ z²`` the robust cost (scipy's loss convention, scale ``f_scale``)."""
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robust cost terms on the rows of ``mask``: mapped residuals ``z`` (M,) with ``½ Σ z²``
+    the cost (scipy's loss convention, scale ``f_scale``), their Jacobian ``dz/dr · J`` (M, p)
+    and the IRLS-weighted Jacobian ``√ρ'(s) · J`` (M, p).  Both Jacobians give the cost's
+    gradient ``Σ ρ'(s) r J``; their ``JᵀJ`` are two models of its Hessian (the first is the
+    faster near the optimum, the second majorises the cost of a concave loss)."""
     r, J = res[mask], jac[mask]
     if loss == "linear":
-        return r, J
+        return r, J, J
     z, dz = _robust_residuals(r, loss, f_scale)
-    return z, J * dz[:, None]
+    # ρ'(s) = z dz / r (1 at r = 0)
+    safe_r = np.where(r == 0, 1.0, r)
+    weight = np.where(r == 0, 1.0, z * dz / safe_r)
+    return z, J * dz[:, None], J * np.sqrt(weight)[:, None]
 
 
 def _fit(evaluate, mask: np.ndarray, T: np.ndarray, offset: float, res: np.ndarray,
@@ -191,58 +197,69 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, offset: float, res: np.ndarr
     deviations of the estimate (Mahalanobis length ``√(δᵀ JᵀJ δ) / s``, ``s²`` the residual
     variance of the fitted rows): the returned pose is then that close to the optimum, which
     costs no further evaluation.  Returns ``(T, offset, res, jac)`` at the result.
+
+    Steps are Gauss–Newton steps of the mapped residuals (fast near the optimum).  When one
+    fails to lower a robust cost, the next try uses the IRLS model (weights ρ'(s)), which for
+    the concave losses used here majorises the cost and so rarely overshoots; only when that
+    fails too is the step damped (λ, Marquardt scaling, Nielsen's update).
     """
     n_par = jac.shape[1]
-    z, Jz = _objective(res, jac, mask, loss, f_scale)
+    z, Jz, Jw = _objective(res, jac, mask, loss, f_scale)
     cost = 0.5 * float(z @ z)
     dof = max(z.size - n_par, 1)
     # λ = 0 is the plain Gauss–Newton step: the pose is strongly correlated (tilt against
     # lateral shift), so any fixed damping would shorten its weak directions and slow
     # convergence; damping starts only when a step fails to lower the cost
     lam, nu = 0.0, 2.0
+    irls = False
     nfev = 0
+    new_point = True
     while nfev < max_nfev:
-        A = Jz.T @ Jz
-        g = Jz.T @ z
+        if new_point:
+            g = Jz.T @ z
+        J_model = Jw if irls else Jz
+        A = J_model.T @ J_model
         diag = np.maximum(np.diag(A), 1e-12 * max(float(np.max(np.diag(A))), 1e-300))
-        try:
-            gn = np.linalg.solve(A + 1e-12 * np.diag(diag), -g)
-        except np.linalg.LinAlgError:
-            gn = np.linalg.lstsq(A, -g, rcond=None)[0]
-        # Mahalanobis length² of the remaining Gauss–Newton step (δᵀAδ = −gᵀδ), in units of
-        # the residual variance: the estimate's own uncertainty
-        var = max(2.0 * cost / dof, 1e-300)
-        if -float(g @ gn) < tol_sigma ** 2 * var:
-            break
-        while nfev < max_nfev:
-            step = np.linalg.solve(A + lam * np.diag(diag), -g) if lam > 0 else gn
-            T_new = exp_pose(step[:6]) @ T
-            off_new = offset + step[6] if fit_offset else offset
-            res_new, jac_new = evaluate(T_new, off_new)
-            nfev += 1
-            z_new, Jz_new = _objective(res_new, jac_new, mask, loss, f_scale)
-            cost_new = 0.5 * float(z_new @ z_new)
-            predicted = -(float(g @ step) + 0.5 * float(step @ A @ step))
-            if np.isfinite(cost_new) and cost_new < cost:
-                ratio = (cost - cost_new) / predicted if predicted > 0 else 0.0
-                # the step improved χ² by less than tol²: converged as far as the noise goes
-                # (with a robust loss far from the optimum, Gauss–Newton creeps: stop there)
-                settled = 2.0 * (cost - cost_new) < tol_sigma ** 2 * var
-                # Nielsen's damping update: shrink λ by up to 3× on a good model fit, back to
-                # Gauss–Newton once it is negligible
-                lam *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
-                lam = 0.0 if lam < 1e-6 else lam
-                nu = 2.0
-                T, offset, res, jac, z, Jz, cost = (T_new, off_new, res_new, jac_new, z_new,
-                                                    Jz_new, cost_new)
-                if settled:
-                    return T, float(offset), res, jac
+        if new_point:
+            try:
+                gn = np.linalg.solve(A + 1e-12 * np.diag(diag), -g)
+            except np.linalg.LinAlgError:
+                gn = np.linalg.lstsq(A, -g, rcond=None)[0]
+            # Mahalanobis length² of the remaining Gauss–Newton step (δᵀAδ = −gᵀδ), in units
+            # of the residual variance: the estimate's own uncertainty
+            var = max(2.0 * cost / dof, 1e-300)
+            if -float(g @ gn) < tol_sigma ** 2 * var:
                 break
-            lam = max(lam * nu, 1e-3)
-            nu *= 2.0
-            if lam > 1e12:  # no descent left at any damping: at the optimum to rounding
-                return T, float(offset), res, jac
-        else:
+        step = np.linalg.solve(A + lam * np.diag(diag), -g) if (lam > 0 or irls) else gn
+        T_new = exp_pose(step[:6]) @ T
+        off_new = offset + step[6] if fit_offset else offset
+        res_new, jac_new = evaluate(T_new, off_new)
+        nfev += 1
+        z_new, Jz_new, Jw_new = _objective(res_new, jac_new, mask, loss, f_scale)
+        cost_new = 0.5 * float(z_new @ z_new)
+        if np.isfinite(cost_new) and cost_new < cost:
+            predicted = -(float(g @ step) + 0.5 * float(step @ A @ step))
+            ratio = (cost - cost_new) / predicted if predicted > 0 else 0.0
+            # the step improved χ² by less than tol²: converged as far as the noise goes
+            # (with a robust loss far from the optimum, Gauss–Newton creeps: stop there)
+            settled = 2.0 * (cost - cost_new) < tol_sigma ** 2 * var
+            # Nielsen's damping update: shrink λ by up to 3× on a good model fit, back to
+            # Gauss–Newton once it is negligible
+            lam *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+            lam = 0.0 if lam < 1e-6 else lam
+            nu, irls, new_point = 2.0, False, True
+            T, offset, res, jac, z, Jz, Jw, cost = (T_new, off_new, res_new, jac_new, z_new,
+                                                    Jz_new, Jw_new, cost_new)
+            if settled:
+                break
+            continue
+        new_point = False
+        if not irls and loss != "linear":
+            irls = True  # retry from the same point on the majorising model
+            continue
+        lam = max(lam * nu, 1e-3)
+        nu *= 2.0
+        if lam > 1e12:  # no descent left at any damping: at the optimum to rounding
             break
     return T, float(offset), res, jac
 
