@@ -444,9 +444,11 @@ class PreparedEdges:
 
     def _conics(self, flange2cam):
         """``(H⁻¹, normalised image conics (K, 3, 3))`` of the contours for ``flange2cam``,
-        each scaled to unit Frobenius norm (a positive factor: the sign convention survives)."""
+        each scaled to unit Frobenius norm (a positive factor: the sign convention survives).
+        ``H⁻¹`` is (3, 3), or (K, 3, 3) for one plane homography per contour (the rest of the
+        evaluation takes either)."""
         Hinv = np.linalg.inv(plane_homography(flange2cam))
-        C = Hinv.T @ self.plane_conics @ Hinv
+        C = np.swapaxes(Hinv, -1, -2) @ self.plane_conics @ Hinv
         C = 0.5 * (C + np.transpose(C, (0, 2, 1)))
         return Hinv, C / np.sqrt(np.sum(C * C, axis=(1, 2)))[:, None, None]
 
@@ -487,7 +489,10 @@ class PreparedEdges:
         q0 = ca * foot_u + cb * foot_v + lu
         q1 = cb * foot_u + cc * foot_v + lv
         q2 = lu * foot_u + lv * foot_v + c22
-        p2 = Hinv[2, 0] * foot_u + Hinv[2, 1] * foot_v + Hinv[2, 2]
+        h2 = Hinv[..., 2, :]  # third row of H⁻¹: p₃ = h₂ · x̃ (per contour when (K, 3))
+        if h2.ndim == 2:
+            h2 = np.take(h2.T, self.owner, axis=1)
+        p2 = h2[0] * foot_u + h2[1] * foot_v + h2[2]
         _, _, _, _, a00, a01, a10, a11 = self.jac
         hx = a00 * q0 + a10 * q1  # ½ |∇f|_px components
         hy = a01 * q0 + a11 * q1
