@@ -185,18 +185,20 @@ def _objective(res: np.ndarray, jac: np.ndarray, mask: np.ndarray, loss: str, f_
     return z, J * dz[:, None], J * np.sqrt(weight)[:, None]
 
 
-def _fit(evaluate, mask: np.ndarray, T: np.ndarray, offset: float, res: np.ndarray,
-         jac: np.ndarray, fit_offset: bool, loss: str, f_scale: float, max_nfev: int,
-         tol_sigma: float) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
-    """Levenberg–Marquardt fit of the pose (and offset) to the rows ``mask`` of all points.
+def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.ndarray,
+         jac: np.ndarray, loss: str, f_scale: float, max_nfev: int,
+         tol_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Levenberg–Marquardt fit of the pose and further parameters to the rows ``mask`` of all
+    points.
 
-    ``evaluate(T, offset)`` returns the residuals (N,) and Jacobian (N, p) of all points at a
-    pose (the Jacobian is that of the left perturbation at ``T``: each accepted step moves
+    ``evaluate(T, extra)`` returns the residuals (N,) and Jacobian (N, 6 + E) of all points for
+    a pose and the E further parameters ``extra`` (the edge offset; they are updated additively;
+    the pose columns are the left perturbation at ``T``: each accepted step moves
     ``T ← exp_pose(δ) T`` and the problem is linearised afresh there); ``res, jac`` are its
     values at the start.  Stops when the Gauss–Newton step left is below ``tol_sigma`` standard
     deviations of the estimate (Mahalanobis length ``√(δᵀ JᵀJ δ) / s``, ``s²`` the residual
     variance of the fitted rows): the returned pose is then that close to the optimum, which
-    costs no further evaluation.  Returns ``(T, offset, res, jac)`` at the result.
+    costs no further evaluation.  Returns ``(T, extra, res, jac)`` at the result.
 
     Steps are Gauss–Newton steps of the mapped residuals (fast near the optimum).  When one
     fails to lower a robust cost, the next try uses the IRLS model (weights ρ'(s)), which for
@@ -232,8 +234,8 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, offset: float, res: np.ndarr
                 break
         step = np.linalg.solve(A + lam * np.diag(diag), -g) if (lam > 0 or irls) else gn
         T_new = exp_pose(step[:6]) @ T
-        off_new = offset + step[6] if fit_offset else offset
-        res_new, jac_new = evaluate(T_new, off_new)
+        extra_new = extra + step[6:]
+        res_new, jac_new = evaluate(T_new, extra_new)
         nfev += 1
         z_new, Jz_new, Jw_new = _objective(res_new, jac_new, mask, loss, f_scale)
         cost_new = 0.5 * float(z_new @ z_new)
@@ -248,8 +250,8 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, offset: float, res: np.ndarr
             lam *= max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
             lam = 0.0 if lam < 1e-6 else lam
             nu, irls, new_point = 2.0, False, True
-            T, offset, res, jac, z, Jz, Jw, cost = (T_new, off_new, res_new, jac_new, z_new,
-                                                    Jz_new, Jw_new, cost_new)
+            T, extra, res, jac, z, Jz, Jw, cost = (T_new, extra_new, res_new, jac_new, z_new,
+                                                   Jz_new, Jw_new, cost_new)
             if settled:
                 break
             continue
@@ -261,7 +263,7 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, offset: float, res: np.ndarr
         nu *= 2.0
         if lam > 1e12:  # no descent left at any damping: at the optimum to rounding
             break
-    return T, float(offset), res, jac
+    return T, extra, res, jac
 
 
 def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
@@ -324,13 +326,16 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                               f"at least {2 * n_params} for a pose fit.")
     offset_column = -all_points.offset_weight[:, None]
 
-    def evaluate(T, off):
-        res, J6 = all_points.residuals_and_jacobian(T, off)
+    offset0 = float(init_edge_offset_px)
+
+    def evaluate(T, extra):
+        # extra: [edge offset] when it is fitted, else empty (the offset stays at its start)
+        res, J6 = all_points.residuals_and_jacobian(T, extra[0] if fit_edge_offset else offset0)
         return res, (np.hstack([J6, offset_column]) if fit_edge_offset else J6)
 
-    offset = float(init_edge_offset_px)
+    extra = np.array([offset0]) if fit_edge_offset else np.empty(0)
     T = np.asarray(init_flange2cam, dtype=np.float64).copy()
-    res, jac = evaluate(T, offset)
+    res, jac = evaluate(T, extra)
     mask = np.concatenate([c.inliers for c in observation.contours])
     # Graduated warm-up: Cauchy fits (redescending influence, so a one-sided cluster such as
     # the side wall's silhouette cannot drag the pose) at the MAD scale of the current residuals,
@@ -338,12 +343,12 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     # inflates the first scale; a Huber fit at that scale would be nearly least squares.
     sigma = max(robust_sigma(res[mask]), min_sigma_px)
     for _ in range(max_warmup):
-        fit = _fit(evaluate, mask, T, offset, res, jac, fit_edge_offset, "cauchy", sigma,
-                   max_nfev, _WARMUP_TOL_SIGMA)
+        fit = _fit(evaluate, mask, T, extra, res, jac, "cauchy", sigma, max_nfev,
+                   _WARMUP_TOL_SIGMA)
         sigma_new = max(robust_sigma(fit[2][mask]), min_sigma_px)
         if not sigma_new < sigma:
             break
-        (T, offset, res, jac), shrink = fit, sigma_new / sigma
+        (T, extra, res, jac), shrink = fit, sigma_new / sigma
         sigma = sigma_new
         if shrink > 0.9:
             break
@@ -352,8 +357,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         if np.count_nonzero(mask) < 2 * n_params:
             raise DegenerateError(f"image '{observation.image}': only {np.count_nonzero(mask)} "
                                   f"edge points left after outlier rejection.")
-        T, offset, res, jac = _fit(evaluate, mask, T, offset, res, jac, fit_edge_offset, loss,
-                                   huber_k * sigma, max_nfev, _ROUND_TOL_SIGMA)
+        T, extra, res, jac = _fit(evaluate, mask, T, extra, res, jac, loss, huber_k * sigma,
+                                  max_nfev, _ROUND_TOL_SIGMA)
         sigma = max(robust_sigma(res[mask]) if mask.any() else robust_sigma(res), min_sigma_px)
         new = np.abs(res) < reject_sigma * sigma
         changed = not np.array_equal(new, mask)
@@ -367,8 +372,9 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     if n_inliers < 2 * n_params:
         raise DegenerateError(f"image '{observation.image}': only {n_inliers} edge points left "
                               f"after outlier rejection.")
-    T, offset, res_all, jac_all = _fit(evaluate, mask, T, offset, res, jac, fit_edge_offset,
-                                       "linear", 1.0, max_nfev, _FINAL_TOL_SIGMA)
+    T, extra, res_all, jac_all = _fit(evaluate, mask, T, extra, res, jac, "linear", 1.0,
+                                      max_nfev, _FINAL_TOL_SIGMA)
+    offset = float(extra[0]) if fit_edge_offset else offset0
     res, J = res_all[mask], jac_all[mask]
     dof = max(res.size - n_params, 1)
     sigma_ls = float(np.sqrt(np.sum(res ** 2) / dof))
