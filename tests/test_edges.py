@@ -230,3 +230,29 @@ def test_ellipse_samples_geometry():
     # spacing close to the requested arc length
     steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     assert 0.9 < steps.mean() <= 1.01
+
+
+def test_bicubic_is_the_cubic_b_spline_of_the_coefficients():
+    """_bicubic against the B-spline written out tap by tap (β₃ of the distance to each of the
+    16 nearest coefficients), at random positions, including integer ones."""
+    from flangecal.vision.edges import _bicubic
+
+    def beta3(d):
+        d = np.abs(d)
+        return np.where(d < 1, 2 / 3 - d ** 2 + d ** 3 / 2,
+                        np.where(d < 2, (2 - d) ** 3 / 6, 0.0))
+
+    rng = np.random.default_rng(4)
+    coef = [rng.normal(size=(40, 50)), rng.normal(size=(40, 50))]
+    x = np.concatenate([rng.uniform(1, 46.9, 200), [5.0, 20.0]])
+    y = np.concatenate([rng.uniform(1, 36.9, 200), [7.0, 30.0]])
+    got = _bicubic(tuple(coef), x, y)
+    for c, g in zip(coef, got):
+        ref = np.zeros(len(x))
+        for i in range(len(x)):
+            ix, iy = int(np.floor(x[i])), int(np.floor(y[i]))
+            for dy in range(-1, 3):
+                for dx in range(-1, 3):
+                    ref[i] += (beta3(x[i] - (ix + dx)) * beta3(y[i] - (iy + dy))
+                               * c[iy + dy, ix + dx])
+        np.testing.assert_allclose(g, ref, atol=1e-12)

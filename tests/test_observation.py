@@ -147,3 +147,33 @@ def test_offset_weights_scale_the_edge_offset():
     np.testing.assert_allclose(prepared.offset_weight, np.delete(weights, 3))
     with pytest.raises(ValueError):
         make_contour_edges(camera, name, center, radius, pts, False, offset_weight=weights[:5])
+
+
+def test_prepared_evaluation_does_not_depend_on_the_previous_pose():
+    """The foot-point root is warm-started from the last evaluated pose; the residuals and the
+    Jacobian must equal a fresh, fully converged evaluation whatever came before, also after a
+    far jump (a rejected trial step puts edge points tens of px inside the rim)."""
+    from flangecal.sim.render import RenderOptions, render_flange
+    from flangecal.vision.flange_pose import estimate_flange_pose
+
+    rng = np.random.default_rng(1)
+    camera = default_camera(1280, 960)
+    flange = paper_flange()
+    for _ in range(3):
+        truth = sample_flange2cam(rng, camera, flange)
+        image = render_flange(camera, flange, truth, RenderOptions.realistic(), rng)
+    fit = estimate_flange_pose(image, camera, flange)
+    obs = fit.observation
+    history = PreparedEdges(obs, inliers_only=False)
+    for delta in ([0, 0, 0, 0, 0, 0], [1e-3, -2e-3, 1e-3, 0.5, 0.2, -1.0],
+                  [5e-2, 1e-2, -3e-2, 3.0, -2.0, 5.0], [1e-3, -2e-3, 1e-3, 0.5, 0.2, -1.0],
+                  [0, 0, 0, 0, 0, -60.0], [0, 0, 0, 0, 0, 0]):
+        pose = exp_pose(delta) @ fit.flange2cam
+        res, jac = history.residuals_and_jacobian(pose, fit.edge_offset_px)
+        fresh_res, fresh_jac = PreparedEdges(obs, inliers_only=False).residuals_and_jacobian(
+            pose, fit.edge_offset_px)
+        converged = PreparedEdges(obs, inliers_only=False).residuals(
+            pose, fit.edge_offset_px, iterations=60)
+        np.testing.assert_allclose(res, converged, atol=1e-9)
+        np.testing.assert_allclose(fresh_res, converged, atol=1e-9)
+        np.testing.assert_allclose(jac, fresh_jac, rtol=1e-6, atol=1e-9 * np.abs(jac).max())

@@ -150,3 +150,42 @@ def test_noise_correlation_factor():
     # a moving average of 4 white samples: ρ_k = (4 − k)/4, factor 1 + 2·(3+2+1)/4 = 4
     smooth = [np.convolve(rng.normal(size=20000), np.ones(4) / 4, mode="valid")]
     assert abs(noise_correlation_factor(smooth) - 4.0) < 0.3
+
+
+@pytest.mark.parametrize("loss", ["linear", "huber", "cauchy"])
+def test_fit_reaches_the_optimum_of_scipy_least_squares(loss):
+    """The Levenberg–Marquardt of refine._fit (noise-scaled stopping) lands on the optimum that
+    scipy's least_squares (trust-region reflective, its own robust-loss handling) finds for the
+    same objective, to a small fraction of the estimate's standard deviation."""
+    from scipy.optimize import least_squares
+
+    from flangecal.vision.observation import PreparedEdges
+    from flangecal.vision.refine import _FINAL_TOL_SIGMA, _fit
+
+    rng = np.random.default_rng(11)
+    camera = default_camera()
+    flange = paper_flange(thickness=8.0)
+    truth = sample_flange2cam(rng, camera, flange)
+    obs, _ = _synthetic_observation(rng, camera, flange, truth, 0.15, 0.2, outlier_fraction=0.05)
+    prepared = PreparedEdges(obs, inliers_only=False)
+    start = exp_pose(np.concatenate([rng.normal(0, 0.003, 3), rng.normal(0, 0.3, 3)])) @ truth
+    f_scale = 0.25
+
+    def evaluate(T, extra):
+        res, J6 = prepared.residuals_and_jacobian(T, extra[0])
+        return res, np.hstack([J6, -prepared.offset_weight[:, None]])
+
+    mask = np.ones(prepared.n, dtype=bool)
+    res0, jac0 = evaluate(start, np.array([0.0]))
+    T, extra, res, jac = _fit(evaluate, mask, start, np.array([0.0]), res0, jac0, loss, f_scale,
+                              50, _FINAL_TOL_SIGMA)
+    # the same objective for scipy, parametrised about the start
+    sol = least_squares(lambda x: prepared.residuals(exp_pose(x[:6]) @ start, x[6]),
+                        np.zeros(7), method="trf", loss=loss, f_scale=f_scale, x_scale="jac",
+                        xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=500)
+    T_ref = exp_pose(sol.x[:6]) @ start
+    # difference in units of the estimate's standard deviation (σ² (JᵀJ)⁻¹ of the fit)
+    delta = np.concatenate([log_pose(T_ref, T), [sol.x[6] - extra[0]]])
+    sigma2 = np.sum(res ** 2) / (res.size - 7)
+    mahalanobis = float(np.sqrt(delta @ (jac.T @ jac) @ delta / sigma2))
+    assert mahalanobis < 0.02, mahalanobis
