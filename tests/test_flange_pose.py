@@ -131,6 +131,29 @@ def test_gamma_edge_shift_matches_numerical_profile():
         assert abs(got - expected) < 1e-3, (b, a, gamma, got, expected)
 
 
+def test_gamma_edge_shift_is_the_root_of_its_equation():
+    """The Newton solution equals a bracketing root (brentq) of u = (1−γ)(1−ρ)φ(u)/D(u) over
+    dark/bright ratios from 0.01 to 2 (the "dark" side brighter gives u < 0)."""
+    from scipy.optimize import brentq
+    from scipy.special import ndtr
+
+    from flangecal.vision.flange_pose import gamma_edge_shift
+
+    gamma = 1 / 2.2
+    bright = np.full(9, 200.0)
+    dark = bright * np.array([0.01, 0.05, 0.1, 0.3, 0.6, 0.9, 1.0, 1.3, 2.0])
+    got = gamma_edge_shift(bright, dark, gamma)
+    for b, a, u in zip(bright, dark, got):
+        rho = (a / b) ** (1 / gamma)
+
+        def g(x, rho=rho):
+            phi = np.exp(-0.5 * x * x) / np.sqrt(2 * np.pi)
+            return x - (1 - gamma) * (1 - rho) * phi / (rho + (1 - rho) * (1 - ndtr(x)))
+
+        root = brentq(g, -5.0, 5.0, xtol=1e-14)
+        assert abs(u - root) < 1e-10, (a / b, u, root)
+
+
 def test_undecided_paper_choice_is_settled_by_the_refined_fit(monkeypatch):
     """When the paper's tests cannot choose, both branches are refined and the better kept —
     even if the forced paper choice is the wrong branch."""

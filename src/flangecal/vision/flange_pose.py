@@ -353,13 +353,16 @@ def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
     rho = (A / B) ** (1.0 / gamma)
     u = np.zeros_like(rho)
     k = (1.0 - gamma) * (1.0 - rho)
+    # Newton on u − T(u) = 0 for the contraction T(u) = k φ(u) / D(u), D = ρ + (1 − ρ)(1 − Φ(u)):
+    # T' = T (−u + (1 − ρ) φ / D), and |T'| < 1, so 1 − T' > 0 (the plain fixed-point
+    # iteration needs ~30 steps to 1e-12 at a dark/bright ratio of 0.1; Newton 4–5)
     for _ in range(iterations):
         phi = np.exp(-0.5 * u * u) / np.sqrt(2 * np.pi)
-        u_new = k * phi / (rho + (1.0 - rho) * (1.0 - ndtr(u)))
-        # a contraction: stop once it no longer moves (usually well before ``iterations``)
-        done = u_new.size == 0 or float(np.max(np.abs(u_new - u))) < 1e-12
-        u = u_new
-        if done:
+        D = rho + (1.0 - rho) * (1.0 - ndtr(u))
+        T = k * phi / D
+        step = (u - T) / (1.0 - T * ((1.0 - rho) * phi / D - u))
+        u = u - step
+        if u.size == 0 or not float(np.max(np.abs(step))) >= 1e-12:
             break
     return u
 
