@@ -145,20 +145,40 @@ class CameraModel:
         if not self.has_distortion:
             return xn
         active = np.ones(len(xn), dtype=bool)
+        # Newton steps while far off; once every point is within 0.5 px its Jacobian hardly
+        # changes over the remaining distance, so it is kept (chord steps: one distort call of
+        # the points instead of five) unless the error then fails to shrink tenfold
+        inv = None
+        err_prev = np.inf
         for _ in range(max_iter):
             idx = np.nonzero(active)[0]
             if idx.size == 0:
                 break
-            value, J = self._distort_and_jacobian(xn[idx])
+            if inv is None:
+                value, J = self._distort_and_jacobian(xn[idx])
+                det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+                inv = (J[:, 1, 1] / det, -J[:, 0, 1] / det, -J[:, 1, 0] / det, J[:, 0, 0] / det)
+            else:
+                value = self.distort(xn[idx])
             r = value - px[idx]
             # the 2×2 Newton systems solved in closed form
-            det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
-            step = np.stack([J[:, 1, 1] * r[:, 0] - J[:, 0, 1] * r[:, 1],
-                             J[:, 0, 0] * r[:, 1] - J[:, 1, 0] * r[:, 0]], axis=1) / det[:, None]
+            step = np.stack([inv[0] * r[:, 0] + inv[1] * r[:, 1],
+                             inv[2] * r[:, 0] + inv[3] * r[:, 1]], axis=1)
             xn[idx] -= step
-            done = np.abs(r).max(axis=1) < tol_px
+            err = np.abs(r).max(axis=1)
+            done = err < tol_px
             active[idx[done]] = False
-        bad = np.abs(self.distort(xn) - px).max(axis=1) > 1e-6
+            left = ~done
+            err_max = float(err[left].max()) if left.any() else 0.0
+            if err_max > 0.5 or not err_max < 0.1 * err_prev:
+                inv = None
+            else:
+                inv = tuple(c[left] for c in inv)
+            err_prev = err_max
+        bad = np.zeros(len(xn), dtype=bool)
+        if active.any():  # the converged points are within tol_px
+            idx = np.nonzero(active)[0]
+            bad[idx] = np.abs(self.distort(xn[idx]) - px[idx]).max(axis=1) > 1e-6
         xn[bad] = np.nan
         return xn
 
