@@ -218,10 +218,13 @@ def ellipse_points(ellipse, n: int = 360) -> np.ndarray:
 def _sampson_px(ellipse, pts: np.ndarray) -> np.ndarray:
     """Approximate geometric distance (px) of points to an ellipse (Sampson)."""
     C = conic_of_ellipse(ellipse)
-    X = np.column_stack([pts, np.ones(len(pts))])
-    val = np.einsum("ni,ij,nj->n", X, C, X)
-    grad = 2 * (X @ C)[:, :2]
-    return val / np.maximum(np.linalg.norm(grad, axis=1), 1e-12)
+    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    x, y = pts[:, 0], pts[:, 1]
+    # [x y 1] C [x y 1]ᵀ and its gradient written out (C is symmetric)
+    gx = C[0, 0] * x + C[0, 1] * y + C[0, 2]
+    gy = C[0, 1] * x + C[1, 1] * y + C[1, 2]
+    val = x * gx + y * gy + (C[0, 2] * x + C[1, 2] * y + C[2, 2])
+    return val / np.maximum(2.0 * np.sqrt(gx * gx + gy * gy), 1e-12)
 
 
 def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4

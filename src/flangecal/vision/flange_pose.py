@@ -643,6 +643,8 @@ def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_
     # from an already refined pose the residual scale is right at once: no graduated warm-up.
     # The first pass only has to bring the pose into the tight pass's window (which rejects
     # outliers again on all points): one warm-up fit and one rejection round suffice.
+    # (The first pass's covariance is not used: its serial-correlation factor is skipped.)
     return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px,
                               max_warmup=0 if warm_start else FIRST_PASS_WARMUP,
-                              max_rounds=4 if warm_start else FIRST_PASS_ROUNDS)
+                              max_rounds=4 if warm_start else FIRST_PASS_ROUNDS,
+                              account_correlation=warm_start)
