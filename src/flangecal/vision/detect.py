@@ -177,14 +177,16 @@ def conic_of_ellipse(ellipse) -> np.ndarray:
     negative inside, scaled so that the quadratic part has unit Frobenius norm."""
     cx, cy, a, b, theta = (float(v) for v in ellipse)
     c, s = math.cos(theta), math.sin(theta)
-    R = np.array([[c, -s], [s, c]])
-    A = R @ np.diag([1 / a ** 2, 1 / b ** 2]) @ R.T
-    ctr = np.array([cx, cy])
-    C = np.zeros((3, 3))
-    C[:2, :2] = A
-    C[:2, 2] = C[2, :2] = -A @ ctr
-    C[2, 2] = ctr @ A @ ctr - 1.0
-    return C / np.linalg.norm(A)
+    # A = R diag(1/a², 1/b²) Rᵀ written out (scalar arithmetic: this runs for every fit)
+    ia2, ib2 = 1.0 / (a * a), 1.0 / (b * b)
+    a00 = c * c * ia2 + s * s * ib2
+    a01 = c * s * (ia2 - ib2)
+    a11 = s * s * ia2 + c * c * ib2
+    g0 = -(a00 * cx + a01 * cy)
+    g1 = -(a01 * cx + a11 * cy)
+    f = -(g0 * cx + g1 * cy) - 1.0
+    norm = math.sqrt(a00 * a00 + 2.0 * a01 * a01 + a11 * a11)
+    return np.array([[a00, a01, g0], [a01, a11, g1], [g0, g1, f]]) / norm
 
 
 def ellipse_of_conic(C) -> tuple | None:
