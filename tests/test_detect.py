@@ -308,3 +308,13 @@ def test_to_bgr8_conversions():
     out = to_bgr8(bgr)
     assert out is not bgr and out[0, 0].tolist() == [0, 0, 200]
     assert to_bgr8(np.full((2, 2), 300.0)).max() == 255
+
+
+def test_percentile_u8_equals_numpy():
+    from flangecal.vision.detect import _percentile_u8
+
+    rng = np.random.default_rng(12)
+    for n in (50, 51, 1000, 77777):
+        values = (rng.integers(0, 256, n) * (rng.random(n) < 0.4)).astype(np.uint8)
+        for q in (0.0, 37.3, 50.0, 99.5, 100.0):
+            assert _percentile_u8(values, q) == pytest.approx(np.percentile(values, q), abs=1e-9)

@@ -339,6 +339,19 @@ def _noise_sigma(img: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(lap)) / math.sqrt(20.0))
 
 
+def _percentile_u8(values: np.ndarray, q: float) -> float:
+    """``np.percentile(values, q)`` (linear interpolation between order statistics) of uint8
+    data, from its histogram instead of a partial sort."""
+    n = values.size
+    cum = np.cumsum(np.bincount(values.ravel(), minlength=256))
+    h = (n - 1) * (q / 100.0)
+    lo = int(math.floor(h))
+    hi = min(lo + 1, n - 1)
+    # the k-th order statistic (0-based) is the smallest value whose cumulative count exceeds k
+    v_lo, v_hi = (int(v) for v in np.searchsorted(cum, [lo, hi], side="right"))
+    return float(v_lo + (h - lo) * (v_hi - v_lo))
+
+
 def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
                 hole_frac_max: float, hole_frac_min: float, major_px: float,
                 min_contrast: float = 6.0) -> list:
@@ -353,13 +366,14 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
     # every hole smaller than the kernel with the surrounding face level.
     kernel = np.ones((k, k), np.uint8)
     roi = gray_s
-    blackhat = cv2.morphologyEx(roi, cv2.MORPH_BLACKHAT, kernel,
-                                borderType=cv2.BORDER_REPLICATE).astype(np.float32)
+    blackhat8 = cv2.morphologyEx(roi, cv2.MORPH_BLACKHAT, kernel, borderType=cv2.BORDER_REPLICATE)
+    blackhat = blackhat8.astype(np.float32)
     interior = cv2.erode(region_mask, np.ones((3, 3), np.uint8))
-    vals = blackhat[interior > 0]
+    inside = interior > 0
+    vals = blackhat[inside]
     if vals.size < 50:
         return []
-    top = float(np.percentile(vals, 99.5))
+    top = _percentile_u8(blackhat8[inside], 99.5)
     if top <= 1.0:
         return []
     scaled = np.clip(vals * (255.0 / top), 0, 255).astype(np.uint8)
