@@ -318,3 +318,15 @@ def test_percentile_u8_equals_numpy():
         values = (rng.integers(0, 256, n) * (rng.random(n) < 0.4)).astype(np.uint8)
         for q in (0.0, 37.3, 50.0, 99.5, 100.0):
             assert _percentile_u8(values, q) == pytest.approx(np.percentile(values, q), abs=1e-9)
+
+
+def test_noise_sigma_histogram_median_equals_numpy_median():
+    from flangecal.vision.detect import _noise_sigma
+
+    rng = np.random.default_rng(13)
+    for shape in ((256, 256), (255, 256), (3, 3), (40, 37)):
+        for img in (rng.integers(0, 256, shape).astype(np.float64), rng.uniform(0, 255, shape)):
+            lap = (img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:]
+                   - 4 * img[1:-1, 1:-1])
+            expected = 1.4826 * np.median(np.abs(lap)) / np.sqrt(20.0)
+            assert _noise_sigma(img) == pytest.approx(expected, rel=1e-12)

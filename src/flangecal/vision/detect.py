@@ -335,8 +335,18 @@ def _binaries(u8: np.ndarray):
 def _noise_sigma(img: np.ndarray) -> float:
     """Robust 1σ of pixel noise (image units) from the MAD of a second difference (Immerkær)."""
     img = np.asarray(img, dtype=np.float64)
-    lap = img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:] - 4 * img[1:-1, 1:-1]
-    return float(1.4826 * np.median(np.abs(lap)) / math.sqrt(20.0))
+    lap = np.abs(img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:]
+                 - 4 * img[1:-1, 1:-1]).ravel()
+    # integer images (8-bit data) give integer |Δ| ≤ 4·255: the median from their histogram
+    small = lap.astype(np.int64) if lap.size and lap.max() <= 4096 else None
+    if small is not None and np.array_equal(small, lap):
+        cum = np.cumsum(np.bincount(small))
+        n = lap.size
+        lo, hi = np.searchsorted(cum, [(n - 1) // 2, n // 2], side="right")
+        median = 0.5 * (float(lo) + float(hi))
+    else:
+        median = float(np.median(lap))
+    return float(1.4826 * median / math.sqrt(20.0))
 
 
 def _percentile_u8(values: np.ndarray, q: float) -> float:
