@@ -72,6 +72,7 @@ class CameraModel:
         object.__setattr__(self, "height", int(self.height))
         object.__setattr__(self, "_dist14", full)
         object.__setattr__(self, "_tilt", _tilt_matrix(full[12], full[13]) if d.size == 14 else None)
+        object.__setattr__(self, "_rational_or_prism", bool(np.any(full[5:12] != 0)))
 
     def _where(self) -> str:
         return f" '{self.source}'" if self.source else ""
@@ -89,9 +90,16 @@ class CameraModel:
         r2 = x * x + y * y
         r4 = r2 * r2
         r6 = r4 * r2
-        radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
-        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
-        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
+        if self._rational_or_prism:
+            radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
+            xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r4
+        else:
+            # the usual 5-coefficient model: the same arithmetic without the terms that are
+            # exactly 0 (denominator 1, no thin prism), so the same bits at half the calls
+            radial = 1 + k1 * r2 + k2 * r4 + k3 * r6
+            xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
         if self._tilt is not None:
             v = np.stack([xd, yd, np.ones_like(xd)], axis=1) @ self._tilt.T
             xd, yd = v[:, 0] / v[:, 2], v[:, 1] / v[:, 2]
@@ -100,13 +108,23 @@ class CameraModel:
 
     def distort_jacobian(self, xn, h: float = 1e-7) -> np.ndarray:
         """d(pixel)/d(normalised), shape (N, 2, 2), by central differences (the model is smooth)."""
+        return self._distort_and_jacobian(xn, h, with_value=False)[1]
+
+    def _distort_and_jacobian(self, xn, h: float = 1e-7, with_value: bool = True):
+        """``distort(xn)`` (or None) and :meth:`distort_jacobian`, from one :meth:`distort`
+        call on all the shifted points stacked (the per-call overhead is the cost)."""
         xn = np.asarray(xn, dtype=np.float64).reshape(-1, 2)
-        J = np.empty((xn.shape[0], 2, 2))
-        for j in range(2):
-            e = np.zeros(2)
-            e[j] = h
-            J[:, :, j] = (self.distort(xn + e) - self.distort(xn - e)) / (2 * h)
-        return J
+        n = xn.shape[0]
+        shifts = [np.array([h, 0.0]), np.array([-h, 0.0]), np.array([0.0, h]),
+                  np.array([0.0, -h])]
+        stacked = [xn + e for e in shifts]
+        if with_value:
+            stacked.append(xn)
+        out = self.distort(np.concatenate(stacked))
+        J = np.empty((n, 2, 2))
+        J[:, :, 0] = (out[:n] - out[n:2 * n]) / (2 * h)
+        J[:, :, 1] = (out[2 * n:3 * n] - out[3 * n:4 * n]) / (2 * h)
+        return (out[4 * n:] if with_value else None), J
 
     def pinhole_normalize(self, px) -> np.ndarray:
         """``K⁻¹`` applied to pixels (no distortion removed)."""
@@ -127,17 +145,40 @@ class CameraModel:
         if not self.has_distortion:
             return xn
         active = np.ones(len(xn), dtype=bool)
+        # Newton steps while far off; once every point is within 0.5 px its Jacobian hardly
+        # changes over the remaining distance, so it is kept (chord steps: one distort call of
+        # the points instead of five) unless the error then fails to shrink tenfold
+        inv = None
+        err_prev = np.inf
         for _ in range(max_iter):
             idx = np.nonzero(active)[0]
             if idx.size == 0:
                 break
-            r = self.distort(xn[idx]) - px[idx]
-            J = self.distort_jacobian(xn[idx])
-            step = np.linalg.solve(J, r[:, :, None])[:, :, 0]
+            if inv is None:
+                value, J = self._distort_and_jacobian(xn[idx])
+                det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+                inv = (J[:, 1, 1] / det, -J[:, 0, 1] / det, -J[:, 1, 0] / det, J[:, 0, 0] / det)
+            else:
+                value = self.distort(xn[idx])
+            r = value - px[idx]
+            # the 2×2 Newton systems solved in closed form
+            step = np.stack([inv[0] * r[:, 0] + inv[1] * r[:, 1],
+                             inv[2] * r[:, 0] + inv[3] * r[:, 1]], axis=1)
             xn[idx] -= step
-            done = np.abs(r).max(axis=1) < tol_px
+            err = np.abs(r).max(axis=1)
+            done = err < tol_px
             active[idx[done]] = False
-        bad = np.abs(self.distort(xn) - px).max(axis=1) > 1e-6
+            left = ~done
+            err_max = float(err[left].max()) if left.any() else 0.0
+            if err_max > 0.5 or not err_max < 0.1 * err_prev:
+                inv = None
+            else:
+                inv = tuple(c[left] for c in inv)
+            err_prev = err_max
+        bad = np.zeros(len(xn), dtype=bool)
+        if active.any():  # the converged points are within tol_px
+            idx = np.nonzero(active)[0]
+            bad[idx] = np.abs(self.distort(xn[idx]) - px[idx]).max(axis=1) > 1e-6
         xn[bad] = np.nan
         return xn
 

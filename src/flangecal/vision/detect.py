@@ -177,14 +177,16 @@ def conic_of_ellipse(ellipse) -> np.ndarray:
     negative inside, scaled so that the quadratic part has unit Frobenius norm."""
     cx, cy, a, b, theta = (float(v) for v in ellipse)
     c, s = math.cos(theta), math.sin(theta)
-    R = np.array([[c, -s], [s, c]])
-    A = R @ np.diag([1 / a ** 2, 1 / b ** 2]) @ R.T
-    ctr = np.array([cx, cy])
-    C = np.zeros((3, 3))
-    C[:2, :2] = A
-    C[:2, 2] = C[2, :2] = -A @ ctr
-    C[2, 2] = ctr @ A @ ctr - 1.0
-    return C / np.linalg.norm(A)
+    # A = R diag(1/a², 1/b²) Rᵀ written out (scalar arithmetic: this runs for every fit)
+    ia2, ib2 = 1.0 / (a * a), 1.0 / (b * b)
+    a00 = c * c * ia2 + s * s * ib2
+    a01 = c * s * (ia2 - ib2)
+    a11 = s * s * ia2 + c * c * ib2
+    g0 = -(a00 * cx + a01 * cy)
+    g1 = -(a01 * cx + a11 * cy)
+    f = -(g0 * cx + g1 * cy) - 1.0
+    norm = math.sqrt(a00 * a00 + 2.0 * a01 * a01 + a11 * a11)
+    return np.array([[a00, a01, g0], [a01, a11, g1], [g0, g1, f]]) / norm
 
 
 def ellipse_of_conic(C) -> tuple | None:
@@ -218,10 +220,13 @@ def ellipse_points(ellipse, n: int = 360) -> np.ndarray:
 def _sampson_px(ellipse, pts: np.ndarray) -> np.ndarray:
     """Approximate geometric distance (px) of points to an ellipse (Sampson)."""
     C = conic_of_ellipse(ellipse)
-    X = np.column_stack([pts, np.ones(len(pts))])
-    val = np.einsum("ni,ij,nj->n", X, C, X)
-    grad = 2 * (X @ C)[:, :2]
-    return val / np.maximum(np.linalg.norm(grad, axis=1), 1e-12)
+    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    x, y = pts[:, 0], pts[:, 1]
+    # [x y 1] C [x y 1]ᵀ and its gradient written out (C is symmetric)
+    gx = C[0, 0] * x + C[0, 1] * y + C[0, 2]
+    gy = C[0, 1] * x + C[1, 1] * y + C[1, 2]
+    val = x * gx + y * gy + (C[0, 2] * x + C[1, 2] * y + C[2, 2])
+    return val / np.maximum(2.0 * np.sqrt(gx * gx + gy * gy), 1e-12)
 
 
 def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4
@@ -330,8 +335,31 @@ def _binaries(u8: np.ndarray):
 def _noise_sigma(img: np.ndarray) -> float:
     """Robust 1σ of pixel noise (image units) from the MAD of a second difference (Immerkær)."""
     img = np.asarray(img, dtype=np.float64)
-    lap = img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:] - 4 * img[1:-1, 1:-1]
-    return float(1.4826 * np.median(np.abs(lap)) / math.sqrt(20.0))
+    lap = np.abs(img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:]
+                 - 4 * img[1:-1, 1:-1]).ravel()
+    # integer images (8-bit data) give integer |Δ| ≤ 4·255: the median from their histogram
+    small = lap.astype(np.int64) if lap.size and lap.max() <= 4096 else None
+    if small is not None and np.array_equal(small, lap):
+        cum = np.cumsum(np.bincount(small))
+        n = lap.size
+        lo, hi = np.searchsorted(cum, [(n - 1) // 2, n // 2], side="right")
+        median = 0.5 * (float(lo) + float(hi))
+    else:
+        median = float(np.median(lap))
+    return float(1.4826 * median / math.sqrt(20.0))
+
+
+def _percentile_u8(values: np.ndarray, q: float) -> float:
+    """``np.percentile(values, q)`` (linear interpolation between order statistics) of uint8
+    data, from its histogram instead of a partial sort."""
+    n = values.size
+    cum = np.cumsum(np.bincount(values.ravel(), minlength=256))
+    h = (n - 1) * (q / 100.0)
+    lo = int(math.floor(h))
+    hi = min(lo + 1, n - 1)
+    # the k-th order statistic (0-based) is the smallest value whose cumulative count exceeds k
+    v_lo, v_hi = (int(v) for v in np.searchsorted(cum, [lo, hi], side="right"))
+    return float(v_lo + (h - lo) * (v_hi - v_lo))
 
 
 def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
@@ -348,13 +376,14 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
     # every hole smaller than the kernel with the surrounding face level.
     kernel = np.ones((k, k), np.uint8)
     roi = gray_s
-    blackhat = cv2.morphologyEx(roi, cv2.MORPH_BLACKHAT, kernel,
-                                borderType=cv2.BORDER_REPLICATE).astype(np.float32)
+    blackhat8 = cv2.morphologyEx(roi, cv2.MORPH_BLACKHAT, kernel, borderType=cv2.BORDER_REPLICATE)
+    blackhat = blackhat8.astype(np.float32)
     interior = cv2.erode(region_mask, np.ones((3, 3), np.uint8))
-    vals = blackhat[interior > 0]
+    inside = interior > 0
+    vals = blackhat[inside]
     if vals.size < 50:
         return []
-    top = float(np.percentile(vals, 99.5))
+    top = _percentile_u8(blackhat8[inside], 99.5)
     if top <= 1.0:
         return []
     scaled = np.clip(vals * (255.0 / top), 0, 255).astype(np.uint8)
@@ -510,7 +539,12 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     AT = np.einsum("tij,bjk->tbik", Minv, U)
     L = np.swapaxes(AT[..., :2, :], -1, -2)  # (T, B, 2, 2) linear part
     det = L[..., 0, 0] * L[..., 1, 1] - L[..., 0, 1] * L[..., 1, 0]
-    sv = np.linalg.svd(L.reshape(-1, 2, 2), compute_uv=False).reshape(L.shape[:2] + (2,))
+    # singular values of the 2×2 linear parts in closed form (σ₁² + σ₂² = ‖L‖², σ₁σ₂ = |det|)
+    frob2 = np.sum(L * L, axis=(-2, -1))
+    s_max = np.sqrt(0.5 * (frob2 + np.sqrt(np.maximum(frob2 * frob2 - 4.0 * det * det, 0.0))))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_min = np.where(s_max > 0, np.abs(det) / s_max, 0.0)
+    sv = np.stack([s_max, s_min], axis=-1)
     ok = (det < 0) & (sv[..., 1] > 0.15 * sv[..., 0]) & (sv[..., 1] * flange.outer_radius > 10.0)
     ti, bi = np.nonzero(ok)
     if ti.size == 0:
@@ -534,9 +568,12 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     th = np.array([b.ellipse[4] for b in blobs])
     rot = np.stack([np.stack([np.cos(th), -np.sin(th)], -1), np.stack([np.sin(th), np.cos(th)], -1)], -2)
     sig_blob = rot @ (np.stack([blob_a ** 2, blob_b ** 2], -1)[..., None] * np.swapaxes(rot, 1, 2)) + slack
-    M = np.einsum("mij,knjl->knmil", np.linalg.inv(sig_blob), sig_pred)  # (K, n, m, 2, 2)
-    tr = M[..., 0, 0] + M[..., 1, 1]
-    dt = M[..., 0, 0] * M[..., 1, 1] - M[..., 0, 1] * M[..., 1, 0]
+    # trace and determinant of M = Σ_blob⁻¹ Σ_pred for every (K, n, m) without forming M:
+    # tr(AB) = Σ A_ij B_ji, det(AB) = det A · det B
+    inv_blob = np.linalg.inv(sig_blob)
+    tr = np.einsum("mij,knji->knm", inv_blob, sig_pred)
+    dt = (np.linalg.det(sig_pred)[:, :, None]
+          * (1.0 / (sig_blob[:, 0, 0] * sig_blob[:, 1, 1] - sig_blob[:, 0, 1] * sig_blob[:, 1, 0])))
     disc = np.sqrt(np.maximum(tr * tr / 4 - dt, 0.0))
     lam_hi, lam_lo = tr / 2 + disc, tr / 2 - disc
     size_ok = (lam_hi < 2.2) & (lam_lo > 1 / 2.2)
@@ -742,6 +779,11 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     """
     gray = to_gray(image)
     camera.check_image_size(gray.shape, "image")
+    return _detect_gray(gray, flange, border_margin_px)
+
+
+def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float) -> Detection:
+    """:func:`detect_flange` on an already converted and size-checked grey image."""
     h, w = gray.shape
     n_pins_bolts = f"{len(flange.holes)} holes"
     holes = flange.holes

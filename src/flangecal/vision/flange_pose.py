@@ -52,7 +52,7 @@ from ..flange import FlangeModel
 from ..geometry.conics import fit_conic, refine_conic, sampson_distance
 from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_cov,
                                    transform_points)
-from .detect import Detection, detect_flange, to_gray
+from .detect import BORDER_MARGIN_PX, Detection, _detect_gray, to_gray
 from .edges import ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
 from .paper_method import PaperPose, paper_flange_pose
@@ -212,8 +212,18 @@ def _circle_samples(camera: CameraModel, flange2cam, center_xy, radius: float, z
                              np.full(theta.shape, z)])
         return camera.project(transform_points(T, P))
 
-    probe = project(np.linspace(0, 2 * np.pi, 48, endpoint=False))
-    perimeter = float(np.sum(np.linalg.norm(np.roll(probe, -1, axis=0) - probe, axis=1)))
+    # one projection call for the perimeter probe and the centre (the per-call overhead of the
+    # lens model is the cost here)
+    P = np.zeros((49, 3))
+    probe_theta = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    P[:48, 0] = cx + radius * np.cos(probe_theta)
+    P[:48, 1] = cy + radius * np.sin(probe_theta)
+    P[48, :2] = cx, cy
+    P[:, 2] = z
+    probe = camera.project(transform_points(T, P))
+    centre = probe[48]
+    ring = np.vstack([probe[:48], probe[:1]])
+    perimeter = float(np.sum(np.sqrt(np.sum(np.diff(ring, axis=0) ** 2, axis=1))))
     n = max(48, int(np.ceil(perimeter / spacing_px)))
     theta = np.linspace(0, 2 * np.pi, n, endpoint=False)
     h = 1e-4
@@ -226,7 +236,6 @@ def _circle_samples(camera: CameraModel, flange2cam, center_xy, radius: float, z
     # rotate the tangent by −90°: with the circle's angle increasing, that is outward when the
     # image contour runs counter-clockwise in the y-down image, inward otherwise; fix by a test
     normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
-    centre = camera.project(transform_points(T, np.array([[cx, cy, z]])))[0]
     if np.mean(np.sum((p0 - centre) * normal, axis=1)) < 0:
         normal = -normal
     cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
@@ -404,13 +413,16 @@ def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
     rho = (A / B) ** (1.0 / gamma)
     u = np.zeros_like(rho)
     k = (1.0 - gamma) * (1.0 - rho)
+    # Newton on u − T(u) = 0 for the contraction T(u) = k φ(u) / D(u), D = ρ + (1 − ρ)(1 − Φ(u)):
+    # T' = T (−u + (1 − ρ) φ / D), and |T'| < 1, so 1 − T' > 0 (the plain fixed-point
+    # iteration needs ~30 steps to 1e-12 at a dark/bright ratio of 0.1; Newton 4–5)
     for _ in range(iterations):
         phi = np.exp(-0.5 * u * u) / np.sqrt(2 * np.pi)
-        u_new = k * phi / (rho + (1.0 - rho) * (1.0 - ndtr(u)))
-        # a contraction: stop once it no longer moves (usually well before ``iterations``)
-        done = u_new.size == 0 or float(np.max(np.abs(u_new - u))) < 1e-12
-        u = u_new
-        if done:
+        D = rho + (1.0 - rho) * (1.0 - ndtr(u))
+        T = k * phi / D
+        step = (u - T) / (1.0 - T * ((1.0 - rho) * phi / D - u))
+        u = u - step
+        if u.size == 0 or not float(np.max(np.abs(step))) >= 1e-12:
             break
     return u
 
@@ -629,7 +641,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     gray = to_gray(image)
     camera.check_image_size(gray.shape, name)
     try:
-        det = detect_flange(gray, camera, flange)
+        # the grey image is converted and checked once (detect_flange would repeat it)
+        det = _detect_gray(gray, flange, BORDER_MARGIN_PX)
     except DetectionError as exc:
         msg = str(exc)
         raise DetectionError(msg if name in msg else f"image '{name}': {msg}") from None
@@ -720,6 +733,8 @@ def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_
     # from an already refined pose the residual scale is right at once: no graduated warm-up.
     # The first pass only has to bring the pose into the tight pass's window (which rejects
     # outliers again on all points): one warm-up fit and one rejection round suffice.
+    # (The first pass's covariance is not used: its serial-correlation factor is skipped.)
     return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px,
                               max_warmup=0 if warm_start else FIRST_PASS_WARMUP,
-                              max_rounds=4 if warm_start else FIRST_PASS_ROUNDS)
+                              max_rounds=4 if warm_start else FIRST_PASS_ROUNDS,
+                              account_correlation=warm_start)
