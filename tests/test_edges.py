@@ -131,6 +131,10 @@ def test_polarity_and_search_interval():
     # no edge inside the interval: NaN and zero strength
     none, strength = subpixel_edges(img, pts, nrm, -2, 2, polarity=1)
     assert np.all(np.isnan(none)) and np.all(strength == 0)
+    # ... also when the curvature correction would estimate the edge width from the peaks
+    # (none survive: it must not fail on the empty set)
+    none, strength = subpixel_edges(img, pts, nrm, -2, 2, polarity=1, curvature_px=0.01)
+    assert np.all(np.isnan(none)) and np.all(strength == 0)
     # the wrong polarity inside a window holding only the falling edge finds nothing
     wrong, _ = subpixel_edges(img, pts + [5.0, 0.0], nrm, -3, 3, polarity=-1)
     assert np.all(np.isnan(wrong))

@@ -482,8 +482,12 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
         if edge_sigma_px is None:
             # the median width needs only a few hundred peaks
             sub = np.nonzero(good)[0][:: max(1, int(good.sum()) // 400)]
-            s_pm = strengths_at(t0[sub][:, None] + np.array([-1.0, 1.0])[None, :], sub)
-            var = _peak_variance(s_pm[:, 0], s_final[sub], s_pm[:, 1], np.ones(len(sub), bool))
+            if sub.size == 0:
+                var = 0.0  # no edge survived: nothing to correct, nothing is returned
+            else:
+                s_pm = strengths_at(t0[sub][:, None] + np.array([-1.0, 1.0])[None, :], sub)
+                var = _peak_variance(s_pm[:, 0], s_final[sub], s_pm[:, 1],
+                                     np.ones(len(sub), bool))
         else:
             var = float(edge_sigma_px) ** 2
         # The gradient maximum sits σ²κ/2 towards the centre of curvature: move it back.
