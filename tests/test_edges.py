@@ -131,10 +131,14 @@ def test_polarity_and_search_interval():
     # no edge inside the interval: NaN and zero strength
     none, strength = subpixel_edges(img, pts, nrm, -2, 2, polarity=1)
     assert np.all(np.isnan(none)) and np.all(strength == 0)
-    # ... also when the curvature correction would estimate the edge width from the peaks
-    # (none survive: it must not fail on the empty set)
-    none, strength = subpixel_edges(img, pts, nrm, -2, 2, polarity=1, curvature_px=0.01)
-    assert np.all(np.isnan(none)) and np.all(strength == 0)
+    # a peak found, then refused (within 2 px of the border), while the curvature correction
+    # would estimate the edge width from the surviving peaks: nothing returned, no failure
+    edge_fine = LOW + (HIGH - LOW) * ndtr((61.6 - f) / 0.8)
+    edge_row = cv2.resize(edge_fine[None, :], (size, 1), interpolation=cv2.INTER_AREA)[0]
+    at_border = np.tile(edge_row, (size, 1))
+    refused, strength = subpixel_edges(at_border, pts + [35.0, 0.0], nrm, -3, 3, polarity=1,
+                                       curvature_px=0.01)
+    assert np.all(np.isnan(refused)) and np.all(strength == 0)
     # the wrong polarity inside a window holding only the falling edge finds nothing
     wrong, _ = subpixel_edges(img, pts + [5.0, 0.0], nrm, -3, 3, polarity=-1)
     assert np.all(np.isnan(wrong))
