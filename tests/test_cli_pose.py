@@ -110,3 +110,30 @@ def test_image_without_flange_exits_with_the_detection_status(scene, capfd):
                  "--json"])
     doc = json.loads(capfd.readouterr().out)
     assert code == 3 and doc["images"][0]["ok"] is False and doc["images"][0]["flange2cam"] is None
+
+
+def test_an_internal_error_is_one_sentence_and_exit_70(monkeypatch, capfd):
+    """A bug (an exception that is not a FlangecalError) is reported in one sentence with exit
+    status 70; --verbose re-raises it for the traceback."""
+    from flangecal import cli
+    from flangecal.commands import simulate
+
+    def broken(args):
+        raise ZeroDivisionError("division by zero")
+
+    parser_builder = cli.build_parser
+
+    def build_with_broken_simulate():
+        parser = parser_builder()
+        for action in parser._subparsers._group_actions:
+            action.choices["simulate"].set_defaults(func=broken)
+        return parser
+
+    monkeypatch.setattr(cli, "build_parser", build_with_broken_simulate)
+    assert simulate.register  # the command exists; only its function is replaced
+    assert cli.main(["simulate", "--out", "unused"]) == cli.INTERNAL_ERROR_EXIT == 70
+    err = capfd.readouterr().err
+    assert "internal error (ZeroDivisionError: division by zero)" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    with pytest.raises(ZeroDivisionError):
+        cli.main(["-v", "simulate", "--out", "unused"])

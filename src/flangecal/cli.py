@@ -2,8 +2,9 @@
 
 Every module in :mod:`flangecal.commands` is one subcommand; it defines ``register(subparsers)``
 which adds its parser and sets ``func(args) -> int``. Known failures (:class:`FlangecalError`)
-become one sentence on stderr and a non-zero exit status; anything else is a bug and keeps its
-traceback.
+become one sentence on stderr and a non-zero exit status. Anything else is a bug in flangecal:
+it is reported in one sentence too, with exit status 70 (``EX_SOFTWARE``); ``--verbose`` shows
+its traceback for a bug report. Nothing is half-written either way (outputs are atomic).
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ from . import __version__, commands
 from .errors import FlangecalError
 
 log = logging.getLogger("flangecal")
+
+#: exit status of an unexpected exception (BSD sysexits ``EX_SOFTWARE``)
+INTERNAL_ERROR_EXIT = 70
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,6 +54,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("flangecal: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug: say so plainly; the traceback only on request
+        if args.verbose:
+            raise
+        print(f"flangecal {args.command}: internal error ({type(exc).__name__}: {exc}); this is a "
+              "bug in flangecal, not in your data - rerun with --verbose for the traceback and "
+              "please report it.", file=sys.stderr)
+        return INTERNAL_ERROR_EXIT
 
 
 if __name__ == "__main__":  # pragma: no cover
