@@ -205,6 +205,25 @@ def test_confident_wrong_branch_near_frontal_view_is_corrected():
     assert np.linalg.norm(pose.center_cam_mm - truth[:3, 3]) < 1.0
 
 
+def test_first_pass_close_call_between_far_branches_is_settled_on_common_points():
+    """A 54°-tilted thick-flange view (1280×960, 316 mm) whose paper choice is right but
+    undecided: the wrong branch's first pass scores slightly better on its own points (its
+    searches found the rim and few hole edges), its normal 108° off.  Both tight passes, judged
+    on the union of their edge points (the side wall's back rim included), keep the right one."""
+    camera, flange = default_camera(1280, 960), paper_flange(thickness=8.0)
+    truth = np.array([[0.6828405717964352, -0.5782783891422706, 0.44645588601757513, 53.62389000641498],
+                      [-0.7303512141644264, -0.5254740723535035, 0.43642193259822887, 69.12959821620606],
+                      [-0.01777237961741357, -0.6240762004236706, -0.7811613396651738, 316.0568073924751],
+                      [0.0, 0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(5)
+    image = render_flange(camera, flange, truth, RenderOptions.thick(), rng)
+    pose = estimate_flange_pose(image, camera, flange, "refined")
+    normal_err = angle_between_deg(pose.normal_cam, truth[:3, 2])
+    assert normal_err < 5 * pose.std["normal_deg"], normal_err
+    assert np.linalg.norm(pose.center_cam_mm - truth[:3, 3]) < 5 * pose.std["center_mm"]
+    assert angle_between_deg(pose.alternative[:3, 2], truth[:3, 2]) > 100
+
+
 def _tilted_thick_case(seed, options):
     camera, flange = default_camera(1024, 768), paper_flange(thickness=8.0)
     rng = np.random.default_rng(seed)

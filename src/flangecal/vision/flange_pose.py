@@ -99,6 +99,14 @@ WALL_CONSISTENCY_FLOOR_PX = 0.05
 #: Below this angle (deg) between the two circle-pose solutions' normals (a view within about
 #: half of it of the face normal) the paper's pin-distance test is weak: both are refined.
 CLOSE_BRANCHES_DEG = 25.0
+#: When both branches are refined, the first pass (2 px spacing, no back-rim contour) decides
+#: only if one branch's score is at least this factor worse; closer calls (rendered views seen
+#: at 0.93–1.4) get the tight pass on both and the cross-evaluation of :func:`_cross_score`.
+BRANCH_CLEAR_RATIO = 1.5
+#: Two first-pass fits whose normals are closer than this (deg) reached the same solution.
+SAME_SOLUTION_DEG = 1.0
+#: Residuals beyond this many σ count as a constant in :func:`_cross_score` (truncated loss).
+CROSS_SCORE_CLIP_SIGMAS = 3.0
 #: Gaussian-derivative scale of the edge filter (px).
 EDGE_FILTER_SIGMA_PX = 1.0
 #: Nominal encoding gamma of the edge-offset shape model (sRGB-like; the fitted offset scales
@@ -680,15 +688,33 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     # scale of all residuals, then inlier share) is kept.
     close = angle_between_deg(paper.flange2cam[:3, 2], paper.alternative[:3, 2]) \
         < CLOSE_BRANCHES_DEG
+    def tight_pass(first: RefinedPose) -> RefinedPose:
+        window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * first.sigma_px)
+        return _refine_from(det.gray, edge_src, camera, flange, found, first.flange2cam,
+                            first.edge_offset_px, window, name, band_margin_px=0.5,
+                            warm_start=True, wall_contour=True)
+
+    tight = None
     if undecided or close:
         other = _refine_from(det.gray, edge_src, camera, flange, found, paper.alternative, 0.0,
                              PAPER_WINDOW_PX, name, spacing_px=FIRST_PASS_SPACING_PX)
-        if _fit_score(other) < _fit_score(fit):
-            fit, alternative = other, paper.flange2cam
-    window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
-    fit = _refine_from(det.gray, edge_src, camera, flange, found, fit.flange2cam,
-                       fit.edge_offset_px, window, name, band_margin_px=0.5, warm_start=True,
-                       wall_contour=True)
+        score_fit, score_other = _fit_score(fit), _fit_score(other)
+        same = angle_between_deg(fit.flange2cam[:3, 2], other.flange2cam[:3, 2]) \
+            < SAME_SOLUTION_DEG
+        if same or max(score_fit, score_other) >= BRANCH_CLEAR_RATIO * min(score_fit,
+                                                                           score_other):
+            if score_other < score_fit:
+                fit, alternative = other, paper.flange2cam
+        else:
+            # a close call: the first pass's points and scores differ between the branches
+            # (each searched along its own contours); judge both refined poses on the same
+            # points, all edges either branch found (the back-rim contour included)
+            tight_fit, tight_other = tight_pass(fit), tight_pass(other)
+            if _cross_score(tight_other, tight_fit) < _cross_score(tight_fit, tight_other):
+                tight, alternative = tight_other, paper.flange2cam
+            else:
+                tight = tight_fit
+    fit = tight if tight is not None else tight_pass(fit)
     fit = _check_wall_contour(fit)
     T = fit.flange2cam
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
@@ -722,6 +748,26 @@ def _check_wall_contour(fit: RefinedPose) -> RefinedPose:
 def _fit_score(fit: RefinedPose) -> float:
     """Lower is better: the inlier σ inflated by the share of rejected points."""
     return fit.sigma_px * fit.n_points / max(fit.n_inliers, 1)
+
+
+def _cross_score(fit: RefinedPose, rival: RefinedPose) -> float:
+    """Lower is better: the mean truncated squared residual of ``fit``'s pose over the edge
+    points of both fits' observations (inliers and rejected alike), in units of the smaller of
+    the two σ.
+
+    Each branch's searches follow its own predicted contours, so the two fits' own scores
+    describe different point sets; on the union of both, the true pose explains the real
+    edges that either search found, the wrong one only its own share of them.
+    """
+    sigma = max(min(fit.sigma_px, rival.sigma_px), 1e-6)
+    clip = CROSS_SCORE_CLIP_SIGMAS ** 2
+    total, count = 0.0, 0
+    for obs in (fit.observation, rival.observation):
+        res = edge_residuals(fit.flange2cam, obs, fit.edge_offset_px, inliers_only=False) / sigma
+        res = res[np.isfinite(res)]
+        total += float(np.sum(np.minimum(res * res, clip)))
+        count += res.size
+    return total / max(count, 1)
 
 
 def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_px, window_px,
