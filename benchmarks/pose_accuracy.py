@@ -178,18 +178,23 @@ def run_kind(label, width, height, thickness, options, n, rng, methods=METHODS):
                     "pin": pin_ok[m] / max(detected[m], 1),
                     "normal_med": stat(0, 50), "normal_p95": stat(0, 95),
                     "centre_med": stat(1, 50), "centre_p95": stat(1, 95),
-                    "spin_med": stat(2, 50), "spin_p95": stat(2, 95)})
+                    "spin_med": stat(2, 50), "spin_p95": stat(2, 95),
+                    "normal_max": stat(0, 100)})
     return out
 
 
 def markdown(results, n, seed, seconds) -> str:
     lines = [f"Seed {seed}, {n} poses per scene kind, {seconds:.0f} s. Errors over detected "
-             f"images with the right pin; median / 95th percentile.", "",
-             "| scene | method | detected | right pin | normal ° | centre mm | spin ° |",
-             "|---|---|---|---|---|---|---|"]
+             f"images with the right pin; median / 95th percentile, and the worst normal error. "
+             f"(A pose on the wrong circle-pose branch has its x axis far off and counts as a "
+             f"wrong pin.)", "",
+             "| scene | method | detected | right pin | normal ° | worst normal ° | centre mm | "
+             "spin ° |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in results:
         lines.append(f"| {r['kind']} | {r['method']} | {100 * r['detected']:.0f} % | "
                      f"{100 * r['pin']:.0f} % | {r['normal_med']:.4f} / {r['normal_p95']:.4f} | "
+                     f"{r['normal_max']:.3f} | "
                      f"{r['centre_med']:.4f} / {r['centre_p95']:.4f} | "
                      f"{r['spin_med']:.4f} / {r['spin_p95']:.4f} |")
     return "\n".join(lines)
