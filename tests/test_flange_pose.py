@@ -247,3 +247,37 @@ def test_side_wall_contour_that_disagrees_is_dropped(monkeypatch):
     monkeypatch.setattr(flange_pose, "_check_wall_contour", lambda fit: fit)
     unchecked = estimate_flange_pose(image, camera, flange).observation.contour(WALL_CONTOUR)
     assert np.count_nonzero(unchecked.inliers) < 0.5 * unchecked.n_points
+
+
+# near-frontal views (tilt 7–8°) whose start was 6–9° off when the side wall renders brighter
+# than the face (the wall merges with the rim into one edge at the silhouette)
+_BRIGHT_WALL_CASES = [
+    (1024, 768, 0, [[0.8027429241339133, 0.5287072255162346, 0.2758123772419582, -49.95468566365037],
+                    [0.576043625224978, -0.8071125863650466, -0.12939480193883732, 52.12860786818557],
+                    [0.15419967441794336, 0.2627507233444876, -0.9524623445529745, 318.52923290372166]]),
+    (1024, 768, 2, [[-0.806963051509659, -0.579670913251703, 0.11310289929155679, -110.17006577447161],
+                    [-0.5844695298290716, 0.8113289623282742, -0.011861011285287704, 3.585571817917713],
+                    [-0.08488817467470659, -0.0756765962320073, -0.9935124813424007, 420.45006146050787]]),
+    (1280, 960, 2, [[0.9288610190614899, 0.05701180165804154, 0.36601483814150765, -116.36412069043563],
+                    [0.03037281051459221, -0.9964799205545934, 0.07813616520507559, -70.39080600026558],
+                    [0.3691811203860437, -0.06146073871354229, -0.927322963129508, 414.13044352385026]]),
+]
+
+
+@pytest.mark.parametrize("width, height, seed, rows", _BRIGHT_WALL_CASES)
+def test_side_wall_brighter_than_the_face_near_frontal(width, height, seed, rows):
+    """An 8 mm side wall brighter than the face (0.85 against 0.72) in a near-frontal view: the
+    rim's start conic follows the silhouette and the paper pose is > 4° off in tilt; the
+    hole pattern's own pose restarts the first pass, and the refined pose is within 5σ of the
+    truth with the right pin (before: 5–14° off with a σ of 1–1.7°)."""
+    camera, flange = default_camera(width, height), paper_flange(thickness=8.0)
+    truth = np.vstack([np.array(rows), [0.0, 0.0, 0.0, 1.0]])
+    options = dataclasses.replace(RenderOptions.thick(), wall_level=0.85, wall_shading=0.3)
+    image = render_flange(camera, flange, truth, options, np.random.default_rng(seed))
+    pose = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(pose.paper.flange2cam[:3, 2], truth[:3, 2]) > 4.0
+    normal, centre, _ = _errors(pose.flange2cam, truth)
+    assert angle_between_deg(pose.flange2cam[:3, 0], truth[:3, 0]) < 30.0  # the right pin
+    # a frontal view's normal σ is 0.1–0.3° here: 5σ, and never the degrees of the wrong basin
+    assert normal < 5 * pose.std["normal_deg"] and normal < 1.0, (normal, pose.std)
+    assert centre < 5 * pose.std["center_mm"], (centre, pose.std)

@@ -99,6 +99,13 @@ WALL_CONSISTENCY_FLOOR_PX = 0.05
 #: Below this angle (deg) between the two circle-pose solutions' normals (a view within about
 #: half of it of the face normal) the paper's pin-distance test is weak: both are refined.
 CLOSE_BRANCHES_DEG = 25.0
+#: Near-frontal views of a thick flange (both branches fitted): the hole pattern's own pose is
+#: fitted and, when its normal is more than HOLE_CHECK_SIGMAS of its σ from the first pass's,
+#: the first pass is repeated from it (:func:`_check_hole_pattern`).  HOLE_NOISE_CORRELATION
+#: is the square root of the edge noise's serial-correlation factor (3–4 on rendered images),
+#: which the first pass's covariance leaves out.
+HOLE_CHECK_SIGMAS = 1.0
+HOLE_NOISE_CORRELATION = 2.0
 #: Gaussian-derivative scale of the edge filter (px).
 EDGE_FILTER_SIGMA_PX = 1.0
 #: Nominal encoding gamma of the edge-offset shape model (sRGB-like; the fitted offset scales
@@ -685,6 +692,10 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                              PAPER_WINDOW_PX, name, spacing_px=FIRST_PASS_SPACING_PX)
         if _fit_score(other) < _fit_score(fit):
             fit, alternative = other, paper.flange2cam
+        # a side wall brighter than the face can pull the rim's start (and both branches)
+        # several degrees off near a frontal view; the holes are not affected by it
+        if flange.thickness > 0:
+            fit = _check_hole_pattern(det.gray, edge_src, camera, flange, found, fit, name)
     window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
     fit = _refine_from(det.gray, edge_src, camera, flange, found, fit.flange2cam,
                        fit.edge_offset_px, window, name, band_margin_px=0.5, warm_start=True,
@@ -717,6 +728,46 @@ def _check_wall_contour(fit: RefinedPose) -> RefinedPose:
                              np.nan)
     return refine_flange_pose(rest, fit.flange2cam, init_edge_offset_px=fit.edge_offset_px,
                               max_warmup=0, max_rounds=4)
+
+
+def _check_hole_pattern(gray, edge_src, camera, flange, names, fit: RefinedPose,
+                        image_name) -> RefinedPose:
+    """``fit``, or the first pass started again from the holes' own pose when that fits better.
+
+    Near a frontal view the rim conic's tilt is poorly conditioned (the ellipse's eccentricity
+    is second order in the tilt), and a side wall brighter than the face merges with the rim
+    into a single edge at the silhouette: the start can be 4–9° off, the wall bands are then
+    predicted on the wrong side, and the first pass settles in a self-consistent wrong pose
+    that keeps the merged (biased) rim samples.  The holes lie inside the face and are not
+    affected by the wall: a fit of the hole edges alone, started from ``fit``, gives a pose
+    independent of the rim.  When its normal is more than ``HOLE_CHECK_SIGMAS`` of its own σ
+    away from ``fit``'s, the first pass is repeated from it and the better fit (``_fit_score``:
+    the merged rim samples of the wrong pose do not fit a circle) is kept.
+    """
+    holes = [n for n in names if n != "outer"]
+    try:
+        hole_fit = _refine_from(gray, edge_src, camera, flange, holes, fit.flange2cam,
+                                fit.edge_offset_px, PAPER_WINDOW_PX, image_name,
+                                spacing_px=FIRST_PASS_SPACING_PX)
+    except DegenerateError:
+        return fit
+    # the first pass's covariance leaves out the serial correlation of the edge noise
+    sigma_deg = HOLE_NOISE_CORRELATION * pose_std_deg_mm(hole_fit.flange2cam,
+                                                         hole_fit.cov6)["normal_deg"]
+    gap_deg = angle_between_deg(hole_fit.flange2cam[:3, 2], fit.flange2cam[:3, 2])
+    if not gap_deg > HOLE_CHECK_SIGMAS * sigma_deg:
+        return fit
+    try:
+        other = _refine_from(gray, edge_src, camera, flange, names, hole_fit.flange2cam,
+                             hole_fit.edge_offset_px, PAPER_WINDOW_PX, image_name,
+                             spacing_px=FIRST_PASS_SPACING_PX)
+    except DegenerateError:
+        return fit
+    if _fit_score(other) < _fit_score(fit):
+        logger.debug("image '%s': start from the hole pattern (normals %.2f° apart, σ %.2f°)",
+                     image_name, gap_deg, sigma_deg)
+        return other
+    return fit
 
 
 def _fit_score(fit: RefinedPose) -> float:
