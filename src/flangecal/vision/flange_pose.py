@@ -6,6 +6,9 @@ Pipeline of :func:`estimate_flange_pose`:
 2. Sub-pixel edges along the normals of each coarse ellipse, undistorted, give the contours'
    conics (``fit_conic`` + robust ``refine_conic``) and the paper method's pose
    (:func:`flangecal.vision.paper_method.paper_flange_pose`).  ``method="paper"`` stops here.
+   For a thick flange near a frontal view the first pass is checked against the hole
+   pattern's own pose and repeated from it when that fits better (:func:`_check_hole_pattern`:
+   a side wall brighter than the face can pull the rim's start several degrees off).
 3. ``method="refined"``: each model circle is projected from the paper pose (dense samples,
    normals from the projected tangent, pointing from the bright to the dark side); edges are
    searched along those normals, with the curvature bias of the gradient maximum removed, and
