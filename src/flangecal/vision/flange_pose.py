@@ -6,6 +6,9 @@ Pipeline of :func:`estimate_flange_pose`:
 2. Sub-pixel edges along the normals of each coarse ellipse, undistorted, give the contours'
    conics (``fit_conic`` + robust ``refine_conic``) and the paper method's pose
    (:func:`flangecal.vision.paper_method.paper_flange_pose`).  ``method="paper"`` stops here.
+   For a thick flange near a frontal view the first pass is checked against the hole
+   pattern's own pose and repeated from it when that fits better (:func:`_check_hole_pattern`:
+   a side wall brighter than the face can pull the rim's start several degrees off).
 3. ``method="refined"``: each model circle is projected from the paper pose (dense samples,
    normals from the projected tangent, pointing from the bright to the dark side); edges are
    searched along those normals, with the curvature bias of the gradient maximum removed, and
@@ -107,6 +110,13 @@ BRANCH_CLEAR_RATIO = 1.5
 SAME_SOLUTION_DEG = 1.0
 #: Residuals beyond this many σ count as a constant in :func:`_cross_score` (truncated loss).
 CROSS_SCORE_CLIP_SIGMAS = 3.0
+#: Near-frontal views of a thick flange (both branches fitted): the hole pattern's own pose is
+#: fitted and, when its normal is more than HOLE_CHECK_SIGMAS of its σ from the first pass's,
+#: the first pass is repeated from it (:func:`_check_hole_pattern`).  HOLE_NOISE_CORRELATION
+#: is the square root of the edge noise's serial-correlation factor (3–4 on rendered images),
+#: which the first pass's covariance leaves out.
+HOLE_CHECK_SIGMAS = 1.0
+HOLE_NOISE_CORRELATION = 2.0
 #: Gaussian-derivative scale of the edge filter (px).
 EDGE_FILTER_SIGMA_PX = 1.0
 #: Nominal encoding gamma of the edge-offset shape model (sRGB-like; the fitted offset scales
@@ -698,6 +708,13 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     if undecided or close:
         other = _refine_from(det.gray, edge_src, camera, flange, found, paper.alternative, 0.0,
                              PAPER_WINDOW_PX, name, spacing_px=FIRST_PASS_SPACING_PX)
+        # a side wall brighter than the face can pull the rim's start (and both branches)
+        # several degrees off near a frontal view; the holes are not affected by it
+        def hole_checked(first: RefinedPose) -> RefinedPose:
+            if flange.thickness <= 0:
+                return first
+            return _check_hole_pattern(det.gray, edge_src, camera, flange, found, first, name)
+
         score_fit, score_other = _fit_score(fit), _fit_score(other)
         same = angle_between_deg(fit.flange2cam[:3, 2], other.flange2cam[:3, 2]) \
             < SAME_SOLUTION_DEG
@@ -705,11 +722,13 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                                                                            score_other):
             if score_other < score_fit:
                 fit, alternative = other, paper.flange2cam
+            fit = hole_checked(fit)
         else:
             # a close call: the first pass's points and scores differ between the branches
             # (each searched along its own contours); judge both refined poses on the same
             # points, all edges either branch found (the back-rim contour included)
-            tight_fit, tight_other = tight_pass(fit), tight_pass(other)
+            tight_fit = tight_pass(hole_checked(fit))
+            tight_other = tight_pass(hole_checked(other))
             if _cross_score(tight_other, tight_fit) < _cross_score(tight_fit, tight_other):
                 tight, alternative = tight_other, paper.flange2cam
             else:
@@ -743,6 +762,46 @@ def _check_wall_contour(fit: RefinedPose) -> RefinedPose:
                              np.nan)
     return refine_flange_pose(rest, fit.flange2cam, init_edge_offset_px=fit.edge_offset_px,
                               max_warmup=0, max_rounds=4)
+
+
+def _check_hole_pattern(gray, edge_src, camera, flange, names, fit: RefinedPose,
+                        image_name) -> RefinedPose:
+    """``fit``, or the first pass started again from the holes' own pose when that fits better.
+
+    Near a frontal view the rim conic's tilt is poorly conditioned (the ellipse's eccentricity
+    is second order in the tilt), and a side wall brighter than the face merges with the rim
+    into a single edge at the silhouette: the start can be 4–9° off, the wall bands are then
+    predicted on the wrong side, and the first pass settles in a self-consistent wrong pose
+    that keeps the merged (biased) rim samples.  The holes lie inside the face and are not
+    affected by the wall: a fit of the hole edges alone, started from ``fit``, gives a pose
+    independent of the rim.  When its normal is more than ``HOLE_CHECK_SIGMAS`` of its own σ
+    away from ``fit``'s, the first pass is repeated from it and the better fit (``_fit_score``:
+    the merged rim samples of the wrong pose do not fit a circle) is kept.
+    """
+    holes = [n for n in names if n != "outer"]
+    try:
+        hole_fit = _refine_from(gray, edge_src, camera, flange, holes, fit.flange2cam,
+                                fit.edge_offset_px, PAPER_WINDOW_PX, image_name,
+                                spacing_px=FIRST_PASS_SPACING_PX)
+    except DegenerateError:
+        return fit
+    # the first pass's covariance leaves out the serial correlation of the edge noise
+    sigma_deg = HOLE_NOISE_CORRELATION * pose_std_deg_mm(hole_fit.flange2cam,
+                                                         hole_fit.cov6)["normal_deg"]
+    gap_deg = angle_between_deg(hole_fit.flange2cam[:3, 2], fit.flange2cam[:3, 2])
+    if not gap_deg > HOLE_CHECK_SIGMAS * sigma_deg:
+        return fit
+    try:
+        other = _refine_from(gray, edge_src, camera, flange, names, hole_fit.flange2cam,
+                             hole_fit.edge_offset_px, PAPER_WINDOW_PX, image_name,
+                             spacing_px=FIRST_PASS_SPACING_PX)
+    except DegenerateError:
+        return fit
+    if _fit_score(other) < _fit_score(fit):
+        logger.debug("image '%s': start from the hole pattern (normals %.2f° apart, σ %.2f°)",
+                     image_name, gap_deg, sigma_deg)
+        return other
+    return fit
 
 
 def _fit_score(fit: RefinedPose) -> float:
