@@ -264,3 +264,23 @@ def test_bicubic_is_the_cubic_b_spline_of_the_coefficients():
                     ref[i] += (beta3(x[i] - (ix + dx)) * beta3(y[i] - (iy + dy))
                                * c[iy + dy, ix + dx])
         np.testing.assert_allclose(g, ref, atol=1e-12)
+
+
+def test_directional_derivative_of_a_ramp():
+    """On a linear ramp the Gaussian-derivative gradient is the ramp's slope everywhere (away
+    from the border), at any sub-pixel position and direction; with or without an EdgeField."""
+    from flangecal.vision.edges import directional_derivative
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[0:120, 0:160].astype(np.float64)
+    gray = 40.0 + 0.7 * xx - 0.4 * yy
+    pts = rng.uniform([30, 30], [130, 90], size=(200, 2))
+    ang = rng.uniform(0, 2 * np.pi, 200)
+    normals = np.column_stack([np.cos(ang), np.sin(ang)])
+    expected = 0.7 * normals[:, 0] - 0.4 * normals[:, 1]
+    got = directional_derivative(gray, pts, normals, 1.0)
+    np.testing.assert_allclose(got, expected, atol=2e-3)
+    field = EdgeField(gray, 1.0, roi=(20, 20, 140, 100))
+    np.testing.assert_allclose(directional_derivative(field, pts, normals, 1.0), got, atol=1e-4)
+    # outside the image or non-finite: 0
+    bad = directional_derivative(gray, np.array([[-5.0, 10.0], [np.nan, 3.0]]), normals[:2], 1.0)
+    np.testing.assert_array_equal(bad, [0.0, 0.0])

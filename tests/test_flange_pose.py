@@ -247,3 +247,65 @@ def test_side_wall_contour_that_disagrees_is_dropped(monkeypatch):
     monkeypatch.setattr(flange_pose, "_check_wall_contour", lambda fit: fit)
     unchecked = estimate_flange_pose(image, camera, flange).observation.contour(WALL_CONTOUR)
     assert np.count_nonzero(unchecked.inliers) < 0.5 * unchecked.n_points
+
+
+#: A shot of the `free` cell, `hard` image level, seed 0 of benchmarks/calibration_accuracy.py
+#: (shot 7: 316 mm, 30° tilt): the paper stage's spin starts ≈ 3.3° off and, before the spin
+#: re-search, the refined fit stayed 4° off with a reported 1σ of 0.05° (≈ 70σ) in half of the
+#: noise draws (rng 0, 1, 2, 4, 9 of 0–9).
+_SPIN_LOCK_TRUTH = np.array([
+    [0.49692688191383921, 0.73806872599216533, -0.45641891913426536, -54.140356147469390],
+    [0.86667723545363828, -0.44875518548170751, 0.21792052002901724, 31.927454940036682],
+    [-0.043980036128090927, -0.50385845156708475, -0.86266587808177031, 310.00350131506502],
+    [0.0, 0.0, 0.0, 1.0]])
+
+
+def _hard_options():
+    # the `hard` image level of benchmarks/calibration_accuracy.py
+    thick = RenderOptions.thick()
+    return dataclasses.replace(thick, read_noise=2.0 * thick.read_noise,
+                               shot_noise=thick.shot_noise / 2.0,
+                               blur_sigma_px=1.15 * thick.blur_sigma_px)
+
+
+@pytest.mark.parametrize("noise_seed", [0, 1])
+def test_spin_locked_off_by_the_start_is_recovered(noise_seed, monkeypatch):
+    """The holes' edges, correlated over ±10° of spin, pull the fit out of a spin that the
+    start put 3–4° off; without that re-search the pose is confidently wrong."""
+    camera, flange = default_camera(), paper_flange(thickness=8.0)
+    truth = _SPIN_LOCK_TRUTH
+    image = render_flange(camera, flange, truth, _hard_options(),
+                          np.random.default_rng(noise_seed))
+    pose = estimate_flange_pose(image, camera, flange)
+    normal, centre, spin = _errors(pose.flange2cam, truth)
+    # 4σ: a consistent pose; the failure is ≈ 70σ
+    assert spin < 4 * pose.std["spin_deg"] and spin < 0.1, (spin, pose.std)
+    assert normal < 4 * pose.std["normal_deg"] + 0.04 and centre < 4 * pose.std["center_mm"] + 0.1
+    # the same image without the re-search (the test's ability to fail)
+    monkeypatch.setattr(flange_pose, "_check_spin", lambda *args: args[5])
+    locked = estimate_flange_pose(image, camera, flange)
+    locked_spin = _errors(locked.flange2cam, truth)[2]
+    assert locked_spin > 2.0 and locked_spin > 30 * locked.std["spin_deg"]
+
+
+@pytest.mark.parametrize("offset_deg", [-6.0, 4.0, 0.0])
+def test_spin_scan_finds_the_holes(offset_deg):
+    """From the true pose spun by a few degrees, the scan returns the spin back to the truth
+    (to a fraction of the 1-px step at the holes), whatever the sign."""
+    camera, flange, truth, image = _case(5, 8.0, RenderOptions.thick())
+    start = flange_pose._spun(truth, np.radians(offset_deg))
+    names = ["outer"] + [h.name for h in flange.holes]
+    spin, px_per_rad = flange_pose._spin_scan(image.astype(np.float64), camera, flange, start,
+                                              names)
+    assert px_per_rad > 50
+    # within 0.3 px at the holes of the true spin
+    assert abs(np.degrees(spin) + offset_deg) * np.radians(1) * px_per_rad < 0.3, spin
+
+
+def test_holes_that_never_agree_fail_the_image(monkeypatch):
+    """When the holes' edges keep disagreeing with the fitted spin after the refit, the image
+    is reported as failed (one sentence) instead of returning a confident wrong pose."""
+    camera, flange, truth, image = _case(5, 8.0, RenderOptions.thick())
+    monkeypatch.setattr(flange_pose, "_spin_scan", lambda *a, **k: (np.radians(5.0), 100.0))
+    with pytest.raises(DetectionError, match="bolt holes' edges do not agree"):
+        estimate_flange_pose(image, camera, flange, image_name="spun.png")

@@ -59,7 +59,8 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["subpixel_edges", "ellipse_samples", "gaussian_gradient", "EdgeField"]
+__all__ = ["subpixel_edges", "ellipse_samples", "gaussian_gradient", "EdgeField",
+           "directional_derivative"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -498,6 +499,63 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     points_out[out_idx] = pts[good]
     strength_out[out_idx] = s_final[good]
     return points_out, strength_out
+
+
+def directional_derivative(gray, points_px, normals_px, smooth_sigma_px: float = 1.0
+                           ) -> np.ndarray:
+    """Gaussian-derivative directional derivative ``∇I(p)·n`` at given points (bilinear).
+
+    The same gradient as :func:`subpixel_edges` sees (from an :class:`EdgeField` when one
+    covers the points, else filtered over the points' bounding box), without any search: the
+    building block of a correlation of predicted contours with the image's edges.
+
+    Parameters
+    ----------
+    gray : ndarray, shape (H, W), or EdgeField
+        Grey image, or a field of it.
+    points_px : ndarray, shape (M, 2)
+        Sample positions (px).
+    normals_px : ndarray, shape (M, 2)
+        Unit directions (px).
+    smooth_sigma_px : float
+        Scale of the Gaussian-derivative filter (px).
+
+    Returns
+    -------
+    ndarray, shape (M,)
+        ``∇I·n`` (intensity units per px); 0 at non-finite points and outside the image.
+
+    Convention
+    ----------
+    Pixel coordinates with the centre of the top-left pixel at (0, 0) (OpenCV), x right, y down.
+    """
+    field = gray if isinstance(gray, EdgeField) else None
+    img = field.gray if field is not None else np.asarray(gray)
+    if img.ndim != 2:
+        raise ValueError(f"gray has shape {img.shape}, expected a 2-D grey image (H, W).")
+    if field is not None and abs(field.sigma - float(smooth_sigma_px)) > 1e-12:
+        field = None
+    pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+    nrm = np.asarray(normals_px, dtype=np.float64).reshape(-1, 2)
+    out = np.zeros(len(pts))
+    height, width = img.shape
+    ok = (np.all(np.isfinite(pts), axis=1) & np.all(np.isfinite(nrm), axis=1)
+          & (pts[:, 0] >= 0) & (pts[:, 1] >= 0) & (pts[:, 0] <= width - 1)
+          & (pts[:, 1] <= height - 1))
+    if not ok.any():
+        return out
+    p = pts[ok]
+    margin = _filter_margin(smooth_sigma_px)
+    x0, y0 = (max(0, int(np.floor(v)) - margin) for v in p.min(axis=0))
+    x1 = min(width, int(np.ceil(p[:, 0].max())) + margin + 1)
+    y1 = min(height, int(np.ceil(p[:, 1].max())) + margin + 1)
+    if field is not None and not field.covers(x0, y0, x1, y1):
+        field = None
+    view = _CropView(img, smooth_sigma_px, x0, y0, x1, y1, field)
+    gx, gy = _remap_bilinear(view.packed, (p[:, 0] - x0 + view.offset[0])[:, None],
+                             (p[:, 1] - y0 + view.offset[1])[:, None])
+    out[ok] = gx[:, 0] * nrm[ok, 0] + gy[:, 0] * nrm[ok, 1]
+    return out
 
 
 def _peak_variance(s_minus: np.ndarray, s_peak: np.ndarray, s_plus: np.ndarray,

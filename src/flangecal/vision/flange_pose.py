@@ -53,7 +53,7 @@ from ..geometry.conics import fit_conic, refine_conic, sampson_distance
 from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_cov,
                                    transform_points)
 from .detect import BORDER_MARGIN_PX, Detection, _detect_gray, to_gray
-from .edges import ellipse_samples, subpixel_edges
+from .edges import directional_derivative, ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
 from .paper_method import PaperPose, paper_flange_pose
 from .refine import RefinedPose, refine_flange_pose
@@ -109,6 +109,20 @@ LEVEL_PROBE_PX = 3.0
 #: Moving-average length (samples along the contour) of the edge-shift shape.
 LEVEL_SMOOTH_SAMPLES = 9
 
+#: Spin re-search (:func:`_spin_scan`): the holes' predicted contours are correlated with the
+#: image's edges over ±SPIN_SCAN_DEG about the face normal (the rim does not move), in steps
+#: that move the holes by SPIN_SCAN_STEP_PX, with SPIN_SCAN_SAMPLES samples per hole.  The range
+#: stays well inside the 45° between neighbouring holes (no alias) and beyond the holes' own
+#: angular radius seen from the centre (8.6° for the paper flange), so that a start whose holes
+#: miss the real ones entirely is still inside it.
+SPIN_SCAN_DEG = 10.0
+SPIN_SCAN_STEP_PX = 1.0
+SPIN_SCAN_SAMPLES = 16
+#: A correlation peak that moves the holes by more than this (px) from the first pass's fit
+#: restarts the fit there; after the tight pass the same disagreement fails the image.  The
+#: first pass is within ~0.1 px of the truth on ordinary images, the tight pass's window is
+#: ≥ TIGHT_MIN_PX: a hole displaced by more has edges outside its search.
+SPIN_RESTART_PX = 1.0
 
 @dataclass(frozen=True)
 class FlangePose:
@@ -685,17 +699,136 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                              PAPER_WINDOW_PX, name, spacing_px=FIRST_PASS_SPACING_PX)
         if _fit_score(other) < _fit_score(fit):
             fit, alternative = other, paper.flange2cam
-    window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
-    fit = _refine_from(det.gray, edge_src, camera, flange, found, fit.flange2cam,
-                       fit.edge_offset_px, window, name, band_margin_px=0.5, warm_start=True,
-                       wall_contour=True)
-    fit = _check_wall_contour(fit)
+    fit = _tight_pass(det.gray, edge_src, camera, flange, found, fit, name)
+    fit = _check_spin(det.gray, edge_src, camera, flange, found, fit, name)
     T = fit.flange2cam
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
                       center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, fit.cov6),
                       rms_px=fit.rms_px, alternative=alternative, method="refined",
                       missing_holes=missing, observation=fit.observation,
                       edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper)
+
+
+def _spun(flange2cam, spin_rad: float) -> np.ndarray:
+    """``flange2cam`` rotated by ``spin_rad`` about the flange's own z axis (the face normal
+    through the centre): the rim's image stays, the holes move along the pitch circle."""
+    c, s = np.cos(spin_rad), np.sin(spin_rad)
+    rz = np.eye(4)
+    rz[:2, :2] = [[c, -s], [s, c]]
+    return np.asarray(flange2cam, dtype=np.float64) @ rz
+
+
+def _spin_scan(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam, names,
+               edge_offset_px: float = 0.0) -> tuple[float, float]:
+    """Spin (rad, about the face normal) at which the holes' predicted contours agree best with
+    the image's edges, relative to ``flange2cam``, and the holes' image displacement per radian.
+
+    The spin is the one pose parameter only the holes fix: the rim's many points hold the fit
+    wherever the holes' few points are.  When the start puts the holes a few px off (the
+    paper method's spin, eq. 16, on a noisy pin ellipse), each hole's edge search then finds
+    noise or the wrong side of the hole within its narrow window and the fit stays there, with
+    a small reported σ.  This search does not depend on any window: for each spin on a grid of
+    ±``SPIN_SCAN_DEG`` the mean edge strength (the bright→dark directional derivative, the
+    quantity whose maximum the edge search locates) over each hole's projected contour is
+    summed over the holes, and the best grid point is refined by a parabola.
+
+    Returns
+    -------
+    spin_rad : float
+        Best spin offset; 0 when fewer than two holes are in ``names``.
+    px_per_rad : float
+        Largest image speed of a hole centre per radian of spin (px/rad) at ``flange2cam``.
+    """
+    holes = [(np.asarray(c, dtype=np.float64), r) for name, c, r in flange.circles()
+             if name in names and name != "outer"]
+    if len(holes) < 2:
+        return 0.0, 0.0
+    T = np.asarray(flange2cam, dtype=np.float64)
+    centres = np.array([c for c, _ in holes])
+    h = 1e-3
+    probe = np.zeros((2 * len(holes), 3))
+    for k, sign in enumerate((1.0, -1.0)):
+        cs, sn = np.cos(sign * h), np.sin(sign * h)
+        probe[k * len(holes):(k + 1) * len(holes), 0] = cs * centres[:, 0] - sn * centres[:, 1]
+        probe[k * len(holes):(k + 1) * len(holes), 1] = sn * centres[:, 0] + cs * centres[:, 1]
+    moved = camera.project(transform_points(T, probe))
+    speed = np.linalg.norm(moved[:len(holes)] - moved[len(holes):], axis=1) / (2 * h)
+    px_per_rad = float(np.max(speed)) if np.all(np.isfinite(speed)) else 0.0
+    if px_per_rad <= 0:
+        return 0.0, 0.0
+    half = np.radians(SPIN_SCAN_DEG)
+    n_half = int(min(400, np.ceil(half * px_per_rad / SPIN_SCAN_STEP_PX)))
+    spins = np.linspace(-half, half, 2 * n_half + 1)
+    theta = np.linspace(0, 2 * np.pi, SPIN_SCAN_SAMPLES, endpoint=False)
+    # model points (spin, hole, sample) in the flange frame, rotated about z by each spin
+    local = centres[:, None, :] + np.array([r for _, r in holes])[:, None, None] * np.stack(
+        [np.cos(theta), np.sin(theta)], axis=-1)[None, :, :]
+    cs, sn = np.cos(spins)[:, None, None], np.sin(spins)[:, None, None]
+    P = np.zeros((len(spins), len(holes), len(theta), 3))
+    P[..., 0] = cs * local[None, ..., 0] - sn * local[None, ..., 1]
+    P[..., 1] = sn * local[None, ..., 0] + cs * local[None, ..., 1]
+    uv = camera.project(transform_points(T, P.reshape(-1, 3))).reshape(P.shape[:3] + (2,))
+    # inward normals from the projected tangent (neighbouring samples), bright → dark
+    tangent = np.roll(uv, -1, axis=2) - np.roll(uv, 1, axis=2)
+    normal = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1)
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+    inward = np.sum((uv.mean(axis=2, keepdims=True) - uv) * normal, axis=-1, keepdims=True)
+    normal = np.where(inward < 0, -normal, normal)
+    # the observed edge sits edge_offset_px towards the dark side (into the hole)
+    pts = uv + edge_offset_px * normal
+    strength = -directional_derivative(edge_src, pts.reshape(-1, 2), normal.reshape(-1, 2),
+                                       EDGE_FILTER_SIGMA_PX).reshape(P.shape[:3])
+    score = strength.mean(axis=2).sum(axis=1)
+    best = int(np.argmax(score))
+    spin = float(spins[best])
+    if 0 < best < len(spins) - 1:
+        sm, sc, sp = score[best - 1], score[best], score[best + 1]
+        curv = sm - 2 * sc + sp
+        if curv < 0:
+            spin += float(np.clip(0.5 * (sm - sp) / curv, -1, 1)) * (spins[1] - spins[0])
+    return spin, px_per_rad
+
+
+def _tight_pass(gray, edge_src, camera, flange, names, fit: RefinedPose,
+                image_name: str) -> RefinedPose:
+    """The final fit: edges searched again in a window of ``TIGHT_SIGMAS`` × the first pass's
+    σ around its contours (all samples, the wall contour), then its consistency check."""
+    window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
+    fit = _refine_from(gray, edge_src, camera, flange, names, fit.flange2cam,
+                       fit.edge_offset_px, window, image_name, band_margin_px=0.5,
+                       warm_start=True, wall_contour=True)
+    return _check_wall_contour(fit)
+
+
+def _check_spin(gray, edge_src, camera, flange, names, fit: RefinedPose,
+                image_name: str) -> RefinedPose:
+    """``fit`` when the holes' edges agree with its spin (:func:`_spin_scan`); otherwise the fit
+    again (both passes) from the spin the holes' edges give, which must then agree.
+
+    Raises
+    ------
+    DetectionError
+        The holes' edges still disagree with the refitted spin by more than
+        ``SPIN_RESTART_PX``: no trustworthy spin about the face normal in this image.
+    """
+    spin, px_per_rad = _spin_scan(edge_src, camera, flange, fit.flange2cam, names,
+                                  fit.edge_offset_px)
+    if abs(spin) * px_per_rad <= SPIN_RESTART_PX:
+        return fit
+    logger.debug("image '%s': the holes' edges put the spin %.2f° from the fit's; refitting",
+                 image_name, np.degrees(spin))
+    first = _refine_from(gray, edge_src, camera, flange, names, _spun(fit.flange2cam, spin),
+                         fit.edge_offset_px, PAPER_WINDOW_PX, image_name,
+                         spacing_px=FIRST_PASS_SPACING_PX)
+    refit = _tight_pass(gray, edge_src, camera, flange, names, first, image_name)
+    spin, px_per_rad = _spin_scan(edge_src, camera, flange, refit.flange2cam, names,
+                                  refit.edge_offset_px)
+    if abs(spin) * px_per_rad > SPIN_RESTART_PX:
+        raise DetectionError(
+            f"image '{image_name}': the bolt holes' edges do not agree with any fitted spin "
+            f"about the face normal (still {abs(np.degrees(spin)):.1f}° apart after a refit), "
+            f"so the flange's rotation cannot be trusted.")
+    return refit
 
 
 def _check_wall_contour(fit: RefinedPose) -> RefinedPose:
