@@ -281,8 +281,12 @@ def test_spin_locked_off_by_the_start_is_recovered(noise_seed, monkeypatch):
     # 4σ: a consistent pose; the failure is ≈ 70σ
     assert spin < 4 * pose.std["spin_deg"] and spin < 0.1, (spin, pose.std)
     assert normal < 4 * pose.std["normal_deg"] + 0.04 and centre < 4 * pose.std["center_mm"] + 0.1
-    # the same image without the re-search (the test's ability to fail)
+    # without the re-search the holes' check refuses the locked pose ...
     monkeypatch.setattr(flange_pose, "_check_spin", lambda *args: args[5])
+    with pytest.raises(DetectionError, match="does not explain the bolt holes"):
+        estimate_flange_pose(image, camera, flange)
+    # ... which, without that check too, is confidently wrong (the test's ability to fail)
+    monkeypatch.setattr(flange_pose, "_check_holes", lambda *args: (args[5], args[6]))
     locked = estimate_flange_pose(image, camera, flange)
     locked_spin = _errors(locked.flange2cam, truth)[2]
     assert locked_spin > 2.0 and locked_spin > 30 * locked.std["spin_deg"]
@@ -309,3 +313,49 @@ def test_holes_that_never_agree_fail_the_image(monkeypatch):
     monkeypatch.setattr(flange_pose, "_spin_scan", lambda *a, **k: (np.radians(5.0), 100.0))
     with pytest.raises(DetectionError, match="bolt holes' edges do not agree"):
         estimate_flange_pose(image, camera, flange, image_name="spun.png")
+
+
+def test_wrong_branch_kept_by_the_fit_score_is_caught_by_the_holes(monkeypatch):
+    """A 54°-tilted thick flange at 333 mm, `hard` noise (pose-accuracy sampler, seed
+    (46, 1280)): the paper stage's branch is right, but the branch comparison kept the other
+    one (normal 93° off, reported 1σ 0.04°), whose rim fits as well.  The holes' edges are
+    2–9 px from where that pose puts them: the other branch is fitted and kept."""
+    camera, flange = default_camera(1280, 960), paper_flange(thickness=8.0)
+    rng = np.random.default_rng([46, 1280])
+    truth = sample_flange2cam(rng, camera, flange)
+    image = render_flange(camera, flange, truth, _hard_options(), rng)
+    pose = estimate_flange_pose(image, camera, flange)
+    normal, centre, spin = _errors(pose.flange2cam, truth)
+    assert normal < 4 * pose.std["normal_deg"] + 0.04, (normal, pose.std)
+    assert spin < 4 * pose.std["spin_deg"] and centre < 4 * pose.std["center_mm"] + 0.1
+    assert angle_between_deg(pose.alternative[:3, 2], truth[:3, 2]) > 45
+    monkeypatch.setattr(flange_pose, "_check_holes", lambda *args: (args[5], args[6]))
+    unchecked = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(unchecked.normal_cam, truth[:3, 2]) > 45
+
+
+def test_hole_shifts_measure_a_displaced_pose():
+    """From the true pose spun by 1.5° (holes 2–3 px off), each hole's measured shift is its
+    displacement between the two poses' projections (an independent path: the projection)."""
+    camera, flange, truth, image = _case(5, 8.0, RenderOptions.thick())
+    start = flange_pose._spun(truth, np.radians(1.5))
+    names = ["outer"] + [h.name for h in flange.holes]
+    holes, shifts = flange_pose._hole_shifts(image.astype(np.float64), camera, flange, start,
+                                             names)
+    centres = {h.name: np.array([h.x, h.y, 0.0]) for h in flange.holes}
+    for name, shift in zip(holes, shifts):
+        expected = (camera.project((truth @ np.append(centres[name], 1.0))[None, :3])
+                    - camera.project((start @ np.append(centres[name], 1.0))[None, :3]))[0]
+        assert np.linalg.norm(expected) > 1.5
+        assert np.linalg.norm(shift - expected) < 0.3, (name, shift, expected)
+    # at the true pose no hole is misplaced
+    _, at_truth = flange_pose._hole_shifts(image.astype(np.float64), camera, flange, truth, names)
+    assert np.all(np.linalg.norm(at_truth, axis=1) < 0.3)
+
+
+def test_holes_that_no_branch_explains_fail_the_image(monkeypatch):
+    camera, flange, truth, image = _case(5, 8.0, RenderOptions.thick())
+    monkeypatch.setattr(flange_pose, "_hole_shifts",
+                        lambda *a, **k: (["pin", "bolt1"], np.array([[3.0, 0.0], [0.0, 3.0]])))
+    with pytest.raises(DetectionError, match="does not explain the bolt holes"):
+        estimate_flange_pose(image, camera, flange, image_name="holes.png")

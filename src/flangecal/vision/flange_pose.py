@@ -12,6 +12,11 @@ Pipeline of :func:`estimate_flange_pose`:
    the pose + common edge offset are fitted to all of them
    (:func:`flangecal.vision.refine.refine_flange_pose`).  The edges are then searched again in a
    tighter window around the refined contours and the fit repeated.
+4. Self-check of the holes, the only contours that fix the spin and tell the circle-pose
+   branches apart: window-free correlations of their predicted contours with the image's edges
+   over spin (:func:`_spin_scan`) and per-hole shifts (:func:`_hole_shifts`); a pose they
+   disagree with is fitted again from the spin they give or from the other branch, and refused
+   (``DetectionError``) when that does not agree either.
 
 Walls.  For a flange of ``thickness`` > 0 the cylindrical side wall shows beside part of the
 rim, and its outer silhouette is a second edge near the rim; likewise each hole's inner wall
@@ -123,6 +128,15 @@ SPIN_SCAN_SAMPLES = 16
 #: first pass is within ~0.1 px of the truth on ordinary images, the tight pass's window is
 #: ≥ TIGHT_MIN_PX: a hole displaced by more has edges outside its search.
 SPIN_RESTART_PX = 1.0
+#: Per-hole check (:func:`_hole_shifts`): each hole's contour is correlated with the edges over
+#: image shifts within ±HOLE_SHIFT_REACH_PX (step HOLE_SHIFT_STEP_PX, parabola-refined); a hole
+#: whose best shift exceeds HOLE_MISPLACED_PX is misplaced (measured on ordinary and 2×-noise
+#: thick renders: ≤ 0.25 px; a wrong pose: 2–9 px).  At least HOLE_MISPLACED_MIN of them fail
+#: the pose (one hole alone may be disturbed locally: the robust fit copes with that).
+HOLE_SHIFT_REACH_PX = 3.0
+HOLE_SHIFT_STEP_PX = 1.0
+HOLE_MISPLACED_PX = 1.5
+HOLE_MISPLACED_MIN = 2
 
 @dataclass(frozen=True)
 class FlangePose:
@@ -641,7 +655,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     InputError
         Unknown ``method``, or the image size differs from the intrinsics.
     DetectionError
-        The flange, its pin or enough bolt holes were not found.
+        The flange, its pin or enough bolt holes were not found, or the holes' edges disagree
+        with every pose fitted (its spin or branch cannot be trusted).
     DegenerateError
         Too few edge points for the fit.
 
@@ -701,6 +716,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
             fit, alternative = other, paper.flange2cam
     fit = _tight_pass(det.gray, edge_src, camera, flange, found, fit, name)
     fit = _check_spin(det.gray, edge_src, camera, flange, found, fit, name)
+    fit, alternative = _check_holes(det.gray, edge_src, camera, flange, found, fit, alternative,
+                                    name)
     T = fit.flange2cam
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
                       center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, fit.cov6),
@@ -829,6 +846,104 @@ def _check_spin(gray, edge_src, camera, flange, names, fit: RefinedPose,
             f"about the face normal (still {abs(np.degrees(spin)):.1f}° apart after a refit), "
             f"so the flange's rotation cannot be trusted.")
     return refit
+
+
+def _hole_shifts(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam, names,
+                 edge_offset_px: float = 0.0) -> tuple[list, np.ndarray]:
+    """Image shift (px) of each hole's projected contour that agrees best with the image's
+    edges, each hole on its own.
+
+    The same correlation as :func:`_spin_scan` (mean bright→dark edge strength over the
+    contour, ``SPIN_SCAN_SAMPLES`` samples), over image translations on a grid of
+    ``HOLE_SHIFT_STEP_PX`` within ±``HOLE_SHIFT_REACH_PX`` on both axes, refined by a parabola
+    per axis.  A hole farther off than the reach shows as a shift at the grid's edge.
+
+    Returns
+    -------
+    holes : list of str
+    shifts : ndarray, shape (H, 2)
+    """
+    T = np.asarray(flange2cam, dtype=np.float64)
+    holes = [(name, np.asarray(c, dtype=np.float64), r) for name, c, r in flange.circles()
+             if name in names and name != "outer"]
+    if not holes:
+        return [], np.zeros((0, 2))
+    theta = np.linspace(0, 2 * np.pi, SPIN_SCAN_SAMPLES, endpoint=False)
+    P = np.zeros((len(holes), len(theta), 3))
+    for i, (_, c, r) in enumerate(holes):
+        P[i, :, 0] = c[0] + r * np.cos(theta)
+        P[i, :, 1] = c[1] + r * np.sin(theta)
+    uv = camera.project(transform_points(T, P.reshape(-1, 3))).reshape(P.shape[:2] + (2,))
+    tangent = np.roll(uv, -1, axis=1) - np.roll(uv, 1, axis=1)
+    normal = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1)
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+    inward = np.sum((uv.mean(axis=1, keepdims=True) - uv) * normal, axis=-1, keepdims=True)
+    normal = np.where(inward < 0, -normal, normal)
+    n = int(np.ceil(HOLE_SHIFT_REACH_PX / HOLE_SHIFT_STEP_PX))
+    grid = HOLE_SHIFT_STEP_PX * np.arange(-n, n + 1)
+    dx, dy = np.meshgrid(grid, grid, indexing="ij")
+    d = np.stack([dx.ravel(), dy.ravel()], axis=-1)  # (S, 2)
+    pts = uv[:, None, :, :] + edge_offset_px * normal[:, None] + d[None, :, None, :]
+    nrm = np.broadcast_to(normal[:, None], pts.shape)
+    strength = -directional_derivative(edge_src, pts.reshape(-1, 2), nrm.reshape(-1, 2),
+                                       EDGE_FILTER_SIGMA_PX).reshape(pts.shape[:3])
+    score = strength.mean(axis=2).reshape(len(holes), len(grid), len(grid))
+    shifts = np.zeros((len(holes), 2))
+    for i in range(len(holes)):
+        a, b = np.unravel_index(int(np.argmax(score[i])), score[i].shape)
+        shift = [grid[a], grid[b]]
+        for axis, (k, line) in enumerate(((a, score[i][:, b]), (b, score[i][a, :]))):
+            if 0 < k < len(grid) - 1:
+                curv = line[k - 1] - 2 * line[k] + line[k + 1]
+                if curv < 0:
+                    shift[axis] += float(np.clip(0.5 * (line[k - 1] - line[k + 1]) / curv,
+                                                 -1, 1)) * HOLE_SHIFT_STEP_PX
+        shifts[i] = shift
+    return [h[0] for h in holes], shifts
+
+
+def _misplaced_holes(edge_src, camera, flange, names, fit: RefinedPose) -> list:
+    """Names of the holes whose edges lie more than ``HOLE_MISPLACED_PX`` from where ``fit``
+    puts them (:func:`_hole_shifts`)."""
+    holes, shifts = _hole_shifts(edge_src, camera, flange, fit.flange2cam, names,
+                                 fit.edge_offset_px)
+    far = np.linalg.norm(shifts, axis=1) > HOLE_MISPLACED_PX
+    return [h for h, f in zip(holes, far) if f]
+
+
+def _check_holes(gray, edge_src, camera, flange, names, fit: RefinedPose, alternative,
+                 image_name: str) -> tuple[RefinedPose, np.ndarray]:
+    """``(fit, alternative)`` when the holes' edges are where ``fit`` puts them; otherwise the
+    fit from the other circle-pose branch ``alternative`` when its holes agree (then the
+    rejected fit's pose becomes the alternative).
+
+    A rim fits both branches and, with a spin error, any spin: only the holes tell.  At least
+    ``HOLE_MISPLACED_MIN`` holes off by more than ``HOLE_MISPLACED_PX`` mean a wrong pose.
+
+    Raises
+    ------
+    DetectionError
+        The holes disagree with both branches' fits.
+    """
+    bad = _misplaced_holes(edge_src, camera, flange, names, fit)
+    if len(bad) < HOLE_MISPLACED_MIN:
+        return fit, alternative
+    logger.debug("image '%s': holes %s are not where the fit puts them; trying the other "
+                 "branch", image_name, ", ".join(bad))
+    try:
+        other = _refine_from(gray, edge_src, camera, flange, names, alternative, 0.0,
+                             PAPER_WINDOW_PX, image_name, spacing_px=FIRST_PASS_SPACING_PX)
+        other = _tight_pass(gray, edge_src, camera, flange, names, other, image_name)
+        other = _check_spin(gray, edge_src, camera, flange, names, other, image_name)
+        other_bad = _misplaced_holes(edge_src, camera, flange, names, other)
+    except (DetectionError, DegenerateError):
+        other_bad = bad
+    if len(other_bad) < HOLE_MISPLACED_MIN:
+        return other, fit.flange2cam
+    raise DetectionError(
+        f"image '{image_name}': the fitted pose does not explain the bolt holes "
+        f"({', '.join(bad)} lie more than {HOLE_MISPLACED_PX:g} px from their edges), so it "
+        f"cannot be trusted.")
 
 
 def _check_wall_contour(fit: RefinedPose) -> RefinedPose:
