@@ -359,3 +359,22 @@ def test_holes_that_no_branch_explains_fail_the_image(monkeypatch):
                         lambda *a, **k: (["pin", "bolt1"], np.array([[3.0, 0.0], [0.0, 3.0]])))
     with pytest.raises(DetectionError, match="does not explain the bolt holes"):
         estimate_flange_pose(image, camera, flange, image_name="holes.png")
+
+
+def test_misplaced_holes_allow_a_common_shift_not_one_beyond_reach(monkeypatch):
+    """A shift common to all holes (what a crescent bias does to every hole alike) is not a
+    misplacement; one hole off its neighbours is; a hole beyond the search's reach always is,
+    even when every hole points the same way (a pose far off)."""
+    names = ["outer", "pin", "bolt1", "bolt2", "bolt3", "bolt4"]
+    holes = names[1:]
+
+    def misplaced(shifts):
+        monkeypatch.setattr(flange_pose, "_hole_shifts",
+                            lambda *a, **k: (holes, np.asarray(shifts, dtype=np.float64)))
+        fit = type("Fit", (), {"flange2cam": np.eye(4), "edge_offset_px": 0.0})()
+        return flange_pose._misplaced_holes(None, None, None, names, fit)
+
+    assert misplaced([[2.0, 0.5]] * 5) == []
+    assert misplaced([[0.1, 0.0], [0.0, 0.1], [2.2, 0.0], [0.0, 0.0], [0.1, 0.1]]) == ["bolt2"]
+    reach = flange_pose.HOLE_SHIFT_REACH_PX
+    assert misplaced([[reach, -reach]] * 5) == holes

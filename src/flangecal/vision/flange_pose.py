@@ -130,8 +130,9 @@ SPIN_SCAN_SAMPLES = 16
 SPIN_RESTART_PX = 1.0
 #: Per-hole check (:func:`_hole_shifts`): each hole's contour is correlated with the edges over
 #: image shifts within ±HOLE_SHIFT_REACH_PX (step HOLE_SHIFT_STEP_PX, parabola-refined); a hole
-#: whose best shift exceeds HOLE_MISPLACED_PX is misplaced (measured on ordinary and 2×-noise
-#: thick renders: ≤ 0.25 px; a wrong pose: 2–9 px).  At least HOLE_MISPLACED_MIN of them fail
+#: whose best shift is at the reach, or more than HOLE_MISPLACED_PX from the holes' common shift,
+#: is misplaced (measured on ordinary and 2×-noise thick renders: ≤ 0.25 px; a wrong pose:
+#: 2–9 px).  At least HOLE_MISPLACED_MIN of them fail
 #: the pose (one hole alone may be disturbed locally: the robust fit copes with that).
 HOLE_SHIFT_REACH_PX = 3.0
 HOLE_SHIFT_STEP_PX = 1.0
@@ -856,7 +857,9 @@ def _hole_shifts(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam,
     The same correlation as :func:`_spin_scan` (mean bright→dark edge strength over the
     contour, ``SPIN_SCAN_SAMPLES`` samples), over image translations on a grid of
     ``HOLE_SHIFT_STEP_PX`` within ±``HOLE_SHIFT_REACH_PX`` on both axes, refined by a parabola
-    per axis.  A hole farther off than the reach shows as a shift at the grid's edge.
+    per axis.  A hole farther off than the reach shows as a shift at the grid's edge
+    (``HOLE_SHIFT_REACH_PX`` exactly in a coordinate; an interior peak stays half a step
+    inside).
 
     Returns
     -------
@@ -895,19 +898,29 @@ def _hole_shifts(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam,
         for axis, (k, line) in enumerate(((a, score[i][:, b]), (b, score[i][a, :]))):
             if 0 < k < len(grid) - 1:
                 curv = line[k - 1] - 2 * line[k] + line[k + 1]
-                if curv < 0:
+                if curv < 0:  # the vertex is within half a step of the best sample
                     shift[axis] += float(np.clip(0.5 * (line[k - 1] - line[k + 1]) / curv,
-                                                 -1, 1)) * HOLE_SHIFT_STEP_PX
+                                                 -0.5, 0.5)) * HOLE_SHIFT_STEP_PX
         shifts[i] = shift
     return [h[0] for h in holes], shifts
 
 
 def _misplaced_holes(edge_src, camera, flange, names, fit: RefinedPose) -> list:
-    """Names of the holes whose edges lie more than ``HOLE_MISPLACED_PX`` from where ``fit``
-    puts them (:func:`_hole_shifts`)."""
+    """Names of the holes whose edges are not where ``fit`` puts them (:func:`_hole_shifts`):
+    beyond the search's reach, or more than ``HOLE_MISPLACED_PX`` from the holes' common shift.
+
+    A shift within reach common to all holes is left out (with at least three holes): it is
+    what an unmodelled hole-wall crescent or edge-profile asymmetry does to every hole alike at
+    a right pose (and what the fit trades against the rim), while a wrong spin moves the holes
+    along the pitch circle in different directions and a wrong branch by different amounts;
+    holes beyond the reach (a pose far off, whose holes all point the same way) always count.
+    """
     holes, shifts = _hole_shifts(edge_src, camera, flange, fit.flange2cam, names,
                                  fit.edge_offset_px)
-    far = np.linalg.norm(shifts, axis=1) > HOLE_MISPLACED_PX
+    beyond = np.max(np.abs(shifts), axis=1) >= HOLE_SHIFT_REACH_PX - 1e-9 if len(holes) else []
+    if len(holes) >= 3:
+        shifts = shifts - shifts.mean(axis=0)
+    far = (np.linalg.norm(shifts, axis=1) > HOLE_MISPLACED_PX) | beyond
     return [h for h, f in zip(holes, far) if f]
 
 
