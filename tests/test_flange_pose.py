@@ -306,13 +306,15 @@ def test_spin_scan_finds_the_holes(offset_deg):
     assert abs(np.degrees(spin) + offset_deg) * np.radians(1) * px_per_rad < 0.3, spin
 
 
-def test_holes_that_never_agree_fail_the_image(monkeypatch):
-    """When the holes' edges keep disagreeing with the fitted spin after the refit, the image
-    is reported as failed (one sentence) instead of returning a confident wrong pose."""
+def test_a_false_spin_proposal_does_not_move_a_right_pose(monkeypatch):
+    """When the spin scan wrongly claims the holes 5° away, the refit from there returns to the
+    right spin (or is not kept): the pose stays right and passes the holes' check."""
     camera, flange, truth, image = _case(5, 8.0, RenderOptions.thick())
+    reference = estimate_flange_pose(image, camera, flange)
     monkeypatch.setattr(flange_pose, "_spin_scan", lambda *a, **k: (np.radians(5.0), 100.0))
-    with pytest.raises(DetectionError, match="bolt holes' edges do not agree"):
-        estimate_flange_pose(image, camera, flange, image_name="spun.png")
+    pose = estimate_flange_pose(image, camera, flange)
+    _, _, spin = _errors(pose.flange2cam, truth)
+    assert spin < 4 * reference.std["spin_deg"], (spin, reference.std)
 
 
 def test_wrong_branch_kept_by_the_fit_score_is_caught_by_the_holes(monkeypatch):

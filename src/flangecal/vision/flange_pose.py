@@ -821,32 +821,30 @@ def _tight_pass(gray, edge_src, camera, flange, names, fit: RefinedPose,
 def _check_spin(gray, edge_src, camera, flange, names, fit: RefinedPose,
                 image_name: str) -> RefinedPose:
     """``fit`` when the holes' edges agree with its spin (:func:`_spin_scan`); otherwise the fit
-    again (both passes) from the spin the holes' edges give, which must then agree.
-
-    Raises
-    ------
-    DetectionError
-        The holes' edges still disagree with the refitted spin by more than
-        ``SPIN_RESTART_PX``: no trustworthy spin about the face normal in this image.
-    """
+    again (both passes) from the spin the holes' edges give, kept when the holes then agree with
+    it, or else when fewer of its holes are misplaced (:func:`_misplaced_holes`).  Never raises:
+    :func:`_check_holes` judges the result."""
     spin, px_per_rad = _spin_scan(edge_src, camera, flange, fit.flange2cam, names,
                                   fit.edge_offset_px)
     if abs(spin) * px_per_rad <= SPIN_RESTART_PX:
         return fit
     logger.debug("image '%s': the holes' edges put the spin %.2f° from the fit's; refitting",
                  image_name, np.degrees(spin))
-    first = _refine_from(gray, edge_src, camera, flange, names, _spun(fit.flange2cam, spin),
-                         fit.edge_offset_px, PAPER_WINDOW_PX, image_name,
-                         spacing_px=FIRST_PASS_SPACING_PX)
-    refit = _tight_pass(gray, edge_src, camera, flange, names, first, image_name)
+    try:
+        first = _refine_from(gray, edge_src, camera, flange, names, _spun(fit.flange2cam, spin),
+                             fit.edge_offset_px, PAPER_WINDOW_PX, image_name,
+                             spacing_px=FIRST_PASS_SPACING_PX)
+        refit = _tight_pass(gray, edge_src, camera, flange, names, first, image_name)
+    except DegenerateError:
+        return fit
     spin, px_per_rad = _spin_scan(edge_src, camera, flange, refit.flange2cam, names,
                                   refit.edge_offset_px)
-    if abs(spin) * px_per_rad > SPIN_RESTART_PX:
-        raise DetectionError(
-            f"image '{image_name}': the bolt holes' edges do not agree with any fitted spin "
-            f"about the face normal (still {abs(np.degrees(spin)):.1f}° apart after a refit), "
-            f"so the flange's rotation cannot be trusted.")
-    return refit
+    if abs(spin) * px_per_rad <= SPIN_RESTART_PX:
+        return refit
+    # neither agrees with the scan: keep the one whose holes are nearer their edges (the rim,
+    # most of the points, fits both alike, so the fit's own score does not tell)
+    misplaced = [len(_misplaced_holes(edge_src, camera, flange, names, f)) for f in (fit, refit)]
+    return refit if misplaced[1] < misplaced[0] else fit
 
 
 def _hole_shifts(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam, names,
