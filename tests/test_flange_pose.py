@@ -380,3 +380,24 @@ def test_misplaced_holes_allow_a_common_shift_not_one_beyond_reach(monkeypatch):
     assert misplaced([[0.1, 0.0], [0.0, 0.1], [2.2, 0.0], [0.0, 0.0], [0.1, 0.1]]) == ["bolt2"]
     reach = flange_pose.HOLE_SHIFT_REACH_PX
     assert misplaced([[reach, -reach]] * 5) == holes
+
+
+def test_spin_lock_on_a_standard_thick_view_is_recovered(monkeypatch):
+    """Not only on noisy images: image 39 of the thick 1024×768 kind of
+    benchmarks/pose_accuracy.py (seed 1; 274 mm, 49° tilt, standard thick render) locked 4° off
+    in 4 of 8 noise draws (here rng 2: 4.2°, centre 0.49 mm, reported spin σ 0.03°)."""
+    camera, flange = default_camera(1024, 768), paper_flange(thickness=8.0)
+    truth = np.array([
+        [-0.22240392137672982, 0.61489538814383549, 0.75659775138160124, -52.411806170143656],
+        [0.94833182792209880, 0.31655091971531246, 0.021500218076113797, 28.808744959378995],
+        [-0.22628132911529411, 0.72228746138004618, -0.65352703327940787, 273.60173257541521],
+        [0.0, 0.0, 0.0, 1.0]])
+    image = render_flange(camera, flange, truth, RenderOptions.thick(), np.random.default_rng(2))
+    pose = estimate_flange_pose(image, camera, flange)
+    normal, centre, spin = _errors(pose.flange2cam, truth)
+    assert spin < 4 * pose.std["spin_deg"] and centre < 4 * pose.std["center_mm"] + 0.05
+    assert normal < 4 * pose.std["normal_deg"] + 0.02
+    monkeypatch.setattr(flange_pose, "_check_spin", lambda *args: args[5])
+    monkeypatch.setattr(flange_pose, "_check_holes", lambda *args: (args[5], args[6]))
+    locked = estimate_flange_pose(image, camera, flange)
+    assert _errors(locked.flange2cam, truth)[2] > 30 * locked.std["spin_deg"]

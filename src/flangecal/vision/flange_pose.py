@@ -117,7 +117,8 @@ LEVEL_SMOOTH_SAMPLES = 9
 #: Spin re-search (:func:`_spin_scan`): the holes' predicted contours are correlated with the
 #: image's edges over ±SPIN_SCAN_DEG about the face normal (the rim does not move), in steps
 #: that move the holes by SPIN_SCAN_STEP_PX, with SPIN_SCAN_SAMPLES samples per hole.  The range
-#: stays well inside the 45° between neighbouring holes (no alias) and beyond the holes' own
+#: stays well inside the 45° between neighbouring holes (no alias; for other hole patterns it is
+#: cut to 0.45 × the smallest angular gap between holes) and beyond the holes' own
 #: angular radius seen from the centre (8.6° for the paper flange), so that a start whose holes
 #: miss the real ones entirely is still inside it.
 SPIN_SCAN_DEG = 10.0
@@ -774,7 +775,13 @@ def _spin_scan(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam, n
     px_per_rad = float(np.max(speed)) if np.all(np.isfinite(speed)) else 0.0
     if px_per_rad <= 0:
         return 0.0, 0.0
-    half = np.radians(SPIN_SCAN_DEG)
+    # the range stays below half the smallest angular gap between holes (no alias of one
+    # hole onto its neighbour, for any hole pattern; holes at one angle on other radii do not
+    # alias)
+    angles = np.sort(np.arctan2(centres[:, 1], centres[:, 0]))
+    gaps = np.diff(np.append(angles, angles[0] + 2 * np.pi))
+    gaps = gaps[gaps > 1e-6]
+    half = min(np.radians(SPIN_SCAN_DEG), 0.45 * float(np.min(gaps)) if gaps.size else np.inf)
     n_half = int(min(400, np.ceil(half * px_per_rad / SPIN_SCAN_STEP_PX)))
     spins = np.linspace(-half, half, 2 * n_half + 1)
     theta = np.linspace(0, 2 * np.pi, SPIN_SCAN_SAMPLES, endpoint=False)
