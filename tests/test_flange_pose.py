@@ -300,3 +300,164 @@ def test_side_wall_brighter_than_the_face_near_frontal(width, height, seed, rows
     # a frontal view's normal σ is 0.1–0.3° here: 5σ, and never the degrees of the wrong basin
     assert normal < 5 * pose.std["normal_deg"] and normal < 1.0, (normal, pose.std)
     assert centre < 5 * pose.std["center_mm"], (centre, pose.std)
+
+
+#: A shot of the `free` cell, `hard` image level, seed 0 of benchmarks/calibration_accuracy.py
+#: (shot 7: 316 mm, 30° tilt): the paper stage's spin starts ≈ 3.3° off and, before the spin
+#: re-search, the refined fit stayed 4° off with a reported 1σ of 0.05° (≈ 70σ) in half of the
+#: noise draws (rng 0, 1, 2, 4, 9 of 0–9).
+_SPIN_LOCK_TRUTH = np.array([
+    [0.49692688191383921, 0.73806872599216533, -0.45641891913426536, -54.140356147469390],
+    [0.86667723545363828, -0.44875518548170751, 0.21792052002901724, 31.927454940036682],
+    [-0.043980036128090927, -0.50385845156708475, -0.86266587808177031, 310.00350131506502],
+    [0.0, 0.0, 0.0, 1.0]])
+
+
+def _hard_options():
+    # the `hard` image level of benchmarks/calibration_accuracy.py
+    thick = RenderOptions.thick()
+    return dataclasses.replace(thick, read_noise=2.0 * thick.read_noise,
+                               shot_noise=thick.shot_noise / 2.0,
+                               blur_sigma_px=1.15 * thick.blur_sigma_px)
+
+
+@pytest.mark.parametrize("noise_seed", [0, 1])
+def test_spin_locked_off_by_the_start_is_recovered(noise_seed, monkeypatch):
+    """The holes' edges, correlated over ±10° of spin, pull the fit out of a spin that the
+    start put 3–4° off; without that re-search the pose is confidently wrong."""
+    camera, flange = default_camera(), paper_flange(thickness=8.0)
+    truth = _SPIN_LOCK_TRUTH
+    image = render_flange(camera, flange, truth, _hard_options(),
+                          np.random.default_rng(noise_seed))
+    pose = estimate_flange_pose(image, camera, flange)
+    normal, centre, spin = _errors(pose.flange2cam, truth)
+    # 4σ: a consistent pose; the failure is ≈ 70σ
+    assert spin < 4 * pose.std["spin_deg"] and spin < 0.1, (spin, pose.std)
+    assert normal < 4 * pose.std["normal_deg"] + 0.04 and centre < 4 * pose.std["center_mm"] + 0.1
+    # without the re-search the holes' check refuses the locked pose ...
+    monkeypatch.setattr(flange_pose, "_check_spin", lambda *args: args[5])
+    with pytest.raises(DetectionError, match="does not explain the bolt holes"):
+        estimate_flange_pose(image, camera, flange)
+    # ... which, without that check too, is confidently wrong (the test's ability to fail)
+    monkeypatch.setattr(flange_pose, "_check_holes", lambda *args: (args[5], args[6]))
+    locked = estimate_flange_pose(image, camera, flange)
+    locked_spin = _errors(locked.flange2cam, truth)[2]
+    assert locked_spin > 2.0 and locked_spin > 30 * locked.std["spin_deg"]
+
+
+@pytest.mark.parametrize("offset_deg", [-6.0, 4.0, 0.0])
+def test_spin_scan_finds_the_holes(offset_deg):
+    """From the true pose spun by a few degrees, the scan returns the spin back to the truth
+    (to a fraction of the 1-px step at the holes), whatever the sign."""
+    camera, flange, truth, image = _case(5, 8.0, RenderOptions.thick())
+    start = flange_pose._spun(truth, np.radians(offset_deg))
+    names = ["outer"] + [h.name for h in flange.holes]
+    spin, px_per_rad = flange_pose._spin_scan(image.astype(np.float64), camera, flange, start,
+                                              names)
+    assert px_per_rad > 50
+    # within 0.3 px at the holes of the true spin
+    assert abs(np.degrees(spin) + offset_deg) * np.radians(1) * px_per_rad < 0.3, spin
+
+
+def test_a_false_spin_proposal_does_not_move_a_right_pose(monkeypatch):
+    """When the spin scan wrongly claims the holes 5° away, the refit from there returns to the
+    right spin (or is not kept): the pose stays right and passes the holes' check."""
+    camera, flange, truth, image = _case(5, 8.0, RenderOptions.thick())
+    reference = estimate_flange_pose(image, camera, flange)
+    monkeypatch.setattr(flange_pose, "_spin_scan", lambda *a, **k: (np.radians(5.0), 100.0))
+    pose = estimate_flange_pose(image, camera, flange)
+    _, _, spin = _errors(pose.flange2cam, truth)
+    assert spin < 4 * reference.std["spin_deg"], (spin, reference.std)
+
+
+def test_wrong_branch_kept_by_the_fit_score_is_caught_by_the_holes(monkeypatch):
+    """A 54°-tilted thick flange at 333 mm, `hard` noise (pose-accuracy sampler, seed
+    (46, 1280)): the paper stage's branch is right, but the branch comparison kept the other
+    one (normal 93° off, reported 1σ 0.04°), whose rim fits as well.  The holes' edges are
+    2–9 px from where that pose puts them: the other branch is fitted and kept (and the close
+    branch call, judged on both branches' points, keeps the right one in the first place)."""
+    camera, flange = default_camera(1280, 960), paper_flange(thickness=8.0)
+    rng = np.random.default_rng([46, 1280])
+    truth = sample_flange2cam(rng, camera, flange)
+    image = render_flange(camera, flange, truth, _hard_options(), rng)
+    pose = estimate_flange_pose(image, camera, flange)
+    normal, centre, spin = _errors(pose.flange2cam, truth)
+    assert normal < 4 * pose.std["normal_deg"] + 0.04, (normal, pose.std)
+    assert spin < 4 * pose.std["spin_deg"] and centre < 4 * pose.std["center_mm"] + 0.1
+    assert angle_between_deg(pose.alternative[:3, 2], truth[:3, 2]) > 45
+    # two safeguards catch this view: the close branch call judged on common points, and, when
+    # the first pass alone decides the branch, the per-hole check; without both it is wrong
+    monkeypatch.setattr(flange_pose, "BRANCH_CLEAR_RATIO", 0.0)  # the first pass decides
+    holes_only = estimate_flange_pose(image, camera, flange)
+    holes_only_normal = angle_between_deg(holes_only.normal_cam, truth[:3, 2])
+    assert holes_only_normal < 4 * pose.std["normal_deg"] + 0.04
+    monkeypatch.setattr(flange_pose, "_check_holes", lambda *args: (args[5], args[6]))
+    unchecked = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(unchecked.normal_cam, truth[:3, 2]) > 45
+
+
+def test_hole_shifts_measure_a_displaced_pose():
+    """From the true pose spun by 1.5° (holes 2–3 px off), each hole's measured shift is its
+    displacement between the two poses' projections (an independent path: the projection)."""
+    camera, flange, truth, image = _case(5, 8.0, RenderOptions.thick())
+    start = flange_pose._spun(truth, np.radians(1.5))
+    names = ["outer"] + [h.name for h in flange.holes]
+    holes, shifts = flange_pose._hole_shifts(image.astype(np.float64), camera, flange, start,
+                                             names)
+    centres = {h.name: np.array([h.x, h.y, 0.0]) for h in flange.holes}
+    for name, shift in zip(holes, shifts):
+        expected = (camera.project((truth @ np.append(centres[name], 1.0))[None, :3])
+                    - camera.project((start @ np.append(centres[name], 1.0))[None, :3]))[0]
+        assert np.linalg.norm(expected) > 1.5
+        assert np.linalg.norm(shift - expected) < 0.3, (name, shift, expected)
+    # at the true pose no hole is misplaced
+    _, at_truth = flange_pose._hole_shifts(image.astype(np.float64), camera, flange, truth, names)
+    assert np.all(np.linalg.norm(at_truth, axis=1) < 0.3)
+
+
+def test_holes_that_no_branch_explains_fail_the_image(monkeypatch):
+    camera, flange, truth, image = _case(5, 8.0, RenderOptions.thick())
+    monkeypatch.setattr(flange_pose, "_hole_shifts",
+                        lambda *a, **k: (["pin", "bolt1"], np.array([[3.0, 0.0], [0.0, 3.0]])))
+    with pytest.raises(DetectionError, match="does not explain the bolt holes"):
+        estimate_flange_pose(image, camera, flange, image_name="holes.png")
+
+
+def test_misplaced_holes_allow_a_common_shift_not_one_beyond_reach(monkeypatch):
+    """A shift common to all holes (what a crescent bias does to every hole alike) is not a
+    misplacement; one hole off its neighbours is; a hole beyond the search's reach always is,
+    even when every hole points the same way (a pose far off)."""
+    names = ["outer", "pin", "bolt1", "bolt2", "bolt3", "bolt4"]
+    holes = names[1:]
+
+    def misplaced(shifts):
+        monkeypatch.setattr(flange_pose, "_hole_shifts",
+                            lambda *a, **k: (holes, np.asarray(shifts, dtype=np.float64)))
+        fit = type("Fit", (), {"flange2cam": np.eye(4), "edge_offset_px": 0.0})()
+        return flange_pose._misplaced_holes(None, None, None, names, fit)
+
+    assert misplaced([[2.0, 0.5]] * 5) == []
+    assert misplaced([[0.1, 0.0], [0.0, 0.1], [2.2, 0.0], [0.0, 0.0], [0.1, 0.1]]) == ["bolt2"]
+    reach = flange_pose.HOLE_SHIFT_REACH_PX
+    assert misplaced([[reach, -reach]] * 5) == holes
+
+
+def test_spin_lock_on_a_standard_thick_view_is_recovered(monkeypatch):
+    """Not only on noisy images: image 39 of the thick 1024×768 kind of
+    benchmarks/pose_accuracy.py (seed 1; 274 mm, 49° tilt, standard thick render) locked 4° off
+    in 4 of 8 noise draws (here rng 2: 4.2°, centre 0.49 mm, reported spin σ 0.03°)."""
+    camera, flange = default_camera(1024, 768), paper_flange(thickness=8.0)
+    truth = np.array([
+        [-0.22240392137672982, 0.61489538814383549, 0.75659775138160124, -52.411806170143656],
+        [0.94833182792209880, 0.31655091971531246, 0.021500218076113797, 28.808744959378995],
+        [-0.22628132911529411, 0.72228746138004618, -0.65352703327940787, 273.60173257541521],
+        [0.0, 0.0, 0.0, 1.0]])
+    image = render_flange(camera, flange, truth, RenderOptions.thick(), np.random.default_rng(2))
+    pose = estimate_flange_pose(image, camera, flange)
+    normal, centre, spin = _errors(pose.flange2cam, truth)
+    assert spin < 4 * pose.std["spin_deg"] and centre < 4 * pose.std["center_mm"] + 0.05
+    assert normal < 4 * pose.std["normal_deg"] + 0.02
+    monkeypatch.setattr(flange_pose, "_check_spin", lambda *args: args[5])
+    monkeypatch.setattr(flange_pose, "_check_holes", lambda *args: (args[5], args[6]))
+    locked = estimate_flange_pose(image, camera, flange)
+    assert _errors(locked.flange2cam, truth)[2] > 30 * locked.std["spin_deg"]

@@ -15,6 +15,11 @@ Pipeline of :func:`estimate_flange_pose`:
    the pose + common edge offset are fitted to all of them
    (:func:`flangecal.vision.refine.refine_flange_pose`).  The edges are then searched again in a
    tighter window around the refined contours and the fit repeated.
+4. Self-check of the holes, the only contours that fix the spin and tell the circle-pose
+   branches apart: window-free correlations of their predicted contours with the image's edges
+   over spin (:func:`_spin_scan`) and per-hole shifts (:func:`_hole_shifts`); a pose they
+   disagree with is fitted again from the spin they give or from the other branch, and refused
+   (``DetectionError``) when that does not agree either.
 
 Walls.  For a flange of ``thickness`` > 0 the cylindrical side wall shows beside part of the
 rim, and its outer silhouette is a second edge near the rim; likewise each hole's inner wall
@@ -56,7 +61,7 @@ from ..geometry.conics import fit_conic, refine_conic, sampson_distance
 from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_cov,
                                    transform_points)
 from .detect import BORDER_MARGIN_PX, Detection, _detect_gray, to_gray
-from .edges import ellipse_samples, subpixel_edges
+from .edges import directional_derivative, ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
 from .paper_method import PaperPose, paper_flange_pose
 from .refine import RefinedPose, refine_flange_pose
@@ -127,6 +132,31 @@ LEVEL_PROBE_PX = 3.0
 #: Moving-average length (samples along the contour) of the edge-shift shape.
 LEVEL_SMOOTH_SAMPLES = 9
 
+#: Spin re-search (:func:`_spin_scan`): the holes' predicted contours are correlated with the
+#: image's edges over ±SPIN_SCAN_DEG about the face normal (the rim does not move), in steps
+#: that move the holes by SPIN_SCAN_STEP_PX, with SPIN_SCAN_SAMPLES samples per hole.  The range
+#: stays well inside the 45° between neighbouring holes (no alias; for other hole patterns it is
+#: cut to 0.45 × the smallest angular gap between holes) and beyond the holes' own
+#: angular radius seen from the centre (8.6° for the paper flange), so that a start whose holes
+#: miss the real ones entirely is still inside it.
+SPIN_SCAN_DEG = 10.0
+SPIN_SCAN_STEP_PX = 1.0
+SPIN_SCAN_SAMPLES = 16
+#: A correlation peak that moves the holes by more than this (px) from the first pass's fit
+#: restarts the fit there; after the tight pass the same disagreement fails the image.  The
+#: first pass is within ~0.1 px of the truth on ordinary images, the tight pass's window is
+#: ≥ TIGHT_MIN_PX: a hole displaced by more has edges outside its search.
+SPIN_RESTART_PX = 1.0
+#: Per-hole check (:func:`_hole_shifts`): each hole's contour is correlated with the edges over
+#: image shifts within ±HOLE_SHIFT_REACH_PX (step HOLE_SHIFT_STEP_PX, parabola-refined); a hole
+#: whose best shift is at the reach, or more than HOLE_MISPLACED_PX from the holes' common shift,
+#: is misplaced (measured on ordinary and 2×-noise thick renders: ≤ 0.25 px; a wrong pose:
+#: 2–9 px).  At least HOLE_MISPLACED_MIN of them fail
+#: the pose (one hole alone may be disturbed locally: the robust fit copes with that).
+HOLE_SHIFT_REACH_PX = 3.0
+HOLE_SHIFT_STEP_PX = 1.0
+HOLE_MISPLACED_PX = 1.5
+HOLE_MISPLACED_MIN = 2
 
 @dataclass(frozen=True)
 class FlangePose:
@@ -645,7 +675,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     InputError
         Unknown ``method``, or the image size differs from the intrinsics.
     DetectionError
-        The flange, its pin or enough bolt holes were not found.
+        The flange, its pin or enough bolt holes were not found, or the holes' edges disagree
+        with every pose fitted (its spin or branch cannot be trusted).
     DegenerateError
         Too few edge points for the fit.
 
@@ -699,10 +730,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     close = angle_between_deg(paper.flange2cam[:3, 2], paper.alternative[:3, 2]) \
         < CLOSE_BRANCHES_DEG
     def tight_pass(first: RefinedPose) -> RefinedPose:
-        window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * first.sigma_px)
-        return _refine_from(det.gray, edge_src, camera, flange, found, first.flange2cam,
-                            first.edge_offset_px, window, name, band_margin_px=0.5,
-                            warm_start=True, wall_contour=True)
+        return _tight_pass(det.gray, edge_src, camera, flange, found, first, name)
 
     tight = None
     if undecided or close:
@@ -734,13 +762,251 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
             else:
                 tight = tight_fit
     fit = tight if tight is not None else tight_pass(fit)
-    fit = _check_wall_contour(fit)
+    fit = _check_spin(det.gray, edge_src, camera, flange, found, fit, name)
+    fit, alternative = _check_holes(det.gray, edge_src, camera, flange, found, fit, alternative,
+                                    name)
     T = fit.flange2cam
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
                       center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, fit.cov6),
                       rms_px=fit.rms_px, alternative=alternative, method="refined",
                       missing_holes=missing, observation=fit.observation,
                       edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper)
+
+
+def _spun(flange2cam, spin_rad: float) -> np.ndarray:
+    """``flange2cam`` rotated by ``spin_rad`` about the flange's own z axis (the face normal
+    through the centre): the rim's image stays, the holes move along the pitch circle."""
+    c, s = np.cos(spin_rad), np.sin(spin_rad)
+    rz = np.eye(4)
+    rz[:2, :2] = [[c, -s], [s, c]]
+    return np.asarray(flange2cam, dtype=np.float64) @ rz
+
+
+def _spin_scan(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam, names,
+               edge_offset_px: float = 0.0) -> tuple[float, float]:
+    """Spin (rad, about the face normal) at which the holes' predicted contours agree best with
+    the image's edges, relative to ``flange2cam``, and the holes' image displacement per radian.
+
+    The spin is the one pose parameter only the holes fix: the rim's many points hold the fit
+    wherever the holes' few points are.  When the start puts the holes a few px off (the
+    paper method's spin, eq. 16, on a noisy pin ellipse), each hole's edge search then finds
+    noise or the wrong side of the hole within its narrow window and the fit stays there, with
+    a small reported σ.  This search does not depend on any window: for each spin on a grid of
+    ±``SPIN_SCAN_DEG`` the mean edge strength (the bright→dark directional derivative, the
+    quantity whose maximum the edge search locates) over each hole's projected contour is
+    summed over the holes, and the best grid point is refined by a parabola.
+
+    Returns
+    -------
+    spin_rad : float
+        Best spin offset; 0 when fewer than two holes are in ``names``.
+    px_per_rad : float
+        Largest image speed of a hole centre per radian of spin (px/rad) at ``flange2cam``.
+    """
+    holes = [(np.asarray(c, dtype=np.float64), r) for name, c, r in flange.circles()
+             if name in names and name != "outer"]
+    if len(holes) < 2:
+        return 0.0, 0.0
+    T = np.asarray(flange2cam, dtype=np.float64)
+    centres = np.array([c for c, _ in holes])
+    h = 1e-3
+    probe = np.zeros((2 * len(holes), 3))
+    for k, sign in enumerate((1.0, -1.0)):
+        cs, sn = np.cos(sign * h), np.sin(sign * h)
+        probe[k * len(holes):(k + 1) * len(holes), 0] = cs * centres[:, 0] - sn * centres[:, 1]
+        probe[k * len(holes):(k + 1) * len(holes), 1] = sn * centres[:, 0] + cs * centres[:, 1]
+    moved = camera.project(transform_points(T, probe))
+    speed = np.linalg.norm(moved[:len(holes)] - moved[len(holes):], axis=1) / (2 * h)
+    px_per_rad = float(np.max(speed)) if np.all(np.isfinite(speed)) else 0.0
+    if px_per_rad <= 0:
+        return 0.0, 0.0
+    # the range stays below half the smallest angular gap between holes (no alias of one
+    # hole onto its neighbour, for any hole pattern; holes at one angle on other radii do not
+    # alias)
+    angles = np.sort(np.arctan2(centres[:, 1], centres[:, 0]))
+    gaps = np.diff(np.append(angles, angles[0] + 2 * np.pi))
+    gaps = gaps[gaps > 1e-6]
+    half = min(np.radians(SPIN_SCAN_DEG), 0.45 * float(np.min(gaps)) if gaps.size else np.inf)
+    n_half = int(min(400, np.ceil(half * px_per_rad / SPIN_SCAN_STEP_PX)))
+    spins = np.linspace(-half, half, 2 * n_half + 1)
+    theta = np.linspace(0, 2 * np.pi, SPIN_SCAN_SAMPLES, endpoint=False)
+    # model points (spin, hole, sample) in the flange frame, rotated about z by each spin
+    local = centres[:, None, :] + np.array([r for _, r in holes])[:, None, None] * np.stack(
+        [np.cos(theta), np.sin(theta)], axis=-1)[None, :, :]
+    cs, sn = np.cos(spins)[:, None, None], np.sin(spins)[:, None, None]
+    P = np.zeros((len(spins), len(holes), len(theta), 3))
+    P[..., 0] = cs * local[None, ..., 0] - sn * local[None, ..., 1]
+    P[..., 1] = sn * local[None, ..., 0] + cs * local[None, ..., 1]
+    uv = camera.project(transform_points(T, P.reshape(-1, 3))).reshape(P.shape[:3] + (2,))
+    # inward normals from the projected tangent (neighbouring samples), bright → dark
+    tangent = np.roll(uv, -1, axis=2) - np.roll(uv, 1, axis=2)
+    normal = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1)
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+    inward = np.sum((uv.mean(axis=2, keepdims=True) - uv) * normal, axis=-1, keepdims=True)
+    normal = np.where(inward < 0, -normal, normal)
+    # the observed edge sits edge_offset_px towards the dark side (into the hole)
+    pts = uv + edge_offset_px * normal
+    strength = -directional_derivative(edge_src, pts.reshape(-1, 2), normal.reshape(-1, 2),
+                                       EDGE_FILTER_SIGMA_PX).reshape(P.shape[:3])
+    score = strength.mean(axis=2).sum(axis=1)
+    best = int(np.argmax(score))
+    spin = float(spins[best])
+    if 0 < best < len(spins) - 1:
+        sm, sc, sp = score[best - 1], score[best], score[best + 1]
+        curv = sm - 2 * sc + sp
+        if curv < 0:
+            spin += float(np.clip(0.5 * (sm - sp) / curv, -1, 1)) * (spins[1] - spins[0])
+    return spin, px_per_rad
+
+
+def _tight_pass(gray, edge_src, camera, flange, names, fit: RefinedPose,
+                image_name: str) -> RefinedPose:
+    """The final fit: edges searched again in a window of ``TIGHT_SIGMAS`` × the first pass's
+    σ around its contours (all samples, the wall contour), then its consistency check."""
+    window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
+    fit = _refine_from(gray, edge_src, camera, flange, names, fit.flange2cam,
+                       fit.edge_offset_px, window, image_name, band_margin_px=0.5,
+                       warm_start=True, wall_contour=True)
+    return _check_wall_contour(fit)
+
+
+def _check_spin(gray, edge_src, camera, flange, names, fit: RefinedPose,
+                image_name: str) -> RefinedPose:
+    """``fit`` when the holes' edges agree with its spin (:func:`_spin_scan`); otherwise the fit
+    again (both passes) from the spin the holes' edges give, kept when the holes then agree with
+    it, or else when fewer of its holes are misplaced (:func:`_misplaced_holes`).  Never raises:
+    :func:`_check_holes` judges the result."""
+    spin, px_per_rad = _spin_scan(edge_src, camera, flange, fit.flange2cam, names,
+                                  fit.edge_offset_px)
+    if abs(spin) * px_per_rad <= SPIN_RESTART_PX:
+        return fit
+    logger.debug("image '%s': the holes' edges put the spin %.2f° from the fit's; refitting",
+                 image_name, np.degrees(spin))
+    try:
+        first = _refine_from(gray, edge_src, camera, flange, names, _spun(fit.flange2cam, spin),
+                             fit.edge_offset_px, PAPER_WINDOW_PX, image_name,
+                             spacing_px=FIRST_PASS_SPACING_PX)
+        refit = _tight_pass(gray, edge_src, camera, flange, names, first, image_name)
+    except DegenerateError:
+        return fit
+    spin, px_per_rad = _spin_scan(edge_src, camera, flange, refit.flange2cam, names,
+                                  refit.edge_offset_px)
+    if abs(spin) * px_per_rad <= SPIN_RESTART_PX:
+        return refit
+    # neither agrees with the scan: keep the one whose holes are nearer their edges (the rim,
+    # most of the points, fits both alike, so the fit's own score does not tell)
+    misplaced = [len(_misplaced_holes(edge_src, camera, flange, names, f)) for f in (fit, refit)]
+    return refit if misplaced[1] < misplaced[0] else fit
+
+
+def _hole_shifts(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam, names,
+                 edge_offset_px: float = 0.0) -> tuple[list, np.ndarray]:
+    """Image shift (px) of each hole's projected contour that agrees best with the image's
+    edges, each hole on its own.
+
+    The same correlation as :func:`_spin_scan` (mean bright→dark edge strength over the
+    contour, ``SPIN_SCAN_SAMPLES`` samples), over image translations on a grid of
+    ``HOLE_SHIFT_STEP_PX`` within ±``HOLE_SHIFT_REACH_PX`` on both axes, refined by a parabola
+    per axis.  A hole farther off than the reach shows as a shift at the grid's edge
+    (``HOLE_SHIFT_REACH_PX`` exactly in a coordinate; an interior peak stays half a step
+    inside).
+
+    Returns
+    -------
+    holes : list of str
+    shifts : ndarray, shape (H, 2)
+    """
+    T = np.asarray(flange2cam, dtype=np.float64)
+    holes = [(name, np.asarray(c, dtype=np.float64), r) for name, c, r in flange.circles()
+             if name in names and name != "outer"]
+    if not holes:
+        return [], np.zeros((0, 2))
+    theta = np.linspace(0, 2 * np.pi, SPIN_SCAN_SAMPLES, endpoint=False)
+    P = np.zeros((len(holes), len(theta), 3))
+    for i, (_, c, r) in enumerate(holes):
+        P[i, :, 0] = c[0] + r * np.cos(theta)
+        P[i, :, 1] = c[1] + r * np.sin(theta)
+    uv = camera.project(transform_points(T, P.reshape(-1, 3))).reshape(P.shape[:2] + (2,))
+    tangent = np.roll(uv, -1, axis=1) - np.roll(uv, 1, axis=1)
+    normal = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1)
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+    inward = np.sum((uv.mean(axis=1, keepdims=True) - uv) * normal, axis=-1, keepdims=True)
+    normal = np.where(inward < 0, -normal, normal)
+    n = int(np.ceil(HOLE_SHIFT_REACH_PX / HOLE_SHIFT_STEP_PX))
+    grid = HOLE_SHIFT_STEP_PX * np.arange(-n, n + 1)
+    dx, dy = np.meshgrid(grid, grid, indexing="ij")
+    d = np.stack([dx.ravel(), dy.ravel()], axis=-1)  # (S, 2)
+    pts = uv[:, None, :, :] + edge_offset_px * normal[:, None] + d[None, :, None, :]
+    nrm = np.broadcast_to(normal[:, None], pts.shape)
+    strength = -directional_derivative(edge_src, pts.reshape(-1, 2), nrm.reshape(-1, 2),
+                                       EDGE_FILTER_SIGMA_PX).reshape(pts.shape[:3])
+    score = strength.mean(axis=2).reshape(len(holes), len(grid), len(grid))
+    shifts = np.zeros((len(holes), 2))
+    for i in range(len(holes)):
+        a, b = np.unravel_index(int(np.argmax(score[i])), score[i].shape)
+        shift = [grid[a], grid[b]]
+        for axis, (k, line) in enumerate(((a, score[i][:, b]), (b, score[i][a, :]))):
+            if 0 < k < len(grid) - 1:
+                curv = line[k - 1] - 2 * line[k] + line[k + 1]
+                if curv < 0:  # the vertex is within half a step of the best sample
+                    shift[axis] += float(np.clip(0.5 * (line[k - 1] - line[k + 1]) / curv,
+                                                 -0.5, 0.5)) * HOLE_SHIFT_STEP_PX
+        shifts[i] = shift
+    return [h[0] for h in holes], shifts
+
+
+def _misplaced_holes(edge_src, camera, flange, names, fit: RefinedPose) -> list:
+    """Names of the holes whose edges are not where ``fit`` puts them (:func:`_hole_shifts`):
+    beyond the search's reach, or more than ``HOLE_MISPLACED_PX`` from the holes' common shift.
+
+    A shift within reach common to all holes is left out (with at least three holes): it is
+    what an unmodelled hole-wall crescent or edge-profile asymmetry does to every hole alike at
+    a right pose (and what the fit trades against the rim), while a wrong spin moves the holes
+    along the pitch circle in different directions and a wrong branch by different amounts;
+    holes beyond the reach (a pose far off, whose holes all point the same way) always count.
+    """
+    holes, shifts = _hole_shifts(edge_src, camera, flange, fit.flange2cam, names,
+                                 fit.edge_offset_px)
+    beyond = np.max(np.abs(shifts), axis=1) >= HOLE_SHIFT_REACH_PX - 1e-9 if len(holes) else []
+    if len(holes) >= 3:
+        shifts = shifts - shifts.mean(axis=0)
+    far = (np.linalg.norm(shifts, axis=1) > HOLE_MISPLACED_PX) | beyond
+    return [h for h, f in zip(holes, far) if f]
+
+
+def _check_holes(gray, edge_src, camera, flange, names, fit: RefinedPose, alternative,
+                 image_name: str) -> tuple[RefinedPose, np.ndarray]:
+    """``(fit, alternative)`` when the holes' edges are where ``fit`` puts them; otherwise the
+    fit from the other circle-pose branch ``alternative`` when its holes agree (then the
+    rejected fit's pose becomes the alternative).
+
+    A rim fits both branches and, with a spin error, any spin: only the holes tell.  At least
+    ``HOLE_MISPLACED_MIN`` holes off by more than ``HOLE_MISPLACED_PX`` mean a wrong pose.
+
+    Raises
+    ------
+    DetectionError
+        The holes disagree with both branches' fits.
+    """
+    bad = _misplaced_holes(edge_src, camera, flange, names, fit)
+    if len(bad) < HOLE_MISPLACED_MIN:
+        return fit, alternative
+    logger.debug("image '%s': holes %s are not where the fit puts them; trying the other "
+                 "branch", image_name, ", ".join(bad))
+    try:
+        other = _refine_from(gray, edge_src, camera, flange, names, alternative, 0.0,
+                             PAPER_WINDOW_PX, image_name, spacing_px=FIRST_PASS_SPACING_PX)
+        other = _tight_pass(gray, edge_src, camera, flange, names, other, image_name)
+        other = _check_spin(gray, edge_src, camera, flange, names, other, image_name)
+        other_bad = _misplaced_holes(edge_src, camera, flange, names, other)
+    except (DetectionError, DegenerateError):
+        other_bad = bad
+    if len(other_bad) < HOLE_MISPLACED_MIN:
+        return other, fit.flange2cam
+    raise DetectionError(
+        f"image '{image_name}': the fitted pose does not explain the bolt holes "
+        f"({', '.join(bad)} lie more than {HOLE_MISPLACED_PX:g} px from their edges), so it "
+        f"cannot be trusted.")
 
 
 def _check_wall_contour(fit: RefinedPose) -> RefinedPose:
