@@ -1,7 +1,8 @@
 """Time per 1280×960 image of the flange pose, per method (paper, refined) and for detection.
 
-``--n`` rendered thin-plate images (``RenderOptions.realistic()``, random poses) are each
-processed ``--repeat`` times after one warm-up call; the median and 95th percentile of the
+``--n`` rendered thin-plate images (``RenderOptions.realistic()``, random poses) — and, for the
+last row, ``--n`` thick-flange images (8 mm side wall in front of a wrist body,
+``RenderOptions.thick()``) — are each processed ``--repeat`` times after one warm-up call; the median and 95th percentile of the
 wall-clock time and of the process CPU time (less sensitive to a loaded machine) per image are
 printed and written into ``docs/pose.md`` between the
 ``pose_speed`` markers.  The numbers depend on the machine and on its load: the table records
@@ -46,12 +47,19 @@ def main(argv=None) -> int:
     for _ in range(args.n):
         truth = sample_flange2cam(rng, camera, flange)
         images.append(render_flange(camera, flange, truth, RenderOptions.realistic(), rng))
-    tasks = {"detect only": lambda im: detect_flange(im, camera, flange),
-             "paper": lambda im: estimate_flange_pose(im, camera, flange, "paper"),
-             "refined": lambda im: estimate_flange_pose(im, camera, flange, "refined")}
+    thick = paper_flange(thickness=8.0)
+    thick_images = []
+    for _ in range(args.n):
+        truth = sample_flange2cam(rng, camera, thick)
+        thick_images.append(render_flange(camera, thick, truth, RenderOptions.thick(), rng))
+    tasks = {"detect only": (images, lambda im: detect_flange(im, camera, flange)),
+             "paper": (images, lambda im: estimate_flange_pose(im, camera, flange, "paper")),
+             "refined": (images, lambda im: estimate_flange_pose(im, camera, flange, "refined")),
+             "refined, 8 mm side wall + wrist": (
+                 thick_images, lambda im: estimate_flange_pose(im, camera, thick, "refined"))}
     load0 = os.getloadavg()[0]
     rows = []
-    for name, fn in tasks.items():
+    for name, (images, fn) in tasks.items():
         fn(images[0])
         times, cpu_times = [], []
         for im in images:
