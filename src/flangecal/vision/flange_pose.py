@@ -782,6 +782,31 @@ def _spun(flange2cam, spin_rad: float) -> np.ndarray:
     return np.asarray(flange2cam, dtype=np.float64) @ rz
 
 
+def _hole_rims_px(camera: CameraModel, flange2cam, centres, radii, spins):
+    """Image points and inward unit normals of hole rims spun about the face normal.
+
+    ``centres`` (H, 2) and ``radii`` (H,) in the flange frame (mm), ``spins`` (S,) radians;
+    returns ``uv, normal`` of shape (S, H, SPIN_SCAN_SAMPLES, 2): each rim sampled at
+    ``SPIN_SCAN_SAMPLES`` angles, the normals from the projected tangent (neighbouring
+    samples), pointing into the hole (bright face → dark hole).
+    """
+    theta = np.linspace(0, 2 * np.pi, SPIN_SCAN_SAMPLES, endpoint=False)
+    local = np.asarray(centres, dtype=np.float64)[:, None, :] + np.asarray(
+        radii, dtype=np.float64)[:, None, None] * np.stack([np.cos(theta), np.sin(theta)],
+                                                          axis=-1)[None, :, :]
+    cs, sn = np.cos(spins)[:, None, None], np.sin(spins)[:, None, None]
+    P = np.zeros((len(spins),) + local.shape[:2] + (3,))
+    P[..., 0] = cs * local[None, ..., 0] - sn * local[None, ..., 1]
+    P[..., 1] = sn * local[None, ..., 0] + cs * local[None, ..., 1]
+    uv = camera.project(transform_points(flange2cam, P.reshape(-1, 3))).reshape(
+        P.shape[:3] + (2,))
+    tangent = np.roll(uv, -1, axis=2) - np.roll(uv, 1, axis=2)
+    normal = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1)
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+    inward = np.sum((uv.mean(axis=2, keepdims=True) - uv) * normal, axis=-1, keepdims=True)
+    return uv, np.where(inward < 0, -normal, normal)
+
+
 def _spin_scan(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam, names,
                edge_offset_px: float = 0.0) -> tuple[float, float]:
     """Spin (rad, about the face normal) at which the holes' predicted contours agree best with
@@ -829,25 +854,12 @@ def _spin_scan(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam, n
     half = min(np.radians(SPIN_SCAN_DEG), 0.45 * float(np.min(gaps)) if gaps.size else np.inf)
     n_half = int(min(400, np.ceil(half * px_per_rad / SPIN_SCAN_STEP_PX)))
     spins = np.linspace(-half, half, 2 * n_half + 1)
-    theta = np.linspace(0, 2 * np.pi, SPIN_SCAN_SAMPLES, endpoint=False)
     # model points (spin, hole, sample) in the flange frame, rotated about z by each spin
-    local = centres[:, None, :] + np.array([r for _, r in holes])[:, None, None] * np.stack(
-        [np.cos(theta), np.sin(theta)], axis=-1)[None, :, :]
-    cs, sn = np.cos(spins)[:, None, None], np.sin(spins)[:, None, None]
-    P = np.zeros((len(spins), len(holes), len(theta), 3))
-    P[..., 0] = cs * local[None, ..., 0] - sn * local[None, ..., 1]
-    P[..., 1] = sn * local[None, ..., 0] + cs * local[None, ..., 1]
-    uv = camera.project(transform_points(T, P.reshape(-1, 3))).reshape(P.shape[:3] + (2,))
-    # inward normals from the projected tangent (neighbouring samples), bright → dark
-    tangent = np.roll(uv, -1, axis=2) - np.roll(uv, 1, axis=2)
-    normal = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1)
-    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
-    inward = np.sum((uv.mean(axis=2, keepdims=True) - uv) * normal, axis=-1, keepdims=True)
-    normal = np.where(inward < 0, -normal, normal)
+    uv, normal = _hole_rims_px(camera, T, centres, [r for _, r in holes], spins)
     # the observed edge sits edge_offset_px towards the dark side (into the hole)
     pts = uv + edge_offset_px * normal
     strength = -directional_derivative(edge_src, pts.reshape(-1, 2), normal.reshape(-1, 2),
-                                       EDGE_FILTER_SIGMA_PX).reshape(P.shape[:3])
+                                       EDGE_FILTER_SIGMA_PX).reshape(uv.shape[:3])
     score = strength.mean(axis=2).sum(axis=1)
     best = int(np.argmax(score))
     spin = float(spins[best])
@@ -921,17 +933,9 @@ def _hole_shifts(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam,
              if name in names and name != "outer"]
     if not holes:
         return [], np.zeros((0, 2))
-    theta = np.linspace(0, 2 * np.pi, SPIN_SCAN_SAMPLES, endpoint=False)
-    P = np.zeros((len(holes), len(theta), 3))
-    for i, (_, c, r) in enumerate(holes):
-        P[i, :, 0] = c[0] + r * np.cos(theta)
-        P[i, :, 1] = c[1] + r * np.sin(theta)
-    uv = camera.project(transform_points(T, P.reshape(-1, 3))).reshape(P.shape[:2] + (2,))
-    tangent = np.roll(uv, -1, axis=1) - np.roll(uv, 1, axis=1)
-    normal = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1)
-    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
-    inward = np.sum((uv.mean(axis=1, keepdims=True) - uv) * normal, axis=-1, keepdims=True)
-    normal = np.where(inward < 0, -normal, normal)
+    uv, normal = _hole_rims_px(camera, T, np.array([c for _, c, _ in holes]),
+                               [r for _, _, r in holes], np.zeros(1))
+    uv, normal = uv[0], normal[0]
     n = int(np.ceil(HOLE_SHIFT_REACH_PX / HOLE_SHIFT_STEP_PX))
     grid = HOLE_SHIFT_STEP_PX * np.arange(-n, n + 1)
     dx, dy = np.meshgrid(grid, grid, indexing="ij")
