@@ -252,44 +252,77 @@ def _circle_samples(camera: CameraModel, flange2cam, center_xy, radius: float, z
                     spacing_px: float = SAMPLE_SPACING_PX):
     """Projected circle samples: angles (M,), points (M, 2) px, outward unit normals (M, 2),
     signed curvature (M,) 1/px for the outward normals (negative: centre inward)."""
+    theta, p0, normal, kappa, _ = _circles_samples(camera, flange2cam,
+                                                   [(center_xy, radius, z, ())], spacing_px)[0]
+    return theta, p0, normal, kappa
+
+
+def _circles_samples(camera: CameraModel, flange2cam, circles, spacing_px: float):
+    """:func:`_circle_samples` of several circles from two projection calls in all.
+
+    ``circles``: ``(center_xy, radius, z, extra_z)`` per circle, ``extra_z`` a sequence of
+    flange-frame heights at which the same angles are projected as well (e.g. a wall's other
+    rim).  Returns per circle ``(theta, points, outward normals, signed curvature, [points at
+    each extra z])``; every point is projected exactly as one circle at a time would be (the
+    per-call overhead of the lens model is the cost here, not the points).
+    """
     T = np.asarray(flange2cam, dtype=np.float64)
-    cx, cy = float(center_xy[0]), float(center_xy[1])
-
-    def project(theta):
-        P = np.column_stack([cx + radius * np.cos(theta), cy + radius * np.sin(theta),
-                             np.full(theta.shape, z)])
-        return camera.project(transform_points(T, P))
-
-    # one projection call for the perimeter probe and the centre (the per-call overhead of the
-    # lens model is the cost here)
-    P = np.zeros((49, 3))
+    # perimeter probes and centres of all circles in one call
     probe_theta = np.linspace(0, 2 * np.pi, 48, endpoint=False)
-    P[:48, 0] = cx + radius * np.cos(probe_theta)
-    P[:48, 1] = cy + radius * np.sin(probe_theta)
-    P[48, :2] = cx, cy
-    P[:, 2] = z
-    probe = camera.project(transform_points(T, P))
-    centre = probe[48]
-    ring = np.vstack([probe[:48], probe[:1]])
-    perimeter = float(np.sum(np.sqrt(np.sum(np.diff(ring, axis=0) ** 2, axis=1))))
-    n = max(48, int(np.ceil(perimeter / spacing_px)))
-    theta = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    probe_P = np.zeros((49 * len(circles), 3))
+    for i, (center_xy, radius, z, _) in enumerate(circles):
+        cx, cy = float(center_xy[0]), float(center_xy[1])
+        P = probe_P[49 * i:49 * (i + 1)]
+        P[:48, 0] = cx + radius * np.cos(probe_theta)
+        P[:48, 1] = cy + radius * np.sin(probe_theta)
+        P[48, :2] = cx, cy
+        P[:, 2] = z
+    probes = camera.project(transform_points(T, probe_P))
     h = 1e-4
-    # one projection call for the samples and both finite-difference neighbours
-    p0, pp, pm = np.split(project(np.concatenate([theta, theta + h, theta - h])), 3)
-    d1 = (pp - pm) / (2 * h)
-    d2 = (pp - 2 * p0 + pm) / (h * h)
-    speed = np.linalg.norm(d1, axis=1)
-    tangent = d1 / speed[:, None]
-    # rotate the tangent by −90°: with the circle's angle increasing, that is outward when the
-    # image contour runs counter-clockwise in the y-down image, inward otherwise; fix by a test
-    normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
-    if np.mean(np.sum((p0 - centre) * normal, axis=1)) < 0:
-        normal = -normal
-    cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
-    # curvature magnitude; the centre of curvature of a convex contour is inward
-    kappa = np.abs(cross) / speed ** 3
-    return theta, p0, normal, -kappa
+    # the samples, both finite-difference neighbours and the extra heights: one call
+    thetas, blocks = [], []
+    for i, (center_xy, radius, z, extra_z) in enumerate(circles):
+        cx, cy = float(center_xy[0]), float(center_xy[1])
+        probe = probes[49 * i:49 * (i + 1)]
+        ring = np.vstack([probe[:48], probe[:1]])
+        perimeter = float(np.sum(np.sqrt(np.sum(np.diff(ring, axis=0) ** 2, axis=1))))
+        n = max(48, int(np.ceil(perimeter / spacing_px)))
+        theta = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        thetas.append(theta)
+        t3 = np.concatenate([theta, theta + h, theta - h])
+        blocks.append(np.column_stack([cx + radius * np.cos(t3), cy + radius * np.sin(t3),
+                                       np.full(t3.shape, z)]))
+        for ze in extra_z:
+            blocks.append(np.column_stack([cx + radius * np.cos(theta),
+                                           cy + radius * np.sin(theta),
+                                           np.full(theta.shape, ze)]))
+    projected = camera.project(transform_points(T, np.vstack(blocks)))
+    out, at = [], 0
+    for i, (_, _, _, extra_z) in enumerate(circles):
+        theta = thetas[i]
+        n = len(theta)
+        p0, pp, pm = np.split(projected[at:at + 3 * n], 3)
+        at += 3 * n
+        extra = []
+        for _ in extra_z:
+            extra.append(projected[at:at + n])
+            at += n
+        centre = probes[49 * i + 48]
+        d1 = (pp - pm) / (2 * h)
+        d2 = (pp - 2 * p0 + pm) / (h * h)
+        speed = np.linalg.norm(d1, axis=1)
+        tangent = d1 / speed[:, None]
+        # rotate the tangent by −90°: with the circle's angle increasing, that is outward when
+        # the image contour runs counter-clockwise in the y-down image, inward otherwise; fix
+        # by a test
+        normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+        if np.mean(np.sum((p0 - centre) * normal, axis=1)) < 0:
+            normal = -normal
+        cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+        # curvature magnitude; the centre of curvature of a convex contour is inward
+        kappa = np.abs(cross) / speed ** 3
+        out.append((theta, p0, normal, -kappa, extra))
+    return out
 
 
 def _wall_bands(camera: CameraModel, flange2cam, center_xy, radius: float, depth: float, theta,
@@ -305,6 +338,11 @@ def _wall_bands(camera: CameraModel, flange2cam, center_xy, radius: float, depth
     back = np.column_stack([cx + radius * np.cos(theta), cy + radius * np.sin(theta),
                             np.full(theta.shape, -depth)])
     back_px = camera.project(transform_points(T, back))
+    return _bands_from(back_px, points, normals_out)
+
+
+def _bands_from(back_px, points, normals_out) -> np.ndarray:
+    """:func:`_wall_bands` from the projected back rim ``back_px`` (M, 2)."""
     return np.sum((back_px - points) * normals_out, axis=1)
 
 
@@ -332,12 +370,22 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
     """Edge searches along the predicted contours of ``names`` for the pose ``flange2cam``
     (with ``wall_contour``, also along the side wall's back rim where it shows beside the
     face: :func:`_wall_contour_search`)."""
+    # every projection of every contour in one batch (see _circles_samples): the wall depth
+    # below each circle, and the back rim's own samples for the wall contour
+    chosen = [(name, center, radius) for name, center, radius in flange.circles()
+              if name in names]
+    depths = [flange.thickness if name == "outer" else max(2.0 * radius, flange.thickness)
+              for name, _, radius in chosen]
+    batch = [(center, radius, 0.0, (-depth,) if depth > 0 else ())
+             for (_, center, radius), depth in zip(chosen, depths)]
+    with_wall = wall_contour and flange.thickness > 0 and any(n == "outer" for n, _, _ in chosen)
+    if with_wall:
+        outer_center, outer_radius = next((c, r) for n, c, r in chosen if n == "outer")
+        batch.append((outer_center, outer_radius, -float(flange.thickness), (0.0,)))
+    samples = _circles_samples(camera, flange2cam, batch, spacing_px)
     out = []
-    for name, center, radius in flange.circles():
-        if name not in names:
-            continue
-        theta, pts, n_out, k_out = _circle_samples(camera, flange2cam, center, radius,
-                                                   spacing_px=spacing_px)
+    for (name, center, radius), depth, (theta, pts, n_out, k_out, extra) in zip(chosen, depths,
+                                                                               samples):
         bright_inside = name == "outer"
         normals = n_out if bright_inside else -n_out
         curvature = k_out if bright_inside else -k_out
@@ -354,10 +402,9 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
         # wide enough to keep the search inside its first half, or a band so narrow that the
         # two edges merge at the blur (dropped).  Beside the side wall the polarity is left free
         # (the wall may be brighter or darker than the face).
-        depth = flange.thickness if bright_inside else max(2.0 * radius, flange.thickness)
         if depth > 0:
             rim = pts - edge_offset_px * normals
-            band = _wall_bands(camera, flange2cam, center, radius, depth, theta, rim, n_out)
+            band = _bands_from(extra[0], rim, n_out)
             if not bright_inside:
                 band = -band  # along the inward (bright → dark) normal
             hidden = band <= -band_margin_px
@@ -370,9 +417,9 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
         out.append(_Search(name, np.asarray(center, float), float(radius), bright_inside,
                            pts[sel], normals[sel], curvature[sel], lo[sel], hi[sel],
                            polarity[sel]))
-        if bright_inside and wall_contour and flange.thickness > 0:
-            wall = _wall_contour_search(camera, flange, flange2cam, center, radius, window_px,
-                                        band_margin_px, spacing_px)
+        if bright_inside and with_wall:
+            wall = _wall_contour_from(samples[-1], center, radius, -float(flange.thickness),
+                                      window_px, band_margin_px, spacing_px)
             if wall is not None:
                 out.append(wall)
     return out
@@ -389,12 +436,18 @@ def _wall_contour_search(camera: CameraModel, flange: FlangeModel, flange2cam, c
     search kept to the outer half of the band, the wall's level read inside the band.
     """
     z = -float(flange.thickness)
-    theta, pts, n_out, k_out = _circle_samples(camera, flange2cam, center_xy, radius, z=z,
-                                               spacing_px=spacing_px)
-    T = np.asarray(flange2cam, dtype=np.float64)
+    sample = _circles_samples(camera, flange2cam, [(center_xy, radius, z, (0.0,))],
+                              spacing_px)[0]
+    return _wall_contour_from(sample, center_xy, radius, z, window_px, band_margin_px,
+                              spacing_px)
+
+
+def _wall_contour_from(sample, center_xy, radius: float, z: float, window_px: float,
+                       band_margin_px: float, spacing_px: float) -> _Search | None:
+    """:func:`_wall_contour_search` from the back rim's samples ``sample`` (an entry of
+    :func:`_circles_samples` with the face, z = 0, as its extra height)."""
+    theta, pts, n_out, k_out, (front,) = sample
     cx, cy = float(center_xy[0]), float(center_xy[1])
-    front = camera.project(transform_points(T, np.column_stack(
-        [cx + radius * np.cos(theta), cy + radius * np.sin(theta), np.zeros(theta.shape)])))
     # the band along the back rim's outward normal: from the face rim out to the back rim
     band = np.sum((pts - front) * n_out, axis=1)
     sel = band >= WALL_CONTOUR_MIN_BAND_PX + band_margin_px
