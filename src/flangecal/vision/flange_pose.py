@@ -487,7 +487,7 @@ def _run_searches(gray, searches: list[_Search]) -> list[np.ndarray]:
 
 
 def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
-                     iterations: int = 30) -> np.ndarray:
+                     iterations: int = 30, counts=None) -> np.ndarray:
     """Shift (units of the edge blur σ, towards the dark side) of the gradient maximum of a
     Gaussian-blurred step after a gamma curve, from its encoded levels on both sides.
 
@@ -502,6 +502,12 @@ def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
         Encoded intensities on the nominally bright and dark sides (> 0).
     gamma : float
         Encoding exponent.
+    iterations : int
+        Most Newton steps.
+    counts : sequence of int, optional
+        Split of the N edges into consecutive groups (e.g. contours, each > 0) whose Newton
+        iterations stop on their own convergence: each group's result is exactly that of a
+        call with its edges alone, from one call for all (default: one group).
 
     Returns
     -------
@@ -511,21 +517,31 @@ def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
 
     B = np.maximum(np.asarray(bright_level, dtype=np.float64), 1e-6)
     A = np.maximum(np.asarray(dark_level, dtype=np.float64), 1e-6)
-    rho = (A / B) ** (1.0 / gamma)
+    shape = np.broadcast_shapes(A.shape, B.shape)
+    rho = np.ravel((A / B) ** (1.0 / gamma))
     u = np.zeros_like(rho)
     k = (1.0 - gamma) * (1.0 - rho)
     # Newton on u − T(u) = 0 for the contraction T(u) = k φ(u) / D(u), D = ρ + (1 − ρ)(1 − Φ(u)):
     # T' = T (−u + (1 − ρ) φ / D), and |T'| < 1, so 1 − T' > 0 (the plain fixed-point
     # iteration needs ~30 steps to 1e-12 at a dark/bright ratio of 0.1; Newton 4–5)
+    if u.size == 0:
+        return u.reshape(shape)
+    counts = np.array([u.size] if counts is None else counts, dtype=np.intp)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    group = np.repeat(np.arange(len(counts)), counts)
+    # a group stays active while its largest step is ≥ 1e-12 (a NaN step stops it, as 'not
+    # max ≥ 1e-12' does); the elementwise arithmetic is the same on any subset of the points
+    active = np.ones(len(counts), dtype=bool)
     for _ in range(iterations):
         phi = np.exp(-0.5 * u * u) / np.sqrt(2 * np.pi)
         D = rho + (1.0 - rho) * (1.0 - ndtr(u))
         T = k * phi / D
         step = (u - T) / (1.0 - T * ((1.0 - rho) * phi / D - u))
-        u = u - step
-        if u.size == 0 or not float(np.max(np.abs(step))) >= 1e-12:
+        u = np.where(active[group], u - step, u)
+        active &= np.maximum.reduceat(np.abs(step), starts) >= 1e-12
+        if not active.any():
             break
-    return u
+    return u.reshape(shape)
 
 
 def _circular_smooth(values: np.ndarray, length: int) -> np.ndarray:
@@ -565,13 +581,18 @@ def _observation(camera, gray, searches, edge_points, image_name) -> FlangeObser
         probes = P[None, :, :] + probe_d[:, :, None] * N[None, :, :]  # (6, M, 2)
         values = _sample_gray(gray, probes.reshape(-1, 2)).reshape(6, len(P))
         levels = np.split(values, np.cumsum([len(p) for p in found_pts])[:-1], axis=1)
+    # the edge shifts of all contours in one call (each contour's Newton iteration still stops
+    # on its own convergence), then smoothed contour by contour
+    counts = [len(p) for p in found_pts]
+    if levels:
+        shifts = np.split(gamma_edge_shift(values[:3].mean(axis=0), values[3:].mean(axis=0),
+                                           counts=[c for c in counts if c > 0]),
+                          np.cumsum(counts)[:-1])
     for i, pts in enumerate(edge_points):
         ok = oks[i]
         shape = np.full(len(pts), np.nan)
         if ok.any():
-            bright = levels[i][:3].mean(axis=0)
-            dark = levels[i][3:].mean(axis=0)
-            shape[ok] = _circular_smooth(gamma_edge_shift(bright, dark), LEVEL_SMOOTH_SAMPLES)
+            shape[ok] = _circular_smooth(shifts[i], LEVEL_SMOOTH_SAMPLES)
         shapes.append(shape)
     finite = np.concatenate([sh[np.isfinite(sh)] for sh in shapes]) if shapes else np.empty(0)
     # scale so that the fitted offset reads as the median edge shift (px)
