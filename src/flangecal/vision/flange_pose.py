@@ -297,31 +297,36 @@ def _circles_samples(camera: CameraModel, flange2cam, circles, spacing_px: float
                                            cy + radius * np.sin(theta),
                                            np.full(theta.shape, ze)]))
     projected = camera.project(transform_points(T, np.vstack(blocks)))
+    # rows of the samples and of their ± h neighbours of all circles, in circle order
+    counts = [len(theta) for theta in thetas]
+    offsets = np.cumsum([0] + [(3 + len(c[3])) * n for c, n in zip(circles, counts)])
+    rows0 = np.concatenate([o + np.arange(n) for o, n in zip(offsets, counts)])
+    p0, pp, pm = projected[rows0], projected[rows0 + np.repeat(counts, counts)], \
+        projected[rows0 + 2 * np.repeat(counts, counts)]
+    d1 = (pp - pm) / (2 * h)
+    d2 = (pp - 2 * p0 + pm) / (h * h)
+    speed = np.linalg.norm(d1, axis=1)
+    tangent = d1 / speed[:, None]
+    # rotate the tangent by −90°: with the circle's angle increasing, that is outward when the
+    # image contour runs counter-clockwise in the y-down image, inward otherwise; fixed per
+    # circle by a test
+    normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+    centres = np.repeat(probes[48::49], counts, axis=0)
+    outward = np.sum((p0 - centres) * normal, axis=1)
+    cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    # curvature magnitude; the centre of curvature of a convex contour is inward
+    kappa = np.abs(cross) / speed ** 3
     out, at = [], 0
     for i, (_, _, _, extra_z) in enumerate(circles):
-        theta = thetas[i]
-        n = len(theta)
-        p0, pp, pm = np.split(projected[at:at + 3 * n], 3)
-        at += 3 * n
-        extra = []
-        for _ in extra_z:
-            extra.append(projected[at:at + n])
-            at += n
-        centre = probes[49 * i + 48]
-        d1 = (pp - pm) / (2 * h)
-        d2 = (pp - 2 * p0 + pm) / (h * h)
-        speed = np.linalg.norm(d1, axis=1)
-        tangent = d1 / speed[:, None]
-        # rotate the tangent by −90°: with the circle's angle increasing, that is outward when
-        # the image contour runs counter-clockwise in the y-down image, inward otherwise; fix
-        # by a test
-        normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
-        if np.mean(np.sum((p0 - centre) * normal, axis=1)) < 0:
-            normal = -normal
-        cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
-        # curvature magnitude; the centre of curvature of a convex contour is inward
-        kappa = np.abs(cross) / speed ** 3
-        out.append((theta, p0, normal, -kappa, extra))
+        n = counts[i]
+        sl = slice(at, at + n)
+        at += n
+        extra = [projected[offsets[i] + (3 + j) * n:offsets[i] + (4 + j) * n]
+                 for j in range(len(extra_z))]
+        normal_i = normal[sl]
+        if np.mean(outward[sl]) < 0:
+            normal_i = -normal_i
+        out.append((thetas[i], p0[sl], normal_i, -kappa[sl], extra))
     return out
 
 
