@@ -267,35 +267,37 @@ def _circles_samples(camera: CameraModel, flange2cam, circles, spacing_px: float
     per-call overhead of the lens model is the cost here, not the points).
     """
     T = np.asarray(flange2cam, dtype=np.float64)
-    # perimeter probes and centres of all circles in one call
+    k = len(circles)
+    cx = np.array([float(c[0][0]) for c in circles])
+    cy = np.array([float(c[0][1]) for c in circles])
+    radius = np.array([float(c[1]) for c in circles])
+    z = np.array([float(c[2]) for c in circles])
+    # perimeter probes and centres of all circles in one call (48 probes + the centre each)
     probe_theta = np.linspace(0, 2 * np.pi, 48, endpoint=False)
-    probe_P = np.zeros((49 * len(circles), 3))
-    for i, (center_xy, radius, z, _) in enumerate(circles):
-        cx, cy = float(center_xy[0]), float(center_xy[1])
-        P = probe_P[49 * i:49 * (i + 1)]
-        P[:48, 0] = cx + radius * np.cos(probe_theta)
-        P[:48, 1] = cy + radius * np.sin(probe_theta)
-        P[48, :2] = cx, cy
-        P[:, 2] = z
-    probes = camera.project(transform_points(T, probe_P))
+    probe_P = np.empty((k, 49, 3))
+    probe_P[:, :48, 0] = cx[:, None] + radius[:, None] * np.cos(probe_theta)
+    probe_P[:, :48, 1] = cy[:, None] + radius[:, None] * np.sin(probe_theta)
+    probe_P[:, 48, 0], probe_P[:, 48, 1] = cx, cy
+    probe_P[:, :, 2] = z[:, None]
+    probes = camera.project(transform_points(T, probe_P.reshape(-1, 3))).reshape(k, 49, 2)
+    ring = np.concatenate([probes[:, :48], probes[:, :1]], axis=1)
+    perimeters = np.sum(np.sqrt(np.sum(np.diff(ring, axis=1) ** 2, axis=2)), axis=1)
     h = 1e-4
     # the samples, both finite-difference neighbours and the extra heights: one call
-    thetas, blocks = [], []
-    for i, (center_xy, radius, z, extra_z) in enumerate(circles):
-        cx, cy = float(center_xy[0]), float(center_xy[1])
-        probe = probes[49 * i:49 * (i + 1)]
-        ring = np.vstack([probe[:48], probe[:1]])
-        perimeter = float(np.sum(np.sqrt(np.sum(np.diff(ring, axis=0) ** 2, axis=1))))
-        n = max(48, int(np.ceil(perimeter / spacing_px)))
+    thetas, angles, heights, owners = [], [], [], []
+    for i, (_, _, _, extra_z) in enumerate(circles):
+        n = max(48, int(np.ceil(float(perimeters[i]) / spacing_px)))
         theta = np.linspace(0, 2 * np.pi, n, endpoint=False)
         thetas.append(theta)
-        t3 = np.concatenate([theta, theta + h, theta - h])
-        blocks.append(np.column_stack([cx + radius * np.cos(t3), cy + radius * np.sin(t3),
-                                       np.full(t3.shape, z)]))
-        for ze in extra_z:
-            blocks.append(np.column_stack([cx + radius * np.cos(theta),
-                                           cy + radius * np.sin(theta),
-                                           np.full(theta.shape, ze)]))
+        angles += [theta, theta + h, theta - h] + [theta] * len(extra_z)
+        heights += [np.full(3 * n, z[i])] + [np.full(n, ze) for ze in extra_z]
+        owners.append(np.full((3 + len(extra_z)) * n, i))
+    angle = np.concatenate(angles)
+    owner = np.concatenate(owners)
+    blocks = [np.column_stack([cx[owner] + radius[owner] * np.cos(angle),
+                               cy[owner] + radius[owner] * np.sin(angle),
+                               np.concatenate(heights)])]
+    probes = probes.reshape(-1, 2)
     projected = camera.project(transform_points(T, np.vstack(blocks)))
     # rows of the samples and of their ± h neighbours of all circles, in circle order
     counts = [len(theta) for theta in thetas]
