@@ -301,6 +301,18 @@ def ellipse_samples(ellipse, spacing_px: float = 1.5, min_count: int = 24
 
 
 # --------------------------------------------------------------------------------------------
+def _image_and_field(gray, smooth_sigma_px: float):
+    """``(grey image (H, W), EdgeField or None)`` of an image or an :class:`EdgeField`; the
+    field is dropped when it was filtered at another scale (its gradient does not apply)."""
+    field = gray if isinstance(gray, EdgeField) else None
+    img = field.gray if field is not None else np.asarray(gray)
+    if img.ndim != 2:
+        raise ValueError(f"gray has shape {img.shape}, expected a 2-D grey image (H, W).")
+    if field is not None and abs(field.sigma - float(smooth_sigma_px)) > 1e-12:
+        field = None
+    return img, field
+
+
 def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, polarity=0, *,
                    smooth_sigma_px: float = 1.0, step_px: float = 0.25,
                    strong_fraction: float = 0.5, min_strength: float = 0.0,
@@ -353,12 +365,7 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     ----------
     Pixel coordinates with the centre of the top-left pixel at (0, 0) (OpenCV), x right, y down.
     """
-    field = gray if isinstance(gray, EdgeField) else None
-    img = field.gray if field is not None else np.asarray(gray)
-    if img.ndim != 2:
-        raise ValueError(f"gray has shape {img.shape}, expected a 2-D grey image (H, W).")
-    if field is not None and abs(field.sigma - float(smooth_sigma_px)) > 1e-12:
-        field = None  # another filter scale: the field's gradient does not apply
+    img, field = _image_and_field(gray, smooth_sigma_px)
     samples = np.asarray(samples_px, dtype=np.float64).reshape(-1, 2)
     normals = np.asarray(normals_px, dtype=np.float64).reshape(-1, 2)
     m = samples.shape[0]
@@ -529,12 +536,7 @@ def directional_derivative(gray, points_px, normals_px, smooth_sigma_px: float =
     ----------
     Pixel coordinates with the centre of the top-left pixel at (0, 0) (OpenCV), x right, y down.
     """
-    field = gray if isinstance(gray, EdgeField) else None
-    img = field.gray if field is not None else np.asarray(gray)
-    if img.ndim != 2:
-        raise ValueError(f"gray has shape {img.shape}, expected a 2-D grey image (H, W).")
-    if field is not None and abs(field.sigma - float(smooth_sigma_px)) > 1e-12:
-        field = None
+    img, field = _image_and_field(gray, smooth_sigma_px)
     pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
     nrm = np.asarray(normals_px, dtype=np.float64).reshape(-1, 2)
     out = np.zeros(len(pts))

@@ -800,8 +800,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                           alternative=paper.alternative, method="paper", missing_holes=missing,
                           observation=obs, edge_offset_px=0.0, paper=paper)
 
-    fit = _refine_from(det.gray, edge_src, camera, flange, found, paper.flange2cam, 0.0,
-                       PAPER_WINDOW_PX, name, spacing_px=FIRST_PASS_SPACING_PX)
+    fit = _first_pass(det.gray, edge_src, camera, flange, found, paper.flange2cam, 0.0, name)
     alternative = paper.alternative
     # Near a frontal view the two branches are only about twice the tilt apart and the paper's
     # pin-distance test can pick the wrong one with confidence (seen on rendered 1024×768
@@ -815,8 +814,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
 
     tight = None
     if undecided or close:
-        other = _refine_from(det.gray, edge_src, camera, flange, found, paper.alternative, 0.0,
-                             PAPER_WINDOW_PX, name, spacing_px=FIRST_PASS_SPACING_PX)
+        other = _first_pass(det.gray, edge_src, camera, flange, found, paper.alternative, 0.0,
+                            name)
         # a side wall brighter than the face can pull the rim's start (and both branches)
         # several degrees off near a frontal view; the holes are not affected by it
         def hole_checked(first: RefinedPose) -> RefinedPose:
@@ -952,6 +951,15 @@ def _spin_scan(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam, n
     return spin, px_per_rad
 
 
+def _first_pass(gray, edge_src, camera, flange, names, flange2cam, edge_offset_px: float,
+                image_name: str) -> RefinedPose:
+    """The first fit from a start pose: edges searched within ``PAPER_WINDOW_PX`` of its
+    contours at ``FIRST_PASS_SPACING_PX`` spacing (it only has to reach the tight window and
+    tell the branches apart; :func:`_tight_pass` gives the pose)."""
+    return _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_px,
+                        PAPER_WINDOW_PX, image_name, spacing_px=FIRST_PASS_SPACING_PX)
+
+
 def _tight_pass(gray, edge_src, camera, flange, names, fit: RefinedPose,
                 image_name: str) -> RefinedPose:
     """The final fit: edges searched again in a window of ``TIGHT_SIGMAS`` × the first pass's
@@ -976,9 +984,8 @@ def _check_spin(gray, edge_src, camera, flange, names, fit: RefinedPose,
     logger.debug("image '%s': the holes' edges put the spin %.2f° from the fit's; refitting",
                  image_name, np.degrees(spin))
     try:
-        first = _refine_from(gray, edge_src, camera, flange, names, _spun(fit.flange2cam, spin),
-                             fit.edge_offset_px, PAPER_WINDOW_PX, image_name,
-                             spacing_px=FIRST_PASS_SPACING_PX)
+        first = _first_pass(gray, edge_src, camera, flange, names, _spun(fit.flange2cam, spin),
+                            fit.edge_offset_px, image_name)
         refit = _tight_pass(gray, edge_src, camera, flange, names, first, image_name)
     except DegenerateError:
         return fit
@@ -1079,8 +1086,7 @@ def _check_holes(gray, edge_src, camera, flange, names, fit: RefinedPose, altern
     logger.debug("image '%s': holes %s are not where the fit puts them; trying the other "
                  "branch", image_name, ", ".join(bad))
     try:
-        other = _refine_from(gray, edge_src, camera, flange, names, alternative, 0.0,
-                             PAPER_WINDOW_PX, image_name, spacing_px=FIRST_PASS_SPACING_PX)
+        other = _first_pass(gray, edge_src, camera, flange, names, alternative, 0.0, image_name)
         other = _tight_pass(gray, edge_src, camera, flange, names, other, image_name)
         other = _check_spin(gray, edge_src, camera, flange, names, other, image_name)
         other_bad = _misplaced_holes(edge_src, camera, flange, names, other)
@@ -1131,9 +1137,8 @@ def _check_hole_pattern(gray, edge_src, camera, flange, names, fit: RefinedPose,
     """
     holes = [n for n in names if n != "outer"]
     try:
-        hole_fit = _refine_from(gray, edge_src, camera, flange, holes, fit.flange2cam,
-                                fit.edge_offset_px, PAPER_WINDOW_PX, image_name,
-                                spacing_px=FIRST_PASS_SPACING_PX)
+        hole_fit = _first_pass(gray, edge_src, camera, flange, holes, fit.flange2cam,
+                               fit.edge_offset_px, image_name)
     except DegenerateError:
         return fit
     # the first pass's covariance leaves out the serial correlation of the edge noise
@@ -1143,9 +1148,8 @@ def _check_hole_pattern(gray, edge_src, camera, flange, names, fit: RefinedPose,
     if not gap_deg > HOLE_CHECK_SIGMAS * sigma_deg:
         return fit
     try:
-        other = _refine_from(gray, edge_src, camera, flange, names, hole_fit.flange2cam,
-                             hole_fit.edge_offset_px, PAPER_WINDOW_PX, image_name,
-                             spacing_px=FIRST_PASS_SPACING_PX)
+        other = _first_pass(gray, edge_src, camera, flange, names, hole_fit.flange2cam,
+                            hole_fit.edge_offset_px, image_name)
     except DegenerateError:
         return fit
     if _fit_score(other) < _fit_score(fit):
