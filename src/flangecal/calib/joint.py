@@ -406,6 +406,14 @@ class _Problem:
         return N, g
 
 
+def _prior_cov(tbase2vbase_cov) -> np.ndarray:
+    """The tracker's 6×6 ``tbase2vbase`` covariance as a prior: symmetrised, and floored at
+    1e-12 rad² / 1e-6 mm² (1 µrad / 1 µm) so that a (near-)singular one stays a proper
+    Gaussian."""
+    cov = np.asarray(tbase2vbase_cov, dtype=np.float64).reshape(6, 6)
+    return 0.5 * (cov + cov.T) + np.diag([1e-12] * 3 + [1e-6] * 3)
+
+
 def pose_space_estimate(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflange0,
                         tbase2vbase0, base_link: str = "prior", tbase2vbase_cov=None,
                         return_whitened: bool = False):
@@ -455,8 +463,7 @@ def pose_space_estimate(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vfl
     free_y = base_link != "fixed"
     Wy = None
     if base_link == "prior":
-        cy = 0.5 * (tbase2vbase_cov + tbase2vbase_cov.T) + np.diag([1e-12] * 3 + [1e-6] * 3)
-        Wy = np.linalg.inv(np.linalg.cholesky(cy))
+        Wy = np.linalg.inv(np.linalg.cholesky(_prior_cov(tbase2vbase_cov)))
     Vinv = invert_transform(V)
 
     def state(theta):
@@ -767,8 +774,7 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
     n = F.shape[0]
     Y_cov = None
     if base_link == "prior":
-        Y_cov = np.asarray(tbase2vbase_cov, dtype=np.float64).reshape(6, 6)
-        Y_cov = 0.5 * (Y_cov + Y_cov.T) + np.diag([1e-12] * 3 + [1e-6] * 3)
+        Y_cov = _prior_cov(tbase2vbase_cov)
     Y_ref = np.asarray(tbase2vbase0, dtype=np.float64)
     X, Y = np.asarray(cam2vflange0, dtype=np.float64), Y_ref
     st = np.diag(target_noise.sigma6() ** 2) if target_noise is not None else None
@@ -1005,8 +1011,7 @@ def screen_shots(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflange0, 
     n_glob = 12 if base_link == "free" else 6
     Y_cov = None
     if base_link == "prior":
-        Y_cov = np.asarray(tbase2vbase_cov, dtype=np.float64).reshape(6, 6)
-        Y_cov = 0.5 * (Y_cov + Y_cov.T) + np.diag([1e-12] * 3 + [1e-6] * 3)
+        Y_cov = _prior_cov(tbase2vbase_cov)
     keep = np.ones(n, dtype=bool)
     excluded: list[int] = []
     X, Y = np.asarray(cam2vflange0, dtype=np.float64), np.asarray(tbase2vbase0, dtype=np.float64)
@@ -1161,12 +1166,7 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
     if base_link == "prior":
         if tbase2vbase_cov is None:
             raise InputError("joint estimate: base_link 'prior' needs tbase2vbase_cov (6×6).")
-        Y_cov = np.asarray(tbase2vbase_cov, dtype=np.float64).reshape(6, 6)
-        Y_cov = 0.5 * (Y_cov + Y_cov.T)
-        # A (near-)singular tracker covariance: floor it at 1e-9 of its scale (1 µrad / 1 µm
-        # level) so the prior stays a proper Gaussian.
-        floor = np.diag([1e-12] * 3 + [1e-6] * 3)
-        Y_cov = Y_cov + floor
+        Y_cov = _prior_cov(tbase2vbase_cov)
     if reading_noise not in ("estimate", "declared"):
         raise InputError(f"joint estimate: reading_noise is {reading_noise!r}, expected "
                          f"'estimate' or 'declared'.")
