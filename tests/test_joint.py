@@ -249,3 +249,143 @@ def test_noise_components_recover_the_reading_noise_level(true_factor):
     assert abs(math.log(comp.target_scale / true_factor)) < math.log(1.35)
     assert comp.vision_scale == comp.target_scale  # one common factor for two moving robots
     assert comp.image_sigma_scale < 1.2 and comp.image_pose_sigma6 is None and not comp.capped
+
+
+def test_noise_level_sandwich_matches_the_dense_formula():
+    """``_noise_level_normal`` is ``Jᵀ Σ_w J`` with ``Σ_w`` the whitened residuals' covariance:
+    ``I + D_i Q_i D_iᵀ`` on shot *i*'s edge rows (``D_i`` the whitened Jacobian w.r.t. the shot's
+    pose, here by finite differences of its edge residuals) and each prior row scaled by its
+    block's factor."""
+    from flangecal.calib.joint import _noise_level_normal
+
+    cell, obs, F, T, V, rng = _data("free", 6, n_cal=3)
+    obs, T, V = obs[:3], T[:3], V[:3]
+    sig_img = np.array([math.radians(0.01)] * 3 + [0.02] * 3)
+    prob = _Problem(obs, T, V, cell.cam2vflange, cell.tbase2vbase, "free", None,
+                    np.full(3, SIGMA_PX), ReadingNoise(), ReadingNoise(), image_pose_sigma=sig_img)
+    theta = rng.normal(scale=1e-5, size=prob.n_params)
+    theta[prob.idelta] = 0.25
+    r = prob.residuals(theta)
+    N, _ = prob.normal_equations(theta, r)
+    d = np.array([1.2] * 3 + [1.5] * 3)
+    inflation = {"target": 1.3, "vision": 1.1, "rotation": 1.7, "translation": 1.4,
+                 "image": np.outer(d, d) * 1.05, "edge": 1.2 ** 2}
+    cov6 = np.stack([POSE_COV * (1.0 + 0.2 * i) for i in range(3)])
+    got = _noise_level_normal(prob, theta, N, inflation, cov6).toarray()
+
+    J = prob.jacobian(theta).toarray()
+    Sw = np.eye(J.shape[0])
+    poses = prob.poses(theta)
+    delta = theta[prob.idelta]
+    h = 1e-7
+    for i in range(3):
+        rows = slice(prob.edge_start[i], prob.edge_start[i + 1])
+        D = np.empty((prob.n_edge[i], 6))
+        for k in range(6):
+            e = np.zeros(6)
+            e[k] = h
+            D[:, k] = (prob.prepared[i].residuals(exp_pose(e) @ poses[i], delta[i])
+                       - prob.prepared[i].residuals(exp_pose(-e) @ poses[i], delta[i])) / (
+                2 * h * prob.sigma[i])
+        A = adjoint(poses[i])
+        Ai = np.linalg.inv(A)
+        Q = A @ ((inflation["image"] - inflation["edge"]) * (Ai @ cov6[i] @ Ai.T)) @ A.T
+        Sw[rows, rows] += D @ Q @ D.T
+    p0 = prob.n_edge_total
+    for idx, k in ((prob.it, 1.3), (prob.iv, 1.1), (prob.ie[:, :3], 1.7), (prob.ie[:, 3:], 1.4)):
+        # prior rows follow the parameter order of it, iv, ie (one row per parameter)
+        for col in idx.ravel():
+            row = p0 + int(np.nonzero(J[p0:, col])[0][0])
+            Sw[row, row] = k
+    expected = J.T @ Sw @ J
+    scale = np.abs(expected).max()
+    assert np.abs(got - expected).max() < 2e-5 * scale
+    # no inflation at all: the plain information matrix
+    none = {"target": 1.0, "vision": 1.0, "rotation": 1.0, "translation": 1.0,
+            "image": np.full((6, 6), 1.44), "edge": 1.44}
+    np.testing.assert_allclose(_noise_level_normal(prob, theta, N, none, cov6).toarray(),
+                               N.toarray(), rtol=0, atol=1e-9 * scale)
+
+
+def test_noise_level_posterior_matches_the_scatter_of_the_estimates():
+    """The Laplace posterior sd of ``log a`` (reading-noise factor) that ``noise_components``
+    reports agrees with the scatter of the estimates over replicated 10-shot sessions."""
+    from flangecal.calib.joint import noise_components
+
+    rng = np.random.default_rng(21)
+    declared = ReadingNoise(0.002, 0.015)
+    C = np.diag([math.radians(0.02) ** 2, math.radians(0.02) ** 2, math.radians(0.01) ** 2,
+                 0.005 ** 2, 0.005 ** 2, 0.05 ** 2])
+    log_a, sd = [], []
+    for rep in range(30):
+        cell = simulate_cell(rng, "free", render=False, n_validate=0, n_calibrate=10,
+                             noise=SimNoise(pose_rot_deg=0.0, pose_trans_mm=0.0))
+        F = np.stack([exp_pose(rng.multivariate_normal(np.zeros(6), C)) @ s.tflange2cam
+                      for s in cell.shots])
+        T = np.stack([exp_pose(rng.normal(size=6) * declared.sigma6()) @ s.tflange2tbase
+                      for s in cell.shots])
+        V = np.stack([exp_pose(rng.normal(size=6) * declared.sigma6()) @ s.vflange2vbase
+                      for s in cell.shots])
+        comp = noise_components(F, np.stack([C] * len(F)), T, V, cell.cam2vflange,
+                                cell.tbase2vbase, base_link="free", target_noise=declared,
+                                vision_noise=declared)
+        log_a.append(math.log(comp.target_scale))
+        sd.append(math.sqrt(comp.log_level_cov[0, 0]))
+        assert comp.variance_inflation()["target"] == pytest.approx(
+            math.exp(2 * comp.log_level_cov[0, 0]))
+    empirical = float(np.std(log_a, ddof=1))
+    stated = float(np.sqrt(np.mean(np.square(sd))))
+    # the sd of 30 draws is known to ±13 % (1σ): a ratio outside [0.7, 1.4] is a wrong posterior
+    assert 0.7 < stated / empirical < 1.4, (stated, empirical)
+
+
+def test_tracker_free_nees_with_estimated_noise_levels():
+    """Monte Carlo of the whole tracker-free ``ml`` path on synthetic edges: single-image fits of
+    the edges (their own covariances), readings with the declared noise, noise levels estimated
+    from the shots (REML), covariance with the levels' uncertainty. For an honest covariance the
+    NEES values are χ²(6)-like (heavier-tailed: the levels come from ten shots), so the counts
+    below the χ²(6) median and above its 90 % point are binomial."""
+    from scipy.stats import chi2
+
+    from flangecal.calib.calibrate import _closed_form
+    from flangecal.vision.refine import refine_flange_pose
+
+    noise = ReadingNoise(0.002, 0.015)
+    nees_x, nees_y = [], []
+    for seed in range(10):
+        rng = np.random.default_rng(300 + seed)
+        cell = simulate_cell(rng, "free", render=False, n_calibrate=10, n_validate=0)
+        obs, F, C, d0 = [], [], [], []
+        for s in cell.shots:
+            o = synthetic_observation(cell.camera, cell.flange, s.tflange2cam, rng, SIGMA_PX,
+                                      0.3, points_per_px=0.5, image=s.name)
+            fit = refine_flange_pose(o, s.tflange2cam)
+            obs.append(fit.observation)
+            F.append(fit.flange2cam)
+            C.append(fit.cov6)
+            d0.append(fit.edge_offset_px)
+        T = np.stack([exp_pose(rng.normal(size=6) * noise.sigma6()) @ s.tflange2tbase
+                      for s in cell.shots])
+        V = np.stack([exp_pose(rng.normal(size=6) * noise.sigma6()) @ s.vflange2vbase
+                      for s in cell.shots])
+        F = np.stack(F)
+        X0, Y0 = _closed_form(V, T, F, refine=True)
+        res = joint_estimate(obs, T, V, X0, Y0, base_link="free", edge_offsets0=d0,
+                             target_noise=noise, vision_noise=noise, measured_tflange2cam=F,
+                             measured_cov6=np.stack(C))
+        assert res.noise_level_inflation is not None
+        assert res.noise_level_inflation["target"] > 1.0
+        nees_x.append(_mahalanobis2(res.cam2vflange, cell.cam2vflange, res.cov_cam2vflange))
+        nees_y.append(_mahalanobis2(res.tbase2vbase, cell.tbase2vbase, res.cov_tbase2vbase))
+    from scipy.stats import binom
+
+    n = len(nees_x)
+    median, p90 = chi2.ppf([0.5, 0.9], 6)
+    # two-sided 2 % on the median count, 0.2 % on the tail count: a covariance half the true
+    # one puts half the runs above the 90 % point
+    lo_med, hi_med = binom.ppf(0.01, n, 0.5), binom.isf(0.01, n, 0.5)
+    hi_tail = binom.isf(0.002, n, 0.1)
+    for nees in (nees_x, nees_y):
+        below = int(np.sum(np.array(nees) < median))
+        above = int(np.sum(np.array(nees) > p90))
+        assert lo_med <= below <= hi_med and above <= hi_tail, nees

@@ -427,7 +427,11 @@ def calibrate(session: Session | str | Path, method: str = "ml",
                             f"{tn.rotation_deg:.2g}° / {tn.translation_mm:.2g} mm ({a_t:.2g}× "
                             f"declared), vision {vn.rotation_deg:.2g}° / "
                             f"{vn.translation_mm:.2g} mm ({a_v:.2g}× declared); single-image σ "
-                            f"× {joint.image_sigma_scale:.2f}")
+                            f"× {joint.image_sigma_scales[0]:.2f} (rotation) / "
+                            f"{joint.image_sigma_scales[1]:.2f} (translation)")
+        if joint.noise_level_inflation is not None:
+            uncertainty += ("; with the uncertainty of these estimated noise levels (posterior "
+                            "means of the variances)")
         if joint.image_pose_sigma is not None:
             r_deg, t_mm = joint.image_pose_sigma
             uncertainty += (f"; per-image pose error {r_deg:.4f}° / {t_mm:.4f} mm (1σ, estimated "
@@ -589,6 +593,20 @@ def _finite_or_none(x):
     return None if x is None or not np.isfinite(x) else float(x)
 
 
+def _inflation_document(joint: JointResult) -> dict | None:
+    """Posterior mean over estimate of each estimated variance (``joint.noise_level_inflation``):
+    readings, the images' rotation and translation, the per-image pose error."""
+    infl = joint.noise_level_inflation
+    if infl is None:
+        return None
+    c_r, c_t = joint.image_sigma_scales
+    image = np.asarray(infl["image"])
+    return {"target_reading": infl["target"], "vision_reading": infl["vision"],
+            "image_rotation": float(image[0, 0]) / c_r ** 2,
+            "image_translation": float(image[3, 3]) / c_t ** 2,
+            "image_pose_rotation": infl["rotation"], "image_pose_translation": infl["translation"]}
+
+
 def result_document(result: CalibrationResult) -> dict:
     """The ``flangecal.result/1`` document (formats.md), plus documented extra keys.
 
@@ -659,7 +677,10 @@ def result_document(result: CalibrationResult) -> dict:
                                                          "translation_mm": nz.translation_mm})
                             for k, nz in (("target", j.target_noise),
                                           ("vision", j.vision_noise))},
-                        "image_sigma_scale": j.image_sigma_scale}
+                        "image_sigma_scale": j.image_sigma_scale,
+                        "image_sigma_scales": {"rotation": j.image_sigma_scales[0],
+                                               "translation": j.image_sigma_scales[1]},
+                        "noise_level_inflation": _inflation_document(j)}
     if result.screening is not None:
         sc = result.screening
         doc["screening"] = {

@@ -32,7 +32,12 @@ Covariance: ``(JᵀJ)⁻¹`` of the whitened problem at the optimum, marginal bl
 poses, mapped to the left perturbation of the estimates ``[rotation vector (rad), translation
 (mm)]``, and scaled by the a-posteriori variance factor of the edge residuals when that exceeds 1
 (a model that fits worse than the single-image noise says must not claim the single-image
-precision). ``cov_cam2vflange_from_base_link`` is the part of the ``cam2vflange`` covariance
+precision). When the noise levels are estimated from the shots (:func:`noise_components`) the
+covariance is the sandwich ``N⁻¹ (Jᵀ Σ_w J) N⁻¹`` under the levels' posterior means (``Σ_w``:
+each block of whitened residuals with its level's posterior mean over the estimate, and the
+images' rotation/translation scales beyond the edge σ as a per-shot pose error): a dozen shots
+determine the levels only to ~15 %, and that uncertainty belongs in the answer.
+``cov_cam2vflange_from_base_link`` is the part of the ``cam2vflange`` covariance
 that comes from the base link's prior (the tracker's uncertainty), i.e. the full marginal minus
 the marginal with ``tbase2vbase`` held fixed.
 
@@ -148,6 +153,15 @@ class JointResult:
     nfev : int
     seconds : float
     message : str
+    image_sigma_scales : tuple of float
+        ``(c_r, c_t)``: the factors on the single-image poses' rotation and translation σ
+        (:func:`noise_components`); ``image_sigma_scale`` is the smaller.
+    noise_level_inflation : dict or None
+        With the noise levels estimated from the shots (:func:`noise_components`): per block of
+        measurements (``edge``, ``target``, ``vision``, ``rotation``, ``translation``) the
+        posterior mean of its variance over the estimate
+        (:meth:`NoiseComponents.variance_inflation`), with which the covariance is propagated;
+        None when the levels were not estimated.
     """
 
     cam2vflange: np.ndarray
@@ -177,6 +191,8 @@ class JointResult:
     nfev: int
     seconds: float
     message: str
+    noise_level_inflation: dict | None = None
+    image_sigma_scales: tuple = (1.0, 1.0)
 
 
 def _groups(readings: np.ndarray, tol: float = 1e-9) -> np.ndarray:
@@ -516,8 +532,13 @@ def _solve_scaled(N: sp.csc_matrix, rhs: np.ndarray, damping: float = 0.0) -> np
     return z * (s[:, None] if rhs.ndim == 2 else s)
 
 
-def _marginal_covariance(N: sp.csc_matrix, idx: np.ndarray) -> np.ndarray:
-    """``(N⁻¹)[idx, idx]`` by sparse solves; DegenerateError if ``N`` is (near) singular there."""
+def _marginal_covariance(N: sp.csc_matrix, idx: np.ndarray,
+                         N_noise: sp.csc_matrix | None = None) -> np.ndarray:
+    """``(N⁻¹)[idx, idx]`` by sparse solves; DegenerateError if ``N`` is (near) singular there.
+
+    With ``N_noise`` (``Jᵀ Σ_w J``, ``Σ_w`` the covariance of the whitened residuals when the
+    noise differs from the weights' assumption) the sandwich ``(N⁻¹ N_noise N⁻¹)[idx, idx]``.
+    """
     E = np.zeros((N.shape[0], len(idx)))
     E[idx, np.arange(len(idx))] = 1.0
     try:
@@ -534,7 +555,53 @@ def _marginal_covariance(N: sp.csc_matrix, idx: np.ndarray) -> np.ndarray:
         raise DegenerateError("joint estimate: the shots do not determine cam2vflange and "
                               "tbase2vbase (singular information matrix); add shots with the "
                               "vision robot rotated about two different axes.")
+    if N_noise is not None:
+        C = Z.T @ (N_noise @ Z)
+        C = 0.5 * (C + C.T)
     return C
+
+
+def _noise_level_normal(prob: "_Problem", theta: np.ndarray, N: sp.csc_matrix, inflation: dict,
+                        cov6: np.ndarray) -> sp.csc_matrix:
+    """``Jᵀ Σ_w J``: the information matrix's counterpart under the noise levels' posterior
+    means, for the sandwich covariance ``N⁻¹ Jᵀ Σ_w J N⁻¹`` (``Σ_w`` the covariance of the
+    whitened residuals when the noise differs from what the fit's weights assume).
+
+    The reading priors' rows have ``inflation["target"]`` / ``["vision"]`` × the assumed
+    variance, the per-image pose priors ``["rotation"]`` / ``["translation"]``; the base link's
+    prior keeps its own. Shot *i*'s edge rows carry, beyond their white noise, the images' excess
+    pose error ``Q_i = (inflation["image"] − inflation["edge"]) ∘ C_i`` (flange frame, ``C_i``
+    the single-image covariance ``cov6[i]`` mapped there): a pose error ``ξ`` moves the whitened
+    residuals by ``D_i ξ`` (``D_i`` the whitened pose Jacobian), so ``Σ_w,i = I + D_i Q_i D_iᵀ``
+    and the shot adds ``u_i Q_i u_iᵀ`` with ``u_i = J_iᵀ D_i``.
+    """
+    diag = np.zeros(prob.n_params)
+    diag[prob.it.ravel()] = inflation["target"] - 1.0
+    diag[prob.iv.ravel()] = inflation["vision"] - 1.0
+    if prob.ie.size:
+        diag[prob.ie[:, :3].ravel()] = inflation["rotation"] - 1.0
+        diag[prob.ie[:, 3:].ravel()] = inflation["translation"] - 1.0
+    excess = np.asarray(inflation["image"], dtype=np.float64) - inflation["edge"]
+    rows, cols, vals = [], [], []
+    F = prob.poses(theta)
+    for i, D, chain in prob._shot_blocks(theta):
+        if D is None:
+            continue
+        A = adjoint(F[i])
+        A_inv = np.linalg.inv(A)
+        Q = A @ (excess * (A_inv @ cov6[i] @ A_inv.T)) @ A.T  # camera frame
+        idx = np.concatenate([c[0] for c in chain])
+        M = np.hstack([c[1] for c in chain])
+        w_off = prob.prepared[i].offset_weight
+        # u = J_iᵀ D_i: the chain parameters' rows Mᵀ DᵀD, the edge offset's row −wᵀD/σ
+        u = np.vstack([M.T @ (D.T @ D), -(w_off @ D) / prob.sigma[i]])
+        full = np.concatenate([idx, prob.idelta[i:i + 1]])
+        rows.append(np.repeat(full, len(full)))
+        cols.append(np.tile(full, len(full)))
+        vals.append((u @ Q @ u.T).ravel())
+    extra = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=N.shape) if vals else sp.csc_matrix(N.shape)
+    return sp.csc_matrix(N + sp.diags(diag) + extra)
 
 
 def _levenberg_marquardt(prob: "_Problem", theta0: np.ndarray, max_iter: int
@@ -672,7 +739,8 @@ class NoiseComponents:
     Attributes
     ----------
     image_sigma_scale : float
-        Estimated factor (≥ 1) on the single-image σ (their covariances × its square).
+        The smaller of ``image_sigma_scales``: the factor on every shot's edge σ in the joint fit
+        (the rest of the images' excess scatter enters its covariance, :func:`joint_estimate`).
     target_scale, vision_scale : float
         Estimated factor on each robot's declared reading σ (1.0 when not estimated).
     estimated : tuple of bool
@@ -682,12 +750,21 @@ class NoiseComponents:
     image_pose_sigma6 : ndarray, shape (6,) or None
         Per-image pose error ``[σ_r]*3 + [σ_t]*3`` (flange frame), None when not significant.
     capped : bool
-        The per-image pose error reached ``MAX_IMAGE_POSE_SIGMA`` or the image scale
+        The per-image pose error reached ``MAX_IMAGE_POSE_SIGMA`` or an image scale
         ``IMAGE_SIGMA_SCALE_MAX``.
     discrepancy_m2 : ndarray, shape (N,)
         Each shot's squared Mahalanobis distance from the chain under the estimated components.
     cam2vflange, tbase2vbase : ndarray, shape (4, 4)
         The pose-space estimate weighted with them.
+    log_level_cov : ndarray, shape (6, 6)
+        Posterior covariance (Laplace: the inverse Hessian of the negative log restricted
+        likelihood, prior included) of ``[log a_t, log a_v, log σ_r, log σ_t, log c_r,
+        log c_t]``; rows and columns of levels that were not estimated, or ended at a bound, are
+        zero.
+    image_sigma_scales : tuple of float
+        ``(c_r, c_t)``: estimated factors (≥ 1) on the rotation and the translation σ of the
+        single-image poses (flange frame; their covariance becomes ``D C D``,
+        ``D = diag(c_r I, c_t I)``).
     """
 
     image_sigma_scale: float
@@ -699,6 +776,39 @@ class NoiseComponents:
     discrepancy_m2: np.ndarray
     cam2vflange: np.ndarray
     tbase2vbase: np.ndarray
+    log_level_cov: np.ndarray | None = None
+    image_sigma_scales: tuple = (1.0, 1.0)
+
+    def variance_inflation(self) -> dict:
+        """The noise levels' posterior means relative to their estimates.
+
+        The levels come from a dozen shots; a covariance computed with the estimates as if they
+        were exact is too small on average (as a t distribution is wider than the normal with
+        the sample variance). With a log-normal posterior of each level ``s``,
+        ``E[s²] / ŝ² = exp(2 Var(log s))``; propagating these means is the first-order
+        marginalisation over the levels.
+
+        Returns
+        -------
+        dict
+            ``target``, ``vision`` (the readings' variances, ``a²``), ``rotation``,
+            ``translation`` (the per-image pose error's): factors (≥ 1); ``image``: 6×6
+            ``E[d dᵀ]`` of the image scales ``d = [c_r]*3 + [c_t]*3`` (flange frame), so that the
+            single-image covariance ``C`` (flange frame) becomes ``image ∘ C``; ``edge``: the
+            factor ``image_sigma_scale²`` the joint fit's edge σ already carry.
+        """
+        V = np.zeros((6, 6)) if self.log_level_cov is None else self.log_level_cov
+        k = np.exp(2.0 * np.diag(V))
+        tied = self.estimated[0] and self.estimated[1]
+        # E[d_j d_k] = d̂_j d̂_k exp(½ V_jj + ½ V_kk + V_jk) for jointly normal log d
+        which = np.repeat([4, 5], 3)
+        Vd = V[np.ix_(which, which)]
+        d = np.repeat(np.asarray(self.image_sigma_scales, dtype=np.float64), 3)
+        half = 0.5 * np.diag(Vd)
+        image = np.outer(d, d) * np.exp(half[:, None] + half[None, :] + Vd)
+        return {"target": float(k[0]), "vision": float(k[0] if tied else k[1]),
+                "rotation": float(k[2]), "translation": float(k[3]), "image": image,
+                "edge": float(self.image_sigma_scale) ** 2}
 
 
 #: The noise levels are estimated by REML (reading-noise factors included) only from at least this
@@ -710,6 +820,49 @@ MIN_ROTATION_SPAN_DEG = 1.0
 #: 1σ of the log-normal prior of each factor around the declaration (a data-sheet value is
 #: trusted to within about 4×): without information in the shots the factor stays near 1.
 READING_SCALE_PRIOR_LOG_SIGMA = math.log(4.0)
+
+
+#: Step (in the log of a level) of the numerical Hessian of the restricted likelihood.
+LAPLACE_STEP = 0.02
+
+
+def _laplace_covariance(objective, params, bounds) -> np.ndarray:
+    """Laplace posterior covariance of the log levels at the optimum ``params``.
+
+    The inverse of the numerical Hessian of ``objective`` (the negative log restricted
+    likelihood with the levels' priors) over the levels that are free (their bounds differ) and
+    inside their bounds by more than one step; zero rows and columns for the others (held fixed,
+    or at a bound, where the Gaussian approximation does not hold). Directions without curvature
+    (not identified) get no variance either.
+    """
+    p0 = np.asarray(params, dtype=np.float64)
+    h = LAPLACE_STEP
+    free = [k for k, (lo, hi) in enumerate(bounds)
+            if hi - lo > 1e-12 and p0[k] - lo > h and hi - p0[k] > h]
+    cov = np.zeros((len(p0), len(p0)))
+    if not free:
+        return cov
+
+    def f(*steps):
+        p = p0.copy()
+        for k, d in steps:
+            p[k] += d
+        return float(objective(p))
+
+    f0 = f()
+    m = len(free)
+    H = np.empty((m, m))
+    for a, ka in enumerate(free):
+        H[a, a] = (f((ka, h)) - 2.0 * f0 + f((ka, -h))) / h ** 2
+        for b in range(a):
+            kb = free[b]
+            H[a, b] = H[b, a] = (f((ka, h), (kb, h)) - f((ka, h), (kb, -h))
+                                 - f((ka, -h), (kb, h)) + f((ka, -h), (kb, -h))) / (4 * h * h)
+    w, U = np.linalg.eigh(0.5 * (H + H.T))
+    ok = w > 1e-9 * max(float(np.abs(w).max()), 1e-300)
+    sub = (U[:, ok] / w[ok]) @ U[:, ok].T
+    cov[np.ix_(free, free)] = sub
+    return cov
 
 
 def _moves(readings) -> bool:
@@ -729,13 +882,15 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
     """Restricted maximum likelihood (REML) of the noise levels behind the shots' discrepancies.
 
     Shot *i*'s discrepancy ``e_i`` (single-image pose against the chain, flange frame) has the
-    covariance ``S_i = C_i + a_t² R_t,i + a_v² R_v,i + diag(σ_r² I, σ_t² I)``: the image's own
-    ``C_i``, both robots' declared reading noise mapped through the chain (``R``) scaled by
-    factors ``a``, and an unmodelled per-image pose error. The declared reading noise is a
+    covariance ``S_i = D C_i D + a_t² R_t,i + a_v² R_v,i + diag(σ_r² I, σ_t² I)``: the image's
+    own ``C_i`` with its rotation and translation σ scaled by ``D = diag(c_r I, c_t I)``
+    (``c ≥ 1``: the edge noise, the side wall and the blur need not mis-state both alike), both
+    robots' declared reading noise mapped through the chain (``R``) scaled by factors ``a``, and
+    an unmodelled per-image pose error. The declared reading noise is a
     data-sheet guess; the shots measure it: the image fixes the flange's lateral position to a
     few µm while a reading error of 0.002° moves it by ~0.03 mm at arm's length, so a
     declaration 4× too large would throw most of the images' information away (and 4× too small
-    would over-trust the readings). The four levels maximise the restricted likelihood
+    would over-trust the readings). The levels maximise the restricted likelihood
     ``−½ Σ (log det S_i + e_iᵀ S_i⁻¹ e_i) − ½ log det(Σ G_iᵀ S_i⁻¹ G_i)`` (``G_i`` the
     discrepancy's Jacobian w.r.t. the global poses; the last term accounts for the fitted
     ``cam2vflange``/``tbase2vbase``), alternating with the pose-space fit weighted by ``S``.
@@ -744,6 +899,12 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
     error is invisible in the discrepancies. ``a`` stays within :data:`READING_SCALE_BOUNDS`, the
     per-image σ within ``MAX_IMAGE_POSE_SIGMA``; the per-image term is dropped (None) when the
     shots agree with the chain without it (``Σ m_i`` below the 99 % point of χ²).
+
+    The levels are estimates from a dozen shots, and a covariance that takes them as exact is too
+    small on average (the t-distribution effect). Their Laplace posterior (the inverse Hessian of
+    the negative log restricted likelihood in the log levels, priors included) is returned as
+    ``log_level_cov``; :meth:`NoiseComponents.variance_inflation` turns it into the posterior
+    mean of each variance, with which :func:`joint_estimate` propagates its covariance.
 
     Parameters
     ----------
@@ -794,8 +955,8 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
     lo_r, lo_t = IMAGE_POSE_SIGMA_FLOOR
     hi_r, hi_t = MAX_IMAGE_POSE_SIGMA
     lo_a, hi_a = READING_SCALE_BOUNDS
-    # log a_t, log a_v, log σ_r, log σ_t, log c
-    params = np.array([0.0, 0.0, math.log(1e-4), math.log(1e-3), 0.0])
+    # log a_t, log a_v, log σ_r, log σ_t, log c_r, log c_t
+    params = np.array([0.0, 0.0, math.log(1e-4), math.log(1e-3), 0.0, 0.0])
     sig6 = None
     capped = False
     m = np.full(n, np.nan)
@@ -828,7 +989,9 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
             a_t = math.exp(p[0]) if fit_t else 1.0
             a_v = math.exp(p[0] if tied else p[1]) if fit_v else 1.0
             d = np.array([math.exp(2 * p[2])] * 3 + [math.exp(2 * p[3])] * 3)
-            return math.exp(2 * p[4]) * Cf + a_t ** 2 * Rt + a_v ** 2 * Rv + np.diag(d)[None]
+            c = np.exp(np.repeat(p[4:6], 3))
+            return (np.outer(c, c)[None] * Cf + a_t ** 2 * Rt + a_v ** 2 * Rv
+                    + np.diag(d)[None])
 
         def objective(p):
             S = covariances(p)
@@ -865,29 +1028,35 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
         # levels are re-estimated together (otherwise a term that is dropped afterwards would
         # have taken its share of the variance from the readings)
         floor_r, floor_t = math.log(lo_r), math.log(lo_t)
-        restricted = optimise(a_bounds + [(floor_r, floor_r), (floor_t, floor_t), c_bound],
-                              (np.array([params[0], params[1], floor_r, floor_t, params[4]]),
+        restricted = optimise(a_bounds + [(floor_r, floor_r), (floor_t, floor_t), c_bound,
+                                          c_bound],
+                              (np.array([params[0], params[1], floor_r, floor_t, params[4],
+                                         params[5]]),
                                np.array([math.log(0.1) if fit_t else 0.0,
                                          math.log(0.1) if fit_v else 0.0, floor_r, floor_t,
-                                         math.log(2.0)])))
+                                         math.log(2.0), math.log(2.0)])))
         S0 = covariances(restricted)
         m0 = np.einsum("ni,ni->n", e, np.linalg.solve(S0, e[:, :, None])[:, :, 0])
+        restricted_bounds = a_bounds + [(floor_r, floor_r), (floor_t, floor_t), c_bound,
+                                        c_bound]
         if float(np.sum(m0)) <= chi2_dist.ppf(0.99, max(6 * n - n_glob, 1)):
             params, sig6, S_use, m = restricted, None, S0, m0
-            capped = math.exp(params[4]) >= 0.999 * IMAGE_SIGMA_SCALE_MAX
+            final_bounds = restricted_bounds
+            capped = math.exp(params[4:6].max()) >= 0.999 * IMAGE_SIGMA_SCALE_MAX
         else:
             # the likelihood can have a second mode (readings vs. image error): start from both
-            params = optimise(a_bounds + [(math.log(lo_r), math.log(hi_r)),
-                                          (math.log(lo_t), math.log(hi_t)), c_bound],
+            final_bounds = a_bounds + [(math.log(lo_r), math.log(hi_r)),
+                                       (math.log(lo_t), math.log(hi_t)), c_bound, c_bound]
+            params = optimise(final_bounds,
                               (restricted,
                                np.array([restricted[0], restricted[1], math.log(lo_r * 10),
-                                         math.log(lo_t * 10), restricted[4]]),
+                                         math.log(lo_t * 10), restricted[4], restricted[5]]),
                                np.array([math.log(0.1) if fit_t else 0.0,
                                          math.log(0.1) if fit_v else 0.0, math.log(hi_r / 4),
-                                         math.log(hi_t / 4), math.log(2.0)])))
+                                         math.log(hi_t / 4), math.log(2.0), math.log(2.0)])))
             sr, stt = math.exp(params[2]), math.exp(params[3])
             capped = (sr >= hi_r * 0.999 or stt >= hi_t * 0.999
-                      or math.exp(params[4]) >= 0.999 * IMAGE_SIGMA_SCALE_MAX)
+                      or math.exp(params[4:6].max()) >= 0.999 * IMAGE_SIGMA_SCALE_MAX)
             sig6 = np.array([sr] * 3 + [stt] * 3)
             S_use = covariances(params)
             m = np.einsum("ni,ni->n", e, np.linalg.solve(S_use, e[:, :, None])[:, :, 0])
@@ -899,13 +1068,17 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
             S_cam[i] = Ad @ S_use[i] @ Ad.T
         X, Y = pose_space_estimate(F, S_cam, T, V, X, Y if base_link == "free" else Y_ref,
                                    base_link, Y_cov)
+    # the levels are themselves estimates from a few shots: their (Laplace) posterior, with the
+    # last round's restricted likelihood, carries that uncertainty into the covariances
+    log_level_cov = _laplace_covariance(objective, params, final_bounds)
     return NoiseComponents(
-        image_sigma_scale=math.exp(params[4]),
+        image_sigma_scale=math.exp(min(params[4], params[5])),
+        image_sigma_scales=(math.exp(params[4]), math.exp(params[5])),
         target_scale=math.exp(params[0]) if fit_t else 1.0,
         vision_scale=math.exp(params[0] if tied else params[1]) if fit_v else 1.0,
         estimated=(fit_t, fit_v),
         image_pose_sigma6=sig6, capped=bool(capped), discrepancy_m2=m, cam2vflange=X,
-        tbase2vbase=Y)
+        tbase2vbase=Y, log_level_cov=log_level_cov)
 
 
 #: A shot is excluded when its single-image pose disagrees with the chain fitted to the *other*
@@ -1172,7 +1345,9 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
                          f"'estimate' or 'declared'.")
     Y_start = Y0
     reading_scale = (1.0, 1.0)
+    inflation = None
     image_scale = 1.0
+    image_scales = (1.0, 1.0)
     shot_m = np.full(len(observations), np.nan)
     sig_img = None
     capped = False
@@ -1212,6 +1387,9 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
             sig_img, shot_m, capped = comp.image_pose_sigma6, comp.discrepancy_m2, comp.capped
             reading_scale = (comp.target_scale, comp.vision_scale)
             image_scale = comp.image_sigma_scale
+            image_scales = comp.image_sigma_scales
+            inflation = comp.variance_inflation()
+            C6_levels = C6
             sig = sig * image_scale
             if target_noise is not None:
                 target_noise = target_noise.scaled(comp.target_scale)
@@ -1247,7 +1425,11 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         nfev += nfev2
     N, _ = prob.normal_equations(theta, r)
     glob = prob.ix if prob.iy is None else np.concatenate([prob.ix, prob.iy])
-    cov_g = _marginal_covariance(N, glob)
+    # The noise levels estimated from the shots are uncertain themselves: the covariance is
+    # that of the fit under the levels' posterior mean (sandwich), not under their estimates.
+    N_noise = None if inflation is None else _noise_level_normal(prob, theta, N, inflation,
+                                                                 C6_levels)
+    cov_g = _marginal_covariance(N, glob, N_noise)
     cov = np.zeros((prob.n_params, prob.n_params))
     cov[np.ix_(glob, glob)] = cov_g
     dof = max(prob.n_edge_total - prob.n_params, 1)
@@ -1266,8 +1448,10 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
             # the same fit with tbase2vbase held fixed: drop its rows and columns
             keep = np.setdiff1d(np.arange(prob.n_params), prob.iy)
             N_fixed = N[keep][:, keep].tocsc()
+            N_noise_fixed = None if N_noise is None else N_noise[keep][:, keep].tocsc()
             pos = np.searchsorted(keep, prob.ix)
-            cov_X_fixed = Gx @ (_marginal_covariance(N_fixed, pos) * cov_scale) @ Gx.T
+            cov_X_fixed = Gx @ (_marginal_covariance(N_fixed, pos, N_noise_fixed)
+                                * cov_scale) @ Gx.T
             cov_X_base = cov_X - cov_X_fixed
     X, Y, Tc, Vc, et, ev, delta = prob.unpack(theta)
     F = prob.poses(theta)
@@ -1298,7 +1482,8 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         image_sigma_scale=float(image_scale),
         target_noise=target_noise, vision_noise=vision_noise,
         n_points=prob.n_edge_total, nfev=int(nfev), seconds=seconds,
-        message=message)
+        message=message, noise_level_inflation=inflation,
+        image_sigma_scales=tuple(float(c) for c in image_scales))
 
 
 # --------------------------------------------------------------------------------------------
