@@ -185,23 +185,28 @@ def test_cli_end_to_end(rendered_session, tmp_path, capsys):
     assert "reading noise used" in out and "(1× declared)" in out
 
 
+def _copy_with_blank_image(src, copy, name=None):
+    """A copy of the session folder ``src`` whose image ``name`` (default: the first by name) is
+    black."""
+    copy.mkdir()
+    for p in src.rglob("*"):
+        if p.is_file():
+            dst = copy / p.relative_to(src)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            dst.write_bytes(p.read_bytes())
+    first = copy / "images" / name if name else sorted((copy / "images").glob("*.png"))[0]
+    img = cv2.imread(str(first), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(first), np.zeros_like(img))
+    return copy, first
+
+
 def test_cli_bad_input_is_one_line_and_writes_nothing(rendered_session, tmp_path, capsys):
     session, _ = rendered_session
     code, out, err = _run(capsys, "calibrate", tmp_path / "missing.yaml", "--out", tmp_path / "o")
     assert code == 2 and out == "" and err.count("\n") == 1 and "does not exist" in err
     assert not (tmp_path / "o").exists()
     # a copy of the session whose first image shows no flange: DetectionError, nothing written
-    copy = tmp_path / "copy"
-    copy.mkdir()
-    src = session.parent
-    for p in src.rglob("*"):
-        if p.is_file():
-            dst = copy / p.relative_to(src)
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            dst.write_bytes(p.read_bytes())
-    first = sorted((copy / "images").glob("*.png"))[0]
-    img = cv2.imread(str(first), cv2.IMREAD_GRAYSCALE)
-    cv2.imwrite(str(first), np.zeros_like(img))
+    copy, first = _copy_with_blank_image(session.parent, tmp_path / "copy")
     code, out, err = _run(capsys, "calibrate", copy / "session.yaml", "--out", tmp_path / "o2")
     assert code == 3 and err.count("\n") == 1 and first.name in err
     assert "Traceback" not in err
@@ -339,3 +344,76 @@ def test_exact_readings_are_recognised(free_cell):
         assert e @ np.linalg.solve(cov_, e) < 22.5
     doc = result_document(res)
     assert doc["joint"]["reading_noise_scale"]["target"] == res.joint.reading_noise_scale[0]
+
+
+def test_cli_skip_failed_shots(rendered_session, tmp_path, capsys, caplog):
+    """``--skip-failed-shots``: the blank image is left out with a warning, listed in the result
+    as ``skipped`` (image, CSV line, role, reason); the other shots calibrate as usual."""
+    session, cell = rendered_session
+    copy, first = _copy_with_blank_image(session.parent, tmp_path / "copy", "shot_01.png")
+    code, out, err = _run(capsys, "calibrate", copy / "session.yaml", "--json",
+                          "--skip-failed-shots", "--out", tmp_path / "o")
+    assert code == 0, err
+    doc = json.loads(out)
+    image = f"images/{first.name}"
+    assert len(doc["skipped"]) == 1
+    skipped = doc["skipped"][0]
+    assert skipped["image"] == image and skipped["role"] == "calibrate"
+    assert skipped["line"] == 2  # the first data row of shots.csv
+    assert skipped["reason"] and image not in skipped["reason"]
+    assert image not in [s["image"] for s in doc["shots"]]
+    assert len(doc["shots"]) == len(cell.shots) - 1
+    assert any(image in w and "left out" in w for w in doc["warnings"])
+    assert image in caplog.text  # with --json the warnings go to the log (stderr)
+    rx, tx = transform_errors(np.array(doc["cam2vflange"]), cell.cam2vflange)
+    assert rx < 0.05 and tx < 0.3
+    assert json.loads((tmp_path / "o" / "result.json").read_text())["skipped"] == doc["skipped"]
+    # the text summary names it too
+    code, out, err = _run(capsys, "calibrate", copy / "session.yaml", "--skip-failed-shots")
+    assert code == 0 and "SKIPPED" in out and first.name in out
+
+
+def _failing(estimator, images):
+    """The pose estimator with a DetectionError for the given images (as a blank image gives)."""
+    from flangecal.errors import DetectionError
+
+    def estimate(shot, session, method):
+        if shot.image in images:
+            raise DetectionError(f"image '{shot.image}' (shots line {shot.line}): no flange "
+                                 f"found.")
+        return estimator(shot, session, method)
+    return estimate
+
+
+def test_skip_failed_shots_in_the_library(tmp_path):
+    """Tracker-free session: one calibrate and one validate image fail. By default the run stops
+    with the DetectionError; with ``skip_failed_shots`` both are left out and the remaining shots
+    give the calibration; when too few calibrate shots remain, the motion check refuses."""
+    from flangecal.errors import DetectionError
+
+    cell, session, est = _in_memory("free", 1, tmp_path, BaseLinkSpec("estimate"))
+    cal = [s for s in session.shots if s.role == "calibrate"]
+    val = [s for s in session.shots if s.role == "validate"]
+    bad = {cal[3].image, val[0].image}
+    with pytest.raises(DetectionError, match=cal[3].image):
+        calibrate(session, "ml", pose_estimator=_failing(est, bad))
+    res = calibrate(session, "ml", pose_estimator=_failing(est, bad), skip_failed_shots=True)
+    assert {k["image"] for k in res.skipped} == bad
+    assert {k["role"] for k in res.skipped} == {"calibrate", "validate"}
+    assert all(k["reason"] == "no flange found." for k in res.skipped)
+    assert len(res.shots) == len(session.shots) - 2
+    assert len(res.validation) == len(val) - 1
+    assert sum(any(b in w and "left out" in w for w in res.warnings) for b in bad) == 2
+    rx, tx = transform_errors(res.cam2vflange, cell.cam2vflange)
+    assert rx < 0.05 and tx < 0.4
+    assert result_document(res)["skipped"] == [dict(k) for k in res.skipped]
+    # nothing skipped: an empty list in the document
+    assert result_document(calibrate(session, "ml", pose_estimator=est))["skipped"] == []
+    # two calibrate shots left: tracker-free needs three
+    many = {s.image for s in cal[2:]}
+    with pytest.raises(DegenerateError, match="at least 3"):
+        calibrate(session, "ml", pose_estimator=_failing(est, many), skip_failed_shots=True)
+    # none left at all
+    with pytest.raises(DegenerateError, match="no calibrate shot is left"):
+        calibrate(session, "ml", pose_estimator=_failing(est, {s.image for s in cal}),
+                  skip_failed_shots=True)

@@ -24,7 +24,8 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+import re
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -91,6 +92,9 @@ class CalibrationResult:
         it did not run (fewer than ``MIN_SHOTS_AFTER_EXCLUSION + 1`` calibrate shots).
     excluded_shots : tuple of str
         Calibrate images left out of the joint fit as inconsistent with the others.
+    skipped : tuple of dict
+        With ``skip_failed_shots``: the shots whose image failed detection and were left out,
+        ``{"image", "line", "role", "reason"}`` each (``line`` the shots.csv line).
     warnings : tuple of str
     seconds : float
     """
@@ -110,6 +114,7 @@ class CalibrationResult:
     base_link: Any = None
     screening: ShotScreening | None = None
     excluded_shots: tuple = ()
+    skipped: tuple = ()
     warnings: tuple = ()
     seconds: float = 0.0
     session_path: str = ""
@@ -269,7 +274,8 @@ def _empirical_paper_covariance(fusion: PaperFusion, V, Y_cov) -> np.ndarray:
 def calibrate(session: Session | str | Path, method: str = "ml",
               pose_estimator: Callable | None = None,
               allow_inconsistent: bool = False,
-              reading_noise: str = "estimate") -> CalibrationResult:
+              reading_noise: str = "estimate",
+              skip_failed_shots: bool = False) -> CalibrationResult:
     """Calibrate ``cam2vflange`` (and ``tbase2vbase``) from a session, and validate.
 
     Parameters
@@ -289,6 +295,11 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         ``ml``: scale each moving robot's declared reading noise by the factor the shots support
         (default; :func:`flangecal.calib.joint.noise_components`, with 9 or more calibrate
         shots), or use the session's ``robots.*.noise`` as given.
+    skip_failed_shots : bool
+        Leave out shots whose image fails detection (:class:`DetectionError`), with a warning
+        each, listed in ``skipped``; the calibration then stands or falls with the remaining
+        shots (the motion and degeneracy checks apply to them). By default a failed image stops
+        the run: a metrology tool does not drop data silently.
 
     Returns
     -------
@@ -319,7 +330,25 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         Y0, Y_cov = session.base_link.matrix, session.base_link.cov
 
     # -- flange poses ---------------------------------------------------------------------------
-    poses = [estimator(s, session, method) for s in session.shots]
+    poses, kept, skipped = [], [], []
+    for s in session.shots:
+        try:
+            poses.append(estimator(s, session, method))
+            kept.append(s)
+        except DetectionError as exc:
+            if not skip_failed_shots:
+                raise
+            reason = _detection_reason(str(exc), s.image)
+            skipped.append({"image": s.image, "line": s.line, "role": s.role, "reason": reason})
+            warnings.append(f"image '{s.image}' (shots line {s.line}, {s.role} shot) left out: "
+                            f"{reason}")
+    if skipped:
+        session = replace(session, shots=tuple(kept))
+        if not any(s.role == "calibrate" for s in kept):
+            raise DegenerateError(f"no calibrate shot is left: all "
+                                  f"{sum(k['role'] == 'calibrate' for k in skipped)} failed "
+                                  f"detection (first: image '{skipped[0]['image']}', shots line "
+                                  f"{skipped[0]['line']}: {skipped[0]['reason']})")
     cal = [i for i, s in enumerate(session.shots) if s.role == "calibrate"]
     for i, p in enumerate(poses):
         if getattr(p, "missing_holes", ()):
@@ -478,8 +507,14 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         cov_tbase2vbase=np.asarray(cov_Y), base_link_mode=mode, shots=tuple(shots_out),
         validation=tuple(validations), cov_cam2vflange_from_base_link=cov_X_base, joint=joint,
         fusion=fusion, closed_form=closed, base_link=link_result, screening=screening,
-        excluded_shots=excluded_shots, warnings=tuple(warnings),
+        excluded_shots=excluded_shots, skipped=tuple(skipped), warnings=tuple(warnings),
         seconds=time.perf_counter() - t0, session_path=str(session.path), uncertainty=uncertainty)
+
+
+def _detection_reason(message: str, image: str) -> str:
+    """A DetectionError's sentence without its leading ``image '…' (shots line N):``."""
+    prefix = re.compile(r"^image '" + re.escape(image) + r"'( \(shots line \d+\))?: ")
+    return prefix.sub("", message, count=1)
 
 
 #: A shot is flagged when the joint model reprojects it this many times worse than its own fit.
@@ -681,6 +716,8 @@ def result_document(result: CalibrationResult) -> dict:
                         "image_sigma_scales": {"rotation": j.image_sigma_scales[0],
                                                "translation": j.image_sigma_scales[1]},
                         "noise_level_inflation": _inflation_document(j)}
+    # shots left out because their image failed detection (skip_failed_shots)
+    doc["skipped"] = [dict(k) for k in result.skipped]
     if result.screening is not None:
         sc = result.screening
         doc["screening"] = {

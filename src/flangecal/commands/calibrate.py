@@ -1,10 +1,11 @@
-"""``flangecal calibrate SESSION [--method ml|paper] [--json] [--out DIR]``.
+"""``flangecal calibrate SESSION [--method ml|paper] [--json] [--out DIR] [--skip-failed-shots]``.
 
 Calibrates ``cam2vflange`` and ``tbase2vbase`` from a ``session.yaml`` and validates them.
 ``--json`` prints only the ``flangecal.result/1`` document on stdout. ``--out DIR`` writes
 ``result.json``, ``result.yaml``, the exports and ``report.html`` — all computed first, written
 into a temporary folder beside ``DIR`` and then moved into place, so a failure never leaves a
-half-written output.
+half-written output. ``--skip-failed-shots`` leaves out shots whose image fails detection (one
+warning each; listed as ``skipped`` in the result) instead of stopping with exit status 3.
 """
 
 from __future__ import annotations
@@ -47,6 +48,9 @@ def summary_text(result: CalibrationResult, doc: dict) -> str:
             extra += ", LEFT OUT (inconsistent with the other shots)"
         lines.append(f"  {s.image:32s} {s.role:9s} RMS {s.rms_px:.3f} px under the model "
                      f"(single image {s.rms_px_single:.3f} px){extra}")
+    for k in result.skipped:
+        lines.append(f"  {k['image']:32s} {k['role']:9s} SKIPPED (detection failed, shots line "
+                     f"{k['line']})")
     j = result.joint
     if j is not None and j.target_noise is not None and j.vision_noise is not None:
         lines.append(f"reading noise used (1σ per axis): target {j.target_noise.rotation_deg:.2g}° "
@@ -109,7 +113,8 @@ def run(args) -> int:
         check_writable_dir(args.out, "--out")
     result = calibrate(args.session, method=args.method,
                        allow_inconsistent=args.allow_inconsistent,
-                       reading_noise=args.reading_noise)
+                       reading_noise=args.reading_noise,
+                       skip_failed_shots=args.skip_failed_shots)
     doc = result_document(result)
     if args.out:
         write_outputs(result, doc, Path(args.out))
@@ -143,6 +148,9 @@ def register(subparsers) -> None:
     p.add_argument("--reading-noise", choices=("estimate", "declared"), default="estimate",
                    help="ml: scale the session's robots.*.noise by what the shots show "
                         "(default, with 9 or more calibrate shots), or use it as declared")
+    p.add_argument("--skip-failed-shots", action="store_true",
+                   help="leave out shots whose image fails detection (a warning each, listed as "
+                        "'skipped' in the result) instead of stopping with exit status 3")
     p.add_argument("--out", metavar="DIR",
                    help="write result.json, result.yaml, exports and report.html into DIR")
     p.set_defaults(func=run)
