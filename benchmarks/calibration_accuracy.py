@@ -235,6 +235,16 @@ def summarise(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def honest_median_range(n: int, level: float = 0.95, draws: int = 100_000) -> tuple[float, float]:
+    """Central ``level`` range of the median of ``n`` χ²(6) values (what ``n`` honest NEES
+    values give), by Monte Carlo with a fixed generator (``draws`` medians)."""
+    rng = np.random.default_rng(20_240_501)
+    medians = np.median(rng.chisquare(6, size=(draws, n)), axis=1)
+    tail = 100.0 * (1.0 - level) / 2.0
+    lo, hi = np.percentile(medians, [tail, 100.0 - tail])
+    return float(lo), float(hi)
+
+
 def write_doc(block: str) -> None:
     text = DOC.read_text(encoding="utf-8") if DOC.exists() else "# Calibration\n"
     if START in text and END in text:
@@ -266,6 +276,7 @@ def main(argv=None) -> int:
     elapsed = time.perf_counter() - t0
     table = summarise(rows)
     noise = ReadingNoise()
+    lo, hi = honest_median_range(args.seeds)
     block = (f"### Monte Carlo: paper method vs. joint ML vs. OpenCV "
              f"(`benchmarks/calibration_accuracy.py`)\n\n"
              f"Simulated cells (`flangecal.sim.cell`; images rendered with the render preset of "
@@ -280,7 +291,10 @@ def main(argv=None) -> int:
              f"`cv2.calibrateRobotWorldHandEye` (Shah, Li; world = the target base) and "
              f"`cv2.calibrateHandEye` (Tsai, Park, Daniilidis; `tbase2vbase` then averaged over "
              f"the shots), fed with the refined flange poses. NEES: squared Mahalanobis distance "
-             f"of the error under the reported covariance (median; 5.35 for an honest one). "
+             f"of the error under the reported covariance (median; 5.35 for an honest one, and "
+             f"the median of {args.seeds} honest values lies in {lo:.1f}–{hi:.1f} (95 %); the "
+             f"reading levels share their standard-normal draws, so their rows share that "
+             f"luck). "
              f"Shots left out: total over the seeds (`ml`'s leave-one-out screening). Produced "
              f"by `python benchmarks/calibration_accuracy.py --seeds {args.seeds}` in "
              f"{elapsed / 60:.1f} min on 2 shared cores.\n\n" + table)
