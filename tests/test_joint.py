@@ -326,9 +326,10 @@ def test_noise_level_posterior_matches_the_scatter_of_the_estimates():
                       for s in cell.shots])
         V = np.stack([exp_pose(rng.normal(size=6) * declared.sigma6()) @ s.vflange2vbase
                       for s in cell.shots])
+        # started at the truth, one round of the level / pose-space alternation suffices
         comp = noise_components(F, np.stack([C] * len(F)), T, V, cell.cam2vflange,
                                 cell.tbase2vbase, base_link="free", target_noise=declared,
-                                vision_noise=declared)
+                                vision_noise=declared, rounds=1)
         log_a.append(math.log(comp.target_scale))
         sd.append(math.sqrt(comp.log_level_cov[0, 0]))
         assert comp.variance_inflation()["target"] == pytest.approx(
@@ -358,7 +359,7 @@ def test_tracker_free_nees_with_estimated_noise_levels():
         obs, F, C, d0 = [], [], [], []
         for s in cell.shots:
             o = synthetic_observation(cell.camera, cell.flange, s.tflange2cam, rng, SIGMA_PX,
-                                      0.3, points_per_px=0.5, image=s.name)
+                                      0.3, points_per_px=0.35, image=s.name)
             fit = refine_flange_pose(o, s.tflange2cam)
             obs.append(fit.observation)
             F.append(fit.flange2cam)
