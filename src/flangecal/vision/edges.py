@@ -118,7 +118,9 @@ def _gradient_filters(gray: np.ndarray, sigma: float):
 
     Returns ``(packed, cx, cy)``: ``packed`` (H, W, 2) float32 ``[gx, gy]`` (as
     :func:`gaussian_gradient`) for the coarse search, and the interpolation coefficients of
-    ``gx`` and ``gy`` (H, W) float64 for the fine location.
+    ``gx`` and ``gy`` (H, W) float32 for the fine location (:func:`_bicubic` sums them in
+    float64: the same values as a float64 copy, without the copy, and half the memory
+    traffic per tap).
 
     The coefficients come from one separable FIR each: the derivative and smoothing kernels
     convolved with the B-spline prefilter's impulse response ``√3 z^|k|`` (``z = √3 − 2``,
@@ -136,8 +138,8 @@ def _gradient_filters(gray: np.ndarray, sigma: float):
     packed = np.empty(img.shape + (2,), dtype=np.float32)
     packed[..., 0] = cv2.sepFilter2D(img, cv2.CV_32F, d, g, borderType=border)
     packed[..., 1] = cv2.sepFilter2D(img, cv2.CV_32F, g, d, borderType=border)
-    cx = cv2.sepFilter2D(img, cv2.CV_32F, gd, gg, borderType=border).astype(np.float64)
-    cy = cv2.sepFilter2D(img, cv2.CV_32F, gg, gd, borderType=border).astype(np.float64)
+    cx = cv2.sepFilter2D(img, cv2.CV_32F, gd, gg, borderType=border)
+    cy = cv2.sepFilter2D(img, cv2.CV_32F, gg, gd, borderType=border)
     return packed, cx, cy
 
 
@@ -163,7 +165,9 @@ def _bicubic(images: tuple[np.ndarray, ...], x: np.ndarray, y: np.ndarray,
     ``clip`` ``(x_lo, y_lo, x_hi, y_hi)`` bounds the positions (default: the whole image, one
     pixel in from the top-left and three from the bottom-right, so all 16 taps exist).  The
     sums run in ``scipy.ndimage.map_coordinates`` (order 3 on the given coefficients, no
-    prefilter: the taps ⌊x⌋−1 … ⌊x⌋+2 with the cubic B-spline weights), compiled code.
+    prefilter: the taps ⌊x⌋−1 … ⌊x⌋+2 with the cubic B-spline weights), compiled code, in
+    float64 whatever the coefficients' dtype (float32 ones are read exactly); the results are
+    float64.
 
     Cubic convolution (Keys, a = −0.5) on the pixel values instead pulls the gradient maxima
     of axis-aligned edges towards pixel centres by up to 0.075 px; the exact B-spline
@@ -175,8 +179,12 @@ def _bicubic(images: tuple[np.ndarray, ...], x: np.ndarray, y: np.ndarray,
     if clip is None:
         clip = (1.0, 1.0, w - 3.000001, h - 3.000001)
     coords = np.stack([np.clip(y, clip[1], clip[3]), np.clip(x, clip[0], clip[2])])
-    return [map_coordinates(img, coords, order=3, prefilter=False, mode="nearest")
-            for img in images]
+    # a preallocated float64 output: the sums are float64 either way, and scipy skips its
+    # output-dtype handling
+    out = np.empty((len(images), coords.shape[1]))
+    for img, row in zip(images, out):
+        map_coordinates(img, coords, order=3, prefilter=False, mode="nearest", output=row)
+    return list(out)
 
 
 # --------------------------------------------------------------------------------------------
