@@ -260,15 +260,16 @@ def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4
         box = cv2.fitEllipseDirect((pts[mask] - origin).astype(np.float32))
         (cx, cy), axes, ang = box
         return _from_cv_box(((cx + origin[0], cy + origin[1]), axes, ang))
-    # Robust start: deterministic spread subsets (one point per sextant, swept over a sextant)
-    # so that a contiguous outlier arc cannot pull the first fit; the best-supported one wins.
-    idx_f = np.nonzero(finite)[0]
-    order = idx_f[np.argsort(np.arctan2(*(pts[idx_f] - origin).T[::-1]))]
-    n_f = len(order)
+    n_f = int(keep.sum())
     ell = fit(keep)
     best_support = np.sum(np.abs(_sampson_px(ell, pts[finite])) < 1.0)
     # the subsets are only needed when the plain fit leaves many points off the ellipse
     if n_f >= 24 and best_support < 0.9 * n_f:
+        # Robust start: deterministic spread subsets (one point per sextant, swept over a
+        # sextant) so that a contiguous outlier arc cannot pull the first fit; the
+        # best-supported one wins.
+        idx_f = np.nonzero(finite)[0]
+        order = idx_f[np.argsort(np.arctan2(*(pts[idx_f] - origin).T[::-1]))]
         for k in range(24):
             sub = order[(np.round(k * n_f / 144.0 + np.arange(6) * n_f / 6.0).astype(int)) % n_f]
             sub_mask = np.zeros(len(pts), bool)
@@ -362,6 +363,34 @@ def _percentile_u8(values: np.ndarray, q: float) -> float:
     return float(v_lo + (h - lo) * (v_hi - v_lo))
 
 
+def _percentiles_quantized(values: np.ndarray, qs, resolution: int = 4) -> list:
+    """``np.percentile(values, qs)`` (linear interpolation between order statistics, the same
+    arithmetic) from a histogram when every value is a multiple of ``1 / resolution`` in
+    ``[0, 65536 / resolution)`` — 8-bit data and their 2×2 means — instead of a partial sort;
+    any other data go to ``np.percentile``."""
+    v = np.ravel(values)
+    n = v.size
+    scaled = v * float(resolution)
+    index = scaled.astype(np.int64) if n else None
+    if (not n or index.min() < 0 or index.max() >= 65536
+            or not np.array_equal(index, scaled)):
+        return [float(x) for x in np.percentile(v, qs)]
+    cum = np.cumsum(np.bincount(index))
+    out = []
+    for q in qs:
+        h = (n - 1) * np.true_divide(q, 100)  # numpy's virtual index of the linear method
+        k = math.floor(h)
+        k1 = min(k + 1, n - 1)
+        # the k-th order statistic (0-based) is the smallest value whose cumulative count
+        # exceeds k; the values are exact multiples of 1 / resolution
+        a, b = (float(i) / resolution for i in np.searchsorted(cum, [k, k1], side="right"))
+        t = h - k
+        diff = b - a
+        # numpy's _lerp: a + (b − a) t, or b − (b − a)(1 − t) from t = 0.5 on
+        out.append(float(b - diff * (1 - t)) if t >= 0.5 else float(a + diff * t))
+    return out
+
+
 def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
                 hole_frac_max: float, hole_frac_min: float, major_px: float,
                 min_contrast: float = 6.0) -> list:
@@ -433,7 +462,8 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
     # same average as INTER_AREA (to rounding) and OpenCV runs it ~3× faster
     half = cv2.resize(gray[:2 * (h // 2), :2 * (w // 2)], (w // 2, h // 2),
                       interpolation=cv2.INTER_LINEAR)
-    lo, hi = np.percentile(half[::2, ::2], [0.5, 99.8])  # a subsample is plenty for levels
+    # a subsample is plenty for levels (8-bit data: from its histogram, same values)
+    lo, hi = _percentiles_quantized(half[::2, ::2], [0.5, 99.8])
     scale = 255.0 / max(float(hi - lo), 1e-6)
     u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(cv2.max(half - lo, 0.0), alpha=scale),
                                (0, 0), 0.7)

@@ -342,9 +342,12 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
         Search interval of the offset ``t`` along the normal (px), ``search_min <= 0 <=
         search_max`` typically; edges outside are never returned, so a caller can keep the
         search away from a neighbouring edge (e.g. the flange side wall's silhouette).
-    polarity : {+1, -1, 0}
+    polarity : {+1, -1, 0} or ndarray, shape (M,)
         +1: intensity falls along the normal; −1: it rises; 0: either (strongest wins; among
-        comparably strong ones the one nearest the prediction).
+        comparably strong ones the one nearest the prediction).  Per sample, the result is
+        exactly that of one call per polarity value with its samples (each value's coarse grid
+        starts at its own lowest search bound and its curvature correction uses its own peak
+        widths), from one call (one crop, one interpolation per stage for all).
     smooth_sigma_px : float
         Scale of the Gaussian-derivative filter (px).
     step_px : float
@@ -360,7 +363,8 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
         maximum (≈ σ²κ/2 towards the centre of curvature) is removed.
     edge_sigma_px : float, optional
         Total σ of the edge profile after the derivative filter, for the curvature correction;
-        by default measured from the derivative peak widths (median over all samples).
+        by default measured from the derivative peak widths (median over all samples of the
+        same polarity).
 
     Returns
     -------
@@ -379,8 +383,10 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     m = samples.shape[0]
     if normals.shape[0] != m:
         raise ValueError(f"normals_px has {normals.shape[0]} rows, expected {m} (one per sample).")
-    if polarity not in (-1, 0, 1):
-        raise ValueError(f"polarity is {polarity!r}, expected +1, -1 or 0.")
+    pol_all = np.broadcast_to(np.asarray(polarity), (m,))
+    if not np.all(np.isin(pol_all, (-1, 0, 1))):
+        raise ValueError(f"polarity is {polarity!r}, expected +1, -1 or 0 (or an array of "
+                         f"them, one per sample).")
     points_out = np.full((m, 2), np.nan)
     strength_out = np.zeros(m)
     if m == 0:
@@ -397,6 +403,9 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     nrm = normals[idx_ok] / nlen[idx_ok, None]
     lo, hi = tmin[idx_ok], tmax[idx_ok]
     h = min(float(step_px), 0.25)
+    pol = pol_all[idx_ok]
+    # the polarity values present, each with its own coarse grid and curvature correction
+    groups = [pol == v for v in np.unique(pol)]
 
     # Crop to the region the searches can touch (+ filter support) so the gradient is cheap.
     height, width = img.shape
@@ -416,24 +425,30 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     crop_h, crop_w = y1 - y0, x1 - x0
     origin = np.array([x0, y0], dtype=np.float64)
     q0 = p0 - origin
-    sign = -1.0 if polarity == 1 else 1.0
+    # strength = sign · g (−g for polarity +1, +g for −1) or |g| (polarity 0), per sample
+    sign_all = np.where(pol == 1, -1.0, 1.0)
+    either_all = pol == 0
 
-    def strength_of(dx, dy, nn):
-        g = dx * nn[..., 0] + dy * nn[..., 1]
-        return np.abs(g) if polarity == 0 else sign * g
+    def strength_of(g, sign, either):
+        return np.where(either, np.abs(g), sign * g)
 
-    # ---- coarse search on a common t grid (one extra step each side for the local-max test)
-    t_lo, t_hi = float(lo.min()) - h, float(hi.max()) + h
-    nt = int(np.floor((t_hi - t_lo) / h + 1e-9)) + 1
-    t = t_lo + h * np.arange(nt)
-    px = q0[:, 0:1] + t[None, :] * nrm[:, 0:1]
-    py = q0[:, 1:2] + t[None, :] * nrm[:, 1:2]
+    # ---- coarse search on a t grid per polarity (one extra step each side for the local-max
+    # test), as rows of one array: a row's grid is its polarity's, the rest is out of range
+    t_lo = np.empty(len(q0))
+    nt = 0
+    for grp in groups:
+        lo_g, hi_g = float(lo[grp].min()) - h, float(hi[grp].max()) + h
+        t_lo[grp] = lo_g
+        nt = max(nt, int(np.floor((hi_g - lo_g) / h + 1e-9)) + 1)
+    t = t_lo[:, None] + h * np.arange(nt)[None, :]
+    px = q0[:, 0:1] + t * nrm[:, 0:1]
+    py = q0[:, 1:2] + t * nrm[:, 1:2]
     inside_img = (px >= 0) & (py >= 0) & (px <= crop_w - 1) & (py <= crop_h - 1)
     # The coarse stage only needs the peak to ±h/2, so OpenCV's fast bilinear remap (which
     # quantises positions to 1/32 px) is good enough here; the fine stage is float64 throughout.
     dx, dy = _remap_bilinear(view.packed, px + view.offset[0], py + view.offset[1])
-    s = strength_of(dx, dy, nrm[:, None, :])
-    in_range = (t[None, :] >= lo[:, None] - 1e-9) & (t[None, :] <= hi[:, None] + 1e-9) & inside_img
+    s = strength_of(dx * nrm[:, 0:1] + dy * nrm[:, 1:2], sign_all[:, None], either_all[:, None])
+    in_range = (t >= lo[:, None] - 1e-9) & (t <= hi[:, None] + 1e-9) & inside_img
     s_masked = np.where(in_range, s, -np.inf)
     left = np.concatenate([np.full((len(q0), 1), -np.inf), s_masked[:, :-1]], axis=1)
     right = np.concatenate([s_masked[:, 1:], np.full((len(q0), 1), -np.inf)], axis=1)
@@ -442,15 +457,16 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     is_peak &= s_masked > 0
     best = np.where(is_peak, s_masked, -np.inf).max(axis=1)
     cand = is_peak & (s_masked >= strong_fraction * best[:, None]) & (s_masked > min_strength)
-    dist = np.where(cand, np.abs(t)[None, :], np.inf)
+    dist = np.where(cand, np.abs(t), np.inf)
     pick = np.argmin(dist, axis=1)
     found = np.isfinite(dist[np.arange(len(q0)), pick])
     if not found.any():
         return points_out, strength_out
     sel = np.nonzero(found)[0]
-    t0 = t[pick[sel]]
+    t0 = t[sel, pick[sel]]
     q = q0[sel]
     nn = nrm[sel]
+    sign_sel, either_sel = sign_all[sel], either_all[sel]
 
     # ---- fine location: parabola vertex on spline-interpolated strengths, re-centred.
     # Cubic-convolution (Keys) interpolation pulls the maxima of axis-aligned edges towards
@@ -467,7 +483,8 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
         ddx, ddy = _bicubic((cx_, cy_), (qr[:, 0:1] + view.offset[0] + t2 * nx).ravel(),
                             (qr[:, 1:2] + view.offset[1] + t2 * ny).ravel(), clip=crop_clip)
         g = ddx.reshape(t2.shape) * nx + ddy.reshape(t2.shape) * ny
-        return (np.abs(g) if polarity == 0 else sign * g).reshape(tt.shape)
+        return strength_of(g, sign_sel[rows][:, None], either_sel[rows][:, None]).reshape(
+            tt.shape)
 
     active = np.arange(len(sel))
     three = np.array([-h, 0.0, h])
@@ -496,14 +513,25 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     if curvature_px is not None:
         kappa = np.broadcast_to(np.asarray(curvature_px, dtype=np.float64), (m,))[idx_ok][sel]
         if edge_sigma_px is None:
-            # the median width needs only a few hundred peaks
-            sub = np.nonzero(good)[0][:: max(1, int(good.sum()) // 400)]
-            if sub.size == 0:
-                var = 0.0  # no edge survived: nothing to correct, nothing is returned
-            else:
-                s_pm = strengths_at(t0[sub][:, None] + np.array([-1.0, 1.0])[None, :], sub)
-                var = _peak_variance(s_pm[:, 0], s_final[sub], s_pm[:, 1],
-                                     np.ones(len(sub), bool))
+            # the median width of each polarity's peaks needs only a few hundred of them
+            var = np.zeros(len(sel))
+            pol_sel = pol[sel]
+            subs = []
+            for v in np.unique(pol_sel):
+                good_v = good & (pol_sel == v)
+                subs.append((pol_sel == v, np.nonzero(good_v)[0][:: max(1, int(good_v.sum())
+                                                                          // 400)]))
+            both = np.concatenate([sub for _, sub in subs])
+            # no edge survived: nothing to correct, nothing is returned
+            if both.size:
+                s_pm = strengths_at(t0[both][:, None] + np.array([-1.0, 1.0])[None, :], both)
+                at = 0
+                for rows_v, sub in subs:
+                    part = slice(at, at + sub.size)
+                    at += sub.size
+                    if sub.size:
+                        var[rows_v] = _peak_variance(s_pm[part, 0], s_final[sub],
+                                                     s_pm[part, 1], np.ones(sub.size, bool))
         else:
             var = float(edge_sigma_px) ** 2
         # The gradient maximum sits σ²κ/2 towards the centre of curvature: move it back.

@@ -471,8 +471,9 @@ def _wall_contour_from(sample, center_xy, radius: float, z: float, window_px: fl
 def _run_searches(gray, searches: list[_Search]) -> list[np.ndarray]:
     """Sub-pixel edge points (M_i, 2) per search (NaN rows where none).
 
-    All contours are searched in one call per polarity (one gradient image of the flange's
-    bounding box instead of one per contour).
+    All contours are searched in one call (one gradient image of the flange's bounding box
+    instead of one per contour; each sample with its own polarity, the result that of one call
+    per polarity).
     """
     if not searches:
         return []
@@ -481,15 +482,9 @@ def _run_searches(gray, searches: list[_Search]) -> list[np.ndarray]:
     curvature = np.concatenate([s.curvature for s in searches])
     lo = np.concatenate([s.lo for s in searches])
     hi = np.concatenate([s.hi for s in searches])
-    polarity = np.concatenate([s.polarity for s in searches])
-    found = np.full(pts.shape, np.nan)
-    for pol in (1, 0):
-        sel = polarity == pol
-        if not sel.any():
-            continue
-        found[sel], _ = subpixel_edges(gray, pts[sel], normals[sel], lo[sel], hi[sel],
-                                       polarity=pol, smooth_sigma_px=EDGE_FILTER_SIGMA_PX,
-                                       curvature_px=curvature[sel])
+    polarity = np.concatenate([s.polarity for s in searches]).astype(np.intp)
+    found, _ = subpixel_edges(gray, pts, normals, lo, hi, polarity=polarity,
+                              smooth_sigma_px=EDGE_FILTER_SIGMA_PX, curvature_px=curvature)
     return np.split(found, np.cumsum([len(s.points) for s in searches])[:-1])
 
 
