@@ -320,6 +320,27 @@ def test_percentile_u8_equals_numpy():
             assert _percentile_u8(values, q) == pytest.approx(np.percentile(values, q), abs=1e-9)
 
 
+def test_percentiles_quantized_equal_numpy_bit_for_bit():
+    """Histogram percentiles of quarter-integer data (2×2 means of 8-bit pixels) are
+    np.percentile's values exactly; other data go to np.percentile itself."""
+    from flangecal.vision.detect import _percentiles_quantized
+
+    rng = np.random.default_rng(14)
+    for n in (1, 2, 7, 1000, 76800):
+        values = rng.integers(0, 1021, n) / 4.0
+        qs = [0.0, 0.5, 37.3, 50.0, 99.8, 100.0, float(rng.uniform(0, 100))]
+        assert _percentiles_quantized(values, qs) == list(np.percentile(values, qs))
+    # a 2×2-mean image of 8-bit data, strided as the detector reads it
+    img = rng.integers(0, 256, (96, 128)).astype(np.float64)
+    half = 0.25 * (img[0::2, 0::2] + img[1::2, 0::2] + img[0::2, 1::2] + img[1::2, 1::2])
+    sub = half[::2, ::2]
+    assert _percentiles_quantized(sub, [0.5, 99.8]) == list(np.percentile(sub, [0.5, 99.8]))
+    # not on the grid (or negative): the same values through np.percentile
+    for values in (rng.uniform(0, 255, 500), rng.integers(-8, 8, 300) / 4.0):
+        assert _percentiles_quantized(values, [3.0, 97.0]) == list(np.percentile(values,
+                                                                               [3.0, 97.0]))
+
+
 def test_noise_sigma_histogram_median_equals_numpy_median():
     from flangecal.vision.detect import _noise_sigma
 

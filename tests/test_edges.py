@@ -144,6 +144,52 @@ def test_polarity_and_search_interval():
     assert np.all(np.isnan(wrong))
 
 
+def test_per_sample_polarity_equals_one_call_per_polarity():
+    """A polarity per sample gives, for every sample, the result of one call per polarity value
+    with its samples (grids from each group's own lowest bound, curvature correction from each
+    group's own peak widths): a ring's outer rim (falling, +1), its inner rim searched rising
+    (−1) and a mixed set (0) with other windows, in one call and in three."""
+    size = 96
+    outer = disc_image(size, 47.3, 48.1, 30.0, 1.2)
+    inner = disc_image(size, 47.3, 48.1, 14.0, 0.9)
+    img = outer - inner + LOW  # a bright ring on a dark ground, blurred differently per rim
+    pts_o, n_o, k_o = ellipse_samples((47.3, 48.1, 30.0, 30.0, 0.0), spacing_px=1.0)
+    pts_i, n_i, k_i = ellipse_samples((47.3, 48.1, 14.0, 14.0, 0.0), spacing_px=1.0)
+    rng = np.random.default_rng(7)
+    groups = [(pts_o[::2], n_o[::2], k_o[::2], -2.0, 2.5, 1),
+              (pts_i, n_i, k_i, -1.3, 1.7, -1),
+              (pts_o[1::2] + 0.3 * n_o[1::2], n_o[1::2], k_o[1::2], -1.1, 1.9, 0)]
+    pts = np.vstack([g[0] for g in groups])
+    nrm = np.vstack([g[1] for g in groups])
+    kap = np.concatenate([g[2] for g in groups])
+    lo = np.concatenate([np.full(len(g[0]), g[3]) + rng.uniform(0, 0.3, len(g[0]))
+                         for g in groups])
+    hi = np.concatenate([np.full(len(g[0]), g[4]) for g in groups])
+    pol = np.concatenate([np.full(len(g[0]), g[5]) for g in groups])
+    order = rng.permutation(len(pts))  # the groups interleaved
+    # on one gradient field (as the pose pipeline searches): the same numbers; on the bare
+    # image each call filters its own crop, whose replicated border reaches a few px into the
+    # searched band (1e-7 px here)
+    field = EdgeField(img)
+    for src, tol in ((field, 1e-12), (img, 1e-6)):
+        both, strength = subpixel_edges(src, pts[order], nrm[order], lo[order], hi[order],
+                                        polarity=pol[order], curvature_px=kap[order])
+        for value in (1, -1, 0):
+            rows = pol[order] == value
+            alone, alone_strength = subpixel_edges(src, pts[order][rows], nrm[order][rows],
+                                                   lo[order][rows], hi[order][rows],
+                                                   polarity=value, curvature_px=kap[order][rows])
+            assert np.isfinite(alone).all(axis=1).mean() > 0.9
+            np.testing.assert_allclose(both[rows], alone, rtol=0, atol=tol)
+            np.testing.assert_allclose(strength[rows], alone_strength, rtol=tol)
+    # the rising inner rim and the falling outer rim are where the ring's rims are
+    r = np.hypot(both[:, 0] - 47.3, both[:, 1] - 48.1)
+    assert np.all(np.abs(r[pol[order] == 1] - 30.0) < 0.1)
+    assert np.all(np.abs(r[pol[order] == -1] - 14.0) < 0.1)
+    with pytest.raises(ValueError):
+        subpixel_edges(img, pts[:2], nrm[:2], -1, 1, polarity=np.array([1, 2]))
+
+
 def test_strength_is_gradient_magnitude_and_inputs_checked():
     img, n, c = straight_step(48, 0.4, 0.2, 1.0)
     pts = c + np.zeros((3, 2))
