@@ -85,6 +85,14 @@ FIRST_PASS_SPACING_PX = 2.0
 #: Cauchy warm-up fits and rejection rounds (at most) of the first pass.
 FIRST_PASS_WARMUP = 1
 FIRST_PASS_ROUNDS = 1
+#: Convergence (standard deviations of the estimate) of the rejection rounds of the fits
+#: started from an already refined pose (the tight pass, the refit without the wall contour):
+#: the rounds only select the inliers, which a 0.1 σ pose difference changes only at the rare
+#: point right at the threshold; the final least-squares fit still converges to 10⁻³ σ.  The
+#: first pass keeps the tighter FIRST_PASS_ROUND_TOL_SIGMA: its one round's inliers and σ
+#: are also the branch score (_fit_score).
+WARM_ROUND_TOL_SIGMA = 0.1
+FIRST_PASS_ROUND_TOL_SIGMA = 1e-2
 #: Smallest side-wall band (px) in which the rim and the wall's silhouette can still be told
 #: apart at the image blur.
 MIN_WALL_BAND_PX = 2.5
@@ -1113,7 +1121,7 @@ def _check_wall_contour(fit: RefinedPose) -> RefinedPose:
     rest = FlangeObservation(obs.image, tuple(c for c in obs.contours if c.name != WALL_CONTOUR),
                              np.nan)
     return refine_flange_pose(rest, fit.flange2cam, init_edge_offset_px=fit.edge_offset_px,
-                              max_warmup=0, max_rounds=4)
+                              max_warmup=0, max_rounds=4, round_tol_sigma=WARM_ROUND_TOL_SIGMA)
 
 
 def _check_hole_pattern(gray, edge_src, camera, flange, names, fit: RefinedPose,
@@ -1192,4 +1200,6 @@ def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_
     return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px,
                               max_warmup=0 if warm_start else FIRST_PASS_WARMUP,
                               max_rounds=4 if warm_start else FIRST_PASS_ROUNDS,
-                              account_correlation=warm_start)
+                              account_correlation=warm_start,
+                              round_tol_sigma=(WARM_ROUND_TOL_SIGMA if warm_start
+                                               else FIRST_PASS_ROUND_TOL_SIGMA))

@@ -270,7 +270,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                        init_edge_offset_px: float = 0.0, fit_edge_offset: bool = True,
                        loss: str = "huber", huber_k: float = 1.5, reject_sigma: float = 3.5,
                        max_rounds: int = 6, min_sigma_px: float = 0.01, max_nfev: int = 30,
-                       max_warmup: int = 6, account_correlation: bool = True) -> RefinedPose:
+                       max_warmup: int = 6, account_correlation: bool = True,
+                       round_tol_sigma: float = _ROUND_TOL_SIGMA) -> RefinedPose:
     """Robust maximum-likelihood flange pose from the edge points of one image.
 
     Parameters
@@ -301,6 +302,12 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     account_correlation : bool
         Inflate the covariance by :func:`noise_correlation_factor` of the inlier residuals
         (which must then be stored in order along each contour, as the pipeline does).
+    round_tol_sigma : float
+        Convergence of each rejection round's fit (standard deviations of the estimate): the
+        rounds only set the inlier set and the start of the next fit, and the final fit
+        converges to 10⁻³ σ from wherever they stop.  From a start that is already a robust
+        fit to the image's edges (a second pass), a looser value (e.g. 0.1) selects the same
+        inliers but for the rare point at the threshold, in fewer steps.
 
     Returns
     -------
@@ -358,7 +365,7 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
             raise DegenerateError(f"image '{observation.image}': only {np.count_nonzero(mask)} "
                                   f"edge points left after outlier rejection.")
         T, extra, res, jac = _fit(evaluate, mask, T, extra, res, jac, loss, huber_k * sigma,
-                                  max_nfev, _ROUND_TOL_SIGMA)
+                                  max_nfev, round_tol_sigma)
         sigma = max(robust_sigma(res[mask]) if mask.any() else robust_sigma(res), min_sigma_px)
         new = np.abs(res) < reject_sigma * sigma
         changed = not np.array_equal(new, mask)
