@@ -341,6 +341,27 @@ def test_percentiles_quantized_equal_numpy_bit_for_bit():
                                                                                [3.0, 97.0]))
 
 
+def test_components_equal_32_bit_labels_and_survive_label_overflow():
+    """16-bit component labels are OpenCV's 32-bit ones; a binary image with more components
+    than 16 bits can count (a 2-px grid of dots: 76 800) still gets all of them."""
+    from flangecal.vision.detect import _components
+
+    rng = np.random.default_rng(15)
+    for density in (0.3, 0.6):
+        binary = ((cv2.GaussianBlur(rng.random((240, 320)), (0, 0), 1.0) > 0.6 - 0.1 * density)
+                  * 255).astype(np.uint8)
+        n_ref, labels_ref, stats_ref, _ = cv2.connectedComponentsWithStats(binary,
+                                                                           connectivity=8)
+        n_lab, labels, stats = _components(binary)
+        assert n_lab == n_ref and n_lab > 20
+        assert np.array_equal(labels, labels_ref) and np.array_equal(stats, stats_ref)
+    dots = np.zeros((480, 640), np.uint8)
+    dots[::2, ::2] = 255
+    n_lab, labels, stats = _components(dots)
+    assert n_lab == 240 * 320 + 1 and labels.max() == 240 * 320
+    assert np.all(stats[1:, cv2.CC_STAT_AREA] == 1)
+
+
 def test_noise_sigma_histogram_median_equals_numpy_median():
     from flangecal.vision.detect import _noise_sigma
 

@@ -451,6 +451,19 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
     return blobs
 
 
+def _components(binary: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """``cv2.connectedComponentsWithStats`` (8-connectivity) of a binary image: ``(count,
+    labels, stats)``.  16-bit labels where they suffice — the same components, at about a third
+    of the CPU time — and 32-bit ones otherwise (OpenCV refuses, rather than wraps, beyond
+    65535 labels)."""
+    try:
+        n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8,
+                                                                   ltype=cv2.CV_16U)
+    except cv2.error:
+        n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    return n_lab, labels, stats
+
+
 def _candidates(gray: np.ndarray, flange: FlangeModel):
     """Yield candidate regions (with their hole-like blobs), binarisation by binarisation.
 
@@ -480,7 +493,7 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
     seen: list[tuple] = []
     for binary in _binaries(u8_half):
         # Components first (fast, in C): only regions of plausible size get contours.
-        n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+        n_lab, labels, stats = _components(binary)
         big = np.nonzero((stats[1:, cv2.CC_STAT_AREA] >= min_area_half)
                          & (np.minimum(stats[1:, 2], stats[1:, 3]) >= 8)
                          & (stats[1:, 2] * stats[1:, 3] <= 0.8 * hh_ * ww_))[0] + 1
