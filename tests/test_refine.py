@@ -189,3 +189,16 @@ def test_fit_reaches_the_optimum_of_scipy_least_squares(loss):
     sigma2 = np.sum(res ** 2) / (res.size - 7)
     mahalanobis = float(np.sqrt(delta @ (jac.T @ jac) @ delta / sigma2))
     assert mahalanobis < 0.02, mahalanobis
+
+
+def test_written_out_step_exponential_equals_exp_pose():
+    """The fits' Rodrigues step equals exp_pose (scipy's rotation) from 1e-12 rad to 3 rad,
+    through the series branch below 1e-8 rad."""
+    from flangecal.vision.refine import _exp_pose_small
+
+    rng = np.random.default_rng(21)
+    for scale in (1e-12, 1e-9, 1e-7, 1e-4, 0.1, 1.0, 3.0):
+        for _ in range(50):
+            delta = rng.normal(size=6) * scale
+            np.testing.assert_allclose(_exp_pose_small(delta), exp_pose(delta), rtol=0,
+                                       atol=2e-15 * max(1.0, float(np.abs(delta).max())))

@@ -30,12 +30,12 @@ edge offset.  Residuals and σ in pixels.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import DegenerateError
-from ..geometry.transforms import exp_pose
 from .observation import FlangeObservation, PreparedEdges
 
 logger = logging.getLogger(__name__)
@@ -185,6 +185,25 @@ def _objective(res: np.ndarray, jac: np.ndarray, mask: np.ndarray, loss: str, f_
     return z, J * dz[:, None], J * np.sqrt(weight)[:, None]
 
 
+def _exp_pose_small(delta) -> np.ndarray:
+    """:func:`~flangecal.geometry.transforms.exp_pose` of one step ``[w, v]`` (6,), written out
+    (Rodrigues' formula on scalars; the same matrix to rounding, without the general
+    rotation-object machinery that costs more than a whole step's arithmetic here)."""
+    wx, wy, wz, vx, vy, vz = (float(x) for x in delta)
+    th2 = wx * wx + wy * wy + wz * wz
+    if th2 < 1e-16:  # series of sin θ / θ and (1 − cos θ) / θ², exact to rounding here
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    xx, yy, zz = wx * wx, wy * wy, wz * wz
+    xy, xz, yz = wx * wy, wx * wz, wy * wz
+    return np.array([[1.0 - b * (yy + zz), b * xy - a * wz, b * xz + a * wy, vx],
+                     [b * xy + a * wz, 1.0 - b * (xx + zz), b * yz - a * wx, vy],
+                     [b * xz - a * wy, b * yz + a * wx, 1.0 - b * (xx + yy), vz],
+                     [0.0, 0.0, 0.0, 1.0]])
+
+
 def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.ndarray,
          jac: np.ndarray, loss: str, f_scale: float, max_nfev: int,
          tol_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -233,7 +252,7 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.n
             if -float(g @ gn) < tol_sigma ** 2 * var:
                 break
         step = np.linalg.solve(A + lam * np.diag(diag), -g) if (lam > 0 or irls) else gn
-        T_new = exp_pose(step[:6]) @ T
+        T_new = _exp_pose_small(step[:6]) @ T
         extra_new = extra + step[6:]
         res_new, jac_new = evaluate(T_new, extra_new)
         nfev += 1
