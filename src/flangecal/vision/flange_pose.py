@@ -260,8 +260,8 @@ def _circle_samples(camera: CameraModel, flange2cam, center_xy, radius: float, z
                     spacing_px: float = SAMPLE_SPACING_PX):
     """Projected circle samples: angles (M,), points (M, 2) px, outward unit normals (M, 2),
     signed curvature (M,) 1/px for the outward normals (negative: centre inward)."""
-    theta, p0, normal, kappa, _ = _circles_samples(camera, flange2cam,
-                                                   [(center_xy, radius, z, ())], spacing_px)[0]
+    theta, p0, normal, kappa, _, _ = _circles_samples(camera, flange2cam,
+                                                      [(center_xy, radius, z, ())], spacing_px)[0]
     return theta, p0, normal, kappa
 
 
@@ -271,8 +271,9 @@ def _circles_samples(camera: CameraModel, flange2cam, circles, spacing_px: float
     ``circles``: ``(center_xy, radius, z, extra_z)`` per circle, ``extra_z`` a sequence of
     flange-frame heights at which the same angles are projected as well (e.g. a wall's other
     rim).  Returns per circle ``(theta, points, outward normals, signed curvature, [points at
-    each extra z])``; every point is projected exactly as one circle at a time would be (the
-    per-call overhead of the lens model is the cost here, not the points).
+    each extra z], normalised coordinates of the points)``; every point is projected exactly as
+    one circle at a time would be (the per-call overhead of the lens model is the cost here,
+    not the points).
     """
     T = np.asarray(flange2cam, dtype=np.float64)
     k = len(circles)
@@ -306,7 +307,13 @@ def _circles_samples(camera: CameraModel, flange2cam, circles, spacing_px: float
                                cy[owner] + radius[owner] * np.sin(angle),
                                np.concatenate(heights)])]
     probes = probes.reshape(-1, 2)
-    projected = camera.project(transform_points(T, np.vstack(blocks)))
+    # camera.project written out, keeping the normalised coordinates (the start of the edge
+    # points' undistortion, see _undistort_near)
+    cam_pts = transform_points(T, np.vstack(blocks))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        normalised = cam_pts[:, :2] / cam_pts[:, 2][:, None]
+    normalised[cam_pts[:, 2] <= 0] = np.nan
+    projected = camera.distort(normalised)
     # rows of the samples and of their ± h neighbours of all circles, in circle order
     counts = [len(theta) for theta in thetas]
     offsets = np.cumsum([0] + [(3 + len(c[3])) * n for c, n in zip(circles, counts)])
@@ -336,7 +343,7 @@ def _circles_samples(camera: CameraModel, flange2cam, circles, spacing_px: float
         normal_i = normal[sl]
         if np.mean(outward[sl]) < 0:
             normal_i = -normal_i
-        out.append((thetas[i], p0[sl], normal_i, -kappa[sl], extra))
+        out.append((thetas[i], p0[sl], normal_i, -kappa[sl], extra, normalised[rows0[sl]]))
     return out
 
 
@@ -375,6 +382,8 @@ class _Search:
     polarity: np.ndarray    # (M,) +1 or 0
     plane_z: float = 0.0    # flange-frame z of the circle (−thickness: the wall's back rim)
     inner_probe: np.ndarray | None = None  # (M,) distance (px) of the bright-side level probe
+    anchor_px: np.ndarray | None = None    # (M, 2) the projected model points (px) ...
+    anchor_norm: np.ndarray | None = None  # (M, 2) ... and their normalised coordinates
 
 
 def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, names,
@@ -399,12 +408,13 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
         batch.append((outer_center, outer_radius, -float(flange.thickness), (0.0,)))
     samples = _circles_samples(camera, flange2cam, batch, spacing_px)
     out = []
-    for (name, center, radius), depth, (theta, pts, n_out, k_out, extra) in zip(chosen, depths,
-                                                                               samples):
+    for (name, center, radius), depth, (theta, pts, n_out, k_out, extra, norm) in zip(
+            chosen, depths, samples):
         bright_inside = name == "outer"
         normals = n_out if bright_inside else -n_out
         curvature = k_out if bright_inside else -k_out
         # the observed edge sits edge_offset_px towards the dark side: centre the window there
+        anchor = pts
         pts = pts + edge_offset_px * normals
         m = len(pts)
         lo, hi = np.full(m, -window_px), np.full(m, window_px)
@@ -431,7 +441,7 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
         sel = keep & (hi > lo + 0.5)
         out.append(_Search(name, np.asarray(center, float), float(radius), bright_inside,
                            pts[sel], normals[sel], curvature[sel], lo[sel], hi[sel],
-                           polarity[sel]))
+                           polarity[sel], anchor_px=anchor[sel], anchor_norm=norm[sel]))
         if bright_inside and with_wall:
             wall = _wall_contour_from(samples[-1], center, radius, -float(flange.thickness),
                                       window_px, band_margin_px, spacing_px)
@@ -461,7 +471,7 @@ def _wall_contour_from(sample, center_xy, radius: float, z: float, window_px: fl
                        band_margin_px: float, spacing_px: float) -> _Search | None:
     """:func:`_wall_contour_search` from the back rim's samples ``sample`` (an entry of
     :func:`_circles_samples` with the face, z = 0, as its extra height)."""
-    theta, pts, n_out, k_out, (front,) = sample
+    theta, pts, n_out, k_out, (front,), norm = sample
     cx, cy = float(center_xy[0]), float(center_xy[1])
     # the band along the back rim's outward normal: from the face rim out to the back rim
     band = np.sum((pts - front) * n_out, axis=1)
@@ -473,7 +483,8 @@ def _wall_contour_from(sample, center_xy, radius: float, z: float, window_px: fl
     hi = np.full(band.shape, float(window_px))
     return _Search(WALL_CONTOUR, np.array([cx, cy]), float(radius), True, pts[sel], n_out[sel],
                    k_out[sel], lo, hi, np.zeros(band.shape), plane_z=z,
-                   inner_probe=np.minimum(LEVEL_PROBE_PX, 0.3 * band))
+                   inner_probe=np.minimum(LEVEL_PROBE_PX, 0.3 * band), anchor_px=pts[sel],
+                   anchor_norm=norm[sel])
 
 
 def _run_searches(gray, searches: list[_Search]) -> list[np.ndarray]:
@@ -563,6 +574,49 @@ def _circular_smooth(values: np.ndarray, length: int) -> np.ndarray:
     return np.convolve(pad, np.ones(length) / length, mode="same")[length:-length]
 
 
+def _undistort_near(camera: CameraModel, px, start, tol_px: float = 1e-9,
+                    max_iter: int = 30) -> np.ndarray:
+    """``camera.undistort(px)`` from a start near each point's solution: the same solution
+    (``|distort(x) − px| < tol_px``), by chord steps with the lens Jacobian at the start.
+
+    ``start`` (N, 2): normalised coordinates within a fraction of a pixel of the solution, e.g.
+    a model point's known normalised coordinates plus the pinhole image of the pixel offset
+    from it to the edge point (the lens changes over a few px by far less than the pinhole
+    part).  The Jacobian then hardly differs from the solution's, so each step gains many
+    digits; ``camera.undistort`` starts from the pinhole coordinates, up to ~30 px off near the
+    image corners, and needs Newton steps with fresh Jacobians first.  Points without a finite
+    start, or still off after ``max_iter`` steps, get ``camera.undistort``.
+    """
+    px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+    if not camera.has_distortion:
+        return camera.pinhole_normalize(px)
+    xn = np.array(start, dtype=np.float64).reshape(-1, 2)
+    out = np.full(px.shape, np.nan)
+    active = np.nonzero(np.all(np.isfinite(xn), axis=1))[0]
+    fallback = [np.nonzero(~np.all(np.isfinite(xn), axis=1))[0]]
+    if active.size:
+        x = xn[active]
+        J = camera.distort_jacobian(x)
+        det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+        inv = np.stack([J[:, 1, 1], -J[:, 0, 1], -J[:, 1, 0], J[:, 0, 0]]) / det
+        target = px[active]
+        for _ in range(max_iter):
+            r = camera.distort(x) - target
+            x[:, 0] -= inv[0] * r[:, 0] + inv[1] * r[:, 1]
+            x[:, 1] -= inv[2] * r[:, 0] + inv[3] * r[:, 1]
+            done = np.abs(r).max(axis=1) < tol_px
+            out[active[done]] = x[done]
+            keep = ~done
+            active, x, inv, target = active[keep], x[keep], inv[:, keep], target[keep]
+            if not active.size:
+                break
+        fallback.append(active)
+    rest = np.concatenate(fallback)
+    if rest.size:
+        out[rest] = camera.undistort(px[rest])
+    return out
+
+
 def _sample_gray(gray, points):
     from scipy.ndimage import map_coordinates
 
@@ -614,7 +668,14 @@ def _observation(camera, gray, searches, edge_points, image_name) -> FlangeObser
     ok = np.all(np.isfinite(all_px), axis=1)
     all_norm = np.full(all_px.shape, np.nan)
     if ok.any():
-        all_norm[ok] = camera.undistort(all_px[ok])
+        # each edge point lies within a few px of its search's model point, whose normalised
+        # coordinates are known: the undistortion starts there
+        anchors = [(s.anchor_px, s.anchor_norm) if s.anchor_px is not None
+                   else (np.full((len(p), 2), np.nan),) * 2 for s, p in zip(searches, edge_points)]
+        anchor_px = np.vstack([a for a, _ in anchors])[ok]
+        start = (np.vstack([n for _, n in anchors])[ok] + camera.pinhole_normalize(all_px[ok])
+                 - camera.pinhole_normalize(anchor_px))
+        all_norm[ok] = _undistort_near(camera, all_px[ok], start)
     good = np.all(np.isfinite(all_norm), axis=1)
     all_jac = np.full((len(all_px), 2, 2), np.nan)
     if good.any():
