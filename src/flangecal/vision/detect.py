@@ -464,6 +464,21 @@ def _components(binary: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
     return n_lab, labels, stats
 
 
+def _half_resolution(gray: np.ndarray) -> np.ndarray:
+    """2×2 pixel means (H // 2, W // 2) of a float64 image, pairs along x first, then along y.
+
+    These are the values of OpenCV's bilinear halving (``cv2.resize`` to half size,
+    ``INTER_LINEAR``: bit for bit on 8-bit grey data, within 2 ulp on colour and 16-bit data,
+    whose 8-bit levels in :func:`_candidates` then come out the same), without its thread pool,
+    whose workers spin on after the call (with the ``cv2.max`` the detector used after it,
+    ~1.5 ms CPU time per 1280×960 image for no gain in wall time).
+    """
+    h, w = gray.shape
+    rows, cols = 2 * (h // 2), 2 * (w // 2)
+    pairs = gray[:rows, 0:cols:2] + gray[:rows, 1:cols:2]
+    return (pairs[0::2] + pairs[1::2]) * 0.25
+
+
 def _candidates(gray: np.ndarray, flange: FlangeModel):
     """Yield candidate regions (with their hole-like blobs), binarisation by binarisation.
 
@@ -471,14 +486,11 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
     the hole blobs are then segmented at full resolution inside each region.
     """
     h, w = gray.shape
-    # 2×2 pixel means: for an exact halving, bilinear sampling at the half-pixel offsets is the
-    # same average as INTER_AREA (to rounding) and OpenCV runs it ~3× faster
-    half = cv2.resize(gray[:2 * (h // 2), :2 * (w // 2)], (w // 2, h // 2),
-                      interpolation=cv2.INTER_LINEAR)
+    half = _half_resolution(gray)
     # a subsample is plenty for levels (8-bit data: from its histogram, same values)
     lo, hi = _percentiles_quantized(half[::2, ::2], [0.5, 99.8])
     scale = 255.0 / max(float(hi - lo), 1e-6)
-    u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(cv2.max(half - lo, 0.0), alpha=scale),
+    u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(np.maximum(half - lo, 0.0), alpha=scale),
                                (0, 0), 0.7)
     d_holes = np.array([hh.diameter for hh in flange.holes])
     hole_frac_max = float(d_holes.max() / flange.outer_diameter)
@@ -517,7 +529,7 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
             mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
             poly = np.round(c_full - [x0, y0]).astype(np.int32)
             cv2.fillPoly(mask, [poly], 255)
-            roi = cv2.GaussianBlur(cv2.convertScaleAbs(cv2.max(gray[y0:y1, x0:x1] - lo, 0.0),
+            roi = cv2.GaussianBlur(cv2.convertScaleAbs(np.maximum(gray[y0:y1, x0:x1] - lo, 0.0),
                                                        alpha=scale), (0, 0), 1.0)
             major = float(max(bw, bh))
             blobs = _find_blobs(roi, mask, x0, y0, hole_frac_max, hole_frac_min, major,

@@ -14,8 +14,9 @@ perturbation, damped only when a step fails to lower the cost), on the residuals
 their squares are the robust loss, with the analytic Jacobian of
 :class:`~flangecal.vision.observation.PreparedEdges`.  It stops when the Gauss–Newton step left
 (or the last step's χ² gain) is below a fraction of the estimate's own standard deviation
-(Mahalanobis length): 10⁻³ σ for the final fit, 10⁻² σ for the rejection rounds and 0.3 σ for
-the warm-up, which only has to reach the robust fits' basin.  All points are evaluated at every
+(Mahalanobis length): 10⁻³ σ for the final fit, 10⁻² σ for the rejection rounds (by default;
+``round_tol_sigma``) and 0.3 σ for the warm-up, which only has to reach the robust fits' basin.
+All points are evaluated at every
 step, so the last evaluation of a fit also gives the residuals for the next rejection step and
 the start of the next fit.
 
