@@ -15,7 +15,9 @@ their squares are the robust loss, with the analytic Jacobian of
 :class:`~flangecal.vision.observation.PreparedEdges`.  It stops when the Gauss–Newton step left
 (or the last step's χ² gain) is below a fraction of the estimate's own standard deviation
 (Mahalanobis length): 10⁻³ σ for the final fit, 10⁻² σ for the rejection rounds (by default;
-``round_tol_sigma``) and 0.3 σ for the warm-up, which only has to reach the robust fits' basin.
+``round_tol_sigma``) and 1 σ for the warm-up, which only sets the scale of the first Huber fit
+and brings the pose into its basin (the Huber loss is convex: that fit reaches the same optimum
+from anywhere near it).
 All points are evaluated at every
 step, so the last evaluation of a fit also gives the residuals for the next rejection step and
 the start of the next fit.
@@ -47,7 +49,7 @@ MAD_TO_SIGMA = 1.4826
 #: standard deviations of the estimate (Mahalanobis length).  The warm-up and rejection rounds
 #: only set the inlier set and the start of the next fit; the final fit, which is the estimate,
 #: is converged far below its own noise.
-_WARMUP_TOL_SIGMA = 0.3
+_WARMUP_TOL_SIGMA = 1.0
 _ROUND_TOL_SIGMA = 1e-2
 _FINAL_TOL_SIGMA = 1e-3
 
