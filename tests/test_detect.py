@@ -363,23 +363,21 @@ def test_components_equal_32_bit_labels_and_survive_label_overflow():
 
 
 def test_half_resolution_is_opencvs_bilinear_halving():
-    """The detector's 2×2 means are cv2.resize's half-size bilinear image: bit for bit on 8-bit
-    grey data (odd sizes cropped the same way), within 2 ulp on colour and 16-bit data."""
+    """The detector's banded halving is cv2.resize's half-size bilinear image of the whole
+    image bit for bit: 8-bit grey, BGR and 16-bit data, odd sizes cropped the same way, bands
+    of one row and more."""
     from flangecal.vision.detect import _half_resolution
 
     rng = np.random.default_rng(16)
-    cases = [(to_gray(rng.integers(0, 256, (121, 160)).astype(np.uint8)), True),
-             (to_gray(rng.integers(0, 256, (120, 161, 3)).astype(np.uint8)), False),
-             (to_gray(rng.integers(0, 4096, (96, 128)).astype(np.uint16)), False)]
-    for gray, exact in cases:
+    cases = [to_gray(rng.integers(0, 256, (961, 1283)).astype(np.uint8)),
+             to_gray(rng.integers(0, 256, (120, 161, 3)).astype(np.uint8)),
+             to_gray(rng.integers(0, 4096, (768, 1024)).astype(np.uint16)),
+             rng.uniform(0, 255, (7, 2 ** 18 + 3))]  # more than 2¹⁶ pixels in one output row
+    for gray in cases:
         h, w = gray.shape
         ref = cv2.resize(gray[:2 * (h // 2), :2 * (w // 2)], (w // 2, h // 2),
                          interpolation=cv2.INTER_LINEAR)
-        got = _half_resolution(gray)
-        if exact:
-            assert np.array_equal(got, ref)
-        else:
-            np.testing.assert_allclose(got, ref, rtol=5e-16, atol=0)  # ≤ 2 ulp
+        assert np.array_equal(_half_resolution(gray), ref)
 
 
 def test_noise_sigma_histogram_median_equals_numpy_median():

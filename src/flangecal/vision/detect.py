@@ -465,18 +465,24 @@ def _components(binary: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
 
 
 def _half_resolution(gray: np.ndarray) -> np.ndarray:
-    """2×2 pixel means (H // 2, W // 2) of a float64 image, pairs along x first, then along y.
+    """OpenCV's bilinear halving (``cv2.resize`` to (W // 2, H // 2), ``INTER_LINEAR``: 2×2
+    pixel means) of a float64 image, in bands of fewer than 2¹⁶ output pixels.
 
-    These are the values of OpenCV's bilinear halving (``cv2.resize`` to half size,
-    ``INTER_LINEAR``: bit for bit on 8-bit grey data, within 2 ulp on colour and 16-bit data,
-    whose 8-bit levels in :func:`_candidates` then come out the same), without its thread pool,
-    whose workers spin on after the call (with the ``cv2.max`` the detector used after it,
-    ~1.5 ms CPU time per 1280×960 image for no gain in wall time).
+    An exact halving samples source rows 2r and 2r + 1 for output row r only, so the bands give
+    the whole image's values bit for bit; OpenCV runs a call that small in the calling thread,
+    without waking its thread pool, whose workers spin on after each parallel call (with the
+    ``cv2.max`` the detector used after it, ~1.5 ms CPU time per 1280×960 image for no gain in
+    wall time).
     """
     h, w = gray.shape
-    rows, cols = 2 * (h // 2), 2 * (w // 2)
-    pairs = gray[:rows, 0:cols:2] + gray[:rows, 1:cols:2]
-    return (pairs[0::2] + pairs[1::2]) * 0.25
+    half_h, half_w = h // 2, w // 2
+    out = np.empty((half_h, half_w))
+    rows = max(1, (1 << 16) // max(half_w, 1) - 1)
+    for r0 in range(0, half_h, rows):
+        r1 = min(half_h, r0 + rows)
+        out[r0:r1] = cv2.resize(gray[2 * r0:2 * r1, :2 * half_w], (half_w, r1 - r0),
+                                interpolation=cv2.INTER_LINEAR)
+    return out
 
 
 def _candidates(gray: np.ndarray, flange: FlangeModel):
