@@ -232,3 +232,26 @@ def test_prepared_evaluation_does_not_depend_on_the_previous_pose():
         np.testing.assert_allclose(res, converged, atol=1e-9)
         np.testing.assert_allclose(fresh_res, converged, atol=1e-9)
         np.testing.assert_allclose(jac, fresh_jac, rtol=1e-6, atol=1e-9 * np.abs(jac).max())
+
+
+def test_ellipse_distance_repeat_gather_equals_index_gather():
+    """The kernel's per-point gather by contour counts (PreparedEdges' ordered points) gives the
+    same numbers as the gather by owner index, including a contour without points."""
+    from flangecal.vision.observation import _ellipse_distance, _jacobian_components
+
+    rng = np.random.default_rng(8)
+    counts = np.array([40, 0, 25, 7])
+    owner = np.repeat(np.arange(len(counts)), counts)
+    conics = []
+    for k in range(len(counts)):
+        a, b = rng.uniform(0.05, 0.2), rng.uniform(0.02, 0.05)
+        C = np.diag([1 / a ** 2, 1 / b ** 2, -1.0])
+        conics.append(C / np.linalg.norm(C))
+    conics = np.array(conics)
+    uv = rng.normal(0, 0.1, (owner.size, 2))
+    J = np.tile(np.array([[1600.0, 2.0], [-1.0, 1601.0]]), (owner.size, 1, 1))
+    jac = _jacobian_components(J)
+    by_index = _ellipse_distance(conics, owner, uv[:, 0], uv[:, 1], jac, 6)
+    by_counts = _ellipse_distance(conics, owner, uv[:, 0], uv[:, 1], jac, 6, counts=counts)
+    for x, y in zip(by_index, by_counts):
+        np.testing.assert_array_equal(x, y)

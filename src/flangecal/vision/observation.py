@@ -244,14 +244,16 @@ def circle_conic_normalised(flange2cam, center_xy, radius: float,
     return C / np.linalg.norm(C)
 
 
-def _ellipse_distance(conics, owner, u, v, jac, n_iter, t_start=None):
+def _ellipse_distance(conics, owner, u, v, jac, n_iter, t_start=None, counts=None):
     """Vectorised core of the signed pixel distance for points of several ellipses.
 
     ``conics`` (K, 3, 3) symmetric, ``owner`` (N,) the conic index of each point, ``u, v`` (N,)
     normalised coordinates, ``jac`` = (j00, j01, j10, j11, a00, a01, a10, a11) per-point
     components of J = d pixel / d normalised and of J⁻¹.  ``t_start`` (N,), optional: a start
     for each point's root ``t`` below, e.g. from an evaluation at a nearby pose (any start
-    converges to the same root; a good one in fewer steps).
+    converges to the same root; a good one in fewer steps).  ``counts`` (K,), optional: the
+    number of consecutive points of each conic when ``owner`` runs through them in order (the
+    per-point gather is then a repeat, twice as fast).
 
     Returns ``(signed distance (N,), foot point u (N,), foot point v (N,), t (N,) or None,
     coefficients (6, N))`` in normalised coordinates, the coefficients being the entries
@@ -273,7 +275,8 @@ def _ellipse_distance(conics, owner, u, v, jac, n_iter, t_start=None):
         rows = np.stack([ca_k, cb_k, cc_k, lu_k, lv_k, c22_k, np.where(ellipse_k, xc_k, 0.0),
                          np.where(ellipse_k, yc_k, 0.0), np.where(ellipse_k, -1.0 / kc, 1.0),
                          ellipse_k.astype(np.float64)])
-    per_point = np.take(rows, owner, axis=1)
+    per_point = (np.take(rows, owner, axis=1) if counts is None
+                 else np.repeat(rows, counts, axis=1))
     ca, cb, cc, lu, lv, c22, xc, yc, inv_k, ellipse = per_point
     coefficients = per_point[:6]
     # f and ½∇f from the conic directly (valid for any conic)
@@ -436,6 +439,7 @@ class PreparedEdges:
             owner.append(np.full(int(np.count_nonzero(sel)), i, dtype=np.intp))
             counts.append(int(np.count_nonzero(sel)))
         self.counts = tuple(counts)
+        self._counts = np.array(counts, dtype=np.intp)  # owner runs through the contours
         k = len(observation.contours)
         self.owner = np.concatenate(owner) if k else np.empty(0, dtype=np.intp)
         self.u = np.concatenate(u) if k else np.empty(0)
@@ -481,7 +485,8 @@ class PreparedEdges:
         n_iter = _FOOT_ITERATIONS if iterations is None else max(0, int(iterations))
         warm = self._t_last if n_iter == _FOOT_ITERATIONS else None
         dist, foot_u, foot_v, t, coef = _ellipse_distance(C, self.owner, self.u, self.v,
-                                                          self.jac, n_iter, warm)
+                                                          self.jac, n_iter, warm,
+                                                          counts=self._counts)
         if n_iter == _FOOT_ITERATIONS and t is not None:
             self._t_last = t
         return Hinv, dist, foot_u, foot_v, coef
