@@ -171,25 +171,21 @@ def _robust_residuals(res: np.ndarray, loss: str, f_scale: float
     return z, dz
 
 
-def _objective(res: np.ndarray, jac: np.ndarray, mask: np.ndarray, loss: str, f_scale: float):
+def _objective(res: np.ndarray, jac: np.ndarray, mask: np.ndarray, loss: str, f_scale: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robust cost terms on the rows of ``mask``: mapped residuals ``z`` (M,) with ``½ Σ z²``
     the cost (scipy's loss convention, scale ``f_scale``), their Jacobian ``dz/dr · J`` (M, p)
-    and a function returning the IRLS-weighted Jacobian ``√ρ'(s) · J`` (M, p) (only a failed
-    step needs it).  Both Jacobians give the cost's gradient ``Σ ρ'(s) r J``; their ``JᵀJ`` are
-    two models of its Hessian (the first is the faster near the optimum, the second majorises
-    the cost of a concave loss)."""
+    and the IRLS-weighted Jacobian ``√ρ'(s) · J`` (M, p).  Both Jacobians give the cost's
+    gradient ``Σ ρ'(s) r J``; their ``JᵀJ`` are two models of its Hessian (the first is the
+    faster near the optimum, the second majorises the cost of a concave loss)."""
     r, J = res[mask], jac[mask]
     if loss == "linear":
-        return r, J, lambda: J
+        return r, J, J
     z, dz = _robust_residuals(r, loss, f_scale)
-
-    def irls_jacobian():
-        # ρ'(s) = z dz / r (1 at r = 0)
-        safe_r = np.where(r == 0, 1.0, r)
-        weight = np.where(r == 0, 1.0, z * dz / safe_r)
-        return J * np.sqrt(weight)[:, None]
-
-    return z, J * dz[:, None], irls_jacobian
+    # ρ'(s) = z dz / r (1 at r = 0)
+    safe_r = np.where(r == 0, 1.0, r)
+    weight = np.where(r == 0, 1.0, z * dz / safe_r)
+    return z, J * dz[:, None], J * np.sqrt(weight)[:, None]
 
 
 def _exp_pose_small(delta) -> np.ndarray:
@@ -245,7 +241,7 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.n
     while nfev < max_nfev:
         if new_point:
             g = Jz.T @ z
-        J_model = Jw() if irls else Jz
+        J_model = Jw if irls else Jz
         A = J_model.T @ J_model
         diag = np.maximum(np.diag(A), 1e-12 * max(float(np.max(np.diag(A))), 1e-300))
         if new_point:
