@@ -320,6 +320,66 @@ def test_percentile_u8_equals_numpy():
             assert _percentile_u8(values, q) == pytest.approx(np.percentile(values, q), abs=1e-9)
 
 
+def test_percentiles_quantized_equal_numpy_bit_for_bit():
+    """Histogram percentiles of quarter-integer data (2×2 means of 8-bit pixels) are
+    np.percentile's values exactly; other data go to np.percentile itself."""
+    from flangecal.vision.detect import _percentiles_quantized
+
+    rng = np.random.default_rng(14)
+    for n in (1, 2, 7, 1000, 76800):
+        values = rng.integers(0, 1021, n) / 4.0
+        qs = [0.0, 0.5, 37.3, 50.0, 99.8, 100.0, float(rng.uniform(0, 100))]
+        assert _percentiles_quantized(values, qs) == list(np.percentile(values, qs))
+    # a 2×2-mean image of 8-bit data, strided as the detector reads it
+    img = rng.integers(0, 256, (96, 128)).astype(np.float64)
+    half = 0.25 * (img[0::2, 0::2] + img[1::2, 0::2] + img[0::2, 1::2] + img[1::2, 1::2])
+    sub = half[::2, ::2]
+    assert _percentiles_quantized(sub, [0.5, 99.8]) == list(np.percentile(sub, [0.5, 99.8]))
+    # not on the grid (or negative): the same values through np.percentile
+    for values in (rng.uniform(0, 255, 500), rng.integers(-8, 8, 300) / 4.0):
+        assert _percentiles_quantized(values, [3.0, 97.0]) == list(np.percentile(values,
+                                                                               [3.0, 97.0]))
+
+
+def test_components_equal_32_bit_labels_and_survive_label_overflow():
+    """16-bit component labels are OpenCV's 32-bit ones; a binary image with more components
+    than 16 bits can count (a 2-px grid of dots: 76 800) still gets all of them."""
+    from flangecal.vision.detect import _components
+
+    rng = np.random.default_rng(15)
+    for density in (0.3, 0.6):
+        binary = ((cv2.GaussianBlur(rng.random((240, 320)), (0, 0), 1.0) > 0.6 - 0.1 * density)
+                  * 255).astype(np.uint8)
+        n_ref, labels_ref, stats_ref, _ = cv2.connectedComponentsWithStats(binary,
+                                                                           connectivity=8)
+        n_lab, labels, stats = _components(binary)
+        assert n_lab == n_ref and n_lab > 20
+        assert np.array_equal(labels, labels_ref) and np.array_equal(stats, stats_ref)
+    dots = np.zeros((480, 640), np.uint8)
+    dots[::2, ::2] = 255
+    n_lab, labels, stats = _components(dots)
+    assert n_lab == 240 * 320 + 1 and labels.max() == 240 * 320
+    assert np.all(stats[1:, cv2.CC_STAT_AREA] == 1)
+
+
+def test_half_resolution_is_opencvs_bilinear_halving():
+    """The detector's banded halving is cv2.resize's half-size bilinear image of the whole
+    image bit for bit: 8-bit grey, BGR and 16-bit data, odd sizes cropped the same way, bands
+    of one row and more."""
+    from flangecal.vision.detect import _half_resolution
+
+    rng = np.random.default_rng(16)
+    cases = [to_gray(rng.integers(0, 256, (961, 1283)).astype(np.uint8)),
+             to_gray(rng.integers(0, 256, (120, 161, 3)).astype(np.uint8)),
+             to_gray(rng.integers(0, 4096, (768, 1024)).astype(np.uint16)),
+             rng.uniform(0, 255, (7, 2 ** 18 + 3))]  # more than 2¹⁶ pixels in one output row
+    for gray in cases:
+        h, w = gray.shape
+        ref = cv2.resize(gray[:2 * (h // 2), :2 * (w // 2)], (w // 2, h // 2),
+                         interpolation=cv2.INTER_LINEAR)
+        assert np.array_equal(_half_resolution(gray), ref)
+
+
 def test_noise_sigma_histogram_median_equals_numpy_median():
     from flangecal.vision.detect import _noise_sigma
 

@@ -260,15 +260,16 @@ def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4
         box = cv2.fitEllipseDirect((pts[mask] - origin).astype(np.float32))
         (cx, cy), axes, ang = box
         return _from_cv_box(((cx + origin[0], cy + origin[1]), axes, ang))
-    # Robust start: deterministic spread subsets (one point per sextant, swept over a sextant)
-    # so that a contiguous outlier arc cannot pull the first fit; the best-supported one wins.
-    idx_f = np.nonzero(finite)[0]
-    order = idx_f[np.argsort(np.arctan2(*(pts[idx_f] - origin).T[::-1]))]
-    n_f = len(order)
+    n_f = int(keep.sum())
     ell = fit(keep)
     best_support = np.sum(np.abs(_sampson_px(ell, pts[finite])) < 1.0)
     # the subsets are only needed when the plain fit leaves many points off the ellipse
     if n_f >= 24 and best_support < 0.9 * n_f:
+        # Robust start: deterministic spread subsets (one point per sextant, swept over a
+        # sextant) so that a contiguous outlier arc cannot pull the first fit; the
+        # best-supported one wins.
+        idx_f = np.nonzero(finite)[0]
+        order = idx_f[np.argsort(np.arctan2(*(pts[idx_f] - origin).T[::-1]))]
         for k in range(24):
             sub = order[(np.round(k * n_f / 144.0 + np.arange(6) * n_f / 6.0).astype(int)) % n_f]
             sub_mask = np.zeros(len(pts), bool)
@@ -362,6 +363,34 @@ def _percentile_u8(values: np.ndarray, q: float) -> float:
     return float(v_lo + (h - lo) * (v_hi - v_lo))
 
 
+def _percentiles_quantized(values: np.ndarray, qs, resolution: int = 4) -> list:
+    """``np.percentile(values, qs)`` (linear interpolation between order statistics, the same
+    arithmetic) from a histogram when every value is a multiple of ``1 / resolution`` in
+    ``[0, 65536 / resolution)`` — 8-bit data and their 2×2 means — instead of a partial sort;
+    any other data go to ``np.percentile``."""
+    v = np.ravel(values)
+    n = v.size
+    scaled = v * float(resolution)
+    index = scaled.astype(np.int64) if n else None
+    if (not n or index.min() < 0 or index.max() >= 65536
+            or not np.array_equal(index, scaled)):
+        return [float(x) for x in np.percentile(v, qs)]
+    cum = np.cumsum(np.bincount(index))
+    out = []
+    for q in qs:
+        h = (n - 1) * np.true_divide(q, 100)  # numpy's virtual index of the linear method
+        k = math.floor(h)
+        k1 = min(k + 1, n - 1)
+        # the k-th order statistic (0-based) is the smallest value whose cumulative count
+        # exceeds k; the values are exact multiples of 1 / resolution
+        a, b = (float(i) / resolution for i in np.searchsorted(cum, [k, k1], side="right"))
+        t = h - k
+        diff = b - a
+        # numpy's _lerp: a + (b − a) t, or b − (b − a)(1 − t) from t = 0.5 on
+        out.append(float(b - diff * (1 - t)) if t >= 0.5 else float(a + diff * t))
+    return out
+
+
 def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
                 hole_frac_max: float, hole_frac_min: float, major_px: float,
                 min_contrast: float = 6.0) -> list:
@@ -422,6 +451,40 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
     return blobs
 
 
+def _components(binary: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """``cv2.connectedComponentsWithStats`` (8-connectivity) of a binary image: ``(count,
+    labels, stats)``.  16-bit labels where they suffice — the same components, at about a third
+    of the CPU time — and 32-bit ones otherwise (OpenCV refuses, rather than wraps, beyond
+    65535 labels)."""
+    try:
+        n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8,
+                                                                   ltype=cv2.CV_16U)
+    except cv2.error:
+        n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+    return n_lab, labels, stats
+
+
+def _half_resolution(gray: np.ndarray) -> np.ndarray:
+    """OpenCV's bilinear halving (``cv2.resize`` to (W // 2, H // 2), ``INTER_LINEAR``: 2×2
+    pixel means) of a float64 image, in bands of fewer than 2¹⁶ output pixels.
+
+    An exact halving samples source rows 2r and 2r + 1 for output row r only, so the bands give
+    the whole image's values bit for bit; OpenCV runs a call that small in the calling thread,
+    without waking its thread pool, whose workers spin on after each parallel call (with the
+    ``cv2.max`` the detector used after it, ~1.5 ms CPU time per 1280×960 image for no gain in
+    wall time).
+    """
+    h, w = gray.shape
+    half_h, half_w = h // 2, w // 2
+    out = np.empty((half_h, half_w))
+    rows = max(1, (1 << 16) // max(half_w, 1) - 1)
+    for r0 in range(0, half_h, rows):
+        r1 = min(half_h, r0 + rows)
+        out[r0:r1] = cv2.resize(gray[2 * r0:2 * r1, :2 * half_w], (half_w, r1 - r0),
+                                interpolation=cv2.INTER_LINEAR)
+    return out
+
+
 def _candidates(gray: np.ndarray, flange: FlangeModel):
     """Yield candidate regions (with their hole-like blobs), binarisation by binarisation.
 
@@ -429,13 +492,11 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
     the hole blobs are then segmented at full resolution inside each region.
     """
     h, w = gray.shape
-    # 2×2 pixel means: for an exact halving, bilinear sampling at the half-pixel offsets is the
-    # same average as INTER_AREA (to rounding) and OpenCV runs it ~3× faster
-    half = cv2.resize(gray[:2 * (h // 2), :2 * (w // 2)], (w // 2, h // 2),
-                      interpolation=cv2.INTER_LINEAR)
-    lo, hi = np.percentile(half[::2, ::2], [0.5, 99.8])  # a subsample is plenty for levels
+    half = _half_resolution(gray)
+    # a subsample is plenty for levels (8-bit data: from its histogram, same values)
+    lo, hi = _percentiles_quantized(half[::2, ::2], [0.5, 99.8])
     scale = 255.0 / max(float(hi - lo), 1e-6)
-    u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(cv2.max(half - lo, 0.0), alpha=scale),
+    u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(np.maximum(half - lo, 0.0), alpha=scale),
                                (0, 0), 0.7)
     d_holes = np.array([hh.diameter for hh in flange.holes])
     hole_frac_max = float(d_holes.max() / flange.outer_diameter)
@@ -450,7 +511,7 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
     seen: list[tuple] = []
     for binary in _binaries(u8_half):
         # Components first (fast, in C): only regions of plausible size get contours.
-        n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+        n_lab, labels, stats = _components(binary)
         big = np.nonzero((stats[1:, cv2.CC_STAT_AREA] >= min_area_half)
                          & (np.minimum(stats[1:, 2], stats[1:, 3]) >= 8)
                          & (stats[1:, 2] * stats[1:, 3] <= 0.8 * hh_ * ww_))[0] + 1
@@ -474,7 +535,7 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
             mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
             poly = np.round(c_full - [x0, y0]).astype(np.int32)
             cv2.fillPoly(mask, [poly], 255)
-            roi = cv2.GaussianBlur(cv2.convertScaleAbs(cv2.max(gray[y0:y1, x0:x1] - lo, 0.0),
+            roi = cv2.GaussianBlur(cv2.convertScaleAbs(np.maximum(gray[y0:y1, x0:x1] - lo, 0.0),
                                                        alpha=scale), (0, 0), 1.0)
             major = float(max(bw, bh))
             blobs = _find_blobs(roi, mask, x0, y0, hole_frac_max, hole_frac_min, major,

@@ -14,8 +14,11 @@ perturbation, damped only when a step fails to lower the cost), on the residuals
 their squares are the robust loss, with the analytic Jacobian of
 :class:`~flangecal.vision.observation.PreparedEdges`.  It stops when the Gauss–Newton step left
 (or the last step's χ² gain) is below a fraction of the estimate's own standard deviation
-(Mahalanobis length): 10⁻³ σ for the final fit, 10⁻² σ for the rejection rounds and 0.3 σ for
-the warm-up, which only has to reach the robust fits' basin.  All points are evaluated at every
+(Mahalanobis length): 10⁻³ σ for the final fit, 10⁻² σ for the rejection rounds (by default;
+``round_tol_sigma``) and 1 σ for the warm-up, which only sets the scale of the first Huber fit
+and brings the pose into its basin (the Huber loss is convex: that fit reaches the same optimum
+from anywhere near it).
+All points are evaluated at every
 step, so the last evaluation of a fit also gives the residuals for the next rejection step and
 the start of the next fit.
 
@@ -30,12 +33,12 @@ edge offset.  Residuals and σ in pixels.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import DegenerateError
-from ..geometry.transforms import exp_pose
 from .observation import FlangeObservation, PreparedEdges
 
 logger = logging.getLogger(__name__)
@@ -46,7 +49,7 @@ MAD_TO_SIGMA = 1.4826
 #: standard deviations of the estimate (Mahalanobis length).  The warm-up and rejection rounds
 #: only set the inlier set and the start of the next fit; the final fit, which is the estimate,
 #: is converged far below its own noise.
-_WARMUP_TOL_SIGMA = 0.3
+_WARMUP_TOL_SIGMA = 1.0
 _ROUND_TOL_SIGMA = 1e-2
 _FINAL_TOL_SIGMA = 1e-3
 
@@ -185,6 +188,25 @@ def _objective(res: np.ndarray, jac: np.ndarray, mask: np.ndarray, loss: str, f_
     return z, J * dz[:, None], J * np.sqrt(weight)[:, None]
 
 
+def _exp_pose_small(delta) -> np.ndarray:
+    """:func:`~flangecal.geometry.transforms.exp_pose` of one step ``[w, v]`` (6,), written out
+    (Rodrigues' formula on scalars; the same matrix to rounding, without the general
+    rotation-object machinery that costs more than a whole step's arithmetic here)."""
+    wx, wy, wz, vx, vy, vz = (float(x) for x in delta)
+    th2 = wx * wx + wy * wy + wz * wz
+    if th2 < 1e-16:  # series of sin θ / θ and (1 − cos θ) / θ², exact to rounding here
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    xx, yy, zz = wx * wx, wy * wy, wz * wz
+    xy, xz, yz = wx * wy, wx * wz, wy * wz
+    return np.array([[1.0 - b * (yy + zz), b * xy - a * wz, b * xz + a * wy, vx],
+                     [b * xy + a * wz, 1.0 - b * (xx + zz), b * yz - a * wx, vy],
+                     [b * xz - a * wy, b * yz + a * wx, 1.0 - b * (xx + yy), vz],
+                     [0.0, 0.0, 0.0, 1.0]])
+
+
 def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.ndarray,
          jac: np.ndarray, loss: str, f_scale: float, max_nfev: int,
          tol_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -233,7 +255,7 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.n
             if -float(g @ gn) < tol_sigma ** 2 * var:
                 break
         step = np.linalg.solve(A + lam * np.diag(diag), -g) if (lam > 0 or irls) else gn
-        T_new = exp_pose(step[:6]) @ T
+        T_new = _exp_pose_small(step[:6]) @ T
         extra_new = extra + step[6:]
         res_new, jac_new = evaluate(T_new, extra_new)
         nfev += 1
@@ -270,7 +292,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                        init_edge_offset_px: float = 0.0, fit_edge_offset: bool = True,
                        loss: str = "huber", huber_k: float = 1.5, reject_sigma: float = 3.5,
                        max_rounds: int = 6, min_sigma_px: float = 0.01, max_nfev: int = 30,
-                       max_warmup: int = 6, account_correlation: bool = True) -> RefinedPose:
+                       max_warmup: int = 6, account_correlation: bool = True,
+                       round_tol_sigma: float = _ROUND_TOL_SIGMA) -> RefinedPose:
     """Robust maximum-likelihood flange pose from the edge points of one image.
 
     Parameters
@@ -301,6 +324,12 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     account_correlation : bool
         Inflate the covariance by :func:`noise_correlation_factor` of the inlier residuals
         (which must then be stored in order along each contour, as the pipeline does).
+    round_tol_sigma : float
+        Convergence of each rejection round's fit (standard deviations of the estimate): the
+        rounds only set the inlier set and the start of the next fit, and the final fit
+        converges to 10⁻³ σ from wherever they stop.  From a start that is already a robust
+        fit to the image's edges (a second pass), a looser value (e.g. 0.1) selects the same
+        inliers but for the rare point at the threshold, in fewer steps.
 
     Returns
     -------
@@ -358,7 +387,7 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
             raise DegenerateError(f"image '{observation.image}': only {np.count_nonzero(mask)} "
                                   f"edge points left after outlier rejection.")
         T, extra, res, jac = _fit(evaluate, mask, T, extra, res, jac, loss, huber_k * sigma,
-                                  max_nfev, _ROUND_TOL_SIGMA)
+                                  max_nfev, round_tol_sigma)
         sigma = max(robust_sigma(res[mask]) if mask.any() else robust_sigma(res), min_sigma_px)
         new = np.abs(res) < reject_sigma * sigma
         changed = not np.array_equal(new, mask)
