@@ -189,3 +189,89 @@ def test_fit_reaches_the_optimum_of_scipy_least_squares(loss):
     sigma2 = np.sum(res ** 2) / (res.size - 7)
     mahalanobis = float(np.sqrt(delta @ (jac.T @ jac) @ delta / sigma2))
     assert mahalanobis < 0.02, mahalanobis
+
+
+def _heteroscedastic_observation(rng, camera, flange, flange2cam, sigma_by_kind, wall_mm=8.0):
+    """Edge points of the face contours and of the side wall's back rim (its own contour at
+    z = −wall_mm, where it shows outside the face), each kind with its own Gaussian noise σ
+    along the contour normal (``sigma_by_kind``: ``outer``, ``hole``, ``wall``); no offset, no
+    outliers, independent noise."""
+    contours = []
+    centre_px = camera.project(transform_points(flange2cam, [[0.0, 0.0, 0.0]]))[0]
+    for name, center, radius in flange.circles():
+        pts, outward, _ = _contour_samples(camera, flange2cam, center, radius)
+        outer = name == "outer"
+        sigma = sigma_by_kind["outer" if outer else "hole"]
+        noisy = pts + outward * rng.normal(0, sigma, len(pts))[:, None]
+        contours.append(make_contour_edges(camera, name, center, radius, noisy, outer))
+        if outer:
+            back, back_out, _ = _contour_samples(camera, flange2cam, center, radius, z=-wall_mm)
+            face_r = np.interp(np.arctan2(*(back - centre_px).T[::-1]), *_polar(pts, centre_px))
+            shows = np.linalg.norm(back - centre_px, axis=1) > face_r + 2.0
+            wall = back[shows] + back_out[shows] * rng.normal(0, sigma_by_kind["wall"],
+                                                               shows.sum())[:, None]
+            wall_contour = make_contour_edges(camera, "outer_wall", center, radius, wall, True,
+                                              plane_z_mm=-wall_mm)
+    return FlangeObservation("heteroscedastic", tuple(contours) + (wall_contour,), np.nan)
+
+
+def _gls_covariance(observation, flange2cam, sigma_of_contour):
+    """(Jᵀ Σ⁻¹ J)⁻¹ of pose and edge offset at the truth for independent noise of the given σ
+    per contour: the covariance of the maximum-likelihood estimate, and the sandwich
+    covariance of the equal-weight least-squares estimate under the same noise."""
+    from flangecal.vision.observation import PreparedEdges
+
+    prepared = PreparedEdges(observation, inliers_only=False)
+    _, J6 = prepared.residuals_and_jacobian(flange2cam, 0.0)
+    J = np.hstack([J6, -prepared.offset_weight[:, None]])
+    var = np.repeat(np.asarray(sigma_of_contour, dtype=np.float64) ** 2, prepared.counts)
+    gls = np.linalg.inv(J.T @ (J / var[:, None]))
+    bread = np.linalg.inv(J.T @ J)
+    ols = bread @ (J.T @ (J * var[:, None])) @ bread
+    return gls[:6, :6], ols[:6, :6]
+
+
+def test_contour_noise_levels_weights_and_covariance():
+    """With unequal edge noise per contour kind (a noisy side-wall back rim), the fit finds each
+    kind's σ, weights by it, and reports the maximum-likelihood covariance; the estimate's
+    scatter matches that covariance and is below the equal-weight fit's."""
+    rng = np.random.default_rng(77)
+    camera = default_camera()
+    flange = paper_flange(thickness=8.0)
+    sigma_by_kind = {"outer": 0.06, "hole": 0.09, "wall": 0.30}
+    chi2_weighted, err_weighted, err_equal = [], [], []
+    trials = 0
+    while trials < 40:
+        truth = sample_flange2cam(rng, camera, flange)
+        obs = _heteroscedastic_observation(rng, camera, flange, truth, sigma_by_kind)
+        if obs.contour("outer_wall").n_points < 40:
+            continue  # a near-frontal view shows no wall band
+        trials += 1
+        kinds = ["wall" if c.plane_z_mm != 0 else "outer" if c.name == "outer" else "hole"
+                 for c in obs.contours]
+        start = truth @ exp_pose(np.concatenate([rng.normal(0, 0.002, 3),
+                                                 rng.normal(0, 0.2, 3)]))
+        fit = refine_flange_pose(obs, start, account_correlation=False, contour_noise=True)
+        equal = refine_flange_pose(obs, start, account_correlation=False, contour_noise=False)
+        # each kind's σ from its own points (holes pooled: 5 × ≈ 90 points, the wall ≥ 40):
+        # the RMS of n points is within ≈ 3/√(2n) relative, the prior of 30 pooled points
+        # moves the wall's by < 20 %
+        for kind, sigma in zip(kinds, fit.contour_sigma_px):
+            n = sum(c.n_points for c, k in zip(obs.contours, kinds) if k == kind)
+            tol = 3.0 / np.sqrt(2 * n) + (0.2 if kind == "wall" else 0.05)
+            assert abs(sigma / sigma_by_kind[kind] - 1.0) < tol, (kind, sigma)
+        gls, ols = _gls_covariance(obs, truth, [sigma_by_kind[k] for k in kinds])
+        # the reported covariance is the maximum-likelihood one (up to the σ estimates)
+        ratio = np.trace(fit.cov6[:3, :3]) / np.trace(gls[:3, :3])
+        assert 0.7 < ratio < 1.4, ratio
+        err_w, err_e = log_pose(truth, fit.flange2cam), log_pose(truth, equal.flange2cam)
+        chi2_weighted.append(err_w @ np.linalg.solve(fit.cov6, err_w))
+        err_weighted.append(err_w @ np.linalg.solve(gls, err_w))
+        err_equal.append(err_e @ np.linalg.solve(gls, err_e))
+    # χ²₆ of 40 trials: mean 6 ± 0.55
+    assert 6 - 2.0 < np.mean(chi2_weighted) < 6 + 2.0, np.mean(chi2_weighted)
+    # measured against the maximum-likelihood covariance, the weighted estimate scatters as
+    # χ²₆ and the equal-weight estimate more (its covariance exceeds the Cramér–Rao bound)
+    assert 6 - 2.0 < np.mean(err_weighted) < 6 + 2.0, np.mean(err_weighted)
+    assert np.mean(err_equal) > np.mean(err_weighted) + 2.0, (np.mean(err_equal),
+                                                              np.mean(err_weighted))

@@ -49,6 +49,11 @@ MAD_TO_SIGMA = 1.4826
 _WARMUP_TOL_SIGMA = 0.3
 _ROUND_TOL_SIGMA = 1e-2
 _FINAL_TOL_SIGMA = 1e-3
+#: Strength (in edge points) of the pooled noise level as a prior on each noise class's own:
+#: a class of n inliers gets ``(n · own + n₀ · pooled) / (n + n₀)`` for σ² and κ.  The classes
+#: of a real image have 100–600 points (the side wall's back rim ≥ 40), so n₀ = 30 moves them
+#: little while a class reduced to a handful of points keeps near the pooled weight.
+_NOISE_PRIOR_POINTS = 30.0
 
 
 @dataclass(frozen=True)
@@ -80,7 +85,11 @@ class RefinedPose:
     noise_correlation : float
         Variance inflation ``1 + 2 Σ ρ_k`` applied to the covariance for the correlation of the
         residuals of neighbouring edge points along each contour (blur and the edge filter make
-        neighbours share noise); 1 for independent noise.
+        neighbours share noise); 1 for independent noise.  Pooled over all contours.
+    contour_sigma_px, contour_noise_correlation : tuple of float
+        Per contour of ``observation``: the edge-noise σ (px) and correlation factor κ of its
+        noise class at the optimum (see :func:`refine_flange_pose`'s ``contour_noise``); the
+        fit weighted its points by ``1 / (σ² κ)``.
     """
 
     flange2cam: np.ndarray
@@ -94,6 +103,8 @@ class RefinedPose:
     n_inliers: int
     rounds: int
     noise_correlation: float = 1.0
+    contour_sigma_px: tuple = ()
+    contour_noise_correlation: tuple = ()
 
 
 def noise_correlation_factor(residuals_by_contour, max_lag: int = 10) -> float:
@@ -113,25 +124,48 @@ def noise_correlation_factor(residuals_by_contour, max_lag: int = 10) -> float:
     float
         ≥ 1.
     """
-    num, den = 0.0, 0
-    for r in residuals_by_contour:
-        r = np.asarray(r, dtype=np.float64)
-        n = r.size
-        if n < 8:
-            continue
-        r = r - r.mean()
-        var = float(np.mean(r * r))
-        if var <= 0:
-            continue
-        total = 0.0
-        for k in range(1, min(max_lag, n // 4) + 1):
-            rho = float(np.mean(r[:-k] * r[k:])) / var
-            if rho <= 0:
-                break
-            total += rho
-        num += n * (1.0 + 2.0 * total)
-        den += n
-    return max(num / den, 1.0) if den else 1.0
+    counts, factors = _contour_correlations(residuals_by_contour, max_lag)
+    den = float(np.sum(counts))
+    return max(float(counts @ factors) / den, 1.0) if den else 1.0
+
+
+def _contour_correlations(residuals_by_contour, max_lag: int = 10
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Per contour, the point count and ``1 + 2 Σ ρ_k`` of :func:`noise_correlation_factor`
+    (count 0 for contours of fewer than 8 points or no variance), all contours at once."""
+    parts = [np.asarray(r, dtype=np.float64).reshape(-1) for r in residuals_by_contour]
+    sizes = np.array([p.size for p in parts], dtype=np.intp)
+    k_count = len(parts)
+    factors = np.ones(k_count)
+    used = sizes >= 8
+    if not used.any():
+        return np.zeros(k_count), factors
+    n = sizes[used]
+    r = np.concatenate([p for p, u in zip(parts, used) if u])
+    start = np.concatenate([[0], np.cumsum(n)[:-1]])
+    end = start + n
+    # per-contour means and variances exact (bincount); the lagged sums from one cumulative
+    # sum per lag, differenced over each contour's index range
+    owner = np.repeat(np.arange(n.size), n)
+    r = r - np.repeat(np.bincount(owner, weights=r, minlength=n.size) / n, n)
+    var = np.bincount(owner, weights=r * r, minlength=n.size) / n
+    ok = var > 0
+    lags = min(max_lag, int(n.max()) // 4)
+    rho = np.zeros((n.size, max(lags, 0)))
+    for k in range(1, lags + 1):
+        # products of points k apart within each contour: pairs (i, i + k), start ≤ i < end − k
+        cprod = np.concatenate([[0.0], np.cumsum(r[:-k] * r[k:])])
+        stop = np.clip(end - k, 0, r.size - k)
+        begin = np.minimum(start, stop)
+        mean = (cprod[stop] - cprod[begin]) / np.maximum(n - k, 1)
+        rho[:, k - 1] = np.where(ok, mean / np.where(ok, var, 1.0), 0.0)
+    # each contour sums its lags up to min(max_lag, n // 4) and to the first ρ ≤ 0
+    allowed = np.arange(1, lags + 1)[None, :] <= (n // 4)[:, None]
+    positive = np.cumprod((rho > 0) & allowed, axis=1).astype(bool)
+    factors[used] = 1.0 + 2.0 * np.sum(np.where(positive, rho, 0.0), axis=1)
+    counts = np.zeros(k_count)
+    counts[np.flatnonzero(used)[ok]] = n[ok]
+    return counts, factors
 
 
 def robust_sigma(residuals) -> float:
@@ -168,26 +202,42 @@ def _robust_residuals(res: np.ndarray, loss: str, f_scale: float
     return z, dz
 
 
-def _objective(res: np.ndarray, jac: np.ndarray, mask: np.ndarray, loss: str, f_scale: float
+def _objective(res: np.ndarray, jac: np.ndarray, mask: np.ndarray, loss: str, f_scale: float,
+               point_sigma: np.ndarray | None = None, point_weight: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robust cost terms on the rows of ``mask``: mapped residuals ``z`` (M,) with ``½ Σ z²``
     the cost (scipy's loss convention, scale ``f_scale``), their Jacobian ``dz/dr · J`` (M, p)
     and the IRLS-weighted Jacobian ``√ρ'(s) · J`` (M, p).  Both Jacobians give the cost's
     gradient ``Σ ρ'(s) r J``; their ``JᵀJ`` are two models of its Hessian (the first is the
-    faster near the optimum, the second majorises the cost of a concave loss)."""
+    faster near the optimum, the second majorises the cost of a concave loss).
+
+    With ``point_sigma`` (N,) each residual is first standardised by its contour's noise σ (so
+    ``f_scale`` is in units of it), and with ``point_weight`` (N,) each term of the cost is
+    multiplied by that weight: ``½ Σ wᵢ ρ((rᵢ/σᵢ)²)``."""
     r, J = res[mask], jac[mask]
+    if point_sigma is not None:
+        inv = 1.0 / point_sigma[mask]
+        r, J = r * inv, J * inv[:, None]
     if loss == "linear":
-        return r, J, J
-    z, dz = _robust_residuals(r, loss, f_scale)
-    # ρ'(s) = z dz / r (1 at r = 0)
-    safe_r = np.where(r == 0, 1.0, r)
-    weight = np.where(r == 0, 1.0, z * dz / safe_r)
-    return z, J * dz[:, None], J * np.sqrt(weight)[:, None]
+        z, Jz, Jw = r, J, J
+    else:
+        z, dz = _robust_residuals(r, loss, f_scale)
+        # ρ'(s) = z dz / r (1 at r = 0)
+        safe_r = np.where(r == 0, 1.0, r)
+        weight = np.where(r == 0, 1.0, z * dz / safe_r)
+        Jz, Jw = J * dz[:, None], J * np.sqrt(weight)[:, None]
+    if point_weight is not None:
+        root = np.sqrt(point_weight[mask])
+        z, Jz = z * root, Jz * root[:, None]
+        Jw = Jz if loss == "linear" else Jw * root[:, None]
+    return z, Jz, Jw
 
 
 def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.ndarray,
          jac: np.ndarray, loss: str, f_scale: float, max_nfev: int,
-         tol_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+         tol_sigma: float, point_sigma: np.ndarray | None = None,
+         point_weight: np.ndarray | None = None
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg–Marquardt fit of the pose and further parameters to the rows ``mask`` of all
     points.
 
@@ -206,7 +256,7 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.n
     fails too is the step damped (λ, Marquardt scaling, Nielsen's update).
     """
     n_par = jac.shape[1]
-    z, Jz, Jw = _objective(res, jac, mask, loss, f_scale)
+    z, Jz, Jw = _objective(res, jac, mask, loss, f_scale, point_sigma, point_weight)
     cost = 0.5 * float(z @ z)
     dof = max(z.size - n_par, 1)
     # λ = 0 is the plain Gauss–Newton step: the pose is strongly correlated (tilt against
@@ -237,7 +287,8 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.n
         extra_new = extra + step[6:]
         res_new, jac_new = evaluate(T_new, extra_new)
         nfev += 1
-        z_new, Jz_new, Jw_new = _objective(res_new, jac_new, mask, loss, f_scale)
+        z_new, Jz_new, Jw_new = _objective(res_new, jac_new, mask, loss, f_scale, point_sigma,
+                                           point_weight)
         cost_new = 0.5 * float(z_new @ z_new)
         if np.isfinite(cost_new) and cost_new < cost:
             predicted = -(float(g @ step) + 0.5 * float(step @ A @ step))
@@ -266,11 +317,104 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.n
     return T, extra, res, jac
 
 
+def noise_classes(observation: FlangeObservation) -> np.ndarray:
+    """Noise class (K,) int of each contour: contours of the same edge kind share one.
+
+    The kind is the contour's polarity and plane (``bright_inside``, ``plane_z_mm``): the
+    outer rim (bright face inside, the background outside), the holes (dark bore inside) and
+    the side wall's back rim (another plane, wall against background) each have their own
+    contrast and neighbourhood, hence their own edge noise.  The holes are pooled: with ≈ 50
+    serially correlated points a single hole's scale is only known to ≈ 30 %, about the spread
+    measured between the holes of one image, so separate hole weights would add noise.
+    Classes are numbered in order of first appearance.
+    """
+    keys: list = []
+    out = np.empty(len(observation.contours), dtype=np.intp)
+    for i, c in enumerate(observation.contours):
+        key = (bool(c.bright_inside), float(c.plane_z_mm))
+        if key not in keys:
+            keys.append(key)
+        out[i] = keys.index(key)
+    return out
+
+
+@dataclass(frozen=True)
+class _ClassNoise:
+    """Edge noise per noise class: σ (px) and serial-correlation factor κ, each shrunk towards
+    the pooled value of all classes with ``_NOISE_PRIOR_POINTS`` pseudo-points."""
+
+    sigma: np.ndarray  # (G,)
+    correlation: np.ndarray  # (G,)
+    pooled_correlation: float = 1.0  # κ of all contours together
+
+    def per_point(self, point_class: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(σ (N,), 1/κ (N,)) of every point from its class."""
+        return self.sigma[point_class], 1.0 / self.correlation[point_class]
+
+
+def _class_noise(res: np.ndarray, mask: np.ndarray, bounds: np.ndarray, contour_class: np.ndarray,
+                 n_classes: int, min_sigma_px: float, correlation: bool, dof_share: float = 0.0,
+                 robust: bool = True) -> _ClassNoise:
+    """Noise σ and κ per class from the residuals ``res[mask]`` of its contours.
+
+    ``bounds`` (K + 1,) are the contours' row offsets in ``res``.  σ is the MAD scale
+    (``robust``) or the root mean square with the fit's degrees of freedom shared out in
+    proportion to the points (``dof_share = n_params / n_inliers``).  κ is
+    :func:`noise_correlation_factor` of the class's contours (1 when not ``correlation``).
+    A class's estimate from n points is combined with the pooled one (the MAD scale of all
+    inliers, robust to a minority of noisier points, and the κ of all contours) as
+    ``(n · own + n₀ · pooled) / (n + n₀)`` (a conjugate prior worth n₀ points): a small class
+    cannot get a weight its few points do not support.
+    """
+    parts = [res[a:b][mask[a:b]] for a, b in zip(bounds[:-1], bounds[1:])]
+
+    def scale_sq(r):
+        if r.size == 0:
+            return np.nan
+        if robust:
+            return robust_sigma(r) ** 2
+        return float(np.sum(r * r)) / max(r.size * (1.0 - dof_share), 1.0)
+
+    inliers = res[mask]
+    # the prior's level is the typical point's (MAD of all inliers): the mean square of all
+    # would be dominated by the noisiest class and pull the others up
+    pooled_sq = max(robust_sigma(inliers) ** 2 if inliers.size else 0.0, min_sigma_px ** 2)
+    pooled_corr = 1.0
+    if correlation:
+        # per-contour factors once; a class's κ is their point-weighted mean, as in
+        # noise_correlation_factor (contours of < 8 points do not count)
+        corr_counts, corr_factors = _contour_correlations(parts)
+        total = float(np.sum(corr_counts))
+        pooled_corr = max(float(corr_counts @ corr_factors) / total, 1.0) if total else 1.0
+    sigma = np.empty(n_classes)
+    corr = np.empty(n_classes)
+    for g in range(n_classes):
+        own = [p for p, c in zip(parts, contour_class) if c == g]
+        n = float(sum(p.size for p in own))
+        own_sq = scale_sq(np.concatenate(own)) if n > 0 else pooled_sq
+        # a single class is the pool itself
+        var = own_sq if n_classes == 1 else ((n * own_sq + _NOISE_PRIOR_POINTS * pooled_sq)
+                                             / (n + _NOISE_PRIOR_POINTS))
+        sigma[g] = max(np.sqrt(var), min_sigma_px)
+        if correlation:
+            in_class = contour_class == g
+            n_corr = float(np.sum(corr_counts[in_class]))
+            own_corr = (max(float(corr_counts[in_class] @ corr_factors[in_class]) / n_corr, 1.0)
+                        if n_corr > 0 else pooled_corr)
+            corr[g] = own_corr if n_classes == 1 else ((n_corr * own_corr + _NOISE_PRIOR_POINTS
+                                                        * pooled_corr)
+                                                       / (n_corr + _NOISE_PRIOR_POINTS))
+        else:
+            corr[g] = 1.0
+    return _ClassNoise(sigma, corr, pooled_corr if correlation else 1.0)
+
+
 def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                        init_edge_offset_px: float = 0.0, fit_edge_offset: bool = True,
                        loss: str = "huber", huber_k: float = 1.5, reject_sigma: float = 3.5,
                        max_rounds: int = 6, min_sigma_px: float = 0.01, max_nfev: int = 30,
-                       max_warmup: int = 6, account_correlation: bool = True) -> RefinedPose:
+                       max_warmup: int = 6, account_correlation: bool = True,
+                       contour_noise: bool = False) -> RefinedPose:
     """Robust maximum-likelihood flange pose from the edge points of one image.
 
     Parameters
@@ -301,6 +445,11 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     account_correlation : bool
         Inflate the covariance by :func:`noise_correlation_factor` of the inlier residuals
         (which must then be stored in order along each contour, as the pipeline does).
+    contour_noise : bool
+        Estimate the edge noise (σ, and κ with ``account_correlation``) per noise class of
+        contours (:func:`noise_classes`: outer rim, holes, side-wall back rim) and weight each
+        point by ``1 / (σ² κ)`` of its class, with rejection thresholds in its class's σ;
+        False: one common noise level for all points.
 
     Returns
     -------
@@ -352,51 +501,82 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         sigma = sigma_new
         if shrink > 0.9:
             break
+    # Noise classes (outer rim, holes, side-wall back rim): each has its own σ and κ, and the
+    # fits weight every point by 1 / (σ² κ) of its class (the maximum-likelihood weights of
+    # unequal, serially correlated edge noise); one class for all when not ``contour_noise``.
+    bounds = np.concatenate([[0], np.cumsum(all_points.counts)]).astype(np.intp)
+    contour_class = (noise_classes(observation) if contour_noise
+                     else np.zeros(len(observation.contours), dtype=np.intp))
+    n_classes = int(contour_class.max()) + 1 if contour_class.size else 1
+    point_class = np.repeat(contour_class, all_points.counts)
+
+    def class_noise(res_now, mask_now):
+        # one class: κ is a common factor of all weights and does not change the fit
+        noise = _class_noise(res_now, mask_now if mask_now.any() else np.ones_like(mask_now),
+                             bounds, contour_class, n_classes, min_sigma_px,
+                             account_correlation and n_classes > 1)
+        return noise.per_point(point_class)
+
+    point_sigma, point_weight = class_noise(res, mask)
     rounds = 0
     for rounds in range(1, max_rounds + 1):
         if np.count_nonzero(mask) < 2 * n_params:
             raise DegenerateError(f"image '{observation.image}': only {np.count_nonzero(mask)} "
                                   f"edge points left after outlier rejection.")
-        T, extra, res, jac = _fit(evaluate, mask, T, extra, res, jac, loss, huber_k * sigma,
-                                  max_nfev, _ROUND_TOL_SIGMA)
-        sigma = max(robust_sigma(res[mask]) if mask.any() else robust_sigma(res), min_sigma_px)
-        new = np.abs(res) < reject_sigma * sigma
+        T, extra, res, jac = _fit(evaluate, mask, T, extra, res, jac, loss, huber_k, max_nfev,
+                                  _ROUND_TOL_SIGMA, point_sigma, point_weight)
+        # each class's σ from its own residuals; the rejection threshold is in its units
+        point_sigma, point_weight = class_noise(res, mask)
+        new = np.abs(res) < reject_sigma * point_sigma
         changed = not np.array_equal(new, mask)
         mask = new
-        logger.debug("round %d: sigma %.4f px, %d/%d inliers", rounds, sigma, int(new.sum()),
-                     all_points.n)
+        logger.debug("round %d: sigma %s px, %d/%d inliers", rounds,
+                     np.unique(np.round(point_sigma, 4)), int(new.sum()), all_points.n)
         if not changed:
             break
-    # Final: plain least squares of the inliers, so that σ²(JᵀJ)⁻¹ is its covariance.
+    # Final: plain weighted least squares of the inliers (weights of the last round), so that
+    # its linearised covariance describes it.
     n_inliers = int(np.count_nonzero(mask))
     if n_inliers < 2 * n_params:
         raise DegenerateError(f"image '{observation.image}': only {n_inliers} edge points left "
                               f"after outlier rejection.")
     T, extra, res_all, jac_all = _fit(evaluate, mask, T, extra, res, jac, "linear", 1.0,
-                                      max_nfev, _FINAL_TOL_SIGMA)
+                                      max_nfev, _FINAL_TOL_SIGMA, point_sigma, point_weight)
     offset = float(extra[0]) if fit_edge_offset else offset0
     res, J = res_all[mask], jac_all[mask]
     dof = max(res.size - n_params, 1)
     sigma_ls = float(np.sqrt(np.sum(res ** 2) / dof))
-    normal = J.T @ J
+    # The noise of each class as the final residuals show it (least-squares scale, the fit's
+    # degrees of freedom shared out by points): the covariance of the weighted estimate is
+    # the sandwich A⁻¹ B A⁻¹, A = Σ wᵢ JᵢJᵢᵀ, B = Σ wᵢ² σ_c² κ_c JᵢJᵢᵀ, which is A⁻¹ when
+    # the weights are those levels.
+    final = _class_noise(res_all, mask, bounds, contour_class, n_classes, 0.0,
+                         account_correlation, dof_share=n_params / res.size, robust=False)
+    fit_weight = (point_weight / point_sigma ** 2)[mask]
+    noise_var = (final.sigma ** 2 * final.correlation)[point_class][mask]
+    Jw = J * fit_weight[:, None]
+    normal = J.T @ Jw
     try:
         cond = np.linalg.cond(normal)
         if not np.isfinite(cond) or cond > 1e14:
             raise np.linalg.LinAlgError
-        cov = sigma_ls ** 2 * np.linalg.inv(normal)
+        normal_inv = np.linalg.inv(normal)
     except np.linalg.LinAlgError:
         raise DegenerateError(f"image '{observation.image}': the edge points do not constrain the "
                               f"flange pose (singular normal equations).") from None
-    masks = np.split(mask, np.cumsum(all_points.counts)[:-1])
-    counts = [int(np.count_nonzero(m)) for m in masks]
-    # neighbouring edge points share noise (blur, edge filter): inflate for the correlation
-    per_contour = np.split(res, np.cumsum(counts)[:-1])
-    corr = noise_correlation_factor(per_contour) if account_correlation else 1.0
-    cov = corr * 0.5 * (cov + cov.T)
+    meat = Jw.T @ (Jw * noise_var[:, None])
+    cov = normal_inv @ meat @ normal_inv
+    cov = 0.5 * (cov + cov.T)
+    masks = np.split(mask, bounds[1:-1])
+    # pooled over all contours, as a single number for the checks that use one
+    corr = final.pooled_correlation
     final_obs = observation.with_inliers(masks, sigma_px=sigma_ls)
     return RefinedPose(flange2cam=T, cov6=cov[:6, :6],
                        edge_offset_px=offset if fit_edge_offset else float(init_edge_offset_px),
                        edge_offset_std_px=float(np.sqrt(cov[6, 6])) if fit_edge_offset else 0.0,
                        rms_px=float(np.sqrt(np.mean(res ** 2))), sigma_px=sigma_ls,
                        observation=final_obs, n_points=all_points.n,
-                       n_inliers=n_inliers, rounds=rounds, noise_correlation=corr)
+                       n_inliers=n_inliers, rounds=rounds, noise_correlation=corr,
+                       contour_sigma_px=tuple(float(v) for v in final.sigma[contour_class]),
+                       contour_noise_correlation=tuple(float(v) for v in
+                                                       final.correlation[contour_class]))
