@@ -251,8 +251,9 @@ def test_contour_noise_levels_weights_and_covariance():
                  for c in obs.contours]
         start = truth @ exp_pose(np.concatenate([rng.normal(0, 0.002, 3),
                                                  rng.normal(0, 0.2, 3)]))
-        fit = refine_flange_pose(obs, start, account_correlation=False, contour_noise=True)
-        equal = refine_flange_pose(obs, start, account_correlation=False, contour_noise=False)
+        fit = refine_flange_pose(obs, start, account_correlation=False, noise_model="class")
+        equal = refine_flange_pose(obs, start, account_correlation=False,
+                                   noise_model="common")
         # each kind's σ from its own points (holes pooled: 5 × ≈ 90 points, the wall ≥ 40):
         # the RMS of n points is within ≈ 3/√(2n) relative, the prior of 30 pooled points
         # moves the wall's by < 20 %

@@ -54,6 +54,7 @@ _FINAL_TOL_SIGMA = 1e-3
 #: of a real image have 100–600 points (the side wall's back rim ≥ 40), so n₀ = 30 moves them
 #: little while a class reduced to a handful of points keeps near the pooled weight.
 _NOISE_PRIOR_POINTS = 30.0
+_NOISE_MODELS = ("common", "class")
 
 
 @dataclass(frozen=True)
@@ -88,8 +89,8 @@ class RefinedPose:
         neighbours share noise); 1 for independent noise.  Pooled over all contours.
     contour_sigma_px, contour_noise_correlation : tuple of float
         Per contour of ``observation``: the edge-noise σ (px) and correlation factor κ of its
-        noise class at the optimum (see :func:`refine_flange_pose`'s ``contour_noise``); the
-        fit weighted its points by ``1 / (σ² κ)``.
+        noise class at the optimum (see :func:`refine_flange_pose`'s ``noise_model``; all
+        contours alike with the "common" model); the fit weighted its points by ``1 / (σ² κ)``.
     """
 
     flange2cam: np.ndarray
@@ -203,7 +204,7 @@ def _robust_residuals(res: np.ndarray, loss: str, f_scale: float
 
 
 def _objective(res: np.ndarray, jac: np.ndarray, mask: np.ndarray, loss: str, f_scale: float,
-               point_sigma: np.ndarray | None = None, point_weight: np.ndarray | None = None
+               row_scale: np.ndarray | None = None, row_root_weight: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robust cost terms on the rows of ``mask``: mapped residuals ``z`` (M,) with ``½ Σ z²``
     the cost (scipy's loss convention, scale ``f_scale``), their Jacobian ``dz/dr · J`` (M, p)
@@ -211,26 +212,29 @@ def _objective(res: np.ndarray, jac: np.ndarray, mask: np.ndarray, loss: str, f_
     gradient ``Σ ρ'(s) r J``; their ``JᵀJ`` are two models of its Hessian (the first is the
     faster near the optimum, the second majorises the cost of a concave loss).
 
-    With ``point_sigma`` (N,) each residual is first standardised by its contour's noise σ (so
-    ``f_scale`` is in units of it), and with ``point_weight`` (N,) each term of the cost is
-    multiplied by that weight: ``½ Σ wᵢ ρ((rᵢ/σᵢ)²)``."""
+    With ``row_scale`` (M,), ``1/σᵢ`` of the rows of ``mask``, each residual is first
+    standardised by its noise σ (so ``f_scale`` is in units of it), and with
+    ``row_root_weight`` (M,), ``√wᵢ``, each term of the cost is multiplied by ``wᵢ``:
+    ``½ Σ wᵢ ρ((rᵢ/σᵢ)²)``."""
     r, J = res[mask], jac[mask]
-    if point_sigma is not None:
-        inv = 1.0 / point_sigma[mask]
-        r, J = r * inv, J * inv[:, None]
+    if row_scale is not None:
+        r = r * row_scale
+    # one row factor per Jacobian: the standardisation, the loss and the weight together
+    root = row_root_weight
     if loss == "linear":
-        z, Jz, Jw = r, J, J
-    else:
-        z, dz = _robust_residuals(r, loss, f_scale)
-        # ρ'(s) = z dz / r (1 at r = 0)
-        safe_r = np.where(r == 0, 1.0, r)
-        weight = np.where(r == 0, 1.0, z * dz / safe_r)
-        Jz, Jw = J * dz[:, None], J * np.sqrt(weight)[:, None]
-    if point_weight is not None:
-        root = np.sqrt(point_weight[mask])
-        z, Jz = z * root, Jz * root[:, None]
-        Jw = Jz if loss == "linear" else Jw * root[:, None]
-    return z, Jz, Jw
+        z = r if root is None else r * root
+        factor = row_scale if root is None else (root if row_scale is None else row_scale * root)
+        Jz = J if factor is None else J * factor[:, None]
+        return z, Jz, Jz
+    z, dz = _robust_residuals(r, loss, f_scale)
+    # ρ'(s) = z dz / r (1 at r = 0)
+    safe_r = np.where(r == 0, 1.0, r)
+    irls = np.sqrt(np.where(r == 0, 1.0, z * dz / safe_r))
+    if row_scale is not None:
+        dz, irls = dz * row_scale, irls * row_scale
+    if root is not None:
+        z, dz, irls = z * root, dz * root, irls * root
+    return z, J * dz[:, None], J * irls[:, None]
 
 
 def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.ndarray,
@@ -256,7 +260,10 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.n
     fails too is the step damped (λ, Marquardt scaling, Nielsen's update).
     """
     n_par = jac.shape[1]
-    z, Jz, Jw = _objective(res, jac, mask, loss, f_scale, point_sigma, point_weight)
+    # the per-point noise levels and weights of the fitted rows, once for all evaluations
+    row_scale = None if point_sigma is None else 1.0 / point_sigma[mask]
+    row_root = None if point_weight is None else np.sqrt(point_weight[mask])
+    z, Jz, Jw = _objective(res, jac, mask, loss, f_scale, row_scale, row_root)
     cost = 0.5 * float(z @ z)
     dof = max(z.size - n_par, 1)
     # λ = 0 is the plain Gauss–Newton step: the pose is strongly correlated (tilt against
@@ -287,8 +294,8 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.n
         extra_new = extra + step[6:]
         res_new, jac_new = evaluate(T_new, extra_new)
         nfev += 1
-        z_new, Jz_new, Jw_new = _objective(res_new, jac_new, mask, loss, f_scale, point_sigma,
-                                           point_weight)
+        z_new, Jz_new, Jw_new = _objective(res_new, jac_new, mask, loss, f_scale, row_scale,
+                                           row_root)
         cost_new = 0.5 * float(z_new @ z_new)
         if np.isfinite(cost_new) and cost_new < cost:
             predicted = -(float(g @ step) + 0.5 * float(step @ A @ step))
@@ -364,7 +371,7 @@ def _class_noise(res: np.ndarray, mask: np.ndarray, bounds: np.ndarray, contour_
     A class's estimate from n points is combined with the pooled one (the MAD scale of all
     inliers, robust to a minority of noisier points, and the κ of all contours) as
     ``(n · own + n₀ · pooled) / (n + n₀)`` (a conjugate prior worth n₀ points): a small class
-    cannot get a weight its few points do not support.
+    cannot get a weight its few points do not support (one class is the pool itself).
     """
     parts = [res[a:b][mask[a:b]] for a, b in zip(bounds[:-1], bounds[1:])]
 
@@ -375,10 +382,11 @@ def _class_noise(res: np.ndarray, mask: np.ndarray, bounds: np.ndarray, contour_
             return robust_sigma(r) ** 2
         return float(np.sum(r * r)) / max(r.size * (1.0 - dof_share), 1.0)
 
-    inliers = res[mask]
     # the prior's level is the typical point's (MAD of all inliers): the mean square of all
     # would be dominated by the noisiest class and pull the others up
-    pooled_sq = max(robust_sigma(inliers) ** 2 if inliers.size else 0.0, min_sigma_px ** 2)
+    inliers = res[mask]
+    pooled_sq = (max(robust_sigma(inliers) ** 2 if inliers.size else 0.0, min_sigma_px ** 2)
+                 if n_classes > 1 else np.nan)
     pooled_corr = 1.0
     if correlation:
         # per-contour factors once; a class's κ is their point-weighted mean, as in
@@ -391,7 +399,8 @@ def _class_noise(res: np.ndarray, mask: np.ndarray, bounds: np.ndarray, contour_
     for g in range(n_classes):
         own = [p for p, c in zip(parts, contour_class) if c == g]
         n = float(sum(p.size for p in own))
-        own_sq = scale_sq(np.concatenate(own)) if n > 0 else pooled_sq
+        own_sq = (scale_sq(np.concatenate(own)) if n > 0
+                  else pooled_sq if n_classes > 1 else min_sigma_px ** 2)
         # a single class is the pool itself
         var = own_sq if n_classes == 1 else ((n * own_sq + _NOISE_PRIOR_POINTS * pooled_sq)
                                              / (n + _NOISE_PRIOR_POINTS))
@@ -406,7 +415,7 @@ def _class_noise(res: np.ndarray, mask: np.ndarray, bounds: np.ndarray, contour_
                                                        / (n_corr + _NOISE_PRIOR_POINTS))
         else:
             corr[g] = 1.0
-    return _ClassNoise(sigma, corr, pooled_corr if correlation else 1.0)
+    return _ClassNoise(sigma, corr, pooled_corr)
 
 
 def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
@@ -414,7 +423,7 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                        loss: str = "huber", huber_k: float = 1.5, reject_sigma: float = 3.5,
                        max_rounds: int = 6, min_sigma_px: float = 0.01, max_nfev: int = 30,
                        max_warmup: int = 6, account_correlation: bool = True,
-                       contour_noise: bool = False) -> RefinedPose:
+                       noise_model: str = "common") -> RefinedPose:
     """Robust maximum-likelihood flange pose from the edge points of one image.
 
     Parameters
@@ -445,11 +454,14 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     account_correlation : bool
         Inflate the covariance by :func:`noise_correlation_factor` of the inlier residuals
         (which must then be stored in order along each contour, as the pipeline does).
-    contour_noise : bool
-        Estimate the edge noise (σ, and κ with ``account_correlation``) per noise class of
-        contours (:func:`noise_classes`: outer rim, holes, side-wall back rim) and weight each
-        point by ``1 / (σ² κ)`` of its class, with rejection thresholds in its class's σ;
-        False: one common noise level for all points.
+    noise_model : {"common", "class"}
+        Edge-noise model.  "common" (default): one σ for all points.  "class": a σ (and κ
+        with ``account_correlation``) per noise class of contours (:func:`noise_classes`:
+        outer rim, holes, side-wall back rim), each estimated from its own inlier residuals
+        every round; each point is weighted by ``1 / (σ² κ)`` of its class and rejected at
+        ``reject_sigma`` of its class's σ.  On rendered images the classes' σ differ by
+        1.1–1.3× (the back rim ≈ 2×) and the weighting leaves the pose errors unchanged
+        within their scatter (docs/pose.md), so it is not the default.
 
     Returns
     -------
@@ -465,6 +477,9 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     See the module docstring: ``flange2cam`` maps flange-frame mm to the camera frame; ``cov6``
     is the camera-frame left-perturbation covariance ``[rotvec rad, mm]``.
     """
+    if noise_model not in _NOISE_MODELS:
+        raise ValueError(f"noise_model '{noise_model}' is unknown, expected one of "
+                         f"{', '.join(_NOISE_MODELS)}.")
     n_params = 7 if fit_edge_offset else 6
     # One packing of all points serves every fit: each fit works on the rows of its inlier
     # mask, and its last evaluation (all points, at its result) gives the residuals for the
@@ -503,28 +518,38 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
             break
     # Noise classes (outer rim, holes, side-wall back rim): each has its own σ and κ, and the
     # fits weight every point by 1 / (σ² κ) of its class (the maximum-likelihood weights of
-    # unequal, serially correlated edge noise); one class for all when not ``contour_noise``.
+    # unequal, serially correlated edge noise); one class for all with the "common" model.
     bounds = np.concatenate([[0], np.cumsum(all_points.counts)]).astype(np.intp)
-    contour_class = (noise_classes(observation) if contour_noise
+    contour_class = (noise_classes(observation) if noise_model != "common"
                      else np.zeros(len(observation.contours), dtype=np.intp))
     n_classes = int(contour_class.max()) + 1 if contour_class.size else 1
     point_class = np.repeat(contour_class, all_points.counts)
 
     def class_noise(res_now, mask_now):
-        # one class: κ is a common factor of all weights and does not change the fit
-        noise = _class_noise(res_now, mask_now if mask_now.any() else np.ones_like(mask_now),
-                             bounds, contour_class, n_classes, min_sigma_px,
-                             account_correlation and n_classes > 1)
+        """(σ (N,), weights 1/κ (N,) or None): one σ for the common model."""
+        sel = mask_now if mask_now.any() else np.ones_like(mask_now)
+        if n_classes == 1:
+            return np.full(res_now.size, max(robust_sigma(res_now[sel]), min_sigma_px)), None
+        noise = _class_noise(res_now, sel, bounds, contour_class, n_classes, min_sigma_px,
+                             account_correlation)
         return noise.per_point(point_class)
 
-    point_sigma, point_weight = class_noise(res, mask)
+    def fit_noise(point_sigma, point_weight):
+        """``_fit``'s noise arguments: a scalar loss scale for one class, else per point."""
+        if n_classes == 1:
+            return {"f_scale": huber_k * float(point_sigma[0])}
+        return {"f_scale": huber_k, "point_sigma": point_sigma, "point_weight": point_weight}
+
+    point_sigma, point_weight = (np.full(all_points.n, sigma), None) if n_classes == 1 \
+        else class_noise(res, mask)
     rounds = 0
     for rounds in range(1, max_rounds + 1):
         if np.count_nonzero(mask) < 2 * n_params:
             raise DegenerateError(f"image '{observation.image}': only {np.count_nonzero(mask)} "
                                   f"edge points left after outlier rejection.")
-        T, extra, res, jac = _fit(evaluate, mask, T, extra, res, jac, loss, huber_k, max_nfev,
-                                  _ROUND_TOL_SIGMA, point_sigma, point_weight)
+        T, extra, res, jac = _fit(evaluate, mask, T, extra, res, jac, loss,
+                                  max_nfev=max_nfev, tol_sigma=_ROUND_TOL_SIGMA,
+                                  **fit_noise(point_sigma, point_weight))
         # each class's σ from its own residuals; the rejection threshold is in its units
         point_sigma, point_weight = class_noise(res, mask)
         new = np.abs(res) < reject_sigma * point_sigma
@@ -540,8 +565,10 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     if n_inliers < 2 * n_params:
         raise DegenerateError(f"image '{observation.image}': only {n_inliers} edge points left "
                               f"after outlier rejection.")
-    T, extra, res_all, jac_all = _fit(evaluate, mask, T, extra, res, jac, "linear", 1.0,
-                                      max_nfev, _FINAL_TOL_SIGMA, point_sigma, point_weight)
+    final_noise = fit_noise(point_sigma, point_weight) | {"f_scale": 1.0}
+    T, extra, res_all, jac_all = _fit(evaluate, mask, T, extra, res, jac, "linear",
+                                      max_nfev=max_nfev, tol_sigma=_FINAL_TOL_SIGMA,
+                                      **final_noise)
     offset = float(extra[0]) if fit_edge_offset else offset0
     res, J = res_all[mask], jac_all[mask]
     dof = max(res.size - n_params, 1)
@@ -552,8 +579,9 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     # the weights are those levels.
     final = _class_noise(res_all, mask, bounds, contour_class, n_classes, 0.0,
                          account_correlation, dof_share=n_params / res.size, robust=False)
-    fit_weight = (point_weight / point_sigma ** 2)[mask]
-    noise_var = (final.sigma ** 2 * final.correlation)[point_class][mask]
+    final_sigma, final_inv_corr = final.per_point(point_class)
+    fit_weight = ((1.0 if point_weight is None else point_weight) / point_sigma ** 2)[mask]
+    noise_var = (final_sigma ** 2 / final_inv_corr)[mask]
     Jw = J * fit_weight[:, None]
     normal = J.T @ Jw
     try:
