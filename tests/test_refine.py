@@ -152,6 +152,31 @@ def test_noise_correlation_factor():
     assert abs(noise_correlation_factor(smooth) - 4.0) < 0.3
 
 
+def test_noise_correlation_factor_per_contour_mixture():
+    """Contours of different lengths and correlations pool as the point-weighted mean of each
+    contour's own ``1 + 2 Σ ρ_k`` (lags up to min(10, n // 4), stopping at the first ρ ≤ 0);
+    contours of < 8 points or without variance do not count."""
+    rng = np.random.default_rng(9)
+
+    def one(r):
+        r = r - r.mean()
+        var = np.mean(r * r)
+        total = 0.0
+        for k in range(1, min(10, r.size // 4) + 1):
+            rho = np.mean(r[:-k] * r[k:]) / var
+            if rho <= 0:
+                break
+            total += rho
+        return 1.0 + 2.0 * total
+
+    parts = [np.convolve(rng.normal(size=n + 4), np.ones(w), mode="valid")[:n]
+             for n, w in ((300, 4), (41, 1), (90, 3), (23, 2), (9, 2))]
+    short, flat = rng.normal(size=5), np.full(30, 0.7)
+    expected = sum(p.size * one(p) for p in parts) / sum(p.size for p in parts)
+    got = noise_correlation_factor(parts[:2] + [short] + parts[2:] + [flat])
+    assert abs(got - max(expected, 1.0)) < 1e-9, (got, expected)
+
+
 @pytest.mark.parametrize("loss", ["linear", "huber", "cauchy"])
 def test_fit_reaches_the_optimum_of_scipy_least_squares(loss):
     """The Levenberg–Marquardt of refine._fit (noise-scaled stopping) lands on the optimum that

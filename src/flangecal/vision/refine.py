@@ -133,7 +133,8 @@ def noise_correlation_factor(residuals_by_contour, max_lag: int = 10) -> float:
 def _contour_correlations(residuals_by_contour, max_lag: int = 10
                           ) -> tuple[np.ndarray, np.ndarray]:
     """Per contour, the point count and ``1 + 2 Σ ρ_k`` of :func:`noise_correlation_factor`
-    (count 0 for contours of fewer than 8 points or no variance), all contours at once."""
+    (count 0 for contours of fewer than 8 points or no variance beyond rounding), all contours
+    at once."""
     parts = [np.asarray(r, dtype=np.float64).reshape(-1) for r in residuals_by_contour]
     sizes = np.array([p.size for p in parts], dtype=np.intp)
     k_count = len(parts)
@@ -148,9 +149,11 @@ def _contour_correlations(residuals_by_contour, max_lag: int = 10
     # per-contour means and variances exact (bincount); the lagged sums from one cumulative
     # sum per lag, differenced over each contour's index range
     owner = np.repeat(np.arange(n.size), n)
+    # a constant sequence has no variance even where rounding leaves some
+    size = np.maximum.reduceat(np.abs(r), start)
     r = r - np.repeat(np.bincount(owner, weights=r, minlength=n.size) / n, n)
     var = np.bincount(owner, weights=r * r, minlength=n.size) / n
-    ok = var > 0
+    ok = var > (1e-12 * size) ** 2
     lags = min(max_lag, int(n.max()) // 4)
     rho = np.zeros((n.size, max(lags, 0)))
     for k in range(1, lags + 1):
