@@ -7,7 +7,10 @@ rejected iteratively at ``reject_sigma`` times a MAD scale; the final estimate i
 least-squares fit of the inliers, so its linearised covariance ``σ² (JᵀJ)⁻¹`` describes it —
 inflated by the measured serial correlation of the residuals along each contour (neighbouring
 edge points share noise through the blur and the edge filter; on rendered images the variance
-factor is 3–4).
+factor is 3–4).  With ``noise_model="class"`` the outer rim, the holes and the side wall's back
+rim each get their own σ and correlation factor κ, the points are weighted by ``1 / (σ² κ)``
+of their class, and the covariance is the sandwich of that weighted fit (measured on rendered
+images it does not improve the poses, so one common σ is the default; see docs/pose.md).
 
 Every fit is a Levenberg–Marquardt iteration on the manifold (Gauss–Newton steps of the left
 perturbation, damped only when a step fails to lower the cost), on the residuals mapped so that
@@ -261,6 +264,9 @@ def _fit(evaluate, mask: np.ndarray, T: np.ndarray, extra: np.ndarray, res: np.n
     fails to lower a robust cost, the next try uses the IRLS model (weights ρ'(s)), which for
     the concave losses used here majorises the cost and so rarely overshoots; only when that
     fails too is the step damped (λ, Marquardt scaling, Nielsen's update).
+
+    ``point_sigma`` and ``point_weight`` (N,), optional: each point's noise σ and weight (see
+    :func:`_objective`); without them the residuals enter as they are, with ``f_scale`` in px.
     """
     n_par = jac.shape[1]
     # the per-point noise levels and weights of the fitted rows, once for all evaluations
