@@ -39,6 +39,14 @@ def _data(preset, seed, n_cal=None, points_per_px=1.0, delta=0.25):
     return cell, obs, np.stack(F), T, V, rng
 
 
+def _perturbed(rng, poses, sigma6=None, cov=None):
+    """``exp_pose(δ_i) @ pose_i`` (N, 4, 4) with δ_i ~ N(0, diag(sigma6²)) or N(0, cov),
+    drawn pose by pose: noisy readings or single-image poses."""
+    if cov is not None:
+        return np.stack([exp_pose(rng.multivariate_normal(np.zeros(6), cov)) @ p for p in poses])
+    return np.stack([exp_pose(rng.normal(size=6) * sigma6) @ p for p in poses])
+
+
 def _mahalanobis2(est, truth, cov):
     e = log_pose(truth, est)  # truth = exp(e) est: the convention's left perturbation
     return float(e @ np.linalg.solve(cov, e))
@@ -149,12 +157,9 @@ def test_tracker_free_covariance_is_calibrated():
         rng = np.random.default_rng(100 + seed)
         obs = [synthetic_observation(cell.camera, cell.flange, s.tflange2cam, rng, SIGMA_PX, 0.25,
                                      points_per_px=0.7) for s in cell.shots]
-        F = np.stack([exp_pose(rng.multivariate_normal(np.zeros(6), POSE_COV)) @ s.tflange2cam
-                      for s in cell.shots])
-        T = np.stack([exp_pose(rng.normal(size=6) * noise.sigma6()) @ s.tflange2tbase
-                      for s in cell.shots])
-        V = np.stack([exp_pose(rng.normal(size=6) * noise.sigma6()) @ s.vflange2vbase
-                      for s in cell.shots])
+        F = _perturbed(rng, [s.tflange2cam for s in cell.shots], cov=POSE_COV)
+        T = _perturbed(rng, [s.tflange2tbase for s in cell.shots], noise.sigma6())
+        V = _perturbed(rng, [s.vflange2vbase for s in cell.shots], noise.sigma6())
         X0 = exp_pose([0.002, 0.001, -0.002, 1.0, 0.5, -0.5]) @ cell.cam2vflange
         Y0 = exp_pose([0.002, -0.001, 0.001, 2.0, -3.0, 1.0]) @ cell.tbase2vbase
         res = joint_estimate(obs, T, V, X0, Y0, base_link="free", measured_tflange2cam=F,
@@ -320,12 +325,9 @@ def test_noise_level_posterior_matches_the_scatter_of_the_estimates():
     for rep in range(30):
         cell = simulate_cell(rng, "free", render=False, n_validate=0, n_calibrate=10,
                              noise=SimNoise(pose_rot_deg=0.0, pose_trans_mm=0.0))
-        F = np.stack([exp_pose(rng.multivariate_normal(np.zeros(6), C)) @ s.tflange2cam
-                      for s in cell.shots])
-        T = np.stack([exp_pose(rng.normal(size=6) * declared.sigma6()) @ s.tflange2tbase
-                      for s in cell.shots])
-        V = np.stack([exp_pose(rng.normal(size=6) * declared.sigma6()) @ s.vflange2vbase
-                      for s in cell.shots])
+        F = _perturbed(rng, [s.tflange2cam for s in cell.shots], cov=C)
+        T = _perturbed(rng, [s.tflange2tbase for s in cell.shots], declared.sigma6())
+        V = _perturbed(rng, [s.vflange2vbase for s in cell.shots], declared.sigma6())
         # started at the truth, one round of the level / pose-space alternation suffices
         comp = noise_components(F, np.stack([C] * len(F)), T, V, cell.cam2vflange,
                                 cell.tbase2vbase, base_link="free", target_noise=declared,
@@ -365,10 +367,8 @@ def test_tracker_free_nees_with_estimated_noise_levels():
             F.append(fit.flange2cam)
             C.append(fit.cov6)
             d0.append(fit.edge_offset_px)
-        T = np.stack([exp_pose(rng.normal(size=6) * noise.sigma6()) @ s.tflange2tbase
-                      for s in cell.shots])
-        V = np.stack([exp_pose(rng.normal(size=6) * noise.sigma6()) @ s.vflange2vbase
-                      for s in cell.shots])
+        T = _perturbed(rng, [s.tflange2tbase for s in cell.shots], noise.sigma6())
+        V = _perturbed(rng, [s.vflange2vbase for s in cell.shots], noise.sigma6())
         F = np.stack(F)
         X0, Y0 = _closed_form(V, T, F, refine=True)
         res = joint_estimate(obs, T, V, X0, Y0, base_link="free", edge_offsets0=d0,
