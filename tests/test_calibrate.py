@@ -417,3 +417,26 @@ def test_skip_failed_shots_in_the_library(tmp_path):
     with pytest.raises(DegenerateError, match="no calibrate shot is left"):
         calibrate(session, "ml", pose_estimator=_failing(est, {s.image for s in cal}),
                   skip_failed_shots=True)
+
+
+def test_a_pose_fit_failing_for_one_image_is_a_detection_error_of_that_image(rendered_session,
+                                                                             monkeypatch):
+    """The pose stage's DegenerateError for one image (too few edge points, e.g. blur) is that
+    image's failure: the default estimator raises it as a DetectionError naming the image (exit
+    3, and ``--skip-failed-shots`` can leave the shot out), not as a degenerate data set."""
+    import flangecal.vision.flange_pose as flange_pose
+    from flangecal.calib.calibrate import default_pose_estimator
+    from flangecal.calib.session import read_session
+    from flangecal.errors import DetectionError
+
+    session = read_session(rendered_session[0])
+    shot = session.shots[0]
+
+    def too_few_points(image, camera, flange, method="refined", image_name=None, **kw):
+        raise DegenerateError(f"image '{image_name}': 9 edge points, expected at least 14 for "
+                              f"a pose fit.")
+
+    monkeypatch.setattr(flange_pose, "estimate_flange_pose", too_few_points)
+    with pytest.raises(DetectionError, match="9 edge points") as info:
+        default_pose_estimator(shot, session, "ml")
+    assert not isinstance(info.value, DegenerateError) and shot.image in str(info.value)

@@ -390,3 +390,36 @@ def test_tracker_free_nees_with_estimated_noise_levels():
         below = int(np.sum(np.array(nees) < median))
         above = int(np.sum(np.array(nees) > p90))
         assert lo_med <= below <= hi_med and above <= hi_tail, nees
+
+
+def test_noise_level_inflation_is_bounded_where_the_shots_cannot_separate_the_levels():
+    """Images with a per-image pose error far beyond their stated covariance (0.15° about every
+    axis) make a per-image error level trade off against the readings: its log has a posterior
+    sd of several units, and ``exp(2 Var)`` unbounded would multiply variances by up to 1e34.
+    The propagated posterior variance of any log level is capped, so every factor stays finite
+    and at most ``exp(2 LOG_LEVEL_VAR_MAX)``."""
+    from flangecal.calib.joint import LOG_LEVEL_VAR_MAX, noise_components
+
+    rng = np.random.default_rng(5)
+    declared = ReadingNoise(0.002, 0.015)
+    C = np.diag([math.radians(0.02) ** 2, math.radians(0.02) ** 2, math.radians(0.01) ** 2,
+                 0.005 ** 2, 0.005 ** 2, 0.05 ** 2])
+    extra = np.array([math.radians(0.15)] * 3 + [0.0] * 3)
+    worst = 0.0
+    for _ in range(4):
+        cell = simulate_cell(rng, "free", render=False, n_validate=0, n_calibrate=12,
+                             noise=SimNoise(pose_rot_deg=0.0, pose_trans_mm=0.0))
+        F = _perturbed(rng, [s.tflange2cam for s in cell.shots], cov=C)
+        F = np.stack([f @ exp_pose(rng.normal(size=6) * extra) for f in F])
+        T = _perturbed(rng, [s.tflange2tbase for s in cell.shots], declared.sigma6())
+        V = _perturbed(rng, [s.vflange2vbase for s in cell.shots], declared.sigma6())
+        comp = noise_components(F, np.stack([C] * len(F)), T, V, cell.cam2vflange,
+                                cell.tbase2vbase, base_link="free", target_noise=declared,
+                                vision_noise=declared, rounds=1)
+        assert np.linalg.eigvalsh(comp.log_level_cov).max() <= LOG_LEVEL_VAR_MAX * (1 + 1e-9)
+        factors = comp.variance_inflation()
+        for key in ("target", "vision", "rotation", "translation"):
+            assert np.isfinite(factors[key]) and 1.0 <= factors[key]
+            worst = max(worst, factors[key])
+        assert np.all(np.isfinite(factors["image"]))
+    assert worst <= math.exp(2 * LOG_LEVEL_VAR_MAX) * (1 + 1e-9), worst

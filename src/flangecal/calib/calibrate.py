@@ -130,7 +130,11 @@ def load_image(path: Path):
 
 
 def default_pose_estimator(shot: Shot, session: Session, method: str):
-    """The flange pose in one image: :func:`flangecal.vision.flange_pose.estimate_flange_pose`."""
+    """The flange pose in one image: :func:`flangecal.vision.flange_pose.estimate_flange_pose`.
+
+    A fit that fails for this image alone (too few edge points, e.g. a blurred image: the pose
+    stage's DegenerateError) is raised as a DetectionError of the image, like a flange that is
+    not found; DegenerateError stays for data sets that cannot determine the result."""
     from ..vision.flange_pose import estimate_flange_pose
 
     image = load_image(shot.path)
@@ -139,11 +143,13 @@ def default_pose_estimator(shot: Shot, session: Session, method: str):
         return estimate_flange_pose(image, session.camera, session.flange,
                                     method="paper" if method == "paper" else "refined",
                                     image_name=shot.image)
-    except DetectionError as exc:
+    except (DetectionError, DegenerateError) as exc:
         msg = str(exc)
         if shot.image not in msg:
-            raise DetectionError(f"image '{shot.image}' (shots line {shot.line}): {msg}") from None
-        raise
+            msg = f"image '{shot.image}' (shots line {shot.line}): {msg}"
+        elif isinstance(exc, DetectionError):
+            raise
+        raise DetectionError(msg) from None
 
 
 def tracker_base_link(session: Session):
@@ -450,7 +456,7 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         uncertainty = ("linearised covariance (JᵀJ)⁻¹ of the joint edge-point fit, readings' "
                        "noise and base-link prior included")
         a_t, a_v = joint.reading_noise_scale
-        if (a_t, a_v) != (1.0, 1.0) or joint.image_sigma_scale != 1.0:
+        if (a_t, a_v) != (1.0, 1.0) or tuple(joint.image_sigma_scales) != (1.0, 1.0):
             tn, vn = joint.target_noise, joint.vision_noise
             uncertainty += (f"; reading noise estimated from the shots: target "
                             f"{tn.rotation_deg:.2g}° / {tn.translation_mm:.2g} mm ({a_t:.2g}× "

@@ -159,9 +159,9 @@ class JointResult:
     noise_level_inflation : dict or None
         With the noise levels estimated from the shots (:func:`noise_components`): per block of
         measurements (``edge``, ``target``, ``vision``, ``rotation``, ``translation``) the
-        posterior mean of its variance over the estimate
-        (:meth:`NoiseComponents.variance_inflation`), with which the covariance is propagated;
-        None when the levels were not estimated.
+        posterior mean of its variance over the estimate, and ``image`` the 6×6 factors on the
+        single-image covariances (:meth:`NoiseComponents.variance_inflation`), with which the
+        covariance is propagated; None when the levels were not estimated.
     """
 
     cam2vflange: np.ndarray
@@ -558,6 +558,10 @@ def _marginal_covariance(N: sp.csc_matrix, idx: np.ndarray,
     if N_noise is not None:
         C = Z.T @ (N_noise @ Z)
         C = 0.5 * (C + C.T)
+        if not np.all(np.isfinite(C)) or np.linalg.eigvalsh(C).min() <= 0:
+            raise DegenerateError("joint estimate: the covariance under the estimated noise "
+                                  "levels is not positive definite; rerun with "
+                                  "--reading-noise declared.")
     return C
 
 
@@ -824,6 +828,12 @@ READING_SCALE_PRIOR_LOG_SIGMA = math.log(4.0)
 
 #: Step (in the log of a level) of the numerical Hessian of the restricted likelihood.
 LAPLACE_STEP = 0.02
+#: Largest posterior variance of a log level (along any direction) that is propagated: 0.5²,
+#: a level known to a factor ≈ 1.65 (12 shots give 0.16–0.19²).  Beyond it the shots do not
+#: separate that combination of noise components (e.g. a per-image pose error against the
+#: readings), the Gaussian approximation of its posterior means nothing and ``exp(2 Var)``
+#: would multiply a variance by up to 10³⁴; such a direction gets this variance instead.
+LOG_LEVEL_VAR_MAX = 0.25
 
 
 def _laplace_covariance(objective, params, bounds) -> np.ndarray:
@@ -833,7 +843,8 @@ def _laplace_covariance(objective, params, bounds) -> np.ndarray:
     likelihood with the levels' priors) over the levels that are free (their bounds differ) and
     inside their bounds by more than one step; zero rows and columns for the others (held fixed,
     or at a bound, where the Gaussian approximation does not hold). Directions without curvature
-    (not identified) get no variance either.
+    (not identified) get no variance either, and weakly curved ones at most
+    ``LOG_LEVEL_VAR_MAX``.
     """
     p0 = np.asarray(params, dtype=np.float64)
     h = LAPLACE_STEP
@@ -860,7 +871,8 @@ def _laplace_covariance(objective, params, bounds) -> np.ndarray:
                                  - f((ka, -h), (kb, h)) + f((ka, -h), (kb, -h))) / (4 * h * h)
     w, U = np.linalg.eigh(0.5 * (H + H.T))
     ok = w > 1e-9 * max(float(np.abs(w).max()), 1e-300)
-    sub = (U[:, ok] / w[ok]) @ U[:, ok].T
+    var = np.minimum(1.0 / w[ok], LOG_LEVEL_VAR_MAX)
+    sub = (U[:, ok] * var) @ U[:, ok].T
     cov[np.ix_(free, free)] = sub
     return cov
 

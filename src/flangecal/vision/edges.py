@@ -345,9 +345,10 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     polarity : {+1, -1, 0} or ndarray, shape (M,)
         +1: intensity falls along the normal; −1: it rises; 0: either (strongest wins; among
         comparably strong ones the one nearest the prediction).  Per sample, the result is
-        exactly that of one call per polarity value with its samples (each value's coarse grid
-        starts at its own lowest search bound and its curvature correction uses its own peak
-        widths), from one call (one crop, one interpolation per stage for all).
+        that of one call per polarity value with its samples (each value's coarse grid starts
+        at its own lowest search bound and its curvature correction uses its own peak widths):
+        bit for bit on an :class:`EdgeField`, to ~1e-7 px on a bare image (where each call
+        filters its own crop); from one call (one crop, one interpolation per stage for all).
     smooth_sigma_px : float
         Scale of the Gaussian-derivative filter (px).
     step_px : float
