@@ -19,6 +19,7 @@ from flangecal.sim.render import RenderOptions, render_flange
 from flangecal.vision import flange_pose
 from flangecal.vision.flange_pose import WALL_CONTOUR, estimate_flange_pose, pose_std_deg_mm
 from flangecal.vision.observation import FlangeObservation, PreparedEdges, edge_residuals
+from flangecal.vision.refine import FitAbandoned
 
 
 def _errors(est, truth):
@@ -203,6 +204,38 @@ def test_confident_wrong_branch_near_frontal_view_is_corrected():
     normal_err = angle_between_deg(pose.normal_cam, truth[:3, 2])
     assert normal_err < 4 * pose.std["normal_deg"] and normal_err < 1.5, normal_err
     assert np.linalg.norm(pose.center_cam_mm - truth[:3, 3]) < 1.0
+
+
+def test_losing_branch_stopped_after_its_warm_up_gives_the_same_pose(monkeypatch):
+    """A 21°-tilted thick flange (both circle-pose branches fitted): the other branch's warm-up
+    already scores far worse than the first branch's fit, so its first pass stops there, and
+    the pose is bit for bit the one of the full comparison (early stop disabled)."""
+    camera, flange = default_camera(1280, 960), paper_flange(thickness=8.0)
+    rng = np.random.default_rng([1, 2])
+    truth = sample_flange2cam(rng, camera, flange)
+    image = render_flange(camera, flange, truth, RenderOptions.thick(), rng)
+    refine = flange_pose.refine_flange_pose
+    abandoned = []
+
+    def counting(*args, **kwargs):
+        try:
+            return refine(*args, **kwargs)
+        except FitAbandoned as exc:
+            abandoned.append(exc.score)
+            raise
+
+    monkeypatch.setattr(flange_pose, "refine_flange_pose", counting)
+    pose = estimate_flange_pose(image, camera, flange)
+    assert len(abandoned) == 1
+    # without the early stop (a floor so low that no warm-up score reaches the threshold)
+    monkeypatch.setattr(flange_pose, "WARMUP_SCORE_FLOOR", 1e-12)
+    full = estimate_flange_pose(image, camera, flange)
+    assert len(abandoned) == 1
+    assert np.array_equal(pose.flange2cam, full.flange2cam)
+    assert np.array_equal(pose.cov6, full.cov6)
+    assert np.array_equal(pose.alternative, full.alternative)
+    normal, centre, spin = _errors(pose.flange2cam, truth)
+    assert normal < 4 * pose.std["normal_deg"] and centre < 4 * pose.std["center_mm"] + 0.1
 
 
 def test_first_pass_close_call_between_far_branches_is_settled_on_common_points():

@@ -8,7 +8,8 @@ from flangecal.flange import paper_flange
 from flangecal.geometry.transforms import exp_pose, log_pose, transform_points
 from flangecal.sim.poses import default_camera, sample_flange2cam
 from flangecal.vision.observation import FlangeObservation, make_contour_edges
-from flangecal.vision.refine import noise_correlation_factor, refine_flange_pose, robust_sigma
+from flangecal.vision.refine import (FitAbandoned, noise_correlation_factor, refine_flange_pose,
+                                     robust_sigma)
 
 
 def _contour_samples(camera, flange2cam, center, radius, z=0.0, spacing_px=1.5):
@@ -115,6 +116,35 @@ def test_refine_without_noise_is_exact_and_rejects_wall():
     assert np.linalg.norm(err[:3]) < 1e-7 and np.linalg.norm(err[3:]) < 1e-5
     for ce, b in zip(fit.observation.contours, bad):
         assert np.array_equal(ce.inliers, ~b)
+
+
+def test_abandon_score_stops_after_the_warm_up():
+    """The warm-up's score estimates the result's σ · points / inliers: a threshold below it
+    stops the fit, one above it leaves the fit exactly as without a threshold."""
+    rng = np.random.default_rng(11)
+    camera = default_camera()
+    flange = paper_flange()
+    truth = sample_flange2cam(rng, camera, flange)
+    sigma_px, outliers = 0.15, 0.10
+    obs, _ = _synthetic_observation(rng, camera, flange, truth, sigma_px, 0.2,
+                                    outlier_fraction=outliers, wall_mm=0.0)
+    start = truth @ exp_pose([0.004, -0.003, 0.002, 0.3, -0.2, 0.5])
+    full = refine_flange_pose(obs, start, max_warmup=1, max_rounds=1)
+    full_score = full.sigma_px * full.n_points / full.n_inliers
+    # ~1200 points: the MAD σ is good to a few %; a share ~ (outlier share, minus the
+    # outliers' 4-12 px that land inside 3.5 σ) of the points lies outside
+    expected = sigma_px / (1.0 - outliers)
+    assert abs(full_score / expected - 1.0) < 0.15
+    with pytest.raises(FitAbandoned) as caught:
+        refine_flange_pose(obs, start, max_warmup=1, max_rounds=1,
+                           abandon_score=0.5 * expected)
+    # the warm-up stops 1 σ of the estimate short of the optimum: its score is a little
+    # higher (1.0-1.23 over 20 seeds), never below the 0.8 the branch comparison allows for
+    assert 0.8 * full_score <= caught.value.score <= 1.5 * full_score
+    kept = refine_flange_pose(obs, start, max_warmup=1, max_rounds=1,
+                              abandon_score=2.0 * expected)
+    assert np.array_equal(kept.flange2cam, full.flange2cam)
+    assert np.array_equal(kept.cov6, full.cov6)
 
 
 def test_fixed_offset_and_degenerate_input():

@@ -50,6 +50,7 @@ standard deviations are 1σ in degrees and mm from that linearised covariance.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,7 +65,7 @@ from .detect import BORDER_MARGIN_PX, Detection, _detect_gray, to_gray
 from .edges import directional_derivative, ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
 from .paper_method import PaperPose, paper_flange_pose
-from .refine import RefinedPose, refine_flange_pose
+from .refine import FitAbandoned, RefinedPose, refine_flange_pose
 
 logger = logging.getLogger(__name__)
 
@@ -119,6 +120,13 @@ CLOSE_BRANCHES_DEG = 25.0
 #: only if one branch's score is at least this factor worse; closer calls (rendered views seen
 #: at 0.93–1.4) get the tight pass on both and the cross-evaluation of :func:`_cross_score`.
 BRANCH_CLEAR_RATIO = 1.5
+#: The second branch's first pass stops after its warm-up when the warm-up's score already
+#: guarantees the clear call for the first branch: score > max(BRANCH_CLEAR_RATIO, 1) × the
+#: first branch's score / WARMUP_SCORE_FLOOR, the lowest ratio of a first pass's final score to
+#: its warm-up's allowed for (measured ≥ 0.87 over 208 thick-flange first passes, 1st
+#: percentile 0.95): the same decision, without the rejection round and final fit of a branch
+#: that loses.
+WARMUP_SCORE_FLOOR = 0.8
 #: Two first-pass fits whose normals are closer than this (deg) reached the same solution.
 SAME_SOLUTION_DEG = 1.0
 #: Residuals beyond this many σ count as a constant in :func:`_cross_score` (truncated loss).
@@ -878,8 +886,15 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
 
     tight = None
     if undecided or close:
-        other = _first_pass(det.gray, edge_src, camera, flange, found, paper.alternative, 0.0,
-                            name)
+        # the second branch stops early where its warm-up shows it loses clearly (None)
+        clear_loss = max(BRANCH_CLEAR_RATIO, 1.0) * _fit_score(fit) / WARMUP_SCORE_FLOOR
+        try:
+            other = _first_pass(det.gray, edge_src, camera, flange, found, paper.alternative,
+                                0.0, name, abandon_score=clear_loss)
+        except FitAbandoned as exc:
+            logger.debug("image '%s': the other branch's warm-up scores %.4f px (>= %.4f): "
+                         "the first branch is kept", name, exc.score, clear_loss)
+            other = None
         # a side wall brighter than the face can pull the rim's start (and both branches)
         # several degrees off near a frontal view; the holes are not affected by it
         def hole_checked(first: RefinedPose) -> RefinedPose:
@@ -887,8 +902,10 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                 return first
             return _check_hole_pattern(det.gray, edge_src, camera, flange, found, first, name)
 
-        score_fit, score_other = _fit_score(fit), _fit_score(other)
-        same = angle_between_deg(fit.flange2cam[:3, 2], other.flange2cam[:3, 2]) \
+        score_fit = _fit_score(fit)
+        score_other = math.inf if other is None else _fit_score(other)
+        same = other is not None and angle_between_deg(fit.flange2cam[:3, 2],
+                                                       other.flange2cam[:3, 2]) \
             < SAME_SOLUTION_DEG
         if same or max(score_fit, score_other) >= BRANCH_CLEAR_RATIO * min(score_fit,
                                                                            score_other):
@@ -1016,12 +1033,15 @@ def _spin_scan(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam, n
 
 
 def _first_pass(gray, edge_src, camera, flange, names, flange2cam, edge_offset_px: float,
-                image_name: str) -> RefinedPose:
+                image_name: str, abandon_score: float = math.inf) -> RefinedPose:
     """The first fit from a start pose: edges searched within ``PAPER_WINDOW_PX`` of its
     contours at ``FIRST_PASS_SPACING_PX`` spacing (it only has to reach the tight window and
-    tell the branches apart; :func:`_tight_pass` gives the pose)."""
+    tell the branches apart; :func:`_tight_pass` gives the pose).  Raises
+    :class:`~flangecal.vision.refine.FitAbandoned` when the warm-up's score exceeds
+    ``abandon_score``."""
     return _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_px,
-                        PAPER_WINDOW_PX, image_name, spacing_px=FIRST_PASS_SPACING_PX)
+                        PAPER_WINDOW_PX, image_name, spacing_px=FIRST_PASS_SPACING_PX,
+                        abandon_score=abandon_score)
 
 
 def _tight_pass(gray, edge_src, camera, flange, names, fit: RefinedPose,
@@ -1250,7 +1270,8 @@ def _cross_score(fit: RefinedPose, rival: RefinedPose) -> float:
 
 def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_px, window_px,
                  image_name, band_margin_px: float = 1.0, warm_start: bool = False,
-                 spacing_px: float = SAMPLE_SPACING_PX, wall_contour: bool = False) -> RefinedPose:
+                 spacing_px: float = SAMPLE_SPACING_PX, wall_contour: bool = False,
+                 abandon_score: float = math.inf) -> RefinedPose:
     searches = _predicted_searches(camera, flange, flange2cam, names, window_px, edge_offset_px,
                                    band_margin_px, spacing_px, wall_contour)
     obs = _observation(camera, gray, searches, _run_searches(edge_src, searches), image_name)
@@ -1263,4 +1284,5 @@ def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_
                               max_rounds=4 if warm_start else FIRST_PASS_ROUNDS,
                               account_correlation=warm_start,
                               round_tol_sigma=(WARM_ROUND_TOL_SIGMA if warm_start
-                                               else FIRST_PASS_ROUND_TOL_SIGMA))
+                                               else FIRST_PASS_ROUND_TOL_SIGMA),
+                              abandon_score=abandon_score)

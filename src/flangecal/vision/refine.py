@@ -63,6 +63,20 @@ _NOISE_PRIOR_POINTS = 30.0
 _NOISE_MODELS = ("common", "class")
 
 
+class FitAbandoned(Exception):
+    """Raised by :func:`refine_flange_pose` when its warm-up score exceeds ``abandon_score``.
+
+    Attributes
+    ----------
+    score : float
+        The warm-up score (px): robust σ × all points / points within ``reject_sigma`` σ.
+    """
+
+    def __init__(self, score: float):
+        super().__init__(f"warm-up score {score:.4g} px above the abandon threshold")
+        self.score = float(score)
+
+
 @dataclass(frozen=True)
 class RefinedPose:
     """Result of :func:`refine_flange_pose`.
@@ -455,7 +469,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                        max_rounds: int = 6, min_sigma_px: float = 0.01, max_nfev: int = 30,
                        max_warmup: int = 6, account_correlation: bool = True,
                        round_tol_sigma: float = _ROUND_TOL_SIGMA,
-                       noise_model: str = "common") -> RefinedPose:
+                       noise_model: str = "common",
+                       abandon_score: float = math.inf) -> RefinedPose:
     """Robust maximum-likelihood flange pose from the edge points of one image.
 
     Parameters
@@ -500,6 +515,11 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         ``reject_sigma`` of its class's σ.  On rendered images the classes' σ differ by
         1.1–1.3× (the back rim ≈ 2×) and the weighting leaves the pose errors unchanged
         within their scatter (docs/pose.md), so it is not the default.
+    abandon_score : float
+        Give up after the warm-up when its score — the robust σ of the residuals times all
+        points over the points within ``reject_sigma`` σ (px), the warm-up's estimate of the
+        result's ``sigma_px · n_points / n_inliers`` — exceeds this (default: never).  A caller
+        comparing several starts stops one whose result cannot win.
 
     Returns
     -------
@@ -509,6 +529,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     ------
     DegenerateError
         Fewer than 12 edge points, or the normal equations are singular.
+    FitAbandoned
+        The warm-up's score exceeds ``abandon_score``.
 
     Convention
     ----------
@@ -554,6 +576,13 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         sigma = sigma_new
         if shrink > 0.9:
             break
+    if math.isfinite(abandon_score):
+        # the rejection rounds and the final fit would follow; their score is rarely much
+        # better than this one (the caller allows for that in its threshold)
+        n_within = np.count_nonzero(np.abs(res) < reject_sigma * sigma)
+        warm_score = sigma * all_points.n / max(int(n_within), 1)
+        if warm_score > abandon_score:
+            raise FitAbandoned(warm_score)
     # Noise classes (outer rim, holes, side-wall back rim): each has its own σ and κ, and the
     # fits weight every point by 1 / (σ² κ) of its class (the maximum-likelihood weights of
     # unequal, serially correlated edge noise); one class for all with the "common" model.
