@@ -516,10 +516,11 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         1.1–1.3× (the back rim ≈ 2×) and the weighting leaves the pose errors unchanged
         within their scatter (docs/pose.md), so it is not the default.
     abandon_score : float
-        Give up after the warm-up when its score — the robust σ of the residuals times all
-        points over the points within ``reject_sigma`` σ (px), the warm-up's estimate of the
-        result's ``sigma_px · n_points / n_inliers`` — exceeds this (default: never).  A caller
-        comparing several starts stops one whose result cannot win.
+        Give up after the warm-up (when it accepted at least one fit) when its score — the
+        robust σ of the residuals times all points over the points within ``reject_sigma`` σ
+        (px), the warm-up's estimate of the result's ``sigma_px · n_points / n_inliers`` —
+        exceeds this (default: never).  A caller comparing several starts stops one whose
+        result cannot win.
 
     Returns
     -------
@@ -566,6 +567,7 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     # re-estimated after each fit until it stops shrinking.  The start's own model error
     # inflates the first scale; a Huber fit at that scale would be nearly least squares.
     sigma = max(robust_sigma(res[mask]), min_sigma_px)
+    warmed = False
     for _ in range(max_warmup):
         fit = _fit(evaluate, mask, T, extra, res, jac, "cauchy", sigma, max_nfev,
                    _WARMUP_TOL_SIGMA)
@@ -574,11 +576,14 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
             break
         (T, extra, res, jac), shrink = fit, sigma_new / sigma
         sigma = sigma_new
+        warmed = True
         if shrink > 0.9:
             break
-    if math.isfinite(abandon_score):
+    if warmed and math.isfinite(abandon_score):
         # the rejection rounds and the final fit would follow; their score is rarely much
-        # better than this one (the caller allows for that in its threshold)
+        # better than the warm-up's (the caller allows for that in its threshold).  Without an
+        # accepted warm-up fit the score would be the start's, whose model error the rounds
+        # may still remove: no early stop then.
         n_within = np.count_nonzero(np.abs(res) < reject_sigma * sigma)
         warm_score = sigma * all_points.n / max(int(n_within), 1)
         if warm_score > abandon_score:
