@@ -105,6 +105,18 @@ def test_inlier_masks_and_nan_rows_dropped():
         ce.with_inliers(np.ones(3, dtype=bool))
 
 
+def _numeric_pose_jacobian(prepared, flange2cam):
+    """Central differences (N, 6) of ``prepared.residuals`` over the left pose perturbation
+    (1e-6 rad, 1e-3 mm steps)."""
+    numeric = np.empty((prepared.n, 6))
+    for k in range(6):
+        step = np.zeros(6)
+        step[k] = 1e-3 if k >= 3 else 1e-6
+        numeric[:, k] = (prepared.residuals(exp_pose(step) @ flange2cam)
+                         - prepared.residuals(exp_pose(-step) @ flange2cam)) / (2 * step[k])
+    return numeric
+
+
 def test_prepared_jacobian_matches_finite_differences():
     rng = np.random.default_rng(8)
     camera = default_camera()
@@ -119,12 +131,7 @@ def test_prepared_jacobian_matches_finite_differences():
     prepared = PreparedEdges(FlangeObservation("t", tuple(contours), np.nan))
     res, jac = prepared.residuals_and_jacobian(flange2cam, 0.1)
     np.testing.assert_allclose(res, prepared.residuals(flange2cam, 0.1), atol=1e-12)
-    numeric = np.empty_like(jac)
-    for k in range(6):
-        step = np.zeros(6)
-        step[k] = 1e-3 if k >= 3 else 1e-6
-        numeric[:, k] = (prepared.residuals(exp_pose(step) @ flange2cam)
-                         - prepared.residuals(exp_pose(-step) @ flange2cam)) / (2 * step[k])
+    numeric = _numeric_pose_jacobian(prepared, flange2cam)
     # Sampson-level derivative: exact on the contour, O(d/r) off it (points within 0.2 px)
     scale = np.abs(numeric).max(axis=0)
     assert np.max(np.abs(jac - numeric) / scale) < 0.02
@@ -194,12 +201,7 @@ def test_back_rim_plane_distance_and_jacobian():
     alone = np.concatenate([edge_residuals(flange2cam, FlangeObservation("t", (c,), np.nan),
                                            0.1) for c in contours])
     np.testing.assert_allclose(res, alone, atol=1e-9)
-    numeric = np.empty_like(jac)
-    for k in range(6):
-        step = np.zeros(6)
-        step[k] = 1e-3 if k >= 3 else 1e-6
-        numeric[:, k] = (prepared.residuals(exp_pose(step) @ flange2cam)
-                         - prepared.residuals(exp_pose(-step) @ flange2cam)) / (2 * step[k])
+    numeric = _numeric_pose_jacobian(prepared, flange2cam)
     scale = np.abs(numeric).max(axis=0)
     assert np.max(np.abs(jac - numeric) / scale) < 0.02
 

@@ -430,6 +430,15 @@ def _prior_cov(tbase2vbase_cov) -> np.ndarray:
     return 0.5 * (cov + cov.T) + np.diag([1e-12] * 3 + [1e-6] * 3)
 
 
+def _shot_arrays(tflange2cam, cov6, tflange2tbase, vflange2vbase):
+    """The per-shot inputs as float64 stacks: ``(F (N, 4, 4), C6 (N, 6, 6) or None,
+    T (N, 4, 4), V (N, 4, 4))``."""
+    def stack(a, k):
+        return np.asarray(a, dtype=np.float64).reshape(-1, k, k)
+    return (stack(tflange2cam, 4), None if cov6 is None else stack(cov6, 6),
+            stack(tflange2tbase, 4), stack(vflange2vbase, 4))
+
+
 def pose_space_estimate(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflange0,
                         tbase2vbase0, base_link: str = "prior", tbase2vbase_cov=None,
                         return_whitened: bool = False):
@@ -464,9 +473,7 @@ def pose_space_estimate(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vfl
     residuals, jacobian : ndarray, shapes (6N [+6],) and (6N [+6], P)
         Only with ``return_whitened``: rows ``6i:6i+6`` belong to shot ``i`` (then the prior).
     """
-    F = np.asarray(tflange2cam, dtype=np.float64).reshape(-1, 4, 4)
-    T = np.asarray(tflange2tbase, dtype=np.float64).reshape(-1, 4, 4)
-    V = np.asarray(vflange2vbase, dtype=np.float64).reshape(-1, 4, 4)
+    F, _, T, V = _shot_arrays(tflange2cam, None, tflange2tbase, vflange2vbase)
     n = F.shape[0]
     if cov6 is None:
         cov6 = np.repeat(np.diag([math.radians(0.05) ** 2] * 3 + [0.1 ** 2] * 3)[None], n, axis=0)
@@ -940,10 +947,7 @@ def noise_components(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflang
     """
     from scipy.optimize import minimize
 
-    F = np.asarray(tflange2cam, dtype=np.float64).reshape(-1, 4, 4)
-    C6 = np.asarray(cov6, dtype=np.float64).reshape(-1, 6, 6)
-    T = np.asarray(tflange2tbase, dtype=np.float64).reshape(-1, 4, 4)
-    V = np.asarray(vflange2vbase, dtype=np.float64).reshape(-1, 4, 4)
+    F, C6, T, V = _shot_arrays(tflange2cam, cov6, tflange2tbase, vflange2vbase)
     n = F.shape[0]
     Y_cov = None
     if base_link == "prior":
@@ -1188,10 +1192,7 @@ def screen_shots(tflange2cam, cov6, tflange2tbase, vflange2vbase, cam2vflange0, 
     -------
     ShotScreening
     """
-    F = np.asarray(tflange2cam, dtype=np.float64).reshape(-1, 4, 4)
-    C6 = np.asarray(cov6, dtype=np.float64).reshape(-1, 6, 6)
-    T = np.asarray(tflange2tbase, dtype=np.float64).reshape(-1, 4, 4)
-    V = np.asarray(vflange2vbase, dtype=np.float64).reshape(-1, 4, 4)
+    F, C6, T, V = _shot_arrays(tflange2cam, cov6, tflange2tbase, vflange2vbase)
     n = F.shape[0]
     n_glob = 12 if base_link == "free" else 6
     Y_cov = None
