@@ -114,3 +114,26 @@ def test_image_size_check():
     cam.check_image_size((960, 1280, 3), "a.png")
     with pytest.raises(InputError, match="1024×768"):
         cam.check_image_size((768, 1024), "a.png")
+
+
+def test_undistort_from_a_start_near_the_solution_is_the_lens_inverse():
+    """Edge points a few px from model points of known normalised coordinates, undistorted from
+    there: the lens model's inverse (checked by distorting back, an independent path, and
+    against undistort without a start), across the image; points without a start and a lens without
+    distortion take the plain path."""
+    from flangecal.sim.poses import default_camera
+
+    camera = default_camera(1280, 960)
+    rng = np.random.default_rng(17)
+    model_norm = np.column_stack([rng.uniform(-0.5, 0.5, 400), rng.uniform(-0.38, 0.38, 400)])
+    model_px = camera.distort(model_norm)
+    edge_px = model_px + rng.uniform(-3.5, 3.5, model_px.shape)  # searched within ±3.5 px
+    start = model_norm + camera.pinhole_normalize(edge_px) - camera.pinhole_normalize(model_px)
+    start[:5] = np.nan
+    got = camera.undistort(edge_px, start=start)
+    assert np.all(np.isfinite(got))
+    assert np.abs(camera.distort(got) - edge_px).max() < 1e-8
+    np.testing.assert_allclose(got, camera.undistort(edge_px), rtol=0, atol=1e-12)
+    pinhole = CameraModel(camera.K, np.zeros(5), camera.width, camera.height)
+    np.testing.assert_array_equal(pinhole.undistort(edge_px, start=start),
+                                  pinhole.pinhole_normalize(edge_px))

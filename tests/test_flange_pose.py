@@ -494,26 +494,3 @@ def test_spin_lock_on_a_standard_thick_view_is_recovered(monkeypatch):
     monkeypatch.setattr(flange_pose, "_check_holes", lambda *args: (args[5], args[6]))
     locked = estimate_flange_pose(image, camera, flange)
     assert _errors(locked.flange2cam, truth)[2] > 30 * locked.std["spin_deg"]
-
-
-def test_undistort_near_a_model_point_is_the_lens_inverse():
-    """Edge points a few px from model points of known normalised coordinates, undistorted from
-    there: the lens model's inverse (checked by distorting back, an independent path, and
-    against camera.undistort), across the image; points without a start and a lens without
-    distortion take the plain path."""
-    from flangecal.camera import CameraModel
-
-    camera = default_camera(1280, 960)
-    rng = np.random.default_rng(17)
-    model_norm = np.column_stack([rng.uniform(-0.5, 0.5, 400), rng.uniform(-0.38, 0.38, 400)])
-    model_px = camera.distort(model_norm)
-    edge_px = model_px + rng.uniform(-3.5, 3.5, model_px.shape)  # searched within ±3.5 px
-    start = model_norm + camera.pinhole_normalize(edge_px) - camera.pinhole_normalize(model_px)
-    start[:5] = np.nan
-    got = flange_pose._undistort_near(camera, edge_px, start)
-    assert np.all(np.isfinite(got))
-    assert np.abs(camera.distort(got) - edge_px).max() < 1e-8
-    np.testing.assert_allclose(got, camera.undistort(edge_px), rtol=0, atol=1e-12)
-    pinhole = CameraModel(camera.K, np.zeros(5), camera.width, camera.height)
-    np.testing.assert_array_equal(flange_pose._undistort_near(pinhole, edge_px, start),
-                                  pinhole.pinhole_normalize(edge_px))

@@ -134,16 +134,25 @@ class CameraModel:
         x = (px[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
         return np.stack([x, y], axis=1)
 
-    def undistort(self, px, tol_px: float = 1e-9, max_iter: int = 30) -> np.ndarray:
+    def undistort(self, px, tol_px: float = 1e-9, max_iter: int = 30,
+                  start=None) -> np.ndarray:
         """Normalised pinhole coordinates (N, 2) of distorted pixels ``px`` (N, 2).
 
         Newton's method on the forward model, to ``tol_px`` pixels; points where it does not
-        converge (far outside the calibrated field) are NaN.
+        converge (far outside the calibrated field) are NaN.  ``start`` (N, 2), optional:
+        normalised coordinates near each solution (e.g. a model point's, plus the pinhole image
+        of the pixel offset from it), used where finite instead of the pinhole coordinates —
+        which are up to ~30 px off near the image corners — so that the first Jacobian serves
+        every step (same solution, fewer lens-model calls).
         """
         px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
         xn = self.pinhole_normalize(px)
         if not self.has_distortion:
             return xn
+        if start is not None:
+            start = np.asarray(start, dtype=np.float64).reshape(-1, 2)
+            given = np.all(np.isfinite(start), axis=1)
+            xn[given] = start[given]
         active = np.ones(len(xn), dtype=bool)
         # Newton steps while far off; once every point is within 0.5 px its Jacobian hardly
         # changes over the remaining distance, so it is kept (chord steps: one distort call of

@@ -316,7 +316,7 @@ def _circles_samples(camera: CameraModel, flange2cam, circles, spacing_px: float
                                np.concatenate(heights)])]
     probes = probes.reshape(-1, 2)
     # camera.project written out, keeping the normalised coordinates (the start of the edge
-    # points' undistortion, see _undistort_near)
+    # points' undistortion, see _observation)
     cam_pts = transform_points(T, np.vstack(blocks))
     with np.errstate(divide="ignore", invalid="ignore"):
         normalised = cam_pts[:, :2] / cam_pts[:, 2][:, None]
@@ -582,49 +582,6 @@ def _circular_smooth(values: np.ndarray, length: int) -> np.ndarray:
     return np.convolve(pad, np.ones(length) / length, mode="same")[length:-length]
 
 
-def _undistort_near(camera: CameraModel, px, start, tol_px: float = 1e-9,
-                    max_iter: int = 30) -> np.ndarray:
-    """``camera.undistort(px)`` from a start near each point's solution: the same solution
-    (``|distort(x) − px| < tol_px``), by chord steps with the lens Jacobian at the start.
-
-    ``start`` (N, 2): normalised coordinates within a fraction of a pixel of the solution, e.g.
-    a model point's known normalised coordinates plus the pinhole image of the pixel offset
-    from it to the edge point (the lens changes over a few px by far less than the pinhole
-    part).  The Jacobian then hardly differs from the solution's, so each step gains many
-    digits; ``camera.undistort`` starts from the pinhole coordinates, up to ~30 px off near the
-    image corners, and needs Newton steps with fresh Jacobians first.  Points without a finite
-    start, or still off after ``max_iter`` steps, get ``camera.undistort``.
-    """
-    px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
-    if not camera.has_distortion:
-        return camera.pinhole_normalize(px)
-    xn = np.array(start, dtype=np.float64).reshape(-1, 2)
-    out = np.full(px.shape, np.nan)
-    active = np.nonzero(np.all(np.isfinite(xn), axis=1))[0]
-    fallback = [np.nonzero(~np.all(np.isfinite(xn), axis=1))[0]]
-    if active.size:
-        x = xn[active]
-        J = camera.distort_jacobian(x)
-        det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
-        inv = np.stack([J[:, 1, 1], -J[:, 0, 1], -J[:, 1, 0], J[:, 0, 0]]) / det
-        target = px[active]
-        for _ in range(max_iter):
-            r = camera.distort(x) - target
-            x[:, 0] -= inv[0] * r[:, 0] + inv[1] * r[:, 1]
-            x[:, 1] -= inv[2] * r[:, 0] + inv[3] * r[:, 1]
-            done = np.abs(r).max(axis=1) < tol_px
-            out[active[done]] = x[done]
-            keep = ~done
-            active, x, inv, target = active[keep], x[keep], inv[:, keep], target[keep]
-            if not active.size:
-                break
-        fallback.append(active)
-    rest = np.concatenate(fallback)
-    if rest.size:
-        out[rest] = camera.undistort(px[rest])
-    return out
-
-
 def _sample_gray(gray, points):
     from scipy.ndimage import map_coordinates
 
@@ -683,7 +640,7 @@ def _observation(camera, gray, searches, edge_points, image_name) -> FlangeObser
         anchor_px = np.vstack([a for a, _ in anchors])[ok]
         start = (np.vstack([n for _, n in anchors])[ok] + camera.pinhole_normalize(all_px[ok])
                  - camera.pinhole_normalize(anchor_px))
-        all_norm[ok] = _undistort_near(camera, all_px[ok], start)
+        all_norm[ok] = camera.undistort(all_px[ok], start=start)
     good = np.all(np.isfinite(all_norm), axis=1)
     all_jac = np.full((len(all_px), 2, 2), np.nan)
     if good.any():
