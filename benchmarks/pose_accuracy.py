@@ -25,7 +25,10 @@ Run ``python benchmarks/pose_accuracy.py [--n N] [--seed S] [--kinds 1,3] [--no-
 is printed and (for the full default run) written into ``docs/pose.md`` between the
 ``pose_accuracy`` markers; a subset of kinds reproduces the full run's rows.  For
 robustness checks, ``--wall-level``, ``--wall-shading`` and ``--wrist-level`` replace those
-radiances of the thick scene kinds (the face is 0.72; the table is then only printed).
+radiances of the thick scene kinds (the face is 0.72), and ``--response srgb``, ``--defocus R``
+(with ``--gaussian-scale``) and ``--halo F`` give every kind a camera unlike the pipeline's edge
+model (the sRGB curve instead of a power law, a flat-topped or long-tailed PSF); the table is
+then only printed.
 """
 
 from __future__ import annotations
@@ -221,6 +224,16 @@ def main(argv=None) -> int:
     ap.add_argument("--wall-level", type=float, help="side-wall radiance of the thick kinds")
     ap.add_argument("--wall-shading", type=float, help="side-wall shading of the thick kinds")
     ap.add_argument("--wrist-level", type=float, help="wrist-body radiance of the thick kinds")
+    ap.add_argument("--response", choices=("gamma", "srgb"),
+                    help="camera response of every kind (srgb: the IEC 61966-2-1 curve)")
+    ap.add_argument("--defocus", type=float, metavar="R",
+                    help="defocus disc radius (px) convolved with every kind's PSF; the Gaussian "
+                         "part is then scaled by --gaussian-scale")
+    ap.add_argument("--gaussian-scale", type=float, default=1.0,
+                    help="factor on every kind's Gaussian PSF σ (default 1)")
+    ap.add_argument("--halo", type=float, metavar="F",
+                    help="share of the light in a wide halo (σ --halo-sigma px) for every kind")
+    ap.add_argument("--halo-sigma", type=float, default=5.0)
     args = ap.parse_args(argv)
     kinds = list(enumerate(scene_kinds()))
     overrides = {name: value for name, value in (("wall_level", args.wall_level),
@@ -231,6 +244,22 @@ def main(argv=None) -> int:
         kinds = [(i, (label + " " + " ".join(f"{k}={v:g}" for k, v in overrides.items()), w,
                       h, thick, dataclasses.replace(opts, **overrides)) if thick > 0
                   else (label, w, h, thick, opts)) for i, (label, w, h, thick, opts) in kinds]
+    # a camera unlike the pipeline's edge model (non-Gaussian PSF, sRGB curve), on every kind
+    camera_model = {}
+    if args.response is not None:
+        camera_model["response"] = args.response
+    if args.defocus is not None:
+        camera_model["defocus_radius_px"] = args.defocus
+    if args.halo is not None:
+        camera_model.update(halo_fraction=args.halo, halo_sigma_px=args.halo_sigma)
+    if camera_model or args.gaussian_scale != 1.0:
+        tag = " ".join(f"{k}={v}" for k, v in camera_model.items())
+        if args.gaussian_scale != 1.0:
+            tag += f" gaussian×{args.gaussian_scale:g}"
+        kinds = [(i, (f"{label} {tag.strip()}", w, h, thick, dataclasses.replace(
+            opts, blur_sigma_px=opts.blur_sigma_px * args.gaussian_scale, **camera_model)))
+            for i, (label, w, h, thick, opts) in kinds]
+        overrides = {**overrides, **camera_model, "gaussian": args.gaussian_scale}
     if args.kinds != "all":
         kinds = [kinds[int(k)] for k in args.kinds.split(",")]
     t0 = time.perf_counter()

@@ -17,7 +17,8 @@ from flangecal.flange import FlangeModel, Hole, paper_flange
 from flangecal.geometry.transforms import (angle_between_deg, invert_transform,
                                            matrix_from_rotvec, transform_from, transform_points)
 from flangecal.sim.poses import default_camera, sample_flange2cam
-from flangecal.sim.render import (RenderOptions, encode, polygon_coverage, render_flange,
+from flangecal.sim.render import (RenderOptions, defocus_kernel, encode, polygon_coverage,
+                                  render_flange, srgb_encode,
                                   render_linear, render_truth)
 
 log = logging.getLogger(__name__)
@@ -180,6 +181,48 @@ def test_face_on_area_and_centroid_are_exact():
     jj, ii = np.meshgrid(np.arange(camera.width), np.arange(camera.height))
     measured = np.array([(img * jj).sum(), (img * ii).sum()]) / img.sum()
     np.testing.assert_allclose(measured, expected, atol=1e-3)
+
+
+def test_non_gaussian_psf_keeps_flux_and_centroid():
+    # a symmetric, normalised PSF moves no light and no centroid: the face-on disc's area and
+    # centroid stay those of the projection, whatever the PSF's shape
+    camera = pinhole_camera()
+    flange = paper_flange()
+    pose = face_on(-6.1, 4.4, 360.0, spin_deg=-17.0)
+    sharp = render_linear(camera, flange, pose, FLAT, np.random.default_rng(0))
+    opts = replace(FLAT, blur_sigma_px=0.6, defocus_radius_px=1.7, halo_fraction=0.1,
+                   halo_sigma_px=5.0)
+    img = render_linear(camera, flange, pose, opts, np.random.default_rng(0))
+    assert img.sum() == pytest.approx(sharp.sum(), rel=1e-6)
+    jj, ii = np.meshgrid(np.arange(camera.width), np.arange(camera.height))
+    centroid = lambda im: np.array([(im * jj).sum(), (im * ii).sum()]) / im.sum()  # noqa: E731
+    np.testing.assert_allclose(centroid(img), centroid(sharp), atol=1e-3)
+    # the disc kernel: its area over each pixel, the whole disc inside
+    k = defocus_kernel(1.7)
+    assert k.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(k, k.T, atol=1e-15)
+    # a pixel wholly inside the disc holds 1/(πr²) of it, one wholly outside nothing
+    c = k.shape[0] // 2
+    assert k[c, c] == pytest.approx(1.0 / (math.pi * 1.7 ** 2), rel=0.01)
+    yy, xx = np.mgrid[-c:c + 1, -c:c + 1]
+    assert np.all(k[np.hypot(xx, yy) > 1.7 + math.sqrt(0.5)] == 0.0)
+    # the halo's share of the light lands beyond the core: the profile far from the rim rises
+    far = img[camera.height // 2, 5:40].mean() - sharp[camera.height // 2, 5:40].mean()
+    assert far >= 0.0
+
+
+def test_srgb_response_is_the_iec_curve():
+    lin = np.array([0.0, 0.002, 0.0031308, 0.01, 0.18, 0.5, 1.0])
+    # IEC 61966-2-1 reference values
+    expected = np.array([0.0, 0.02584, 0.040449936, 0.0998528, 0.461356, 0.735357, 1.0])
+    np.testing.assert_allclose(srgb_encode(lin), expected, atol=2e-6)
+    flat = np.full((8, 8), 0.18)
+    opts = replace(FLAT, response="srgb", bit_depth=16)
+    assert encode(flat, opts, np.random.default_rng(0))[0, 0] == round(0.461356 * 65535)
+    with pytest.raises(InputError, match="response"):
+        replace(FLAT, response="log")
+    with pytest.raises(InputError, match="halo_fraction"):
+        replace(FLAT, halo_fraction=1.0)
 
 
 def test_flange_cut_by_the_image_border_keeps_exact_partial_area():

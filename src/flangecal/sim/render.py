@@ -86,6 +86,18 @@ class RenderOptions:
         Smallest gap between clutter and the flange/wrist silhouette, px.
     blur_sigma_px : float
         Gaussian PSF, px, applied to linear radiance.
+    defocus_radius_px : float
+        Radius (px) of a uniform disc (defocus) convolved with the Gaussian PSF; 0: none.  With
+        it the PSF is no longer Gaussian (flat-topped, short-tailed), unlike the edge model of the
+        pose pipeline.
+    halo_fraction : float
+        Share of the light spread by a wide Gaussian halo (lens scatter / veiling glare) of
+        ``halo_sigma_px``; 0: none.  Long-tailed, also unlike the pipeline's edge model.
+    halo_sigma_px : float
+    response : str
+        Camera response: ``"gamma"`` (``signal ** gamma``) or ``"srgb"`` (the IEC 61966-2-1
+        curve: linear below 0.0031308, ``1.055 s^(1/2.4) − 0.055`` above; ``gamma`` is then
+        ignored), which the pipeline's edge-offset model (a pure power law) only approximates.
     illumination_gradient : float
         Multiplicative linear ramp ``1 ± g`` across the image (corner to corner), random
         direction.
@@ -123,6 +135,10 @@ class RenderOptions:
     clutter: int = 0
     clutter_gap_px: float = 6.0
     blur_sigma_px: float = 0.0
+    defocus_radius_px: float = 0.0
+    halo_fraction: float = 0.0
+    halo_sigma_px: float = 4.0
+    response: str = "gamma"
     illumination_gradient: float = 0.0
     vignetting: float = 0.0
     highlight: float = 0.0
@@ -139,12 +155,19 @@ class RenderOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
                 raise InputError(f"RenderOptions.{name} is {v!r}, expected a number in [0, 1].")
-        for name in ("hole_depth", "wrist_length", "blur_sigma_px", "illumination_gradient",
+        for name in ("hole_depth", "wrist_length", "blur_sigma_px", "defocus_radius_px",
+                     "halo_sigma_px", "illumination_gradient",
                      "vignetting", "highlight", "face_texture", "shot_noise", "read_noise",
                      "clutter_gap_px"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise InputError(f"RenderOptions.{name} is {v!r}, expected a finite number ≥ 0.")
+        if not (isinstance(self.halo_fraction, (int, float)) and 0.0 <= self.halo_fraction < 1.0):
+            raise InputError(f"RenderOptions.halo_fraction is {self.halo_fraction!r}, expected a "
+                             f"number in [0, 1).")
+        if self.response not in ("gamma", "srgb"):
+            raise InputError(f"RenderOptions.response is {self.response!r}, expected 'gamma' or "
+                             f"'srgb'.")
         if self.illumination_gradient >= 1 or self.vignetting >= 1:
             raise InputError("RenderOptions.illumination_gradient and vignetting must be < 1.")
         if not (isinstance(self.gamma, (int, float)) and self.gamma > 0):
@@ -761,9 +784,7 @@ def render_linear(camera: CameraModel, flange: FlangeModel, flange2cam, options:
     log.debug("flange radius %.1f px, window %s", radius_px, fw)
 
     # optics (linear): PSF, illumination, vignetting
-    if options.blur_sigma_px > 0:
-        image = cv2.GaussianBlur(image, (0, 0), options.blur_sigma_px,
-                                 borderType=cv2.BORDER_REPLICATE)
+    image = apply_psf(image, options)
     if options.illumination_gradient > 0 or options.vignetting > 0:
         jj, ii = np.meshgrid(np.arange(W) - (W - 1) / 2, np.arange(H) - (H - 1) / 2)
         half_diag = math.hypot((W - 1) / 2, (H - 1) / 2)
@@ -779,6 +800,44 @@ def render_linear(camera: CameraModel, flange: FlangeModel, flange2cam, options:
         gains = np.array([0.92, 1.0, 1.06]) * (1 + rng.uniform(-0.02, 0.02, 3))
         image = image[:, :, None] * gains
     return image
+
+
+def defocus_kernel(radius_px: float, supersample: int = 16) -> np.ndarray:
+    """Normalised kernel of a uniform disc of ``radius_px``, each tap the disc's area over the
+    pixel (by ``supersample``² point samples)."""
+    half = int(math.ceil(radius_px)) + 1
+    sub = (np.arange(supersample) + 0.5) / supersample - 0.5
+    grid = np.arange(-half, half + 1)
+    fine = (grid[:, None] + sub[None, :]).ravel()
+    inside = (fine[:, None] ** 2 + fine[None, :] ** 2) <= radius_px ** 2
+    n = len(grid)
+    kernel = inside.reshape(n, supersample, n, supersample).mean(axis=(1, 3))
+    return kernel / kernel.sum()
+
+
+def apply_psf(image: np.ndarray, options: RenderOptions) -> np.ndarray:
+    """The optics' point-spread function on linear radiance: the Gaussian of
+    ``blur_sigma_px``, convolved with a defocus disc of ``defocus_radius_px``, plus a halo of
+    ``halo_fraction`` of the light (all normalised: the flux is unchanged)."""
+    out = image
+    if options.blur_sigma_px > 0:
+        out = cv2.GaussianBlur(out, (0, 0), options.blur_sigma_px,
+                               borderType=cv2.BORDER_REPLICATE)
+    if options.defocus_radius_px > 0:
+        out = cv2.filter2D(out, -1, defocus_kernel(options.defocus_radius_px),
+                           borderType=cv2.BORDER_REPLICATE)
+    if options.halo_fraction > 0:
+        halo = cv2.GaussianBlur(out, (0, 0), options.halo_sigma_px,
+                                borderType=cv2.BORDER_REPLICATE)
+        out = (1.0 - options.halo_fraction) * out + options.halo_fraction * halo
+    return out
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """IEC 61966-2-1 (sRGB) transfer function of linear values in [0, 1]."""
+    x = np.asarray(linear, dtype=np.float64)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.maximum(x, 0.0031308),
+                                                                   1 / 2.4) - 0.055)
 
 
 def encode(radiance: np.ndarray, options: RenderOptions, rng: np.random.Generator) -> np.ndarray:
@@ -798,7 +857,8 @@ def encode(radiance: np.ndarray, options: RenderOptions, rng: np.random.Generato
     image : ndarray, uint8 (bit_depth 8) or uint16
         ``round((clip(N/photons + read, 0, 1))**gamma · (2**bit_depth - 1))`` with
         ``N ~ Poisson(photons · clip(radiance, 0, 1))``: noise arises in the linear sensor
-        signal and is then gamma encoded, as in a camera's pipeline.
+        signal and is then gamma encoded, as in a camera's pipeline (``response="srgb"``: the
+        sRGB curve instead of the power law).
     """
     full = float(2 ** options.bit_depth - 1)
     signal = np.clip(np.asarray(radiance, dtype=np.float64), 0.0, 1.0)
@@ -807,7 +867,9 @@ def encode(radiance: np.ndarray, options: RenderOptions, rng: np.random.Generato
     if options.read_noise > 0:
         signal = signal + rng.normal(0.0, options.read_noise / full, signal.shape)
     signal = np.clip(signal, 0.0, 1.0)
-    if options.gamma != 1.0:
+    if options.response == "srgb":
+        signal = srgb_encode(signal)
+    elif options.gamma != 1.0:
         signal = signal ** options.gamma
     dtype = np.uint8 if options.bit_depth == 8 else np.uint16
     return np.rint(signal * full).astype(dtype)
