@@ -28,7 +28,9 @@ robustness checks, ``--wall-level``, ``--wall-shading`` and ``--wrist-level`` re
 radiances of the thick scene kinds (the face is 0.72), and ``--response srgb``, ``--defocus R``
 (with ``--gaussian-scale``) and ``--halo F`` give every kind a camera unlike the pipeline's edge
 model (the sRGB curve instead of a power law, a flat-topped or long-tailed PSF); the table is
-then only printed.
+then only printed. ``--flange FILE`` measures another flange layout (its YAML as in
+formats.md; e.g. your robot's ISO 9409-1 flange) and ``--distance LO,HI`` another range of
+distances; the table is then only printed as well.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ import cv2
 import numpy as np
 
 from flangecal.errors import FlangecalError
-from flangecal.flange import paper_flange
+from flangecal.flange import paper_flange, read_flange
 from flangecal.geometry.transforms import angle_between_deg, invert_transform
 from flangecal.sim.poses import default_camera, sample_flange2cam
 from flangecal.sim.render import RenderOptions, render_flange
@@ -148,14 +150,16 @@ def pose_errors(est, truth) -> tuple[float, float, float, bool]:
     return normal, centre, abs(spin), pin_ok
 
 
-def run_kind(label, width, height, thickness, options, n, rng, methods=METHODS):
+def run_kind(label, width, height, thickness, options, n, rng, methods=METHODS, flange=None,
+             distance_mm=(280.0, 520.0)):
     camera = default_camera(width, height)
-    flange = paper_flange(thickness=thickness)
+    flange = (paper_flange(thickness=thickness) if flange is None
+              else dataclasses.replace(flange, thickness=thickness))
     rows = {m: [] for m in methods}
     detected = {m: 0 for m in methods}
     pin_ok = {m: 0 for m in methods}
     for _ in range(n):
-        truth = sample_flange2cam(rng, camera, flange)
+        truth = sample_flange2cam(rng, camera, flange, distance_mm=distance_mm)
         image = render_flange(camera, flange, truth, options, rng)
         for m in methods:
             try:
@@ -234,7 +238,13 @@ def main(argv=None) -> int:
     ap.add_argument("--halo", type=float, metavar="F",
                     help="share of the light in a wide halo (σ --halo-sigma px) for every kind")
     ap.add_argument("--halo-sigma", type=float, default=5.0)
+    ap.add_argument("--flange", help="flange YAML or preset instead of the paper's flange (its "
+                                     "thickness is each kind's: 0 or 8 mm)")
+    ap.add_argument("--distance", default="280,520", help="camera-to-flange distance range, mm "
+                                                          "(default 280,520)")
     args = ap.parse_args(argv)
+    flange = read_flange(args.flange) if args.flange else None
+    distance_mm = tuple(float(v) for v in args.distance.split(","))
     kinds = list(enumerate(scene_kinds()))
     overrides = {name: value for name, value in (("wall_level", args.wall_level),
                                                  ("wall_shading", args.wall_shading),
@@ -267,11 +277,13 @@ def main(argv=None) -> int:
     # each kind keeps its own random stream, so that a subset reproduces the full run's rows
     for i, (label, w, h, thick, opts) in kinds:
         rng = np.random.default_rng([args.seed, i])
-        results += run_kind(label, w, h, thick, opts, args.n, rng, args.methods.split(","))
+        results += run_kind(label if flange is None else f"{label} {flange.name}", w, h, thick,
+                            opts, args.n, rng, args.methods.split(","), flange, distance_mm)
     text = markdown(results, args.n, args.seed, time.perf_counter() - t0)
     print(text)
     # only the full default run goes into the docs
-    if not (args.no_docs or overrides or args.kinds != "all"):
+    if not (args.no_docs or overrides or args.kinds != "all" or flange is not None
+            or args.distance != "280,520"):
         write_doc(text)
     return 0
 
