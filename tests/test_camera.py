@@ -1,5 +1,7 @@
 """Camera model vs cv2.projectPoints for every coefficient count; readers for both formats."""
 
+import math
+
 import cv2
 import numpy as np
 import pytest
@@ -137,3 +139,34 @@ def test_undistort_from_a_start_near_the_solution_is_the_lens_inverse():
     pinhole = CameraModel(camera.K, np.zeros(5), camera.width, camera.height)
     np.testing.assert_array_equal(pinhole.undistort(edge_px, start=start),
                                   pinhole.pinhole_normalize(edge_px))
+
+
+ROS_CAMERA = ("image_width: 1280\nimage_height: 960\ncamera_name: cam\n"
+              "camera_matrix:\n  rows: 3\n  cols: 3\n"
+              "  data: [{fx}, 0, {cx}, 0, {fx}, 480, 0, 0, 1]\n"
+              "distortion_model: {model}\n"
+              "distortion_coefficients:\n  rows: 1\n  cols: {n}\n  data: {dist}\n")
+
+
+@pytest.mark.parametrize("model, dist", [("plumb_bob", [-0.1, 0.01, 0, 0, 0.001]),
+                                         ("rational_polynomial", [-0.1, 0.01, 0, 0, 0, 0.01, 0, 0]),
+                                         ("plumb_bob", [])])
+def test_ros_camera_info_models_agreeing_with_their_coefficients(tmp_path, model, dist):
+    p = tmp_path / "ros.yaml"
+    p.write_text(ROS_CAMERA.format(fx=1600, cx=640, model=model, n=len(dist), dist=dist))
+    cam = read_camera(p)
+    assert cam.dist.size == (len(dist) or 5) and np.all(cam.dist[len(dist):] == 0)
+
+
+def test_plausible_extremes_of_real_cameras_are_read(tmp_path):
+    """The unit checks leave real cameras alone: a 150° wide-angle lens (fx = w / 2 / tan 75°,
+    about 0.13 w), a principal point on the image border (an off-axis crop)."""
+    p = tmp_path / "wide.yaml"
+    fx = 640 / math.tan(math.radians(75.0))
+    p.write_text(ROS_CAMERA.format(fx=fx, cx=1280, model="plumb_bob", n=5, dist=[0.0] * 5))
+    cam = read_camera(p)
+    assert cam.K[0, 0] == pytest.approx(fx) and cam.K[0, 2] == 1280
+    p.write_text(ROS_CAMERA.format(fx=0.08 * 1280, cx=640, model="plumb_bob", n=5,
+                                   dist=[0.0] * 5))
+    with pytest.raises(InputError, match="fx = 102.4 px is implausibly small"):
+        read_camera(p)

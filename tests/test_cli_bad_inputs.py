@@ -281,6 +281,14 @@ def _identity_readings(name: str) -> Callable[[Path], None]:
     return fn
 
 
+def _seq_doc(*fns: Callable[[dict], None]) -> Callable[[dict], None]:
+    """Several edits of one YAML document."""
+    def fn(doc: dict) -> None:
+        for f in fns:
+            f(doc)
+    return fn
+
+
 def _seq(*fns: Callable[[Path], None]) -> Callable[[Path], None]:
     def fn(d: Path) -> None:
         for f in fns:
@@ -872,6 +880,208 @@ CASES += [
         "pose", d / "images" / "shot_01.png", "--camera", d / "camera.yaml", "--flange", "paper",
         "--json", "--overlay", d / "afile" / "ov"]), 2, ("afile",), outputs=("afile/ov",)),
 ]
+
+
+# ---------------------------------------------------------------------------------------------
+# The adversarial audit of issues #2 and #4: what the cases above did not cover and that broke
+# (an internal error, a silent default, a unit slip giving a result, an overwritten output).
+def _text_sub(name: str, old: str, new: str) -> Callable[[Path], None]:
+    """Replace ``old`` (must occur) by ``new`` in the text of ``name``."""
+    def fn(d: Path) -> None:
+        text = (d / name).read_text()
+        assert old in text, (name, old)
+        (d / name).write_text(text.replace(old, new, 1))
+    return fn
+
+
+def _csv_scale(name: str, columns: tuple, factor: float) -> Callable[[Path], None]:
+    """Multiply ``columns`` of every data row of ``name`` by ``factor`` (a unit slip)."""
+    def fn(lines: list) -> list:
+        header = lines[0].split(",")
+        index = [header.index(c) for c in columns]
+        out = [lines[0]]
+        for line in lines[1:]:
+            cells = line.split(",")
+            for i in index:
+                cells[i] = repr(float(cells[i]) * factor)
+            out.append(",".join(cells))
+        return out
+    return _csv_lines(name, fn)
+
+
+def _flange_scaled(factor: float) -> Callable[[Path], None]:
+    """Every length of flange.yaml times ``factor`` (the file still says mm)."""
+    def fn(doc: dict) -> None:
+        for key in ("outer_diameter", "thickness"):
+            doc[key] = doc[key] * factor
+        for hole in doc["holes"]:
+            for key in ("x", "y", "diameter"):
+                hole[key] = hole[key] * factor
+    return lambda d: _yaml_edit(d, "flange.yaml", fn)
+
+
+def _ros_camera(model: str, dist: list) -> Callable[[Path], None]:
+    """camera.yaml as ROS camera_info with the session's K and ``distortion_model: model``."""
+    def fn(d: Path) -> None:
+        text = (d / "camera.yaml").read_text().split("\n", 1)[1]
+        doc = yaml.load(text, Loader=_PlainLoader)  # noqa: S506 - a SafeLoader
+        ros = {"image_width": doc["image_width"], "image_height": doc["image_height"],
+               "camera_name": "cam", "camera_matrix": {"rows": 3, "cols": 3,
+                                                       "data": doc["camera_matrix"]["data"]},
+               "distortion_model": model,
+               "distortion_coefficients": {"rows": 1, "cols": len(dist), "data": dist}}
+        (d / "camera.yaml").write_text(yaml.safe_dump(ros, sort_keys=False))
+    return fn
+
+
+def _known_base_link_in_metres(d: Path) -> None:
+    """tbase2vbase given as the true matrix with its translation in metres."""
+    M = np.array(json.loads((d / "truth.json").read_text())["tbase2vbase"])
+    M[:3, 3] /= 1000.0
+    _yaml_edit(d, "session.yaml", _set("tbase2vbase", {"matrix": M.tolist()}))
+
+
+def _overlay_same_stem(d: Path) -> list:
+    """Two images of the same file name in two folders: one overlay name for both."""
+    for sub, shot in (("a", "shot_01.png"), ("b", "shot_02.png")):
+        (d / sub).mkdir()
+        shutil.copy(d / "images" / shot, d / sub / "shot.png")
+    return ["pose", d / "a" / "shot.png", d / "b" / "shot.png", "--camera", d / "camera.yaml",
+            "--flange", "paper", "--json", "--overlay", d / "ov"]
+
+
+K_DATA = "camera_matrix.data"
+PLUMB_BOB_8 = [-0.16, 0.09, 0.0004, -0.0003, -0.02, 0.0, 0.0, 0.0]
+TRACKER_F_XYZ = ("f_x", "f_y", "f_z")
+
+CASES += [
+    # camera files: malformed declarations, self-contradictions, values no camera has
+    Case("pose/camera-rows-not-integer",  # was an internal error (exit 70)
+         pose(lambda d: _yaml_edit(d, "camera.yaml", _set("camera_matrix.rows", "three"))), 2,
+         ("camera.yaml", "camera_matrix.rows", "whole number")),
+    Case("pose/camera-rows-negative",  # was an internal error (exit 70)
+         pose(lambda d: _yaml_edit(d, "camera.yaml", _seq_doc(
+             _set("camera_matrix.rows", -3), _set("camera_matrix.cols", -3)))), 2,
+         ("camera.yaml", "camera_matrix.rows", "whole number")),
+    Case("pose/camera-K-declared-1x9",  # was read as 3×3 without a word
+         pose(lambda d: _yaml_edit(d, "camera.yaml", _seq_doc(
+             _set("camera_matrix.rows", 1), _set("camera_matrix.cols", 9)))), 2,
+         ("camera.yaml", "camera_matrix", "1×9", "3×3")),
+    Case("calibrate/camera-K-null",  # was "contains NaN or infinite values"
+         calibrate(lambda d: _yaml_edit(d, "camera.yaml", _set("camera_matrix", None))), 2,
+         ("camera.yaml", "camera_matrix", "empty")),
+    Case("pose/camera-ros-plumb-bob-8", pose(_ros_camera("plumb_bob", PLUMB_BOB_8)), 2,
+         ("camera.yaml", "distortion_coefficients", "8 values", "plumb_bob")),
+    Case("pose/camera-principal-point-outside",  # was a detection failure (exit 3)
+         pose(lambda d: _yaml_edit(d, "camera.yaml", lambda doc: doc["camera_matrix"][
+             "data"].__setitem__(2, 6432.0))), 2, ("camera.yaml", "principal point", "inside")),
+    Case("pose/camera-focal-in-mm",  # was a detection failure (exit 3)
+         pose(lambda d: _yaml_edit(d, "camera.yaml", lambda doc: doc["camera_matrix"][
+             "data"].__setitem__(slice(0, 5), [8.0, 0, 643.2, 0, 8.0]))), 2,
+         ("camera.yaml", "fx", "millimetres")),
+    Case("pose/camera-duplicate-key",  # the second image_width was used without a word
+         pose(_text_sub("camera.yaml", "image_width: 1280\n",
+                        "image_width: 1280\nimage_width: 640\n")), 2,
+         ("camera.yaml", "line 4", "image_width", "twice")),
+    # flange files: a unit slip, a misspelt key, a hole without a name
+    Case("calibrate/flange-in-metres", calibrate(_flange_scaled(1e-3)), 2,
+         ("flange.yaml", "outer_diameter", "metres")),
+    Case("pose/flange-in-micrometres", pose(_flange_scaled(1e3)), 2,
+         ("flange.yaml", "outer_diameter", "10 to 2000 mm")),
+    Case("pose/flange-key-misspelt",  # thickness silently 0
+         pose(_text_sub("flange.yaml", "thickness:", "thicknes:")), 2,
+         ("flange.yaml", "thicknes", "did you mean 'thickness'")),
+    Case("pose/flange-hole-key-unknown",
+         pose(lambda d: _yaml_edit(d, "flange.yaml", _set("holes.2.z", 3.0))), 2,
+         ("flange.yaml", "'z'", "holes[2]")),
+    Case("pose/flange-hole-name-null",  # was the hole name 'None'
+         pose(lambda d: _yaml_edit(d, "flange.yaml", _set("holes.3.name", None))), 2,
+         ("flange.yaml", "holes[3]", "name")),
+    # session.yaml: misspelt keys took their defaults, a repeated key its last value
+    Case("calibrate/session-key-misspelt-flange",  # silently the paper preset
+         calibrate(_text_sub("session.yaml", "flange: flange.yaml", "flang: flange.yaml")), 2,
+         ("session.yaml", "'flang'", "did you mean 'flange'")),
+    Case("calibrate/session-key-misspelt-pose-format",  # silently abb
+         calibrate(_text_sub("session.yaml", "pose_format:", "pose_fromat:")), 2,
+         ("session.yaml", "pose_fromat", "pose_format")),
+    Case("calibrate/session-duplicate-key",
+         calibrate(_text_sub("session.yaml", "shots: shots.csv\n",
+                             "shots: shots.csv\nshots: other.csv\n")), 2,
+         ("session.yaml", "shots", "twice", "line")),
+    Case("calibrate/robots-noise-misspelt",  # silently the default noise
+         calibrate(_session(lambda doc: doc["robots"]["vision"].update(
+             nosie=doc["robots"]["vision"].pop("noise")))), 2,
+         ("session.yaml", "nosie", "robots.vision", "noise")),
+    Case("calibrate/tracker-smr-misspelt",  # silently estimated
+         calibrate(_session(_set("tbase2vbase.tracker.smr_in_flang", [0, 0, 30]))), 2,
+         ("session.yaml", "smr_in_flang", "tbase2vbase.tracker")),
+    Case("calibrate/base-link-matrix-in-metres",  # absorbed by cam2vflange: a wrong result
+         calibrate(_known_base_link_in_metres), 2,
+         ("session.yaml", "tbase2vbase.matrix", "metres")),
+    # shots.csv: other separators, the same image spelt twice, a folder, readings in metres
+    Case("calibrate/shots-semicolons", calibrate(_csv_lines("shots.csv", lambda ls: [
+        line.replace(",", ";") for line in ls])), 2,
+         ("shots.csv", "line 1", "semicolons", "commas")),
+    Case("calibrate/shots-image-twice-spelt-differently",  # was exit 5 naming a good shot
+         calibrate(_csv_cell("shots.csv", 1, "image", "./images/shot_01.png")), 2,
+         ("shots.csv", "line 3", "twice", "line 2")),
+    Case("calibrate/shots-image-is-folder",
+         calibrate(_csv_cell("shots.csv", 0, "image", "images")), 2,
+         ("shots.csv", "line 2", "directory")),
+    Case("calibrate/shots-target-in-metres",
+         calibrate(_csv_scale("shots.csv", ("t_x", "t_y", "t_z"), 1e-3)), 2,
+         ("shots.csv", "t_x t_y t_z", "metres")),
+    Case("calibrate/kuka-in-radians", calibrate(lambda d: _rewrite_shots(
+        d, "kuka", lambda v: v.__setitem__(slice(3, 6), np.radians(v[3:6])))), 2,
+         ("shots.csv", "radians", "kuka")),
+    Case("calibrate/matrix-in-metres", calibrate(lambda d: _rewrite_shots(
+        d, "matrix", lambda v: v.__setitem__([3, 7, 11], v[[3, 7, 11]] / 1000.0))), 2,
+         ("shots.csv", "t_m03 t_m13 t_m23", "metres")),
+    # tracker and kinematics files
+    Case("tracker/points-in-metres",
+         tracker(_csv_scale("tracker_target.csv", ("x", "y", "z"), 1e-3)), 2,
+         ("tracker_target.csv", "SMR", "metres")),
+    Case("tracker/flange-only-in-metres",  # was exit 0 with a 44 mm RMS fit
+         tracker(_seq(TRACKER_FLANGE_ONLY, _csv_scale("tracker_target.csv", TRACKER_F_XYZ,
+                                                       1e-3)), kinematics=None), 2,
+         ("tracker_target.csv", "f_x f_y f_z", "metres")),
+    Case("tracker/semicolons", tracker(_csv_lines("tracker_target.csv", lambda ls: [
+        line.replace(",", ";") for line in ls])), 2, ("tracker_target.csv", "semicolons")),
+    Case("tracker/kinematics-key-misspelt",  # was exit 0 with a 12 mm RMS fit (no coupling)
+         tracker(_text_sub("abb_irb1400.yaml", "coupling:", "couplng:")), 2,
+         ("abb_irb1400.yaml", "couplng", "did you mean 'coupling'")),
+    Case("tracker/kinematics-joint-key-unknown",
+         tracker(lambda d: _yaml_edit(d, "abb_irb1400.yaml", _set("joints.1.offset", 3.0))), 2,
+         ("abb_irb1400.yaml", "'offset'", "joints[1]")),
+    # pose and the command line
+    Case("pose/overlay-same-file-name", _overlay_same_stem, 2,  # the second overwrote the first
+         ("a/shot.png", "b/shot.png", "shot_overlay.png"), outputs=("ov",)),
+    Case("pose/image-is-folder", pose(None, images=("",)), None, ("images", "directory")),
+    Case("calibrate/unknown-option", calibrate(None, "--jsn"), 2,
+         ("flangecal calibrate", "--jsn", "--help")),
+    Case("pose/bad-choice", pose(None, ("shot_01.png",), "camera.yaml", "flange.yaml",
+                                 "--method", "fast"), 2, ("--method", "fast", "refined")),
+    Case("calibrate/out-would-overwrite-a-user-file",  # was silently replaced
+         calibrate(lambda d: (d / "result").mkdir() or (d / "result" / "easy_handeye.yaml")
+                   .write_text("my own calibration\n")), 2,
+         ("--out", "easy_handeye.yaml", "--force"), outputs=("result/result.json",)),
+]
+
+
+def test_out_replaces_an_earlier_result_and_force_a_user_file(good_session, tmp_path):
+    """The other side of calibrate/out-would-overwrite-a-user-file: a re-run into the folder of
+    an earlier result, and --force, write the result (the user's file replaced only then)."""
+    d = tmp_path / "session"
+    shutil.copytree(good_session, d)
+    for _ in range(2):
+        r = run_cli(["calibrate", d / "session.yaml", "--out", d / "result"])
+        assert r.code == 0 and r.exception is None, r.err
+    assert json.loads((d / "result" / "result.json").read_text())["format"] == "flangecal.result/1"
+    (d / "mine").mkdir()
+    (d / "mine" / "report.html").write_text("my report\n")
+    r = run_cli(["calibrate", d / "session.yaml", "--out", d / "mine", "--force"])
+    assert r.code == 0 and (d / "mine" / "report.html").read_text() != "my report\n"
+    assert (d / "mine" / "result.json").is_file()
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])

@@ -32,3 +32,34 @@ def test_parse_float_and_json():
     with pytest.raises(InputError, match="'x'"):
         _io.parse_float("nan", "f.csv line 3", "x")
     assert _io.to_jsonable({"a": np.eye(2), "b": np.float32(1.5)}) == {"a": [[1, 0], [0, 1]], "b": 1.5}
+
+
+def test_yaml_repeated_key_is_an_error_but_a_merge_override_is_not(tmp_path):
+    p = tmp_path / "s.yaml"
+    p.write_text("%YAML:1.0\n---\na: 1\nb: 2\na: 3\n")
+    # the line numbers are the file's own, the %YAML header line included
+    with pytest.raises(InputError, match=r"line 5: key 'a' is given twice \(first at line 3\)"):
+        _io.load_yaml(p, "session")
+    p.write_text("base: &b {x: 1, y: 2}\nother:\n  <<: *b\n  x: 5\n")
+    assert _io.load_yaml(p, "session")["other"] == {"x": 5, "y": 2}
+
+
+def test_check_known_keys_names_the_key_and_the_nearest_known_one():
+    _io.check_known_keys({"camera": 1, "shots": 2}, ("camera", "shots", "flange"), "f.yaml")
+    with pytest.raises(InputError, match=r"unknown field 'flang' \(did you mean 'flange'\?\)"):
+        _io.check_known_keys({"flang": 1}, ("camera", "flange"), "f.yaml")
+    with pytest.raises(InputError, match=r"unknown field 'zz' in 'holes\[0\]', expected only x"):
+        _io.check_known_keys({"zz": 1}, ("x", "y"), "f.yaml", "holes[0]")
+
+
+def test_csv_other_separators_are_named_and_bom_crlf_are_read(tmp_path):
+    p = tmp_path / "a.csv"
+    for sep, name in ((";", "semicolons"), ("\t", "tabs")):
+        p.write_text(f"a{sep}b\n1{sep}2\n")
+        with pytest.raises(InputError, match=f"line 1: the header's fields are separated by "
+                                             f"{name}, expected commas"):
+            _io.read_csv_rows(p, "shots")
+    p.write_bytes(b"\xef\xbb\xbfa,b\r\n1,2\r\n")
+    assert _io.read_csv_rows(p, "shots") == (["a", "b"], [(2, {"a": "1", "b": "2"})])
+    p.write_text("a\n1;5\n")  # one column holding a semicolon in its data is no header problem
+    assert _io.read_csv_rows(p, "shots") == (["a"], [(2, {"a": "1;5"})])

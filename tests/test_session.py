@@ -216,3 +216,40 @@ def test_shots_transform_consistency(tmp_path):
     vals = pose_from_transform(T[1], "kuka")
     np.testing.assert_allclose(s.shots[1].tflange2tbase, transform_from_pose(vals, "kuka"),
                                atol=1e-12)
+
+
+def test_unit_checks_leave_real_sessions_alone(tmp_path):
+    """A shared-world-frame base link (the identity) and a still vision robot whose kuka angles
+    are all near zero are real cells, not unit slips: both are read."""
+    path, _, _ = _write_session(tmp_path, base_link={"matrix": np.eye(4).tolist()})
+    assert read_session(path).base_link.mode == "matrix"
+    T, _ = _poses(3, seed=4)
+    still = [0.5, -0.2, 0.1]  # degrees: the vision flange almost aligned with its base
+    header = ["image", "role"] + [f"{p}_{f}" for p in "tv" for f in POSE_FORMATS["kuka"]]
+    rows = [[f"images/k_{i}.png", "calibrate"] + [repr(float(v)) for v in pose_from_transform(
+        t, "kuka")] + ["900.0", "0.0", "1100.0"] + still for i, t in enumerate(T)]
+    path, _, _ = _write_session(tmp_path, "kuka", rows=rows, header=header)
+    s = read_session(path)
+    np.testing.assert_allclose(s.shots[0].tflange2tbase, T[0], atol=1e-9)
+
+
+def test_unit_slips_over_the_whole_file(tmp_path):
+    """Metres in a millimetre format and radians in kuka are found over all rows at once."""
+    T, V = _poses(3, seed=5)
+    header = ["image", "role"] + [f"{p}_{f}" for p in "tv" for f in POSE_FORMATS["kuka"]]
+    rows = []
+    for i, (t, v) in enumerate(zip(T, V)):
+        tv, vv = pose_from_transform(t, "kuka"), pose_from_transform(v, "kuka")
+        tv[3:], vv[3:] = np.radians(tv[3:]), np.radians(vv[3:])
+        rows.append([f"images/r_{i}.png", "calibrate"] + [repr(float(x)) for x in [*tv, *vv]])
+    path, _, _ = _write_session(tmp_path, "kuka", rows=rows, header=header)
+    with pytest.raises(InputError, match="radians by mistake"):
+        read_session(path)
+    for r in rows:  # back to degrees, the target's positions to metres
+        r[5:8] = [repr(math.degrees(float(x))) for x in r[5:8]]
+        r[11:14] = [repr(math.degrees(float(x))) for x in r[11:14]]
+        r[2:5] = [repr(float(x) / 1000.0) for x in r[2:5]]
+    path, _, _ = _write_session(tmp_path, "kuka", rows=rows, header=header)
+    with pytest.raises(InputError,
+                       match=r"every position t_x t_y t_z is within .*\(metres by mistake"):
+        read_session(path)

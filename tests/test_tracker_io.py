@@ -43,7 +43,7 @@ def test_q_only_and_flange_only(tmp_path, data):
 def test_general_poses_and_comments(tmp_path):
     path = tmp_path / "g.csv"
     path.write_text("# tracker export\nsweep,joint,x,y,z,q1,q2,q3,q4,q5,q6\n"
-                    "p,,1,2,3,0,0,0,0,0,0\np,0,4,5,6,1,0,0,0,0,0\n")
+                    "p,,1001,2,3,0,0,0,0,0,0\np,0,1004,5,6,1,0,0,0,0,0\n")
     d = read_tracker(path)
     assert list(d.joint) == [0, 0] and d.lines.tolist() == [3, 4]
 

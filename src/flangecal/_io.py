@@ -4,6 +4,7 @@ finite-number checks, and atomic writes (never a half-written output)."""
 from __future__ import annotations
 
 import csv
+import difflib
 import json
 import math
 import os
@@ -18,10 +19,28 @@ from .errors import InputError
 
 
 def _opencv_yaml_loader() -> type:
-    """A SafeLoader that also reads OpenCV FileStorage files (``%YAML:1.0`` / ``!!opencv-matrix``)."""
+    """A SafeLoader that also reads OpenCV FileStorage files (``%YAML:1.0`` / ``!!opencv-matrix``)
+    and rejects a key given twice in one mapping (the YAML spec requires unique keys; PyYAML
+    would silently keep the last one, e.g. the second of two ``shots:`` lines)."""
 
     class Loader(yaml.SafeLoader):
-        pass
+        def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+            if isinstance(node, yaml.MappingNode):
+                first: dict = {}
+                for key_node, _ in node.value:
+                    if key_node.tag == "tag:yaml.org,2002:merge":
+                        continue  # "<<: *anchor" may be overridden by the node's own keys
+                    key = self.construct_object(key_node, deep=True)
+                    try:
+                        seen = first.get(key)
+                    except TypeError:  # an unhashable key: PyYAML reports it itself
+                        continue
+                    if seen is not None:
+                        raise yaml.constructor.ConstructorError(
+                            None, None, f"key '{key}' is given twice (first at line {seen}), "
+                            f"expected each key once", key_node.start_mark)
+                    first[key] = key_node.start_mark.line + 1
+            return super().construct_mapping(node, deep=deep)
 
     def construct_opencv_matrix(loader: yaml.SafeLoader, node: yaml.Node) -> dict:
         mapping = loader.construct_mapping(node, deep=True)
@@ -54,9 +73,10 @@ def load_yaml(path: str | os.PathLike, what: str) -> dict:
     """Read a YAML mapping; OpenCV's ``%YAML:1.0`` header and ``!!opencv-matrix`` tags are accepted."""
     text = read_text(path, what)
     lines = text.splitlines()
-    # OpenCV 4 writes "%YAML:1.0", which PyYAML rejects; OpenCV 5 writes "%YAML 1.2".
+    # OpenCV 4 writes "%YAML:1.0", which PyYAML rejects; OpenCV 5 writes "%YAML 1.2". The line
+    # is blanked, not dropped, so that the line numbers in messages stay those of the file.
     if lines and lines[0].startswith("%YAML"):
-        lines = lines[1:]
+        lines[0] = ""
     text = "\n".join(lines)
     try:
         data = yaml.load(text, Loader=_LOADER)  # noqa: S506 - SafeLoader subclass
@@ -72,6 +92,25 @@ def load_yaml(path: str | os.PathLike, what: str) -> dict:
     return data
 
 
+def check_known_keys(doc: dict, known: Iterable[str], where: str, field: str | None = None) -> None:
+    """InputError naming the first key of mapping ``doc`` that is not in ``known``.
+
+    A misspelt optional key (``thicknes``, ``pose_fromat``, ``couplng``) would otherwise be
+    ignored and its default used without a word; the message suggests the nearest known key.
+    ``field`` names the mapping inside the file (None: the file's top level).
+    """
+    known = list(known)
+    unknown = [k for k in doc if k not in known]
+    if not unknown:
+        return
+    key = unknown[0]
+    close = difflib.get_close_matches(str(key), known, n=1)
+    hint = f" (did you mean '{close[0]}'?)" if close else ""
+    inside = f" in '{field}'" if field else ""
+    raise InputError(f"{where}: unknown field '{key}'{inside}{hint}, expected only "
+                     f"{', '.join(known)}.")
+
+
 def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[tuple[int, dict]]]:
     """Read a CSV with a header; ``#`` comment lines and blank lines are skipped.
 
@@ -85,6 +124,13 @@ def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[t
     reader = csv.reader([line for _, line in numbered])
     rows = list(reader)
     header = [h.strip() for h in rows[0]]
+    if len(header) == 1:
+        # A spreadsheet export with another list separator reads as one column per line.
+        for sep, name in ((";", "semicolons"), ("\t", "tabs"), ("|", "vertical bars")):
+            if sep in rows[0][0]:
+                raise InputError(f"{what} file '{path}' line {numbered[0][0]}: the header's fields "
+                                 f"are separated by {name}, expected commas (with '.' as the "
+                                 f"decimal point).")
     if len(set(header)) != len(header):
         raise InputError(f"{what} file '{path}' line {numbered[0][0]}: duplicate column names in the header.")
     out = []

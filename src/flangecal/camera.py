@@ -11,6 +11,7 @@ float64 and checked against ``cv2.projectPoints``.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 
@@ -226,18 +227,36 @@ class CameraModel:
 
 
 # --------------------------------------------------------------------------------------------
-def _matrix_field(doc: dict, key: str, where: str) -> np.ndarray:
+def _matrix_field(doc: dict, key: str, where: str, shape: tuple[int, int] | None = None
+                  ) -> np.ndarray:
+    """The matrix ``doc[key]``: an OpenCV / ROS ``{rows, cols, data}`` mapping or a plain list.
+
+    ``shape``, if given, is the shape a declared ``rows``/``cols`` pair must have (the camera
+    matrix: 3×3; a 1×9 declaration with the right number of values is still not a 3×3 matrix).
+    """
     node = doc[key]
+    if node is None or (isinstance(node, dict) and not node):
+        raise InputError(f"{where}: field '{key}' is empty, expected a matrix "
+                         f"{{rows, cols, data}} or a list of numbers.")
     if isinstance(node, dict):
         if "data" not in node:
             raise InputError(f"{where}: field '{key}' has no 'data' list.")
         data = finite_array(node["data"], where, f"{key}.data")
         rows, cols = node.get("rows"), node.get("cols")
         if rows is not None and cols is not None:
-            if int(rows) * int(cols) != data.size:
+            dims = []
+            for name, v in (("rows", rows), ("cols", cols)):
+                if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                    raise InputError(f"{where}: field '{key}.{name}' is {v!r}, expected a "
+                                     f"non-negative whole number.")
+                dims.append(v)
+            if dims[0] * dims[1] != data.size:
                 raise InputError(f"{where}: field '{key}' declares {rows}×{cols} but holds "
                                  f"{data.size} values.")
-            return data.reshape(int(rows), int(cols))
+            if shape is not None and tuple(dims) != shape:
+                raise InputError(f"{where}: field '{key}' is declared {rows}×{cols}, expected "
+                                 f"{shape[0]}×{shape[1]}.")
+            return data.reshape(dims[0], dims[1])
         return data
     return finite_array(node, where, key)
 
@@ -260,7 +279,7 @@ def read_camera(path: str | os.PathLike) -> CameraModel:
     kkey = _first_key(doc, ("camera_matrix", "K", "k"))
     if kkey is None:
         raise InputError(f"{where}: missing field 'camera_matrix' (3×3 intrinsics).")
-    K = _matrix_field(doc, kkey, where)
+    K = _matrix_field(doc, kkey, where, (3, 3))
     if K.size != 9:
         raise InputError(f"{where}: field '{kkey}' has {K.size} values, expected 9 (3×3).")
     dkey = _first_key(doc, ("distortion_coefficients", "dist_coeffs", "D", "d"))
@@ -275,6 +294,12 @@ def read_camera(path: str | os.PathLike) -> CameraModel:
     if dist.size not in VALID_DIST_COUNTS:
         raise InputError(f"{where}: field '{dkey}' has {dist.size} values, expected 4, 5, 8, 12 "
                          f"or 14 (OpenCV's distortion model).")
+    # ROS camera_info: plumb_bob is k1 k2 p1 p2 k3, rational_polynomial adds k4 k5 k6; another
+    # count contradicts the file's own model name (an edited or mixed-up file).
+    ros_count = {"plumb_bob": 5, "rational_polynomial": 8}.get(model)
+    if ros_count is not None and dist.size not in (0, ros_count):
+        raise InputError(f"{where}: field '{dkey}' has {dist.size} values but distortion_model "
+                         f"'{model}' has {ros_count}, expected the two to agree.")
     size = []
     for keys in (("image_width", "width"), ("image_height", "height")):
         k = _first_key(doc, keys)
@@ -286,4 +311,27 @@ def read_camera(path: str | os.PathLike) -> CameraModel:
         size.append(int(v))
     if dist.size == 0:
         dist = np.zeros(5)
+    _check_plausible_intrinsics(K.reshape(3, 3), size[0], size[1], where)
     return CameraModel(K.reshape(3, 3), dist, size[0], size[1], source=str(path))
+
+
+#: Smallest focal length accepted, as a fraction of the image width: below it the pinhole field
+#: of view exceeds 160° (fx < (w/2)/tan 80°), which no lens OpenCV's pinhole model describes
+#: (wide-angle lenses calibrated with it have fx of about w/4 and more) — typically a focal
+#: length in millimetres written where pixels are expected.
+MIN_FOCAL_PER_WIDTH = 0.5 / math.tan(math.radians(80.0))
+
+
+def _check_plausible_intrinsics(K: np.ndarray, width: int, height: int, where: str) -> None:
+    """InputError when ``K`` cannot belong to a ``width``×``height`` image (units, swaps)."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (0.0 <= cx <= width and 0.0 <= cy <= height):
+        raise InputError(f"{where}: principal point (cx, cy) = ({cx:g}, {cy:g}) px lies outside "
+                         f"the {width}×{height} image, expected it inside (pixels, origin at "
+                         f"the top-left pixel).")
+    f_min = MIN_FOCAL_PER_WIDTH * width
+    for name, f in (("fx", fx), ("fy", fy)):
+        if 0.0 < f < f_min:
+            raise InputError(f"{where}: focal length {name} = {f:g} px is implausibly small for "
+                             f"a {width} px wide image (a field of view over 160°), expected "
+                             f"pixels (millimetres by mistake?).")

@@ -24,8 +24,16 @@ log = logging.getLogger("flangecal")
 INTERNAL_ERROR_EXIT = 70
 
 
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one sentence on stderr (exit status 2), like
+    every other flangecal error, instead of the usage block followed by the error."""
+
+    def error(self, message: str):  # noqa: D102 - argparse's hook
+        self.exit(2, f"{self.prog}: error: {message}; see '{self.prog} --help'.\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="flangecal",
         description="Dual-robot hand-eye calibration from the robot's own mounting flange.")
     parser.add_argument("--version", action="version", version=f"flangecal {__version__}")
@@ -35,12 +43,16 @@ def build_parser() -> argparse.ArgumentParser:
         if info.name.startswith("_"):
             continue
         importlib.import_module(f"{commands.__name__}.{info.name}").register(sub)
+    parser.set_defaults(_subparsers=sub.choices)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # reported by the subcommand's parser: "flangecal calibrate: error: ..."
+        owner = args._subparsers.get(getattr(args, "command", None) or "", parser)
+        owner.error(f"unrecognized arguments: {' '.join(unknown)}")
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(message)s", stream=sys.stderr)
     if not getattr(args, "func", None):

@@ -52,6 +52,13 @@ from .geometry.transforms import (
 log = logging.getLogger(__name__)
 
 
+#: The files :func:`write_exports` writes, in its order (the ``--out`` overwrite check reads it).
+EXPORT_FILES = ("ros1_static_tf.launch", "ros2_static_tf.launch.py", "ros_static_tf.yaml",
+                "easy_handeye.yaml", "easy_handeye2.yaml", "flangecal_cell.mod",
+                "flangecal_cell.dat", "flangecal_cell.script", "cam2vflange.csv",
+                "tbase2vbase.csv")
+
+
 @dataclass(frozen=True)
 class FrameNames:
     """tf frame ids used by the ROS exports (override them to match your URDF)."""
@@ -363,6 +370,7 @@ def write_exports(result_doc: dict, out_dir: str | os.PathLike,
         "cam2vflange.csv": matrix_csv_text(tr["cam2vflange"]),
         "tbase2vbase.csv": matrix_csv_text(tr["tbase2vbase"]),
     }
+    assert tuple(texts) == EXPORT_FILES  # one list of names for the writer and the checks
     paths = []
     for name, text in texts.items():
         p = out / name

@@ -14,10 +14,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._io import load_yaml, parse_float
+from ._io import check_known_keys, load_yaml, parse_float
 from .errors import InputError
 
 ROLES = ("pin", "bolt")
+#: The keys of a flange file and of one of its holes (formats.md).
+FLANGE_KEYS = ("name", "units", "outer_diameter", "thickness", "holes")
+HOLE_KEYS = ("name", "x", "y", "diameter", "role")
+#: Outer diameters a robot mounting flange can have, mm: ISO 9409-1 flanges run from a 20 mm
+#: to a 500 mm pitch circle. A value outside is a unit slip (metres, inches, micrometres).
+FLANGE_DIAMETER_RANGE_MM = (10.0, 2000.0)
 
 
 @dataclass(frozen=True)
@@ -129,6 +135,7 @@ def read_flange(path_or_preset: str | os.PathLike) -> FlangeModel:
                          f"existing YAML file.")
     doc = load_yaml(key, "flange")
     where = f"flange file '{key}'"
+    check_known_keys(doc, FLANGE_KEYS, where)
     units = doc.get("units", "mm")
     if units != "mm":
         raise InputError(f"{where}: units is '{units}', expected 'mm'.")
@@ -138,6 +145,11 @@ def read_flange(path_or_preset: str | os.PathLike) -> FlangeModel:
     thickness = parse_float(doc.get("thickness", 0.0) or 0.0, where, "thickness")
     if outer <= 0 or thickness < 0:
         raise InputError(f"{where}: outer_diameter must be > 0 and thickness >= 0 (mm).")
+    lo, hi = FLANGE_DIAMETER_RANGE_MM
+    if not lo <= outer <= hi:
+        raise InputError(f"{where}: field 'outer_diameter' is {outer:g} mm, expected a robot "
+                         f"mounting flange of {lo:g} to {hi:g} mm (all lengths in mm; metres or "
+                         f"inches by mistake?).")
     raw = doc.get("holes")
     if not isinstance(raw, list) or not raw:
         raise InputError(f"{where}: field 'holes' must be a list of {{name, x, y, diameter, role}}.")
@@ -146,9 +158,13 @@ def read_flange(path_or_preset: str | os.PathLike) -> FlangeModel:
         hw = f"{where}: holes[{i}]"
         if not isinstance(h, dict):
             raise InputError(f"{hw} must be a mapping {{name, x, y, diameter, role}}.")
+        check_known_keys(h, HOLE_KEYS, where, f"holes[{i}]")
         for k in ("x", "y", "diameter", "role"):
             if k not in h:
                 raise InputError(f"{hw} is missing field '{k}'.")
+        if "name" in h and (not isinstance(h["name"], (str, int)) or isinstance(h["name"], bool)
+                            or not str(h["name"]).strip()):
+            raise InputError(f"{hw}: name is {h['name']!r}, expected a non-empty text.")
         role = str(h["role"])
         if role not in ROLES:
             raise InputError(f"{hw}: role is '{role}', expected 'pin' or 'bolt'.")
@@ -157,8 +173,12 @@ def read_flange(path_or_preset: str | os.PathLike) -> FlangeModel:
                           role))
     names = [h.name for h in holes]
     if len(set(names)) != len(names):
-        raise InputError(f"{where}: hole names must be unique.")
+        dup = next(n for n in names if names.count(n) > 1)
+        raise InputError(f"{where}: hole name '{dup}' is used twice, expected unique hole names.")
+    name = doc.get("name", os.path.basename(key))
+    if not isinstance(name, (str, int, float)) or isinstance(name, bool) or not str(name).strip():
+        raise InputError(f"{where}: field 'name' is {name!r}, expected a non-empty text.")
     try:
-        return FlangeModel(str(doc.get("name", os.path.basename(key))), outer, tuple(holes), thickness)
+        return FlangeModel(str(name), outer, tuple(holes), thickness)
     except InputError as exc:
         raise InputError(f"{where}: {exc}") from None

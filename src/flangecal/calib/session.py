@@ -32,16 +32,21 @@ from typing import Any
 
 import numpy as np
 
-from .._io import finite_array, load_yaml, parse_float, read_csv_rows
+from .._io import check_known_keys, finite_array, load_yaml, parse_float, read_csv_rows
 from ..camera import CameraModel, read_camera
 from ..errors import InputError
 from ..flange import PRESETS as FLANGE_PRESETS
 from ..flange import FlangeModel, read_flange
-from ..geometry.transforms import POSE_FORMATS, check_transform, transform_from_pose
+from ..geometry.transforms import (POSE_FORMATS, check_transform, rotation_angle_deg,
+                                   transform_from_pose)
+from ..robots.readings import MIN_FLANGE_DISTANCE_MM, check_kuka_degrees, check_reading_units
 
 SESSION_FORMAT = "flangecal.session/1"
 ROLES = ("calibrate", "validate")
 BASE_LINK_MODES = ("tracker", "matrix", "estimate")
+#: The keys of ``session.yaml`` (formats.md); any other is an error, since a misspelt optional
+#: key (``flang:``, ``pose_fromat:``) would silently take its default (the paper flange, abb).
+SESSION_KEYS = ("format", "camera", "flange", "pose_format", "robots", "shots", "tbase2vbase")
 
 #: Default 1σ noise of a robot's flange-pose reading (repeatability of a mid-size industrial arm,
 #: e.g. ABB IRB 1400: ±0.05 mm pose repeatability, i.e. about 0.02 mm 1σ, and a few millidegrees).
@@ -206,6 +211,7 @@ def _read_robots(doc: dict, root: Path, where: str) -> dict:
         if not isinstance(r, dict):
             raise InputError(f"{where}: field 'robots.{name}' must be a mapping "
                              f"{{kinematics, noise}}.")
+        check_known_keys(r, ("kinematics", "noise"), where, f"robots.{name}")
         kin = r.get("kinematics")
         if kin is not None:
             if not isinstance(kin, str) or not kin.strip():
@@ -249,6 +255,12 @@ def _read_base_link(doc: dict, root: Path, where: str) -> BaseLinkSpec:
             M = check_transform(M, "tbase2vbase.matrix", tol=1e-4)
         except InputError as exc:
             raise InputError(f"{where}: field {exc}") from None
+        # Two robot bases are never within 10 mm of each other; an exact identity is the one
+        # legitimate small value (both robots reporting in one shared world frame).
+        distance = float(np.linalg.norm(M[:3, 3]))
+        if 0.0 < distance < MIN_FLANGE_DISTANCE_MM and rotation_angle_deg(M, np.eye(4)) > 1.0:
+            raise InputError(f"{where}: field 'tbase2vbase.matrix' puts the two robot bases "
+                             f"{distance:.3g} mm apart, expected millimetres (metres by mistake?).")
         cov = None
         if node.get("cov") is not None:
             cov = finite_array(node["cov"], where, "tbase2vbase.cov", (6, 6))
@@ -265,6 +277,7 @@ def _read_base_link(doc: dict, root: Path, where: str) -> BaseLinkSpec:
     if not isinstance(tr, dict) or "target" not in tr or "vision" not in tr:
         raise InputError(f"{where}: field 'tbase2vbase.tracker' must be a mapping with 'target' "
                          f"and 'vision' tracker files.")
+    check_known_keys(tr, ("target", "vision", "smr_in_flange"), where, "tbase2vbase.tracker")
     paths = {}
     for name in ("target", "vision"):
         p = _resolve(root, tr[name], where, f"tbase2vbase.tracker.{name}")
@@ -320,6 +333,7 @@ def _read_shots(path: Path, pose_format: str, root: Path) -> tuple[Shot, ...]:
         raise InputError(f"{where}: no shots, expected at least one row after the header.")
     shots = []
     seen: dict[str, int] = {}
+    readings: dict[str, list] = {"t": [], "v": []}
     for lineno, row in rows:
         lw = f"{where} line {lineno}"
         image = row["image"]
@@ -334,19 +348,28 @@ def _read_shots(path: Path, pose_format: str, root: Path) -> tuple[Shot, ...]:
             img_path = root / image
             if not img_path.is_file() and (path.parent / image).is_file():
                 img_path = path.parent / image
+        if img_path.is_dir():
+            raise InputError(f"{lw}: image '{img_path}' is a directory, expected an image file.")
         if not img_path.is_file():
             raise InputError(f"{lw}: image file '{img_path}' does not exist.")
-        if image in seen:
+        # one file however it is spelt (./images/a.png, images/a.png, an absolute path, a link)
+        key = str(img_path.resolve())
+        if key in seen:
             raise InputError(f"{lw}: image '{image}' is listed twice (first at line "
-                             f"{seen[image]}), expected one row per image.")
-        seen[image] = lineno
+                             f"{seen[key]}), expected one row per image.")
+        seen[key] = lineno
         poses = {}
         for prefix in ("t", "v"):
             values = [parse_float(row[f"{prefix}_{f}"], lw, f"{prefix}_{f}") for f in fields]
+            readings[prefix].append(values)
             robot = "target" if prefix == "t" else "vision"
             poses[prefix] = transform_from_pose(values, pose_format,
                                                 where=f"{lw} ({robot} robot reading {prefix}_*)")
         shots.append(Shot(image, img_path, role, poses["t"], poses["v"], lineno))
+    for prefix in ("t", "v"):
+        check_reading_units(readings[prefix], pose_format, where, f"{prefix}_")
+    if pose_format == "kuka":
+        check_kuka_degrees(readings["t"] + readings["v"], where, "t_a t_b t_c, v_a v_b v_c")
     return tuple(shots)
 
 
@@ -374,6 +397,7 @@ def read_session(path: str | os.PathLike) -> Session:
     doc = load_yaml(spath, "session")
     where = f"session file '{spath}'"
     root = spath.parent
+    check_known_keys(doc, SESSION_KEYS, where)
     fmt = doc.get("format", SESSION_FORMAT)
     if fmt != SESSION_FORMAT:
         raise InputError(f"{where}: format is '{fmt}', expected '{SESSION_FORMAT}'.")

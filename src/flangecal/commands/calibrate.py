@@ -10,6 +10,7 @@ warning each; listed as ``skipped`` in the result) instead of stopping with exit
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import shutil
@@ -21,8 +22,10 @@ import numpy as np
 import yaml
 
 from .._io import atomic_write_text, check_writable_dir, dumps_json, to_jsonable
-from ..calib.calibrate import METHODS, CalibrationResult, calibrate, result_document
+from ..calib.calibrate import (METHODS, RESULT_FORMAT, CalibrationResult, calibrate,
+                               result_document)
 from ..errors import InputError
+from ..export import EXPORT_FILES
 
 log = logging.getLogger(__name__)
 
@@ -108,9 +111,35 @@ def write_outputs(result: CalibrationResult, doc: dict, out_dir: Path) -> list[P
         raise
 
 
+#: The files ``--out DIR`` receives (write_outputs), for the overwrite check before any work.
+OUTPUT_FILES = ("result.json", "result.yaml", *EXPORT_FILES, "report.html")
+
+
+def _holds_flangecal_result(out_dir: Path) -> bool:
+    """Whether ``out_dir/result.json`` is a ``flangecal.result/1`` document (an earlier run)."""
+    try:
+        return json.loads((out_dir / "result.json").read_text()).get("format") == RESULT_FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def check_out_dir(out: str | os.PathLike, force: bool) -> Path:
+    """``--out DIR``, checked before any work: writable, and not about to overwrite a file that
+    no earlier flangecal run wrote (``--out .`` beside a user's own ``easy_handeye.yaml``),
+    unless ``force``. Re-running into the folder of an earlier result replaces it quietly."""
+    out_dir = check_writable_dir(out, "--out")
+    if out_dir.is_dir() and not force and not _holds_flangecal_result(out_dir):
+        clash = [name for name in OUTPUT_FILES if (out_dir / name).exists()]
+        if clash:
+            raise InputError(f"--out '{out_dir}' already holds '{clash[0]}', which no earlier "
+                             f"flangecal result there wrote; choose another directory or pass "
+                             f"--force to replace it.")
+    return out_dir
+
+
 def run(args) -> int:
     if args.out:  # before any work: a bad --out must not cost a whole calibration
-        check_writable_dir(args.out, "--out")
+        check_out_dir(args.out, args.force)
     result = calibrate(args.session, method=args.method,
                        allow_inconsistent=args.allow_inconsistent,
                        reading_noise=args.reading_noise,
@@ -153,4 +182,7 @@ def register(subparsers) -> None:
                         "'skipped' in the result) instead of stopping with exit status 3")
     p.add_argument("--out", metavar="DIR",
                    help="write result.json, result.yaml, exports and report.html into DIR")
+    p.add_argument("--force", action="store_true",
+                   help="with --out: replace files of the same names in DIR even when no earlier "
+                        "flangecal result is there")
     p.set_defaults(func=run)

@@ -63,7 +63,23 @@ def _write_overlay(out_dir: str, image_path: str, image, camera, flange, pose) -
     ok, buf = cv2.imencode(".png", overlay)
     if not ok:
         raise InputError(f"overlay for '{image_path}' could not be encoded as PNG.")
-    atomic_write_bytes(Path(out_dir) / f"{Path(image_path).stem}_overlay.png", buf.tobytes())
+    atomic_write_bytes(Path(out_dir) / _overlay_name(image_path), buf.tobytes())
+
+
+def _overlay_name(image_path: str) -> str:
+    return f"{Path(image_path).stem}_overlay.png"
+
+
+def _check_overlay_names(images: list[str]) -> None:
+    """InputError when two images would write the same overlay file (``a/shot.png`` and
+    ``b/shot.png``): the second would silently replace the first."""
+    first: dict[str, str] = {}
+    for path in images:
+        name = _overlay_name(path)
+        if name in first:
+            raise InputError(f"--overlay: images '{first[name]}' and '{path}' would both be drawn "
+                             f"into '{name}', expected images with distinct file names.")
+        first[name] = path
 
 
 def run(args) -> int:
@@ -71,6 +87,7 @@ def run(args) -> int:
     flange = read_flange(args.flange)
     if args.overlay:
         check_writable_dir(args.overlay, "--overlay")
+        _check_overlay_names(args.images)
     entries = []
     exit_code = 0
     for path in args.images:

@@ -279,7 +279,8 @@ def transform_from_pose(values: Sequence[float] | Mapping[str, float], pose_form
     err = np.abs(R.T @ R - np.eye(3)).max()
     if err > 1e-4 or np.linalg.det(R) < 0:
         raise InputError(f"{where}: the rotation part m00..m22 is not a rotation matrix "
-                         f"(orthonormality error {err:.2g}).")
+                         f"(orthonormality error {err:.2g}, det {np.linalg.det(R):.4f}), expected "
+                         f"orthonormal within 1e-4 with det +1.")
     M[:3, :3] = orthonormalize(R)
     return M
 

@@ -19,6 +19,8 @@ import numpy as np
 from .._io import parse_float, read_csv_rows, write_csv
 from ..errors import InputError
 from ..geometry.transforms import pose_fields, pose_from_transform, transform_from_pose
+from ..robots.readings import (MIN_FLANGE_DISTANCE_MM, check_kuka_degrees,
+                               check_reading_units)
 
 WHAT = "tracker"
 
@@ -136,6 +138,7 @@ def read_tracker(path: str | os.PathLike, pose_format: str = "abb") -> TrackerDa
     q = np.empty((N, len(q_cols))) if q_cols else None
     f2b = np.empty((N, 4, 4)) if f_present else None
     lines = np.empty(N, int)
+    f_values: list = []
     for k, (lineno, row) in enumerate(rows):
         where = f"{where0} line {lineno}"
         lines[k] = lineno
@@ -155,6 +158,7 @@ def read_tracker(path: str | os.PathLike, pose_format: str = "abb") -> TrackerDa
             q[k] = [parse_float(row[h], where, h) for _, h in q_cols]
         if f2b is not None:
             vals = [parse_float(row[c], where, c) for c in f_cols]
+            f_values.append(vals)
             f2b[k] = transform_from_pose(vals, pose_format, where)
     # one joint per sweep
     first: dict[str, tuple[int, int]] = {}
@@ -165,6 +169,16 @@ def read_tracker(path: str | os.PathLike, pose_format: str = "abb") -> TrackerDa
             raise InputError(f"{where0} line {lines[k]}: field 'joint' is {joint[k]} but sweep "
                              f"'{label}' started with joint {first[label][0]} (line "
                              f"{first[label][1]}); one sweep moves one joint.")
+    # units, over the whole file: an SMR is never within 10 mm of the tracker's origin (inside
+    # its head) at every measurement, nor a flange of its base
+    reach = float(np.linalg.norm(points, axis=1).max())
+    if 0.0 < reach < MIN_FLANGE_DISTANCE_MM:
+        raise InputError(f"{where0}: every SMR position x y z is within {reach:.3g} mm of the "
+                         f"tracker's origin, expected millimetres (metres by mistake?).")
+    if f2b is not None:
+        check_reading_units(f_values, pose_format, where0, "f_")
+        if pose_format == "kuka":
+            check_kuka_degrees(f_values, where0, "f_a f_b f_c")
     return TrackerData(points, tuple(sweeps), joint, q, f2b, lines, where0)
 
 

@@ -24,11 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import load_yaml, parse_float
+from .._io import check_known_keys, load_yaml, parse_float
 from ..errors import InputError
 
 CONVENTIONS = ("modified_dh", "standard_dh")
 COUPLINGS = ("none", "abb_parallelogram")
+#: The keys of a kinematic model file and of one DH row (formats.md): a misspelt ``coupling``
+#: would otherwise silently drop the parallelogram coupling.
+KINEMATICS_KEYS = ("name", "convention", "joints", "coupling", "tool0")
+JOINT_KEYS = ("alpha", "a", "d", "theta_offset")
 
 
 @dataclass(frozen=True)
@@ -234,6 +238,7 @@ PRESETS = {"abb_irb1400": _abb_irb1400}
 
 def kinematics_from_dict(data: dict, where: str) -> KinematicModel:
     """Build a model from the formats.md mapping; errors name ``where`` and the field."""
+    check_known_keys(data, KINEMATICS_KEYS, where)
     name = str(data.get("name", Path(where).stem))
     convention = data.get("convention", "modified_dh")
     if convention not in CONVENTIONS:
@@ -253,6 +258,7 @@ def kinematics_from_dict(data: dict, where: str) -> KinematicModel:
         if not isinstance(row, dict):
             raise InputError(f"{where}: field 'joints[{i}]' must be a mapping with alpha, a, d, "
                              f"theta_offset.")
+        check_known_keys(row, JOINT_KEYS, where, f"joints[{i}]")
         for key in ("alpha", "a", "d"):
             if key not in row:
                 raise InputError(f"{where}: field 'joints[{i}].{key}' is missing.")

@@ -15,6 +15,8 @@ def read_image(path: str | os.PathLike, grayscale: bool = False) -> np.ndarray:
 
     Raises InputError naming the file when it does not exist or is not an image OpenCV reads.
     """
+    if os.path.isdir(path):
+        raise InputError(f"image '{path}' is a directory, expected an image file.")
     if not os.path.isfile(path):
         raise InputError(f"image '{path}' does not exist.")
     # OpenCV logs its own complaint about a corrupt file on stderr; the sentence below is ours
