@@ -1057,6 +1057,24 @@ CASES += [
     Case("pose/overlay-same-file-name", _overlay_same_stem, 2,  # the second overwrote the first
          ("a/shot.png", "b/shot.png", "shot_overlay.png"), outputs=("ov",)),
     Case("pose/image-is-folder", pose(None, images=("",)), None, ("images", "directory")),
+    Case("pose/overlay-into-the-images-folder",  # overlays became inputs of the next run
+         lambda d: ["pose", d / "images" / "shot_01.png", "--camera", d / "camera.yaml",
+                    "--flange", "paper", "--json", "--overlay", d / "images"], 2,
+         ("--overlay", "images", "shot_01.png", "another folder"),
+         outputs=("images/shot_01_overlay.png",)),
+    # YAML 1.1 numbers that are not what they look like, a typo Python's float() accepts
+    Case("tracker/kinematics-zero-padded-length",  # d: 0475 was read as octal 317 mm
+         tracker(_text_sub("abb_irb1400.yaml", "d: 475.0", "d: 0475")), 2,
+         ("abb_irb1400.yaml", "line 7", "0475", "octal")),
+    Case("pose/flange-base-60-number",  # x: 20:00 was read as 1200
+         pose(_text_sub("flange.yaml", "x: 20.000000", "x: 20:00")), 2,
+         ("flange.yaml", "20:00", "base-60")),
+    Case("calibrate/shots-underscore-in-number",  # 7_82.5 was read as 782.5
+         calibrate(_csv_cell("shots.csv", 0, "t_x", "7_82.5")), 2,
+         ("shots.csv", "line 2", "t_x", "number")),
+    Case("pose/flange-thickness-negative",  # named outer_diameter and thickness together
+         pose(lambda d: _yaml_edit(d, "flange.yaml", _set("thickness", -8))), 2,
+         ("flange.yaml", "'thickness' is -8")),
     Case("calibrate/unknown-option", calibrate(None, "--jsn"), 2,
          ("flangecal calibrate", "--jsn", "--help")),
     Case("pose/bad-choice", pose(None, ("shot_01.png",), "camera.yaml", "flange.yaml",

@@ -47,6 +47,25 @@ def _opencv_yaml_loader() -> type:
         mapping["__opencv_matrix__"] = True
         return mapping
 
+    def construct_number(loader: yaml.SafeLoader, node: yaml.ScalarNode):
+        # YAML 1.1 (PyYAML) reads 075 as octal 61 and 20:30 as base 60 (1230): a zero-padded
+        # DH length or a time-like typo would become another number without a word.
+        text = str(node.value)
+        digits = text.replace("_", "").lstrip("+-")
+        if ":" in text:
+            problem = (f"'{text}' is read by YAML as a base-60 number, expected a decimal "
+                       f"number")
+        elif len(digits) > 1 and digits[0] == "0" and digits.isdigit() and digits.strip("0"):
+            problem = (f"'{text}' has a leading zero, which YAML reads as an octal number, "
+                       f"expected a decimal number without it")
+        else:
+            ctor = (yaml.SafeLoader.construct_yaml_int if node.tag.endswith(":int")
+                    else yaml.SafeLoader.construct_yaml_float)
+            return ctor(loader, node)
+        raise yaml.constructor.ConstructorError(None, None, problem, node.start_mark)
+
+    Loader.add_constructor("tag:yaml.org,2002:int", construct_number)
+    Loader.add_constructor("tag:yaml.org,2002:float", construct_number)
     Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", construct_opencv_matrix)
     Loader.add_constructor("tag:yaml.org,2002:opencv-nd-matrix", construct_opencv_matrix)
     return Loader
@@ -144,8 +163,13 @@ def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[t
 
 
 def parse_float(value: Any, where: str, field: str) -> float:
-    """A finite float, or an InputError naming ``where`` and ``field``."""
+    """A finite float, or an InputError naming ``where`` and ``field``.
+
+    Python's ``float`` also reads ``1_0`` as 10; in a data file an underscore is a typo.
+    """
     try:
+        if isinstance(value, str) and "_" in value:
+            raise ValueError(value)
         x = float(value)
     except (TypeError, ValueError):
         raise InputError(f"{where}: field '{field}' is '{value}', expected a number.") from None

@@ -143,8 +143,12 @@ def read_flange(path_or_preset: str | os.PathLike) -> FlangeModel:
         raise InputError(f"{where}: missing field 'outer_diameter' (mm).")
     outer = parse_float(doc["outer_diameter"], where, "outer_diameter")
     thickness = parse_float(doc.get("thickness", 0.0) or 0.0, where, "thickness")
-    if outer <= 0 or thickness < 0:
-        raise InputError(f"{where}: outer_diameter must be > 0 and thickness >= 0 (mm).")
+    if outer <= 0:
+        raise InputError(f"{where}: field 'outer_diameter' is {outer:g}, expected a positive "
+                         f"diameter (mm).")
+    if thickness < 0:
+        raise InputError(f"{where}: field 'thickness' is {thickness:g}, expected 0 or a positive "
+                         f"height of the side wall (mm).")
     lo, hi = FLANGE_DIAMETER_RANGE_MM
     if not lo <= outer <= hi:
         raise InputError(f"{where}: field 'outer_diameter' is {outer:g} mm, expected a robot "

@@ -70,9 +70,16 @@ def _overlay_name(image_path: str) -> str:
     return f"{Path(image_path).stem}_overlay.png"
 
 
-def _check_overlay_names(images: list[str]) -> None:
+def _check_overlays(out_dir: str, images: list[str]) -> None:
     """InputError when two images would write the same overlay file (``a/shot.png`` and
-    ``b/shot.png``): the second would silently replace the first."""
+    ``b/shot.png``: the second would silently replace the first), or when ``out_dir`` is an
+    input image's own folder (the next ``images/*.png`` would read the overlays as images)."""
+    out = Path(out_dir).resolve()
+    for path in images:
+        if Path(path).resolve().parent == out:
+            raise InputError(f"--overlay '{out_dir}' is the folder of the input image '{path}', "
+                             f"expected another folder (overlays there would be read as images "
+                             f"by the next run on that folder).")
     first: dict[str, str] = {}
     for path in images:
         name = _overlay_name(path)
@@ -87,7 +94,7 @@ def run(args) -> int:
     flange = read_flange(args.flange)
     if args.overlay:
         check_writable_dir(args.overlay, "--overlay")
-        _check_overlay_names(args.images)
+        _check_overlays(args.overlay, args.images)
     entries = []
     exit_code = 0
     for path in args.images:
