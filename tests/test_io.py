@@ -63,3 +63,25 @@ def test_csv_other_separators_are_named_and_bom_crlf_are_read(tmp_path):
     assert _io.read_csv_rows(p, "shots") == (["a", "b"], [(2, {"a": "1", "b": "2"})])
     p.write_text("a\n1;5\n")  # one column holding a semicolon in its data is no header problem
     assert _io.read_csv_rows(p, "shots") == (["a"], [(2, {"a": "1;5"})])
+
+
+def test_csv_spreadsheet_habits(tmp_path):
+    """Excel's "sep=," line and empty trailing columns are read; a duplicate or unnamed column is
+    named; "sep=;" is reported as the separator it is."""
+    p = tmp_path / "a.csv"
+    p.write_text("sep=,\na,b,,\n1,2,,\n3,4\n")
+    assert _io.read_csv_rows(p, "shots") == (["a", "b"], [(3, {"a": "1", "b": "2"}),
+                                                          (4, {"a": "3", "b": "4"})])
+    p.write_text("a,b,,\n1,2,,7\n")  # a value under an unnamed column is no empty column
+    with pytest.raises(InputError, match="line 2: 4 fields, expected 2"):
+        _io.read_csv_rows(p, "shots")
+    p.write_text("sep=;\na;b\n1;2\n")
+    with pytest.raises(InputError, match="line 1: the header's fields are separated by "
+                                         "semicolons"):
+        _io.read_csv_rows(p, "shots")
+    p.write_text("a,b,a\n1,2,3\n")
+    with pytest.raises(InputError, match="line 1: duplicate column 'a' in the header"):
+        _io.read_csv_rows(p, "shots")
+    p.write_text("a,,b\n1,2,3\n")
+    with pytest.raises(InputError, match="line 1: column 2 of the header has no name"):
+        _io.read_csv_rows(p, "shots")

@@ -253,3 +253,14 @@ def test_unit_slips_over_the_whole_file(tmp_path):
     with pytest.raises(InputError,
                        match=r"every position t_x t_y t_z is within .*\(metres by mistake"):
         read_session(path)
+
+
+def test_windows_image_paths_are_read(tmp_path):
+    """A shots.csv written on Windows (images\\shot_01.png) names the same files."""
+    path, T, _ = _write_session(tmp_path)
+    shots = tmp_path / "shots.csv"
+    shots.write_text(shots.read_text().replace("images/", "images\\"))
+    s = read_session(path)
+    assert [x.path for x in s.shots] == [tmp_path / "images" / f"shot_{i:02d}.png"
+                                         for i in (1, 2, 3)]
+    np.testing.assert_allclose(s.shots[0].tflange2tbase, T[0], atol=1e-9)

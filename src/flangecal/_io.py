@@ -140,20 +140,44 @@ def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[t
                 if line.strip() and not line.lstrip().startswith("#")]
     if not numbered:
         raise InputError(f"{what} file '{path}' is empty, expected a header line and rows.")
+    separators = ((";", "semicolons"), ("\t", "tabs"), ("|", "vertical bars"))
+
+    def wrong_separator(lineno: int, name: str) -> InputError:
+        return InputError(f"{what} file '{path}' line {lineno}: the header's fields are separated "
+                          f"by {name}, expected commas (with '.' as the decimal point).")
+
+    # Excel writes a first line "sep=;" naming its list separator
+    first = numbered[0][1].strip()
+    if len(first) == 5 and first.lower().startswith("sep="):
+        if first[4] != ",":
+            raise wrong_separator(numbered[0][0], dict(separators).get(first[4], repr(first[4])))
+        numbered = numbered[1:]
+        if not numbered:
+            raise InputError(f"{what} file '{path}' is empty, expected a header line and rows.")
     reader = csv.reader([line for _, line in numbered])
     rows = list(reader)
     header = [h.strip() for h in rows[0]]
     if len(header) == 1:
         # A spreadsheet export with another list separator reads as one column per line.
-        for sep, name in ((";", "semicolons"), ("\t", "tabs"), ("|", "vertical bars")):
+        for sep, name in separators:
             if sep in rows[0][0]:
-                raise InputError(f"{what} file '{path}' line {numbered[0][0]}: the header's fields "
-                                 f"are separated by {name}, expected commas (with '.' as the "
-                                 f"decimal point).")
-    if len(set(header)) != len(header):
-        raise InputError(f"{what} file '{path}' line {numbered[0][0]}: duplicate column names in the header.")
+                raise wrong_separator(numbered[0][0], name)
+    # Spreadsheets also add empty columns after the last one ("a,b,,"): left out when empty.
+    n_named = len(header)
+    while n_named > 1 and not header[n_named - 1]:
+        n_named -= 1
+    for k, name in enumerate(header[:n_named]):
+        if not name:
+            raise InputError(f"{what} file '{path}' line {numbered[0][0]}: column {k + 1} of the "
+                             f"header has no name, expected a name for every column.")
+        if name in header[:k]:
+            raise InputError(f"{what} file '{path}' line {numbered[0][0]}: duplicate column "
+                             f"'{name}' in the header, expected each column once.")
+    header = header[:n_named]
     out = []
     for (lineno, _), values in zip(numbered[1:], rows[1:]):
+        if len(values) > n_named and not any(v.strip() for v in values[n_named:]):
+            values = values[:n_named]
         if len(values) != len(header):
             raise InputError(
                 f"{what} file '{path}' line {lineno}: {len(values)} fields, expected {len(header)} "

@@ -302,6 +302,26 @@ def _read_base_link(doc: dict, root: Path, where: str) -> BaseLinkSpec:
     return BaseLinkSpec("tracker", tracker=TrackerSpec(paths["target"], paths["vision"], smr))
 
 
+def _image_path(image: str, root: Path, csv_dir: Path) -> Path:
+    """The file an image cell names: relative to the session file (formats.md) or, accepted too,
+    to the CSV's own folder; a Windows path (``images\\shot_01.png``, from a CSV written there)
+    is tried with ``/`` when it does not exist as written."""
+    candidates = [image]
+    if "\\" in image:
+        candidates.append(image.replace("\\", "/"))
+    for name in candidates:
+        p = Path(name)
+        if p.is_absolute():
+            if p.exists():
+                return p
+            continue
+        for base in (root, csv_dir):
+            if (base / p).exists():
+                return base / p
+    p = Path(image)
+    return p if p.is_absolute() else root / p
+
+
 def read_shots(path: str | os.PathLike, pose_format: str) -> tuple[Shot, ...]:
     """Read ``shots.csv``: ``image``, optional ``role``, ``t_*`` and ``v_*`` pose columns.
 
@@ -342,12 +362,7 @@ def _read_shots(path: Path, pose_format: str, root: Path) -> tuple[Shot, ...]:
         role = row.get("role", "") or "calibrate"
         if role not in ROLES:
             raise InputError(f"{lw}: role is '{role}', expected 'calibrate' or 'validate'.")
-        img_path = Path(image)
-        if not img_path.is_absolute():
-            # formats.md: relative to the session file; the CSV's own folder is accepted too.
-            img_path = root / image
-            if not img_path.is_file() and (path.parent / image).is_file():
-                img_path = path.parent / image
+        img_path = _image_path(image, root, path.parent)
         if img_path.is_dir():
             raise InputError(f"{lw}: image '{img_path}' is a directory, expected an image file.")
         if not img_path.is_file():
