@@ -950,7 +950,15 @@ def _overlay_same_stem(d: Path) -> list:
             "--flange", "paper", "--json", "--overlay", d / "ov"]
 
 
-K_DATA = "camera_matrix.data"
+def _kinematics_in_radians(d: Path) -> None:
+    """The DH table's angles (alpha, theta_offset) written in radians."""
+    def fn(doc: dict) -> None:
+        for row in doc["joints"]:
+            row["alpha"] = float(np.radians(row["alpha"]))
+            row["theta_offset"] = float(np.radians(row["theta_offset"]))
+    _yaml_edit(d, "abb_irb1400.yaml", fn)
+
+
 PLUMB_BOB_8 = [-0.16, 0.09, 0.0004, -0.0003, -0.02, 0.0, 0.0, 0.0]
 TRACKER_F_XYZ = ("f_x", "f_y", "f_z")
 
@@ -1053,6 +1061,14 @@ CASES += [
     Case("tracker/kinematics-joint-key-unknown",
          tracker(lambda d: _yaml_edit(d, "abb_irb1400.yaml", _set("joints.1.offset", 3.0))), 2,
          ("abb_irb1400.yaml", "'offset'", "joints[1]")),
+    # tracker registrations no real arm produces (were exit 0 with warnings and a result)
+    Case("tracker/kinematics-in-radians", tracker(_kinematics_in_radians), 5,
+         ("tracker_target.csv", "mm RMS", "kinematic model", "--allow-inconsistent")),
+    Case("calibrate/kinematics-in-radians", calibrate(_kinematics_in_radians), 5,
+         ("tracker_target.csv", "mm RMS", "--allow-inconsistent")),
+    Case("base-link/coupling-none-on-abb", base_link(lambda d: _yaml_edit(
+        d, "abb_irb1400.yaml", _set("coupling", "none")), ("abb_irb1400.yaml",)), 5,
+         ("tracker_target.csv", "mm RMS", "coupling")),
     # pose and the command line
     Case("pose/overlay-same-file-name", _overlay_same_stem, 2,  # the second overwrote the first
          ("a/shot.png", "b/shot.png", "shot_overlay.png"), outputs=("ov",)),
@@ -1084,6 +1100,19 @@ CASES += [
                    .write_text("my own calibration\n")), 2,
          ("--out", "easy_handeye.yaml", "--force"), outputs=("result/result.json",)),
 ]
+
+
+def test_allow_inconsistent_returns_the_implausible_registration(good_session, tmp_path):
+    """The other side of tracker/kinematics-in-radians: the user insists and gets the fit, its
+    warnings included (the residuals are reported, not hidden)."""
+    d = tmp_path / "session"
+    shutil.copytree(good_session, d)
+    _kinematics_in_radians(d)
+    r = run_cli(["tracker", d / "tracker_target.csv", "--kinematics", d / "abb_irb1400.yaml",
+                 "--json", "--allow-inconsistent"])
+    assert r.code == 0 and r.exception is None, r.err
+    doc = json.loads(r.out)
+    assert doc["rms_mm"] > 10.0 and any("noise model" in w for w in doc["warnings"])
 
 
 def test_out_replaces_an_earlier_result_and_force_a_user_file(good_session, tmp_path):

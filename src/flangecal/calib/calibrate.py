@@ -152,9 +152,12 @@ def default_pose_estimator(shot: Shot, session: Session, method: str):
         raise DetectionError(msg) from None
 
 
-def tracker_base_link(session: Session):
-    """``tbase2vbase`` and its covariance from the session's two tracker files."""
+def tracker_base_link(session: Session, allow_inconsistent: bool = False):
+    """``tbase2vbase`` and its covariance from the session's two tracker files; a registration
+    with residuals no real arm produces raises InconsistentDataError unless
+    ``allow_inconsistent``."""
     from ..metrology.base_link import base_link
+    from ..metrology.plausibility import check_registration_plausible
     from ..metrology.registration import estimate_base2tracker
     from ..metrology.tracker_io import read_tracker
     from ..robots.kinematics import read_kinematics
@@ -171,6 +174,7 @@ def tracker_base_link(session: Session):
         model = read_kinematics(kin) if (kin is not None and data.q is not None) else None
         results[name] = estimate_base2tracker(data, model, "points",
                                               spec.smr_in_flange.get(name))
+        check_registration_plausible(results[name], allow_inconsistent)
     return base_link(results["target"], results["vision"])
 
 
@@ -329,7 +333,7 @@ def calibrate(session: Session | str | Path, method: str = "ml",
     link_result = None
     Y0, Y_cov = None, None
     if mode == "tracker":
-        link_result = tracker_base_link(session)
+        link_result = tracker_base_link(session, allow_inconsistent)
         Y0, Y_cov = link_result.tbase2vbase, link_result.cov
         warnings += list(getattr(link_result, "warnings", []))
     elif mode == "matrix":

@@ -173,7 +173,8 @@ def register(subparsers) -> None:
                    help="print only the flangecal.result/1 document on stdout")
     p.add_argument("--allow-inconsistent", action="store_true",
                    help="return a result even when a shot contradicts the chain far beyond its "
-                        "noise (default: refuse, exit status 5)")
+                        "noise, or a tracker registration leaves residuals over 10 mm RMS "
+                        "(default: refuse, exit status 5)")
     p.add_argument("--reading-noise", choices=("estimate", "declared"), default="estimate",
                    help="ml: scale the session's robots.*.noise by what the shots show "
                         "(default, with 9 or more calibrate shots), or use it as declared")

@@ -10,6 +10,7 @@ import numpy as np
 from .._io import dumps_json
 from ..errors import InputError
 from ..metrology.noise import TrackerNoise
+from ..metrology.plausibility import check_registration_plausible
 from ..metrology.registration import METHODS, TrackerResult, estimate_base2tracker
 from ..metrology.tracker_io import read_tracker
 from ..robots.kinematics import PRESETS, read_kinematics
@@ -26,6 +27,9 @@ def add_estimation_options(p: argparse.ArgumentParser) -> None:
                    help="1σ of the joint readings in degrees (default 0.0005)")
     p.add_argument("--pose-format", default="abb", choices=("abb", "kuka", "ur", "matrix"),
                    help="format of the f_ flange pose columns (default abb)")
+    p.add_argument("--allow-inconsistent", action="store_true",
+                   help="return a result even when the fit's residuals are far beyond any real "
+                        "arm's kinematic errors (default: refuse, exit status 5)")
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
 
 
@@ -58,7 +62,9 @@ def estimate_from_file(path, kinematics, args, smr) -> TrackerResult:
     """Read one tracker file and estimate its robot's ``base2tracker``."""
     model = None if kinematics is None else read_kinematics(kinematics)
     data = read_tracker(path, args.pose_format)
-    return estimate_base2tracker(data, model, args.method, smr, noise_from_args(args))
+    result = estimate_base2tracker(data, model, args.method, smr, noise_from_args(args))
+    check_registration_plausible(result, args.allow_inconsistent)
+    return result
 
 
 def format_matrix(T) -> str:
