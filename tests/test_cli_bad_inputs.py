@@ -1069,6 +1069,9 @@ CASES += [
     Case("base-link/coupling-none-on-abb", base_link(lambda d: _yaml_edit(
         d, "abb_irb1400.yaml", _set("coupling", "none")), ("abb_irb1400.yaml",)), 5,
          ("tracker_target.csv", "mm RMS", "coupling")),
+    Case("tracker/noise-in-metres",  # a 10 nm tracker: an overconfident covariance
+         tracker(None, "tracker_target.csv", "abb_irb1400.yaml", "--noise", "0.00001",
+                 "0.000003"), 2, ("--noise", "mm/m", "metres")),
     # pose and the command line
     Case("pose/overlay-same-file-name", _overlay_same_stem, 2,  # the second overwrote the first
          ("a/shot.png", "b/shot.png", "shot_overlay.png"), outputs=("ov",)),

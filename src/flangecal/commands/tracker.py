@@ -16,6 +16,11 @@ from ..metrology.tracker_io import read_tracker
 from ..robots.kinematics import PRESETS, read_kinematics
 
 
+#: 1σ per coordinate at 1 m (A + B, mm) a laser tracker can have: from 0.1 µm (far better than
+#: any: 10 nm given in mm is a value in metres) to 5 mm (a value in µm).
+TRACKER_NOISE_AT_1M_MM = (1e-4, 5.0)
+
+
 def add_estimation_options(p: argparse.ArgumentParser) -> None:
     """Options shared by ``tracker`` and ``base-link``."""
     p.add_argument("--method", choices=METHODS, default="points",
@@ -40,6 +45,11 @@ def noise_from_args(args) -> TrackerNoise:
     if not (np.isfinite([a, b]).all() and a >= 0 and b >= 0 and a + b > 0):
         raise InputError(f"--noise is {a:g} {b:g}, expected two non-negative numbers A (mm) and "
                          f"B (mm/m), not both zero.")
+    lo, hi = TRACKER_NOISE_AT_1M_MM
+    if not lo <= a + b <= hi:
+        raise InputError(f"--noise is {a:g} {b:g}, i.e. {a + b:g} mm at 1 m, outside what a "
+                         f"laser tracker measures ({lo:g} to {hi:g} mm), expected A in mm and B "
+                         f"in mm/m (metres or micrometres by mistake?).")
     if not (np.isfinite(args.joint_noise) and args.joint_noise >= 0):
         raise InputError(f"--joint-noise is {args.joint_noise:g}, expected a non-negative number "
                          f"of degrees.")
