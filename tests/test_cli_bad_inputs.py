@@ -1118,6 +1118,43 @@ def test_allow_inconsistent_returns_the_implausible_registration(good_session, t
     assert doc["rms_mm"] > 10.0 and any("noise model" in w for w in doc["warnings"])
 
 
+def _jpeg_with_orientation(image: np.ndarray, orientation: int) -> bytes:
+    """A JPEG of ``image`` with an EXIF APP1 segment holding only the Orientation tag."""
+    import struct
+
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 98])
+    assert ok
+    tiff = (b"II*\x00" + struct.pack("<IH", 8, 1) + struct.pack("<HHIHH", 0x0112, 3, 1,
+                                                                 orientation, 0)
+            + struct.pack("<I", 0))
+    app1 = b"Exif\x00\x00" + tiff
+    return buf.tobytes()[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + \
+        buf.tobytes()[2:]
+
+
+def test_exif_orientation_is_ignored_alike_by_pose_and_calibrate(good_session, tmp_path):
+    """A JPEG tagged "rotate 180°": calibrate read it turned (exit 5, blaming the robot
+    readings) while pose read the pixels as stored. Both now use the stored pixels, on which
+    the intrinsics were measured."""
+    d = tmp_path / "session"
+    shutil.copytree(good_session, d)
+    png = d / "images" / "shot_01.png"
+    (d / "images" / "shot_01.jpg").write_bytes(
+        _jpeg_with_orientation(cv2.imread(str(png), cv2.IMREAD_UNCHANGED), 3))
+    png.unlink()
+    shots = d / "shots.csv"
+    shots.write_text(shots.read_text().replace("shot_01.png", "shot_01.jpg"))
+    r = run_cli(["calibrate", d / "session.yaml", "--json"])
+    assert r.code == 0 and r.exception is None, r.err
+    doc = json.loads(r.out)
+    truth = np.array(json.loads((d / "truth.json").read_text())["cam2vflange"])
+    error_mm = np.linalg.norm(np.array(doc["cam2vflange"])[:3, 3] - truth[:3, 3])
+    assert error_mm < 5.0 * doc["std"]["cam2vflange"]["translation_mm"]  # within its own 5σ
+    r = run_cli(["pose", d / "images" / "shot_01.jpg", "--camera", d / "camera.yaml",
+                 "--flange", "paper", "--json"])
+    assert r.code == 0, r.err
+
+
 def test_out_replaces_an_earlier_result_and_force_a_user_file(good_session, tmp_path):
     """The other side of calibrate/out-would-overwrite-a-user-file: a re-run into the folder of
     an earlier result, and --force, write the result (the user's file replaced only then)."""

@@ -24,7 +24,11 @@ def read_image(path: str | os.PathLike, grayscale: bool = False) -> np.ndarray:
     level = log.getLogLevel()
     log.setLogLevel(log.LOG_LEVEL_SILENT)
     try:
-        flags = cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH if grayscale else cv2.IMREAD_UNCHANGED
+        # The pixels as stored, in both modes: IMREAD_UNCHANGED ignores an EXIF orientation tag,
+        # IMREAD_GRAYSCALE would apply it (a JPEG tagged "rotate 180°" turned under the
+        # intrinsics in calibrate only, while pose read it as stored).
+        flags = (cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH | cv2.IMREAD_IGNORE_ORIENTATION
+                 if grayscale else cv2.IMREAD_UNCHANGED)
         img = cv2.imread(str(path), flags)
     finally:
         log.setLogLevel(level)
