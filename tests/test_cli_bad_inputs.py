@@ -1045,6 +1045,10 @@ CASES += [
     Case("calibrate/matrix-in-metres", calibrate(lambda d: _rewrite_shots(
         d, "matrix", lambda v: v.__setitem__([3, 7, 11], v[[3, 7, 11]] / 1000.0))), 2,
          ("shots.csv", "t_m03 t_m13 t_m23", "metres")),
+    Case("calibrate/matrix-column-major", calibrate(lambda d: _rewrite_shots(  # exit 5 before
+        d, "matrix", lambda v: v.__setitem__(slice(None), np.vstack(
+            [v.reshape(3, 4), [0, 0, 0, 1]]).T[:3].reshape(-1)))), 2,
+         ("shots.csv", "t_m03 t_m13 t_m23", "is 0", "row by row")),
     # tracker and kinematics files
     Case("tracker/points-in-metres",
          tracker(_csv_scale("tracker_target.csv", ("x", "y", "z"), 1e-3)), 2,

@@ -52,12 +52,19 @@ def check_reading_units(values, pose_format: str, where: str, columns: str) -> N
         return
     index = _POSITION_INDEX[pose_format]
     dist = np.linalg.norm(v[:, list(index)], axis=1)
-    # all zero is no unit slip (a controller reporting zeros: left to the motion checks)
+    names = " ".join(columns + POSE_FORMATS[pose_format][i] for i in index)
     if 0.0 < dist.max() < MIN_FLANGE_DISTANCE_MM:
-        names = " ".join(columns + POSE_FORMATS[pose_format][i] for i in index)
         raise InputError(f"{where}: every position {names} is within "
                          f"{dist.max():.3g} mm of the robot's base, expected millimetres for "
                          f"pose_format '{pose_format}' (metres by mistake?).")
+    # All zero while the orientation changes: the positions are missing (a matrix written
+    # column by column has them in a fourth row, which the format does not read). All zero with
+    # a constant orientation is left to the motion checks (a controller reporting zeros).
+    turning = [k for k in range(v.shape[1]) if k not in index]
+    if dist.max() == 0.0 and len(v) >= 2 and np.ptp(v[:, turning], axis=0).max() > 1e-9:
+        raise InputError(f"{where}: every position {names} is 0 though the orientation changes, "
+                         f"expected the flange positions (mm; for pose_format 'matrix' the top "
+                         f"three rows of the 4×4, row by row).")
 
 
 #: Spread of an angle over a file's ``kuka`` readings above which the robot moved (in radians
