@@ -150,6 +150,8 @@ ROS_CAMERA = ("image_width: 1280\nimage_height: 960\ncamera_name: cam\n"
 
 @pytest.mark.parametrize("model, dist", [("plumb_bob", [-0.1, 0.01, 0, 0, 0.001]),
                                          ("rational_polynomial", [-0.1, 0.01, 0, 0, 0, 0.01, 0, 0]),
+                                         ("rational_polynomial", [-0.1, 0.01, 0, 0, 0.001]),
+                                         ("plumb_bob", [-0.1, 0.01, 0, 0]),
                                          ("plumb_bob", [])])
 def test_ros_camera_info_models_agreeing_with_their_coefficients(tmp_path, model, dist):
     p = tmp_path / "ros.yaml"

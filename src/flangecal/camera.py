@@ -294,12 +294,13 @@ def read_camera(path: str | os.PathLike) -> CameraModel:
     if dist.size not in VALID_DIST_COUNTS:
         raise InputError(f"{where}: field '{dkey}' has {dist.size} values, expected 4, 5, 8, 12 "
                          f"or 14 (OpenCV's distortion model).")
-    # ROS camera_info: plumb_bob is k1 k2 p1 p2 k3, rational_polynomial adds k4 k5 k6; another
-    # count contradicts the file's own model name (an edited or mixed-up file).
+    # ROS camera_info: plumb_bob is k1 k2 p1 p2 k3, rational_polynomial adds k4 k5 k6. Fewer
+    # values are the model with the last terms 0; more are terms the named model does not have
+    # (an edited or mixed-up file), which would be used without a word.
     ros_count = {"plumb_bob": 5, "rational_polynomial": 8}.get(model)
-    if ros_count is not None and dist.size not in (0, ros_count):
+    if ros_count is not None and dist.size > ros_count:
         raise InputError(f"{where}: field '{dkey}' has {dist.size} values but distortion_model "
-                         f"'{model}' has {ros_count}, expected the two to agree.")
+                         f"'{model}' has at most {ros_count}, expected the two to agree.")
     size = []
     for keys in (("image_width", "width"), ("image_height", "height")):
         k = _first_key(doc, keys)
