@@ -1095,6 +1095,12 @@ CASES += [
     Case("calibrate/shots-underscore-in-number",  # 7_82.5 was read as 782.5
          calibrate(_csv_cell("shots.csv", 0, "t_x", "7_82.5")), 2,
          ("shots.csv", "line 2", "t_x", "number")),
+    Case("pose/flange-diameter-true",  # a 1 mm hole, detection then missed it
+         pose(lambda d: _yaml_edit(d, "flange.yaml", _set("holes.2.diameter", True))), 2,
+         ("flange.yaml", "holes[2]", "'diameter'", "number")),
+    Case("tracker/kinematics-length-true",  # d = 1 mm, a warning and a result
+         tracker(lambda d: _yaml_edit(d, "abb_irb1400.yaml", _set("joints.3.d", True))), 2,
+         ("abb_irb1400.yaml", "joints[3].d", "number")),
     Case("pose/flange-thickness-negative",  # named outer_diameter and thickness together
          pose(lambda d: _yaml_edit(d, "flange.yaml", _set("thickness", -8))), 2,
          ("flange.yaml", "'thickness' is -8")),

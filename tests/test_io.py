@@ -85,3 +85,15 @@ def test_csv_spreadsheet_habits(tmp_path):
     p.write_text("a,,b\n1,2,3\n")
     with pytest.raises(InputError, match="line 1: column 2 of the header has no name"):
         _io.read_csv_rows(p, "shots")
+
+
+def test_booleans_and_underscores_are_no_numbers():
+    """YAML's true is 1 to float() and numpy, Python reads 1_0 as 10: neither is a number in a
+    data file."""
+    for value in (True, "1_0"):
+        with pytest.raises(InputError, match="field 'd'.*expected a number"):
+            _io.parse_float(value, "k.yaml", "d")
+    with pytest.raises(InputError, match="field 'data' must be numeric"):
+        _io.finite_array([1.0, [0.0, True]], "c.yaml", "data")
+    assert _io.parse_float("1e3", "k.yaml", "d") == 1000.0
+    assert _io.finite_array([[1, 0], [0, 1]], "c.yaml", "data").dtype == np.float64

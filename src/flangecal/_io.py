@@ -189,10 +189,11 @@ def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[t
 def parse_float(value: Any, where: str, field: str) -> float:
     """A finite float, or an InputError naming ``where`` and ``field``.
 
-    Python's ``float`` also reads ``1_0`` as 10; in a data file an underscore is a typo.
+    Python's ``float`` also reads ``1_0`` as 10 and YAML's ``true`` as 1; in a data file an
+    underscore is a typo and a boolean no number.
     """
     try:
-        if isinstance(value, str) and "_" in value:
+        if (isinstance(value, str) and "_" in value) or isinstance(value, (bool, np.bool_)):
             raise ValueError(value)
         x = float(value)
     except (TypeError, ValueError):
@@ -202,9 +203,20 @@ def parse_float(value: Any, where: str, field: str) -> float:
     return x
 
 
+def _holds_bool(value: Any) -> bool:
+    if isinstance(value, (bool, np.bool_)):
+        return True
+    if isinstance(value, (list, tuple)):
+        return any(_holds_bool(v) for v in value)
+    return isinstance(value, np.ndarray) and value.dtype == bool
+
+
 def finite_array(value: Any, where: str, field: str, shape: tuple | None = None) -> np.ndarray:
-    """A float64 array of the given shape (None entries = any size) with only finite values."""
+    """A float64 array of the given shape (None entries = any size) with only finite values
+    (a YAML ``true``/``false`` among them is no number, though numpy reads it as 1/0)."""
     try:
+        if _holds_bool(value):
+            raise ValueError(value)
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise InputError(f"{where}: field '{field}' must be numeric.") from None
