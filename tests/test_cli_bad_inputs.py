@@ -987,6 +987,12 @@ CASES += [
          pose(lambda d: _yaml_edit(d, "camera.yaml", lambda doc: doc["camera_matrix"][
              "data"].__setitem__(slice(0, 5), [8.0, 0, 643.2, 0, 8.0]))), 2,
          ("camera.yaml", "fx", "millimetres")),
+    Case("pose/camera-K-transposed", pose(lambda d: _yaml_edit(d, "camera.yaml", lambda doc: doc[
+        "camera_matrix"].__setitem__("data", np.array(doc["camera_matrix"]["data"]).reshape(
+            3, 3).T.reshape(-1).tolist()))), 2, ("camera.yaml", "camera_matrix", "transposed")),
+    Case("calibrate/camera-size-swapped", calibrate(lambda d: _yaml_edit(d, "camera.yaml", _seq_doc(
+        _set("image_width", 960), _set("image_height", 1280)))), 2,
+         ("shot_01.png", "1280×960", "960×1280", "swapped")),
     Case("pose/camera-duplicate-key",  # the second image_width was used without a word
          pose(_text_sub("camera.yaml", "image_width: 1280\n",
                         "image_width: 1280\nimage_width: 640\n")), 2,

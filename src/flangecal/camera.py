@@ -61,8 +61,11 @@ class CameraModel:
             raise InputError(f"camera{self._where()}: {d.size} distortion coefficients, expected "
                              f"4, 5, 8, 12 or 14 (OpenCV's model).")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-9 or np.any(K[1:, 0] != 0):
+            # cx, cy in the last row and zeros in the last column: written column by column
+            transposed = (np.all(K[:2, 2] == 0) and np.any(K[2, :2] != 0))
+            hint = " (it is written transposed, cx and cy in the last row)" if transposed else ""
             raise InputError(f"camera{self._where()}: camera_matrix must be [[fx, s, cx], "
-                             f"[0, fy, cy], [0, 0, 1]] with fx, fy > 0.")
+                             f"[0, fy, cy], [0, 0, 1]] with fx, fy > 0{hint}.")
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise InputError(f"camera{self._where()}: image_width and image_height must be positive.")
         full = np.zeros(14)
@@ -211,8 +214,10 @@ class CameraModel:
         """Raise if an image of numpy ``shape`` does not match the intrinsics."""
         h, w = shape[:2]
         if (w, h) != (self.width, self.height):
+            hint = (" (image_width and image_height swapped?)"
+                    if (w, h) == (self.height, self.width) else "")
             raise InputError(f"image '{image_name}' is {w}×{h} px but the camera intrinsics"
-                             f"{self._where()} are for {self.width}×{self.height} px.")
+                             f"{self._where()} are for {self.width}×{self.height} px{hint}.")
 
     # ----------------------------------------------------------------------------------------
     def to_opencv_yaml(self) -> str:
