@@ -281,6 +281,14 @@ def _identity_readings(name: str) -> Callable[[Path], None]:
     return fn
 
 
+def _seq_doc(*fns: Callable[[dict], None]) -> Callable[[dict], None]:
+    """Several edits of one YAML document."""
+    def fn(doc: dict) -> None:
+        for f in fns:
+            f(doc)
+    return fn
+
+
 def _seq(*fns: Callable[[Path], None]) -> Callable[[Path], None]:
     def fn(d: Path) -> None:
         for f in fns:
@@ -872,6 +880,311 @@ CASES += [
         "pose", d / "images" / "shot_01.png", "--camera", d / "camera.yaml", "--flange", "paper",
         "--json", "--overlay", d / "afile" / "ov"]), 2, ("afile",), outputs=("afile/ov",)),
 ]
+
+
+# ---------------------------------------------------------------------------------------------
+# The adversarial audit of issues #2 and #4: what the cases above did not cover and that broke
+# (an internal error, a silent default, a unit slip giving a result, an overwritten output).
+def _text_sub(name: str, old: str, new: str) -> Callable[[Path], None]:
+    """Replace ``old`` (must occur) by ``new`` in the text of ``name``."""
+    def fn(d: Path) -> None:
+        text = (d / name).read_text()
+        assert old in text, (name, old)
+        (d / name).write_text(text.replace(old, new, 1))
+    return fn
+
+
+def _csv_scale(name: str, columns: tuple, factor: float) -> Callable[[Path], None]:
+    """Multiply ``columns`` of every data row of ``name`` by ``factor`` (a unit slip)."""
+    def fn(lines: list) -> list:
+        header = lines[0].split(",")
+        index = [header.index(c) for c in columns]
+        out = [lines[0]]
+        for line in lines[1:]:
+            cells = line.split(",")
+            for i in index:
+                cells[i] = repr(float(cells[i]) * factor)
+            out.append(",".join(cells))
+        return out
+    return _csv_lines(name, fn)
+
+
+def _flange_scaled(factor: float) -> Callable[[Path], None]:
+    """Every length of flange.yaml times ``factor`` (the file still says mm)."""
+    def fn(doc: dict) -> None:
+        for key in ("outer_diameter", "thickness"):
+            doc[key] = doc[key] * factor
+        for hole in doc["holes"]:
+            for key in ("x", "y", "diameter"):
+                hole[key] = hole[key] * factor
+    return lambda d: _yaml_edit(d, "flange.yaml", fn)
+
+
+def _ros_camera(model: str, dist: list) -> Callable[[Path], None]:
+    """camera.yaml as ROS camera_info with the session's K and ``distortion_model: model``."""
+    def fn(d: Path) -> None:
+        text = (d / "camera.yaml").read_text().split("\n", 1)[1]
+        doc = yaml.load(text, Loader=_PlainLoader)  # noqa: S506 - a SafeLoader
+        ros = {"image_width": doc["image_width"], "image_height": doc["image_height"],
+               "camera_name": "cam", "camera_matrix": {"rows": 3, "cols": 3,
+                                                       "data": doc["camera_matrix"]["data"]},
+               "distortion_model": model,
+               "distortion_coefficients": {"rows": 1, "cols": len(dist), "data": dist}}
+        (d / "camera.yaml").write_text(yaml.safe_dump(ros, sort_keys=False))
+    return fn
+
+
+def _known_base_link_in_metres(d: Path) -> None:
+    """tbase2vbase given as the true matrix with its translation in metres."""
+    M = np.array(json.loads((d / "truth.json").read_text())["tbase2vbase"])
+    M[:3, 3] /= 1000.0
+    _yaml_edit(d, "session.yaml", _set("tbase2vbase", {"matrix": M.tolist()}))
+
+
+def _overlay_same_stem(d: Path) -> list:
+    """Two images of the same file name in two folders: one overlay name for both."""
+    for sub, shot in (("a", "shot_01.png"), ("b", "shot_02.png")):
+        (d / sub).mkdir()
+        shutil.copy(d / "images" / shot, d / sub / "shot.png")
+    return ["pose", d / "a" / "shot.png", d / "b" / "shot.png", "--camera", d / "camera.yaml",
+            "--flange", "paper", "--json", "--overlay", d / "ov"]
+
+
+def _kinematics_in_radians(d: Path) -> None:
+    """The DH table's angles (alpha, theta_offset) written in radians."""
+    def fn(doc: dict) -> None:
+        for row in doc["joints"]:
+            row["alpha"] = float(np.radians(row["alpha"]))
+            row["theta_offset"] = float(np.radians(row["theta_offset"]))
+    _yaml_edit(d, "abb_irb1400.yaml", fn)
+
+
+PLUMB_BOB_8 = [-0.16, 0.09, 0.0004, -0.0003, -0.02, 0.0, 0.0, 0.0]
+TRACKER_F_XYZ = ("f_x", "f_y", "f_z")
+
+CASES += [
+    # camera files: malformed declarations, self-contradictions, values no camera has
+    Case("pose/camera-rows-not-integer",  # was an internal error (exit 70)
+         pose(lambda d: _yaml_edit(d, "camera.yaml", _set("camera_matrix.rows", "three"))), 2,
+         ("camera.yaml", "camera_matrix.rows", "whole number")),
+    Case("pose/camera-rows-negative",  # was an internal error (exit 70)
+         pose(lambda d: _yaml_edit(d, "camera.yaml", _seq_doc(
+             _set("camera_matrix.rows", -3), _set("camera_matrix.cols", -3)))), 2,
+         ("camera.yaml", "camera_matrix.rows", "whole number")),
+    Case("pose/camera-K-declared-1x9",  # was read as 3×3 without a word
+         pose(lambda d: _yaml_edit(d, "camera.yaml", _seq_doc(
+             _set("camera_matrix.rows", 1), _set("camera_matrix.cols", 9)))), 2,
+         ("camera.yaml", "camera_matrix", "1×9", "3×3")),
+    Case("calibrate/camera-K-null",  # was "contains NaN or infinite values"
+         calibrate(lambda d: _yaml_edit(d, "camera.yaml", _set("camera_matrix", None))), 2,
+         ("camera.yaml", "camera_matrix", "empty")),
+    Case("pose/camera-ros-plumb-bob-8", pose(_ros_camera("plumb_bob", PLUMB_BOB_8)), 2,
+         ("camera.yaml", "distortion_coefficients", "8 values", "plumb_bob")),
+    Case("pose/camera-principal-point-outside",  # was a detection failure (exit 3)
+         pose(lambda d: _yaml_edit(d, "camera.yaml", lambda doc: doc["camera_matrix"][
+             "data"].__setitem__(2, 6432.0))), 2, ("camera.yaml", "principal point", "inside")),
+    Case("pose/camera-focal-in-mm",  # was a detection failure (exit 3)
+         pose(lambda d: _yaml_edit(d, "camera.yaml", lambda doc: doc["camera_matrix"][
+             "data"].__setitem__(slice(0, 5), [8.0, 0, 643.2, 0, 8.0]))), 2,
+         ("camera.yaml", "fx", "millimetres")),
+    Case("pose/camera-K-transposed", pose(lambda d: _yaml_edit(d, "camera.yaml", lambda doc: doc[
+        "camera_matrix"].__setitem__("data", np.array(doc["camera_matrix"]["data"]).reshape(
+            3, 3).T.reshape(-1).tolist()))), 2, ("camera.yaml", "camera_matrix", "transposed")),
+    Case("calibrate/camera-size-swapped", calibrate(lambda d: _yaml_edit(d, "camera.yaml", _seq_doc(
+        _set("image_width", 960), _set("image_height", 1280)))), 2,
+         ("shot_01.png", "1280×960", "960×1280", "swapped")),
+    Case("pose/camera-duplicate-key",  # the second image_width was used without a word
+         pose(_text_sub("camera.yaml", "image_width: 1280\n",
+                        "image_width: 1280\nimage_width: 640\n")), 2,
+         ("camera.yaml", "line 4", "image_width", "twice")),
+    # flange files: a unit slip, a misspelt key, a hole without a name
+    Case("calibrate/flange-in-metres", calibrate(_flange_scaled(1e-3)), 2,
+         ("flange.yaml", "outer_diameter", "metres")),
+    Case("pose/flange-in-micrometres", pose(_flange_scaled(1e3)), 2,
+         ("flange.yaml", "outer_diameter", "10 to 2000 mm")),
+    Case("pose/flange-key-misspelt",  # thickness silently 0
+         pose(_text_sub("flange.yaml", "thickness:", "thicknes:")), 2,
+         ("flange.yaml", "thicknes", "did you mean 'thickness'")),
+    Case("pose/flange-hole-key-unknown",
+         pose(lambda d: _yaml_edit(d, "flange.yaml", _set("holes.2.z", 3.0))), 2,
+         ("flange.yaml", "'z'", "holes[2]")),
+    Case("pose/flange-hole-name-null",  # was the hole name 'None'
+         pose(lambda d: _yaml_edit(d, "flange.yaml", _set("holes.3.name", None))), 2,
+         ("flange.yaml", "holes[3]", "name")),
+    # session.yaml: misspelt keys took their defaults, a repeated key its last value
+    Case("calibrate/session-key-misspelt-flange",  # silently the paper preset
+         calibrate(_text_sub("session.yaml", "flange: flange.yaml", "flang: flange.yaml")), 2,
+         ("session.yaml", "'flang'", "did you mean 'flange'")),
+    Case("calibrate/session-key-misspelt-pose-format",  # silently abb
+         calibrate(_text_sub("session.yaml", "pose_format:", "pose_fromat:")), 2,
+         ("session.yaml", "pose_fromat", "pose_format")),
+    Case("calibrate/session-duplicate-key",
+         calibrate(_text_sub("session.yaml", "shots: shots.csv\n",
+                             "shots: shots.csv\nshots: other.csv\n")), 2,
+         ("session.yaml", "shots", "twice", "line")),
+    Case("calibrate/robots-noise-misspelt",  # silently the default noise
+         calibrate(_session(lambda doc: doc["robots"]["vision"].update(
+             nosie=doc["robots"]["vision"].pop("noise")))), 2,
+         ("session.yaml", "nosie", "robots.vision", "noise")),
+    Case("calibrate/tracker-smr-misspelt",  # silently estimated
+         calibrate(_session(_set("tbase2vbase.tracker.smr_in_flang", [0, 0, 30]))), 2,
+         ("session.yaml", "smr_in_flang", "tbase2vbase.tracker")),
+    Case("calibrate/base-link-matrix-in-metres",  # absorbed by cam2vflange: a wrong result
+         calibrate(_known_base_link_in_metres), 2,
+         ("session.yaml", "tbase2vbase.matrix", "metres")),
+    # shots.csv: other separators, the same image spelt twice, a folder, readings in metres
+    Case("calibrate/shots-semicolons", calibrate(_csv_lines("shots.csv", lambda ls: [
+        line.replace(",", ";") for line in ls])), 2,
+         ("shots.csv", "line 1", "semicolons", "commas")),
+    Case("calibrate/shots-image-twice-spelt-differently",  # was exit 5 naming a good shot
+         calibrate(_csv_cell("shots.csv", 1, "image", "./images/shot_01.png")), 2,
+         ("shots.csv", "line 3", "twice", "line 2")),
+    Case("calibrate/shots-image-is-folder",
+         calibrate(_csv_cell("shots.csv", 0, "image", "images")), 2,
+         ("shots.csv", "line 2", "directory")),
+    Case("calibrate/shots-target-in-metres",
+         calibrate(_csv_scale("shots.csv", ("t_x", "t_y", "t_z"), 1e-3)), 2,
+         ("shots.csv", "t_x t_y t_z", "metres")),
+    Case("calibrate/kuka-in-radians", calibrate(lambda d: _rewrite_shots(
+        d, "kuka", lambda v: v.__setitem__(slice(3, 6), np.radians(v[3:6])))), 2,
+         ("shots.csv", "radians", "kuka")),
+    Case("calibrate/matrix-in-metres", calibrate(lambda d: _rewrite_shots(
+        d, "matrix", lambda v: v.__setitem__([3, 7, 11], v[[3, 7, 11]] / 1000.0))), 2,
+         ("shots.csv", "t_m03 t_m13 t_m23", "metres")),
+    Case("calibrate/matrix-column-major", calibrate(lambda d: _rewrite_shots(  # exit 5 before
+        d, "matrix", lambda v: v.__setitem__(slice(None), np.vstack(
+            [v.reshape(3, 4), [0, 0, 0, 1]]).T[:3].reshape(-1)))), 2,
+         ("shots.csv", "t_m03 t_m13 t_m23", "is 0", "row by row")),
+    # tracker and kinematics files
+    Case("tracker/points-in-metres",
+         tracker(_csv_scale("tracker_target.csv", ("x", "y", "z"), 1e-3)), 2,
+         ("tracker_target.csv", "SMR", "metres")),
+    Case("tracker/flange-only-in-metres",  # was exit 0 with a 44 mm RMS fit
+         tracker(_seq(TRACKER_FLANGE_ONLY, _csv_scale("tracker_target.csv", TRACKER_F_XYZ,
+                                                       1e-3)), kinematics=None), 2,
+         ("tracker_target.csv", "f_x f_y f_z", "metres")),
+    Case("tracker/semicolons", tracker(_csv_lines("tracker_target.csv", lambda ls: [
+        line.replace(",", ";") for line in ls])), 2, ("tracker_target.csv", "semicolons")),
+    Case("tracker/kinematics-key-misspelt",  # was exit 0 with a 12 mm RMS fit (no coupling)
+         tracker(_text_sub("abb_irb1400.yaml", "coupling:", "couplng:")), 2,
+         ("abb_irb1400.yaml", "couplng", "did you mean 'coupling'")),
+    Case("tracker/kinematics-joint-key-unknown",
+         tracker(lambda d: _yaml_edit(d, "abb_irb1400.yaml", _set("joints.1.offset", 3.0))), 2,
+         ("abb_irb1400.yaml", "'offset'", "joints[1]")),
+    # tracker registrations no real arm produces (were exit 0 with warnings and a result)
+    Case("tracker/kinematics-in-radians", tracker(_kinematics_in_radians), 5,
+         ("tracker_target.csv", "mm RMS", "kinematic model", "--allow-inconsistent")),
+    Case("calibrate/kinematics-in-radians", calibrate(_kinematics_in_radians), 5,
+         ("tracker_target.csv", "mm RMS", "--allow-inconsistent")),
+    Case("base-link/coupling-none-on-abb", base_link(lambda d: _yaml_edit(
+        d, "abb_irb1400.yaml", _set("coupling", "none")), ("abb_irb1400.yaml",)), 5,
+         ("tracker_target.csv", "mm RMS", "coupling")),
+    Case("tracker/noise-in-metres",  # a 10 nm tracker: an overconfident covariance
+         tracker(None, "tracker_target.csv", "abb_irb1400.yaml", "--noise", "0.00001",
+                 "0.000003"), 2, ("--noise", "mm/m", "metres")),
+    # pose and the command line
+    Case("pose/overlay-same-file-name", _overlay_same_stem, 2,  # the second overwrote the first
+         ("a/shot.png", "b/shot.png", "shot_overlay.png"), outputs=("ov",)),
+    Case("pose/image-is-folder", pose(None, images=("",)), None, ("images", "directory")),
+    Case("pose/overlay-into-the-images-folder",  # overlays became inputs of the next run
+         lambda d: ["pose", d / "images" / "shot_01.png", "--camera", d / "camera.yaml",
+                    "--flange", "paper", "--json", "--overlay", d / "images"], 2,
+         ("--overlay", "images", "shot_01.png", "another folder"),
+         outputs=("images/shot_01_overlay.png",)),
+    # YAML 1.1 numbers that are not what they look like, a typo Python's float() accepts
+    Case("tracker/kinematics-zero-padded-length",  # d: 0475 was read as octal 317 mm
+         tracker(_text_sub("abb_irb1400.yaml", "d: 475.0", "d: 0475")), 2,
+         ("abb_irb1400.yaml", "line 7", "0475", "octal")),
+    Case("pose/flange-base-60-number",  # x: 20:00 was read as 1200
+         pose(_text_sub("flange.yaml", "x: 20.000000", "x: 20:00")), 2,
+         ("flange.yaml", "20:00", "base-60")),
+    Case("calibrate/shots-underscore-in-number",  # 7_82.5 was read as 782.5
+         calibrate(_csv_cell("shots.csv", 0, "t_x", "7_82.5")), 2,
+         ("shots.csv", "line 2", "t_x", "number")),
+    Case("pose/flange-diameter-true",  # a 1 mm hole, detection then missed it
+         pose(lambda d: _yaml_edit(d, "flange.yaml", _set("holes.2.diameter", True))), 2,
+         ("flange.yaml", "holes[2]", "'diameter'", "number")),
+    Case("tracker/kinematics-length-true",  # d = 1 mm, a warning and a result
+         tracker(lambda d: _yaml_edit(d, "abb_irb1400.yaml", _set("joints.3.d", True))), 2,
+         ("abb_irb1400.yaml", "joints[3].d", "number")),
+    Case("pose/flange-thickness-negative",  # named outer_diameter and thickness together
+         pose(lambda d: _yaml_edit(d, "flange.yaml", _set("thickness", -8))), 2,
+         ("flange.yaml", "'thickness' is -8")),
+    Case("calibrate/unknown-option", calibrate(None, "--jsn"), 2,
+         ("flangecal calibrate", "--jsn", "--help")),
+    Case("pose/bad-choice", pose(None, ("shot_01.png",), "camera.yaml", "flange.yaml",
+                                 "--method", "fast"), 2, ("--method", "fast", "refined")),
+    Case("calibrate/out-would-overwrite-a-user-file",  # was silently replaced
+         calibrate(lambda d: (d / "result").mkdir() or (d / "result" / "easy_handeye.yaml")
+                   .write_text("my own calibration\n")), 2,
+         ("--out", "easy_handeye.yaml", "--force"), outputs=("result/result.json",)),
+]
+
+
+def test_allow_inconsistent_returns_the_implausible_registration(good_session, tmp_path):
+    """The other side of tracker/kinematics-in-radians: the user insists and gets the fit, its
+    warnings included (the residuals are reported, not hidden)."""
+    d = tmp_path / "session"
+    shutil.copytree(good_session, d)
+    _kinematics_in_radians(d)
+    r = run_cli(["tracker", d / "tracker_target.csv", "--kinematics", d / "abb_irb1400.yaml",
+                 "--json", "--allow-inconsistent"])
+    assert r.code == 0 and r.exception is None, r.err
+    doc = json.loads(r.out)
+    assert doc["rms_mm"] > 10.0 and any("noise model" in w for w in doc["warnings"])
+
+
+def _jpeg_with_orientation(image: np.ndarray, orientation: int) -> bytes:
+    """A JPEG of ``image`` with an EXIF APP1 segment holding only the Orientation tag."""
+    import struct
+
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 98])
+    assert ok
+    tiff = (b"II*\x00" + struct.pack("<IH", 8, 1) + struct.pack("<HHIHH", 0x0112, 3, 1,
+                                                                 orientation, 0)
+            + struct.pack("<I", 0))
+    app1 = b"Exif\x00\x00" + tiff
+    return buf.tobytes()[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + \
+        buf.tobytes()[2:]
+
+
+def test_exif_orientation_is_ignored_alike_by_pose_and_calibrate(good_session, tmp_path):
+    """A JPEG tagged "rotate 180°": calibrate read it turned (exit 5, blaming the robot
+    readings) while pose read the pixels as stored. Both now use the stored pixels, on which
+    the intrinsics were measured."""
+    d = tmp_path / "session"
+    shutil.copytree(good_session, d)
+    png = d / "images" / "shot_01.png"
+    (d / "images" / "shot_01.jpg").write_bytes(
+        _jpeg_with_orientation(cv2.imread(str(png), cv2.IMREAD_UNCHANGED), 3))
+    png.unlink()
+    shots = d / "shots.csv"
+    shots.write_text(shots.read_text().replace("shot_01.png", "shot_01.jpg"))
+    r = run_cli(["calibrate", d / "session.yaml", "--json"])
+    assert r.code == 0 and r.exception is None, r.err
+    doc = json.loads(r.out)
+    truth = np.array(json.loads((d / "truth.json").read_text())["cam2vflange"])
+    error_mm = np.linalg.norm(np.array(doc["cam2vflange"])[:3, 3] - truth[:3, 3])
+    assert error_mm < 5.0 * doc["std"]["cam2vflange"]["translation_mm"]  # within its own 5σ
+    r = run_cli(["pose", d / "images" / "shot_01.jpg", "--camera", d / "camera.yaml",
+                 "--flange", "paper", "--json"])
+    assert r.code == 0, r.err
+
+
+def test_out_replaces_an_earlier_result_and_force_a_user_file(good_session, tmp_path):
+    """The other side of calibrate/out-would-overwrite-a-user-file: a re-run into the folder of
+    an earlier result, and --force, write the result (the user's file replaced only then)."""
+    d = tmp_path / "session"
+    shutil.copytree(good_session, d)
+    for _ in range(2):
+        r = run_cli(["calibrate", d / "session.yaml", "--out", d / "result"])
+        assert r.code == 0 and r.exception is None, r.err
+    assert json.loads((d / "result" / "result.json").read_text())["format"] == "flangecal.result/1"
+    (d / "mine").mkdir()
+    (d / "mine" / "report.html").write_text("my report\n")
+    r = run_cli(["calibrate", d / "session.yaml", "--out", d / "mine", "--force"])
+    assert r.code == 0 and (d / "mine" / "report.html").read_text() != "my report\n"
+    assert (d / "mine" / "result.json").is_file()
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])

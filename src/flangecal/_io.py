@@ -4,6 +4,7 @@ finite-number checks, and atomic writes (never a half-written output)."""
 from __future__ import annotations
 
 import csv
+import difflib
 import json
 import math
 import os
@@ -18,16 +19,53 @@ from .errors import InputError
 
 
 def _opencv_yaml_loader() -> type:
-    """A SafeLoader that also reads OpenCV FileStorage files (``%YAML:1.0`` / ``!!opencv-matrix``)."""
+    """A SafeLoader that also reads OpenCV FileStorage files (``%YAML:1.0`` / ``!!opencv-matrix``)
+    and rejects a key given twice in one mapping (the YAML spec requires unique keys; PyYAML
+    would silently keep the last one, e.g. the second of two ``shots:`` lines)."""
 
     class Loader(yaml.SafeLoader):
-        pass
+        def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+            if isinstance(node, yaml.MappingNode):
+                first: dict = {}
+                for key_node, _ in node.value:
+                    if key_node.tag == "tag:yaml.org,2002:merge":
+                        continue  # "<<: *anchor" may be overridden by the node's own keys
+                    key = self.construct_object(key_node, deep=True)
+                    try:
+                        seen = first.get(key)
+                    except TypeError:  # an unhashable key: PyYAML reports it itself
+                        continue
+                    if seen is not None:
+                        raise yaml.constructor.ConstructorError(
+                            None, None, f"key '{key}' is given twice (first at line {seen}), "
+                            f"expected each key once", key_node.start_mark)
+                    first[key] = key_node.start_mark.line + 1
+            return super().construct_mapping(node, deep=deep)
 
     def construct_opencv_matrix(loader: yaml.SafeLoader, node: yaml.Node) -> dict:
         mapping = loader.construct_mapping(node, deep=True)
         mapping["__opencv_matrix__"] = True
         return mapping
 
+    def construct_number(loader: yaml.SafeLoader, node: yaml.ScalarNode):
+        # YAML 1.1 (PyYAML) reads 075 as octal 61 and 20:30 as base 60 (1230): a zero-padded
+        # DH length or a time-like typo would become another number without a word.
+        text = str(node.value)
+        digits = text.replace("_", "").lstrip("+-")
+        if ":" in text:
+            problem = (f"'{text}' is read by YAML as a base-60 number, expected a decimal "
+                       f"number")
+        elif len(digits) > 1 and digits[0] == "0" and digits.isdigit() and digits.strip("0"):
+            problem = (f"'{text}' has a leading zero, which YAML reads as an octal number, "
+                       f"expected a decimal number without it")
+        else:
+            ctor = (yaml.SafeLoader.construct_yaml_int if node.tag.endswith(":int")
+                    else yaml.SafeLoader.construct_yaml_float)
+            return ctor(loader, node)
+        raise yaml.constructor.ConstructorError(None, None, problem, node.start_mark)
+
+    Loader.add_constructor("tag:yaml.org,2002:int", construct_number)
+    Loader.add_constructor("tag:yaml.org,2002:float", construct_number)
     Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", construct_opencv_matrix)
     Loader.add_constructor("tag:yaml.org,2002:opencv-nd-matrix", construct_opencv_matrix)
     return Loader
@@ -54,9 +92,10 @@ def load_yaml(path: str | os.PathLike, what: str) -> dict:
     """Read a YAML mapping; OpenCV's ``%YAML:1.0`` header and ``!!opencv-matrix`` tags are accepted."""
     text = read_text(path, what)
     lines = text.splitlines()
-    # OpenCV 4 writes "%YAML:1.0", which PyYAML rejects; OpenCV 5 writes "%YAML 1.2".
+    # OpenCV 4 writes "%YAML:1.0", which PyYAML rejects; OpenCV 5 writes "%YAML 1.2". The line
+    # is blanked, not dropped, so that the line numbers in messages stay those of the file.
     if lines and lines[0].startswith("%YAML"):
-        lines = lines[1:]
+        lines[0] = ""
     text = "\n".join(lines)
     try:
         data = yaml.load(text, Loader=_LOADER)  # noqa: S506 - SafeLoader subclass
@@ -72,6 +111,25 @@ def load_yaml(path: str | os.PathLike, what: str) -> dict:
     return data
 
 
+def check_known_keys(doc: dict, known: Iterable[str], where: str, field: str | None = None) -> None:
+    """InputError naming the first key of mapping ``doc`` that is not in ``known``.
+
+    A misspelt optional key (``thicknes``, ``pose_fromat``, ``couplng``) would otherwise be
+    ignored and its default used without a word; the message suggests the nearest known key.
+    ``field`` names the mapping inside the file (None: the file's top level).
+    """
+    known = list(known)
+    unknown = [k for k in doc if k not in known]
+    if not unknown:
+        return
+    key = unknown[0]
+    close = difflib.get_close_matches(str(key), known, n=1)
+    hint = f" (did you mean '{close[0]}'?)" if close else ""
+    inside = f" in '{field}'" if field else ""
+    raise InputError(f"{where}: unknown field '{key}'{inside}{hint}, expected only "
+                     f"{', '.join(known)}.")
+
+
 def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[tuple[int, dict]]]:
     """Read a CSV with a header; ``#`` comment lines and blank lines are skipped.
 
@@ -82,13 +140,44 @@ def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[t
                 if line.strip() and not line.lstrip().startswith("#")]
     if not numbered:
         raise InputError(f"{what} file '{path}' is empty, expected a header line and rows.")
+    separators = ((";", "semicolons"), ("\t", "tabs"), ("|", "vertical bars"))
+
+    def wrong_separator(lineno: int, name: str) -> InputError:
+        return InputError(f"{what} file '{path}' line {lineno}: the header's fields are separated "
+                          f"by {name}, expected commas (with '.' as the decimal point).")
+
+    # Excel writes a first line "sep=;" naming its list separator
+    first = numbered[0][1].strip()
+    if len(first) == 5 and first.lower().startswith("sep="):
+        if first[4] != ",":
+            raise wrong_separator(numbered[0][0], dict(separators).get(first[4], repr(first[4])))
+        numbered = numbered[1:]
+        if not numbered:
+            raise InputError(f"{what} file '{path}' is empty, expected a header line and rows.")
     reader = csv.reader([line for _, line in numbered])
     rows = list(reader)
     header = [h.strip() for h in rows[0]]
-    if len(set(header)) != len(header):
-        raise InputError(f"{what} file '{path}' line {numbered[0][0]}: duplicate column names in the header.")
+    if len(header) == 1:
+        # A spreadsheet export with another list separator reads as one column per line.
+        for sep, name in separators:
+            if sep in rows[0][0]:
+                raise wrong_separator(numbered[0][0], name)
+    # Spreadsheets also add empty columns after the last one ("a,b,,"): left out when empty.
+    n_named = len(header)
+    while n_named > 1 and not header[n_named - 1]:
+        n_named -= 1
+    for k, name in enumerate(header[:n_named]):
+        if not name:
+            raise InputError(f"{what} file '{path}' line {numbered[0][0]}: column {k + 1} of the "
+                             f"header has no name, expected a name for every column.")
+        if name in header[:k]:
+            raise InputError(f"{what} file '{path}' line {numbered[0][0]}: duplicate column "
+                             f"'{name}' in the header, expected each column once.")
+    header = header[:n_named]
     out = []
     for (lineno, _), values in zip(numbered[1:], rows[1:]):
+        if len(values) > n_named and not any(v.strip() for v in values[n_named:]):
+            values = values[:n_named]
         if len(values) != len(header):
             raise InputError(
                 f"{what} file '{path}' line {lineno}: {len(values)} fields, expected {len(header)} "
@@ -98,8 +187,14 @@ def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[t
 
 
 def parse_float(value: Any, where: str, field: str) -> float:
-    """A finite float, or an InputError naming ``where`` and ``field``."""
+    """A finite float, or an InputError naming ``where`` and ``field``.
+
+    Python's ``float`` also reads ``1_0`` as 10 and YAML's ``true`` as 1; in a data file an
+    underscore is a typo and a boolean no number.
+    """
     try:
+        if (isinstance(value, str) and "_" in value) or isinstance(value, (bool, np.bool_)):
+            raise ValueError(value)
         x = float(value)
     except (TypeError, ValueError):
         raise InputError(f"{where}: field '{field}' is '{value}', expected a number.") from None
@@ -108,9 +203,20 @@ def parse_float(value: Any, where: str, field: str) -> float:
     return x
 
 
+def _holds_bool(value: Any) -> bool:
+    if isinstance(value, (bool, np.bool_)):
+        return True
+    if isinstance(value, (list, tuple)):
+        return any(_holds_bool(v) for v in value)
+    return isinstance(value, np.ndarray) and value.dtype == bool
+
+
 def finite_array(value: Any, where: str, field: str, shape: tuple | None = None) -> np.ndarray:
-    """A float64 array of the given shape (None entries = any size) with only finite values."""
+    """A float64 array of the given shape (None entries = any size) with only finite values
+    (a YAML ``true``/``false`` among them is no number, though numpy reads it as 1/0)."""
     try:
+        if _holds_bool(value):
+            raise ValueError(value)
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise InputError(f"{where}: field '{field}' must be numeric.") from None

@@ -10,9 +10,15 @@ import numpy as np
 from .._io import dumps_json
 from ..errors import InputError
 from ..metrology.noise import TrackerNoise
+from ..metrology.plausibility import check_registration_plausible
 from ..metrology.registration import METHODS, TrackerResult, estimate_base2tracker
 from ..metrology.tracker_io import read_tracker
 from ..robots.kinematics import PRESETS, read_kinematics
+
+
+#: 1σ per coordinate at 1 m (A + B, mm) a laser tracker can have: from 0.1 µm (far better than
+#: any: 10 nm given in mm is a value in metres) to 5 mm (a value in µm).
+TRACKER_NOISE_AT_1M_MM = (1e-4, 5.0)
 
 
 def add_estimation_options(p: argparse.ArgumentParser) -> None:
@@ -26,6 +32,9 @@ def add_estimation_options(p: argparse.ArgumentParser) -> None:
                    help="1σ of the joint readings in degrees (default 0.0005)")
     p.add_argument("--pose-format", default="abb", choices=("abb", "kuka", "ur", "matrix"),
                    help="format of the f_ flange pose columns (default abb)")
+    p.add_argument("--allow-inconsistent", action="store_true",
+                   help="return a result even when the fit's residuals are far beyond any real "
+                        "arm's kinematic errors (default: refuse, exit status 5)")
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
 
 
@@ -36,6 +45,11 @@ def noise_from_args(args) -> TrackerNoise:
     if not (np.isfinite([a, b]).all() and a >= 0 and b >= 0 and a + b > 0):
         raise InputError(f"--noise is {a:g} {b:g}, expected two non-negative numbers A (mm) and "
                          f"B (mm/m), not both zero.")
+    lo, hi = TRACKER_NOISE_AT_1M_MM
+    if not lo <= a + b <= hi:
+        raise InputError(f"--noise is {a:g} {b:g}, i.e. {a + b:g} mm at 1 m, outside what a "
+                         f"laser tracker measures ({lo:g} to {hi:g} mm), expected A in mm and B "
+                         f"in mm/m (metres or micrometres by mistake?).")
     if not (np.isfinite(args.joint_noise) and args.joint_noise >= 0):
         raise InputError(f"--joint-noise is {args.joint_noise:g}, expected a non-negative number "
                          f"of degrees.")
@@ -58,7 +72,9 @@ def estimate_from_file(path, kinematics, args, smr) -> TrackerResult:
     """Read one tracker file and estimate its robot's ``base2tracker``."""
     model = None if kinematics is None else read_kinematics(kinematics)
     data = read_tracker(path, args.pose_format)
-    return estimate_base2tracker(data, model, args.method, smr, noise_from_args(args))
+    result = estimate_base2tracker(data, model, args.method, smr, noise_from_args(args))
+    check_registration_plausible(result, args.allow_inconsistent)
+    return result
 
 
 def format_matrix(T) -> str:
