@@ -1005,9 +1005,9 @@ CASES += [
     Case("pose/flange-key-misspelt",  # thickness silently 0
          pose(_text_sub("flange.yaml", "thickness:", "thicknes:")), 2,
          ("flange.yaml", "thicknes", "did you mean 'thickness'")),
-    Case("pose/flange-hole-key-unknown",
-         pose(lambda d: _yaml_edit(d, "flange.yaml", _set("holes.2.z", 3.0))), 2,
-         ("flange.yaml", "'z'", "holes[2]")),
+    Case("pose/flange-hole-key-misspelt",  # the diameter silently missing
+         pose(_text_sub("flange.yaml", ", diameter:", ", diamter:")), 2,
+         ("flange.yaml", "'diamter'", "did you mean 'diameter'")),
     Case("pose/flange-hole-name-null",  # was the hole name 'None'
          pose(lambda d: _yaml_edit(d, "flange.yaml", _set("holes.3.name", None))), 2,
          ("flange.yaml", "holes[3]", "name")),

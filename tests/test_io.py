@@ -48,8 +48,17 @@ def test_check_known_keys_names_the_key_and_the_nearest_known_one():
     _io.check_known_keys({"camera": 1, "shots": 2}, ("camera", "shots", "flange"), "f.yaml")
     with pytest.raises(InputError, match=r"unknown field 'flang' \(did you mean 'flange'\?\)"):
         _io.check_known_keys({"flang": 1}, ("camera", "flange"), "f.yaml")
-    with pytest.raises(InputError, match=r"unknown field 'zz' in 'holes\[0\]', expected only x"):
-        _io.check_known_keys({"zz": 1}, ("x", "y"), "f.yaml", "holes[0]")
+    with pytest.raises(InputError, match=r"unknown field 'diamter' in 'holes\[0\]' \(did you "
+                                         r"mean 'diameter'\?\), expected only x, y, diameter"):
+        _io.check_known_keys({"diamter": 1}, ("x", "y", "diameter"), "f.yaml", "holes[0]")
+
+
+def test_check_known_keys_ignores_an_unrelated_key_with_a_warning(caplog):
+    # a key unlike every known one (a note, another tool's field) is not a typo of one
+    with caplog.at_level("WARNING", logger="flangecal._io"):
+        _io.check_known_keys({"x": 1, "description": "left robot"}, ("x", "y"), "f.yaml",
+                             "holes[0]")
+    assert "field 'description' in 'holes[0]' is not one flangecal reads" in caplog.text
 
 
 def test_csv_other_separators_are_named_and_bom_crlf_are_read(tmp_path):

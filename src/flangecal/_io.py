@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import difflib
 import json
+import logging
 import math
 import os
 import tempfile
@@ -16,6 +17,12 @@ import numpy as np
 import yaml
 
 from .errors import InputError
+
+logger = logging.getLogger(__name__)
+
+#: A key whose similarity (difflib ratio) to a known key reaches this is taken for a misspelling
+#: of it (thicknes 0.94, nosie 0.80); unrelated words score ≤ 0.67 (target_robot/target).
+KEY_TYPO_CUTOFF = 0.75
 
 
 def _opencv_yaml_loader() -> type:
@@ -112,22 +119,29 @@ def load_yaml(path: str | os.PathLike, what: str) -> dict:
 
 
 def check_known_keys(doc: dict, known: Iterable[str], where: str, field: str | None = None) -> None:
-    """InputError naming the first key of mapping ``doc`` that is not in ``known``.
+    """InputError for a key of mapping ``doc`` that looks like a misspelt known key; a warning
+    for any other key that is not in ``known``.
 
-    A misspelt optional key (``thicknes``, ``pose_fromat``, ``couplng``) would otherwise be
-    ignored and its default used without a word; the message suggests the nearest known key.
-    ``field`` names the mapping inside the file (None: the file's top level).
+    A misspelt optional key (``thicknes``, ``pose_fromat``, ``couplng``, or a part of one such
+    as ``offset`` for ``theta_offset``) would otherwise be ignored and its default used without
+    a word, so it stops the run with the nearest known key named.  A key unlike every known one (a note, a field of another tool) is reported and
+    ignored: the file may carry more than flangecal reads.  ``field`` names the mapping inside
+    the file (None: the file's top level).
     """
     known = list(known)
-    unknown = [k for k in doc if k not in known]
-    if not unknown:
-        return
-    key = unknown[0]
-    close = difflib.get_close_matches(str(key), known, n=1)
-    hint = f" (did you mean '{close[0]}'?)" if close else ""
     inside = f" in '{field}'" if field else ""
-    raise InputError(f"{where}: unknown field '{key}'{inside}{hint}, expected only "
-                     f"{', '.join(known)}.")
+    for key in doc:
+        if key in known:
+            continue
+        name = str(key).lower()
+        close = difflib.get_close_matches(name, known, n=1, cutoff=KEY_TYPO_CUTOFF)
+        # a part or an extension of a known key is meant as that key (offset: theta_offset)
+        close = close or [k for k in known if len(name) >= 3 and (name in k or k in name)][:1]
+        if close:
+            raise InputError(f"{where}: unknown field '{key}'{inside} (did you mean "
+                             f"'{close[0]}'?), expected only {', '.join(known)}.")
+        logger.warning("%s: field '%s'%s is not one flangecal reads (%s); ignored.", where, key,
+                       inside, ", ".join(known))
 
 
 def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[tuple[int, dict]]]:
