@@ -49,6 +49,7 @@ of ``a`` in radians from +x towards +y, in ``[0, π)``. Model (flange-frame) coo
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 import math
@@ -567,6 +568,26 @@ def _affine_error_mm(affine: np.ndarray, model_xy: np.ndarray, img_xy: np.ndarra
     return float(np.sqrt(np.mean(np.sum((back - model_xy) ** 2, axis=1))))
 
 
+@functools.lru_cache(maxsize=16)
+def _model_triples(model_key: tuple) -> tuple[float, np.ndarray, np.ndarray]:
+    """Hole spacing (mm), the non-collinear ordered model-hole triples (T, 3) and the inverses
+    (T, 3, 3) of their ``[x y 1]`` matrices, for the hole centres ``model_key`` (a tuple of
+    (x, y) pairs, mm): they depend on the flange model only, so they are built once per model."""
+    model = np.array(model_key, dtype=np.float64)
+    n = len(model)
+    dists = np.linalg.norm(model[:, None] - model[None], axis=2)
+    spacing = float(np.min(dists[np.triu_indices(n, 1)]))
+    mtrip = np.array(list(itertools.permutations(range(n), 3)))
+    M = np.concatenate([model[mtrip], np.ones((len(mtrip), 3, 1))], axis=2)  # (T, 3, 3)
+    area = np.abs(np.linalg.det(M))
+    good = area > 0.05 * spacing ** 2
+    mtrip, M = mtrip[good], M[good]
+    Minv = np.linalg.inv(M)
+    mtrip.flags.writeable = False
+    Minv.flags.writeable = False
+    return spacing, mtrip, Minv
+
+
 def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
                    ) -> tuple[list[_Match], list]:
     """All distinct hole assignments with ≥ 3 matched holes, best first, and the blobs used
@@ -583,21 +604,17 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     centers = np.array([b.center for b in blobs])
     blob_a = np.array([b.ellipse[2] for b in blobs])
     blob_b = np.array([b.ellipse[3] for b in blobs])
-    dists = np.linalg.norm(model[:, None] - model[None], axis=2)
-    spacing = float(np.min(dists[np.triu_indices(n, 1)]))
+    spacing, mtrip, Minv = _model_triples(tuple(map(tuple, model.tolist())))
     tol_mm = 0.3 * spacing
 
     # every ordered model triple (non-collinear) against every unordered blob triple
-    mtrip = np.array(list(itertools.permutations(range(n), 3)))
-    M = np.concatenate([model[mtrip], np.ones((len(mtrip), 3, 1))], axis=2)  # (T, 3, 3)
-    area = np.abs(np.linalg.det(M))
-    good = area > 0.05 * spacing ** 2
-    mtrip, M = mtrip[good], M[good]
-    Minv = np.linalg.inv(M)
     btrip = np.array(list(itertools.combinations(range(m), 3)))
     U = centers[btrip]  # (B, 3, 2)
-    # affine^T = Minv @ U for every (model triple, blob triple): (T, B, 3, 2)
-    AT = np.einsum("tij,bjk->tbik", Minv, U)
+    # affine^T = Minv @ U for every (model triple, blob triple): (T, B, 3, 2), the three
+    # products summed in order (broadcast arithmetic: a fraction of einsum's time)
+    Mi = Minv[:, None, :, :, None]
+    Ub = U[None, :, None, :, :]
+    AT = Mi[..., 0, :] * Ub[..., 0, :] + Mi[..., 1, :] * Ub[..., 1, :] + Mi[..., 2, :] * Ub[..., 2, :]
     L = np.swapaxes(AT[..., :2, :], -1, -2)  # (T, B, 2, 2) linear part
     det = L[..., 0, 0] * L[..., 1, 1] - L[..., 0, 1] * L[..., 1, 0]
     # singular values of the 2×2 linear parts in closed form (σ₁² + σ₂² = ‖L‖², σ₁σ₂ = |det|)
@@ -605,50 +622,62 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     s_max = np.sqrt(0.5 * (frob2 + np.sqrt(np.maximum(frob2 * frob2 - 4.0 * det * det, 0.0))))
     with np.errstate(divide="ignore", invalid="ignore"):
         s_min = np.where(s_max > 0, np.abs(det) / s_max, 0.0)
-    sv = np.stack([s_max, s_min], axis=-1)
-    ok = (det < 0) & (sv[..., 1] > 0.15 * sv[..., 0]) & (sv[..., 1] * flange.outer_radius > 10.0)
+    ok = (det < 0) & (s_min > 0.15 * s_max) & (s_min * flange.outer_radius > 10.0)
     ti, bi = np.nonzero(ok)
     if ti.size == 0:
         return [], blobs
     AT = AT[ti, bi]  # (K, 3, 2)
-    sv = sv[ti, bi]
-    pred = np.einsum("nj,kjd->knd", np.column_stack([model, np.ones(n)]), AT)  # (K, n, 2)
+    s_min = s_min[ti, bi]
+    # predicted hole centres: [x y 1] @ affineᵀ, the three products summed in order
+    pred = (model[None, :, 0, None] * AT[:, None, 0] + model[None, :, 1, None] * AT[:, None, 1]
+            + AT[:, None, 2])  # (K, n, 2)
     # matching tolerance in px from the mm tolerance (conservative: the short axis)
-    tol_px = tol_mm * sv[:, 1]
-    d = np.linalg.norm(pred[:, :, None, :] - centers[None, None, :, :], axis=3)  # (K, n, m)
+    tol_px = tol_mm * s_min
+    diff = pred[:, :, None, :] - centers[None, None, :, :]
+    d = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1])  # (K, n, m)
     # Hole shape consistency: the blob's ellipse must match the affinity's image of the hole
     # circle in size, elongation and orientation. With Σ the ellipses' second-moment matrices
     # (+0.7² px² so that pixel-sized errors of small blobs do not count), the eigenvalues of
     # Σ_blob⁻¹ Σ_pred are the squared axis ratios along the principal directions; each must lie
     # within a factor 2.2 (axes within ~1.5×). Crescents of a side wall or the dark gap beside
-    # the rim are elongated the wrong way and fail this.
+    # the rim are elongated the wrong way and fail this. Only (hypothesis, hole, blob) triples
+    # within the distance tolerance are tested (a few per cent of them).
+    kk, jj, mm = np.nonzero(d < tol_px[:, None, None])
     Lk = np.swapaxes(AT[:, :2, :], 1, 2)  # (K, 2, 2) linear part, model mm -> px
     LLt = Lk @ np.swapaxes(Lk, 1, 2)
     slack = 0.49 * np.eye(2)
-    sig_pred = radii[None, :, None, None] ** 2 * LLt[:, None] + slack  # (K, n, 2, 2)
+    sig_pred = radii[jj, None, None] ** 2 * LLt[kk] + slack  # (S, 2, 2)
     th = np.array([b.ellipse[4] for b in blobs])
     rot = np.stack([np.stack([np.cos(th), -np.sin(th)], -1), np.stack([np.sin(th), np.cos(th)], -1)], -2)
     sig_blob = rot @ (np.stack([blob_a ** 2, blob_b ** 2], -1)[..., None] * np.swapaxes(rot, 1, 2)) + slack
-    # trace and determinant of M = Σ_blob⁻¹ Σ_pred for every (K, n, m) without forming M:
+    # trace and determinant of M = Σ_blob⁻¹ Σ_pred without forming M:
     # tr(AB) = Σ A_ij B_ji, det(AB) = det A · det B
-    inv_blob = np.linalg.inv(sig_blob)
-    tr = np.einsum("mij,knji->knm", inv_blob, sig_pred)
-    dt = (np.linalg.det(sig_pred)[:, :, None]
-          * (1.0 / (sig_blob[:, 0, 0] * sig_blob[:, 1, 1] - sig_blob[:, 0, 1] * sig_blob[:, 1, 0])))
+    inv_blob = np.linalg.inv(sig_blob)[mm]
+    tr = np.einsum("sij,sji->s", inv_blob, sig_pred)
+    det_blob = sig_blob[:, 0, 0] * sig_blob[:, 1, 1] - sig_blob[:, 0, 1] * sig_blob[:, 1, 0]
+    dt = np.linalg.det(sig_pred) * (1.0 / det_blob[mm]) if len(mm) else np.zeros(0)
     disc = np.sqrt(np.maximum(tr * tr / 4 - dt, 0.0))
     lam_hi, lam_lo = tr / 2 + disc, tr / 2 - disc
     size_ok = (lam_hi < 2.2) & (lam_lo > 1 / 2.2)
-    d = np.where(size_ok & (d < tol_px[:, None, None]), d, np.inf)
-    nearest = np.argmin(d, axis=2)  # (K, n)
-    has = np.isfinite(np.take_along_axis(d, nearest[..., None], axis=2)[..., 0])
+    matched = np.full(d.shape, np.inf)
+    matched[kk[size_ok], jj[size_ok], mm[size_ok]] = d[kk[size_ok], jj[size_ok], mm[size_ok]]
+    nearest = np.argmin(matched, axis=2)  # (K, n)
+    has = np.isfinite(np.take_along_axis(matched, nearest[..., None], axis=2)[..., 0])
     assign_all = np.where(has, nearest, -1)
     # Only the assignments with the most matched holes compete (see _choose).
     n_has = has.sum(axis=1)
     if n_has.max() < 3:
         return [], blobs
     assign_all = assign_all[n_has == n_has.max()]
+    # the distinct rows in lexicographic order (np.unique(axis=0)'s), via one integer per row
+    # (digits assignment + 1 in base m + 1) where that fits in 63 bits
+    if n * math.log2(m + 1) < 62:
+        code = (assign_all + 1) @ ((m + 1) ** np.arange(n - 1, -1, -1, dtype=np.int64))
+        rows = assign_all[np.unique(code, return_index=True)[1]]
+    else:
+        rows = np.unique(assign_all, axis=0)
     results: dict[tuple, _Match] = {}
-    for row in np.unique(assign_all, axis=0):
+    for row in rows:
         assign = tuple(int(v) for v in row)
         used = [a for a in assign if a >= 0]
         if len(set(used)) != len(used):
