@@ -5,9 +5,9 @@ import pytest
 
 from flangecal.errors import DegenerateError, InputError
 from flangecal.geometry.circle_pose import (circle_poses_from_conic, image_of_center,
-                                            image_of_center_from_normal, intersect_lines,
-                                            line_of_centers, vanishing_line,
-                                            vanishing_line_from_conics)
+                                            image_of_center_from_normal, images_of_centers,
+                                            intersect_lines, line_of_centers, lines_of_centers,
+                                            vanishing_line, vanishing_line_from_conics)
 from flangecal.geometry.conics import conic_from_ellipse, conic_of_circle, ellipse_from_conic
 from flangecal.geometry.transforms import (angle_between_deg, look_at, matrix_from_rotvec,
                                            transform_from, transform_points)
@@ -109,6 +109,57 @@ def test_image_of_center_matches_projected_centre(seed, rule):
     line = line_of_centers(C["pin"], C["bolt1"], rule=rule)
     for k in ("pin", "bolt1"):
         assert abs(line @ [*image_point(flange2cam, circles[k][0]), 1.0]) < 1e-12
+
+
+@pytest.mark.parametrize("seed", range(20))
+@pytest.mark.parametrize("rule", ["paper", "signature"])
+def test_batched_lines_and_centres_match_the_single_calls_and_the_truth(seed, rule):
+    rng = np.random.default_rng(300 + seed)
+    flange2cam = random_flange2cam(rng)
+    xy = [[0.0, 0.0], [20.0, 0.0], [14.142, 14.142], [-14.142, 14.142], [0.0, -20.0]]
+    radii = [25.0, 3.0, 3.0, 3.0, 3.5]
+    # noisy conics too: the batched numbers must be the single calls' bit for bit, not only
+    # close to the truth
+    noise = 0.0 if seed % 2 == 0 else 1e-5
+    conics = []
+    for c, r in zip(xy, radii):
+        C = conic_of_circle(flange2cam, c, r) + noise * rng.standard_normal((3, 3))
+        conics.append(0.5 * (C + C.T))
+    pairs = [(1, 2), (1, 3), (1, 4), (2, 0), (3, 4), (4, 1)]
+    lines = lines_of_centers(conics, pairs, rule)
+    assert lines.shape == (len(pairs), 3)
+    for (a, b), line in zip(pairs, lines):
+        assert np.array_equal(line, line_of_centers(conics[a], conics[b], rule))
+        if noise == 0.0:
+            for k in (a, b):
+                assert abs(line @ [*image_point(flange2cam, xy[k]), 1.0]) < 1e-12
+    triples = [(1, 2, 3), (2, 3, 4), (0, 1, 3), (4, 0, 2)]
+    centres = images_of_centers(conics, triples, rule)
+    for (a, b, c), centre in zip(triples, centres):
+        assert np.array_equal(centre, image_of_center(conics[a], conics[b], conics[c], rule))
+        if noise == 0.0:
+            assert np.abs(centre - image_point(flange2cam, xy[a])).max() < 1e-11
+
+
+def test_batched_lines_raise_the_first_pairs_error():
+    rng = np.random.default_rng(6)
+    flange2cam = random_flange2cam(rng, tilt_deg=(20.0, 40.0))
+    conics = [conic_of_circle(flange2cam, [0.0, 0.0], 25.0),   # 0: rim
+              conic_of_circle(flange2cam, [0.0, 0.0], 10.0),   # 1: concentric with 0
+              conic_of_circle(flange2cam, [20.0, 0.0], 5.0),   # 2
+              conic_of_circle(flange2cam, [26.0, 0.0], 5.0),   # 3: intersects 2
+              conic_of_circle(flange2cam, [0.0, 20.0], 3.0)]   # 4
+    assert lines_of_centers(conics, [(2, 4), (3, 4)]).shape == (2, 3)
+    for pairs, match in (([(2, 4), (0, 1), (2, 3)], "concentric"),
+                         ([(2, 4), (2, 3), (0, 1)], "intersect")):
+        with pytest.raises(DegenerateError, match=match):
+            lines_of_centers(conics, pairs)
+    # collinear centres: the first triple's lines coincide, the second's are fine
+    row = [conic_of_circle(flange2cam, [x, 0.0], 3.0) for x in (-15.0, 0.0, 15.0)]
+    with pytest.raises(DegenerateError, match="collinear"):
+        images_of_centers(row + [conics[4]], [(1, 0, 2), (1, 0, 3)])
+    with pytest.raises(InputError):
+        lines_of_centers(conics, [(2, 4)], rule="closest")
 
 
 def test_image_of_center_differs_from_ellipse_centre_under_perspective():

@@ -167,49 +167,115 @@ def line_of_centers(C_a, C_b, rule: str = "paper") -> np.ndarray:
         Intersecting circles (complex limiting points), concentric or tangent circles (a double
         eigenvalue: the limiting points coincide, so any line through them fits).
     """
+    return lines_of_centers([C_a, C_b], [(0, 1)], rule)[0]
+
+
+def lines_of_centers(conics, pairs, rule: str = "paper") -> np.ndarray:
+    """:func:`line_of_centers` of several pairs of conics at once.
+
+    The pencil eigen-problems of all pairs are solved in one batched call each (the same
+    LAPACK routine per matrix, so the same numbers as one call per pair), and every conic is
+    normalised once however many pairs it is in.
+
+    Parameters
+    ----------
+    conics : sequence of array_like, shape (3, 3)
+        Image conics of coplanar circles.
+    pairs : sequence of (int, int)
+        Index pairs ``(a, b)`` into ``conics``: the line of centres of circle ``a`` and ``b``
+        for each.
+    rule : {"paper", "signature"}
+        As in :func:`line_of_centers`.
+
+    Returns
+    -------
+    lines : ndarray, shape (K, 3)
+        One line per pair, as :func:`line_of_centers` returns it.
+
+    Raises
+    ------
+    DegenerateError
+        The error :func:`line_of_centers` raises for the first pair (in the order given) that
+        has one.
+    """
     if rule not in ("paper", "signature"):
         raise InputError(f"rule '{rule}' is unknown, expected 'paper' or 'signature'.")
-    C_a = _check_conic(C_a, "line of centres, first conic")
-    C_b = _check_conic(C_b, "line of centres, second conic")
-    evals, evecs = _pencil_eigen(C_a, C_b)
+    pairs = np.asarray(pairs, dtype=np.intp).reshape(-1, 2)
+    # each conic checked and normalised once, in the order the pairs first use them (the order
+    # of line_of_centers' checks pair by pair)
+    normalised = {}
+    for a, b in pairs:
+        for k, what in ((a, "line of centres, first conic"), (b, "line of centres, second conic")):
+            if k not in normalised:
+                normalised[k] = _check_conic(conics[k], what)
+    C_a = np.array([normalised[a] for a in pairs[:, 0]]).reshape(-1, 3, 3)
+    C_b = np.array([normalised[b] for b in pairs[:, 1]]).reshape(-1, 3, 3)
+    try:
+        M = np.linalg.solve(C_a, C_b)
+    except np.linalg.LinAlgError:
+        # a singular first conic: the pair-by-pair order decides which error is raised
+        return np.array([lines_of_centers(conics, [pair], rule)[0] for pair in pairs])
+    evals_c, evecs_c = np.linalg.eig(M)
+    K = len(pairs)
+    # per pair, the message of its first failing test (None: no failure)
+    failure = [None] * K
+    scale = np.max(np.abs(evals_c), axis=1)
+    complex_pencil = np.max(np.abs(evals_c.imag), axis=1) > _IMAG_TOL * scale
+    evals, evecs = evals_c.real, evecs_c.real
     # A double eigenvalue: concentric circles (the pencil contains the doubled vanishing line
     # and the limiting points merge at the centre) or tangent circles (they merge at the
     # point of contact); either way the two circles give no line.
-    spread = np.max(np.abs(evals))
-    for i, j in ((0, 1), (0, 2), (1, 2)):
-        if abs(evals[i] - evals[j]) < 1e-9 * spread:
-            raise DegenerateError("line of centres: the two circles are concentric (or tangent), "
-                                  "their centres do not define a line.")
+    spread = np.max(np.abs(evals), axis=1)
+    combos = ((0, 1), (0, 2), (1, 2))
+    double = np.zeros(K, dtype=bool)
+    for i, j in combos:
+        double |= np.abs(evals[:, i] - evals[:, j]) < 1e-9 * spread
+    for k in range(K):
+        if complex_pencil[k]:
+            failure[k] = ("the two circles' images intersect or touch (complex pencil "
+                          "eigenvalues): the line of centres is not defined by them.")
+        elif double[k]:
+            failure[k] = ("line of centres: the two circles are concentric (or tangent), "
+                          "their centres do not define a line.")
     if rule == "paper":
         with np.errstate(divide="ignore", invalid="ignore"):
-            pts = evecs[:2] / evecs[2]
-        best, best_dist = None, np.inf
-        for i, j in ((0, 1), (0, 2), (1, 2)):
-            dist = np.hypot(*(pts[:, i] - pts[:, j]))
-            if np.isfinite(dist) and dist < best_dist:
-                best, best_dist = (i, j), dist
-        if best is None:
-            raise DegenerateError("line of centres: no two pencil eigenvectors are finite image "
-                                  "points.")
-        i, j = best
+            pts = evecs[:, :2] / evecs[:, 2:3]  # (K, 2, 3)
+            dist = np.stack([np.hypot(*(pts[:, :, i] - pts[:, :, j]).T) for i, j in combos],
+                            axis=1)
+        dist = np.where(np.isfinite(dist), dist, np.inf)
+        # the first of equally close pairs, as a strict comparison in order would keep
+        best = np.argmin(dist, axis=1)
+        for k in range(K):
+            if failure[k] is None and not np.isfinite(dist[k, best[k]]):
+                failure[k] = ("line of centres: no two pencil eigenvectors are finite image "
+                              "points.")
+        chosen = [combos[b] for b in best]
     else:  # "signature"
-        indefinite = []
-        for k in range(3):
-            D = C_b - evals[k] * C_a
-            ev = np.linalg.eigvalsh(0.5 * (D + D.T))
-            big = np.max(np.abs(ev))
-            indefinite.append(ev[0] < -1e-9 * big and ev[-1] > 1e-9 * big)
-        if sum(indefinite) != 1:
-            raise DegenerateError("line of centres: the pencil has no unique real line pair "
-                                  "(are the circles coplanar and disjoint?).")
-        i, j = [k for k in range(3) if not indefinite[k]]
-    v_i = evecs[:, i] / np.linalg.norm(evecs[:, i])
-    v_j = evecs[:, j] / np.linalg.norm(evecs[:, j])
-    line = np.cross(v_i, v_j)
-    if np.linalg.norm(line) < 1e-12:
-        raise DegenerateError("line of centres: the two limiting points coincide (concentric "
-                              "circles), their centres do not define a line.")
-    return line / np.hypot(line[0], line[1])
+        D = C_b[:, None] - evals[:, :, None, None] * C_a[:, None]  # (K, 3, 3, 3)
+        ev = np.linalg.eigvalsh(0.5 * (D + np.swapaxes(D, -1, -2)))  # (K, 3, 3)
+        big = np.max(np.abs(ev), axis=2)
+        indefinite = (ev[:, :, 0] < -1e-9 * big) & (ev[:, :, -1] > 1e-9 * big)
+        chosen = []
+        for k in range(K):
+            if failure[k] is None and indefinite[k].sum() != 1:
+                failure[k] = ("line of centres: the pencil has no unique real line pair "
+                              "(are the circles coplanar and disjoint?).")
+            rest = [m for m in range(3) if not indefinite[k, m]]
+            chosen.append(tuple(rest) if len(rest) == 2 else (0, 1))
+    lines = np.empty((K, 3))
+    for k, (i, j) in enumerate(chosen):
+        if failure[k] is not None:
+            raise DegenerateError(failure[k])
+        v_i = evecs[k, :, i] / np.linalg.norm(evecs[k, :, i])
+        v_j = evecs[k, :, j] / np.linalg.norm(evecs[k, :, j])
+        # the cross product written out (np.cross's arithmetic, without its overhead)
+        line = np.array([v_i[1] * v_j[2] - v_i[2] * v_j[1], v_i[2] * v_j[0] - v_i[0] * v_j[2],
+                         v_i[0] * v_j[1] - v_i[1] * v_j[0]])
+        if np.linalg.norm(line) < 1e-12:
+            raise DegenerateError("line of centres: the two limiting points coincide "
+                                  "(concentric circles), their centres do not define a line.")
+        lines[k] = line / np.hypot(line[0], line[1])
+    return lines
 
 
 def _intersect_lines(lines: np.ndarray, what: str, min_sin: float = 1e-6) -> np.ndarray:
@@ -325,6 +391,45 @@ def image_of_center(C_a, C_b, C_c, rule: str = "paper") -> np.ndarray:
     lines = np.vstack([line_of_centers(C_a, C_b, rule), line_of_centers(C_a, C_c, rule)])
     # 1e-3 rad: below that the intersection of the two lines is ill-conditioned by > 1000x.
     return _intersect_lines(lines, "image of a circle centre", min_sin=1e-3)
+
+
+def images_of_centers(conics, triples, rule: str = "paper") -> np.ndarray:
+    """:func:`image_of_center` of several circles at once (their lines of centres in one
+    :func:`lines_of_centers` call).
+
+    Parameters
+    ----------
+    conics : sequence of array_like, shape (3, 3)
+        Image conics (normalised coordinates) of coplanar, pairwise disjoint circles.
+    triples : sequence of (int, int, int)
+        Index triples ``(a, b, c)`` into ``conics``: the image of the centre of circle ``a``
+        from the lines a–b and a–c, for each.
+    rule : {"paper", "signature"}
+        Passed to :func:`lines_of_centers`.
+
+    Returns
+    -------
+    centers : ndarray, shape (K, 2)
+        Normalised image coordinates, the same numbers as :func:`image_of_center`.
+
+    Raises
+    ------
+    DegenerateError
+        As :func:`image_of_center` for the first triple that has an error (the lines of all
+        triples are computed first).
+    """
+    triples = np.asarray(triples, dtype=np.intp).reshape(-1, 3)
+    pairs = np.stack([triples[:, [0, 1]], triples[:, [0, 2]]], axis=1).reshape(-1, 2)
+    try:
+        lines = lines_of_centers(conics, pairs, rule).reshape(-1, 2, 3)
+        # 1e-3 rad: below that the intersection of the two lines is ill-conditioned by > 1000x
+        return np.array([_intersect_lines(pair, "image of a circle centre", min_sin=1e-3)
+                         for pair in lines]).reshape(-1, 2)
+    except DegenerateError:
+        # the error that circle by circle (lines, then their intersection) comes first
+        for a, b, c in triples:
+            image_of_center(conics[a], conics[b], conics[c], rule)
+        raise
 
 
 def intersect_lines(lines) -> np.ndarray:

@@ -236,11 +236,15 @@ def conic_of_circle(flange2cam, center_xy, radius: float) -> np.ndarray:
 
 # --------------------------------------------------------------------------------------------
 # fitting
-def _normalizing_transform(P: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Hartley normalisation: weighted centroid to the origin, mean distance √2."""
-    centroid = (w[:, None] * P).sum(axis=0) / w.sum()
+def _normalizing_transform(P: np.ndarray, w: np.ndarray | None) -> np.ndarray:
+    """Hartley normalisation: weighted centroid to the origin, mean distance √2 (``w`` None:
+    unit weights, the same numbers without the products by 1)."""
+    if w is None:
+        centroid = P.sum(axis=0) / float(len(P))
+    else:
+        centroid = (w[:, None] * P).sum(axis=0) / w.sum()
     dist = np.hypot(*(P - centroid).T)
-    mean_dist = (w * dist).sum() / w.sum()
+    mean_dist = dist.sum() / float(len(P)) if w is None else (w * dist).sum() / w.sum()
     if not mean_dist > 0:
         raise DegenerateError("cannot fit an ellipse: all points coincide.")
     s = np.sqrt(2.0) / mean_dist
@@ -298,16 +302,22 @@ def fit_conic(points, weights=None) -> np.ndarray:
         Fewer than 5 points, collinear or coincident points, or data that no real ellipse fits.
     """
     P, w = _check_points(points, weights, "ellipse fit")
-    N = _normalizing_transform(P, w)
+    # unit weights skip their products by 1 (the same numbers)
+    N = _normalizing_transform(P, None if weights is None else w)
     Pn = P @ N[:2, :2].T + N[:2, 2]
     x, y = Pn[:, 0], Pn[:, 1]
     # one weighted design matrix [x², xy, y², x, y, 1]; everything below works on its 6×6
     # scatter matrix (the per-point work is one product)
-    D = np.column_stack([x * x, x * y, y * y, x, y, np.ones_like(x)]) * np.sqrt(w)[:, None]
+    D = np.column_stack([x * x, x * y, y * y, x, y, np.ones_like(x)])
+    if weights is not None:
+        D *= np.sqrt(w)[:, None]
     S = D.T @ D
     S1, S2, S3 = S[:3, :3], S[:3, 3:], S[3:, 3:]
-    if np.linalg.cond(S3) > 1e12:
-        raise DegenerateError("cannot fit an ellipse: the points are collinear.")
+    # np.linalg.cond's 2-norm condition number (its NaN counts as infinite)
+    sv3 = np.linalg.svd(S3, compute_uv=False)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if not sv3[0] / sv3[-1] <= 1e12:
+            raise DegenerateError("cannot fit an ellipse: the points are collinear.")
     T = -np.linalg.solve(S3, S2.T)
     M = S1 + S2 @ T
     # Multiply by the inverse of the constraint matrix [[0, 0, 2], [0, -1, 0], [2, 0, 0]].

@@ -407,26 +407,24 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
     kernel = np.ones((k, k), np.uint8)
     roi = gray_s
     blackhat8 = cv2.morphologyEx(roi, cv2.MORPH_BLACKHAT, kernel, borderType=cv2.BORDER_REPLICATE)
-    blackhat = blackhat8.astype(np.float32)
     interior = cv2.erode(region_mask, np.ones((3, 3), np.uint8))
-    inside = interior > 0
-    vals = blackhat[inside]
+    vals = blackhat8[interior > 0]
     if vals.size < 50:
         return []
-    top = _percentile_u8(blackhat8[inside], 99.5)
-    if top <= 1.0:
+    top = _percentile_u8(vals, 99.5)
+    if top <= 1.0 or top < min_contrast:
         return []
-    scaled = np.clip(vals * (255.0 / top), 0, 255).astype(np.uint8)
+    # the float32 arithmetic of the levels as before, on the region's values only
+    scaled = np.clip(vals.astype(np.float32) * (255.0 / top), 0, 255).astype(np.uint8)
     t_otsu, _ = cv2.threshold(scaled.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
     # the threshold sits between the face and the holes: at least half the minimum depth
     thresh = max(t_otsu * top / 255.0, 0.5 * min_contrast)
-    if top < min_contrast:
-        return []
     # Only pixels ≥ 2 px inside the region, and thin bridges opened: near the rim a dark side
     # wall or the background can otherwise merge with a hole that is only a few px from it.
     # Whatever is still clipped or merged fails the ellipse tests below.
     deep = cv2.erode(region_mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
-    dark = ((blackhat > thresh) & (deep > 0)).astype(np.uint8)
+    # compared in float32, as the float32 copy of the black-hat was (8-bit values are exact)
+    dark = ((blackhat8 > np.float32(thresh)) & (deep > 0)).astype(np.uint8)
     dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN,
                             cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))
     contours, _ = cv2.findContours(dark, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)

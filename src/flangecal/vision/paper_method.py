@@ -20,6 +20,7 @@ face normal towards the camera and its x axis points to the pin hole.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 from dataclasses import dataclass, field
@@ -27,10 +28,10 @@ from typing import Mapping
 
 import numpy as np
 
-from ..errors import DetectionError, InputError
+from ..errors import DegenerateError, DetectionError, InputError
 from ..flange import FlangeModel
 from ..geometry.circle_pose import (CirclePose, circle_poses_from_conic, image_of_center,
-                                    intersect_lines, line_of_centers)
+                                    images_of_centers, intersect_lines, lines_of_centers)
 from ..geometry.conics import normalize_conic
 from ..geometry.transforms import angle_between_deg, transform_from
 
@@ -151,6 +152,15 @@ def _hole_rms(flange2cam: np.ndarray, hole_images: Mapping[str, np.ndarray],
 
 def _best_partners(name: str, centers: Mapping[str, np.ndarray]) -> tuple[str, str]:
     """The two other contours whose lines from ``name`` cross at the largest angle (model)."""
+    # a property of the model and of the contours present only: chosen once per combination
+    key = tuple((k, float(c[0]), float(c[1])) for k, c in centers.items())
+    return _best_partners_of(name, key)
+
+
+@functools.lru_cache(maxsize=256)
+def _best_partners_of(name: str, centers_key: tuple) -> tuple[str, str]:
+    """:func:`_best_partners` of the centres given as ``((name, x, y), ...)``."""
+    centers = {k: np.array([x, y]) for k, x, y in centers_key}
     here = centers[name]
     best, best_sin = None, 0.0
     others = [k for k in centers if k != name and np.linalg.norm(centers[k] - here) > 1e-9]
@@ -253,17 +263,28 @@ def paper_flange_pose(conics: Mapping[str, np.ndarray], flange: FlangeModel,
     # (1) the two circle-pose solutions of the outer rim
     solutions = circle_poses_from_conic(C["outer"], flange.outer_radius)
 
-    # (3) pin centre image: least squares over the lines pin → bolt_k (Fig. 6)
-    lines = np.vstack([line_of_centers(C[pin_name], C[b], rule) for b in bolts])
+    # (3) pin centre image: least squares over the lines pin → bolt_k (Fig. 6), all lines in
+    # one batched call
+    order = list(C)
+    index = {name: k for k, name in enumerate(order)}
+    conic_list = [C[name] for name in order]
+    lines = lines_of_centers(conic_list, [(index[pin_name], index[b]) for b in bolts], rule)
     pin_image = intersect_lines(lines)
 
     # (2) images of the other hole centres from three coplanar conics each
     centers = {k: names[k][0] for k in C}
     hole_images = {pin_name: pin_image}
-    for h in flange.holes:
-        if h.name in C and h.name != pin_name:
-            b, c = _best_partners(h.name, centers)
-            hole_images[h.name] = image_of_center(C[h.name], C[b], C[c], rule)
+    others = [h.name for h in flange.holes if h.name in C and h.name != pin_name]
+    try:
+        triples = [(name, *_best_partners(name, centers)) for name in others]
+        xys = images_of_centers(conic_list, [tuple(index[n] for n in t) for t in triples], rule)
+    except (DetectionError, DegenerateError):
+        # the error that hole by hole (partners, then centre image) comes first
+        for name in others:
+            b, c = _best_partners(name, centers)
+            image_of_center(C[name], C[b], C[c], rule)
+        raise
+    hole_images.update(zip(others, xys))
 
     # (5, for both solutions) rotation about the normal, eqs. 11–18
     flange2cams = [transform_from(_spin_rotation(s.normal, s.center, pin_image, d, spin),
