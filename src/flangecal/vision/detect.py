@@ -230,6 +230,18 @@ def _sampson_px(ellipse, pts: np.ndarray) -> np.ndarray:
     return val / np.maximum(2.0 * np.sqrt(gx * gx + gy * gy), 1e-12)
 
 
+def _median(values: np.ndarray) -> float:
+    """``np.median`` of a 1-D float array (the same value: the middle order statistic, or the
+    mean of the two middle ones; NaN if any value is NaN) from one partial sort, without
+    np.median's general-axis overhead (it runs in every trimming round)."""
+    n = values.size
+    if n == 0 or np.isnan(values).any():
+        return float(np.median(values)) if n else math.nan
+    lo, hi = (n - 1) // 2, n // 2
+    part = np.partition(values, [lo, hi])
+    return float(part[lo]) if lo == hi else float((part[lo] + part[hi]) / 2.0)
+
+
 def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4
                        ) -> tuple[tuple, np.ndarray]:
     """Ellipse fit (OpenCV's direct fit) robust to outliers: best-supported of 24 spread
@@ -292,7 +304,7 @@ def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4
             keep = finite.copy()
     for _ in range(iterations):
         r = np.abs(_sampson_px(ell, pts))
-        sigma = max(min_sigma_px, 1.4826 * float(np.median(r[keep])))
+        sigma = max(min_sigma_px, 1.4826 * _median(r[keep]))
         new_keep = finite & (r < 3.0 * sigma)
         if new_keep.sum() < 6 or np.array_equal(new_keep, keep):
             break
@@ -337,11 +349,25 @@ def _binaries(u8: np.ndarray):
 def _noise_sigma(img: np.ndarray) -> float:
     """Robust 1σ of pixel noise (image units) from the MAD of a second difference (Immerkær)."""
     img = np.asarray(img, dtype=np.float64)
-    lap = np.abs(img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:]
-                 - 4 * img[1:-1, 1:-1]).ravel()
+    # 8-bit data (integers in [0, 2^20)): the same second differences, exact, in int32 (less
+    # memory traffic than float64 and no conversion for the histogram below)
+    with np.errstate(invalid="ignore"):  # values beyond int32 fail the test below
+        ints = img.astype(np.int32) if img.size else None
+    if (ints is not None and np.array_equal(ints, img) and ints.min() >= 0
+            and ints.max() < (1 << 20)):
+        src = ints
+    else:
+        src = img
+    lap = np.abs(src[:-2, 1:-1] + src[2:, 1:-1] + src[1:-1, :-2] + src[1:-1, 2:]
+                 - 4 * src[1:-1, 1:-1]).ravel()
     # integer images (8-bit data) give integer |Δ| ≤ 4·255: the median from their histogram
-    small = lap.astype(np.int64) if lap.size and lap.max() <= 4096 else None
-    if small is not None and np.array_equal(small, lap):
+    if src is ints:
+        small = lap if lap.size and lap.max() <= 4096 else None
+    else:
+        small = lap.astype(np.int64) if lap.size and lap.max() <= 4096 else None
+        if small is not None and not np.array_equal(small, lap):
+            small = None
+    if small is not None:
         cum = np.cumsum(np.bincount(small))
         n = lap.size
         lo, hi = np.searchsorted(cum, [(n - 1) // 2, n // 2], side="right")
@@ -495,8 +521,11 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
     # a subsample is plenty for levels (8-bit data: from its histogram, same values)
     lo, hi = _percentiles_quantized(half[::2, ::2], [0.5, 99.8])
     scale = 255.0 / max(float(hi - lo), 1e-6)
-    u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(np.maximum(half - lo, 0.0), alpha=scale),
-                               (0, 0), 0.7)
+    # the level clamp in place (no fresh image-sized temporaries: their page faults cost more
+    # than the arithmetic)
+    np.subtract(half, lo, out=half)
+    np.maximum(half, 0.0, out=half)
+    u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(half, alpha=scale), (0, 0), 0.7)
     d_holes = np.array([hh.diameter for hh in flange.holes])
     hole_frac_max = float(d_holes.max() / flange.outer_diameter)
     hole_frac_min = float(d_holes.min() / flange.outer_diameter)
@@ -534,8 +563,9 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
             mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
             poly = np.round(c_full - [x0, y0]).astype(np.int32)
             cv2.fillPoly(mask, [poly], 255)
-            roi = cv2.GaussianBlur(cv2.convertScaleAbs(np.maximum(gray[y0:y1, x0:x1] - lo, 0.0),
-                                                       alpha=scale), (0, 0), 1.0)
+            level = np.subtract(gray[y0:y1, x0:x1], lo)
+            np.maximum(level, 0.0, out=level)
+            roi = cv2.GaussianBlur(cv2.convertScaleAbs(level, alpha=scale), (0, 0), 1.0)
             major = float(max(bw, bh))
             blobs = _find_blobs(roi, mask, x0, y0, hole_frac_max, hole_frac_min, major,
                                 min_contrast)
@@ -774,7 +804,7 @@ def _refine_outer(gray: np.ndarray | EdgeField, predicted: tuple, reach_px: floa
         if ok.sum() < 0.3 * len(pts):
             raise DetectionError(f"the flange rim was not found around its predicted ellipse "
                                  f"({int(ok.sum())} of {len(pts)} edge points).")
-        ok &= strength > 0.1 * np.median(strength[ok])
+        ok &= strength > 0.1 * _median(strength[ok])
         _, inl = fit_ellipse_robust(found[ok])
         good = ok.copy()
         good[ok] = inl
@@ -825,7 +855,7 @@ def _refine_holes(gray: np.ndarray | EdgeField, blobs: dict) -> tuple[dict, dict
         ok = np.isfinite(f).all(axis=1)
         if ok.sum() < 0.6 * len(f):
             continue
-        ok &= st > 0.3 * np.median(st[ok])
+        ok &= st > 0.3 * _median(st[ok])
         if ok.sum() < 0.6 * len(f):
             continue
         ell, inl = fit_ellipse_robust(f[ok], min_sigma_px=0.15)
