@@ -262,20 +262,23 @@ def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4
         ``(cx, cy, a, b, theta)``.
     inliers : ndarray, shape (N,), bool
     """
-    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
-    finite = np.all(np.isfinite(pts), axis=1)
+    pts = np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2))
+    finite = np.isfinite(pts).all(axis=1)
     keep = finite.copy()
-    if keep.sum() < 6:
-        raise DetectionError(f"ellipse fit: {int(keep.sum())} boundary points, expected at "
-                             f"least 6.")
-    origin = pts[finite].mean(axis=0)  # centred float32 input keeps OpenCV's fit well-posed
+    n_f = int(np.count_nonzero(finite))
+    if n_f < 6:
+        raise DetectionError(f"ellipse fit: {n_f} boundary points, expected at least 6.")
+    # all points finite (the usual case): the masked copies are the points themselves
+    pts_f = pts if n_f == len(pts) else pts[finite]
+    origin = pts_f.mean(axis=0)  # centred float32 input keeps OpenCV's fit well-posed
     def fit(mask):
-        box = cv2.fitEllipseDirect((pts[mask] - origin).astype(np.float32))
+        sel = pts if mask is None else pts[mask]
+        box = cv2.fitEllipseDirect((sel - origin).astype(np.float32))
         (cx, cy), axes, ang = box
         return _from_cv_box(((cx + origin[0], cy + origin[1]), axes, ang))
-    n_f = int(keep.sum())
-    ell = fit(keep)
-    best_support = np.sum(np.abs(_sampson_px(ell, pts[finite])) < 1.0)
+    ell = fit(None if pts_f is pts else keep)
+    r_first = np.abs(_sampson_px(ell, pts_f))
+    best_support = np.sum(r_first < 1.0)
     # the subsets are only needed when the plain fit leaves many points off the ellipse
     if n_f >= 24 and best_support < 0.9 * n_f:
         # Robust start: deterministic spread subsets (one point per sextant, swept over a
@@ -293,17 +296,20 @@ def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4
                 continue
             if not (np.all(np.isfinite(cand)) and cand[3] > 0):
                 continue
-            support = np.sum(np.abs(_sampson_px(cand, pts[finite])) < 1.0)
+            support = np.sum(np.abs(_sampson_px(cand, pts_f)) < 1.0)
             if support > best_support:
                 ell, best_support = cand, support
+        r_first = None  # the start has changed
         r0 = np.abs(_sampson_px(ell, pts))
         keep = finite & (r0 < max(1.0, 3.0 * min_sigma_px))
         if keep.sum() >= 6:
             ell = fit(keep)
         else:
             keep = finite.copy()
-    for _ in range(iterations):
-        r = np.abs(_sampson_px(ell, pts))
+    for it in range(iterations):
+        # the first round's distances are the support test's when nothing changed since
+        r = r_first if it == 0 and r_first is not None and pts_f is pts \
+            else np.abs(_sampson_px(ell, pts))
         sigma = max(min_sigma_px, 1.4826 * _median(r[keep]))
         new_keep = finite & (r < 3.0 * sigma)
         if new_keep.sum() < 6 or np.array_equal(new_keep, keep):
