@@ -6,8 +6,8 @@ import pytest
 from flangecal.errors import DegenerateError, InputError
 from flangecal.geometry.conics import (conic_from_ellipse, conic_of_circle, conic_value,
                                        ellipse_distance, ellipse_from_conic, fit_conic,
-                                       normalize_conic, refine_conic, sampson_distance,
-                                       transform_conic)
+                                       fit_conics, fit_conics_trimmed, normalize_conic,
+                                       refine_conic, sampson_distance, transform_conic)
 from flangecal.geometry.transforms import matrix_from_rotvec, transform_from, transform_points
 
 
@@ -225,6 +225,63 @@ def test_fit_conic_bad_input_raises():
         fit_conic(np.zeros((10, 3)))
     with pytest.raises(InputError):
         fit_conic(np.random.default_rng(0).normal(size=(10, 2)), weights=-np.ones(10))
+
+
+def _trimmed_one_by_one(P, rounds=3, k_sigma=3.5, min_points=8):
+    """The rejection rounds of fit_conics_trimmed written out for one set (the reference)."""
+    try:
+        C = fit_conic(P)
+        keep = np.ones(len(P), dtype=bool)
+        for _ in range(rounds):
+            d = sampson_distance(C, P)
+            new = np.abs(d) < k_sigma * (1.4826 * np.median(np.abs(d[keep])) + 1e-12)
+            if new.sum() < min_points or np.array_equal(new, keep):
+                break
+            keep = new
+            C = fit_conic(P[keep])
+    except (DegenerateError, InputError):
+        return None
+    return C
+
+
+def test_batched_fits_equal_the_single_fits_and_keep_each_sets_error():
+    rng = np.random.default_rng(21)
+    truths = [(10.0, 5.0, 8.0, 3.0, 1.1), (-0.3, 0.2, 0.05, 0.04, 0.3), (300.0, 200.0, 90.0, 60.0, 2.0)]
+    sets = []
+    for truth in truths:
+        t = rng.uniform(0, 2 * np.pi, 128)
+        sets.append(ellipse_points(*truth, t) + 1e-3 * truth[2] * rng.normal(size=(128, 2)))
+    # gross outliers: 8 of 128 points anywhere within twice the ellipse's extent
+    gross = sets[2].copy()
+    gross[rng.choice(len(gross), 8, replace=False)] = truths[2][:2] + rng.uniform(-180, 180, (8, 2))
+    sets.append(gross)
+    degenerate = [np.column_stack([np.arange(10.0), 2 * np.arange(10.0) + 1]),  # collinear
+                  np.ones((8, 2)),                                             # coincident
+                  np.zeros((3, 2)),                                            # too few
+                  np.full((10, 2), np.nan)]                                    # not finite
+    sets = sets[:2] + degenerate[:2] + sets[2:] + degenerate[2:]
+    results = fit_conics(sets)
+    assert len(results) == len(sets)
+    for P, C in zip(sets, results):
+        try:
+            expected = fit_conic(P)
+        except (DegenerateError, InputError) as exc:
+            assert type(C) is type(exc) and str(C) == str(exc)
+            continue
+        assert np.array_equal(C, expected)  # the batched eigen-solvers give the same bits
+    for truth, C in zip(truths[:2], results[:2]):
+        assert params_close(ellipse_from_conic(C), truth, 1e-2 * truth[2], 1e-2, 2e-2)
+    trimmed = fit_conics_trimmed(sets)
+    for P, C in zip(sets, trimmed):
+        expected = _trimmed_one_by_one(P)
+        assert (C is None) == (expected is None)
+        if C is not None:
+            assert np.array_equal(C, expected)
+    # the rejection rounds remove the gross outliers: the fit is back at the truth (to the
+    # noise, 0.09 px here), which the plain fit is not
+    assert params_close(ellipse_from_conic(trimmed[5]), truths[2], 0.1, 2e-3, 2e-3)
+    assert not params_close(ellipse_from_conic(results[5]), truths[2], 0.1, 2e-3, 2e-3)
+    assert fit_conics([]) == [] and fit_conics_trimmed([]) == []
 
 
 def _contaminated(rng, truth, sigma, n_in, outlier_fraction):

@@ -301,28 +301,105 @@ def fit_conic(points, weights=None) -> np.ndarray:
     DegenerateError
         Fewer than 5 points, collinear or coincident points, or data that no real ellipse fits.
     """
+    prepared = _fit_conic_prepare(points, weights)
+    S = prepared[3]
+    if not _fit_conic_conditioned(np.linalg.svd(S[3:, 3:], compute_uv=False)):
+        raise DegenerateError("cannot fit an ellipse: the points are collinear.")
+    T = -np.linalg.solve(S[3:, 3:], S[:3, 3:].T)
+    M = S[:3, :3] + S[:3, 3:] @ T
+    # Multiply by the inverse of the constraint matrix [[0, 0, 2], [0, -1, 0], [2, 0, 0]].
+    M = np.vstack([M[2] / 2.0, -M[1], M[0] / 2.0])
+    _, evecs = np.linalg.eig(M)
+    return _fit_conic_finish(prepared, T, evecs, np.linalg.eigh(S)[1][:, 0])
+
+
+def fit_conics(point_sets) -> list:
+    """:func:`fit_conic` (unit weights) of several point sets at once.
+
+    The per-point work is done set by set, the small eigen-problems of all sets in one batched
+    call each (the same LAPACK routine per matrix: the same conics bit for bit).
+
+    Parameters
+    ----------
+    point_sets : sequence of array_like, shape (N_k, 2)
+
+    Returns
+    -------
+    results : list
+        Per set, the conic (3, 3) :func:`fit_conic` returns, or the exception it raises for
+        that set (``DegenerateError``, ``InputError``, ``ValueError`` or numpy's
+        ``LinAlgError``; returned, not raised).
+    """
+    results: list = [None] * len(point_sets)
+    prepared = {}
+    for k, points in enumerate(point_sets):
+        try:
+            prepared[k] = _fit_conic_prepare(points, None)
+        except (DegenerateError, InputError, ValueError) as exc:
+            results[k] = exc
+    if not prepared:
+        return results
+    idx = list(prepared)
+    S = np.array([prepared[k][3] for k in idx])
+    conditioned = _fit_conic_conditioned(np.linalg.svd(S[:, 3:, 3:], compute_uv=False))
+    for k, good in zip(idx, conditioned):
+        if not good:
+            results[k] = DegenerateError("cannot fit an ellipse: the points are collinear.")
+    idx = [k for k, good in zip(idx, conditioned) if good]
+    if not idx:
+        return results
+    S = S[conditioned]
+    try:
+        T = -np.linalg.solve(S[:, 3:, 3:], np.swapaxes(S[:, :3, 3:], 1, 2))
+        M = S[:, :3, :3] + S[:, :3, 3:] @ T
+        M = np.stack([M[:, 2] / 2.0, -M[:, 1], M[:, 0] / 2.0], axis=1)
+        _, evecs = np.linalg.eig(M)
+        free = np.linalg.eigh(S)[1][:, :, 0]
+    except np.linalg.LinAlgError:
+        # a failed eigen-solver: set by set, so that only that set fails
+        for k in idx:
+            try:
+                results[k] = fit_conic(point_sets[k])
+            except (DegenerateError, InputError, ValueError, np.linalg.LinAlgError) as exc:
+                results[k] = exc
+        return results
+    for j, k in enumerate(idx):
+        try:
+            results[k] = _fit_conic_finish(prepared[k], T[j], evecs[j], free[j])
+        except (DegenerateError, InputError, ValueError) as exc:
+            results[k] = exc
+    return results
+
+
+def _fit_conic_prepare(points, weights):
+    """:func:`fit_conic` up to its scatter matrix: ``(N, Pn, w, S)`` (Hartley normalisation,
+    normalised points, weights, 6×6 scatter of the design matrix [x², xy, y², x, y, 1])."""
     P, w = _check_points(points, weights, "ellipse fit")
     # unit weights skip their products by 1 (the same numbers)
     N = _normalizing_transform(P, None if weights is None else w)
     Pn = P @ N[:2, :2].T + N[:2, 2]
     x, y = Pn[:, 0], Pn[:, 1]
-    # one weighted design matrix [x², xy, y², x, y, 1]; everything below works on its 6×6
-    # scatter matrix (the per-point work is one product)
+    # one weighted design matrix; everything after works on its 6×6 scatter matrix (the
+    # per-point work is one product)
     D = np.column_stack([x * x, x * y, y * y, x, y, np.ones_like(x)])
     if weights is not None:
         D *= np.sqrt(w)[:, None]
-    S = D.T @ D
-    S1, S2, S3 = S[:3, :3], S[:3, 3:], S[3:, 3:]
-    # np.linalg.cond's 2-norm condition number (its NaN counts as infinite)
-    sv3 = np.linalg.svd(S3, compute_uv=False)
+    return N, Pn, w, D.T @ D
+
+
+def _fit_conic_conditioned(sv3: np.ndarray) -> np.ndarray:
+    """The collinearity test of :func:`fit_conic` from the singular values (..., 3) of the
+    scatter's linear block: np.linalg.cond's 2-norm condition number ≤ 1e12 (NaN fails)."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        if not sv3[0] / sv3[-1] <= 1e12:
-            raise DegenerateError("cannot fit an ellipse: the points are collinear.")
-    T = -np.linalg.solve(S3, S2.T)
-    M = S1 + S2 @ T
-    # Multiply by the inverse of the constraint matrix [[0, 0, 2], [0, -1, 0], [2, 0, 0]].
-    M = np.vstack([M[2] / 2.0, -M[1], M[0] / 2.0])
-    evals, evecs = np.linalg.eig(M)
+        return sv3[..., 0] / sv3[..., -1] <= 1e12
+
+
+def _fit_conic_finish(prepared, T: np.ndarray, evecs: np.ndarray, free: np.ndarray
+                      ) -> np.ndarray:
+    """:func:`fit_conic` after its eigen-problems: ``T`` (3, 3) the linear block's solve, the
+    eigenvectors (3, 3) of the reduced constrained problem and the scatter's eigenvector of
+    least eigenvalue (the free conic)."""
+    N, Pn, w, S = prepared
     evecs = np.real_if_close(evecs, tol=1e6)
     if np.iscomplexobj(evecs):
         evecs = evecs.real
@@ -345,7 +422,6 @@ def fit_conic(points, weights=None) -> np.ndarray:
     C_n = np.array([[A, B / 2, D_ / 2], [B / 2, Cc, E / 2], [D_ / 2, E / 2, F]])
     # Non-elliptic data (e.g. a hyperbola branch): the constrained fit is forced to an ellipse
     # that fits far worse than the free conic, which then is not an ellipse.
-    free = np.linalg.eigh(S)[1][:, 0]
     A_f, B_f, C_f = free[:3]
     if 4 * A_f * C_f - B_f ** 2 <= 0:
         rms_ellipse = _sampson_rms(C_n, Pn, w)
@@ -361,6 +437,55 @@ def fit_conic(points, weights=None) -> np.ndarray:
         raise DegenerateError("cannot fit an ellipse to the points (the best conic has no real "
                               "points).")
     return C
+
+
+def fit_conics_trimmed(point_sets, rounds: int = 3, k_sigma: float = 3.5,
+                       min_points: int = 8) -> list:
+    """Algebraic ellipse fits of several point sets, each with rounds of Sampson-distance
+    outlier rejection; the fits of each round batched over the sets (:func:`fit_conics`).
+
+    Per set: :func:`fit_conic`, then up to ``rounds`` times the points within ``k_sigma`` ×
+    1.4826 MAD of the Sampson distances (MAD over the points kept so far, + 1e-12) are kept
+    and refitted, stopping early when fewer than ``min_points`` would remain or the kept set
+    does not change.  The same numbers as doing this set by set.
+
+    Parameters
+    ----------
+    point_sets : sequence of array_like, shape (N_k, 2)
+    rounds : int
+    k_sigma : float
+    min_points : int
+
+    Returns
+    -------
+    conics : list of (ndarray (3, 3) or None)
+        Per set its conic, or None where a fit raised ``DegenerateError`` / ``InputError``
+        (or numpy's ``LinAlgError`` / ``ValueError``).
+    """
+    point_sets = [np.asarray(P, dtype=np.float64) for P in point_sets]
+    fits = fit_conics(point_sets)
+    conics = [None if isinstance(C, Exception) else C for C in fits]
+    keep = [np.ones(len(P), dtype=bool) for P in point_sets]
+    active = [k for k, C in enumerate(conics) if C is not None]
+    for _ in range(rounds):
+        refit = []
+        for k in active:
+            try:
+                d = sampson_distance(conics[k], point_sets[k])
+            except (DegenerateError, InputError, ValueError) as exc:
+                logger.debug("trimmed conic fit of set %d dropped: %s", k, exc)
+                conics[k] = None
+                continue
+            scale = 1.4826 * np.median(np.abs(d[keep[k]])) + 1e-12
+            new = np.abs(d) < k_sigma * scale
+            if new.sum() < min_points or np.array_equal(new, keep[k]):
+                continue
+            keep[k] = new
+            refit.append(k)
+        for k, C in zip(refit, fit_conics([point_sets[k][keep[k]] for k in refit])):
+            conics[k] = None if isinstance(C, Exception) else C
+        active = [k for k in refit if conics[k] is not None]
+    return conics
 
 
 # --------------------------------------------------------------------------------------------

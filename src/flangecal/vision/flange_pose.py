@@ -58,7 +58,7 @@ import numpy as np
 from ..camera import CameraModel
 from ..errors import DegenerateError, DetectionError, InputError
 from ..flange import FlangeModel
-from ..geometry.conics import fit_conic, refine_conic, sampson_distance
+from ..geometry.conics import fit_conic, fit_conics_trimmed, refine_conic
 from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_cov,
                                    transform_points)
 from .detect import BORDER_MARGIN_PX, Detection, _detect_gray, to_gray
@@ -707,24 +707,17 @@ def _conics_from_edges(camera: CameraModel, edges: dict, geometric: bool = True)
         return conics
     all_norm = camera.undistort(np.vstack([edges[n] for n in names]))
     split = np.split(all_norm, np.cumsum([len(edges[n]) for n in names])[:-1])
-    for name, xn in zip(names, split):
-        xn = xn[np.all(np.isfinite(xn), axis=1)]
-        if len(xn) < 8:
-            continue
+    usable = [(name, xn[np.all(np.isfinite(xn), axis=1)]) for name, xn in zip(names, split)]
+    usable = [(name, xn) for name, xn in usable if len(xn) >= 8]
+    if not geometric:
+        # the rounds of all contours at once (the same conics as contour by contour)
+        for (name, _), C in zip(usable, fit_conics_trimmed([xn for _, xn in usable])):
+            if C is not None:
+                conics[name] = C
+        return conics
+    for name, xn in usable:
         try:
-            C = fit_conic(xn)
-            if geometric:
-                C, _ = refine_conic(xn, C)
-            else:
-                keep = np.ones(len(xn), dtype=bool)
-                for _ in range(3):
-                    d = sampson_distance(C, xn)
-                    scale = 1.4826 * np.median(np.abs(d[keep])) + 1e-12
-                    new = np.abs(d) < 3.5 * scale
-                    if new.sum() < 8 or np.array_equal(new, keep):
-                        break
-                    keep = new
-                    C = fit_conic(xn[keep])
+            C, _ = refine_conic(xn, fit_conic(xn))
         except (DegenerateError, InputError, ValueError, np.linalg.LinAlgError):
             continue
         conics[name] = C
