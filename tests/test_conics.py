@@ -246,7 +246,8 @@ def _trimmed_one_by_one(P, rounds=3, k_sigma=3.5, min_points=8):
 
 def test_batched_fits_equal_the_single_fits_and_keep_each_sets_error():
     rng = np.random.default_rng(21)
-    truths = [(10.0, 5.0, 8.0, 3.0, 1.1), (-0.3, 0.2, 0.05, 0.04, 0.3), (300.0, 200.0, 90.0, 60.0, 2.0)]
+    truths = [(10.0, 5.0, 8.0, 3.0, 1.1), (-0.3, 0.2, 0.05, 0.04, 0.3),
+              (300.0, 200.0, 90.0, 60.0, 2.0)]
     sets = []
     for truth in truths:
         t = rng.uniform(0, 2 * np.pi, 128)

@@ -648,7 +648,8 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     # products summed in order (broadcast arithmetic: a fraction of einsum's time)
     Mi = Minv[:, None, :, :, None]
     Ub = U[None, :, None, :, :]
-    AT = Mi[..., 0, :] * Ub[..., 0, :] + Mi[..., 1, :] * Ub[..., 1, :] + Mi[..., 2, :] * Ub[..., 2, :]
+    AT = (Mi[..., 0, :] * Ub[..., 0, :] + Mi[..., 1, :] * Ub[..., 1, :]
+          + Mi[..., 2, :] * Ub[..., 2, :])
     L = np.swapaxes(AT[..., :2, :], -1, -2)  # (T, B, 2, 2) linear part
     det = L[..., 0, 0] * L[..., 1, 1] - L[..., 0, 1] * L[..., 1, 0]
     # singular values of the 2×2 linear parts in closed form (σ₁² + σ₂² = ‖L‖², σ₁σ₂ = |det|)
@@ -682,8 +683,10 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     slack = 0.49 * np.eye(2)
     sig_pred = radii[jj, None, None] ** 2 * LLt[kk] + slack  # (S, 2, 2)
     th = np.array([b.ellipse[4] for b in blobs])
-    rot = np.stack([np.stack([np.cos(th), -np.sin(th)], -1), np.stack([np.sin(th), np.cos(th)], -1)], -2)
-    sig_blob = rot @ (np.stack([blob_a ** 2, blob_b ** 2], -1)[..., None] * np.swapaxes(rot, 1, 2)) + slack
+    rot = np.stack([np.stack([np.cos(th), -np.sin(th)], -1),
+                    np.stack([np.sin(th), np.cos(th)], -1)], -2)
+    sig_blob = rot @ (np.stack([blob_a ** 2, blob_b ** 2], -1)[..., None]
+                      * np.swapaxes(rot, 1, 2)) + slack
     # trace and determinant of M = Σ_blob⁻¹ Σ_pred without forming M:
     # tr(AB) = Σ A_ij B_ji, det(AB) = det A · det B
     inv_blob = np.linalg.inv(sig_blob)[mm]

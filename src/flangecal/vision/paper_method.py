@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import DegenerateError, DetectionError, InputError
 from ..flange import FlangeModel
 from ..geometry.circle_pose import (CirclePose, circle_poses_from_conic, image_of_center,
-                                    images_of_centers, intersect_lines, lines_of_centers)
+                                    intersect_lines, line_of_centers, lines_of_centers)
 from ..geometry.conics import normalize_conic
 from ..geometry.transforms import angle_between_deg, transform_from
 
@@ -263,28 +263,31 @@ def paper_flange_pose(conics: Mapping[str, np.ndarray], flange: FlangeModel,
     # (1) the two circle-pose solutions of the outer rim
     solutions = circle_poses_from_conic(C["outer"], flange.outer_radius)
 
-    # (3) pin centre image: least squares over the lines pin → bolt_k (Fig. 6), all lines in
-    # one batched call
+    # (3) pin centre image: least squares over the lines pin → bolt_k (Fig. 6); (2) images of
+    # the other hole centres from three coplanar conics each. All lines of centres in one
+    # batched call (the same numbers as line by line).
     order = list(C)
     index = {name: k for k, name in enumerate(order)}
-    conic_list = [C[name] for name in order]
-    lines = lines_of_centers(conic_list, [(index[pin_name], index[b]) for b in bolts], rule)
-    pin_image = intersect_lines(lines)
-
-    # (2) images of the other hole centres from three coplanar conics each
     centers = {k: names[k][0] for k in C}
-    hole_images = {pin_name: pin_image}
     others = [h.name for h in flange.holes if h.name in C and h.name != pin_name]
     try:
         triples = [(name, *_best_partners(name, centers)) for name in others]
-        xys = images_of_centers(conic_list, [tuple(index[n] for n in t) for t in triples], rule)
+        pairs = [(pin_name, b) for b in bolts]
+        pairs += [(name, partner) for name, b, c in triples for partner in (b, c)]
+        lines = lines_of_centers([C[name] for name in order],
+                                 [(index[a], index[b]) for a, b in pairs], rule)
+        pin_image = intersect_lines(lines[:len(bolts)])
+        hole_lines = lines[len(bolts):].reshape(-1, 2, 3)
+        hole_images = {pin_name: pin_image}
+        hole_images.update((name, intersect_lines(pair)) for name, pair in zip(others, hole_lines))
     except (DetectionError, DegenerateError):
-        # the error that hole by hole (partners, then centre image) comes first
+        # the error that step by step (the pin's lines, then hole by hole: its partners, its
+        # centre image) comes first
+        intersect_lines(np.vstack([line_of_centers(C[pin_name], C[b], rule) for b in bolts]))
         for name in others:
             b, c = _best_partners(name, centers)
             image_of_center(C[name], C[b], C[c], rule)
         raise
-    hole_images.update(zip(others, xys))
 
     # (5, for both solutions) rotation about the normal, eqs. 11–18
     flange2cams = [transform_from(_spin_rotation(s.normal, s.center, pin_image, d, spin),
