@@ -603,9 +603,9 @@ def _affine_error_mm(affine: np.ndarray, model_xy: np.ndarray, img_xy: np.ndarra
 
 
 @functools.lru_cache(maxsize=16)
-def _model_triples(model_key: tuple) -> tuple[float, np.ndarray, np.ndarray]:
-    """Hole spacing (mm), the non-collinear ordered model-hole triples (T, 3) and the inverses
-    (T, 3, 3) of their ``[x y 1]`` matrices, for the hole centres ``model_key`` (a tuple of
+def _model_triples(model_key: tuple) -> tuple[float, np.ndarray]:
+    """Hole spacing (mm) and the inverses (T, 3, 3) of the ``[x y 1]`` matrices of the
+    non-collinear ordered model-hole triples, for the hole centres ``model_key`` (a tuple of
     (x, y) pairs, mm): they depend on the flange model only, so they are built once per model."""
     model = np.array(model_key, dtype=np.float64)
     n = len(model)
@@ -614,12 +614,9 @@ def _model_triples(model_key: tuple) -> tuple[float, np.ndarray, np.ndarray]:
     mtrip = np.array(list(itertools.permutations(range(n), 3)))
     M = np.concatenate([model[mtrip], np.ones((len(mtrip), 3, 1))], axis=2)  # (T, 3, 3)
     area = np.abs(np.linalg.det(M))
-    good = area > 0.05 * spacing ** 2
-    mtrip, M = mtrip[good], M[good]
-    Minv = np.linalg.inv(M)
-    mtrip.flags.writeable = False
+    Minv = np.linalg.inv(M[area > 0.05 * spacing ** 2])
     Minv.flags.writeable = False
-    return spacing, mtrip, Minv
+    return spacing, Minv
 
 
 def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
@@ -638,7 +635,7 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     centers = np.array([b.center for b in blobs])
     blob_a = np.array([b.ellipse[2] for b in blobs])
     blob_b = np.array([b.ellipse[3] for b in blobs])
-    spacing, mtrip, Minv = _model_triples(tuple(map(tuple, model.tolist())))
+    spacing, Minv = _model_triples(tuple(map(tuple, model.tolist())))
     tol_mm = 0.3 * spacing
 
     # every ordered model triple (non-collinear) against every unordered blob triple
