@@ -390,3 +390,31 @@ def test_noise_sigma_histogram_median_equals_numpy_median():
                    - 4 * img[1:-1, 1:-1])
             expected = 1.4826 * np.median(np.abs(lap)) / np.sqrt(20.0)
             assert _noise_sigma(img) == pytest.approx(expected, rel=1e-12)
+
+
+def test_noise_sigma_of_integer_data_outside_the_8_bit_path():
+    """Integer images the int32 path does not take (negative, ≥ 2²⁰, |Δ| > 4096) and
+    non-integer ones give the same value as the float64 second differences."""
+    from flangecal.vision.detect import _noise_sigma
+
+    rng = np.random.default_rng(17)
+    for img in (rng.integers(-300, 256, (60, 70)).astype(np.float64),
+                rng.integers(0, 1 << 22, (60, 70)).astype(np.float64),
+                rng.integers(0, 40000, (60, 70)).astype(np.float64),
+                rng.integers(0, 256, (60, 70)) + 0.5):
+        lap = (img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:]
+               - 4 * img[1:-1, 1:-1])
+        expected = 1.4826 * np.median(np.abs(lap)) / np.sqrt(20.0)
+        assert _noise_sigma(img) == pytest.approx(expected, rel=1e-12)
+
+
+def test_partial_sort_median_equals_numpy_median():
+    from flangecal.vision.detect import _median
+
+    rng = np.random.default_rng(18)
+    for n in (1, 2, 3, 10, 11, 1000, 1001):
+        values = rng.normal(size=n)
+        assert _median(values) == np.median(values)  # the same value, not only close
+        values[rng.integers(0, n)] = np.nan
+        assert math.isnan(_median(values))
+    assert math.isnan(_median(np.zeros(0)))
