@@ -418,3 +418,19 @@ def test_partial_sort_median_equals_numpy_median():
         values[rng.integers(0, n)] = np.nan
         assert math.isnan(_median(values))
     assert math.isnan(_median(np.zeros(0)))
+
+
+def test_histogram_percentile_of_a_masked_image_equals_numpy():
+    """The black-hat level of a region from OpenCV's masked histogram is np.percentile of the
+    masked values."""
+    from flangecal.vision.detect import _percentile_of_histogram
+
+    rng = np.random.default_rng(19)
+    img = (rng.random((211, 173)) ** 3 * 90).astype(np.uint8)
+    mask = np.zeros_like(img)
+    cv2.ellipse(mask, (86, 105), (70, 90), 20.0, 0, 360, 255, -1)
+    counts = cv2.calcHist([img], [0], mask, [256], [0, 256]).reshape(-1)
+    assert counts.sum() == np.count_nonzero(mask)
+    for q in (0.0, 50.0, 99.5, 100.0):
+        assert _percentile_of_histogram(counts, q) == pytest.approx(
+            np.percentile(img[mask > 0], q), abs=1e-9)

@@ -386,8 +386,13 @@ def _noise_sigma(img: np.ndarray) -> float:
 def _percentile_u8(values: np.ndarray, q: float) -> float:
     """``np.percentile(values, q)`` (linear interpolation between order statistics) of uint8
     data, from its histogram instead of a partial sort."""
-    n = values.size
-    cum = np.cumsum(np.bincount(values.ravel(), minlength=256))
+    return _percentile_of_histogram(np.bincount(values.ravel(), minlength=256), q)
+
+
+def _percentile_of_histogram(counts: np.ndarray, q: float) -> float:
+    """:func:`_percentile_u8` of the data whose histogram over 0, 1, 2, … is ``counts``."""
+    cum = np.cumsum(np.asarray(counts, dtype=np.int64))
+    n = int(cum[-1])
     h = (n - 1) * (q / 100.0)
     lo = int(math.floor(h))
     hi = min(lo + 1, n - 1)
@@ -440,12 +445,18 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
     roi = gray_s
     blackhat8 = cv2.morphologyEx(roi, cv2.MORPH_BLACKHAT, kernel, borderType=cv2.BORDER_REPLICATE)
     interior = cv2.erode(region_mask, np.ones((3, 3), np.uint8))
-    vals = blackhat8[interior > 0]
-    if vals.size < 50:
+    # the level histogram of the interior straight from the masked image (no masked copy,
+    # which only the Otsu level below needs); OpenCV counts in float32, exact below 2^24
+    if interior.size < (1 << 24):
+        counts = cv2.calcHist([blackhat8], [0], interior, [256], [0, 256]).reshape(-1)
+    else:
+        counts = np.bincount(blackhat8[interior > 0], minlength=256)
+    if counts.sum(dtype=np.float64) < 50:
         return []
-    top = _percentile_u8(vals, 99.5)
+    top = _percentile_of_histogram(counts, 99.5)
     if top <= 1.0 or top < min_contrast:
         return []
+    vals = blackhat8[interior > 0]
     # the float32 arithmetic of the levels as before, on the region's values only
     scaled = np.clip(vals.astype(np.float32) * (255.0 / top), 0, 255).astype(np.uint8)
     t_otsu, _ = cv2.threshold(scaled.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
