@@ -434,3 +434,39 @@ def test_histogram_percentile_of_a_masked_image_equals_numpy():
     for q in (0.0, 50.0, 99.5, 100.0):
         assert _percentile_of_histogram(counts, q) == pytest.approx(
             np.percentile(img[mask > 0], q), abs=1e-9)
+
+
+def test_8_bit_source_path_gives_the_same_detection_and_half_image():
+    """The coarse stages on the 8-bit source's bytes (2×2 sums, level table) find what they
+    find on its float64 copy: every field of the detection the same, bit for bit; the sums
+    are the float64 halving exactly, also for odd sizes and non-contiguous input."""
+    from flangecal.vision.detect import (_detect_gray, _half_resolution,
+                                         _half_resolution_sums_u8, _noise_sigma)
+
+    rng = np.random.default_rng(20)
+    for shape in ((961, 1283), (7, 9), (2, 2), (480, 640)):
+        img = rng.integers(0, 256, shape).astype(np.uint8)
+        assert np.array_equal(_half_resolution_sums_u8(img) * 0.25,
+                              _half_resolution(img.astype(np.float64)))
+        if min(shape) >= 3:  # (smaller ones have no second differences)
+            assert _noise_sigma(img) == _noise_sigma(img.astype(np.float64))
+    view = rng.integers(0, 256, (300, 500)).astype(np.uint8)[:, 50:451]
+    assert np.array_equal(_half_resolution_sums_u8(view) * 0.25,
+                          _half_resolution(view.astype(np.float64)))
+    camera = crop_camera()
+    for seed, options in ((1, RenderOptions.thick()), (2, RenderOptions.realistic()),
+                          (3, RenderOptions.randomized(np.random.default_rng(3)))):
+        rng = np.random.default_rng(seed)
+        flange = paper_flange(thickness=float(options.thickness))
+        image = render_flange(camera, flange, sample_flange2cam(rng, camera, flange), options,
+                              rng)
+        assert image.dtype == np.uint8 and image.ndim == 2
+        gray = to_gray(image)
+        with_source = _detect_gray(gray, flange, 3.0, source=image)
+        without = _detect_gray(gray, flange, 3.0)
+        assert with_source.outer == without.outer and with_source.holes == without.holes
+        assert with_source.missing == without.missing
+        assert with_source.rim_support == without.rim_support
+        assert np.array_equal(with_source.model2image, without.model2image)
+        for name, pts in without.contour_points.items():
+            assert np.array_equal(with_source.contour_points[name], pts)

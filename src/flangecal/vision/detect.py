@@ -354,16 +354,20 @@ def _binaries(u8: np.ndarray):
 
 def _noise_sigma(img: np.ndarray) -> float:
     """Robust 1σ of pixel noise (image units) from the MAD of a second difference (Immerkær)."""
-    img = np.asarray(img, dtype=np.float64)
-    # 8-bit data (integers in [0, 2^20)): the same second differences, exact, in int32 (less
-    # memory traffic than float64 and no conversion for the histogram below)
-    with np.errstate(invalid="ignore"):  # values beyond int32 fail the test below
-        ints = img.astype(np.int32) if img.size else None
-    if (ints is not None and np.array_equal(ints, img) and ints.min() >= 0
-            and ints.max() < (1 << 20)):
-        src = ints
+    img = np.asarray(img)
+    if img.dtype == np.uint8 and img.size:
+        src = ints = img.astype(np.int32)
     else:
-        src = img
+        img = np.asarray(img, dtype=np.float64)
+        # 8-bit data (integers in [0, 2^20)): the same second differences, exact, in int32
+        # (less memory traffic than float64 and no conversion for the histogram below)
+        with np.errstate(invalid="ignore"):  # values beyond int32 fail the test below
+            ints = img.astype(np.int32) if img.size else None
+        if (ints is not None and np.array_equal(ints, img) and ints.min() >= 0
+                and ints.max() < (1 << 20)):
+            src = ints
+        else:
+            src = img
     lap = np.abs(src[:-2, 1:-1] + src[2:, 1:-1] + src[1:-1, :-2] + src[1:-1, 2:]
                  - 4 * src[1:-1, 1:-1]).ravel()
     # integer images (8-bit data) give integer |Δ| ≤ 4·255: the median from their histogram
@@ -413,7 +417,14 @@ def _percentiles_quantized(values: np.ndarray, qs, resolution: int = 4) -> list:
     if (not n or index.min() < 0 or index.max() >= 65536
             or not np.array_equal(index, scaled)):
         return [float(x) for x in np.percentile(v, qs)]
-    cum = np.cumsum(np.bincount(index))
+    return _percentiles_of_indices(index, qs, resolution)
+
+
+def _percentiles_of_indices(index: np.ndarray, qs, resolution: int = 4) -> list:
+    """:func:`_percentiles_quantized` of the values ``index / resolution``, given the
+    non-negative integers ``index`` (any shape, at least one)."""
+    n = index.size
+    cum = np.cumsum(np.bincount(np.ravel(index)))
     out = []
     for q in qs:
         h = (n - 1) * np.true_divide(q, 100)  # numpy's virtual index of the linear method
@@ -527,22 +538,54 @@ def _half_resolution(gray: np.ndarray) -> np.ndarray:
     return out
 
 
-def _candidates(gray: np.ndarray, flange: FlangeModel):
+def _half_resolution_sums_u8(image: np.ndarray) -> np.ndarray:
+    """2×2 pixel sums (uint16, shape (H // 2, W // 2)) of an 8-bit grey image: a quarter of
+    them is :func:`_half_resolution` of its float64 copy exactly (the sums of 8-bit values are
+    exact in any order), from 1 byte per pixel read instead of 8.
+
+    Each row is read as little-endian 16-bit words, which pair the pixels 2x and 2x + 1.
+    """
+    h, w = image.shape
+    pairs = image[:2 * (h // 2), :2 * (w // 2)]
+    if not pairs.flags.c_contiguous:
+        pairs = np.ascontiguousarray(pairs)
+    words = pairs.view(np.dtype("<u2"))
+    row_sums = words & 0xFF
+    row_sums += words >> 8
+    return row_sums[0::2] + row_sums[1::2]
+
+
+def _candidates(gray: np.ndarray, flange: FlangeModel, source: np.ndarray | None = None):
     """Yield candidate regions (with their hole-like blobs), binarisation by binarisation.
 
     Regions are found at half resolution (4× fewer pixels; the face is ≥ 75 px across there);
-    the hole blobs are then segmented at full resolution inside each region.
+    the hole blobs are then segmented at full resolution inside each region. ``source``: the
+    8-bit image ``gray`` holds as float64 (see :func:`_detect_gray`), whose bytes then stand in
+    for ``gray`` here (the same values).
     """
     h, w = gray.shape
-    half = _half_resolution(gray)
-    # a subsample is plenty for levels (8-bit data: from its histogram, same values)
-    lo, hi = _percentiles_quantized(half[::2, ::2], [0.5, 99.8])
-    scale = 255.0 / max(float(hi - lo), 1e-6)
-    # the level clamp in place (no fresh image-sized temporaries: their page faults cost more
-    # than the arithmetic)
-    np.subtract(half, lo, out=half)
-    np.maximum(half, 0.0, out=half)
-    u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(half, alpha=scale), (0, 0), 0.7)
+    if source is not None:
+        # 8-bit data: the half-resolution image as 2×2 sums, its levels from their histogram
+        # and its stretched 8-bit image by a table over the 1021 possible sums (each entry the
+        # same arithmetic as on the image: the same bytes, without a float64 half image)
+        sums = _half_resolution_sums_u8(source)
+        lo, hi = _percentiles_of_indices(sums[::2, ::2], [0.5, 99.8])
+        scale = 255.0 / max(float(hi - lo), 1e-6)
+        levels = np.maximum(np.arange(4 * 255 + 1) * 0.25 - lo, 0.0)
+        table = cv2.convertScaleAbs(levels[None, :], alpha=scale).reshape(-1)
+        u8_half = cv2.GaussianBlur(np.take(table, sums), (0, 0), 0.7)
+        full = source
+    else:
+        half = _half_resolution(gray)
+        # a subsample is plenty for levels (8-bit data: from its histogram, same values)
+        lo, hi = _percentiles_quantized(half[::2, ::2], [0.5, 99.8])
+        scale = 255.0 / max(float(hi - lo), 1e-6)
+        # the level clamp in place (no fresh image-sized temporaries: their page faults cost
+        # more than the arithmetic)
+        np.subtract(half, lo, out=half)
+        np.maximum(half, 0.0, out=half)
+        u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(half, alpha=scale), (0, 0), 0.7)
+        full = gray
     d_holes = np.array([hh.diameter for hh in flange.holes])
     hole_frac_max = float(d_holes.max() / flange.outer_diameter)
     hole_frac_min = float(d_holes.min() / flange.outer_diameter)
@@ -551,7 +594,7 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
     # Holes must be clearly darker than the face: 8 noise σ (of the full-resolution image) and
     # 4 % of the image's range, in the stretched units the blobs are found in.
     cy, cx = h // 2, w // 2
-    noise = _noise_sigma(gray[max(0, cy - 128): cy + 128, max(0, cx - 128): cx + 128])
+    noise = _noise_sigma(full[max(0, cy - 128): cy + 128, max(0, cx - 128): cx + 128])
     min_contrast = max(8.0 * noise, 0.04 * float(hi - lo)) * scale
     seen: list[tuple] = []
     for binary in _binaries(u8_half):
@@ -580,7 +623,7 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
             mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
             poly = np.round(c_full - [x0, y0]).astype(np.int32)
             cv2.fillPoly(mask, [poly], 255)
-            level = np.subtract(gray[y0:y1, x0:x1], lo)
+            level = np.subtract(full[y0:y1, x0:x1], lo, dtype=np.float64)
             np.maximum(level, 0.0, out=level)
             roi = cv2.GaussianBlur(cv2.convertScaleAbs(level, alpha=scale), (0, 0), 1.0)
             major = float(max(bw, bh))
@@ -914,11 +957,21 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     """
     gray = to_gray(image)
     camera.check_image_size(gray.shape, "image")
-    return _detect_gray(gray, flange, border_margin_px)
+    return _detect_gray(gray, flange, border_margin_px, source=image)
 
 
-def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float) -> Detection:
-    """:func:`detect_flange` on an already converted and size-checked grey image."""
+def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
+                 source=None) -> Detection:
+    """:func:`detect_flange` on an already converted and size-checked grey image.
+
+    ``source``: the image ``gray`` was converted from (:func:`to_gray`), optional. A 2-D uint8
+    one (``gray`` is then its float64 copy) serves the coarse stages, which read its bytes
+    instead of the float64 image (the same values, an eighth of the memory traffic); any other
+    is ignored.
+    """
+    if not (isinstance(source, np.ndarray) and source.dtype == np.uint8
+            and source.shape == gray.shape):
+        source = None
     h, w = gray.shape
     n_pins_bolts = f"{len(flange.holes)} holes"
     holes = flange.holes
@@ -927,7 +980,7 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float)
     best = None
     cut_hint = False
     seen = []
-    for cand in _candidates(gray, flange):
+    for cand in _candidates(gray, flange, source):
         seen.append(cand)
         matches, blobs = _match_pattern(cand.blobs, flange) if len(cand.blobs) >= 3 else ([], [])
         if not matches:
