@@ -1118,6 +1118,15 @@ def _flange_edge_field(gray: np.ndarray, affine: np.ndarray, outer_radius: float
 
 
 def _check_border(ellipse: tuple, width: int, height: int, margin: float) -> None:
+    cx, cy, a, b, theta = (float(v) for v in ellipse)
+    # The 720 rim points below lie on the ellipse, inside its exact bounding box: when that box
+    # keeps the margin (with 1e-6 px to spare for rounding) so do they, and no test is needed.
+    c, s = math.cos(theta), math.sin(theta)
+    half_w = math.sqrt((a * c) ** 2 + (b * s) ** 2) + 1e-6
+    half_h = math.sqrt((a * s) ** 2 + (b * c) ** 2) + 1e-6
+    if (cx - half_w >= margin and cy - half_h >= margin and cx + half_w <= width - 1 - margin
+            and cy + half_h <= height - 1 - margin):
+        return
     pts = ellipse_points(ellipse, 720)
     x_lo, y_lo = pts.min(axis=0)
     x_hi, y_hi = pts.max(axis=0)
