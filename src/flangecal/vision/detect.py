@@ -970,7 +970,7 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     is ignored.
     """
     if not (isinstance(source, np.ndarray) and source.dtype == np.uint8
-            and source.shape == gray.shape):
+            and source.shape == gray.shape and min(gray.shape) >= 2):
         source = None
     h, w = gray.shape
     n_pins_bolts = f"{len(flange.holes)} holes"
