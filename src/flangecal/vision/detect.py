@@ -574,6 +574,9 @@ def _candidates(gray: np.ndarray, flange: FlangeModel, source: np.ndarray | None
         levels = np.maximum(np.arange(4 * 255 + 1) * 0.25 - lo, 0.0)
         table = cv2.convertScaleAbs(levels[None, :], alpha=scale).reshape(-1)
         u8_half = cv2.GaussianBlur(np.take(table, sums), (0, 0), 0.7)
+        # the same stretch of the full-resolution bytes, for the regions: a 256-entry table
+        stretch = cv2.convertScaleAbs(np.maximum(np.arange(256.0) - lo, 0.0)[None, :],
+                                      alpha=scale)
         full = source
     else:
         half = _half_resolution(gray)
@@ -623,9 +626,13 @@ def _candidates(gray: np.ndarray, flange: FlangeModel, source: np.ndarray | None
             mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
             poly = np.round(c_full - [x0, y0]).astype(np.int32)
             cv2.fillPoly(mask, [poly], 255)
-            level = np.subtract(full[y0:y1, x0:x1], lo, dtype=np.float64)
-            np.maximum(level, 0.0, out=level)
-            roi = cv2.GaussianBlur(cv2.convertScaleAbs(level, alpha=scale), (0, 0), 1.0)
+            if source is not None:
+                stretched = cv2.LUT(source[y0:y1, x0:x1], stretch)
+            else:
+                level = np.subtract(gray[y0:y1, x0:x1], lo)
+                np.maximum(level, 0.0, out=level)
+                stretched = cv2.convertScaleAbs(level, alpha=scale)
+            roi = cv2.GaussianBlur(stretched, (0, 0), 1.0)
             major = float(max(bw, bh))
             blobs = _find_blobs(roi, mask, x0, y0, hole_frac_max, hole_frac_min, major,
                                 min_contrast)
