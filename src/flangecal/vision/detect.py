@@ -468,7 +468,7 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
     if top <= 1.0 or top < min_contrast:
         return []
     vals = blackhat8[interior > 0]
-    # the float32 arithmetic of the levels as before, on the region's values only
+    # the levels in float32 arithmetic, on the region's values only
     scaled = np.clip(vals.astype(np.float32) * (255.0 / top), 0, 255).astype(np.uint8)
     t_otsu, _ = cv2.threshold(scaled.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
     # the threshold sits between the face and the holes: at least half the minimum depth
@@ -477,7 +477,7 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
     # wall or the background can otherwise merge with a hole that is only a few px from it.
     # Whatever is still clipped or merged fails the ellipse tests below.
     deep = cv2.erode(region_mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
-    # compared in float32, as the float32 copy of the black-hat was (8-bit values are exact)
+    # compared with the threshold's float32 value, like the levels (8-bit values are exact)
     dark = ((blackhat8 > np.float32(thresh)) & (deep > 0)).astype(np.uint8)
     dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN,
                             cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))
