@@ -49,6 +49,7 @@ of ``a`` in radians from +x towards +y, in ``[0, π)``. Model (flange-frame) coo
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 import math
@@ -229,6 +230,18 @@ def _sampson_px(ellipse, pts: np.ndarray) -> np.ndarray:
     return val / np.maximum(2.0 * np.sqrt(gx * gx + gy * gy), 1e-12)
 
 
+def _median(values: np.ndarray) -> float:
+    """``np.median`` of a 1-D float array (the same value: the middle order statistic, or the
+    mean of the two middle ones; NaN if any value is NaN) from one partial sort, without
+    np.median's general-axis overhead (it runs in every trimming round)."""
+    n = values.size
+    if n == 0 or np.isnan(values).any():
+        return float(np.median(values)) if n else math.nan
+    lo, hi = (n - 1) // 2, n // 2
+    part = np.partition(values, [lo, hi])
+    return float(part[lo]) if lo == hi else float((part[lo] + part[hi]) / 2.0)
+
+
 def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4
                        ) -> tuple[tuple, np.ndarray]:
     """Ellipse fit (OpenCV's direct fit) robust to outliers: best-supported of 24 spread
@@ -249,20 +262,23 @@ def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4
         ``(cx, cy, a, b, theta)``.
     inliers : ndarray, shape (N,), bool
     """
-    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
-    finite = np.all(np.isfinite(pts), axis=1)
+    pts = np.ascontiguousarray(np.asarray(pts, dtype=np.float64).reshape(-1, 2))
+    finite = np.isfinite(pts).all(axis=1)
     keep = finite.copy()
-    if keep.sum() < 6:
-        raise DetectionError(f"ellipse fit: {int(keep.sum())} boundary points, expected at "
-                             f"least 6.")
-    origin = pts[finite].mean(axis=0)  # centred float32 input keeps OpenCV's fit well-posed
+    n_f = int(np.count_nonzero(finite))
+    if n_f < 6:
+        raise DetectionError(f"ellipse fit: {n_f} boundary points, expected at least 6.")
+    # all points finite (the usual case): the masked copies are the points themselves
+    pts_f = pts if n_f == len(pts) else pts[finite]
+    origin = pts_f.mean(axis=0)  # centred float32 input keeps OpenCV's fit well-posed
     def fit(mask):
-        box = cv2.fitEllipseDirect((pts[mask] - origin).astype(np.float32))
+        sel = pts if mask is None else pts[mask]
+        box = cv2.fitEllipseDirect((sel - origin).astype(np.float32))
         (cx, cy), axes, ang = box
         return _from_cv_box(((cx + origin[0], cy + origin[1]), axes, ang))
-    n_f = int(keep.sum())
-    ell = fit(keep)
-    best_support = np.sum(np.abs(_sampson_px(ell, pts[finite])) < 1.0)
+    ell = fit(None if pts_f is pts else keep)
+    r_first = np.abs(_sampson_px(ell, pts_f))
+    best_support = np.sum(r_first < 1.0)
     # the subsets are only needed when the plain fit leaves many points off the ellipse
     if n_f >= 24 and best_support < 0.9 * n_f:
         # Robust start: deterministic spread subsets (one point per sextant, swept over a
@@ -280,18 +296,21 @@ def fit_ellipse_robust(pts, min_sigma_px: float = 0.3, iterations: int = 4
                 continue
             if not (np.all(np.isfinite(cand)) and cand[3] > 0):
                 continue
-            support = np.sum(np.abs(_sampson_px(cand, pts[finite])) < 1.0)
+            support = np.sum(np.abs(_sampson_px(cand, pts_f)) < 1.0)
             if support > best_support:
                 ell, best_support = cand, support
+        r_first = None  # the start has changed
         r0 = np.abs(_sampson_px(ell, pts))
         keep = finite & (r0 < max(1.0, 3.0 * min_sigma_px))
         if keep.sum() >= 6:
             ell = fit(keep)
         else:
             keep = finite.copy()
-    for _ in range(iterations):
-        r = np.abs(_sampson_px(ell, pts))
-        sigma = max(min_sigma_px, 1.4826 * float(np.median(r[keep])))
+    for it in range(iterations):
+        # the first round's distances are the support test's when nothing changed since
+        r = r_first if it == 0 and r_first is not None and pts_f is pts \
+            else np.abs(_sampson_px(ell, pts))
+        sigma = max(min_sigma_px, 1.4826 * _median(r[keep]))
         new_keep = finite & (r < 3.0 * sigma)
         if new_keep.sum() < 6 or np.array_equal(new_keep, keep):
             break
@@ -335,12 +354,30 @@ def _binaries(u8: np.ndarray):
 
 def _noise_sigma(img: np.ndarray) -> float:
     """Robust 1σ of pixel noise (image units) from the MAD of a second difference (Immerkær)."""
-    img = np.asarray(img, dtype=np.float64)
-    lap = np.abs(img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:]
-                 - 4 * img[1:-1, 1:-1]).ravel()
+    img = np.asarray(img)
+    if img.dtype == np.uint8 and img.size:
+        src = ints = img.astype(np.int32)
+    else:
+        img = np.asarray(img, dtype=np.float64)
+        # 8-bit data (integers in [0, 2^20)): the same second differences, exact, in int32
+        # (less memory traffic than float64 and no conversion for the histogram below)
+        with np.errstate(invalid="ignore"):  # values beyond int32 fail the test below
+            ints = img.astype(np.int32) if img.size else None
+        if (ints is not None and np.array_equal(ints, img) and ints.min() >= 0
+                and ints.max() < (1 << 20)):
+            src = ints
+        else:
+            src = img
+    lap = np.abs(src[:-2, 1:-1] + src[2:, 1:-1] + src[1:-1, :-2] + src[1:-1, 2:]
+                 - 4 * src[1:-1, 1:-1]).ravel()
     # integer images (8-bit data) give integer |Δ| ≤ 4·255: the median from their histogram
-    small = lap.astype(np.int64) if lap.size and lap.max() <= 4096 else None
-    if small is not None and np.array_equal(small, lap):
+    if src is ints:
+        small = lap if lap.size and lap.max() <= 4096 else None
+    else:
+        small = lap.astype(np.int64) if lap.size and lap.max() <= 4096 else None
+        if small is not None and not np.array_equal(small, lap):
+            small = None
+    if small is not None:
         cum = np.cumsum(np.bincount(small))
         n = lap.size
         lo, hi = np.searchsorted(cum, [(n - 1) // 2, n // 2], side="right")
@@ -353,8 +390,13 @@ def _noise_sigma(img: np.ndarray) -> float:
 def _percentile_u8(values: np.ndarray, q: float) -> float:
     """``np.percentile(values, q)`` (linear interpolation between order statistics) of uint8
     data, from its histogram instead of a partial sort."""
-    n = values.size
-    cum = np.cumsum(np.bincount(values.ravel(), minlength=256))
+    return _percentile_of_histogram(np.bincount(values.ravel(), minlength=256), q)
+
+
+def _percentile_of_histogram(counts: np.ndarray, q: float) -> float:
+    """:func:`_percentile_u8` of the data whose histogram over 0, 1, 2, … is ``counts``."""
+    cum = np.cumsum(np.asarray(counts, dtype=np.int64))
+    n = int(cum[-1])
     h = (n - 1) * (q / 100.0)
     lo = int(math.floor(h))
     hi = min(lo + 1, n - 1)
@@ -375,7 +417,14 @@ def _percentiles_quantized(values: np.ndarray, qs, resolution: int = 4) -> list:
     if (not n or index.min() < 0 or index.max() >= 65536
             or not np.array_equal(index, scaled)):
         return [float(x) for x in np.percentile(v, qs)]
-    cum = np.cumsum(np.bincount(index))
+    return _percentiles_of_indices(index, qs, resolution)
+
+
+def _percentiles_of_indices(index: np.ndarray, qs, resolution: int = 4) -> list:
+    """:func:`_percentiles_quantized` of the values ``index / resolution``, given the
+    non-negative integers ``index`` (any shape, at least one)."""
+    n = index.size
+    cum = np.cumsum(np.bincount(np.ravel(index)))
     out = []
     for q in qs:
         h = (n - 1) * np.true_divide(q, 100)  # numpy's virtual index of the linear method
@@ -406,26 +455,30 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
     kernel = np.ones((k, k), np.uint8)
     roi = gray_s
     blackhat8 = cv2.morphologyEx(roi, cv2.MORPH_BLACKHAT, kernel, borderType=cv2.BORDER_REPLICATE)
-    blackhat = blackhat8.astype(np.float32)
     interior = cv2.erode(region_mask, np.ones((3, 3), np.uint8))
-    inside = interior > 0
-    vals = blackhat[inside]
-    if vals.size < 50:
+    # the level histogram of the interior straight from the masked image (no masked copy,
+    # which only the Otsu level below needs); OpenCV counts in float32, exact below 2^24
+    if interior.size < (1 << 24):
+        counts = cv2.calcHist([blackhat8], [0], interior, [256], [0, 256]).reshape(-1)
+    else:
+        counts = np.bincount(blackhat8[interior > 0], minlength=256)
+    if counts.sum(dtype=np.float64) < 50:
         return []
-    top = _percentile_u8(blackhat8[inside], 99.5)
-    if top <= 1.0:
+    top = _percentile_of_histogram(counts, 99.5)
+    if top <= 1.0 or top < min_contrast:
         return []
-    scaled = np.clip(vals * (255.0 / top), 0, 255).astype(np.uint8)
+    vals = blackhat8[interior > 0]
+    # the levels in float32 arithmetic, on the region's values only
+    scaled = np.clip(vals.astype(np.float32) * (255.0 / top), 0, 255).astype(np.uint8)
     t_otsu, _ = cv2.threshold(scaled.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
     # the threshold sits between the face and the holes: at least half the minimum depth
     thresh = max(t_otsu * top / 255.0, 0.5 * min_contrast)
-    if top < min_contrast:
-        return []
     # Only pixels ≥ 2 px inside the region, and thin bridges opened: near the rim a dark side
     # wall or the background can otherwise merge with a hole that is only a few px from it.
     # Whatever is still clipped or merged fails the ellipse tests below.
     deep = cv2.erode(region_mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
-    dark = ((blackhat > thresh) & (deep > 0)).astype(np.uint8)
+    # compared with the threshold's float32 value, like the levels (8-bit values are exact)
+    dark = ((blackhat8 > np.float32(thresh)) & (deep > 0)).astype(np.uint8)
     dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN,
                             cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))
     contours, _ = cv2.findContours(dark, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
@@ -485,19 +538,57 @@ def _half_resolution(gray: np.ndarray) -> np.ndarray:
     return out
 
 
-def _candidates(gray: np.ndarray, flange: FlangeModel):
+def _half_resolution_sums_u8(image: np.ndarray) -> np.ndarray:
+    """2×2 pixel sums (uint16, shape (H // 2, W // 2)) of an 8-bit grey image: a quarter of
+    them is :func:`_half_resolution` of its float64 copy exactly (the sums of 8-bit values are
+    exact in any order), from 1 byte per pixel read instead of 8.
+
+    Each row is read as little-endian 16-bit words, which pair the pixels 2x and 2x + 1.
+    """
+    h, w = image.shape
+    pairs = image[:2 * (h // 2), :2 * (w // 2)]
+    if not pairs.flags.c_contiguous:
+        pairs = np.ascontiguousarray(pairs)
+    words = pairs.view(np.dtype("<u2"))
+    row_sums = words & 0xFF
+    row_sums += words >> 8
+    return row_sums[0::2] + row_sums[1::2]
+
+
+def _candidates(gray: np.ndarray, flange: FlangeModel, source: np.ndarray | None = None):
     """Yield candidate regions (with their hole-like blobs), binarisation by binarisation.
 
     Regions are found at half resolution (4× fewer pixels; the face is ≥ 75 px across there);
-    the hole blobs are then segmented at full resolution inside each region.
+    the hole blobs are then segmented at full resolution inside each region. ``source``: the
+    8-bit image ``gray`` holds as float64 (see :func:`_detect_gray`), whose bytes then stand in
+    for ``gray`` here (the same values).
     """
     h, w = gray.shape
-    half = _half_resolution(gray)
-    # a subsample is plenty for levels (8-bit data: from its histogram, same values)
-    lo, hi = _percentiles_quantized(half[::2, ::2], [0.5, 99.8])
-    scale = 255.0 / max(float(hi - lo), 1e-6)
-    u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(np.maximum(half - lo, 0.0), alpha=scale),
-                               (0, 0), 0.7)
+    if source is not None:
+        # 8-bit data: the half-resolution image as 2×2 sums, its levels from their histogram
+        # and its stretched 8-bit image by a table over the 1021 possible sums (each entry the
+        # same arithmetic as on the image: the same bytes, without a float64 half image)
+        sums = _half_resolution_sums_u8(source)
+        lo, hi = _percentiles_of_indices(sums[::2, ::2], [0.5, 99.8])
+        scale = 255.0 / max(float(hi - lo), 1e-6)
+        levels = np.maximum(np.arange(4 * 255 + 1) * 0.25 - lo, 0.0)
+        table = cv2.convertScaleAbs(levels[None, :], alpha=scale).reshape(-1)
+        u8_half = cv2.GaussianBlur(np.take(table, sums), (0, 0), 0.7)
+        # the same stretch of the full-resolution bytes, for the regions: a 256-entry table
+        stretch = cv2.convertScaleAbs(np.maximum(np.arange(256.0) - lo, 0.0)[None, :],
+                                      alpha=scale)
+        full = source
+    else:
+        half = _half_resolution(gray)
+        # a subsample is plenty for levels (8-bit data: from its histogram, same values)
+        lo, hi = _percentiles_quantized(half[::2, ::2], [0.5, 99.8])
+        scale = 255.0 / max(float(hi - lo), 1e-6)
+        # the level clamp in place (no fresh image-sized temporaries: their page faults cost
+        # more than the arithmetic)
+        np.subtract(half, lo, out=half)
+        np.maximum(half, 0.0, out=half)
+        u8_half = cv2.GaussianBlur(cv2.convertScaleAbs(half, alpha=scale), (0, 0), 0.7)
+        full = gray
     d_holes = np.array([hh.diameter for hh in flange.holes])
     hole_frac_max = float(d_holes.max() / flange.outer_diameter)
     hole_frac_min = float(d_holes.min() / flange.outer_diameter)
@@ -506,7 +597,7 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
     # Holes must be clearly darker than the face: 8 noise σ (of the full-resolution image) and
     # 4 % of the image's range, in the stretched units the blobs are found in.
     cy, cx = h // 2, w // 2
-    noise = _noise_sigma(gray[max(0, cy - 128): cy + 128, max(0, cx - 128): cx + 128])
+    noise = _noise_sigma(full[max(0, cy - 128): cy + 128, max(0, cx - 128): cx + 128])
     min_contrast = max(8.0 * noise, 0.04 * float(hi - lo)) * scale
     seen: list[tuple] = []
     for binary in _binaries(u8_half):
@@ -535,8 +626,13 @@ def _candidates(gray: np.ndarray, flange: FlangeModel):
             mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
             poly = np.round(c_full - [x0, y0]).astype(np.int32)
             cv2.fillPoly(mask, [poly], 255)
-            roi = cv2.GaussianBlur(cv2.convertScaleAbs(np.maximum(gray[y0:y1, x0:x1] - lo, 0.0),
-                                                       alpha=scale), (0, 0), 1.0)
+            if source is not None:
+                stretched = cv2.LUT(source[y0:y1, x0:x1], stretch)
+            else:
+                level = np.subtract(gray[y0:y1, x0:x1], lo)
+                np.maximum(level, 0.0, out=level)
+                stretched = cv2.convertScaleAbs(level, alpha=scale)
+            roi = cv2.GaussianBlur(stretched, (0, 0), 1.0)
             major = float(max(bw, bh))
             blobs = _find_blobs(roi, mask, x0, y0, hole_frac_max, hole_frac_min, major,
                                 min_contrast)
@@ -567,6 +663,23 @@ def _affine_error_mm(affine: np.ndarray, model_xy: np.ndarray, img_xy: np.ndarra
     return float(np.sqrt(np.mean(np.sum((back - model_xy) ** 2, axis=1))))
 
 
+@functools.lru_cache(maxsize=16)
+def _model_triples(model_key: tuple) -> tuple[float, np.ndarray]:
+    """Hole spacing (mm) and the inverses (T, 3, 3) of the ``[x y 1]`` matrices of the
+    non-collinear ordered model-hole triples, for the hole centres ``model_key`` (a tuple of
+    (x, y) pairs, mm): they depend on the flange model only, so they are built once per model."""
+    model = np.array(model_key, dtype=np.float64)
+    n = len(model)
+    dists = np.linalg.norm(model[:, None] - model[None], axis=2)
+    spacing = float(np.min(dists[np.triu_indices(n, 1)]))
+    mtrip = np.array(list(itertools.permutations(range(n), 3)))
+    M = np.concatenate([model[mtrip], np.ones((len(mtrip), 3, 1))], axis=2)  # (T, 3, 3)
+    area = np.abs(np.linalg.det(M))
+    Minv = np.linalg.inv(M[area > 0.05 * spacing ** 2])
+    Minv.flags.writeable = False
+    return spacing, Minv
+
+
 def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
                    ) -> tuple[list[_Match], list]:
     """All distinct hole assignments with ≥ 3 matched holes, best first, and the blobs used
@@ -583,21 +696,18 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     centers = np.array([b.center for b in blobs])
     blob_a = np.array([b.ellipse[2] for b in blobs])
     blob_b = np.array([b.ellipse[3] for b in blobs])
-    dists = np.linalg.norm(model[:, None] - model[None], axis=2)
-    spacing = float(np.min(dists[np.triu_indices(n, 1)]))
+    spacing, Minv = _model_triples(tuple(map(tuple, model.tolist())))
     tol_mm = 0.3 * spacing
 
     # every ordered model triple (non-collinear) against every unordered blob triple
-    mtrip = np.array(list(itertools.permutations(range(n), 3)))
-    M = np.concatenate([model[mtrip], np.ones((len(mtrip), 3, 1))], axis=2)  # (T, 3, 3)
-    area = np.abs(np.linalg.det(M))
-    good = area > 0.05 * spacing ** 2
-    mtrip, M = mtrip[good], M[good]
-    Minv = np.linalg.inv(M)
     btrip = np.array(list(itertools.combinations(range(m), 3)))
     U = centers[btrip]  # (B, 3, 2)
-    # affine^T = Minv @ U for every (model triple, blob triple): (T, B, 3, 2)
-    AT = np.einsum("tij,bjk->tbik", Minv, U)
+    # affine^T = Minv @ U for every (model triple, blob triple): (T, B, 3, 2), the three
+    # products summed in order (broadcast arithmetic: a fraction of einsum's time)
+    Mi = Minv[:, None, :, :, None]
+    Ub = U[None, :, None, :, :]
+    AT = (Mi[..., 0, :] * Ub[..., 0, :] + Mi[..., 1, :] * Ub[..., 1, :]
+          + Mi[..., 2, :] * Ub[..., 2, :])
     L = np.swapaxes(AT[..., :2, :], -1, -2)  # (T, B, 2, 2) linear part
     det = L[..., 0, 0] * L[..., 1, 1] - L[..., 0, 1] * L[..., 1, 0]
     # singular values of the 2×2 linear parts in closed form (σ₁² + σ₂² = ‖L‖², σ₁σ₂ = |det|)
@@ -605,50 +715,64 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     s_max = np.sqrt(0.5 * (frob2 + np.sqrt(np.maximum(frob2 * frob2 - 4.0 * det * det, 0.0))))
     with np.errstate(divide="ignore", invalid="ignore"):
         s_min = np.where(s_max > 0, np.abs(det) / s_max, 0.0)
-    sv = np.stack([s_max, s_min], axis=-1)
-    ok = (det < 0) & (sv[..., 1] > 0.15 * sv[..., 0]) & (sv[..., 1] * flange.outer_radius > 10.0)
+    ok = (det < 0) & (s_min > 0.15 * s_max) & (s_min * flange.outer_radius > 10.0)
     ti, bi = np.nonzero(ok)
     if ti.size == 0:
         return [], blobs
     AT = AT[ti, bi]  # (K, 3, 2)
-    sv = sv[ti, bi]
-    pred = np.einsum("nj,kjd->knd", np.column_stack([model, np.ones(n)]), AT)  # (K, n, 2)
+    s_min = s_min[ti, bi]
+    # predicted hole centres: [x y 1] @ affineᵀ, the three products summed in order
+    pred = (model[None, :, 0, None] * AT[:, None, 0] + model[None, :, 1, None] * AT[:, None, 1]
+            + AT[:, None, 2])  # (K, n, 2)
     # matching tolerance in px from the mm tolerance (conservative: the short axis)
-    tol_px = tol_mm * sv[:, 1]
-    d = np.linalg.norm(pred[:, :, None, :] - centers[None, None, :, :], axis=3)  # (K, n, m)
+    tol_px = tol_mm * s_min
+    diff = pred[:, :, None, :] - centers[None, None, :, :]
+    d = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1])  # (K, n, m)
     # Hole shape consistency: the blob's ellipse must match the affinity's image of the hole
     # circle in size, elongation and orientation. With Σ the ellipses' second-moment matrices
     # (+0.7² px² so that pixel-sized errors of small blobs do not count), the eigenvalues of
     # Σ_blob⁻¹ Σ_pred are the squared axis ratios along the principal directions; each must lie
     # within a factor 2.2 (axes within ~1.5×). Crescents of a side wall or the dark gap beside
-    # the rim are elongated the wrong way and fail this.
+    # the rim are elongated the wrong way and fail this. Only (hypothesis, hole, blob) triples
+    # within the distance tolerance are tested (a few per cent of them).
+    kk, jj, mm = np.nonzero(d < tol_px[:, None, None])
     Lk = np.swapaxes(AT[:, :2, :], 1, 2)  # (K, 2, 2) linear part, model mm -> px
     LLt = Lk @ np.swapaxes(Lk, 1, 2)
     slack = 0.49 * np.eye(2)
-    sig_pred = radii[None, :, None, None] ** 2 * LLt[:, None] + slack  # (K, n, 2, 2)
+    sig_pred = radii[jj, None, None] ** 2 * LLt[kk] + slack  # (S, 2, 2)
     th = np.array([b.ellipse[4] for b in blobs])
-    rot = np.stack([np.stack([np.cos(th), -np.sin(th)], -1), np.stack([np.sin(th), np.cos(th)], -1)], -2)
-    sig_blob = rot @ (np.stack([blob_a ** 2, blob_b ** 2], -1)[..., None] * np.swapaxes(rot, 1, 2)) + slack
-    # trace and determinant of M = Σ_blob⁻¹ Σ_pred for every (K, n, m) without forming M:
+    rot = np.stack([np.stack([np.cos(th), -np.sin(th)], -1),
+                    np.stack([np.sin(th), np.cos(th)], -1)], -2)
+    sig_blob = rot @ (np.stack([blob_a ** 2, blob_b ** 2], -1)[..., None]
+                      * np.swapaxes(rot, 1, 2)) + slack
+    # trace and determinant of M = Σ_blob⁻¹ Σ_pred without forming M:
     # tr(AB) = Σ A_ij B_ji, det(AB) = det A · det B
-    inv_blob = np.linalg.inv(sig_blob)
-    tr = np.einsum("mij,knji->knm", inv_blob, sig_pred)
-    dt = (np.linalg.det(sig_pred)[:, :, None]
-          * (1.0 / (sig_blob[:, 0, 0] * sig_blob[:, 1, 1] - sig_blob[:, 0, 1] * sig_blob[:, 1, 0])))
+    inv_blob = np.linalg.inv(sig_blob)[mm]
+    tr = np.einsum("sij,sji->s", inv_blob, sig_pred)
+    det_blob = sig_blob[:, 0, 0] * sig_blob[:, 1, 1] - sig_blob[:, 0, 1] * sig_blob[:, 1, 0]
+    dt = np.linalg.det(sig_pred) * (1.0 / det_blob[mm]) if len(mm) else np.zeros(0)
     disc = np.sqrt(np.maximum(tr * tr / 4 - dt, 0.0))
     lam_hi, lam_lo = tr / 2 + disc, tr / 2 - disc
     size_ok = (lam_hi < 2.2) & (lam_lo > 1 / 2.2)
-    d = np.where(size_ok & (d < tol_px[:, None, None]), d, np.inf)
-    nearest = np.argmin(d, axis=2)  # (K, n)
-    has = np.isfinite(np.take_along_axis(d, nearest[..., None], axis=2)[..., 0])
+    matched = np.full(d.shape, np.inf)
+    matched[kk[size_ok], jj[size_ok], mm[size_ok]] = d[kk[size_ok], jj[size_ok], mm[size_ok]]
+    nearest = np.argmin(matched, axis=2)  # (K, n)
+    has = np.isfinite(np.take_along_axis(matched, nearest[..., None], axis=2)[..., 0])
     assign_all = np.where(has, nearest, -1)
     # Only the assignments with the most matched holes compete (see _choose).
     n_has = has.sum(axis=1)
     if n_has.max() < 3:
         return [], blobs
     assign_all = assign_all[n_has == n_has.max()]
+    # the distinct rows in lexicographic order (np.unique(axis=0)'s), via one integer per row
+    # (digits assignment + 1 in base m + 1) where that fits in 63 bits
+    if n * math.log2(m + 1) < 62:
+        code = (assign_all + 1) @ ((m + 1) ** np.arange(n - 1, -1, -1, dtype=np.int64))
+        rows = assign_all[np.unique(code, return_index=True)[1]]
+    else:
+        rows = np.unique(assign_all, axis=0)
     results: dict[tuple, _Match] = {}
-    for row in np.unique(assign_all, axis=0):
+    for row in rows:
         assign = tuple(int(v) for v in row)
         used = [a for a in assign if a >= 0]
         if len(set(used)) != len(used):
@@ -747,7 +871,7 @@ def _refine_outer(gray: np.ndarray | EdgeField, predicted: tuple, reach_px: floa
         if ok.sum() < 0.3 * len(pts):
             raise DetectionError(f"the flange rim was not found around its predicted ellipse "
                                  f"({int(ok.sum())} of {len(pts)} edge points).")
-        ok &= strength > 0.1 * np.median(strength[ok])
+        ok &= strength > 0.1 * _median(strength[ok])
         _, inl = fit_ellipse_robust(found[ok])
         good = ok.copy()
         good[ok] = inl
@@ -798,7 +922,7 @@ def _refine_holes(gray: np.ndarray | EdgeField, blobs: dict) -> tuple[dict, dict
         ok = np.isfinite(f).all(axis=1)
         if ok.sum() < 0.6 * len(f):
             continue
-        ok &= st > 0.3 * np.median(st[ok])
+        ok &= st > 0.3 * _median(st[ok])
         if ok.sum() < 0.6 * len(f):
             continue
         ell, inl = fit_ellipse_robust(f[ok], min_sigma_px=0.15)
@@ -840,11 +964,21 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     """
     gray = to_gray(image)
     camera.check_image_size(gray.shape, "image")
-    return _detect_gray(gray, flange, border_margin_px)
+    return _detect_gray(gray, flange, border_margin_px, source=image)
 
 
-def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float) -> Detection:
-    """:func:`detect_flange` on an already converted and size-checked grey image."""
+def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
+                 source=None) -> Detection:
+    """:func:`detect_flange` on an already converted and size-checked grey image.
+
+    ``source``: the image ``gray`` was converted from (:func:`to_gray`), optional. A 2-D uint8
+    one (``gray`` is then its float64 copy) serves the coarse stages, which read its bytes
+    instead of the float64 image (the same values, an eighth of the memory traffic); any other
+    is ignored.
+    """
+    if not (isinstance(source, np.ndarray) and source.dtype == np.uint8
+            and source.shape == gray.shape and min(gray.shape) >= 2):
+        source = None
     h, w = gray.shape
     n_pins_bolts = f"{len(flange.holes)} holes"
     holes = flange.holes
@@ -853,7 +987,7 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float)
     best = None
     cut_hint = False
     seen = []
-    for cand in _candidates(gray, flange):
+    for cand in _candidates(gray, flange, source):
         seen.append(cand)
         matches, blobs = _match_pattern(cand.blobs, flange) if len(cand.blobs) >= 3 else ([], [])
         if not matches:
@@ -991,6 +1125,15 @@ def _flange_edge_field(gray: np.ndarray, affine: np.ndarray, outer_radius: float
 
 
 def _check_border(ellipse: tuple, width: int, height: int, margin: float) -> None:
+    cx, cy, a, b, theta = (float(v) for v in ellipse)
+    # The 720 rim points below lie on the ellipse, inside its exact bounding box: when that box
+    # keeps the margin (with 1e-6 px to spare for rounding) so do they, and no test is needed.
+    c, s = math.cos(theta), math.sin(theta)
+    half_w = math.sqrt((a * c) ** 2 + (b * s) ** 2) + 1e-6
+    half_h = math.sqrt((a * s) ** 2 + (b * c) ** 2) + 1e-6
+    if (cx - half_w >= margin and cy - half_h >= margin and cx + half_w <= width - 1 - margin
+            and cy + half_h <= height - 1 - margin):
+        return
     pts = ellipse_points(ellipse, 720)
     x_lo, y_lo = pts.min(axis=0)
     x_hi, y_hi = pts.max(axis=0)
