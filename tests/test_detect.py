@@ -18,10 +18,12 @@ import pytest
 from flangecal.camera import CameraModel
 from flangecal.errors import DetectionError
 from flangecal.flange import FlangeModel, Hole, paper_flange
+from flangecal.geometry.transforms import angle_between_deg
 from flangecal.sim.poses import default_camera, sample_flange2cam
 from flangecal.sim.render import RenderOptions, render_flange, render_truth
 from flangecal.vision.detect import (Detection, _sampson_px, conic_of_ellipse, detect_flange,
                                      ellipse_of_conic, fit_ellipse_robust, to_gray)
+from flangecal.vision.flange_pose import estimate_flange_pose
 from flangecal.vision.overlay import draw_overlay
 
 N_PER_KIND = 30
@@ -243,6 +245,29 @@ def test_generic_flange_layout_and_mirror():
         # the mirror image shows no possible pose of this flange (it would face away)
         with pytest.raises(DetectionError):
             detect_flange(np.ascontiguousarray(image[:, ::-1]), camera, flange)
+
+
+def test_large_flange_close_up_needs_perspective_not_an_affinity():
+    # A Ø160 face with 6 bolts on a Ø125 pitch circle, 340–390 mm away and tilted 50–55°: the
+    # face spans ~45 % of the image and perspective changes its scale by ±15 %, so the affine
+    # hole assignment leaves the right assignment no better than a wrong one (the detector
+    # refused 11 of these 12 views before the perspective check); the pose through the camera
+    # model tells them apart, and every hole gets its own name
+    flange = _flange("iso125", (62.5, 0.0), [(62.5, 30 + 60 * k) for k in range(6)],
+                     outer=160.0, d_pin=10.0, d_bolt=11.0)
+    camera = default_camera(1280, 960)
+    rng = np.random.default_rng(125)
+    for _ in range(12):
+        pose = sample_flange2cam(rng, camera, flange, distance_mm=(340.0, 390.0),
+                                 tilt_deg=(50.0, 55.0))
+        image = render_flange(camera, flange, pose, RenderOptions.realistic(), rng)
+        det = detect_flange(image, camera, flange)
+        # the coarse rim of a 500–700 px face is good to ~1.6 px here (measured), inside the
+        # 3 px window of the sub-pixel stage that follows
+        check_detection(det, render_truth(camera, flange, pose), flange, 2.0)
+        est = estimate_flange_pose(image, camera, flange)
+        assert angle_between_deg(est.flange2cam[:3, 2], pose[:3, 2]) < 0.1
+        assert angle_between_deg(est.flange2cam[:3, 0], pose[:3, 0]) < 0.1   # the right pin
 
 
 def test_symmetric_layout_is_refused_not_guessed():

@@ -23,7 +23,14 @@ Pipeline (OpenCV for the coarse stage)
    the assignment predicts. If a *different* assignment fits about as well the image is
    ambiguous and a :class:`DetectionError` is raised rather than guessing; with only three
    holes (where an affinity fits exactly) the rim must support at least half the outline and
-   no other hole-like blob may lie on the face. Nothing here is specific to the 5-hole paper
+   no other hole-like blob may lie on the face. An affinity ignores perspective: a large face
+   seen close up and steeply (a Ø160 face at 350 mm, 50° tilt: ±15 % scale across it) can
+   leave the right assignment no better than a wrong one, or its rim off the outline. Before
+   such an image is refused, the candidates with ≥ 4 holes are scored again by the face
+   plane's pose through the camera model (IPPE + LM on the undistorted blob centres; the
+   holes that pose predicts near unused blobs are added), and one that this fits clearly best
+   (same margins as above, on the residual in the flange plane) and whose predicted rim the
+   outline supports is kept. Nothing here is specific to the 5-hole paper
    flange: any :class:`FlangeModel` works, and a layout whose pin cannot be told from the bolts
    by geometry is reported as such.
 4. **Sub-pixel holes and rim.** Each hole's edge is located with :func:`subpixel_edges` around
@@ -777,6 +784,111 @@ def _choose(matches: list, contours: list, flange: FlangeModel, spacing: float):
     return best, None, (s_best, s_second, min(others) if others else math.inf)
 
 
+def _plane_pose_fit(match: _Match, blobs: list, flange: FlangeModel, camera: CameraModel):
+    """An assignment's hole centres fitted by the pose of the face plane through the camera
+    model (IPPE + Levenberg–Marquardt on the undistorted blob centres): the RMS distance (mm) in
+    the flange plane between the model holes and the blob centres' rays, and the rim ellipse
+    (px) that pose predicts; None if there is no such pose facing the camera.  (A blob's centre
+    is not quite the image of its hole's centre, by < 0.1 px for these hole sizes.)"""
+    holes = flange.holes
+    idx = [j for j in range(len(holes)) if match.assignment[j] >= 0]
+    if len(idx) < 4:
+        return None
+    obj = np.array([[holes[j].x, holes[j].y, 0.0] for j in idx])
+    xn = camera.undistort(np.array([blobs[match.assignment[j]].center for j in idx]))
+    if not np.all(np.isfinite(xn)):
+        return None
+    img = xn.reshape(-1, 1, 2)
+    ok, rvec, tvec = cv2.solvePnP(obj, img, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        return None
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, np.eye(3), None, rvec, tvec)
+    R = cv2.Rodrigues(rvec)[0]
+    t = tvec.reshape(3)
+    normal = R[:, 2]
+    # in front of the camera, and the face (not its back) towards it
+    if not (t[2] > 0 and normal @ t < 0):
+        return None
+    rays = np.column_stack([xn, np.ones(len(xn))])
+    along = rays @ normal
+    if np.any(along >= 0):
+        return None
+    on_plane = rays * ((normal @ t) / along)[:, None]
+    local = (on_plane - t) @ R
+    error_mm = float(np.sqrt(np.mean(np.sum((local[:, :2] - obj[:, :2]) ** 2, axis=1))))
+    theta = np.linspace(0.0, 2.0 * math.pi, 72, endpoint=False)
+    rim = np.column_stack([flange.outer_radius * np.cos(theta),
+                           flange.outer_radius * np.sin(theta), np.zeros(theta.size)])
+    rim_px = camera.project(rim @ R.T + t)
+    if not np.all(np.isfinite(rim_px)):
+        return None
+    # every model hole's predicted centre (px) and the px per mm there, for the re-matching
+    centres = np.array([[hh.x, hh.y, 0.0] for hh in holes])
+    holes_px = camera.project(centres @ R.T + t)
+    step_px = camera.project((centres + [[1.0, 0.0, 0.0]]) @ R.T + t) - holes_px
+    step2_px = camera.project((centres + [[0.0, 1.0, 0.0]]) @ R.T + t) - holes_px
+    px_per_mm = np.minimum(np.hypot(*step_px.T), np.hypot(*step2_px.T))
+    return (error_mm, _from_cv_box(cv2.fitEllipse(rim_px.astype(np.float32))), holes_px,
+            px_per_mm)
+
+
+def _extend_by_pose(match: _Match, blobs: list, flange: FlangeModel, camera: CameraModel,
+                    spacing: float):
+    """:func:`_plane_pose_fit` of an assignment, with the holes its pose predicts within the
+    matching tolerance (0.3 × the smallest hole spacing) of an unused blob added and the pose
+    fitted again: ``(match, error_mm, rim ellipse)`` or None."""
+    fit = _plane_pose_fit(match, blobs, flange, camera)
+    if fit is None:
+        return None
+    assign = list(match.assignment)
+    centers = np.array([b.center for b in blobs])
+    _, _, holes_px, px_per_mm = fit
+    for j in range(len(assign)):
+        if assign[j] >= 0:
+            continue
+        d = np.hypot(*(centers - holes_px[j]).T)
+        d[[a for a in assign if a >= 0]] = np.inf
+        k = int(np.argmin(d))
+        if d[k] < 0.3 * spacing * px_per_mm[j]:
+            assign[j] = k
+    if tuple(assign) != match.assignment:
+        grown = _Match(tuple(assign), sum(a >= 0 for a in assign), match.error_mm, match.affine)
+        fit_grown = _plane_pose_fit(grown, blobs, flange, camera)
+        if fit_grown is not None and fit_grown[0] < 0.05 * spacing:
+            match, fit = grown, fit_grown
+    return match, fit[0], fit[1]
+
+
+def _resolve_by_perspective(matches: list, blobs: list, contours: list, flange: FlangeModel,
+                            camera: CameraModel, spacing: float):
+    """The assignment among those with the most holes that the face plane's pose (not an
+    affinity) fits clearly best, with its rim support — or None when perspective does not
+    decide either.  Returns ``(match, (support, nan, runner-up error mm))``."""
+    top_n = matches[0].n_matched
+    scored = {}
+    for m in [m for m in matches if m.n_matched == top_n][:12]:
+        fit = _extend_by_pose(m, blobs, flange, camera, spacing)
+        if fit is not None:
+            grown, err_mm, rim_ell = fit
+            if grown.assignment not in scored or err_mm < scored[grown.assignment][0]:
+                scored[grown.assignment] = (err_mm, grown, rim_ell)
+    if not scored:
+        return None
+    ranked = sorted(scored.values(), key=lambda item: item[0])
+    err, best, rim = ranked[0]
+    runner_err = ranked[1][0] if len(ranked) > 1 else math.inf
+    # the same margins as _choose's, on the perspective residuals
+    if not (err < 0.05 * spacing and runner_err > max(3.0 * err, err + 0.05 * spacing)):
+        return None
+    tol = 1.5 + 0.03 * rim[2]
+    support = float(max((np.mean(np.abs(_sampson_px(rim, c)) < tol) for c in contours),
+                        default=0.0))
+    if not support >= 0.2:
+        return None
+    return (_Match(best.assignment, best.n_matched, err, best.affine),
+            (support, math.nan, runner_err))
+
+
 def _homography(model_xy: np.ndarray, img_xy: np.ndarray, affine: np.ndarray) -> np.ndarray:
     if len(model_xy) >= 4:
         H, _ = cv2.findHomography(model_xy.astype(np.float64), img_xy.astype(np.float64), 0)
@@ -906,11 +1018,13 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     """
     gray = to_gray(image)
     camera.check_image_size(gray.shape, "image")
-    return _detect_gray(gray, flange, border_margin_px)
+    return _detect_gray(gray, flange, border_margin_px, camera)
 
 
-def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float) -> Detection:
-    """:func:`detect_flange` on an already converted and size-checked grey image."""
+def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
+                 camera: CameraModel | None = None) -> Detection:
+    """:func:`detect_flange` on an already converted and size-checked grey image (``camera``:
+    for the perspective check of an assignment the affinities cannot decide)."""
     h, w = gray.shape
     n_pins_bolts = f"{len(flange.holes)} holes"
     holes = flange.holes
@@ -948,6 +1062,15 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float)
                 if c.bbox[0] <= blob_center[0] <= c.bbox[0] + c.bbox[2]
                 and c.bbox[1] <= blob_center[1] <= c.bbox[1] + c.bbox[3]]
     top, runner, support = _choose(matches, outlines, flange, spacing)
+    # An affinity ignores perspective: a large face seen close up and steeply can leave the
+    # right assignment no better than a wrong one, or its predicted rim off the outline.  Before
+    # refusing, the candidates are scored again with the plane's pose through the camera model.
+    if (camera is not None and top.n_matched >= 4
+            and (runner is not None or not support[0] >= 0.2)):
+        resolved = _resolve_by_perspective(matches, blobs, outlines, flange, camera, spacing)
+        if resolved is not None:
+            top, support = resolved
+            runner = None
     if top.error_mm > 0.15 * spacing:
         raise DetectionError(f"the dark blobs on the flange match its hole pattern poorly "
                              f"(RMS {top.error_mm:.2f} mm in the flange plane).")

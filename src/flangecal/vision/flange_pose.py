@@ -794,7 +794,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     camera.check_image_size(gray.shape, name)
     try:
         # the grey image is converted and checked once (detect_flange would repeat it)
-        det = _detect_gray(gray, flange, BORDER_MARGIN_PX)
+        det = _detect_gray(gray, flange, BORDER_MARGIN_PX, camera)
     except DetectionError as exc:
         msg = str(exc)
         raise DetectionError(msg if name in msg else f"image '{name}': {msg}") from None
