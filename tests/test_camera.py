@@ -172,3 +172,26 @@ def test_plausible_extremes_of_real_cameras_are_read(tmp_path):
                                    dist=[0.0] * 5))
     with pytest.raises(InputError, match="fx = 102.4 px is implausibly small"):
         read_camera(p)
+
+
+def test_a_folding_distortion_model_is_refused_and_a_corner_fold_only_warned(caplog):
+    from flangecal.camera import check_distortion_invertible
+    K = np.array([[1600.0, 0, 640], [0, 1600.0, 480], [0, 0, 1]])
+    # a real barrel lens (the default simulated one, and k1 = -0.5 whose radius peaks at
+    # 0.544 beyond the corner's 0.5) is invertible over the image
+    check_distortion_invertible(CameraModel(K, np.array([-0.5, 0, 0, 0, 0]), 1280, 960), "c")
+    # r(1 + k1 r²) peaks at r = 1/sqrt(-3 k1): k1 = -160 folds 0.046 from the axis (74 px)
+    with pytest.raises(InputError, match=r"c: the distortion coefficients fold the image .*"
+                                         r"normalised radius 0\.05"):
+        check_distortion_invertible(CameraModel(K, np.array([-160.0, 0, 0, 0, 0]), 1280, 960),
+                                    "c")
+    # k1 = -0.73: the fold at r = 0.676, 721 px from the centre of an 800 px half-diagonal
+    # (0.90 of it; the rays along x and y leave the image first): only the corners, a warning
+    with caplog.at_level("WARNING", logger="flangecal.camera"):
+        check_distortion_invertible(CameraModel(K, np.array([-0.73, 0, 0, 0, 0]), 1280, 960),
+                                    "c")
+    assert "fold the image" in caplog.text
+    # k1 = -1.5: the fold 503 px out (0.63 of the half-diagonal), inside the measured area
+    with pytest.raises(InputError, match="fold the image"):
+        check_distortion_invertible(CameraModel(K, np.array([-1.5, 0, 0, 0, 0]), 1280, 960),
+                                    "c")

@@ -488,6 +488,11 @@ CASES = [
          calibrate(lambda d: _yaml_edit(d, "camera.yaml", _set(
              "distortion_coefficients", {"rows": 1, "cols": 3, "dt": "d", "data": [0, 0, 0]}))),
          2, ("camera.yaml", "distortion_coefficients", "4, 5, 8, 12")),
+    Case("pose/camera-distortion-folds",  # k1 = -160: was 'too few edge points' (exit 3)
+         pose(lambda d: _yaml_edit(d, "camera.yaml", _set(
+             "distortion_coefficients", {"rows": 5, "cols": 1, "dt": "d",
+                                         "data": [-160.0, 0, 0, 0, 0]}))), 2,
+         ("camera.yaml", "fold", "invertible")),
     Case("calibrate/camera-width-negative",
          calibrate(lambda d: _yaml_edit(d, "camera.yaml", _set("image_width", -1280))), 2,
          ("camera.yaml", "image_width")),

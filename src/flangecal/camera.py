@@ -11,6 +11,7 @@ float64 and checked against ``cv2.projectPoints``.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from dataclasses import dataclass, field
@@ -19,6 +20,8 @@ import numpy as np
 
 from ._io import finite_array, load_yaml
 from .errors import InputError
+
+logger = logging.getLogger(__name__)
 
 VALID_DIST_COUNTS = (0, 4, 5, 8, 12, 14)
 
@@ -318,7 +321,9 @@ def read_camera(path: str | os.PathLike) -> CameraModel:
     if dist.size == 0:
         dist = np.zeros(5)
     _check_plausible_intrinsics(K.reshape(3, 3), size[0], size[1], where)
-    return CameraModel(K.reshape(3, 3), dist, size[0], size[1], source=str(path))
+    camera = CameraModel(K.reshape(3, 3), dist, size[0], size[1], source=str(path))
+    check_distortion_invertible(camera, where)
+    return camera
 
 
 #: Smallest focal length accepted, as a fraction of the image width: below it the pinhole field
@@ -326,6 +331,56 @@ def read_camera(path: str | os.PathLike) -> CameraModel:
 #: (wide-angle lenses calibrated with it have fx of about w/4 and more) — typically a focal
 #: length in millimetres written where pixels are expected.
 MIN_FOCAL_PER_WIDTH = 0.5 / math.tan(math.radians(80.0))
+
+
+#: A fold of the distortion model farther than this share of the half-diagonal from the
+#: principal point is only warned about: polynomial fits often fold just inside the corners,
+#: outside the area the calibration saw, and no flange is measured there.
+FOLD_WARNING_SHARE = 0.8
+
+
+def check_distortion_invertible(camera: CameraModel, where: str) -> None:
+    """InputError when the lens model folds the image: two viewing directions mapped to one
+    pixel (the Jacobian of the distortion changes sign) before a ray from the principal point
+    leaves the image — no undistortion exists there, which a pose would only report as missing
+    edges.  Typical causes: coefficients in another order or model, or a wild value.  A fold in
+    the outer corners (beyond ``FOLD_WARNING_SHARE`` of the half-diagonal) is a warning.
+
+    Each of 72 rays from the optical axis is followed in 600 steps of the normalised radius, up
+    to twice the pinhole radius of the farthest corner (barrel distortion pulls rays inwards),
+    at most 3 (72°), until its pixel leaves the image.
+    """
+    if not camera.has_distortion:
+        return
+    w, h = camera.width, camera.height
+    corners = camera.pinhole_normalize([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]])
+    r_max = min(3.0, 2.0 * float(np.max(np.hypot(corners[:, 0], corners[:, 1]))))
+    angles = np.linspace(0.0, 2.0 * math.pi, 72, endpoint=False)
+    radii = np.linspace(0.0, r_max, 601)[1:]
+    xn = (radii[None, :, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)[:, None, :])
+    px, J = camera._distort_and_jacobian(xn.reshape(-1, 2))
+    px = px.reshape(len(angles), len(radii), 2)
+    det = (J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]).reshape(len(angles), len(radii))
+    inside = ((px[..., 0] >= 0) & (px[..., 0] <= w - 1) & (px[..., 1] >= 0)
+              & (px[..., 1] <= h - 1))
+    # up to and including the first step outside the image, per ray
+    left = np.cumsum(~inside, axis=1)
+    visible = (left == 0) | ((left == 1) & ~inside)
+    fold = visible & ~(det > 0)
+    if not fold.any():
+        return
+    ray, step = np.argwhere(fold)[np.argmin(np.where(fold, radii[None, :], np.inf)[fold])]
+    u, v = px[ray, step]
+    centre = camera.K[:2, 2]
+    share = math.hypot(u - centre[0], v - centre[1]) / (0.5 * math.hypot(w, h))
+    text = (f"{where}: the distortion coefficients fold the image at pixel ({u:.0f}, {v:.0f}) "
+            f"(normalised radius {radii[step]:.2f}): beyond it two viewing directions map to the "
+            f"same pixel and no undistortion exists")
+    if share > FOLD_WARNING_SHARE:
+        logger.warning("%s; flanges imaged there cannot be measured.", text)
+        return
+    raise InputError(f"{text}, expected a lens model that is invertible over the image "
+                     f"(coefficients in another order or model, or a wrong value?).")
 
 
 def _check_plausible_intrinsics(K: np.ndarray, width: int, height: int, where: str) -> None:
