@@ -23,6 +23,7 @@ import contextlib
 import io
 import json
 import logging
+import math
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -1064,6 +1065,10 @@ CASES += [
     Case("tracker/points-in-metres",
          tracker(_csv_scale("tracker_target.csv", ("x", "y", "z"), 1e-3)), 2,
          ("tracker_target.csv", "SMR", "metres")),
+    Case("tracker/joints-in-radians",  # was exit 4, 'too little motion'
+         tracker(_csv_scale("tracker_target.csv", ("q1", "q2", "q3", "q4", "q5", "q6"),
+                            math.pi / 180.0)), 2,
+         ("tracker_target.csv", "q1..q6", "radians")),
     Case("tracker/flange-only-in-metres",  # was exit 0 with a 44 mm RMS fit
          tracker(_seq(TRACKER_FLANGE_ONLY, _csv_scale("tracker_target.csv", TRACKER_F_XYZ,
                                                        1e-3)), kinematics=None), 2,

@@ -19,8 +19,8 @@ import numpy as np
 from .._io import parse_float, read_csv_rows, write_csv
 from ..errors import InputError
 from ..geometry.transforms import pose_fields, pose_from_transform, transform_from_pose
-from ..robots.readings import (MIN_FLANGE_DISTANCE_MM, check_kuka_degrees,
-                               check_reading_units)
+from ..robots.readings import (MIN_FLANGE_DISTANCE_MM, check_joint_degrees,
+                               check_kuka_degrees, check_reading_units)
 
 WHAT = "tracker"
 
@@ -175,6 +175,8 @@ def read_tracker(path: str | os.PathLike, pose_format: str = "abb") -> TrackerDa
     if 0.0 < reach < MIN_FLANGE_DISTANCE_MM:
         raise InputError(f"{where0}: every SMR position x y z is within {reach:.3g} mm of the "
                          f"tracker's origin, expected millimetres (metres by mistake?).")
+    if q is not None:
+        check_joint_degrees(q, joint, where0)
     if f2b is not None:
         check_reading_units(f_values, pose_format, where0, "f_")
         if pose_format == "kuka":

@@ -89,3 +89,26 @@ def check_kuka_degrees(values, where: str, fields: str) -> None:
         raise InputError(f"{where}: every angle {fields} is within ±π (at most "
                          f"{np.abs(angles).max():.4g}) though the robot moves, expected degrees "
                          f"for pose_format 'kuka' (radians by mistake?).")
+
+
+def check_joint_degrees(q, swept, where: str) -> None:
+    """InputError when every joint reading ``q`` (N, n) of a file is within ±2π although its
+    single-joint sweeps move: radians written where degrees are expected.
+
+    ``swept`` (N,) is each row's swept joint (1…n; 0 for a row of general poses, which are not
+    checked).  In degrees that would be an arm whose every joint stays within 6.3° of zero while
+    its sweeps turn a joint — by tens of degrees in a tracker sweep (a circle fitted to a few
+    degrees of arc says nothing about the axis).
+    """
+    v = np.asarray(q, dtype=np.float64)
+    j = np.asarray(swept, dtype=int).reshape(-1)
+    rows = j > 0
+    if v.ndim != 2 or rows.sum() < 2:
+        return
+    # the largest turn of a swept joint over the rows that sweep it
+    turn = max((float(np.ptp(v[j == k, k - 1])) for k in np.unique(j[rows])
+                if 1 <= k <= v.shape[1]), default=0.0)
+    if np.abs(v).max() <= 2.0 * math.pi and turn > MOVED_ANGLE_SPREAD:
+        raise InputError(f"{where}: every joint reading q1..q{v.shape[1]} is within ±2π (at "
+                         f"most {np.abs(v).max():.4g}) though the sweeps turn their joints, "
+                         f"expected degrees (radians by mistake?).")
