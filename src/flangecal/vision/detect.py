@@ -802,7 +802,12 @@ def _rim_support(contours: list, affine: np.ndarray, radius: float) -> float:
     wall, the wrist or a touching object); the best of them is the evidence. The affinity
     ignores perspective, hence the tolerance of 1.5 px + 3 % of the semi-major axis.
     """
-    ell = _outer_from_homography(np.vstack([affine, [0.0, 0.0, 1.0]]), radius)
+    return _ellipse_support(contours, _outer_from_homography(
+        np.vstack([affine, [0.0, 0.0, 1.0]]), radius))
+
+
+def _ellipse_support(contours: list, ell: tuple | None) -> float:
+    """:func:`_rim_support` of a predicted rim ellipse ``ell`` (px; None: 0)."""
     if ell is None or not contours:
         return 0.0
     tol = 1.5 + 0.03 * ell[2]
@@ -938,9 +943,7 @@ def _resolve_by_perspective(matches: list, blobs: list, contours: list, flange: 
     # the same margins as _choose's, on the perspective residuals
     if not (err < 0.05 * spacing and runner_err > max(3.0 * err, err + 0.05 * spacing)):
         return None
-    tol = 1.5 + 0.03 * rim[2]
-    support = float(max((np.mean(np.abs(_sampson_px(rim, c)) < tol) for c in contours),
-                        default=0.0))
+    support = _ellipse_support(contours, rim)
     if not support >= 0.2:
         return None
     return (_Match(best.assignment, best.n_matched, err, best.affine),
