@@ -59,6 +59,12 @@ def test_check_known_keys_ignores_an_unrelated_key_with_a_warning(caplog):
         _io.check_known_keys({"x": 1, "description": "left robot"}, ("x", "y"), "f.yaml",
                              "holes[0]")
     assert "field 'description' in 'holes[0]' is not one flangecal reads" in caplog.text
+    # one-letter known keys (x, y; a, d of a DH row) are not parts of unrelated words
+    with caplog.at_level("WARNING", logger="flangecal._io"):
+        _io.check_known_keys({"type": "through", "max_speed": 3}, ("x", "y", "a", "d"), "f.yaml")
+    assert "field 'type'" in caplog.text and "field 'max_speed'" in caplog.text
+    with pytest.raises(InputError, match=r"'offset' .*did you mean 'theta_offset'"):
+        _io.check_known_keys({"offset": 1}, ("alpha", "a", "d", "theta_offset"), "f.yaml")
 
 
 def test_csv_other_separators_are_named_and_bom_crlf_are_read(tmp_path):
@@ -106,3 +112,19 @@ def test_booleans_and_underscores_are_no_numbers():
         _io.finite_array([1.0, [0.0, True]], "c.yaml", "data")
     assert _io.parse_float("1e3", "k.yaml", "d") == 1000.0
     assert _io.finite_array([[1, 0], [0, 1]], "c.yaml", "data").dtype == np.float64
+
+
+def test_a_suspect_number_is_refused_only_where_a_number_is_read(tmp_path):
+    # YAML 1.1 reads 0123456 as octal and 1:30 as base 60; in a field flangecal never reads (a
+    # camera's serial number, a note) the text is kept and the file reads
+    p = tmp_path / "a.yaml"
+    p.write_text("camera_name: 0123456\nexposure: 1:30\nd: 0475\nrow: [1, 020]\n")
+    doc = _io.load_yaml(p, "camera")
+    assert doc["camera_name"] == "0123456" and doc["exposure"] == "1:30"
+    with pytest.raises(InputError, match=r"f.yaml: field 'd' is '0475', whose leading zero "
+                                         r"makes YAML read an octal number.*\(line 3\)"):
+        _io.parse_float(doc["d"], "f.yaml", "d")
+    with pytest.raises(InputError, match=r"field 'row' holds '020', whose leading zero.*line 4"):
+        _io.finite_array(doc["row"], "f.yaml", "row")
+    with pytest.raises(InputError, match="base-60"):
+        _io.parse_float(doc["exposure"], "f.yaml", "exposure")

@@ -25,6 +25,34 @@ logger = logging.getLogger(__name__)
 KEY_TYPO_CUTOFF = 0.75
 
 
+class SuspectNumber(str):
+    """A YAML scalar that YAML 1.1 would read as a number other than the one it looks like
+    (``0475`` octal, ``20:30`` base 60): kept as its text, with ``problem`` saying why, and
+    refused where a number is read."""
+
+    def __new__(cls, text: str, problem: str):
+        obj = super().__new__(cls, text)
+        obj.problem = problem
+        return obj
+
+
+def _suspect(value: Any):
+    """The first :class:`SuspectNumber` in ``value`` (nested lists/tuples/dicts), or None."""
+    if isinstance(value, SuspectNumber):
+        return value
+    if isinstance(value, (list, tuple)):
+        items = value
+    elif isinstance(value, dict):
+        items = value.values()
+    else:
+        return None
+    for v in items:
+        found = _suspect(v)
+        if found is not None:
+            return found
+    return None
+
+
 def _opencv_yaml_loader() -> type:
     """A SafeLoader that also reads OpenCV FileStorage files (``%YAML:1.0`` / ``!!opencv-matrix``)
     and rejects a key given twice in one mapping (the YAML spec requires unique keys; PyYAML
@@ -60,16 +88,18 @@ def _opencv_yaml_loader() -> type:
         text = str(node.value)
         digits = text.replace("_", "").lstrip("+-")
         if ":" in text:
-            problem = (f"'{text}' is read by YAML as a base-60 number, expected a decimal "
+            problem = (f"'{text}', which YAML reads as a base-60 number; expected a decimal "
                        f"number")
         elif len(digits) > 1 and digits[0] == "0" and digits.isdigit() and digits.strip("0"):
-            problem = (f"'{text}' has a leading zero, which YAML reads as an octal number, "
+            problem = (f"'{text}', whose leading zero makes YAML read an octal number; "
                        f"expected a decimal number without it")
         else:
             ctor = (yaml.SafeLoader.construct_yaml_int if node.tag.endswith(":int")
                     else yaml.SafeLoader.construct_yaml_float)
             return ctor(loader, node)
-        raise yaml.constructor.ConstructorError(None, None, problem, node.start_mark)
+        # refused only where a number is read (parse_float, finite_array): the same text in a
+        # field flangecal does not read (a camera's serial number) is no error
+        return SuspectNumber(text, f"{problem} (line {node.start_mark.line + 1})")
 
     Loader.add_constructor("tag:yaml.org,2002:int", construct_number)
     Loader.add_constructor("tag:yaml.org,2002:float", construct_number)
@@ -122,8 +152,8 @@ def check_known_keys(doc: dict, known: Iterable[str], where: str, field: str | N
     """InputError for a key of mapping ``doc`` that looks like a misspelt known key; a warning
     for any other key that is not in ``known``.
 
-    A misspelt optional key (``thicknes``, ``pose_fromat``, ``couplng``, or a part of one such
-    as ``offset`` for ``theta_offset``) would otherwise be ignored and its default used without
+    A misspelt optional key (``thicknes``, ``pose_fromat``, ``couplng``, or a ``_``-separated
+    part of one such as ``offset`` for ``theta_offset``) would otherwise be ignored and its default used without
     a word, so it stops the run with the nearest known key named.  A key unlike every known one (a note, a field of another tool) is reported and
     ignored: the file may carry more than flangecal reads.  ``field`` names the mapping inside
     the file (None: the file's top level).
@@ -135,8 +165,9 @@ def check_known_keys(doc: dict, known: Iterable[str], where: str, field: str | N
             continue
         name = str(key).lower()
         close = difflib.get_close_matches(name, known, n=1, cutoff=KEY_TYPO_CUTOFF)
-        # a part or an extension of a known key is meant as that key (offset: theta_offset)
-        close = close or [k for k in known if len(name) >= 3 and (name in k or k in name)][:1]
+        # the '_'-separated part of a known key is meant as that key (offset: theta_offset)
+        parts = set(name.split("_"))
+        close = close or [k for k in known if len(name) >= 3 and parts < set(k.split("_"))][:1]
         if close:
             raise InputError(f"{where}: unknown field '{key}'{inside} (did you mean "
                              f"'{close[0]}'?), expected only {', '.join(known)}.")
@@ -206,6 +237,8 @@ def parse_float(value: Any, where: str, field: str) -> float:
     Python's ``float`` also reads ``1_0`` as 10 and YAML's ``true`` as 1; in a data file an
     underscore is a typo and a boolean no number.
     """
+    if isinstance(value, SuspectNumber):
+        raise InputError(f"{where}: field '{field}' is {value.problem}.")
     try:
         if (isinstance(value, str) and "_" in value) or isinstance(value, (bool, np.bool_)):
             raise ValueError(value)
@@ -228,6 +261,9 @@ def _holds_bool(value: Any) -> bool:
 def finite_array(value: Any, where: str, field: str, shape: tuple | None = None) -> np.ndarray:
     """A float64 array of the given shape (None entries = any size) with only finite values
     (a YAML ``true``/``false`` among them is no number, though numpy reads it as 1/0)."""
+    suspect = _suspect(value)
+    if suspect is not None:
+        raise InputError(f"{where}: field '{field}' holds {suspect.problem}.")
     try:
         if _holds_bool(value):
             raise ValueError(value)
