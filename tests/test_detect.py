@@ -282,6 +282,21 @@ def test_symmetric_layout_is_refused_not_guessed():
 
 
 # --------------------------------------------------------------------------------------------
+def test_symmetric_layout_seen_close_up_is_refused_as_ambiguous():
+    # the same refusal when the face fills half the image and the affinities' rims miss the
+    # outline: perspective cannot tell equal holes apart either, and the message says why
+    flange = _flange("hex160", (62.5, 0.0), [(62.5, 60 * k) for k in range(1, 6)],
+                     outer=160.0, d_pin=11.0, d_bolt=11.0)
+    camera = default_camera(1280, 960)
+    rng = np.random.default_rng(160)
+    for _ in range(3):
+        pose = sample_flange2cam(rng, camera, flange, distance_mm=(340.0, 390.0),
+                                 tilt_deg=(50.0, 55.0))
+        image = render_flange(camera, flange, pose, RenderOptions.realistic(), rng)
+        with pytest.raises(DetectionError, match="ambiguous"):
+            detect_flange(image, camera, flange)
+
+
 def test_ellipse_helpers_round_trip():
     rng = np.random.default_rng(0)
     for _ in range(20):
@@ -495,3 +510,39 @@ def test_8_bit_source_path_gives_the_same_detection_and_half_image():
         assert np.array_equal(with_source.model2image, without.model2image)
         for name, pts in without.contour_points.items():
             assert np.array_equal(with_source.contour_points[name], pts)
+
+
+def test_perspective_growth_adds_only_a_blob_where_and_as_large_as_the_hole():
+    # the pose of six found holes predicts the seventh; a dark blob 3.5 mm from it (the hole
+    # itself covered) is not that hole, one on the spot with the hole's size is
+    from flangecal.vision.detect import _Blob, _Match, _extend_by_pose
+    flange = _flange("iso125", (62.5, 0.0), [(62.5, 30 + 60 * k) for k in range(6)],
+                     outer=160.0, d_pin=10.0, d_bolt=11.0)
+    camera = default_camera(1280, 960)
+    a = math.radians(40.0)
+    R = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]]) \
+        @ np.diag([1.0, -1.0, -1.0])
+    t = np.array([0.0, 0.0, 370.0])
+
+    def blob_at(x, y, hole):
+        c = camera.project((R @ np.array([x, y, 0.0]) + t)[None])[0]
+        # the hole's image: semi-axes from the projection of its rim
+        ring = [camera.project((R @ np.array([x + hole.radius * math.cos(u),
+                                              y + hole.radius * math.sin(u), 0.0]) + t)[None])[0]
+                for u in np.linspace(0, 2 * math.pi, 36, endpoint=False)]
+        (cx, cy), (w, h), ang = cv2.fitEllipse(np.array(ring, np.float32))
+        big, small = max(w, h) / 2, min(w, h) / 2
+        return _Blob(c, (c[0], c[1], big, small, 0.0), np.zeros((0, 2)), math.pi * big * small)
+
+    holes = flange.holes
+    spacing = min(math.hypot(p.x - q.x, p.y - q.y) for i, p in enumerate(holes)
+                  for q in holes[i + 1:])
+    covered = [h.name for h in holes].index("bolt4")
+    assign = tuple(-1 if k == covered else k for k in range(len(holes)))
+    for offset_mm, grown in ((3.5, False), (0.0, True)):
+        blobs = [blob_at(h.x + (offset_mm if k == covered else 0.0), h.y, h)
+                 for k, h in enumerate(holes)]
+        match, error_mm, _ = _extend_by_pose(_Match(assign, 6, 0.0, np.zeros((2, 3))), blobs,
+                                             flange, camera, spacing)
+        assert (match.assignment[covered] == covered) is grown
+        assert error_mm < 0.01

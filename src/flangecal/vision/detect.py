@@ -27,8 +27,9 @@ Pipeline (OpenCV for the coarse stage)
    seen close up and steeply (a Ø160 face at 350 mm, 50° tilt: ±15 % scale across it) can
    leave the right assignment no better than a wrong one, or its rim off the outline. Before
    such an image is refused, the candidates with ≥ 4 holes are scored again by the face
-   plane's pose through the camera model (IPPE + LM on the undistorted blob centres; the
-   holes that pose predicts near unused blobs are added), and one that this fits clearly best
+   plane's pose through the camera model (IPPE + LM on the undistorted blob centres; a
+   missing hole is added when an unused blob of its size lies within 0.05 × the hole spacing of
+   where that pose puts it), and one that this fits clearly best
    (same margins as above, on the residual in the flange plane) and whose predicted rim the
    outline supports is kept. Nothing here is specific to the 5-hole paper
    flange: any :class:`FlangeModel` works, and a layout whose pin cannot be told from the bolts
@@ -885,37 +886,46 @@ def _plane_pose_fit(match: _Match, blobs: list, flange: FlangeModel, camera: Cam
     rim_px = camera.project(rim @ R.T + t)
     if not np.all(np.isfinite(rim_px)):
         return None
-    # every model hole's predicted centre (px) and the px per mm there, for the re-matching
+    # every model hole's predicted centre (px) and the smallest and largest px per mm there
+    # (singular values of the plane-to-image Jacobian), for the re-matching
     centres = np.array([[hh.x, hh.y, 0.0] for hh in holes])
     holes_px = camera.project(centres @ R.T + t)
-    step_px = camera.project((centres + [[1.0, 0.0, 0.0]]) @ R.T + t) - holes_px
-    step2_px = camera.project((centres + [[0.0, 1.0, 0.0]]) @ R.T + t) - holes_px
-    px_per_mm = np.minimum(np.hypot(*step_px.T), np.hypot(*step2_px.T))
+    jac = np.stack([camera.project((centres + [[1.0, 0.0, 0.0]]) @ R.T + t) - holes_px,
+                    camera.project((centres + [[0.0, 1.0, 0.0]]) @ R.T + t) - holes_px], axis=2)
+    scales = np.linalg.svd(jac, compute_uv=False)  # (n, 2), largest first
     return (error_mm, _from_cv_box(cv2.fitEllipse(rim_px.astype(np.float32))), holes_px,
-            px_per_mm)
+            scales)
 
 
 def _extend_by_pose(match: _Match, blobs: list, flange: FlangeModel, camera: CameraModel,
                     spacing: float):
-    """:func:`_plane_pose_fit` of an assignment, with the holes its pose predicts within the
-    matching tolerance (0.3 × the smallest hole spacing) of an unused blob added and the pose
-    fitted again: ``(match, error_mm, rim ellipse)`` or None."""
+    """:func:`_plane_pose_fit` of an assignment, with each missing hole added when an unused
+    blob lies where the pose puts it (within 0.05 × the smallest hole spacing: the pose,
+    unlike an affinity, predicts to a fraction of a mm) and has its size (semi-axes within
+    1.5× of the hole's predicted image), and the pose fitted again: ``(match, error_mm, rim
+    ellipse)`` or None."""
     fit = _plane_pose_fit(match, blobs, flange, camera)
     if fit is None:
         return None
     assign = list(match.assignment)
     centers = np.array([b.center for b in blobs])
-    _, _, holes_px, px_per_mm = fit
-    for j in range(len(assign)):
+    _, _, holes_px, scales = fit
+    for j, hole in enumerate(flange.holes):
         if assign[j] >= 0:
             continue
         d = np.hypot(*(centers - holes_px[j]).T)
         d[[a for a in assign if a >= 0]] = np.inf
         k = int(np.argmin(d))
-        if d[k] < 0.3 * spacing * px_per_mm[j]:
+        a_px, b_px = blobs[k].ellipse[2], blobs[k].ellipse[3]
+        a_pred, b_pred = hole.radius * scales[j, 0], hole.radius * scales[j, 1]
+        if (d[k] < 0.05 * spacing * scales[j, 1] and 1 / 1.5 < a_px / a_pred < 1.5
+                and 1 / 1.5 < b_px / b_pred < 1.5):
             assign[j] = k
     if tuple(assign) != match.assignment:
-        grown = _Match(tuple(assign), sum(a >= 0 for a in assign), match.error_mm, match.affine)
+        idx = [j for j in range(len(assign)) if assign[j] >= 0]
+        model = np.array([[flange.holes[j].x, flange.holes[j].y] for j in idx])
+        affine = _fit_affine(model, centers[[assign[j] for j in idx]])
+        grown = _Match(tuple(assign), len(idx), match.error_mm, affine)
         fit_grown = _plane_pose_fit(grown, blobs, flange, camera)
         if fit_grown is not None and fit_grown[0] < 0.05 * spacing:
             match, fit = grown, fit_grown
@@ -929,7 +939,7 @@ def _resolve_by_perspective(matches: list, blobs: list, contours: list, flange: 
     decide either.  Returns ``(match, (support, nan, runner-up error mm))``."""
     top_n = matches[0].n_matched
     scored = {}
-    for m in [m for m in matches if m.n_matched == top_n][:12]:
+    for m in [m for m in matches if m.n_matched == top_n]:
         fit = _extend_by_pose(m, blobs, flange, camera, spacing)
         if fit is not None:
             grown, err_mm, rim_ell = fit
@@ -1148,22 +1158,28 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     # With three holes the affinity fits them exactly, so the rim must confirm it, and no
     # unexplained hole-like blob may sit on the face: a decoy with dark dots is not a flange.
     need = 0.5 if top.n_matched == 3 else 0.2
+    ambiguous = (f"the hole pattern is ambiguous: two assignments of the {top.n_matched} holes "
+                 f"found on flange '{flange.name}' fit the image (RMS {top.error_mm:.2f} mm and "
+                 f"{runner_err:.2f} mm, rim support {support[0]:.0%} and {support[1]:.0%}); the "
+                 f"pin cannot be told from the bolts.")
+    pin_j = next(j for j, hh in enumerate(holes) if hh.role == "pin")
+    pin_missing = top.assignment[pin_j] < 0 and (runner is None or runner.assignment[pin_j] < 0)
+    pin_message = (f"the pin hole '{holes[pin_j].name}' of flange '{flange.name}' was not found "
+                   f"(hidden or covered?); {top.n_matched} other holes were found, but only the "
+                   f"pin fixes the flange's x axis.")
+    # with ≥ 4 holes a rival that fits as well is the reason, whatever the rim (a symmetric
+    # layout seen so close that the affinities' rims miss the outline)
+    if runner is not None and top.n_matched >= 4:
+        raise DetectionError(pin_message if pin_missing else ambiguous)
     if not support[0] >= need:
         raise DetectionError(f"the {top.n_matched} dark blobs matching the hole pattern of "
                              f"flange '{flange.name}' are not surrounded by its rim (only "
                              f"{support[0]:.0%} of the region's outline lies on the predicted "
                              f"rim).")
-    pin_j = next(j for j, hh in enumerate(holes) if hh.role == "pin")
-    if top.assignment[pin_j] < 0 and (runner is None or runner.assignment[pin_j] < 0):
-        raise DetectionError(f"the pin hole '{holes[pin_j].name}' of flange '{flange.name}' was "
-                             f"not found (hidden or covered?); {top.n_matched} other holes were "
-                             f"found, but only the pin fixes the flange's x axis.")
+    if pin_missing:
+        raise DetectionError(pin_message)
     if runner is not None:
-        raise DetectionError(f"the hole pattern is ambiguous: two assignments of the "
-                             f"{top.n_matched} holes found on flange '{flange.name}' fit the "
-                             f"image (RMS {top.error_mm:.2f} mm and {runner_err:.2f} mm, rim "
-                             f"support {support[0]:.0%} and {support[1]:.0%}); the pin cannot be "
-                             f"told from the bolts.")
+        raise DetectionError(ambiguous)
     if top.n_matched == 3 and len(blobs) > 3:
         rim = _outer_from_homography(np.vstack([top.affine, [0, 0, 1]]), flange.outer_radius)
         used = set(top.assignment)
