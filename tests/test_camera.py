@@ -191,7 +191,15 @@ def test_a_folding_distortion_model_is_refused_and_a_corner_fold_only_warned(cap
         check_distortion_invertible(CameraModel(K, np.array([-0.73, 0, 0, 0, 0]), 1280, 960),
                                     "c")
     assert "fold the image" in caplog.text
-    # k1 = -1.5: the fold 503 px out (0.63 of the half-diagonal), inside the measured area
+    # k1 = -4: the fold 308 px out (0.38 of the half-diagonal), in the middle of the image
     with pytest.raises(InputError, match="fold the image"):
-        check_distortion_invertible(CameraModel(K, np.array([-1.5, 0, 0, 0, 0]), 1280, 960),
+        check_distortion_invertible(CameraModel(K, np.array([-4.0, 0, 0, 0, 0]), 1280, 960),
                                     "c")
+    # a wide-angle plumb_bob fit whose k3 folds it 90 px from the left and right edges (0.74 of
+    # the half-diagonal) still reads, with a warning
+    caplog.clear()
+    wide = np.array([[600.0, 0, 640], [0, 600.0, 360], [0, 0, 1]])
+    with caplog.at_level("WARNING", logger="flangecal.camera"):
+        check_distortion_invertible(
+            CameraModel(wide, np.array([-0.3, 0.1, 0.001, -0.001, -0.02]), 1280, 720), "c")
+    assert "fold the image" in caplog.text

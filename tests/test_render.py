@@ -223,6 +223,10 @@ def test_srgb_response_is_the_iec_curve():
         replace(FLAT, response="log")
     with pytest.raises(InputError, match="halo_fraction"):
         replace(FLAT, halo_fraction=1.0)
+    with pytest.raises(InputError, match="halo_sigma_px"):
+        replace(FLAT, halo_fraction=0.1, halo_sigma_px=0.0)
+    # a defocus disc below the kernel's sample spacing is all in the centre pixel
+    np.testing.assert_array_equal(defocus_kernel(0.01)[2, 2], 1.0)
 
 
 def test_flange_cut_by_the_image_border_keeps_exact_partial_area():

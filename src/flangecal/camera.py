@@ -334,9 +334,11 @@ MIN_FOCAL_PER_WIDTH = 0.5 / math.tan(math.radians(80.0))
 
 
 #: A fold of the distortion model farther than this share of the half-diagonal from the
-#: principal point is only warned about: polynomial fits often fold just inside the corners,
-#: outside the area the calibration saw, and no flange is measured there.
-FOLD_WARNING_SHARE = 0.8
+#: principal point is only warned about: polynomial fits often fold inside the image's edges
+#: and corners, outside the area the calibration board covered (a wide-angle plumb_bob fit can
+#: fold at 0.74 of it, 90 px from the left and right edges), and no flange is measured there;
+#: a fold nearer the centre is a broken model.
+FOLD_WARNING_SHARE = 0.5
 
 
 def check_distortion_invertible(camera: CameraModel, where: str) -> None:
@@ -344,7 +346,7 @@ def check_distortion_invertible(camera: CameraModel, where: str) -> None:
     pixel (the Jacobian of the distortion changes sign) before a ray from the principal point
     leaves the image — no undistortion exists there, which a pose would only report as missing
     edges.  Typical causes: coefficients in another order or model, or a wild value.  A fold in
-    the outer corners (beyond ``FOLD_WARNING_SHARE`` of the half-diagonal) is a warning.
+    the outer part (beyond ``FOLD_WARNING_SHARE`` of the half-diagonal) is a warning.
 
     Each of 72 rays from the optical axis is followed in 600 steps of the normalised radius, up
     to twice the pinhole radius of the farthest corner (barrel distortion pulls rays inwards),

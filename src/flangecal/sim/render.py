@@ -165,6 +165,9 @@ class RenderOptions:
         if not (isinstance(self.halo_fraction, (int, float)) and 0.0 <= self.halo_fraction < 1.0):
             raise InputError(f"RenderOptions.halo_fraction is {self.halo_fraction!r}, expected a "
                              f"number in [0, 1).")
+        if self.halo_fraction > 0 and not self.halo_sigma_px > 0:
+            raise InputError(f"RenderOptions.halo_sigma_px is {self.halo_sigma_px!r}, expected "
+                             f"a width > 0 px for a halo (halo_fraction > 0).")
         if self.response not in ("gamma", "srgb"):
             raise InputError(f"RenderOptions.response is {self.response!r}, expected 'gamma' or "
                              f"'srgb'.")
@@ -812,6 +815,8 @@ def defocus_kernel(radius_px: float, supersample: int = 16) -> np.ndarray:
     inside = (fine[:, None] ** 2 + fine[None, :] ** 2) <= radius_px ** 2
     n = len(grid)
     kernel = inside.reshape(n, supersample, n, supersample).mean(axis=(1, 3))
+    if kernel.sum() == 0:  # a disc smaller than the sample spacing: all of it in one pixel
+        kernel[half, half] = 1.0
     return kernel / kernel.sum()
 
 
