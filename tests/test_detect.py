@@ -247,6 +247,15 @@ def test_generic_flange_layout_and_mirror():
             detect_flange(np.ascontiguousarray(image[:, ::-1]), camera, flange)
 
 
+def _close_up_views(camera, flange, seed: int, n: int):
+    """``n`` (pose, image) pairs of ``flange`` 340–390 mm away, tilted 50–55°."""
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        pose = sample_flange2cam(rng, camera, flange, distance_mm=(340.0, 390.0),
+                                 tilt_deg=(50.0, 55.0))
+        yield pose, render_flange(camera, flange, pose, RenderOptions.realistic(), rng)
+
+
 def test_large_flange_close_up_needs_perspective_not_an_affinity():
     # A Ø160 face with 6 bolts on a Ø125 pitch circle, 340–390 mm away and tilted 50–55°: the
     # face spans ~45 % of the image and perspective changes its scale by ±15 %, so the affine
@@ -256,11 +265,7 @@ def test_large_flange_close_up_needs_perspective_not_an_affinity():
     flange = _flange("iso125", (62.5, 0.0), [(62.5, 30 + 60 * k) for k in range(6)],
                      outer=160.0, d_pin=10.0, d_bolt=11.0)
     camera = default_camera(1280, 960)
-    rng = np.random.default_rng(125)
-    for _ in range(12):
-        pose = sample_flange2cam(rng, camera, flange, distance_mm=(340.0, 390.0),
-                                 tilt_deg=(50.0, 55.0))
-        image = render_flange(camera, flange, pose, RenderOptions.realistic(), rng)
+    for pose, image in _close_up_views(camera, flange, seed=125, n=12):
         det = detect_flange(image, camera, flange)
         # the coarse rim of a 500–700 px face is good to ~1.6 px here (measured), inside the
         # 3 px window of the sub-pixel stage that follows
@@ -281,22 +286,19 @@ def test_symmetric_layout_is_refused_not_guessed():
         detect_flange(image, camera, flange)
 
 
-# --------------------------------------------------------------------------------------------
+
 def test_symmetric_layout_seen_close_up_is_refused_as_ambiguous():
     # the same refusal when the face fills half the image and the affinities' rims miss the
     # outline: perspective cannot tell equal holes apart either, and the message says why
     flange = _flange("hex160", (62.5, 0.0), [(62.5, 60 * k) for k in range(1, 6)],
                      outer=160.0, d_pin=11.0, d_bolt=11.0)
     camera = default_camera(1280, 960)
-    rng = np.random.default_rng(160)
-    for _ in range(3):
-        pose = sample_flange2cam(rng, camera, flange, distance_mm=(340.0, 390.0),
-                                 tilt_deg=(50.0, 55.0))
-        image = render_flange(camera, flange, pose, RenderOptions.realistic(), rng)
+    for _, image in _close_up_views(camera, flange, seed=160, n=3):
         with pytest.raises(DetectionError, match="ambiguous"):
             detect_flange(image, camera, flange)
 
 
+# --------------------------------------------------------------------------------------------
 def test_ellipse_helpers_round_trip():
     rng = np.random.default_rng(0)
     for _ in range(20):
