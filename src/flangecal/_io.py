@@ -36,18 +36,17 @@ class SuspectNumber(str):
         return obj
 
 
-def _suspect(value: Any):
-    """The first :class:`SuspectNumber` in ``value`` (nested lists/tuples/dicts), or None."""
-    if isinstance(value, SuspectNumber):
-        return value
+def _first_leaf(value: Any, test) -> Any:
+    """The first value inside nested lists, tuples and dicts (``value`` itself if it is none of
+    these) for which ``test`` is true, or None."""
     if isinstance(value, (list, tuple)):
         items = value
     elif isinstance(value, dict):
         items = value.values()
     else:
-        return None
+        return value if test(value) else None
     for v in items:
-        found = _suspect(v)
+        found = _first_leaf(v, test)
         if found is not None:
             return found
     return None
@@ -250,22 +249,19 @@ def parse_float(value: Any, where: str, field: str) -> float:
     return x
 
 
-def _holds_bool(value: Any) -> bool:
-    if isinstance(value, (bool, np.bool_)):
-        return True
-    if isinstance(value, (list, tuple)):
-        return any(_holds_bool(v) for v in value)
-    return isinstance(value, np.ndarray) and value.dtype == bool
+def _is_bool(value: Any) -> bool:
+    return isinstance(value, (bool, np.bool_)) or (isinstance(value, np.ndarray)
+                                                  and value.dtype == bool)
 
 
 def finite_array(value: Any, where: str, field: str, shape: tuple | None = None) -> np.ndarray:
     """A float64 array of the given shape (None entries = any size) with only finite values
     (a YAML ``true``/``false`` among them is no number, though numpy reads it as 1/0)."""
-    suspect = _suspect(value)
+    suspect = _first_leaf(value, lambda v: isinstance(v, SuspectNumber))
     if suspect is not None:
         raise InputError(f"{where}: field '{field}' holds {suspect.problem}.")
     try:
-        if _holds_bool(value):
+        if _first_leaf(value, _is_bool) is not None:
             raise ValueError(value)
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):

@@ -61,7 +61,7 @@ import functools
 import itertools
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -403,14 +403,7 @@ def _percentile_u8(values: np.ndarray, q: float) -> float:
 
 def _percentile_of_histogram(counts: np.ndarray, q: float) -> float:
     """:func:`_percentile_u8` of the data whose histogram over 0, 1, 2, … is ``counts``."""
-    cum = np.cumsum(np.asarray(counts, dtype=np.int64))
-    n = int(cum[-1])
-    h = (n - 1) * (q / 100.0)
-    lo = int(math.floor(h))
-    hi = min(lo + 1, n - 1)
-    # the k-th order statistic (0-based) is the smallest value whose cumulative count exceeds k
-    v_lo, v_hi = (int(v) for v in np.searchsorted(cum, [lo, hi], side="right"))
-    return float(v_lo + (h - lo) * (v_hi - v_lo))
+    return _percentiles_of_counts(counts, [q])[0]
 
 
 def _percentiles_quantized(values: np.ndarray, qs, resolution: int = 4) -> list:
@@ -431,15 +424,22 @@ def _percentiles_quantized(values: np.ndarray, qs, resolution: int = 4) -> list:
 def _percentiles_of_indices(index: np.ndarray, qs, resolution: int = 4) -> list:
     """:func:`_percentiles_quantized` of the values ``index / resolution``, given the
     non-negative integers ``index`` (any shape, at least one)."""
-    n = index.size
-    cum = np.cumsum(np.bincount(np.ravel(index)))
+    return _percentiles_of_counts(np.bincount(np.ravel(index)), qs, resolution)
+
+
+def _percentiles_of_counts(counts: np.ndarray, qs, resolution: int = 1) -> list:
+    """``np.percentile`` (linear interpolation between order statistics, numpy's arithmetic) at
+    ``qs`` of the data whose histogram over the values 0, 1/resolution, 2/resolution, … is
+    ``counts`` (at least one count)."""
+    cum = np.cumsum(np.asarray(counts, dtype=np.int64))
+    n = int(cum[-1])
     out = []
     for q in qs:
         h = (n - 1) * np.true_divide(q, 100)  # numpy's virtual index of the linear method
         k = math.floor(h)
         k1 = min(k + 1, n - 1)
         # the k-th order statistic (0-based) is the smallest value whose cumulative count
-        # exceeds k; the values are exact multiples of 1 / resolution
+        # exceeds k
         a, b = (float(i) / resolution for i in np.searchsorted(cum, [k, k1], side="right"))
         t = h - k
         diff = b - a
@@ -956,8 +956,7 @@ def _resolve_by_perspective(matches: list, blobs: list, contours: list, flange: 
     support = _ellipse_support(contours, rim)
     if not support >= 0.2:
         return None
-    return (_Match(best.assignment, best.n_matched, err, best.affine),
-            (support, math.nan, runner_err))
+    return replace(best, error_mm=err), (support, math.nan, runner_err)
 
 
 def _homography(model_xy: np.ndarray, img_xy: np.ndarray, affine: np.ndarray) -> np.ndarray:
