@@ -330,3 +330,31 @@ def test_directional_derivative_of_a_ramp():
     # outside the image or non-finite: 0
     bad = directional_derivative(gray, np.array([[-5.0, 10.0], [np.nan, 3.0]]), normals[:2], 1.0)
     np.testing.assert_array_equal(bad, [0.0, 0.0])
+
+
+@pytest.mark.parametrize("sigma, scale", [(0.7, 1.0), (1.1, 1.0), (1.1, 1.3), (1.5, 1.3)])
+def test_returned_sigma_is_the_total_edge_width(sigma, scale):
+    """``return_sigma`` gives the edge profile's total σ: blur, pixel area and filter."""
+    img = disc_image(140, 70.2, 69.7, 40.0, sigma)
+    pts, nrm, kap = ellipse_samples((70.2, 69.7, 40.0, 40.0, 0.0), spacing_px=1.0)
+    found, _, total = subpixel_edges(img, pts, nrm, -3, 3, 1, smooth_sigma_px=scale,
+                                     curvature_px=kap, return_sigma=True)
+    expected = np.sqrt(sigma ** 2 + 1.0 / 12.0 + scale ** 2)
+    assert total == pytest.approx(expected, rel=0.02)
+    plain, _ = subpixel_edges(img, pts, nrm, -3, 3, 1, smooth_sigma_px=scale, curvature_px=kap)
+    assert np.array_equal(found, plain)
+    # without curvature no width is measured
+    assert np.isnan(subpixel_edges(img, pts, nrm, -3, 3, 1, return_sigma=True)[2])
+
+
+def test_edge_field_at_another_scale_is_the_image_filtered_at_it():
+    rng = np.random.default_rng(12)
+    img = disc_image(160, 80.3, 79.6, 30.0, 1.1) + rng.normal(0, 2.0, (160, 160))
+    pts, nrm, kap = ellipse_samples((80.3, 79.6, 30.0, 30.0, 0.0), spacing_px=1.0)
+    field = EdgeField(img, roi=(40, 40, 121, 121))
+    wide = field.at_scale(1.3)
+    assert wide.sigma == 1.3 and field.at_scale(1.3) is wide and field.at_scale(1.0) is field
+    got, s_got = subpixel_edges(wide, pts, nrm, -3, 3, 1, smooth_sigma_px=1.3, curvature_px=kap)
+    ref, s_ref = subpixel_edges(img, pts, nrm, -3, 3, 1, smooth_sigma_px=1.3, curvature_px=kap)
+    assert np.isfinite(ref).all()
+    assert np.max(np.abs(got - ref)) < 1e-6 and np.allclose(s_got, s_ref, rtol=1e-6)

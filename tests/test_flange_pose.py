@@ -134,6 +134,39 @@ def test_gamma_edge_shift_matches_numerical_profile():
         assert abs(got - expected) < 1e-3, (b, a, gamma, got, expected)
 
 
+@pytest.mark.parametrize("ratio", [0.5, 0.9, 1.15, 1.6, 2.2])
+def test_gamma_edge_shift_behind_a_derivative_filter_matches_numerical_profile(ratio):
+    """With ``filter_ratio`` the shift is that of the maximum of the *filtered* derivative of
+    the encoded step (the filter acts after the gamma curve), checked against a brute-force
+    profile: a fine grid, np.convolve with a sampled Gaussian, the grid maximum refined by a
+    parabola; a "dark" side that is brighter mirrors the shift."""
+    from scipy.special import ndtr
+
+    from flangecal.vision.flange_pose import gamma_edge_shift
+
+    dt = 0.002
+    t = np.arange(-14.0, 14.0, dt)  # units of the blur σ, bright side at negative t
+    k = np.arange(-6 * ratio, 6 * ratio + dt / 2, dt)
+    kernel = np.exp(-0.5 * (k / ratio) ** 2)
+    kernel /= kernel.sum()
+    for b, a, gamma in [(0.8, 0.15, 1 / 2.2), (0.72, 0.05, 1 / 2.2), (0.5, 0.4, 0.6),
+                        (0.3, 0.7, 1 / 2.2), (0.9, 0.002, 1 / 2.4), (0.8, 0.1, 1.0)]:
+        encoded = (a + (b - a) * (1 - ndtr(t))) ** gamma
+        slope = np.abs(np.gradient(np.convolve(encoded, kernel, mode="same"), dt))
+        inner = np.abs(t) < 5
+        i = np.nonzero(inner)[0][np.argmax(slope[inner])]
+        y0, y1, y2 = slope[i - 1], slope[i], slope[i + 1]
+        expected = t[i] + 0.5 * dt * (y0 - y2) / (y0 - 2 * y1 + y2)
+        got = float(gamma_edge_shift(b ** gamma, a ** gamma, gamma, filter_ratio=ratio))
+        assert abs(got - expected) < 1e-3, (b, a, gamma, ratio, got, expected)
+    # the filter moves the maximum back towards the step, more at high contrast
+    plain = gamma_edge_shift(np.array([0.72, 0.72]) ** 0.45, np.array([0.22, 0.05]) ** 0.45,
+                             0.45)
+    filtered = gamma_edge_shift(np.array([0.72, 0.72]) ** 0.45,
+                                np.array([0.22, 0.05]) ** 0.45, 0.45, filter_ratio=ratio)
+    assert np.all(filtered < plain)
+
+
 def test_gamma_edge_shift_is_the_root_of_its_equation():
     """The Newton solution equals a bracketing root (brentq) of u = (1−γ)(1−ρ)φ(u)/D(u) over
     dark/bright ratios from 0.01 to 2 (the "dark" side brighter gives u < 0)."""
@@ -405,10 +438,12 @@ def test_a_false_spin_proposal_does_not_move_a_right_pose(monkeypatch):
 
 def test_wrong_branch_kept_by_the_fit_score_is_caught_by_the_holes(monkeypatch):
     """A 54°-tilted thick flange at 333 mm, `hard` noise (pose-accuracy sampler, seed
-    (46, 1280)): the paper stage's branch is right, but the branch comparison kept the other
-    one (normal 93° off, reported 1σ 0.04°), whose rim fits as well.  The holes' edges are
-    2–9 px from where that pose puts them: the other branch is fitted and kept (and the close
-    branch call, judged on both branches' points, keeps the right one in the first place)."""
+    (46, 1280)): the paper stage's branch is right and both branches are fitted.  Before the
+    edge-offset model followed the edge filter (docs/pose.md, step 6) the first pass's score
+    kept the other one (normal 93° off, reported 1σ 0.04°), whose rim fits as well; now it
+    keeps the right one, so the comparison is forced here to prefer the wrong branch.  The
+    holes' edges are 2–9 px from where that pose puts them: the other branch is fitted and
+    kept."""
     camera, flange = default_camera(1280, 960), paper_flange(thickness=8.0)
     rng = np.random.default_rng([46, 1280])
     truth = sample_flange2cam(rng, camera, flange)
@@ -418,12 +453,14 @@ def test_wrong_branch_kept_by_the_fit_score_is_caught_by_the_holes(monkeypatch):
     assert normal < 4 * pose.std["normal_deg"] + 0.04, (normal, pose.std)
     assert spin < 4 * pose.std["spin_deg"] and centre < 4 * pose.std["center_mm"] + 0.1
     assert angle_between_deg(pose.alternative[:3, 2], truth[:3, 2]) > 45
-    # two safeguards catch this view: the close branch call judged on common points, and, when
-    # the first pass alone decides the branch, the per-hole check; without both it is wrong
-    monkeypatch.setattr(flange_pose, "BRANCH_CLEAR_RATIO", 0.0)  # the first pass decides
-    holes_only = estimate_flange_pose(image, camera, flange)
-    holes_only_normal = angle_between_deg(holes_only.normal_cam, truth[:3, 2])
-    assert holes_only_normal < 4 * pose.std["normal_deg"] + 0.04
+    # the first pass decides the branch, on a score that prefers the wrong one ...
+    monkeypatch.setattr(flange_pose, "BRANCH_CLEAR_RATIO", 0.0)
+    monkeypatch.setattr(flange_pose, "_fit_score", lambda fit: 1.0 / (
+        1.0 + angle_between_deg(fit.flange2cam[:3, 2], truth[:3, 2])))
+    caught = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(caught.normal_cam, truth[:3, 2]) < 4 * pose.std["normal_deg"] + 0.04
+    assert angle_between_deg(caught.alternative[:3, 2], truth[:3, 2]) > 45
+    # ... and it is the per-hole check that catches it
     monkeypatch.setattr(flange_pose, "_check_holes", lambda *args: (args[5], args[6]))
     unchecked = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(unchecked.normal_cam, truth[:3, 2]) > 45
@@ -494,3 +531,23 @@ def test_spin_lock_on_a_standard_thick_view_is_recovered(monkeypatch):
     monkeypatch.setattr(flange_pose, "_check_holes", lambda *args: (args[5], args[6]))
     locked = estimate_flange_pose(image, camera, flange)
     assert _errors(locked.flange2cam, truth)[2] > 30 * locked.std["spin_deg"]
+
+
+def test_range_unbiased_on_noise_free_gamma_renders():
+    """On noise-free gamma-1/2.2 renders the flange's range (distance along the viewing ray)
+    has no bias: the edge-offset model follows the derivative filter (docs/pose.md, step 6).
+    With the unfiltered model the rim came out ~0.01 px too large against the holes, the
+    flange too near: mean range error +0.024 mm on these 16 views (now +0.003 mm; its scatter
+    between views is 0.011 mm, so the mean is known to ±0.003 mm)."""
+    camera, flange = default_camera(1024, 768), paper_flange(thickness=0.0)
+    options = dataclasses.replace(RenderOptions.realistic(), shot_noise=0.0, read_noise=0.0,
+                                  face_texture=0.0, clutter=0, highlight=0.0)
+    rng = np.random.default_rng(5)
+    errors = []
+    for _ in range(16):
+        truth = sample_flange2cam(rng, camera, flange)
+        image = render_flange(camera, flange, truth, options, rng)
+        pose = estimate_flange_pose(image, camera, flange)
+        ray = truth[:3, 3] / np.linalg.norm(truth[:3, 3])
+        errors.append(float((pose.flange2cam[:3, 3] - truth[:3, 3]) @ ray))
+    assert abs(np.mean(errors)) < 0.015, errors

@@ -109,8 +109,9 @@ def gaussian_gradient(gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.nd
 
 #: Pole of the cubic B-spline interpolation prefilter (the inverse of [1, 4, 1] / 6).
 _SPLINE_POLE = np.sqrt(3.0) - 2.0
-#: Half-length of its truncated impulse response √3·z^|k|: |z|^13 ≈ 4e-8.
-_SPLINE_FIR_RADIUS = 12
+#: Half-length of its truncated impulse response √3·z^|k|: |z|^10 ≈ 2e-6 (the tail beyond
+#: it changes a coefficient by < 5e-6 of the gradient, far below an 8-bit image's rounding).
+_SPLINE_FIR_RADIUS = 9
 
 
 def _gradient_filters(gray: np.ndarray, sigma: float):
@@ -124,7 +125,7 @@ def _gradient_filters(gray: np.ndarray, sigma: float):
 
     The coefficients come from one separable FIR each: the derivative and smoothing kernels
     convolved with the B-spline prefilter's impulse response ``√3 z^|k|`` (``z = √3 − 2``,
-    truncated at 4e-8), which is the prefilter applied to the gradient (the filters commute);
+    truncated at 2e-6), which is the prefilter applied to the gradient (the filters commute);
     only the border handling differs, within ~12 px of the crop's edge, where no search runs.
     The filtering runs in float32 (OpenCV's fast path, 5–10× faster than float64): its
     rounding, ~1e-6 of the gradient, is far below the 8-bit quantisation of the image itself.
@@ -221,12 +222,27 @@ class EdgeField:
         height, width = img.shape
         if roi is None:
             roi = (0, 0, width, height)
+        self._roi = tuple(int(v) for v in roi)
+        self._siblings = {}
         margin = _filter_margin(self.sigma)
         x0, y0 = max(0, int(roi[0]) - margin), max(0, int(roi[1]) - margin)
         x1, y1 = min(width, int(roi[2]) + margin), min(height, int(roi[3]) + margin)
         #: the filtered crop ``(x0, y0, x1, y1)`` (x1, y1 exclusive)
         self.crop = (x0, y0, max(x0, x1), max(y0, y1))
         self._filtered = None
+
+    def at_scale(self, smooth_sigma_px: float, roi=None) -> "EdgeField":
+        """The field of the same image at another filter scale, over ``roi`` (default this
+        field's region), made on the first call and then reused whatever ``roi`` (the pose
+        stage searches its contours at a scale of its own, near the contours only; searches
+        outside the region filter their own crop, as always)."""
+        sigma = float(smooth_sigma_px)
+        if abs(sigma - self.sigma) <= 1e-12:
+            return self
+        if sigma not in self._siblings:
+            self._siblings[sigma] = EdgeField(self.gray, sigma,
+                                              roi=self._roi if roi is None else roi)
+        return self._siblings[sigma]
 
     def covers(self, x0: int, y0: int, x1: int, y1: int) -> bool:
         """True when the crop ``[x0, x1) × [y0, y1)`` lies inside the filtered region."""
@@ -324,8 +340,8 @@ def _image_and_field(gray, smooth_sigma_px: float):
 def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, polarity=0, *,
                    smooth_sigma_px: float = 1.0, step_px: float = 0.25,
                    strong_fraction: float = 0.5, min_strength: float = 0.0,
-                   curvature_px=None, edge_sigma_px: float | None = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+                   curvature_px=None, edge_sigma_px: float | None = None,
+                   return_sigma: bool = False):
     """Locate the intensity step along each sample's normal with sub-pixel precision.
 
     Parameters
@@ -366,6 +382,11 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
         Total σ of the edge profile after the derivative filter, for the curvature correction;
         by default measured from the derivative peak widths (median over all samples of the
         same polarity).
+    return_sigma : bool
+        Also return the total σ of the edge profile (px): the median width of the derivative
+        peaks over the edges found (``edge_sigma_px`` when given), which
+        ``sqrt(σ² − smooth_sigma_px²)`` turns into the blur before the filter (optics and pixel
+        area); NaN when no edge was found or ``curvature_px`` is not given.
 
     Returns
     -------
@@ -373,6 +394,8 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
         Edge positions (px); NaN rows where no edge was found in the interval.
     strength : ndarray, shape (M,)
         Edge strength |dI/dn| at the located edge (intensity units per px); 0 where none.
+    sigma_px : float
+        Only with ``return_sigma``: the total edge σ above.
 
     Convention
     ----------
@@ -390,15 +413,16 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
                          f"them, one per sample).")
     points_out = np.full((m, 2), np.nan)
     strength_out = np.zeros(m)
+    sigma_out = float("nan")
     if m == 0:
-        return points_out, strength_out
+        return _edges_result(points_out, strength_out, sigma_out, return_sigma)
     tmin = np.broadcast_to(np.asarray(search_min_px, dtype=np.float64), (m,)).copy()
     tmax = np.broadcast_to(np.asarray(search_max_px, dtype=np.float64), (m,)).copy()
     nlen = np.linalg.norm(normals, axis=1)
     ok = np.isfinite(samples).all(axis=1) & np.isfinite(nlen) & (nlen > 0) & (tmax >= tmin)
     ok &= np.isfinite(tmin) & np.isfinite(tmax)
     if not ok.any():
-        return points_out, strength_out
+        return _edges_result(points_out, strength_out, sigma_out, return_sigma)
     idx_ok = np.nonzero(ok)[0]
     p0 = samples[idx_ok]
     nrm = normals[idx_ok] / nlen[idx_ok, None]
@@ -417,7 +441,7 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     x0, y0 = int(max(0, ext_lo[0])), int(max(0, ext_lo[1]))
     x1, y1 = int(min(width, ext_hi[0] + 1)), int(min(height, ext_hi[1] + 1))
     if x1 - x0 < 5 or y1 - y0 < 5:
-        return points_out, strength_out
+        return _edges_result(points_out, strength_out, sigma_out, return_sigma)
     if field is not None and not field.covers(x0, y0, x1, y1):
         field = None
     # The crop's values come from a field filtered over a larger region when one covers it
@@ -462,7 +486,7 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     pick = np.argmin(dist, axis=1)
     found = np.isfinite(dist[np.arange(len(q0)), pick])
     if not found.any():
-        return points_out, strength_out
+        return _edges_result(points_out, strength_out, sigma_out, return_sigma)
     sel = np.nonzero(found)[0]
     t0 = t[sel, pick[sel]]
     q = q0[sel]
@@ -535,6 +559,10 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
                                                      s_pm[part, 1], np.ones(sub.size, bool))
         else:
             var = float(edge_sigma_px) ** 2
+        var_good = np.broadcast_to(var, (len(sel),))[good]
+        var_good = var_good[var_good > 0]
+        if var_good.size:
+            sigma_out = float(np.sqrt(np.median(var_good)))
         # The gradient maximum sits σ²κ/2 towards the centre of curvature: move it back.
         t0 = t0 - 0.5 * var * np.where(np.isfinite(kappa), kappa, 0.0)
 
@@ -542,7 +570,11 @@ def subpixel_edges(gray, samples_px, normals_px, search_min_px, search_max_px, p
     out_idx = idx_ok[sel[good]]
     points_out[out_idx] = pts[good]
     strength_out[out_idx] = s_final[good]
-    return points_out, strength_out
+    return _edges_result(points_out, strength_out, sigma_out, return_sigma)
+
+
+def _edges_result(points, strength, sigma, return_sigma: bool):
+    return (points, strength, sigma) if return_sigma else (points, strength)
 
 
 def directional_derivative(gray, points_px, normals_px, smooth_sigma_px: float = 1.0

@@ -49,6 +49,7 @@ standard deviations are 1σ in degrees and mm from that linearised covariance.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -62,7 +63,7 @@ from ..geometry.conics import fit_conic, fit_conics_trimmed, refine_conic
 from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_cov,
                                    transform_points)
 from .detect import BORDER_MARGIN_PX, Detection, _detect_gray, to_gray
-from .edges import directional_derivative, ellipse_samples, subpixel_edges
+from .edges import EdgeField, directional_derivative, ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
 from .paper_method import PaperPose, paper_flange_pose
 from .refine import FitAbandoned, RefinedPose, refine_flange_pose
@@ -140,6 +141,18 @@ HOLE_CHECK_SIGMAS = 1.0
 HOLE_NOISE_CORRELATION = 2.0
 #: Gaussian-derivative scale of the edge filter (px).
 EDGE_FILTER_SIGMA_PX = 1.0
+#: Gaussian-derivative scale (px) of the pose fit's edge searches, and of those beside a wall
+#: (a side wall or a hole's inner wall that shows).  In white noise the scatter of a gradient
+#: maximum is 3σ_t⁶/(8σ_f⁵σ_b) times the Cramér–Rao bound of the edge position (σ_f the
+#: filter, σ_b the blur before it, σ_t² = σ_b² + σ_f²): 4.0 at σ_f = 1 px and 2.4 at 1.3 px
+#: for a 1.1 px blur.  Beside a wall the wider filter reaches the wall's second edge (measured:
+#: 3× the normal error on near-frontal thick views), so those samples keep the narrow one.
+FINE_FILTER_SIGMA_PX = 1.3
+WALL_FILTER_SIGMA_PX = 1.0
+#: Margin (px) of the fine-scale gradient field beyond the first searches that use it.
+FIELD_GROW_PX = 6.0
+#: Smallest blur before the edge filter (px) that the edge-offset shape model assumes.
+MIN_PRE_FILTER_BLUR_PX = 0.5
 #: Nominal encoding gamma of the edge-offset shape model (sRGB-like; the fitted offset scales
 #: the shape, and goes to 0 for a linear camera).
 NOMINAL_GAMMA = 1 / 2.2
@@ -392,16 +405,20 @@ class _Search:
     inner_probe: np.ndarray | None = None  # (M,) distance (px) of the bright-side level probe
     anchor_px: np.ndarray | None = None    # (M, 2) the projected model points (px) ...
     anchor_norm: np.ndarray | None = None  # (M, 2) ... and their normalised coordinates
+    filter_sigma: np.ndarray | None = None  # (M,) edge filter scale (px); None: all fine
 
 
 def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, names,
                         window_px: float, edge_offset_px: float = 0.0,
                         band_margin_px: float = 1.0,
                         spacing_px: float = SAMPLE_SPACING_PX,
-                        wall_contour: bool = False) -> list[_Search]:
+                        wall_contour: bool = False, fine_filter: bool = False) -> list[_Search]:
     """Edge searches along the predicted contours of ``names`` for the pose ``flange2cam``
     (with ``wall_contour``, also along the side wall's back rim where it shows beside the
-    face: :func:`_wall_contour_search`)."""
+    face: :func:`_wall_contour_search`).  With ``fine_filter`` the samples beside no wall are
+    searched at ``FINE_FILTER_SIGMA_PX`` (the tight pass), else all at
+    ``WALL_FILTER_SIGMA_PX`` (the first pass only has to reach the tight window: one filter
+    scale, one search call)."""
     # every projection of every contour in one batch (see _circles_samples): the wall depth
     # below each circle, and the back rim's own samples for the wall contour
     chosen = [(name, center, radius) for name, center, radius in flange.circles()
@@ -428,6 +445,7 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
         lo, hi = np.full(m, -window_px), np.full(m, window_px)
         polarity = np.ones(m)
         keep = np.ones(m, dtype=bool)
+        wall_near = np.zeros(m, dtype=bool)
         # A cylinder wall beside the contour shows a second edge of its own: the flange's side
         # wall outside the rim (thickness > 0), a hole's inner wall inside it (its depth is not
         # in the model; at least the hole's diameter is assumed).  Three cases per sample, with
@@ -446,10 +464,14 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
             if bright_inside:
                 polarity = np.where(wide, 0.0, polarity)
             keep = hidden | wide
+            # a wide filter would reach the wall's second edge: the narrow one beside a wall
+            wall_near = ~hidden
         sel = keep & (hi > lo + 0.5)
         out.append(_Search(name, np.asarray(center, float), float(radius), bright_inside,
                            pts[sel], normals[sel], curvature[sel], lo[sel], hi[sel],
-                           polarity[sel], anchor_px=anchor[sel], anchor_norm=norm[sel]))
+                           polarity[sel], anchor_px=anchor[sel], anchor_norm=norm[sel],
+                           filter_sigma=np.where(wall_near | (not fine_filter),
+                                                 WALL_FILTER_SIGMA_PX, FINE_FILTER_SIGMA_PX)[sel]))
         if bright_inside and with_wall:
             wall = _wall_contour_from(samples[-1], center, radius, -float(flange.thickness),
                                       window_px, band_margin_px, spacing_px)
@@ -492,31 +514,57 @@ def _wall_contour_from(sample, center_xy, radius: float, z: float, window_px: fl
     return _Search(WALL_CONTOUR, np.array([cx, cy]), float(radius), True, pts[sel], n_out[sel],
                    k_out[sel], lo, hi, np.zeros(band.shape), plane_z=z,
                    inner_probe=np.minimum(LEVEL_PROBE_PX, 0.3 * band), anchor_px=pts[sel],
-                   anchor_norm=norm[sel])
+                   anchor_norm=norm[sel], filter_sigma=np.full(int(np.count_nonzero(sel)),
+                                                               WALL_FILTER_SIGMA_PX))
 
 
-def _run_searches(gray, searches: list[_Search]) -> list[np.ndarray]:
-    """Sub-pixel edge points (M_i, 2) per search (NaN rows where none).
+def _search_scales(search: _Search) -> np.ndarray:
+    """(M,) edge filter scale (px) of each sample of ``search``."""
+    if search.filter_sigma is None:
+        return np.full(len(search.points), FINE_FILTER_SIGMA_PX)
+    return np.asarray(search.filter_sigma, dtype=np.float64)
 
-    All contours are searched in one call (one gradient image of the flange's bounding box
-    instead of one per contour; each sample with its own polarity, the result that of one call
-    per polarity).
+
+def _run_searches(gray, searches: list[_Search]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Sub-pixel edge points (M_i, 2) per search (NaN rows where none), and per sample the
+    edge profile's total σ (px, its derivative filter included; NaN when none was measured).
+
+    The samples of one filter scale are searched in one call (one gradient image of the
+    flange's bounding box instead of one per contour; each sample with its own polarity, the
+    result that of one call per polarity), on ``gray``'s :class:`EdgeField` at that scale when
+    ``gray`` is a field; each call measures its own σ.
     """
     if not searches:
-        return []
+        return [], []
     pts = np.vstack([s.points for s in searches])
     normals = np.vstack([s.normals for s in searches])
     curvature = np.concatenate([s.curvature for s in searches])
     lo = np.concatenate([s.lo for s in searches])
     hi = np.concatenate([s.hi for s in searches])
     polarity = np.concatenate([s.polarity for s in searches]).astype(np.intp)
-    found, _ = subpixel_edges(gray, pts, normals, lo, hi, polarity=polarity,
-                              smooth_sigma_px=EDGE_FILTER_SIGMA_PX, curvature_px=curvature)
-    return np.split(found, np.cumsum([len(s.points) for s in searches])[:-1])
+    scales = np.concatenate([_search_scales(s) for s in searches])
+    found = np.full(pts.shape, np.nan)
+    sigma = np.full(len(pts), np.nan)
+    roi = None
+    if isinstance(gray, EdgeField) and len(pts):
+        # a field at another scale covers all contours' reach (whichever samples use it in a
+        # later pass), with room for the later passes' small pose changes
+        reach = float(np.max(np.maximum(np.abs(lo), np.abs(hi)))) + FIELD_GROW_PX
+        x0, y0 = np.floor(pts.min(axis=0) - reach)
+        x1, y1 = np.ceil(pts.max(axis=0) + reach) + 1
+        roi = (int(x0), int(y0), int(x1), int(y1))
+    for scale in np.unique(scales):
+        rows = scales == scale
+        src = gray.at_scale(scale, roi=roi) if isinstance(gray, EdgeField) else gray
+        found[rows], _, sigma[rows] = subpixel_edges(
+            src, pts[rows], normals[rows], lo[rows], hi[rows], polarity=polarity[rows],
+            smooth_sigma_px=float(scale), curvature_px=curvature[rows], return_sigma=True)
+    split = np.cumsum([len(s.points) for s in searches])[:-1]
+    return np.split(found, split), np.split(sigma, split)
 
 
 def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
-                     iterations: int = 30, counts=None) -> np.ndarray:
+                     iterations: int = 30, counts=None, filter_ratio: float = 0.0) -> np.ndarray:
     """Shift (units of the edge blur σ, towards the dark side) of the gradient maximum of a
     Gaussian-blurred step after a gamma curve, from its encoded levels on both sides.
 
@@ -524,6 +572,13 @@ def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
     maximum of ``|dE/dt|`` sits at ``u = t/σ`` solving
     ``u = (1 − γ)(1 − ρ) φ(u) / (ρ + (1 − ρ)(1 − Φ(u)))``; ``ρ`` is recovered from the encoded
     levels as ``(A / B)^(1/γ)``.  ``u`` is negative when the "dark" side is in fact the brighter.
+
+    ``filter_ratio`` > 0 is the derivative filter's σ in units of the blur σ: the edge finder
+    takes the maximum of the *filtered* derivative ``(dE/dt) * G``, which the filter (applied
+    after the gamma curve) moves back towards the step — by 4–10 % at the ratios of real
+    images, and by different shares at different contrasts, so the unfiltered formula leaves a
+    rim-against-hole size error of ≈ 0.01 px (0.05–0.1 mm of depth at 400 mm).  That maximum is
+    computed numerically (:func:`_filtered_gamma_shift`).
 
     Parameters
     ----------
@@ -548,6 +603,8 @@ def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
     A = np.maximum(np.asarray(dark_level, dtype=np.float64), 1e-6)
     shape = np.broadcast_shapes(A.shape, B.shape)
     rho = np.ravel((A / B) ** (1.0 / gamma))
+    if filter_ratio > 0:
+        return _filtered_gamma_shift(rho, gamma, float(filter_ratio)).reshape(shape)
     u = np.zeros_like(rho)
     k = (1.0 - gamma) * (1.0 - rho)
     # Newton on u − T(u) = 0 for the contraction T(u) = k φ(u) / D(u), D = ρ + (1 − ρ)(1 − Φ(u)):
@@ -573,6 +630,57 @@ def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
     return u.reshape(shape)
 
 
+#: Filter-ratio step of :func:`_filtered_gamma_shift`'s tables, and their log ρ grid.  Against
+#: a brute-force profile: < 1e-4 blur σ for ratios ≤ 1.5 (the images': 0.5–1.4), < 1e-3 up to 2.
+_SHIFT_RATIO_STEP = 0.05
+_SHIFT_LOG_RHO = np.linspace(math.log(1e-4), 0.0, 161)
+
+
+def _filtered_gamma_shift(rho: np.ndarray, gamma: float, filter_ratio: float) -> np.ndarray:
+    """:func:`gamma_edge_shift` for a derivative filter of ``filter_ratio`` blur σ: the
+    maximum over u of ``D(u) = −∫ E′(u + r x) φ(x) dx`` (Gauss–Hermite), by interpolation in
+    tables over log ρ made once per (γ, ratio step); ρ > 1 mirrors to −shift(1/ρ)."""
+    r = min(max(filter_ratio, 0.0), 4.0)
+    k = int(r // _SHIFT_RATIO_STEP)
+    w = r / _SHIFT_RATIO_STEP - k
+    flip = rho > 1.0
+    x = np.log(np.clip(np.where(flip, 1.0 / np.maximum(rho, 1e-300), rho), 1e-4, 1.0))
+    lo = np.interp(x, _SHIFT_LOG_RHO, _shift_table(round(gamma, 9), k))
+    hi = np.interp(x, _SHIFT_LOG_RHO, _shift_table(round(gamma, 9), k + 1)) if w > 0 else lo
+    u = (1.0 - w) * lo + w * hi
+    u = np.where(np.isfinite(rho), u, np.nan)
+    return np.where(flip, -u, u)
+
+
+@functools.lru_cache(maxsize=256)
+def _shift_table(gamma: float, ratio_index: int) -> np.ndarray:
+    """Shift (blur σ) of the filtered derivative's maximum at each ``_SHIFT_LOG_RHO``."""
+    from scipy.special import ndtr
+
+    r = ratio_index * _SHIFT_RATIO_STEP
+    nodes, weights = np.polynomial.hermite_e.hermegauss(80)
+    weights = weights / weights.sum()
+    rho = np.exp(_SHIFT_LOG_RHO)[:, None, None]
+    rows = np.arange(len(_SHIFT_LOG_RHO))
+
+    def vertex(grid, h):  # parabolic vertex of the filtered strength around its best node
+        v = grid[:, :, None] + r * nodes[None, None, :]
+        L = rho + (1.0 - rho) * (1.0 - ndtr(v))
+        s = (L ** (gamma - 1.0) * np.exp(-0.5 * v * v)) @ weights  # ∝ −dE/du (ρ < 1)
+        i = np.clip(np.argmax(s, axis=1), 1, grid.shape[1] - 2)
+        y0, y1, y2 = s[rows, i - 1], s[rows, i], s[rows, i + 1]
+        den = y0 - 2.0 * y1 + y2
+        off = np.where(den < 0, 0.5 * (y0 - y2) / np.where(den < 0, den, -1.0), 0.0)
+        return grid[rows, i] + off * h
+
+    # the maximum lies in [0, 1.5) blur σ for ρ ≥ 1e-4 and γ ≥ 0.3; a coarse vertex, then a
+    # fine one (the parabola's error falls with h², < 1e-6 σ at h = 0.01)
+    coarse = vertex(np.broadcast_to(np.arange(-0.2, 1.85, 0.1), (len(rows), 21)), 0.1)
+    out = vertex(coarse[:, None] + 0.01 * np.arange(-4, 5)[None, :], 0.01)
+    out[-1] = 0.0  # ρ = 1: no edge, no shift
+    return out
+
+
 def _circular_smooth(values: np.ndarray, length: int) -> np.ndarray:
     """Moving average over a closed contour (wraps around)."""
     n = values.size
@@ -588,7 +696,20 @@ def _sample_gray(gray, points):
     return map_coordinates(gray, [points[:, 1], points[:, 0]], order=1, mode="nearest")
 
 
-def _observation(camera, gray, searches, edge_points, image_name) -> FlangeObservation:
+def _filter_ratio(edge_sigma_px, filter_sigma_px) -> np.ndarray:
+    """The derivative filter's σ in units of the blur before it (optics and pixel area), from
+    the measured total σ of the edge profile (arrays); the blur is taken as ≥ 0.5 px (pixel
+    area alone gives 0.29) so a poor width measurement cannot make the ratio extreme; 0 (the
+    unfiltered model) where the width is unknown."""
+    total = np.asarray(edge_sigma_px, dtype=np.float64)
+    scale = np.asarray(filter_sigma_px, dtype=np.float64)
+    blur_sq = np.maximum(np.where(np.isfinite(total), total, 0.0) ** 2 - scale ** 2,
+                         MIN_PRE_FILTER_BLUR_PX ** 2)
+    return np.where(np.isfinite(total), scale / np.sqrt(blur_sq), 0.0)
+
+
+def _observation(camera, gray, searches, edge_points, image_name,
+                 edge_sigma_px=None) -> FlangeObservation:
     contours, shapes = [], []
     # levels averaged over a few pixels along the normal, then smoothed along the contour
     # (they vary slowly; single-pixel reads would add their noise to the model); all probes of
@@ -614,9 +735,18 @@ def _observation(camera, gray, searches, edge_points, image_name) -> FlangeObser
     # on its own convergence), then smoothed contour by contour
     counts = [len(p) for p in found_pts]
     if levels:
-        shifts = np.split(gamma_edge_shift(values[:3].mean(axis=0), values[3:].mean(axis=0),
-                                           counts=[c for c in counts if c > 0]),
-                          np.cumsum(counts)[:-1])
+        bright, dark = values[:3].mean(axis=0), values[3:].mean(axis=0)
+        # each found point's filter ratio (few distinct values: one per filter scale)
+        if edge_sigma_px is None:
+            point_ratio = np.zeros(len(bright))
+        else:
+            point_ratio = np.concatenate([_filter_ratio(sig[ok], _search_scales(s)[ok])
+                                          for sig, s, ok in zip(edge_sigma_px, searches, oks)])
+        flat = np.empty(len(bright))
+        for r in np.unique(point_ratio):
+            rows = point_ratio == r
+            flat[rows] = gamma_edge_shift(bright[rows], dark[rows], filter_ratio=float(r))
+        shifts = np.split(flat, np.cumsum(counts)[:-1])
     for i, pts in enumerate(edge_points):
         ok = oks[i]
         shape = np.full(len(pts), np.nan)
@@ -1001,7 +1131,7 @@ def _tight_pass(gray, edge_src, camera, flange, names, fit: RefinedPose,
     window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
     fit = _refine_from(gray, edge_src, camera, flange, names, fit.flange2cam,
                        fit.edge_offset_px, window, image_name, band_margin_px=0.5,
-                       warm_start=True, wall_contour=True)
+                       warm_start=True, wall_contour=True, fine_filter=True)
     return _check_wall_contour(fit)
 
 
@@ -1221,10 +1351,11 @@ def _cross_score(fit: RefinedPose, rival: RefinedPose) -> float:
 def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_px, window_px,
                  image_name, band_margin_px: float = 1.0, warm_start: bool = False,
                  spacing_px: float = SAMPLE_SPACING_PX, wall_contour: bool = False,
-                 abandon_score: float = math.inf) -> RefinedPose:
+                 abandon_score: float = math.inf, fine_filter: bool = False) -> RefinedPose:
     searches = _predicted_searches(camera, flange, flange2cam, names, window_px, edge_offset_px,
-                                   band_margin_px, spacing_px, wall_contour)
-    obs = _observation(camera, gray, searches, _run_searches(edge_src, searches), image_name)
+                                   band_margin_px, spacing_px, wall_contour, fine_filter)
+    edge_points, edge_sigma = _run_searches(edge_src, searches)
+    obs = _observation(camera, gray, searches, edge_points, image_name, edge_sigma)
     # from an already refined pose the residual scale is right at once: no graduated warm-up.
     # The first pass only has to bring the pose into the tight pass's window (which rejects
     # outliers again on all points): one warm-up fit and one rejection round suffice.
