@@ -149,6 +149,11 @@ EDGE_FILTER_SIGMA_PX = 1.0
 #: 3× the normal error on near-frontal thick views), so those samples keep the narrow one.
 FINE_FILTER_SIGMA_PX = 1.3
 WALL_FILTER_SIGMA_PX = 1.0
+#: A side-walled flange's rim keeps the narrow filter all round when the face is tilted more
+#: than this (deg) from the viewing ray: on thick renders in front of a wrist body the wider
+#: filter made views tilted 30–60° worse (normal RMS 0.044 → 0.050°; not without the wrist,
+#: mechanism not found), while below 30° it helps (12–30°: 0.085 → 0.068°).
+RIM_FINE_MAX_TILT_DEG = 30.0
 #: Margin (px) of the fine-scale gradient field beyond the first searches that use it.
 FIELD_GROW_PX = 6.0
 #: Smallest blur before the edge filter (px) that the edge-offset shape model assumes.
@@ -432,6 +437,8 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
         outer_center, outer_radius = next((c, r) for n, c, r in chosen if n == "outer")
         batch.append((outer_center, outer_radius, -float(flange.thickness), (0.0,)))
     samples = _circles_samples(camera, flange2cam, batch, spacing_px)
+    centre = np.asarray(flange2cam, dtype=np.float64)[:3, 3]
+    view_tilt = angle_between_deg(np.asarray(flange2cam, dtype=np.float64)[:3, 2], -centre)
     out = []
     for (name, center, radius), depth, (theta, pts, n_out, k_out, extra, norm) in zip(
             chosen, depths, samples):
@@ -470,7 +477,8 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
         out.append(_Search(name, np.asarray(center, float), float(radius), bright_inside,
                            pts[sel], normals[sel], curvature[sel], lo[sel], hi[sel],
                            polarity[sel], anchor_px=anchor[sel], anchor_norm=norm[sel],
-                           filter_sigma=np.where(wall_near | (not fine_filter),
+                           filter_sigma=np.where(wall_near | (not fine_filter) | (
+                               bright_inside and depth > 0 and view_tilt > RIM_FINE_MAX_TILT_DEG),
                                                  WALL_FILTER_SIGMA_PX, FINE_FILTER_SIGMA_PX)[sel]))
         if bright_inside and with_wall:
             wall = _wall_contour_from(samples[-1], center, radius, -float(flange.thickness),
