@@ -354,7 +354,13 @@ def test_edge_field_at_another_scale_is_the_image_filtered_at_it():
     field = EdgeField(img, roi=(40, 40, 121, 121))
     wide = field.at_scale(1.3)
     assert wide.sigma == 1.3 and field.at_scale(1.3) is wide and field.at_scale(1.0) is field
+    assert wide.crop == EdgeField(img, 1.3, roi=(40, 40, 121, 121)).crop
+    assert wide._filtered is None
     got, s_got = subpixel_edges(wide, pts, nrm, -3, 3, 1, smooth_sigma_px=1.3, curvature_px=kap)
+    assert wide._filtered is not None  # the search used the field, not a crop of its own
+    # a region of its own on first use
+    small = EdgeField(img).at_scale(1.6, roi=(60, 60, 100, 100))
+    assert small.crop == EdgeField(img, 1.6, roi=(60, 60, 100, 100)).crop
     ref, s_ref = subpixel_edges(img, pts, nrm, -3, 3, 1, smooth_sigma_px=1.3, curvature_px=kap)
     assert np.isfinite(ref).all()
     assert np.max(np.abs(got - ref)) < 1e-6 and np.allclose(s_got, s_ref, rtol=1e-6)

@@ -134,12 +134,14 @@ def test_gamma_edge_shift_matches_numerical_profile():
         assert abs(got - expected) < 1e-3, (b, a, gamma, got, expected)
 
 
-@pytest.mark.parametrize("ratio", [0.5, 0.9, 1.15, 1.6, 2.2])
+@pytest.mark.parametrize("ratio", [0.5, 0.77, 0.9, 1.18, 1.6, 2.2, 2.6])
 def test_gamma_edge_shift_behind_a_derivative_filter_matches_numerical_profile(ratio):
     """With ``filter_ratio`` the shift is that of the maximum of the *filtered* derivative of
     the encoded step (the filter acts after the gamma curve), checked against a brute-force
-    profile: a fine grid, np.convolve with a sampled Gaussian, the grid maximum refined by a
-    parabola; a "dark" side that is brighter mirrors the shift."""
+    profile: a fine grid, a convolution with a sampled Gaussian, the grid maximum refined by a
+    parabola; a "dark" side that is brighter mirrors the shift.  Ratios on and between the
+    tables' steps, up to the largest the pipeline can reach (1.3 px filter over 0.5 px blur)."""
+    from scipy.signal import fftconvolve
     from scipy.special import ndtr
 
     from flangecal.vision.flange_pose import gamma_edge_shift
@@ -150,15 +152,16 @@ def test_gamma_edge_shift_behind_a_derivative_filter_matches_numerical_profile(r
     kernel = np.exp(-0.5 * (k / ratio) ** 2)
     kernel /= kernel.sum()
     for b, a, gamma in [(0.8, 0.15, 1 / 2.2), (0.72, 0.05, 1 / 2.2), (0.5, 0.4, 0.6),
-                        (0.3, 0.7, 1 / 2.2), (0.9, 0.002, 1 / 2.4), (0.8, 0.1, 1.0)]:
+                        (0.3, 0.7, 1 / 2.2), (0.9, 0.002, 1 / 2.4), (0.8, 0.008, 1 / 2.2),
+                        (0.8, 0.1, 1.0)]:
         encoded = (a + (b - a) * (1 - ndtr(t))) ** gamma
-        slope = np.abs(np.gradient(np.convolve(encoded, kernel, mode="same"), dt))
+        slope = np.abs(np.gradient(fftconvolve(encoded, kernel, mode="same"), dt))
         inner = np.abs(t) < 5
         i = np.nonzero(inner)[0][np.argmax(slope[inner])]
         y0, y1, y2 = slope[i - 1], slope[i], slope[i + 1]
         expected = t[i] + 0.5 * dt * (y0 - y2) / (y0 - 2 * y1 + y2)
         got = float(gamma_edge_shift(b ** gamma, a ** gamma, gamma, filter_ratio=ratio))
-        assert abs(got - expected) < 1e-3, (b, a, gamma, ratio, got, expected)
+        assert abs(got - expected) < 2e-4, (b, a, gamma, ratio, got, expected)
     # the filter moves the maximum back towards the step, more at high contrast
     plain = gamma_edge_shift(np.array([0.72, 0.72]) ** 0.45, np.array([0.22, 0.05]) ** 0.45,
                              0.45)
@@ -537,7 +540,7 @@ def test_range_unbiased_on_noise_free_gamma_renders():
     """On noise-free gamma-1/2.2 renders the flange's range (distance along the viewing ray)
     has no bias: the edge-offset model follows the derivative filter (docs/pose.md, step 6).
     With the unfiltered model the rim came out ~0.01 px too large against the holes, the
-    flange too near: mean range error +0.024 mm on these 16 views (now +0.003 mm; its scatter
+    flange too far: mean range error +0.024 mm on these 16 views (now +0.003 mm; its scatter
     between views is 0.011 mm, so the mean is known to ±0.003 mm)."""
     camera, flange = default_camera(1024, 768), paper_flange(thickness=0.0)
     options = dataclasses.replace(RenderOptions.realistic(), shot_noise=0.0, read_noise=0.0,
@@ -551,3 +554,51 @@ def test_range_unbiased_on_noise_free_gamma_renders():
         ray = truth[:3, 3] / np.linalg.norm(truth[:3, 3])
         errors.append(float((pose.flange2cam[:3, 3] - truth[:3, 3]) @ ray))
     assert abs(np.mean(errors)) < 0.015, errors
+
+
+def _filter_scales(flange2cam, thickness):
+    """{contour name: (filter scales of its samples, wall-near mask)} of the tight pass's
+    searches at ``flange2cam`` (fine filter on)."""
+    camera, flange = default_camera(1024, 768), paper_flange(thickness=thickness)
+    names = ["outer"] + [h.name for h in flange.holes]
+    searches = flange_pose._predicted_searches(camera, flange, flange2cam, names, 1.0,
+                                               wall_contour=True, fine_filter=True)
+    first = flange_pose._predicted_searches(camera, flange, flange2cam, names, 1.0)
+    assert all(np.all(flange_pose._search_scales(s) == flange_pose.WALL_FILTER_SIGMA_PX)
+               for s in first)  # the first pass: the narrow filter throughout
+    return {s.name: flange_pose._search_scales(s) for s in searches}
+
+
+def _tilted_pose(tilt_deg, distance_mm=420.0):
+    """A pose with the flange on the optical axis, its normal tilted ``tilt_deg`` about x."""
+    t = np.radians(tilt_deg)
+    R = np.array([[1.0, 0.0, 0.0], [0.0, -np.cos(t), np.sin(t)], [0.0, -np.sin(t), -np.cos(t)]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [0.0, 0.0, distance_mm]
+    return T
+
+
+def test_edge_filter_scale_per_sample():
+    """The tight pass searches at 1.3 px except beside a wall that shows (a hole's inner wall,
+    the side wall, the back-rim contour: 1.0 px) and on the whole rim of a side-walled flange
+    tilted more than 30° (1.0 px); the first pass uses 1.0 px throughout."""
+    fine, wall = flange_pose.FINE_FILTER_SIGMA_PX, flange_pose.WALL_FILTER_SIGMA_PX
+    for thickness, tilt in [(0.0, 20.0), (0.0, 45.0), (8.0, 20.0), (8.0, 45.0)]:
+        T = _tilted_pose(tilt)
+        assert angle_between_deg(T[:3, 2], -T[:3, 3]) == pytest.approx(tilt)
+        scales = _filter_scales(T, thickness)
+        rim = scales["outer"]
+        if thickness == 0:
+            assert np.all(rim == fine)  # no side wall: the whole rim at the fine scale
+        elif tilt < flange_pose.RIM_FINE_MAX_TILT_DEG:
+            # the side wall shows on one side only: narrow there, fine where it is hidden
+            assert 0.2 < np.mean(rim == wall) < 0.8 and np.all((rim == wall) | (rim == fine))
+        else:
+            assert np.all(rim == wall)
+        for name in ("pin", "bolt1", "bolt2", "bolt3", "bolt4"):
+            # each hole's crescent side narrow, its hidden-wall side fine
+            hole = scales[name]
+            assert 0.1 < np.mean(hole == wall) < 0.9, (thickness, tilt, name)
+        if WALL_CONTOUR in scales:
+            assert np.all(scales[WALL_CONTOUR] == wall)
+

@@ -554,12 +554,13 @@ def _run_searches(gray, searches: list[_Search]) -> tuple[list[np.ndarray], list
     found = np.full(pts.shape, np.nan)
     sigma = np.full(len(pts), np.nan)
     roi = None
-    if isinstance(gray, EdgeField) and len(pts):
+    finite = np.all(np.isfinite(pts), axis=1) & np.isfinite(lo) & np.isfinite(hi)
+    if isinstance(gray, EdgeField) and finite.any():
         # a field at another scale covers all contours' reach (whichever samples use it in a
         # later pass), with room for the later passes' small pose changes
-        reach = float(np.max(np.maximum(np.abs(lo), np.abs(hi)))) + FIELD_GROW_PX
-        x0, y0 = np.floor(pts.min(axis=0) - reach)
-        x1, y1 = np.ceil(pts.max(axis=0) + reach) + 1
+        reach = float(np.max(np.maximum(np.abs(lo[finite]), np.abs(hi[finite])))) + FIELD_GROW_PX
+        x0, y0 = np.floor(pts[finite].min(axis=0) - reach)
+        x1, y1 = np.ceil(pts[finite].max(axis=0) + reach) + 1
         roi = (int(x0), int(y0), int(x1), int(y1))
     for scale in np.unique(scales):
         rows = scales == scale
@@ -638,17 +639,21 @@ def gamma_edge_shift(bright_level, dark_level, gamma: float = NOMINAL_GAMMA,
     return u.reshape(shape)
 
 
-#: Filter-ratio step of :func:`_filtered_gamma_shift`'s tables, and their log ρ grid.  Against
-#: a brute-force profile: < 1e-4 blur σ for ratios ≤ 1.5 (the images': 0.5–1.4), < 1e-3 up to 2.
+#: Filter-ratio step of :func:`_filtered_gamma_shift`'s tables, and their log ρ grid; the
+#: largest ratio (the fine filter over the smallest blur :func:`_filter_ratio` assumes); the
+#: Gauss–Hermite node counts up to ratio 1.5 and beyond (the integrand's scale in the nodes
+#: grows with the ratio).  Against a brute-force profile: < 1e-4 blur σ up to ratio 2.6.
 _SHIFT_RATIO_STEP = 0.05
 _SHIFT_LOG_RHO = np.linspace(math.log(1e-4), 0.0, 161)
+_SHIFT_MAX_RATIO = FINE_FILTER_SIGMA_PX / MIN_PRE_FILTER_BLUR_PX
+_SHIFT_NODES = (80, 250)
 
 
 def _filtered_gamma_shift(rho: np.ndarray, gamma: float, filter_ratio: float) -> np.ndarray:
     """:func:`gamma_edge_shift` for a derivative filter of ``filter_ratio`` blur σ: the
     maximum over u of ``D(u) = −∫ E′(u + r x) φ(x) dx`` (Gauss–Hermite), by interpolation in
     tables over log ρ made once per (γ, ratio step); ρ > 1 mirrors to −shift(1/ρ)."""
-    r = min(max(filter_ratio, 0.0), 4.0)
+    r = min(max(filter_ratio, 0.0), _SHIFT_MAX_RATIO)
     k = int(r // _SHIFT_RATIO_STEP)
     w = r / _SHIFT_RATIO_STEP - k
     flip = rho > 1.0
@@ -666,7 +671,8 @@ def _shift_table(gamma: float, ratio_index: int) -> np.ndarray:
     from scipy.special import ndtr
 
     r = ratio_index * _SHIFT_RATIO_STEP
-    nodes, weights = np.polynomial.hermite_e.hermegauss(80)
+    nodes, weights = np.polynomial.hermite_e.hermegauss(_SHIFT_NODES[0] if r <= 1.5
+                                                        else _SHIFT_NODES[1])
     weights = weights / weights.sum()
     rho = np.exp(_SHIFT_LOG_RHO)[:, None, None]
     rows = np.arange(len(_SHIFT_LOG_RHO))
@@ -750,10 +756,15 @@ def _observation(camera, gray, searches, edge_points, image_name,
         else:
             point_ratio = np.concatenate([_filter_ratio(sig[ok], _search_scales(s)[ok])
                                           for sig, s, ok in zip(edge_sigma_px, searches, oks)])
+        # one call per filter ratio, each contour's points a group of their own (the plain
+        # model's Newton iteration stops per group: one contour's NaN level cannot stop others)
+        contour_of = np.repeat(np.arange(len(counts)), counts)
         flat = np.empty(len(bright))
         for r in np.unique(point_ratio):
             rows = point_ratio == r
-            flat[rows] = gamma_edge_shift(bright[rows], dark[rows], filter_ratio=float(r))
+            groups = np.bincount(contour_of[rows], minlength=len(counts))
+            flat[rows] = gamma_edge_shift(bright[rows], dark[rows], filter_ratio=float(r),
+                                          counts=groups[groups > 0])
         shifts = np.split(flat, np.cumsum(counts)[:-1])
     for i, pts in enumerate(edge_points):
         ok = oks[i]
