@@ -421,9 +421,9 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
     """Edge searches along the predicted contours of ``names`` for the pose ``flange2cam``
     (with ``wall_contour``, also along the side wall's back rim where it shows beside the
     face: :func:`_wall_contour_search`).  With ``fine_filter`` the samples beside no wall are
-    searched at ``FINE_FILTER_SIGMA_PX`` (the tight pass), else all at
-    ``WALL_FILTER_SIGMA_PX`` (the first pass only has to reach the tight window: one filter
-    scale, one search call)."""
+    searched at ``FINE_FILTER_SIGMA_PX`` and those beside one at ``WALL_FILTER_SIGMA_PX`` (the
+    tight pass), else all at ``EDGE_FILTER_SIGMA_PX`` (the first pass only has to reach the
+    tight window: one filter scale, one search call)."""
     # every projection of every contour in one batch (see _circles_samples): the wall depth
     # below each circle, and the back rim's own samples for the wall contour
     chosen = [(name, center, radius) for name, center, radius in flange.circles()
@@ -474,12 +474,16 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
             # a wide filter would reach the wall's second edge: the narrow one beside a wall
             wall_near = ~hidden
         sel = keep & (hi > lo + 0.5)
+        if fine_filter:
+            narrow = wall_near | (bright_inside and depth > 0
+                                  and view_tilt > RIM_FINE_MAX_TILT_DEG)
+            scale = np.where(narrow, WALL_FILTER_SIGMA_PX, FINE_FILTER_SIGMA_PX)
+        else:
+            scale = np.full(m, EDGE_FILTER_SIGMA_PX)
         out.append(_Search(name, np.asarray(center, float), float(radius), bright_inside,
                            pts[sel], normals[sel], curvature[sel], lo[sel], hi[sel],
                            polarity[sel], anchor_px=anchor[sel], anchor_norm=norm[sel],
-                           filter_sigma=np.where(wall_near | (not fine_filter) | (
-                               bright_inside and depth > 0 and view_tilt > RIM_FINE_MAX_TILT_DEG),
-                                                 WALL_FILTER_SIGMA_PX, FINE_FILTER_SIGMA_PX)[sel]))
+                           filter_sigma=scale[sel]))
         if bright_inside and with_wall:
             wall = _wall_contour_from(samples[-1], center, radius, -float(flange.thickness),
                                       window_px, band_margin_px, spacing_px)
