@@ -564,9 +564,9 @@ def _filter_scales(flange2cam, thickness):
     searches = flange_pose._predicted_searches(camera, flange, flange2cam, names, 1.0,
                                                wall_contour=True, fine_filter=True)
     first = flange_pose._predicted_searches(camera, flange, flange2cam, names, 1.0)
-    assert all(np.all(flange_pose._search_scales(s) == flange_pose.EDGE_FILTER_SIGMA_PX)
+    assert all(np.all(s.filter_sigma == flange_pose.EDGE_FILTER_SIGMA_PX)
                for s in first)  # the first pass: the detector's 1 px filter throughout
-    return {s.name: flange_pose._search_scales(s) for s in searches}
+    return {s.name: s.filter_sigma for s in searches}
 
 
 def _tilted_pose(tilt_deg, distance_mm=420.0):

@@ -406,11 +406,11 @@ class _Search:
     lo: np.ndarray          # (M,)
     hi: np.ndarray          # (M,)
     polarity: np.ndarray    # (M,) +1 or 0
+    filter_sigma: np.ndarray  # (M,) edge filter scale (px)
     plane_z: float = 0.0    # flange-frame z of the circle (−thickness: the wall's back rim)
     inner_probe: np.ndarray | None = None  # (M,) distance (px) of the bright-side level probe
     anchor_px: np.ndarray | None = None    # (M, 2) the projected model points (px) ...
     anchor_norm: np.ndarray | None = None  # (M, 2) ... and their normalised coordinates
-    filter_sigma: np.ndarray | None = None  # (M,) edge filter scale (px); None: all fine
 
 
 def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, names,
@@ -530,13 +530,6 @@ def _wall_contour_from(sample, center_xy, radius: float, z: float, window_px: fl
                                                                WALL_FILTER_SIGMA_PX))
 
 
-def _search_scales(search: _Search) -> np.ndarray:
-    """(M,) edge filter scale (px) of each sample of ``search``."""
-    if search.filter_sigma is None:
-        return np.full(len(search.points), FINE_FILTER_SIGMA_PX)
-    return np.asarray(search.filter_sigma, dtype=np.float64)
-
-
 def _run_searches(gray, searches: list[_Search]) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Sub-pixel edge points (M_i, 2) per search (NaN rows where none), and per sample the
     edge profile's total σ (px, its derivative filter included; NaN when none was measured).
@@ -554,7 +547,7 @@ def _run_searches(gray, searches: list[_Search]) -> tuple[list[np.ndarray], list
     lo = np.concatenate([s.lo for s in searches])
     hi = np.concatenate([s.hi for s in searches])
     polarity = np.concatenate([s.polarity for s in searches]).astype(np.intp)
-    scales = np.concatenate([_search_scales(s) for s in searches])
+    scales = np.concatenate([s.filter_sigma for s in searches])
     found = np.full(pts.shape, np.nan)
     sigma = np.full(len(pts), np.nan)
     roi = None
@@ -758,7 +751,7 @@ def _observation(camera, gray, searches, edge_points, image_name,
         if edge_sigma_px is None:
             point_ratio = np.zeros(len(bright))
         else:
-            point_ratio = np.concatenate([_filter_ratio(sig[ok], _search_scales(s)[ok])
+            point_ratio = np.concatenate([_filter_ratio(sig[ok], s.filter_sigma[ok])
                                           for sig, s, ok in zip(edge_sigma_px, searches, oks)])
         # one call per filter ratio, each contour's points a group of their own (the plain
         # model's Newton iteration stops per group: one contour's NaN level cannot stop others)
