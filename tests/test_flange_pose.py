@@ -220,6 +220,42 @@ def test_undecided_paper_choice_is_settled_by_the_refined_fit(monkeypatch):
         estimate_flange_pose(image, camera, flange, "paper")
 
 
+@pytest.mark.parametrize("selection", ["pin_distance", "all_holes"])
+def test_decisive_wrong_paper_branch_is_caught_by_the_holes(monkeypatch, selection):
+    """A decisive paper test (pin distance or all holes) settles the branch without fitting
+    the other one; should it pick the wrong branch of a clearly tilted view, the refined holes
+    disagree with it and the other branch is fitted and kept."""
+    import flangecal.vision.flange_pose as fp_module
+    from flangecal.vision.paper_method import paper_flange_pose
+
+    camera, flange, truth, image = _case(4, 8.0, RenderOptions.thick())
+    chosen = []
+
+    def wrong(conics, flange, **kwargs):
+        good = paper_flange_pose(conics, flange, **kwargs)
+        assert angle_between_deg(good.flange2cam[:3, 2], good.alternative[:3, 2]) > 25
+        chosen.append(good.flange2cam)
+        return dataclasses.replace(good, flange2cam=good.alternative,
+                                   alternative=good.flange2cam, selection=selection)
+
+    monkeypatch.setattr(fp_module, "paper_flange_pose", wrong)
+    first_passes = []
+    real_first_pass = fp_module._first_pass
+
+    def counted(*args, **kwargs):
+        first_passes.append(args[5])
+        return real_first_pass(*args, **kwargs)
+
+    monkeypatch.setattr(fp_module, "_first_pass", counted)
+    pose = estimate_flange_pose(image, camera, flange, "refined")
+    # the wrong branch alone was fitted first (no both-branch comparison), then the right one
+    assert len(first_passes) == 2
+    assert angle_between_deg(first_passes[0][:3, 2], chosen[0][:3, 2]) > 25
+    assert angle_between_deg(first_passes[1][:3, 2], chosen[0][:3, 2]) < 1e-9
+    _check(pose, truth, 0.03, 0.12, 0.02)
+    assert angle_between_deg(pose.alternative[:3, 2], truth[:3, 2]) > 25
+
+
 def test_confident_wrong_branch_near_frontal_view_is_corrected():
     """A near-frontal thick-flange view (tilt ≈ 6°, 1024×768) where the paper's pin-distance
     test confidently picks the wrong circle-pose branch (≈ 12.6° normal error): the two
@@ -242,8 +278,21 @@ def test_confident_wrong_branch_near_frontal_view_is_corrected():
     assert np.linalg.norm(pose.center_cam_mm - truth[:3, 3]) < 1.0
 
 
+def _paper_undecided(monkeypatch):
+    """Make the paper stage report its choice as undecided (as when neither its pin-distance
+    nor its all-holes test is decisive), so that both branches are fitted and compared."""
+    from flangecal.vision.paper_method import paper_flange_pose
+
+    def undecided(conics, flange, **kwargs):
+        return dataclasses.replace(paper_flange_pose(conics, flange, **kwargs),
+                                   selection="equivalent", ambiguous=True)
+
+    monkeypatch.setattr(flange_pose, "paper_flange_pose", undecided)
+
+
 def test_losing_branch_stopped_after_its_warm_up_gives_the_same_pose(monkeypatch):
-    """A 21°-tilted thick flange (both circle-pose branches fitted): the other branch's warm-up
+    """A 21°-tilted thick flange with the paper's choice undecided (both circle-pose branches
+    fitted): the other branch's warm-up
     already scores far worse than the first branch's fit, so its first pass stops there, and
     the pose is bit for bit the one of the full comparison (early stop disabled)."""
     camera, flange = default_camera(1280, 960), paper_flange(thickness=8.0)
@@ -260,6 +309,7 @@ def test_losing_branch_stopped_after_its_warm_up_gives_the_same_pose(monkeypatch
             abandoned.append(exc.score)
             raise
 
+    _paper_undecided(monkeypatch)
     monkeypatch.setattr(flange_pose, "refine_flange_pose", counting)
     pose = estimate_flange_pose(image, camera, flange)
     assert len(abandoned) == 1
@@ -274,9 +324,9 @@ def test_losing_branch_stopped_after_its_warm_up_gives_the_same_pose(monkeypatch
     assert normal < 4 * pose.std["normal_deg"] and centre < 4 * pose.std["center_mm"] + 0.1
 
 
-def test_first_pass_close_call_between_far_branches_is_settled_on_common_points():
-    """A 54°-tilted thick-flange view (1280×960, 316 mm) whose paper choice is right but
-    undecided: the wrong branch's first pass scores slightly better on its own points (its
+def test_first_pass_close_call_between_far_branches_is_settled_on_common_points(monkeypatch):
+    """A 54°-tilted thick-flange view (1280×960, 316 mm) whose paper choice is right, made
+    undecided here (the all-holes test decides it now): the wrong branch's first pass scores slightly better on its own points (its
     searches found the rim and few hole edges), its normal 108° off.  Both tight passes, judged
     on the union of their edge points (the side wall's back rim included), keep the right one."""
     camera, flange = default_camera(1280, 960), paper_flange(thickness=8.0)
@@ -286,7 +336,16 @@ def test_first_pass_close_call_between_far_branches_is_settled_on_common_points(
                       [0.0, 0.0, 0.0, 1.0]])
     rng = np.random.default_rng(5)
     image = render_flange(camera, flange, truth, RenderOptions.thick(), rng)
+    _paper_undecided(monkeypatch)
+    tight = []
+    real_tight_pass = flange_pose._tight_pass
+    monkeypatch.setattr(flange_pose, "_tight_pass",
+                        lambda *a, **k: tight.append(a[5]) or real_tight_pass(*a, **k))
     pose = estimate_flange_pose(image, camera, flange, "refined")
+    # the close call: both branches' tight passes first (normals far apart), then the cross
+    # score (a spin or hole check may add passes after it)
+    assert len(tight) >= 2
+    assert angle_between_deg(tight[0].flange2cam[:3, 2], tight[1].flange2cam[:3, 2]) > 100
     normal_err = angle_between_deg(pose.normal_cam, truth[:3, 2])
     assert normal_err < 5 * pose.std["normal_deg"], normal_err
     assert np.linalg.norm(pose.center_cam_mm - truth[:3, 3]) < 5 * pose.std["center_mm"]
@@ -441,7 +500,8 @@ def test_a_false_spin_proposal_does_not_move_a_right_pose(monkeypatch):
 
 def test_wrong_branch_kept_by_the_fit_score_is_caught_by_the_holes(monkeypatch):
     """A 54°-tilted thick flange at 333 mm, `hard` noise (pose-accuracy sampler, seed
-    (46, 1280)): the paper stage's branch is right and both branches are fitted.  Before the
+    (46, 1280)): the paper stage's branch is right, its choice is made undecided here so that
+    both branches are fitted.  Before the
     edge-offset model followed the edge filter (docs/pose.md, step 6) the first pass's score
     kept the other one (normal 93° off, reported 1σ 0.04°), whose rim fits as well; now it
     keeps the right one, so the comparison is forced here to prefer the wrong branch.  The
@@ -451,6 +511,7 @@ def test_wrong_branch_kept_by_the_fit_score_is_caught_by_the_holes(monkeypatch):
     rng = np.random.default_rng([46, 1280])
     truth = sample_flange2cam(rng, camera, flange)
     image = render_flange(camera, flange, truth, _hard_options(), rng)
+    _paper_undecided(monkeypatch)
     pose = estimate_flange_pose(image, camera, flange)
     normal, centre, spin = _errors(pose.flange2cam, truth)
     assert normal < 4 * pose.std["normal_deg"] + 0.04, (normal, pose.std)

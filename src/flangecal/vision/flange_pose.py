@@ -888,7 +888,10 @@ def _paper_stage(gray, camera, flange, det, image_name, decide_anyway: bool = Fa
         raise DetectionError(f"image '{image_name}': no sub-pixel edges found on the flange rim.")
     try:
         paper = paper_flange_pose(conics, flange)
-        undecided = paper.ambiguous or paper.selection != "pin_distance"
+        # a decisive test (the pin's |OO1| or all holes' fit) settles the branch; where it is
+        # wrong the refined holes say so (``_check_holes`` tries the other branch), and where
+        # the branches are close both are fitted anyway (``CLOSE_BRANCHES_DEG``)
+        undecided = paper.ambiguous or paper.selection not in ("pin_distance", "all_holes")
     except DetectionError as exc:
         if not decide_anyway or "cannot tell" not in str(exc):
             raise DetectionError(f"image '{image_name}': {exc}") from None
