@@ -1216,3 +1216,20 @@ def test_allow_inconsistent_returns_the_result_with_the_reason(good_session, tmp
     assert r.code == 0
     doc = json.loads(r.out)
     assert any("--allow-inconsistent" in w and "shot_02.png" in w for w in doc["warnings"])
+
+
+def test_log_warnings_carry_the_command_prefix(good_session, tmp_path):
+    """A warning logged while reading (an unknown key in the flange file) reaches stderr of a
+    real run with the same ``flangecal <command>: warning:`` prefix as the command's own."""
+    import subprocess
+    import sys
+
+    flange = tmp_path / "flange.yaml"
+    flange.write_text((good_session / "flange.yaml").read_text() + "note: machined 2024\n")
+    image = sorted((good_session / "images").iterdir())[0]
+    run = subprocess.run([sys.executable, "-m", "flangecal", "pose", str(image), "--camera",
+                          str(good_session / "camera.yaml"), "--flange", str(flange)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    warning = [line for line in run.stderr.splitlines() if "note" in line]
+    assert len(warning) == 1 and warning[0].startswith("flangecal pose: warning: "), run.stderr

@@ -137,3 +137,6 @@ def test_an_internal_error_is_one_sentence_and_exit_70(monkeypatch, capfd):
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     with pytest.raises(ZeroDivisionError):
         cli.main(["-v", "simulate", "--out", "unused"])
+    # the option after the command works as well
+    with pytest.raises(ZeroDivisionError):
+        cli.main(["simulate", "--out", "unused", "--verbose"])

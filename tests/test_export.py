@@ -90,7 +90,15 @@ def test_every_export_round_trips(tmp_path, result_doc):
 
     # easy_handeye (ROS 1) and easy_handeye2
     eh = yaml.safe_load(names["easy_handeye.yaml"].read_text())
-    assert eh["eye_on_hand"] is True and eh["robot_effector_frame"] == frames.vision_flange
+    # easy_handeye loads the file by HandeyeCalibrationParameters(**doc["parameters"])
+    assert set(eh) == {"parameters", "transformation"}
+    assert set(eh["parameters"]) <= {"namespace", "move_group_namespace", "move_group",
+                                     "eye_on_hand", "robot_base_frame", "robot_effector_frame",
+                                     "tracking_base_frame", "tracking_marker_frame",
+                                     "freehand_robot_movement"}
+    assert eh["parameters"]["eye_on_hand"] is True
+    assert eh["parameters"]["robot_effector_frame"] == frames.vision_flange
+    assert eh["parameters"]["tracking_base_frame"] == frames.camera
     t = eh["transformation"]
     _check(_from_m_xyzw([t["x"], t["y"], t["z"]], [t["qx"], t["qy"], t["qz"], t["qw"]]), cam)
     eh2 = yaml.safe_load(names["easy_handeye2.yaml"].read_text())
@@ -158,3 +166,29 @@ def test_bad_result_document_is_refused(tmp_path, result_doc):
     with pytest.raises(InputError, match="cam2vflange"):
         write_exports(bad, tmp_path)
     assert not any(tmp_path.iterdir())  # nothing half-written
+
+
+def test_yaml_numbers_are_floats_for_round_values(tmp_path, result_doc):
+    """YAML 1.1 readers (PyYAML, rosparam) read ``1e-10`` as a string and ``5`` as an int
+    (which ROS 2 message fields refuse): every number of the YAML exports is a float literal,
+    also for round and tiny values."""
+    doc = dict(result_doc, cam2vflange=_T(np.eye(3), [1e-7, 0.0, 5000.0]).tolist())
+    for p in write_exports(doc, tmp_path):
+        if p.suffix != ".yaml":
+            continue
+        def walk(node):
+            if isinstance(node, dict):
+                for v in node.values():
+                    yield from walk(v)
+            elif isinstance(node, list):
+                for v in node:
+                    yield from walk(v)
+            else:
+                yield node
+        data = yaml.safe_load(p.read_text())
+        numbers = [v for v in walk(data) if not isinstance(v, (str, bool))]
+        assert numbers and all(isinstance(v, float) for v in numbers), (p.name, numbers)
+        strings = [v for v in walk(data) if isinstance(v, str)]
+        for v in strings:  # no number read back as text
+            with pytest.raises(ValueError):
+                float(v)

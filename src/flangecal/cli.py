@@ -32,6 +32,21 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}; see '{self.prog} --help'.\n")
 
 
+class _WarningFormatter(logging.Formatter):
+    """Log lines as they are, warnings with the prefix of the command's other warnings
+    (``flangecal calibrate: warning: ...``)."""
+
+    def __init__(self, prog: str):
+        super().__init__("%(message)s")
+        self.prog = prog
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = super().format(record)
+        if record.levelno >= logging.WARNING:
+            return f"{self.prog}: warning: {text}"
+        return text
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="flangecal",
@@ -43,6 +58,12 @@ def build_parser() -> argparse.ArgumentParser:
         if info.name.startswith("_"):
             continue
         importlib.import_module(f"{commands.__name__}.{info.name}").register(sub)
+    for command in sub.choices.values():
+        # also after the command (``flangecal calibrate s.yaml -v``); absent there, the value
+        # before the command stands
+        command.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                             help="more log output on stderr (and the traceback of an "
+                                  "internal error)")
     parser.set_defaults(_subparsers=sub.choices)
     return parser
 
@@ -53,8 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:  # reported by the subcommand's parser: "flangecal calibrate: error: ..."
         owner = args._subparsers.get(getattr(args, "command", None) or "", parser)
         owner.error(f"unrecognized arguments: {' '.join(unknown)}")
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_WarningFormatter(f"flangecal {getattr(args, 'command', None) or ''}"
+                                           .strip()))
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(message)s", stream=sys.stderr)
+                        handlers=[handler])
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2

@@ -70,11 +70,18 @@ class FrameNames:
 
 
 def _num(x: float) -> str:
-    """A float with enough digits that a round trip is exact to ~1e-12 relative."""
+    """A float with enough digits that a round trip is exact to ~1e-12 relative, always written
+    as a float literal: with a decimal point in the mantissa (YAML 1.1 readers, PyYAML and
+    rosparam among them, read ``1e-10`` as a string and ``5`` as an integer, which ROS 2
+    message fields refuse), and an exponent with its sign (``%g`` gives one)."""
     v = float(x)
     if v == 0.0:
         v = 0.0  # no "-0"
-    return f"{v:.12g}"
+    text = f"{v:.12g}"
+    mantissa, e, exponent = text.partition("e")
+    if "." not in mantissa and mantissa.lstrip("-").isdigit():
+        mantissa += ".0"
+    return mantissa + e + exponent
 
 
 def _result_transforms(result_doc: dict) -> dict[str, np.ndarray]:
@@ -214,13 +221,20 @@ def easy_handeye_text(result_doc: dict, frames: FrameNames = FrameNames()) -> st
     tr = _result_transforms(result_doc)
     xyz, q = ros_pose(tr["cam2vflange"])
     vals = dict(zip(("x", "y", "z", "qx", "qy", "qz", "qw"), (*xyz, *q)))
+    # the layout of easy_handeye's HandeyeCalibration.to_dict: 'parameters' (the keyword
+    # arguments of HandeyeCalibrationParameters, which its loader passes on as they are) and
+    # 'transformation'; the file name (~/.ros/easy_handeye/<namespace>.yaml) is the namespace's
     return ("# flangecal hand-eye result in easy_handeye's format (metres, quaternion x y z w)\n"
             f"# {provenance(result_doc)}\n"
-            "eye_on_hand: true\n"
-            f"robot_base_frame: {frames.vision_base}\n"
-            f"robot_effector_frame: {frames.vision_flange}\n"
-            f"tracking_base_frame: {frames.camera}\n"
-            "tracking_marker_frame: target_flange\n"
+            "parameters:\n"
+            "  namespace: /flangecal_eye_on_hand/\n"
+            "  move_group_namespace: /\n"
+            "  move_group: manipulator\n"
+            "  eye_on_hand: true\n"
+            f"  robot_base_frame: {frames.vision_base}\n"
+            f"  robot_effector_frame: {frames.vision_flange}\n"
+            f"  tracking_base_frame: {frames.camera}\n"
+            "  tracking_marker_frame: target_flange\n"
             "transformation:\n" + "".join(f"  {k}: {_num(v)}\n" for k, v in vals.items()))
 
 

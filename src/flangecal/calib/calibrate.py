@@ -673,7 +673,11 @@ def result_document(result: CalibrationResult) -> dict:
         "tbase2vbase": np.asarray(result.tbase2vbase).tolist(),
         "std": {"cam2vflange": _std(result.cam2vflange, result.cov_cam2vflange),
                 "tbase2vbase": _std(result.tbase2vbase, result.cov_tbase2vbase),
-                "source": "linearised covariance"},
+                # how the 1σ was obtained: the paper method's fusion without single-image
+                # covariances states the scatter of its per-shot values
+                "source": ("scatter of the per-shot values"
+                           if result.uncertainty.startswith("scatter")
+                           else "linearised covariance")},
         "cov": {"cam2vflange": np.asarray(result.cov_cam2vflange).tolist(),
                 "tbase2vbase": np.asarray(result.cov_tbase2vbase).tolist()},
         "cov_convention": "left perturbation [rotation vector rad, translation mm] in the "

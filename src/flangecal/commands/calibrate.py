@@ -155,7 +155,7 @@ def run(args) -> int:
             sys.stdout.write(f"written to {args.out}\n")
     if args.json:  # the text summary already lists them
         for w in result.warnings:
-            log.warning("flangecal calibrate: warning: %s", w)
+            log.warning("%s", w)  # the handler adds "flangecal calibrate: warning: "
     return 0
 
 

@@ -135,8 +135,16 @@ def matrix_from_euler_zyx_deg(a, b, c) -> np.ndarray:
 
 
 def euler_zyx_deg_from_matrix(R) -> np.ndarray:
-    """Inverse of :func:`matrix_from_euler_zyx_deg`: ``(A, B, C)`` in degrees."""
-    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_euler("ZYX", degrees=True)
+    """Inverse of :func:`matrix_from_euler_zyx_deg`: ``(A, B, C)`` in degrees.
+
+    At B = ±90° (gimbal lock) only A ∓ C is defined; scipy then sets C = 0 and the angles still
+    give the rotation exactly, so its warning about it is not passed on."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Gimbal lock detected")
+        return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_euler("ZYX",
+                                                                              degrees=True)
 
 
 def exp_pose(delta) -> np.ndarray:
