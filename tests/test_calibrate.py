@@ -450,3 +450,31 @@ def test_a_pose_fit_failing_for_one_image_is_a_detection_error_of_that_image(ren
     with pytest.raises(DetectionError, match="9 edge points") as info:
         default_pose_estimator(shot, session, "ml")
     assert not isinstance(info.value, DegenerateError) and shot.image in str(info.value)
+
+
+def test_paper_method_refuses_a_mistyped_reading(tmp_path):
+    """The paper method has no covariances to judge a shot by, but its chain reprojecting one
+    calibrate shot's edges by tens of pixels is no noise: a 100 mm typo in one target reading is
+    refused (exit 5's error, naming the image), and --allow-inconsistent returns the result
+    with the reason among its warnings; the clean session passes."""
+    import dataclasses
+
+    from flangecal.errors import InconsistentDataError
+
+    cell, session, est = _in_memory("paper", 3, tmp_path, None)
+    session = dataclasses.replace(session, base_link=BaseLinkSpec(  # the tracker's, as known
+        "matrix", matrix=cell.tbase2vbase, cov=np.diag([1e-10] * 3 + [1e-4] * 3)))
+    clean = calibrate(session, "paper", pose_estimator=est)
+    assert not [w for w in clean.warnings if "disagrees" in w]
+    cal = [k for k, s in enumerate(session.shots) if s.role == "calibrate"]
+    k = cal[len(cal) // 2]
+    typo = session.shots[k].tflange2tbase.copy()
+    typo[0, 3] += 100.0
+    shots = list(session.shots)
+    shots[k] = dataclasses.replace(shots[k], tflange2tbase=typo)
+    bad = dataclasses.replace(session, shots=tuple(shots))
+    with pytest.raises(InconsistentDataError,
+                       match=f"farthest from the others' is '{session.shots[k].image}'"):
+        calibrate(bad, "paper", pose_estimator=est)
+    res = calibrate(bad, "paper", pose_estimator=est, allow_inconsistent=True)
+    assert any(session.shots[k].image in w and "--allow-inconsistent" in w for w in res.warnings)

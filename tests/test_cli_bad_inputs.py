@@ -163,6 +163,14 @@ def _csv_lines(name: str, fn: Callable[[list], list]) -> Callable[[Path], None]:
     return edit
 
 
+def _then(*edits: Callable[[Path], None]) -> Callable[[Path], None]:
+    """The edits one after the other."""
+    def fn(d: Path) -> None:
+        for edit in edits:
+            edit(d)
+    return fn
+
+
 def _drop_column(name: str, column: str) -> Callable[[Path], None]:
     def fn(lines: list) -> list:
         i = lines[0].split(",").index(column)
@@ -1082,13 +1090,20 @@ CASES += [
          tracker(lambda d: _yaml_edit(d, "abb_irb1400.yaml", _set("joints.1.offset", 3.0))), 2,
          ("abb_irb1400.yaml", "'offset'", "joints[1]")),
     # tracker registrations no real arm produces (were exit 0 with warnings and a result)
+    # (the files hold both q and f_ columns: the joint readings through the model contradict
+    # the flange poses, refused before the fit; the fit's own residual check is the next line
+    # of defence, tests/test_tracker_registration.py)
     Case("tracker/kinematics-in-radians", tracker(_kinematics_in_radians), 5,
-         ("tracker_target.csv", "mm RMS", "kinematic model", "--allow-inconsistent")),
+         ("tracker_target.csv", "kinematic model", "disagree by up to", "--allow-inconsistent")),
     Case("calibrate/kinematics-in-radians", calibrate(_kinematics_in_radians), 5,
-         ("tracker_target.csv", "mm RMS", "--allow-inconsistent")),
+         ("tracker_target.csv", "disagree by up to", "--allow-inconsistent")),
+    Case("tracker/kinematics-in-radians-joints-only", tracker(_then(
+        _kinematics_in_radians, *(_drop_column("tracker_target.csv", f"f_{c}")
+                                  for c in ("x", "y", "z", "q1", "q2", "q3", "q4")))), 5,
+         ("tracker_target.csv", "mm RMS", "kinematic model", "--allow-inconsistent")),
     Case("base-link/coupling-none-on-abb", base_link(lambda d: _yaml_edit(
         d, "abb_irb1400.yaml", _set("coupling", "none")), ("abb_irb1400.yaml",)), 5,
-         ("tracker_target.csv", "mm RMS", "coupling")),
+         ("tracker_target.csv", "disagree by up to", "coupling")),
     Case("tracker/noise-in-metres",  # a 10 nm tracker: an overconfident covariance
          tracker(None, "tracker_target.csv", "abb_irb1400.yaml", "--noise", "0.00001",
                  "0.000003"), 2, ("--noise", "mm/m", "metres")),

@@ -187,3 +187,23 @@ def test_reading_checks_warn():
     relabelled = type(data)(data.points, data.sweep, np.where(data.joint == 3, 2, data.joint),
                             data.q, data.flange2base)
     assert "labelled joint 2 but reading q3" in check_readings(relabelled, MODEL)[0]
+
+
+def test_joint_readings_contradicting_the_flange_poses_are_refused():
+    """A file whose joint readings, through the model, and f_ poses disagree by centimetres
+    contradicts itself (every joint reading offset by 5°: ~0.1 m): InconsistentDataError
+    naming the file's line, unless allowed; a 2 mm tool in the export only warns."""
+    from flangecal.errors import InconsistentDataError
+    from flangecal.metrology.plausibility import check_readings_agree
+
+    rng = np.random.default_rng(23)
+    data = _sweeps(rng, n_points=15)
+    check_readings_agree(data, MODEL)
+    tool = data.flange2base.copy()
+    tool[:, :3, 3] += [0.0, 0.0, 2.0]
+    check_readings_agree(type(data)(data.points, data.sweep, data.joint, data.q, tool), MODEL)
+    offset = type(data)(data.points, data.sweep, data.joint, data.q + 5.0, data.flange2base)
+    with pytest.raises(InconsistentDataError, match=r"disagree by up to .* mm .*\(row \d+\)"):
+        check_readings_agree(offset, MODEL)
+    check_readings_agree(offset, MODEL, allow_inconsistent=True)
+    check_readings_agree(type(data)(data.points, data.sweep, data.joint, data.q, None), MODEL)

@@ -116,3 +116,17 @@ def test_look_at_is_opencv_camera():
     np.testing.assert_allclose(cam2world[:3, 2], [1, 0, 0], atol=1e-12)
     np.testing.assert_allclose(cam2world[:3, 1], [0, 0, -1], atol=1e-12)
     np.testing.assert_allclose(cam2world[:3, 0], [0, -1, 0], atol=1e-12)
+
+
+@pytest.mark.parametrize("fmt, values", [
+    ("abb", [1e6, 0, 900, 1, 0, 0, 0]),
+    ("kuka", [800, 1e12, 900, 0, 90, 0]),
+    ("matrix", [1, 0, 0, 800, 0, 1, 0, 0, 0, 0, 1, 1e308]),
+])
+def test_a_millimetre_position_beyond_100_m_is_a_corrupt_number(fmt, values):
+    """No robot reaches 100 m: such a reading (or one whose norm would overflow) is refused,
+    naming its fields, where it would otherwise wreck the fit; 50 m (a gantry) is accepted."""
+    with pytest.raises(InputError, match="coordinate of .* mm, expected a robot pose within"):
+        tf.transform_from_pose(values, fmt, "shots line 2")
+    ok = [50000.0 if abs(v) > 1e5 else v for v in values]
+    assert np.isfinite(tf.transform_from_pose(ok, fmt)).all()

@@ -32,7 +32,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..errors import DegenerateError, DetectionError, InconsistentDataError, InputError
-from ..geometry.transforms import adjoint, invert_transform, log_pose, pose_std, rotvec_from_matrix
+from ..geometry.transforms import (adjoint, invert_transform, log_pose, pose_std,
+                                   rotvec_from_matrix, transform_errors)
 from .closure import PaperFusion, paper_fusion
 from .joint import (MIN_SHOTS_AFTER_EXCLUSION, SHOT_OUTLIER_M2, JointResult, ShotScreening,
                     joint_estimate, screen_shots)
@@ -157,7 +158,7 @@ def tracker_base_link(session: Session, allow_inconsistent: bool = False):
     with residuals no real arm produces raises InconsistentDataError unless
     ``allow_inconsistent``."""
     from ..metrology.base_link import base_link
-    from ..metrology.plausibility import check_registration_plausible
+    from ..metrology.plausibility import check_readings_agree, check_registration_plausible
     from ..metrology.registration import estimate_base2tracker
     from ..metrology.tracker_io import read_tracker
     from ..robots.kinematics import read_kinematics
@@ -172,6 +173,7 @@ def tracker_base_link(session: Session, allow_inconsistent: bool = False):
                              f"readings only, so field 'robots.{name}.kinematics' is needed "
                              f"(a kinematics file or a preset such as abb_irb1400).")
         model = read_kinematics(kin) if (kin is not None and data.q is not None) else None
+        check_readings_agree(data, model, allow_inconsistent)
         results[name] = estimate_base2tracker(data, model, "points",
                                               spec.smr_in_flange.get(name))
         check_registration_plausible(results[name], allow_inconsistent)
@@ -300,7 +302,9 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         reads the image and calls :func:`flangecal.vision.flange_pose.estimate_flange_pose`.
     allow_inconsistent : bool
         Return a result (with warnings) even when a shot contradicts the chain by more than
-        ``SHOT_GROSS_SIGMA`` (``ml`` only); by default that raises InconsistentDataError.
+        ``SHOT_GROSS_SIGMA`` (``ml``) or the paper's chain (with a known base link) reprojects
+        a calibrate shot worse than ``PAPER_GROSS_RMS_PX``; by default that raises
+        InconsistentDataError.
     reading_noise : {"estimate", "declared"}
         ``ml``: scale each moving robot's declared reading noise by the factor the shots support
         (default; :func:`flangecal.calib.joint.noise_components`, with 9 or more calibrate
@@ -512,6 +516,10 @@ def calibrate(session: Session | str | Path, method: str = "ml",
                                           [poses[i] for i in used])
         _refuse_gross_inconsistency(joint, [session.shots[i] for i in used], session,
                                     allow_inconsistent, warnings)
+    elif fusion is not None:
+        _refuse_gross_reprojection([session.shots[i] for i in cal],
+                                   [shots_out[i].rms_px for i in cal], fusion.per_shot, session,
+                                   allow_inconsistent, warnings)
     return CalibrationResult(
         method=method, cam2vflange=X, tbase2vbase=Y, cov_cam2vflange=np.asarray(cov_X),
         cov_tbase2vbase=np.asarray(cov_Y), base_link_mode=mode, shots=tuple(shots_out),
@@ -556,6 +564,55 @@ def _refuse_gross_inconsistency(joint: JointResult, shots: Sequence[Shot], sessi
     msg = (f"image '{s.image}' (shots line {s.line}) disagrees with the calibrated chain by "
            f"{z:.0f}σ of the readings' and the image's noise, far beyond noise: check its robot "
            f"readings (pose_format '{session.pose_format}'), the base link and the image")
+    if not allow:
+        raise InconsistentDataError(msg + ", or pass --allow-inconsistent to get a result anyway.")
+    warnings.append(msg + "; the result was written because --allow-inconsistent was given.")
+
+
+#: The paper's chain (eq. (1) and the fusion, with a known base link; its poses carry no
+#: covariance to judge a shot by) reprojecting a calibrate shot's edges worse than this (px
+#: RMS) is a gross error: simulated paper cells give 0.3–2.1 px (the paper method's one-image
+#: pose errors), a 100 mm typo in one reading 128–131 px, swapped robots or images 500–800 px.
+#: Tracker-free, the closed form spreads a typo over all shots (53 px worst against up to
+#: 13 px without it), too close for a bound: there only ``ml`` screens the shots.
+PAPER_GROSS_RMS_PX = 20.0
+
+
+def _refuse_gross_reprojection(shots: Sequence[Shot], rms_px: Sequence[float], per_shot,
+                               session: Session, allow: bool, warnings: list[str]) -> None:
+    """The paper chain's gross-error check: InconsistentDataError (unless ``allow``) when it
+    reprojects a calibrate shot's edges worse than ``PAPER_GROSS_RMS_PX``.  The message names
+    the shot whose own eq. (1) value ``per_shot`` is farthest from the others' (the fusion
+    spreads one bad shot's error over the rest, so the worst reprojected shot need not be it)."""
+    bound = PAPER_GROSS_RMS_PX
+    rms = np.array([float(r) if r is not None else np.nan for r in rms_px], dtype=np.float64)
+    if rms.size == 0 or not np.any(np.isfinite(rms)):
+        return
+    j = int(np.nanargmax(rms))
+    if not rms[j] > bound:
+        return
+    worst = shots[j]
+    n_over = int(np.count_nonzero(rms > bound))
+    msg = (f"the paper chain fused from the calibrate shots reprojects the flange of image "
+           f"'{worst.image}' (shots line {worst.line}) with RMS {rms[j]:.0f} px"
+           f"{f' ({n_over - 1} other shot(s) beyond the bound too)' if n_over > 1 else ''}, "
+           f"beyond the {bound:.0f} px no consistent data reach")
+    if len(per_shot) >= 3:
+        # each shot's median distance to the others' eq. (1) values (1° ~ 10 mm)
+        dist = np.array([[transform_errors(a, b) for b in per_shot] for a in per_shot])
+        score = dist[..., 0] + dist[..., 1] / 10.0
+        np.fill_diagonal(score, np.nan)
+        k = int(np.nanargmax(np.nanmedian(score, axis=1)))
+        rot = float(np.median(np.delete(dist[k, :, 0], k)))
+        mm = float(np.median(np.delete(dist[k, :, 1], k)))
+        s = shots[k]
+        msg += (f"; the shot whose own eq. (1) hand-eye value is farthest from the others' is "
+                f"'{s.image}' (shots line {s.line}: {rot:.2f}° / {mm:.1f} mm from them): check "
+                f"its robot readings (pose_format '{session.pose_format}') and image, and the "
+                f"base link")
+    else:
+        msg += (f": check the shots' robot readings (pose_format '{session.pose_format}'), the "
+                f"images and the base link")
     if not allow:
         raise InconsistentDataError(msg + ", or pass --allow-inconsistent to get a result anyway.")
     warnings.append(msg + "; the result was written because --allow-inconsistent was given.")

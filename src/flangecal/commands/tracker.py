@@ -10,7 +10,7 @@ import numpy as np
 from .._io import dumps_json
 from ..errors import InputError
 from ..metrology.noise import TrackerNoise
-from ..metrology.plausibility import check_registration_plausible
+from ..metrology.plausibility import check_readings_agree, check_registration_plausible
 from ..metrology.registration import METHODS, TrackerResult, estimate_base2tracker
 from ..metrology.tracker_io import read_tracker
 from ..robots.kinematics import PRESETS, read_kinematics
@@ -72,6 +72,7 @@ def estimate_from_file(path, kinematics, args, smr) -> TrackerResult:
     """Read one tracker file and estimate its robot's ``base2tracker``."""
     model = None if kinematics is None else read_kinematics(kinematics)
     data = read_tracker(path, args.pose_format)
+    check_readings_agree(data, model, args.allow_inconsistent)
     result = estimate_base2tracker(data, model, args.method, smr, noise_from_args(args))
     check_registration_plausible(result, args.allow_inconsistent)
     return result

@@ -31,6 +31,9 @@ QUATERNION_NORM_TOL = 1e-3
 #: A ``ur`` reading farther than this from the base (metres) is millimetres written by mistake:
 #: UR arms reach under 2 m, and a flange within 0.1 m of the base is no real pose either.
 UR_MAX_TRANSLATION_M = 100.0
+#: A millimetre reading (abb, kuka, matrix) farther than this from the base (mm, 100 m) is no
+#: robot pose but a corrupt number (robots reach a few metres, gantries tens).
+MAX_TRANSLATION_MM = 1.0e5
 
 
 # --------------------------------------------------------------------------------------------
@@ -249,7 +252,8 @@ def transform_from_pose(values: Sequence[float] | Mapping[str, float], pose_form
     top three rows of the 4×4, row-major, mm. A quaternion whose norm is off by more than 1e-3 is
     an error; smaller deviations are normalised. A ``ur`` position farther than
     ``UR_MAX_TRANSLATION_M`` from the base (millimetres by mistake) or a rotation vector longer
-    than 2π (degrees by mistake) is an error.
+    than 2π (degrees by mistake) is an error, as is a millimetre position farther than
+    ``MAX_TRANSLATION_MM`` (100 m).
     """
     fields = pose_fields(pose_format)
     if isinstance(values, Mapping):
@@ -261,6 +265,14 @@ def transform_from_pose(values: Sequence[float] | Mapping[str, float], pose_form
                              f"'{pose_format}' ({' '.join(fields)}).")
     if not np.all(np.isfinite(v)):
         raise InputError(f"{where}: a pose field is NaN or infinite.")
+    if pose_format != "ur":
+        position = v[[3, 7, 11]] if pose_format == "matrix" else v[:3]
+        largest = float(np.max(np.abs(position)))  # (a norm of 1e308s overflows)
+        if largest > MAX_TRANSLATION_MM:
+            names = "m03 m13 m23" if pose_format == "matrix" else "x y z"
+            raise InputError(f"{where}: position {names} has a coordinate of {largest:.4g} mm, "
+                             f"expected a robot pose within {MAX_TRANSLATION_MM:.0f} mm of the "
+                             f"base (a corrupt number?).")
     if pose_format == "abb":
         q = v[3:7]
         n = np.linalg.norm(q)

@@ -17,6 +17,12 @@ from ..errors import InconsistentDataError
 #: Largest RMS residual (mm) of a tracker registration accepted without ``--allow-inconsistent``:
 #: ten times the worst kinematic error of an uncalibrated industrial arm (about 1 mm).
 MAX_REGISTRATION_RMS_MM = 10.0
+#: Largest disagreement between a tracker file's joint readings (through the kinematic model)
+#: and its f_ flange poses accepted without ``--allow-inconsistent``: a nominal model differs
+#: from a controller's (possibly calibrated) one by about a millimetre and a few hundredths of
+#: a degree; ten times that is a wrong model, an offset joint column or mixed-up rows.
+MAX_READING_MISMATCH_MM = 10.0
+MAX_READING_MISMATCH_DEG = 1.0
 
 
 def check_registration_plausible(result, allow_inconsistent: bool = False) -> None:
@@ -38,4 +44,26 @@ def check_registration_plausible(result, allow_inconsistent: bool = False) -> No
         f"({float(result.chi2_per_dof) ** 0.5:.0f}× the noise model), far beyond a real arm's "
         f"kinematic errors (at most a few mm): check the kinematic model (mm and degrees, "
         f"coupling), the joint and f_ columns and the units of x y z, or pass "
+        f"--allow-inconsistent to get a result anyway.")
+
+
+def check_readings_agree(data, model, allow_inconsistent: bool = False) -> None:
+    """Raise InconsistentDataError when a tracker file holds both joint readings and f_ flange
+    poses that disagree through ``model`` beyond ``MAX_READING_MISMATCH_MM`` /
+    ``MAX_READING_MISMATCH_DEG`` (the file contradicts itself: the joint readings, which the
+    fit uses, or the model are wrong), unless ``allow_inconsistent``."""
+    from .registration import flange_pose_mismatch
+
+    mismatch = flange_pose_mismatch(data, model)
+    if allow_inconsistent or mismatch is None:
+        return
+    dpos, dang, where = mismatch
+    if not (dpos.max() > MAX_READING_MISMATCH_MM or dang.max() > MAX_READING_MISMATCH_DEG):
+        return
+    raise InconsistentDataError(
+        f"{data.source}: the joint readings q1..q{data.q.shape[1]} through the kinematic model "
+        f"'{model.name}' and the f_ flange poses of the same rows disagree by up to "
+        f"{dpos.max():.3g} mm / {dang.max():.3g}° ({where}), far beyond a model's error: check "
+        f"the kinematic model (mm and degrees, coupling), the joint columns (degrees, zero "
+        f"offsets) and that the f_ poses are tool0 in the base frame, or pass "
         f"--allow-inconsistent to get a result anyway.")

@@ -568,6 +568,23 @@ POSE_MISMATCH_MM = 0.1
 POSE_MISMATCH_DEG = 0.01
 
 
+def flange_pose_mismatch(data: TrackerData, model: KinematicModel | None):
+    """``(position mm (N,), angle deg (N,), "line N" of the worst position)`` between the
+    model's forward kinematics of the joint readings and the f_ flange poses of the same rows,
+    or None when the file lacks either (or the model does not fit the joint count)."""
+    if model is None or data.q is None or data.flange2base is None \
+            or data.q.shape[1] != model.n_joints:
+        return None
+    fk = model.flange2base(data.q)
+    dpos = np.linalg.norm(fk[:, :3, 3] - data.flange2base[:, :3, 3], axis=1)
+    rel = np.einsum("nji,njk->nik", fk[:, :3, :3], data.flange2base[:, :3, :3])
+    cosang = np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)
+    dang = np.degrees(np.arccos(cosang))
+    worst = int(np.argmax(dpos))
+    where = f"line {data.lines[worst]}" if data.lines[worst] else f"row {worst + 1}"
+    return dpos, dang, where
+
+
 def check_readings(data: TrackerData, model: KinematicModel | None) -> list[str]:
     """Consistency checks of the robot readings; returns warnings (sentences).
 
@@ -595,16 +612,10 @@ def check_readings(data: TrackerData, model: KinematicModel | None) -> list[str]
                 which = ", ".join(f"q{k} by {s:.3g}°" for k, s in others)
                 out.append(f"{data.source}: sweep '{label}' (joint {joint}) also moves {which}; "
                            f"the single-axis method assumes the other joints are held.")
-    if model is not None and data.q is not None and data.flange2base is not None \
-            and data.q.shape[1] == model.n_joints:
-        fk = model.flange2base(data.q)
-        dpos = np.linalg.norm(fk[:, :3, 3] - data.flange2base[:, :3, 3], axis=1)
-        rel = np.einsum("nji,njk->nik", fk[:, :3, :3], data.flange2base[:, :3, :3])
-        cosang = np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)
-        dang = np.degrees(np.arccos(cosang))
-        worst = int(np.argmax(dpos))
+    mismatch = flange_pose_mismatch(data, model)
+    if mismatch is not None:
+        dpos, dang, where = mismatch
         if dpos.max() > POSE_MISMATCH_MM or dang.max() > POSE_MISMATCH_DEG:
-            where = f"line {data.lines[worst]}" if data.lines[worst] else f"row {worst + 1}"
             out.append(f"{data.source}: the kinematic model '{model.name}' does not reproduce "
                        f"the f_ flange poses (up to {dpos.max():.3g} mm / {dang.max():.3g}°, "
                        f"{where}); check the model, and that the poses are tool0 in the base "
