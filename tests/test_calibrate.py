@@ -478,3 +478,27 @@ def test_paper_method_refuses_a_mistyped_reading(tmp_path):
         calibrate(bad, "paper", pose_estimator=est)
     res = calibrate(bad, "paper", pose_estimator=est, allow_inconsistent=True)
     assert any(session.shots[k].image in w and "--allow-inconsistent" in w for w in res.warnings)
+
+
+def test_paper_method_with_one_calibrate_shot_says_its_uncertainty_is_unknown(tmp_path):
+    """Poses without covariance (the paper's) and one calibrate shot: eq. (1) of that shot,
+    its 1σ null in the document and the text, and a warning saying why (not a made-up σ)."""
+    import dataclasses
+
+    cell, session, est = _in_memory("paper", 3, tmp_path, None)
+    session = dataclasses.replace(session, base_link=BaseLinkSpec(
+        "matrix", matrix=cell.tbase2vbase, cov=np.diag([1e-10] * 3 + [1e-4] * 3)))
+    first = next(k for k, s in enumerate(session.shots) if s.role == "calibrate")
+    shots = tuple(s for k, s in enumerate(session.shots) if k == first or s.role != "calibrate")
+    session = dataclasses.replace(session, shots=shots)
+
+    def no_cov(shot, sess, method):
+        return dataclasses.replace(est(shot, sess, method), cov6=None)
+
+    res = calibrate(session, "paper", pose_estimator=no_cov)
+    doc = result_document(res)
+    r = doc["std"]["cam2vflange"]["rotation_deg"]
+    assert r is None or not math.isfinite(r)  # null in the JSON document
+    assert any("uncertainty is unknown" in w and "1 calibrate shot" in w for w in res.warnings)
+    from flangecal.commands.calibrate import summary_text
+    assert "1σ unknown" in summary_text(res, doc)

@@ -97,6 +97,9 @@ def test_dist_coeffs_alias_and_ros_camera_info(tmp_path):
      "image_height: 10\n", "image_width"),
     ("camera_matrix: [1, 0, 0\n", "not valid YAML"),
     ("- 1\n- 2\n", "mapping"),
+    ("camera_matrix: {rows: 3, cols: 3, dt: x, data: [1, 0, 0, 0, 1, 0, 0, 0, 1]}\n"
+     "distortion_coefficients: [0, 0, 0, 0]\nimage_width: 10\nimage_height: 10\n",
+     "camera_matrix.dt' is 'x', expected an OpenCV element type"),
 ])
 def test_bad_camera_files(tmp_path, text, match):
     p = tmp_path / "bad.yaml"

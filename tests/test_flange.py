@@ -45,6 +45,9 @@ def test_yaml_round_trip(tmp_path):
      "  - {x: -20, y: 0, diameter: 6, role: bolt}\n  - {x: 0, y: -20, diameter: 6, role: bolt}\n",
      "\\+x"),
     ("outer_diameter: fifty\nholes: []\n", "expected a number"),
+    ("outer_diameter: 50\nholes:\n  - {x: 20, y: 0, diameter: 0, role: pin}\n"
+     "  - {x: -20, y: 0, diameter: 6, role: bolt}\n  - {x: 0, y: 20, diameter: 6, role: bolt}\n",
+     "diameter 0.0, expected a positive diameter"),
     ("units: inch\nouter_diameter: 2\n", "units"),
 ])
 def test_bad_flange_files(tmp_path, text, match):

@@ -119,6 +119,19 @@ def test_error_two_base_link_options(tmp_path):
     assert "tbase2vbase" in msg and "exactly one" in msg and "session.yaml" in msg
 
 
+def test_error_base_link_std_and_cov_together(tmp_path):
+    msg = _error(tmp_path, base_link={"matrix": np.eye(4).tolist(),
+                                      "std": {"rotation_deg": 0.01, "translation_mm": 0.05},
+                                      "cov": np.eye(6).tolist()})
+    assert "both 'std' and 'cov'" in msg and "session.yaml" in msg
+
+
+def test_error_unknown_kinematics_preset(tmp_path):
+    msg = _error(tmp_path, extra={"robots": {"target": {"kinematics": "kuka_kr6"}}})
+    assert "field 'robots.target.kinematics' is 'kuka_kr6'" in msg and "abb_irb1400" in msg
+    assert "session.yaml" in msg
+
+
 def test_error_no_base_link_option(tmp_path):
     msg = _error(tmp_path, base_link={})
     assert "exactly one" in msg and "none" in msg

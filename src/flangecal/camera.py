@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -250,6 +251,12 @@ def _matrix_field(doc: dict, key: str, where: str, shape: tuple[int, int] | None
         if "data" not in node:
             raise InputError(f"{where}: field '{key}' has no 'data' list.")
         data = finite_array(node["data"], where, f"{key}.data")
+        # OpenCV's element type codes (one code, possibly with a channel count such as '3d');
+        # another value is no FileStorage matrix (the values themselves are read as numbers)
+        dt = node.get("dt")
+        if dt is not None and not re.fullmatch(r"[0-9]*[ucwsifdh]", str(dt)):
+            raise InputError(f"{where}: field '{key}.dt' is {dt!r}, expected an OpenCV element "
+                             f"type such as 'd' (float64) or 'f' (float32).")
         rows, cols = node.get("rows"), node.get("cols")
         if rows is not None and cols is not None:
             dims = []

@@ -64,7 +64,10 @@ class FlangeModel:
                              f"hole and at least two bolt holes.")
         R = self.outer_radius
         for h in self.holes:
-            if h.diameter <= 0 or math.hypot(h.x, h.y) + h.radius >= R:
+            if not h.diameter > 0:
+                raise InputError(f"flange '{self.name}': hole '{h.name}' has diameter "
+                                 f"{h.diameter}, expected a positive diameter (mm).")
+            if math.hypot(h.x, h.y) + h.radius >= R:
                 raise InputError(f"flange '{self.name}': hole '{h.name}' (centre {h.x}, {h.y}, "
                                  f"Ø{h.diameter}) must lie inside the Ø{self.outer_diameter} face.")
         for i, a in enumerate(self.holes):

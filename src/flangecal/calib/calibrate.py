@@ -517,6 +517,10 @@ def calibrate(session: Session | str | Path, method: str = "ml",
         _refuse_gross_inconsistency(joint, [session.shots[i] for i in used], session,
                                     allow_inconsistent, warnings)
     elif fusion is not None:
+        if not np.all(np.isfinite(cov_X)):
+            warnings.append(f"the paper method's uncertainty is unknown: its poses carry no "
+                            f"covariance and {len(cal)} calibrate shot(s) give no scatter to "
+                            f"state it by; use more shots, or --method ml.")
         _refuse_gross_reprojection([session.shots[i] for i in cal],
                                    [shots_out[i].rms_px for i in cal], fusion.per_shot, session,
                                    allow_inconsistent, warnings)

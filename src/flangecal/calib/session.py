@@ -39,6 +39,7 @@ from ..flange import PRESETS as FLANGE_PRESETS
 from ..flange import FlangeModel, read_flange
 from ..geometry.transforms import (POSE_FORMATS, check_transform, rotation_angle_deg,
                                    transform_from_pose)
+from ..robots.kinematics import PRESETS as KINEMATICS_PRESETS
 from ..robots.readings import MIN_FLANGE_DISTANCE_MM, check_kuka_degrees, check_reading_units
 
 SESSION_FORMAT = "flangecal.session/1"
@@ -223,6 +224,10 @@ def _read_robots(doc: dict, root: Path, where: str) -> dict:
             if not candidate.exists() and kin.lower().endswith((".yaml", ".yml")):
                 raise InputError(f"{where}: field 'robots.{name}.kinematics': file '{candidate}' "
                                  f"does not exist.")
+            if not candidate.exists() and kin not in KINEMATICS_PRESETS:
+                raise InputError(f"{where}: field 'robots.{name}.kinematics' is '{kin}', neither "
+                                 f"a file beside the session nor a preset "
+                                 f"({', '.join(KINEMATICS_PRESETS)}).")
         robots[name] = RobotSpec(kin, _read_noise(r.get("noise"), where, f"robots.{name}.noise"))
     return robots
 
@@ -244,6 +249,9 @@ def _read_base_link(doc: dict, root: Path, where: str) -> BaseLinkSpec:
     unknown = set(node) - set(BASE_LINK_MODES) - {"std", "cov"}
     if unknown:
         raise InputError(f"{where}: field 'tbase2vbase' has unknown key '{sorted(unknown)[0]}'.")
+    if node.get("std") is not None and node.get("cov") is not None:
+        raise InputError(f"{where}: field 'tbase2vbase' gives both 'std' and 'cov', expected one "
+                         f"of them (the covariance, or its 1σ per axis).")
     if mode == "estimate":
         if node["estimate"] is not True:
             raise InputError(f"{where}: field 'tbase2vbase.estimate' is {node['estimate']!r}, "

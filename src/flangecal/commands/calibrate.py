@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import shutil
 import sys
@@ -42,7 +43,12 @@ def summary_text(result: CalibrationResult, doc: dict) -> str:
              f"{result.seconds:.1f} s"]
     for name in ("cam2vflange", "tbase2vbase"):
         s = doc["std"][name]
-        lines.append(f"{name}  (1σ {s['rotation_deg']:.4f}°, {s['translation_mm']:.4f} mm)")
+        r, t = s["rotation_deg"], s["translation_mm"]
+        if r is None or t is None or not (math.isfinite(r) and math.isfinite(t)):
+            lines.append(f"{name}  (1σ unknown: {doc['std'].get('source', 'no covariance')} "
+                         f"undefined for these shots)")
+        else:
+            lines.append(f"{name}  (1σ {r:.4f}°, {t:.4f} mm)")
         lines += _matrix_lines(getattr(result, name))
     lines.append("shots:")
     for s in result.shots:
