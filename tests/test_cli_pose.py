@@ -140,3 +140,38 @@ def test_an_internal_error_is_one_sentence_and_exit_70(monkeypatch, capfd):
     # the option after the command works as well
     with pytest.raises(ZeroDivisionError):
         cli.main(["simulate", "--out", "unused", "--verbose"])
+
+
+def test_an_os_error_escaping_the_writers_is_exit_74_not_a_bug(monkeypatch, capfd):
+    """An OSError of a system call (errno set) that no reader or writer turned into a sentence
+    is the file system's refusal: one sentence naming the path, exit status 74. An OSError
+    without an errno is no system call's: still an internal error (70)."""
+    import errno
+
+    from flangecal import cli
+
+    raised = []
+
+    def failing(args):
+        raise raised[0]
+
+    parser_builder = cli.build_parser
+
+    def build_with_failing_simulate():
+        parser = parser_builder()
+        for action in parser._subparsers._group_actions:
+            action.choices["simulate"].set_defaults(func=failing)
+        return parser
+
+    monkeypatch.setattr(cli, "build_parser", build_with_failing_simulate)
+    raised[:] = [OSError(errno.ENOSPC, "No space left on device", "/data/cell/shot_01.png")]
+    assert cli.main(["simulate", "--out", "unused"]) == 74
+    err = capfd.readouterr().err
+    assert err == ("flangecal simulate: error: cannot access '/data/cell/shot_01.png': No space "
+                   "left on device.\n")
+    raised[:] = [OSError(errno.EXDEV, "Invalid cross-device link", "/a/x", None, "/b/x")]
+    assert cli.main(["simulate", "--out", "unused"]) == 74
+    assert "cannot move '/a/x' to '/b/x': Invalid cross-device link." in capfd.readouterr().err
+    raised[:] = [OSError("no errno: not the file system's")]
+    assert cli.main(["simulate", "--out", "unused"]) == 70
+    assert "internal error (OSError" in capfd.readouterr().err

@@ -1,10 +1,11 @@
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from flangecal import _io
-from flangecal.errors import InputError
+from flangecal.errors import FileSystemError, InputError
 
 
 def test_atomic_write_leaves_no_temp_and_replaces(tmp_path):
@@ -128,3 +129,29 @@ def test_a_suspect_number_is_refused_only_where_a_number_is_read(tmp_path):
         _io.finite_array(doc["row"], "f.yaml", "row")
     with pytest.raises(InputError, match="base-60"):
         _io.parse_float(doc["exposure"], "f.yaml", "exposure")
+
+
+def test_a_refused_write_is_a_file_system_error_naming_the_path(tmp_path):
+    """The file system's refusal (here /proc, which takes no new file even from root, and a
+    directory where the file is to go) is one sentence with exit status 74, not an OSError."""
+    target = Path("/proc/flangecal_test.txt")
+    with pytest.raises(FileSystemError, match=r"cannot write '/proc/flangecal_test.txt': ") as e:
+        _io.atomic_write_text(target, "x")
+    assert e.value.exit_code == 74
+    (tmp_path / "out.json").mkdir()
+    with pytest.raises(FileSystemError, match=r"out.json': Is a directory\.$"):
+        _io.atomic_write_text(tmp_path / "out.json", "x")
+    assert os.listdir(tmp_path / "out.json") == [] and len(os.listdir(tmp_path)) == 1
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/mem"), reason="needs Linux /proc")
+def test_a_refused_read_is_a_file_system_error_with_the_reason(tmp_path):
+    """A file that exists but whose read the system refuses (/proc/self/mem reads as EIO at
+    offset 0, even for root): the reason, exit status 74; a missing file stays an input error."""
+    with pytest.raises(FileSystemError, match=r"session file '/proc/self/mem' cannot be read: "
+                                              r"Input/output error\."):
+        _io.read_text("/proc/self/mem", "session")
+    with pytest.raises(InputError, match="does not exist"):
+        _io.read_text(tmp_path / "afile" / "x.yaml", "session")
+    with pytest.raises(InputError, match="is a directory"):
+        _io.read_text(tmp_path, "session")

@@ -16,7 +16,7 @@ from typing import Any, Iterable
 import numpy as np
 import yaml
 
-from .errors import InputError
+from .errors import FileSystemError, InputError, file_system_error
 
 logger = logging.getLogger(__name__)
 
@@ -112,16 +112,25 @@ _LOADER = _opencv_yaml_loader()
 
 def read_text(path: str | os.PathLike, what: str) -> str:
     p = Path(path)
-    if not p.exists():
-        raise InputError(f"{what} file '{p}' does not exist.")
-    if p.is_dir():
-        raise InputError(f"{what} file '{p}' is a directory, expected a file.")
+    data = read_bytes(p, f"{what} file")
     try:
-        return p.read_text(encoding="utf-8-sig")
+        return data.decode("utf-8-sig")
     except UnicodeDecodeError:
         raise InputError(f"{what} file '{p}' is not UTF-8 text.") from None
+
+
+def read_bytes(path: str | os.PathLike, what: str) -> bytes:
+    """The content of the file ``path``: InputError when it is missing or a directory,
+    FileSystemError (with the system's reason) when the file system refuses the read."""
+    try:  # the open() itself decides: os.access and exists() say yes to root, or hide EACCES
+        with open(path, "rb") as fh:
+            return fh.read()
+    except (FileNotFoundError, NotADirectoryError):
+        raise InputError(f"{what} '{path}' does not exist.") from None
+    except IsADirectoryError:
+        raise InputError(f"{what} '{path}' is a directory, expected a file.") from None
     except OSError as exc:
-        raise InputError(f"{what} file '{p}' cannot be read: {exc.strerror}.") from None
+        raise FileSystemError(f"{what} '{path}' cannot be read: {exc.strerror or exc}.") from None
 
 
 def load_yaml(path: str | os.PathLike, what: str) -> dict:
@@ -301,10 +310,20 @@ def check_writable_dir(path: str | os.PathLike, what: str) -> Path:
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write a file atomically: a temporary file beside it, then a rename."""
+    """Write a file atomically: a temporary file beside it, then a rename.
+
+    FileSystemError naming ``path`` when the file system refuses (disk full, file too large,
+    read-only, permission denied, a directory of that name, ...).
+    """
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=str(p.parent))
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise file_system_error(exc, "create the folder", p.parent) from None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=str(p.parent))
+    except OSError as exc:
+        raise file_system_error(exc, "write", p) from None
     try:
         # mkstemp creates the file 0600; give it the mode an ordinary open() would (umask).
         umask = os.umask(0)
@@ -315,11 +334,13 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, p)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError):
+            raise file_system_error(exc, "write", p) from None
         raise
 
 

@@ -2,9 +2,12 @@
 
 Every module in :mod:`flangecal.commands` is one subcommand; it defines ``register(subparsers)``
 which adds its parser and sets ``func(args) -> int``. Known failures (:class:`FlangecalError`)
-become one sentence on stderr and a non-zero exit status. Anything else is a bug in flangecal:
-it is reported in one sentence too, with exit status 70 (``EX_SOFTWARE``); ``--verbose`` shows
-its traceback for a bug report. Nothing is half-written either way (outputs are atomic).
+become one sentence on stderr and a non-zero exit status; so does an :class:`OSError` from a
+system call that no reader or writer turned into a :class:`~flangecal.errors.FileSystemError`
+(exit status 74, ``EX_IOERR``: disk full, permissions, ...). Anything else is a bug in
+flangecal: it is reported in one sentence too, with exit status 70 (``EX_SOFTWARE``);
+``--verbose`` shows its traceback for a bug report. Nothing is half-written either way (outputs
+are atomic).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import pkgutil
 import sys
 
 from . import __version__, commands
-from .errors import FlangecalError
+from .errors import FileSystemError, FlangecalError
 
 log = logging.getLogger("flangecal")
 
@@ -45,6 +48,16 @@ class _WarningFormatter(logging.Formatter):
         if record.levelno >= logging.WARNING:
             return f"{self.prog}: warning: {text}"
         return text
+
+
+def _os_error_sentence(exc: OSError) -> str:
+    """An OSError that escaped every reader and writer, as one sentence naming its path(s)."""
+    reason = exc.strerror or str(exc)
+    if exc.filename is not None and exc.filename2 is not None:
+        return f"cannot move '{exc.filename}' to '{exc.filename2}': {reason}."
+    if exc.filename is not None:
+        return f"cannot access '{exc.filename}': {reason}."
+    return f"a file system operation failed: {reason}."
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,6 +104,14 @@ def main(argv: list[str] | None = None) -> int:
         print("flangecal: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # a bug: say so plainly; the traceback only on request
+        if isinstance(exc, OSError) and exc.errno is not None:
+            # an I/O refusal no reader or writer turned into its own sentence: the file system's
+            # problem (disk full, permissions, ...), not a bug; a bare OSError() without an errno
+            # is no system call's and stays one
+            if args.verbose:
+                log.debug("the file system refused an operation", exc_info=True)
+            print(f"flangecal {args.command}: error: {_os_error_sentence(exc)}", file=sys.stderr)
+            return FileSystemError.exit_code
         if args.verbose:
             raise
         print(f"flangecal {args.command}: internal error ({type(exc).__name__}: {exc}); this is a "

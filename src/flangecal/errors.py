@@ -36,3 +36,16 @@ class InconsistentDataError(FlangecalError):
     any result would be wrong, so none is returned unless the user insists."""
 
     exit_code = 5
+
+
+class FileSystemError(FlangecalError):
+    """The file system refused a read or a write (permission denied, disk full, file too large,
+    read-only file system, ...): the environment's problem, not the data's nor flangecal's."""
+
+    exit_code = 74  # BSD sysexits EX_IOERR
+
+
+def file_system_error(exc: OSError, action: str, path) -> FileSystemError:
+    """``exc`` as one sentence: "cannot write '/path/x': File too large." (``action`` a verb
+    phrase such as "write" or "create the folder")."""
+    return FileSystemError(f"cannot {action} '{path}': {exc.strerror or exc}.")
