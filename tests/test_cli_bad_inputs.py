@@ -882,6 +882,13 @@ CASES += [
     Case("calibrate/out-unwritable", lambda d: [
         "calibrate", d / "session.yaml", "--json", "--out", "/proc/flangecal_result"], 2,
          ("/proc",), outputs=()),
+    Case("calibrate/out-target-is-a-directory-force",  # was exit 70, exports left in DIR
+         calibrate(lambda d: (d / "result" / "report.html").mkdir(parents=True), "--force"), 2,
+         ("--out", "report.html", "is a directory"),
+         outputs=("result/result.json", "result/cam2vflange.csv")),
+    Case("calibrate/out-target-is-a-directory",
+         calibrate(lambda d: (d / "result" / "result.yaml").mkdir(parents=True)), 2,
+         ("--out", "result.yaml", "is a directory"), outputs=("result/result.json",)),
     Case("pose/overlay-under-file", _under_file(lambda d: [
         "pose", d / "images" / "shot_01.png", "--camera", d / "camera.yaml", "--flange", "paper",
         "--json", "--overlay", d / "afile" / "ov"]), 2, ("afile",), outputs=("afile/ov",)),
@@ -1195,6 +1202,101 @@ def test_out_replaces_an_earlier_result_and_force_a_user_file(good_session, tmp_
     r = run_cli(["calibrate", d / "session.yaml", "--out", d / "mine", "--force"])
     assert r.code == 0 and (d / "mine" / "report.html").read_text() != "my report\n"
     assert (d / "mine" / "result.json").is_file()
+
+
+def _tree(root: Path) -> dict:
+    """Every file below ``root`` (hidden ones too) → its content."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def earlier_result(good_session, tmp_path_factory) -> Path:
+    """An --out folder holding an earlier result of the good session."""
+    out = tmp_path_factory.mktemp("earlier") / "result"
+    r = run_cli(["calibrate", good_session / "session.yaml", "--out", out])
+    assert r.code == 0 and r.exception is None, r.err
+    return out
+
+
+def test_out_is_untouched_when_one_target_is_a_directory(good_session, earlier_result,
+                                                         tmp_path):
+    """An earlier result whose report.html became a directory, --force: refused before any
+    work (exit 2, one sentence naming the path), no file of DIR new or changed."""
+    out = tmp_path / "result"
+    shutil.copytree(earlier_result, out)
+    (out / "report.html").unlink()
+    (out / "report.html").mkdir()
+    before = _tree(out)
+    r = run_cli(["calibrate", good_session / "session.yaml", "--out", out, "--force"])
+    assert r.code == 2 and r.exception is None and r.out == "", r.err
+    assert r.err == (f"flangecal calibrate: error: --out '{out}' cannot receive 'report.html': "
+                     f"'{out}/report.html' is a directory, expected a file or nothing of that "
+                     f"name (remove or rename it).\n")
+    assert _tree(out) == before and sorted(p.name for p in tmp_path.iterdir()) == ["result"]
+
+
+def test_out_is_rolled_back_when_a_rename_fails_part_way(good_session, earlier_result,
+                                                         tmp_path, monkeypatch):
+    """The 5th file moved into DIR fails (the disk, a permission): the four moved before are
+    put back, the user's own file is untouched, exit 74 with one sentence naming the file."""
+    out = tmp_path / "result"
+    shutil.copytree(earlier_result, out)
+    (out / "notes.txt").write_text("my own notes\n")
+    before = _tree(out)
+    real_replace = os.replace
+    into_out = []
+
+    def replace(src, dst):
+        if Path(dst).parent == out and Path(src).parent.name.startswith(".result."):
+            into_out.append(Path(dst).name)
+            if len(into_out) == 5:
+                raise PermissionError(13, "Permission denied", str(dst))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    r = run_cli(["calibrate", good_session / "session.yaml", "--json", "--out", out])
+    assert r.exception is None and r.code == 74 and r.out == "", r.err
+    assert r.err == (f"flangecal calibrate: error: cannot write '{out}/{into_out[4]}': Permission "
+                     f"denied; nothing in '{out}' was changed.\n")
+    assert _tree(out) == before and sorted(p.name for p in tmp_path.iterdir()) == ["result"]
+
+
+def _with_file_size_limit(argv: list, limit_bytes: int):
+    """``python -m flangecal argv`` in a child process whose files may not grow beyond
+    ``limit_bytes`` (``ulimit -f``: a write past it fails with EFBIG, File too large)."""
+    import resource
+    import subprocess
+    import sys
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    env = dict(os.environ, OMP_NUM_THREADS="1",
+               PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[1] / "src"),
+                                           os.environ.get("PYTHONPATH", "")]))
+    return subprocess.run([sys.executable, "-m", "flangecal", *map(str, argv)],
+                          capture_output=True, text=True, timeout=300, preexec_fn=limit,
+                          env=env)
+
+
+def test_calibrate_out_beyond_the_file_size_limit(good_session, earlier_result, tmp_path):
+    """report.html (~300 kB) beyond ``ulimit -f 40``: exit 74 (not 70), one sentence naming
+    the file and the system's reason; a new DIR is not created, an earlier result is kept."""
+    out = tmp_path / "result"
+    run = _with_file_size_limit(["calibrate", good_session / "session.yaml", "--out", out],
+                                40 * 1024)
+    assert run.returncode == 74 and run.stdout == "", run.stderr
+    assert run.stderr == (f"flangecal calibrate: error: cannot write '{out}/report.html': File "
+                          f"too large.\n")
+    assert list(tmp_path.iterdir()) == []
+    shutil.copytree(earlier_result, out)
+    before = _tree(out)
+    run = _with_file_size_limit(["calibrate", good_session / "session.yaml", "--out", out],
+                                40 * 1024)
+    assert run.returncode == 74 and run.stderr == (f"flangecal calibrate: error: cannot write "
+                                                   f"'{out}/report.html': File too large.\n")
+    assert _tree(out) == before and sorted(p.name for p in tmp_path.iterdir()) == ["result"]
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])

@@ -1,4 +1,5 @@
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -155,3 +156,102 @@ def test_a_refused_read_is_a_file_system_error_with_the_reason(tmp_path):
         _io.read_text(tmp_path / "afile" / "x.yaml", "session")
     with pytest.raises(InputError, match="is a directory"):
         _io.read_text(tmp_path, "session")
+
+
+def _tree(root: Path) -> dict:
+    """Every file below ``root`` (hidden ones too) → its content."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file()}
+
+
+def test_output_folder_new_is_one_rename_and_an_abandoned_one_leaves_nothing(tmp_path):
+    out = tmp_path / "a" / "b" / "out"
+    with _io.OutputFolder(out, "--out") as f:
+        _io.atomic_write_text(f.path / "x.txt", "x")
+        _io.atomic_write_text(f.path / "sub" / "y.txt", "y")
+        assert f.path.parent == out.parent and not out.exists()
+        assert f.commit() == [out / "sub" / "y.txt", out / "x.txt"]
+    assert _tree(tmp_path) == {"a/b/out/sub/y.txt": b"y", "a/b/out/x.txt": b"x"}
+    assert out.stat().st_mode & 0o777 == 0o777 & ~_io._umask()  # not mkdtemp's 0700
+    # no commit (an error while writing): the folder and its missing parents are not made
+    with pytest.raises(InputError):
+        with _io.OutputFolder(tmp_path / "c" / "d" / "out", "--out") as f:
+            _io.atomic_write_text(f.path / "x.txt", "x")
+            raise InputError("stop")
+    assert sorted(os.listdir(tmp_path)) == ["a"]
+
+
+def test_output_folder_names_the_output_not_its_temporary_folder(tmp_path):
+    """A write the file system refuses inside the temporary folder is reported under the name
+    the file would have had in the output folder."""
+    out = tmp_path / "out"
+    out.mkdir()
+    with pytest.raises(FileSystemError) as e:
+        with _io.OutputFolder(out, "--out") as f:
+            (f.path / "report.html").mkdir()
+            _io.atomic_write_text(f.path / "report.html", "x")
+    assert str(e.value) == f"cannot write '{out / 'report.html'}': Is a directory."
+    assert os.listdir(out) == []
+
+
+def test_output_folder_rolls_back_a_rename_failing_part_way(tmp_path, monkeypatch):
+    """Into an existing folder: the 3rd of 4 renames fails (the disk, a permission): the two
+    files already moved in are put back as they were (one replaced, one new removed), the new
+    subfolder goes, the user's own file is untouched, no temporary folder is left."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a.txt").write_text("old a")
+    (out / "c.txt").write_text("old c")
+    (out / "mine.txt").write_text("my own")
+    before = _tree(out)
+    real_replace = os.replace
+    calls = []
+
+    def replace(src, dst):
+        if Path(dst).parent in (out, out / "sub") and ".out." in str(src):
+            calls.append(dst)
+            if len(calls) == 3:
+                raise OSError(28, "No space left on device", str(dst))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(FileSystemError) as e:
+        with _io.OutputFolder(out, "--out") as f:
+            for name in ("a.txt", "b.txt", "c.txt", "sub/d.txt"):
+                _io.atomic_write_text(f.path / name, f"new {name}")
+            f.commit()
+    assert str(e.value) == (f"cannot write '{out / 'c.txt'}': No space left on device; nothing "
+                            f"in '{out}' was changed.")
+    # the 4th rename puts the earlier a.txt back (b.txt, new, is removed)
+    assert calls == [out / "a.txt", out / "b.txt", out / "c.txt", out / "a.txt"]
+    assert _tree(out) == before and sorted(os.listdir(out)) == ["a.txt", "c.txt", "mine.txt"]
+    # the same set without the failure: replaced, added, the user's file kept
+    monkeypatch.setattr(os, "replace", real_replace)
+    with _io.OutputFolder(out, "--out") as f:
+        for name in ("a.txt", "b.txt", "c.txt", "sub/d.txt"):
+            _io.atomic_write_text(f.path / name, f"new {name}")
+        f.commit()
+    assert _tree(out) == {"a.txt": b"new a.txt", "b.txt": b"new b.txt", "c.txt": b"new c.txt",
+                          "mine.txt": b"my own", "sub/d.txt": b"new sub/d.txt"}
+
+
+def test_output_folder_checks_every_target_before_moving_any(tmp_path):
+    """A directory where a file goes (or a file where a folder goes) is found before the first
+    rename: an InputError naming it, nothing changed."""
+    out = tmp_path / "out"
+    (out / "z.txt").mkdir(parents=True)
+    (out / "a.txt").write_text("old a")
+    for blocked, names, message in (
+            ("z.txt", ("a.txt", "z.txt"),
+             "'z.txt': '{out}/z.txt' is a directory, expected a file"),
+            ("sub", ("a.txt", "sub/y.txt"),
+             "'sub/y.txt': '{out}/sub' is a file, expected a folder")):
+        if blocked == "sub":
+            (out / "sub").write_text("a file")
+        before = _tree(out)
+        with pytest.raises(InputError, match=re.escape(message.format(out=out))):
+            with _io.OutputFolder(out, "--out") as f:
+                for name in names:
+                    _io.atomic_write_text(f.path / name, "new")
+                f.commit()
+        assert _tree(out) == before and not [p for p in out.iterdir() if p.name[0] == "."]

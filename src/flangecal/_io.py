@@ -9,6 +9,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, Iterable
@@ -326,9 +327,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         raise file_system_error(exc, "write", p) from None
     try:
         # mkstemp creates the file 0600; give it the mode an ordinary open() would (umask).
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -346,6 +345,184 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def check_output_targets(out_dir: str | os.PathLike, names: Iterable[str | os.PathLike],
+                         what: str) -> None:
+    """InputError when a file of ``names`` (paths relative to ``out_dir``) cannot be put there:
+    a directory of its name is in the way, or a file where one of its folders goes. Checked
+    before any work and again just before anything is moved in (:class:`OutputFolder`)."""
+    out = Path(out_dir)
+    for name in names:
+        rel = Path(name)
+        for k in range(1, len(rel.parts)):
+            folder = out.joinpath(*rel.parts[:k])
+            if os.path.lexists(folder) and not folder.is_dir():
+                raise InputError(f"{what} '{out_dir}' cannot receive '{rel}': '{folder}' is a "
+                                 f"file, expected a folder (remove or rename it).")
+        target = out / rel
+        if target.is_dir() and not target.is_symlink():  # a link itself is simply replaced
+            raise InputError(f"{what} '{out_dir}' cannot receive '{rel}': '{target}' is a "
+                             f"directory, expected a file or nothing of that name (remove or "
+                             f"rename it).")
+
+
+def _umask() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
+def _make_dirs(path: Path, made: list[Path]) -> None:
+    """Create the folder ``path`` and its missing parents, appending each one made to ``made``
+    (outermost first; OSError as raised)."""
+    missing = []
+    while not os.path.lexists(path) and path != path.parent:
+        missing.append(path)
+        path = path.parent
+    for folder in reversed(missing):
+        try:
+            os.mkdir(folder)
+        except FileExistsError:  # made meanwhile by someone else: not ours to remove
+            continue
+        made.append(folder)
+
+
+def _remove_dirs(made: list[Path]) -> None:
+    """Remove the folders of :func:`_make_dirs` again, innermost first, those left empty only."""
+    for folder in reversed(made):
+        try:
+            os.rmdir(folder)
+        except OSError:
+            pass
+
+
+def _temp_dir(where: Path, name: str) -> Path:
+    try:
+        return Path(tempfile.mkdtemp(prefix=f".{name}.", dir=str(where)))
+    except OSError as exc:
+        raise file_system_error(exc, "create a temporary folder in", where) from None
+
+
+class OutputFolder:
+    """A folder of outputs written all or nothing::
+
+        with OutputFolder(out_dir, "--out") as out:
+            atomic_write_text(out.path / "result.json", ...)
+            out.commit()
+
+    The files are written below :attr:`path`, a temporary folder ``.NAME.*`` inside ``out_dir``
+    when it exists (every rename then stays on its file system), else beside it. :meth:`commit`
+    moves them in: a new ``out_dir`` is that folder renamed, in one step; into an existing one,
+    once every target was checked (:func:`check_output_targets`) and every file about to be
+    replaced was linked (or copied) aside, file by file, and a rename that fails puts back what
+    was replaced and removes what was added. Leaving the block without a commit removes the
+    temporary folder and the folders made for it: ``out_dir`` stays as it was. A write into
+    :attr:`path` that the file system refuses is reported under its name in ``out_dir``.
+    """
+
+    def __init__(self, out_dir: str | os.PathLike, what: str):
+        self.out_dir = Path(out_dir)
+        self.what = what  # names out_dir in messages ("--out")
+        self.path: Path | None = None
+        self._made: list[Path] = []  # folders made for the output (missing parents of out_dir)
+        self._committed = False
+
+    def __enter__(self) -> "OutputFolder":
+        out = Path(os.path.abspath(self.out_dir))
+        home = out if out.is_dir() else out.parent
+        try:
+            _make_dirs(home, self._made)
+        except OSError as exc:
+            _remove_dirs(self._made)
+            raise file_system_error(exc, "create the folder", exc.filename or home) from None
+        try:
+            self.path = _temp_dir(home, out.name)
+            # mkdtemp makes it 0700; renamed into a new out_dir it must get an ordinary mode
+            os.chmod(self.path, 0o777 & ~_umask())
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        stage, self.path = self.path, None
+        if stage is not None:
+            shutil.rmtree(stage, ignore_errors=True)
+        if not self._committed:
+            _remove_dirs(self._made)
+        if isinstance(exc, FileSystemError) and stage is not None and str(stage) in str(exc):
+            # the temporary folder is gone and means nothing to the user: name the output
+            raise FileSystemError(str(exc).replace(str(stage), str(self.out_dir))) from None
+
+    def commit(self) -> list[Path]:
+        """Move the files written below :attr:`path` into ``out_dir``; their paths there."""
+        stage = self.path
+        files = sorted(p.relative_to(stage) for p in stage.rglob("*")
+                       if p.is_symlink() or not p.is_dir())
+        out = Path(os.path.abspath(self.out_dir))
+        if not os.path.lexists(out):
+            try:
+                os.replace(stage, out)
+            except OSError as exc:
+                raise file_system_error(exc, "create the folder", self.out_dir) from None
+            self.path = None
+        else:
+            check_output_targets(self.out_dir, files, self.what)
+            _move_in(stage, out, files, self.out_dir)
+        self._committed = True
+        return [self.out_dir / f for f in files]
+
+
+def _move_in(stage: Path, out: Path, files: list[Path], shown: Path) -> None:
+    """Rename ``stage/f`` to ``out/f`` for every ``f`` in ``files``, all or nothing (see
+    :class:`OutputFolder`); ``shown`` is ``out`` as the user gave it, for messages."""
+    keep = _temp_dir(out, out.name)
+    kept: dict[Path, Path] = {}
+    for k, rel in enumerate(files):
+        target = out / rel
+        if not os.path.lexists(target):
+            continue
+        aside = keep / str(k)
+        try:
+            try:
+                os.link(target, aside, follow_symlinks=False)
+            except OSError:  # no hard links on this file system (FAT, some network mounts)
+                shutil.copy2(target, aside, follow_symlinks=False)
+        except OSError as exc:
+            shutil.rmtree(keep, ignore_errors=True)
+            raise FileSystemError(f"cannot keep a copy of '{shown / rel}' while it is replaced: "
+                                  f"{exc.strerror or exc}; nothing in '{shown}' was changed.") \
+                from None
+        kept[rel] = aside
+    made: list[Path] = []
+    moved: list[Path] = []
+    try:
+        for rel in files:
+            _make_dirs((out / rel).parent, made)
+            os.replace(stage / rel, out / rel)
+            moved.append(rel)
+    except BaseException as exc:  # an interrupt as well: never a half-replaced set
+        failed, restored = rel, True
+        for done_rel in reversed(moved):
+            try:
+                if done_rel in kept:
+                    os.replace(kept.pop(done_rel), out / done_rel)
+                else:
+                    os.unlink(out / done_rel)
+            except OSError:
+                restored = False
+        _remove_dirs(made)
+        if restored:
+            shutil.rmtree(keep, ignore_errors=True)
+        if not isinstance(exc, OSError):
+            raise
+        outcome = (f"nothing in '{shown}' was changed" if restored else
+                   f"not every replaced file could be put back, the earlier ones are in "
+                   f"'{keep}'")
+        raise FileSystemError(f"cannot write '{shown / failed}': {exc.strerror or exc}; "
+                              f"{outcome}.") from None
+    shutil.rmtree(keep, ignore_errors=True)
 
 
 def to_jsonable(obj: Any) -> Any:

@@ -3,7 +3,7 @@
 Calibrates ``cam2vflange`` and ``tbase2vbase`` from a ``session.yaml`` and validates them.
 ``--json`` prints only the ``flangecal.result/1`` document on stdout. ``--out DIR`` writes
 ``result.json``, ``result.yaml``, the exports and ``report.html`` — all computed first, written
-into a temporary folder beside ``DIR`` and then moved into place, so a failure never leaves a
+into a temporary folder and then moved into place all or nothing, so a failure never leaves a
 half-written output. ``--skip-failed-shots`` leaves out shots whose image fails detection (one
 warning each; listed as ``skipped`` in the result) instead of stopping with exit status 3.
 """
@@ -13,15 +13,14 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from .._io import atomic_write_text, check_writable_dir, dumps_json, to_jsonable
+from .._io import (OutputFolder, atomic_write_text, check_output_targets, check_writable_dir,
+                   dumps_json, to_jsonable)
 from ..calib.calibrate import (METHODS, RESULT_FORMAT, CalibrationResult, calibrate,
                                result_document)
 from ..errors import InputError
@@ -72,14 +71,13 @@ def summary_text(result: CalibrationResult, doc: dict) -> str:
 
 
 def write_outputs(result: CalibrationResult, doc: dict, out_dir: Path) -> list[Path]:
-    """Write result.json, result.yaml, exports and report.html into ``out_dir`` atomically."""
+    """Write result.json, result.yaml, exports and report.html into ``out_dir``, all or nothing
+    (:class:`~flangecal._io.OutputFolder`: staged in a temporary folder, then moved in)."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"--out '{out_dir}' exists and is not a directory.")
-    parent = out_dir.resolve().parent
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=str(parent)))
-    try:
+    with OutputFolder(out_dir, "--out") as out:
+        tmp = out.path
         atomic_write_text(tmp / "result.json", dumps_json(doc))
         atomic_write_text(tmp / "result.yaml",
                           yaml.safe_dump(to_jsonable(doc), sort_keys=False, allow_unicode=True))
@@ -97,18 +95,7 @@ def write_outputs(result: CalibrationResult, doc: dict, out_dir: Path) -> list[P
             residuals = {}
             write_report(doc, tmp / "report.html", session=result.session_path,
                          residuals=residuals or None)
-        written = sorted(p.name for p in tmp.iterdir())
-        if not out_dir.exists():
-            os.replace(tmp, out_dir)
-        else:
-            # Everything exists in full beside DIR; each file is moved in with an atomic rename.
-            for name in written:
-                os.replace(tmp / name, out_dir / name)
-            shutil.rmtree(tmp, ignore_errors=True)
-        return [out_dir / n for n in written]
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        return out.commit()
 
 
 #: The files ``--out DIR`` receives (write_outputs), for the overwrite check before any work.
@@ -128,6 +115,8 @@ def check_out_dir(out: str | os.PathLike, force: bool) -> Path:
     no earlier flangecal run wrote (``--out .`` beside a user's own ``easy_handeye.yaml``),
     unless ``force``. Re-running into the folder of an earlier result replaces it quietly."""
     out_dir = check_writable_dir(out, "--out")
+    if out_dir.is_dir():  # a directory of an output's name stops the run even with --force
+        check_output_targets(out_dir, OUTPUT_FILES, "--out")
     if out_dir.is_dir() and not force and not _holds_flangecal_result(out_dir):
         clash = [name for name in OUTPUT_FILES if (out_dir / name).exists()]
         if clash:
