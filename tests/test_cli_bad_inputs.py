@@ -1299,6 +1299,59 @@ def test_calibrate_out_beyond_the_file_size_limit(good_session, earlier_result, 
     assert _tree(out) == before and sorted(p.name for p in tmp_path.iterdir()) == ["result"]
 
 
+def test_simulate_out_beyond_the_file_size_limit(good_session, tmp_path):
+    """The brief's ``ulimit -f 40; flangecal simulate --out DIR``: exit 74 with one sentence
+    naming the image, and neither DIR nor the parents the run made for it are left (they were,
+    with the images written so far); an existing DIR with --force is left as it was."""
+    out = tmp_path / "new" / "sim"
+    run = _with_file_size_limit(["simulate", "--out", out, "--seed", "3"], 40 * 1024)
+    assert run.returncode == 74 and run.stdout == "", run.stderr
+    assert run.stderr == (f"flangecal simulate: error: cannot write '{out}/images/shot_01.png': "
+                          f"File too large.\n")
+    assert list(tmp_path.iterdir()) == []
+    out = tmp_path / "sim"
+    shutil.copytree(good_session, out)
+    before = _tree(out)
+    run = _with_file_size_limit(["simulate", "--out", out, "--seed", "3", "--force"],
+                                40 * 1024)
+    assert run.returncode == 74 and "File too large." in run.stderr, run.stderr
+    assert _tree(out) == before and [p.name for p in tmp_path.iterdir()] == ["sim"]
+
+
+def test_pose_overlay_beyond_the_file_size_limit(good_session, tmp_path):
+    """``ulimit -f 10; flangecal pose IMAGE --overlay DIR``: exit 74, one sentence naming the
+    overlay, no DIR left (an empty one was), nothing printed as if it had worked."""
+    out = tmp_path / "ov"
+    run = _with_file_size_limit(["pose", good_session / "images" / "shot_01.png", "--camera",
+                                 good_session / "camera.yaml", "--flange", "paper", "--json",
+                                 "--overlay", out], 10 * 1024)
+    assert run.returncode == 74 and run.stdout == "", run.stderr
+    assert run.stderr == (f"flangecal pose: error: cannot write '{out}/shot_01_overlay.png': "
+                          f"File too large.\n")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_pose_overlay_name_taken_by_a_directory_is_refused_before_any_image(
+        good_session, tmp_path, monkeypatch):
+    """DIR/shot_01_overlay.png a directory: exit 2 and one sentence naming it before any image
+    is read (it was exit 70, IsADirectoryError, after the first image's pose)."""
+    from flangecal.commands import pose as pose_command
+
+    read = []
+    monkeypatch.setattr(pose_command, "read_image", lambda path: read.append(path))
+    (tmp_path / "ov" / "shot_01_overlay.png").mkdir(parents=True)
+    images = good_session / "images"
+    r = run_cli(["pose", images / "shot_02.png", images / "shot_01.png", "--camera",
+                 good_session / "camera.yaml", "--flange", "paper", "--json", "--overlay",
+                 tmp_path / "ov"])
+    assert r.exception is None and r.code == 2 and r.out == "" and read == [], r.err
+    ov = tmp_path / "ov"
+    assert r.err == (f"flangecal pose: error: --overlay '{ov}' cannot receive "
+                     f"'shot_01_overlay.png': '{ov}/shot_01_overlay.png' is a directory, "
+                     f"expected a file or nothing of that name (remove or rename it).\n")
+    assert [p.name for p in ov.iterdir()] == ["shot_01_overlay.png"]
+
+
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_bad_input(case: Case, good_session: Path, tmp_path: Path, capfd) -> None:
     d = tmp_path / "session"

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .._io import atomic_write_bytes, check_writable_dir, dumps_json
+from .._io import (OutputFolder, atomic_write_bytes, check_output_targets, check_writable_dir,
+                   dumps_json)
 from ..camera import read_camera
 from ..errors import FlangecalError, InputError
 from ..flange import PRESETS, read_flange
@@ -56,7 +58,7 @@ def _table(entries: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _write_overlay(out_dir: str, image_path: str, image, camera, flange, pose) -> None:
+def _write_overlay(out_dir: Path, image_path: str, image, camera, flange, pose) -> None:
     from ..vision.overlay import draw_overlay
 
     overlay = draw_overlay(image, camera, flange, pose.flange2cam, edges=pose.observation)
@@ -72,8 +74,9 @@ def _overlay_name(image_path: str) -> str:
 
 def _check_overlays(out_dir: str, images: list[str]) -> None:
     """InputError when two images would write the same overlay file (``a/shot.png`` and
-    ``b/shot.png``: the second would silently replace the first), or when ``out_dir`` is an
-    input image's own folder (the next ``images/*.png`` would read the overlays as images)."""
+    ``b/shot.png``: the second would silently replace the first), when ``out_dir`` is an
+    input image's own folder (the next ``images/*.png`` would read the overlays as images), or
+    when a directory has an overlay's name there."""
     out = Path(out_dir).resolve()
     for path in images:
         if Path(path).resolve().parent == out:
@@ -87,6 +90,8 @@ def _check_overlays(out_dir: str, images: list[str]) -> None:
             raise InputError(f"--overlay: images '{first[name]}' and '{path}' would both be drawn "
                              f"into '{name}', expected images with distinct file names.")
         first[name] = path
+    if out.is_dir():
+        check_output_targets(out_dir, first, "--overlay")
 
 
 def run(args) -> int:
@@ -95,20 +100,26 @@ def run(args) -> int:
     if args.overlay:
         check_writable_dir(args.overlay, "--overlay")
         _check_overlays(args.overlay, args.images)
-    entries = []
-    exit_code = 0
-    for path in args.images:
-        try:
-            image = read_image(path)
-            pose = estimate_flange_pose(image, camera, flange, method=args.method,
-                                        image_name=path)
-        except FlangecalError as exc:
-            entries.append(pose_entry(path, None, str(exc)))
-            exit_code = exit_code or exc.exit_code  # the first failure's kind: 2 input, 3 detection
-            continue
-        entries.append(pose_entry(path, pose, None))
-        if args.overlay:
-            _write_overlay(args.overlay, path, image, camera, flange, pose)
+    # the overlays are staged and moved in after the last image, all or nothing: a run that
+    # stops (a full disk) leaves DIR as it was, and no folder it made
+    with (OutputFolder(args.overlay, "--overlay") if args.overlay
+          else contextlib.nullcontext()) as overlays:
+        entries = []
+        exit_code = 0
+        for path in args.images:
+            try:
+                image = read_image(path)
+                pose = estimate_flange_pose(image, camera, flange, method=args.method,
+                                            image_name=path)
+            except FlangecalError as exc:
+                entries.append(pose_entry(path, None, str(exc)))
+                exit_code = exit_code or exc.exit_code  # the first failure's kind: 2, 3, ...
+                continue
+            entries.append(pose_entry(path, pose, None))
+            if overlays is not None:
+                _write_overlay(overlays.path, path, image, camera, flange, pose)
+        if overlays is not None and any(e["ok"] for e in entries):
+            overlays.commit()
     if args.json:
         sys.stdout.write(dumps_json({"format": FORMAT, "images": entries}))
     else:

@@ -30,8 +30,8 @@ import cv2
 import numpy as np
 import yaml
 
-from .._io import (atomic_write_bytes, atomic_write_text, check_writable_dir, dumps_json,
-                   write_csv)
+from .._io import (OutputFolder, atomic_write_bytes, atomic_write_text, check_writable_dir,
+                   dumps_json, write_csv)
 from ..errors import InputError
 from ..geometry.transforms import pose_fields, pose_from_transform
 from .cell import SimulatedCell
@@ -120,14 +120,16 @@ def shots_csv_rows(cell: SimulatedCell, pose_format: str) -> tuple[list[str], li
 def write_session(cell: SimulatedCell, out_dir: str | os.PathLike, pose_format: str = "abb",
                   force: bool = False, base_link: str | None = None,
                   rng: np.random.Generator | None = None) -> dict[str, Path]:
-    """Write ``cell`` as a session folder (every file written atomically).
+    """Write ``cell`` as a session folder, all or nothing (:class:`~flangecal._io.OutputFolder`:
+    a failure leaves no new folder, and an existing one as it was).
 
     Parameters
     ----------
     cell : SimulatedCell
         A cell simulated with ``render=True`` (its shots carry images).
     out_dir : path
-        Target folder; created if missing. A non-empty folder is refused unless ``force``.
+        Target folder; created if missing (with its missing parents, removed again on a
+        failure). A non-empty folder is refused unless ``force``.
     pose_format : {"abb", "kuka", "ur", "matrix"}
         How the readings are written in ``shots.csv`` and the tracker files.
     force : bool
@@ -154,28 +156,38 @@ def write_session(cell: SimulatedCell, out_dir: str | os.PathLike, pose_format: 
     if any(s.image is None for s in cell.shots):
         raise InputError("write_session: the cell was simulated without images (render=False).")
     out = check_output_dir(out_dir, force)
-    out.mkdir(parents=True, exist_ok=True)
+    # all or nothing: a failure (a full disk) leaves no folder, or the earlier files as they were
+    with OutputFolder(out, "output") as staged:
+        paths = _write_session_files(cell, staged.path, pose_format, base_link, rng)
+        staged.commit()
+    log.debug("wrote session %s (%d shots)", out, len(cell.shots))
+    return {k: [out / p for p in v] if k == "images" else out / v for k, v in paths.items()}
+
+
+def _write_session_files(cell: SimulatedCell, root: Path, pose_format: str, base_link: str,
+                         rng: np.random.Generator | None) -> dict:
+    """Write the files of :func:`write_session` into the folder ``root``; their paths relative
+    to it, in the layout of write_session's result."""
     paths: dict = {"images": []}
 
     for s in cell.shots:
         ok, png = cv2.imencode(".png", s.image)
         if not ok:  # pragma: no cover - OpenCV always encodes uint8 images
             raise RuntimeError(f"PNG encoding of {s.name} failed")
-        p = out / s.name
-        atomic_write_bytes(p, png.tobytes())
-        paths["images"].append(p)
+        atomic_write_bytes(root / s.name, png.tobytes())
+        paths["images"].append(Path(s.name))
 
     header, rows = shots_csv_rows(cell, pose_format)
-    paths["shots"] = out / "shots.csv"
-    write_csv(paths["shots"], header, rows)
+    paths["shots"] = Path("shots.csv")
+    write_csv(root / paths["shots"], header, rows)
 
-    paths["camera"] = out / "camera.yaml"
-    atomic_write_text(paths["camera"], cell.camera.to_opencv_yaml())
-    paths["flange"] = out / "flange.yaml"
-    atomic_write_text(paths["flange"], cell.flange.to_yaml())
+    paths["camera"] = Path("camera.yaml")
+    atomic_write_text(root / paths["camera"], cell.camera.to_opencv_yaml())
+    paths["flange"] = Path("flange.yaml")
+    atomic_write_text(root / paths["flange"], cell.flange.to_yaml())
     kin_file = f"{cell.kinematics_name}.yaml"
-    paths["kinematics"] = out / kin_file
-    atomic_write_text(paths["kinematics"],
+    paths["kinematics"] = Path(kin_file)
+    atomic_write_text(root / kin_file,
                       f"# kinematic model of both simulated robots ({cell.kinematics_name})\n"
                       + yaml.safe_dump(cell.kinematics.to_dict(), sort_keys=False))
 
@@ -183,9 +195,8 @@ def write_session(cell: SimulatedCell, out_dir: str | os.PathLike, pose_format: 
         from .tracker import write_tracker_csv
 
         for robot, data in (("target", cell.tracker_target), ("vision", cell.tracker_vision)):
-            p = out / f"tracker_{robot}.csv"
-            write_tracker_csv(p, data, pose_format)
-            paths[f"tracker_{robot}"] = p
+            paths[f"tracker_{robot}"] = Path(f"tracker_{robot}.csv")
+            write_tracker_csv(root / paths[f"tracker_{robot}"], data, pose_format)
     elif base_link == "tracker":
         raise InputError("write_session: base_link 'tracker' needs the cell's tracker sweeps.")
     known = None
@@ -194,8 +205,8 @@ def write_session(cell: SimulatedCell, out_dir: str | os.PathLike, pose_format: 
             [cell.seed if cell.seed is not None else 0, 7])
         known = known_base_link(cell, rng)
 
-    paths["session"] = out / SESSION_FILE
-    atomic_write_text(paths["session"],
+    paths["session"] = Path(SESSION_FILE)
+    atomic_write_text(root / SESSION_FILE,
                       session_yaml_text(cell, pose_format, kin_file, base_link, known))
     truth = cell.truth()
     truth["pose_format"] = pose_format
@@ -203,9 +214,8 @@ def write_session(cell: SimulatedCell, out_dir: str | os.PathLike, pose_format: 
     if known is not None:
         truth["tbase2vbase_given"] = known
         truth["tbase2vbase_given_std"] = dict(KNOWN_BASE_LINK_STD)
-    paths["truth"] = out / TRUTH_FILE
-    atomic_write_text(paths["truth"], dumps_json(truth))
-    log.debug("wrote session %s (%d shots)", out, len(cell.shots))
+    paths["truth"] = Path(TRUTH_FILE)
+    atomic_write_text(root / TRUTH_FILE, dumps_json(truth))
     return paths
 
 
