@@ -876,6 +876,12 @@ CASES += [
          2, ("shot_03.png", "image")),
     Case("pose/image-truncated-png", pose(lambda d: (d / "images" / "shot_01.png").write_bytes(
         b"\x89PNG\r\n\x1a\n")), None, ("shot_01.png", "image")),
+    Case("calibrate/image-png-cut-short",  # libpng printed "libpng error: Read Error" first
+         calibrate(lambda d: (d / "images" / "shot_03.png").write_bytes(
+             (d / "images" / "shot_03.png").read_bytes()[:3000])), 2,
+         ("shot_03.png", "cut short")),
+    Case("pose/image-png-cut-short", pose(lambda d: (d / "images" / "shot_01.png").write_bytes(
+        (d / "images" / "shot_01.png").read_bytes()[:-1])), 2, ("shot_01.png", "cut short")),
     Case("calibrate/out-under-file", _under_file(lambda d: [
         "calibrate", d / "session.yaml", "--json", "--out", d / "afile" / "result"]), 2,
          ("afile",), outputs=("afile/result",)),
@@ -1262,22 +1268,72 @@ def test_out_is_rolled_back_when_a_rename_fails_part_way(good_session, earlier_r
     assert _tree(out) == before and sorted(p.name for p in tmp_path.iterdir()) == ["result"]
 
 
-def _with_file_size_limit(argv: list, limit_bytes: int):
-    """``python -m flangecal argv`` in a child process whose files may not grow beyond
-    ``limit_bytes`` (``ulimit -f``: a write past it fails with EFBIG, File too large)."""
-    import resource
+def _child(argv: list, preexec: Callable[[], None]):
+    """``argv`` run in a child process (``python`` replaced by this interpreter, flangecal from
+    this source tree), after ``preexec`` in the child."""
     import subprocess
     import sys
-
-    def limit():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
 
     env = dict(os.environ, OMP_NUM_THREADS="1",
                PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[1] / "src"),
                                            os.environ.get("PYTHONPATH", "")]))
-    return subprocess.run([sys.executable, "-m", "flangecal", *map(str, argv)],
-                          capture_output=True, text=True, timeout=300, preexec_fn=limit,
-                          env=env)
+    argv = [sys.executable if a == "python" else str(a) for a in argv]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=300,
+                          preexec_fn=preexec, env=env)
+
+
+def _with_file_size_limit(argv: list, limit_bytes: int):
+    """``python -m flangecal argv`` in a child process whose files may not grow beyond
+    ``limit_bytes`` (``ulimit -f``: a write past it fails with EFBIG, File too large)."""
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return _child(["python", "-m", "flangecal", *argv], limit)
+
+
+def _permissions_apply():
+    """A preexec function after which file permissions stop the child even when it runs as
+    root: CAP_DAC_OVERRIDE and CAP_DAC_READ_SEARCH leave the capability bounding set, so the
+    exec'd interpreter does not get them (a user's child needs nothing)."""
+    if not (hasattr(os, "geteuid") and os.geteuid() == 0):
+        return None
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+
+    def drop():
+        for cap in (1, 2):  # CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH
+            if libc.prctl(24, cap, 0, 0, 0) != 0:  # PR_CAPBSET_DROP
+                raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP) failed")
+    return drop
+
+
+def test_an_image_without_read_permission_says_so(good_session, tmp_path):
+    """A shot image chmod 000: "cannot be read: Permission denied." with exit status 74, not
+    "could not be read as an image (PNG, TIFF, JPEG, ...)". Run as root too: the child drops
+    the capabilities that let root read it anyway (checked first, so the test cannot pass
+    vacuously)."""
+    d = tmp_path / "session"
+    shutil.copytree(good_session, d)
+    image = d / "images" / "shot_02.png"
+    image.chmod(0)
+    preexec = _permissions_apply()
+    probe = _child(["python", "-c", f"open({str(image)!r}, 'rb')"], preexec)
+    if probe.returncode == 0:
+        pytest.skip("this process reads files whatever their permissions")
+    assert "PermissionError" in probe.stderr, probe.stderr
+    run = _child(["python", "-m", "flangecal", "pose", image, "--camera", d / "camera.yaml",
+                  "--flange", "paper", "--json"], preexec)
+    assert run.returncode == 74, run.stderr
+    assert run.stderr == f"flangecal pose: image '{image}' cannot be read: Permission denied.\n"
+    assert json.loads(run.stdout)["images"][0]["ok"] is False
+    run = _child(["python", "-m", "flangecal", "calibrate", d / "session.yaml", "--json"],
+                 preexec)
+    assert run.returncode == 74 and run.stdout == "", run.stderr
+    assert run.stderr == (f"flangecal calibrate: error: image '{image}' cannot be read: "
+                          f"Permission denied.\n")
 
 
 def test_calibrate_out_beyond_the_file_size_limit(good_session, earlier_result, tmp_path):

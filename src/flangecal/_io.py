@@ -120,16 +120,17 @@ def read_text(path: str | os.PathLike, what: str) -> str:
         raise InputError(f"{what} file '{p}' is not UTF-8 text.") from None
 
 
-def read_bytes(path: str | os.PathLike, what: str) -> bytes:
-    """The content of the file ``path``: InputError when it is missing or a directory,
-    FileSystemError (with the system's reason) when the file system refuses the read."""
+def read_bytes(path: str | os.PathLike, what: str, expected: str = "a file") -> bytes:
+    """The content of the file ``path``: InputError when it is missing or a directory (``what``
+    names it, ``expected`` what should be there), FileSystemError (with the system's reason)
+    when the file system refuses the read."""
     try:  # the open() itself decides: os.access and exists() say yes to root, or hide EACCES
         with open(path, "rb") as fh:
             return fh.read()
     except (FileNotFoundError, NotADirectoryError):
         raise InputError(f"{what} '{path}' does not exist.") from None
     except IsADirectoryError:
-        raise InputError(f"{what} '{path}' is a directory, expected a file.") from None
+        raise InputError(f"{what} '{path}' is a directory, expected {expected}.") from None
     except OSError as exc:
         raise FileSystemError(f"{what} '{path}' cannot be read: {exc.strerror or exc}.") from None
 
