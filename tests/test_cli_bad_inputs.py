@@ -1374,6 +1374,20 @@ def test_simulate_out_beyond_the_file_size_limit(good_session, tmp_path):
     assert _tree(out) == before and [p.name for p in tmp_path.iterdir()] == ["sim"]
 
 
+def test_demo_out_beyond_the_file_size_limit(tmp_path):
+    """``demo --out`` made DIR (and its parents) before simulating and left them behind on a
+    failure; now neither is left, and a DIR given empty is left empty."""
+    out = tmp_path / "new" / "demo"
+    run = _with_file_size_limit(["demo", "--out", out, "--json"], 40 * 1024)
+    assert run.returncode == 74 and run.stdout == "", run.stderr
+    assert run.stderr == (f"flangecal demo: error: cannot write "
+                          f"'{out}/session/images/shot_01.png': File too large.\n")
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "empty").mkdir()
+    run = _with_file_size_limit(["demo", "--out", tmp_path / "empty", "--json"], 40 * 1024)
+    assert run.returncode == 74 and list((tmp_path / "empty").iterdir()) == [], run.stderr
+
+
 def test_pose_overlay_beyond_the_file_size_limit(good_session, tmp_path):
     """``ulimit -f 10; flangecal pose IMAGE --overlay DIR``: exit 74, one sentence naming the
     overlay, no DIR left (an empty one was), nothing printed as if it had worked."""

@@ -374,7 +374,7 @@ def _umask() -> int:
     return umask
 
 
-def _make_dirs(path: Path, made: list[Path]) -> None:
+def make_dirs(path: Path, made: list[Path]) -> None:
     """Create the folder ``path`` and its missing parents, appending each one made to ``made``
     (outermost first; OSError as raised)."""
     missing = []
@@ -389,8 +389,8 @@ def _make_dirs(path: Path, made: list[Path]) -> None:
         made.append(folder)
 
 
-def _remove_dirs(made: list[Path]) -> None:
-    """Remove the folders of :func:`_make_dirs` again, innermost first, those left empty only."""
+def remove_dirs(made: list[Path]) -> None:
+    """Remove the folders of :func:`make_dirs` again, innermost first, those left empty only."""
     for folder in reversed(made):
         try:
             os.rmdir(folder)
@@ -433,9 +433,9 @@ class OutputFolder:
         out = Path(os.path.abspath(self.out_dir))
         home = out if out.is_dir() else out.parent
         try:
-            _make_dirs(home, self._made)
+            make_dirs(home, self._made)
         except OSError as exc:
-            _remove_dirs(self._made)
+            remove_dirs(self._made)
             raise file_system_error(exc, "create the folder", exc.filename or home) from None
         try:
             self.path = _temp_dir(home, out.name)
@@ -451,7 +451,7 @@ class OutputFolder:
         if stage is not None:
             shutil.rmtree(stage, ignore_errors=True)
         if not self._committed:
-            _remove_dirs(self._made)
+            remove_dirs(self._made)
         if isinstance(exc, FileSystemError) and stage is not None and str(stage) in str(exc):
             # the temporary folder is gone and means nothing to the user: name the output
             raise FileSystemError(str(exc).replace(str(stage), str(self.out_dir))) from None
@@ -500,7 +500,7 @@ def _move_in(stage: Path, out: Path, files: list[Path], shown: Path) -> None:
     moved: list[Path] = []
     try:
         for rel in files:
-            _make_dirs((out / rel).parent, made)
+            make_dirs((out / rel).parent, made)
             os.replace(stage / rel, out / rel)
             moved.append(rel)
     except BaseException as exc:  # an interrupt as well: never a half-replaced set
@@ -513,7 +513,7 @@ def _move_in(stage: Path, out: Path, files: list[Path], shown: Path) -> None:
                     os.unlink(out / done_rel)
             except OSError:
                 restored = False
-        _remove_dirs(made)
+        remove_dirs(made)
         if restored:
             shutil.rmtree(keep, ignore_errors=True)
         if not isinstance(exc, OSError):

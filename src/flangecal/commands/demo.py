@@ -10,6 +10,7 @@ the paper's published figures beside them.
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import sys
 import tempfile
@@ -18,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_write_text, dumps_json
-from ..errors import InputError
+from .._io import atomic_write_text, dumps_json, make_dirs, remove_dirs
+from ..errors import InputError, file_system_error
 from ..geometry.transforms import invert_transform, transform_errors
 
 log = logging.getLogger(__name__)
@@ -76,13 +77,20 @@ def run_demo(seed: int = 1, out_dir: str | Path | None = None, force: bool = Fal
 
     t0 = time.perf_counter()
     seconds = {}
+    made: list[Path] = []  # the folders this run created for --out (it and missing parents)
     if out_dir is not None:
         root = check_output_dir(out_dir, force)
-        root.mkdir(parents=True, exist_ok=True)
+        fresh = not root.is_dir() or not any(root.iterdir())  # whatever is in it then is ours
+        try:
+            make_dirs(Path(os.path.abspath(root)), made)
+        except OSError as exc:
+            remove_dirs(made)
+            raise file_system_error(exc, "create the folder", exc.filename or root) from None
         cleanup = None
     else:
         root = Path(tempfile.mkdtemp(prefix="flangecal-demo-"))
         cleanup = root
+        fresh = False
     try:
         cell = simulate_cell(np.random.default_rng(seed), "paper", seed=seed)
         write_session(cell, root / "session", force=force)
@@ -121,6 +129,15 @@ def run_demo(seed: int = 1, out_dir: str | Path | None = None, force: bool = Fal
             atomic_write_text(root / "demo.json",
                               dumps_json(_document(seed, rows, truth, docs, seconds)))
         return _document(seed, rows, truth, docs, seconds)
+    except BaseException:
+        if fresh:  # a failed run leaves no folder it made, nor a half-filled one it was given
+            for child in list(root.iterdir()) if root.is_dir() else []:
+                if child.is_dir() and not child.is_symlink():
+                    shutil.rmtree(child, ignore_errors=True)
+                else:
+                    child.unlink(missing_ok=True)
+            remove_dirs(made)
+        raise
     finally:
         if cleanup is not None:
             shutil.rmtree(cleanup, ignore_errors=True)
