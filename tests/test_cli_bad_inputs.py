@@ -884,12 +884,25 @@ CASES += [
          2, ("shot_03.png", "image")),
     Case("pose/image-truncated-png", pose(lambda d: (d / "images" / "shot_01.png").write_bytes(
         b"\x89PNG\r\n\x1a\n")), None, ("shot_01.png", "image")),
+    Case("calibrate/image-png-cut-short",  # libpng printed "libpng error: Read Error" first
+         calibrate(lambda d: (d / "images" / "shot_03.png").write_bytes(
+             (d / "images" / "shot_03.png").read_bytes()[:3000])), 2,
+         ("shot_03.png", "cut short")),
+    Case("pose/image-png-cut-short", pose(lambda d: (d / "images" / "shot_01.png").write_bytes(
+        (d / "images" / "shot_01.png").read_bytes()[:-1])), 2, ("shot_01.png", "cut short")),
     Case("calibrate/out-under-file", _under_file(lambda d: [
         "calibrate", d / "session.yaml", "--json", "--out", d / "afile" / "result"]), 2,
          ("afile",), outputs=("afile/result",)),
     Case("calibrate/out-unwritable", lambda d: [
         "calibrate", d / "session.yaml", "--json", "--out", "/proc/flangecal_result"], 2,
          ("/proc",), outputs=()),
+    Case("calibrate/out-target-is-a-directory-force",  # was exit 70, exports left in DIR
+         calibrate(lambda d: (d / "result" / "report.html").mkdir(parents=True), "--force"), 2,
+         ("--out", "report.html", "is a directory"),
+         outputs=("result/result.json", "result/cam2vflange.csv")),
+    Case("calibrate/out-target-is-a-directory",
+         calibrate(lambda d: (d / "result" / "result.yaml").mkdir(parents=True)), 2,
+         ("--out", "result.yaml", "is a directory"), outputs=("result/result.json",)),
     Case("pose/overlay-under-file", _under_file(lambda d: [
         "pose", d / "images" / "shot_01.png", "--camera", d / "camera.yaml", "--flange", "paper",
         "--json", "--overlay", d / "afile" / "ov"]), 2, ("afile",), outputs=("afile/ov",)),
@@ -1210,6 +1223,218 @@ def test_out_replaces_an_earlier_result_and_force_a_user_file(good_session, tmp_
     r = run_cli(["calibrate", d / "session.yaml", "--out", d / "mine", "--force"])
     assert r.code == 0 and (d / "mine" / "report.html").read_text() != "my report\n"
     assert (d / "mine" / "result.json").is_file()
+
+
+def _tree(root: Path) -> dict:
+    """Every file below ``root`` (hidden ones too) → its content."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def earlier_result(good_session, tmp_path_factory) -> Path:
+    """An --out folder holding an earlier result of the good session."""
+    out = tmp_path_factory.mktemp("earlier") / "result"
+    r = run_cli(["calibrate", good_session / "session.yaml", "--out", out])
+    assert r.code == 0 and r.exception is None, r.err
+    return out
+
+
+def test_out_is_untouched_when_one_target_is_a_directory(good_session, earlier_result,
+                                                         tmp_path):
+    """An earlier result whose report.html became a directory, --force: refused before any
+    work (exit 2, one sentence naming the path), no file of DIR new or changed."""
+    out = tmp_path / "result"
+    shutil.copytree(earlier_result, out)
+    (out / "report.html").unlink()
+    (out / "report.html").mkdir()
+    before = _tree(out)
+    r = run_cli(["calibrate", good_session / "session.yaml", "--out", out, "--force"])
+    assert r.code == 2 and r.exception is None and r.out == "", r.err
+    assert r.err == (f"flangecal calibrate: error: --out '{out}' cannot receive 'report.html': "
+                     f"'{out}/report.html' is a directory, expected a file or nothing of that "
+                     f"name (remove or rename it).\n")
+    assert _tree(out) == before and sorted(p.name for p in tmp_path.iterdir()) == ["result"]
+
+
+def test_out_is_rolled_back_when_a_rename_fails_part_way(good_session, earlier_result,
+                                                         tmp_path, monkeypatch):
+    """The 5th file moved into DIR fails (the disk, a permission): the four moved before are
+    put back, the user's own file is untouched, exit 74 with one sentence naming the file."""
+    out = tmp_path / "result"
+    shutil.copytree(earlier_result, out)
+    (out / "notes.txt").write_text("my own notes\n")
+    before = _tree(out)
+    real_replace = os.replace
+    into_out = []
+
+    def replace(src, dst):
+        if Path(dst).parent == out and Path(src).parent.name.startswith(".result."):
+            into_out.append(Path(dst).name)
+            if len(into_out) == 5:
+                raise PermissionError(13, "Permission denied", str(dst))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    r = run_cli(["calibrate", good_session / "session.yaml", "--json", "--out", out])
+    assert r.exception is None and r.code == 74 and r.out == "", r.err
+    assert r.err == (f"flangecal calibrate: error: cannot write '{out}/{into_out[4]}': Permission "
+                     f"denied; nothing in '{out}' was changed.\n")
+    assert _tree(out) == before and sorted(p.name for p in tmp_path.iterdir()) == ["result"]
+
+
+def _child(argv: list, preexec: Callable[[], None]):
+    """``argv`` run in a child process (``python`` replaced by this interpreter, flangecal from
+    this source tree), after ``preexec`` in the child."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, OMP_NUM_THREADS="1",
+               PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[1] / "src"),
+                                           os.environ.get("PYTHONPATH", "")]))
+    argv = [sys.executable if a == "python" else str(a) for a in argv]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=300,
+                          preexec_fn=preexec, env=env)
+
+
+def _with_file_size_limit(argv: list, limit_bytes: int):
+    """``python -m flangecal argv`` in a child process whose files may not grow beyond
+    ``limit_bytes`` (``ulimit -f``: a write past it fails with EFBIG, File too large)."""
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return _child(["python", "-m", "flangecal", *argv], limit)
+
+
+def _permissions_apply():
+    """A preexec function after which file permissions stop the child even when it runs as
+    root: CAP_DAC_OVERRIDE and CAP_DAC_READ_SEARCH leave the capability bounding set, so the
+    exec'd interpreter does not get them (a user's child needs nothing)."""
+    if not (hasattr(os, "geteuid") and os.geteuid() == 0):
+        return None
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+
+    def drop():
+        for cap in (1, 2):  # CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH
+            if libc.prctl(24, cap, 0, 0, 0) != 0:  # PR_CAPBSET_DROP
+                raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP) failed")
+    return drop
+
+
+def test_an_image_without_read_permission_says_so(good_session, tmp_path):
+    """A shot image chmod 000: "cannot be read: Permission denied." with exit status 74, not
+    "could not be read as an image (PNG, TIFF, JPEG, ...)". Run as root too: the child drops
+    the capabilities that let root read it anyway (checked first, so the test cannot pass
+    vacuously)."""
+    d = tmp_path / "session"
+    shutil.copytree(good_session, d)
+    image = d / "images" / "shot_02.png"
+    image.chmod(0)
+    preexec = _permissions_apply()
+    probe = _child(["python", "-c", f"open({str(image)!r}, 'rb')"], preexec)
+    if probe.returncode == 0:
+        pytest.skip("this process reads files whatever their permissions")
+    assert "PermissionError" in probe.stderr, probe.stderr
+    run = _child(["python", "-m", "flangecal", "pose", image, "--camera", d / "camera.yaml",
+                  "--flange", "paper", "--json"], preexec)
+    assert run.returncode == 74, run.stderr
+    assert run.stderr == f"flangecal pose: image '{image}' cannot be read: Permission denied.\n"
+    assert json.loads(run.stdout)["images"][0]["ok"] is False
+    run = _child(["python", "-m", "flangecal", "calibrate", d / "session.yaml", "--json"],
+                 preexec)
+    assert run.returncode == 74 and run.stdout == "", run.stderr
+    assert run.stderr == (f"flangecal calibrate: error: image '{image}' cannot be read: "
+                          f"Permission denied.\n")
+
+
+def test_calibrate_out_beyond_the_file_size_limit(good_session, earlier_result, tmp_path):
+    """report.html (~300 kB) beyond ``ulimit -f 40``: exit 74 (not 70), one sentence naming
+    the file and the system's reason; a new DIR is not created, an earlier result is kept."""
+    out = tmp_path / "result"
+    run = _with_file_size_limit(["calibrate", good_session / "session.yaml", "--out", out],
+                                40 * 1024)
+    assert run.returncode == 74 and run.stdout == "", run.stderr
+    assert run.stderr == (f"flangecal calibrate: error: cannot write '{out}/report.html': File "
+                          f"too large.\n")
+    assert list(tmp_path.iterdir()) == []
+    shutil.copytree(earlier_result, out)
+    before = _tree(out)
+    run = _with_file_size_limit(["calibrate", good_session / "session.yaml", "--out", out],
+                                40 * 1024)
+    assert run.returncode == 74 and run.stderr == (f"flangecal calibrate: error: cannot write "
+                                                   f"'{out}/report.html': File too large.\n")
+    assert _tree(out) == before and sorted(p.name for p in tmp_path.iterdir()) == ["result"]
+
+
+def test_simulate_out_beyond_the_file_size_limit(good_session, tmp_path):
+    """The brief's ``ulimit -f 40; flangecal simulate --out DIR``: exit 74 with one sentence
+    naming the image, and neither DIR nor the parents the run made for it are left (they were,
+    with the images written so far); an existing DIR with --force is left as it was."""
+    out = tmp_path / "new" / "sim"
+    run = _with_file_size_limit(["simulate", "--out", out, "--seed", "3"], 40 * 1024)
+    assert run.returncode == 74 and run.stdout == "", run.stderr
+    assert run.stderr == (f"flangecal simulate: error: cannot write '{out}/images/shot_01.png': "
+                          f"File too large.\n")
+    assert list(tmp_path.iterdir()) == []
+    out = tmp_path / "sim"
+    shutil.copytree(good_session, out)
+    before = _tree(out)
+    run = _with_file_size_limit(["simulate", "--out", out, "--seed", "3", "--force"],
+                                40 * 1024)
+    assert run.returncode == 74 and "File too large." in run.stderr, run.stderr
+    assert _tree(out) == before and [p.name for p in tmp_path.iterdir()] == ["sim"]
+
+
+def test_demo_out_beyond_the_file_size_limit(tmp_path):
+    """``demo --out`` made DIR (and its parents) before simulating and left them behind on a
+    failure; now neither is left, and a DIR given empty is left empty."""
+    out = tmp_path / "new" / "demo"
+    run = _with_file_size_limit(["demo", "--out", out, "--json"], 40 * 1024)
+    assert run.returncode == 74 and run.stdout == "", run.stderr
+    assert run.stderr == (f"flangecal demo: error: cannot write "
+                          f"'{out}/session/images/shot_01.png': File too large.\n")
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "empty").mkdir()
+    run = _with_file_size_limit(["demo", "--out", tmp_path / "empty", "--json"], 40 * 1024)
+    assert run.returncode == 74 and list((tmp_path / "empty").iterdir()) == [], run.stderr
+
+
+def test_pose_overlay_beyond_the_file_size_limit(good_session, tmp_path):
+    """``ulimit -f 10; flangecal pose IMAGE --overlay DIR``: exit 74, one sentence naming the
+    overlay, no DIR left (an empty one was), nothing printed as if it had worked."""
+    out = tmp_path / "ov"
+    run = _with_file_size_limit(["pose", good_session / "images" / "shot_01.png", "--camera",
+                                 good_session / "camera.yaml", "--flange", "paper", "--json",
+                                 "--overlay", out], 10 * 1024)
+    assert run.returncode == 74 and run.stdout == "", run.stderr
+    assert run.stderr == (f"flangecal pose: error: cannot write '{out}/shot_01_overlay.png': "
+                          f"File too large.\n")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_pose_overlay_name_taken_by_a_directory_is_refused_before_any_image(
+        good_session, tmp_path, monkeypatch):
+    """DIR/shot_01_overlay.png a directory: exit 2 and one sentence naming it before any image
+    is read (it was exit 70, IsADirectoryError, after the first image's pose)."""
+    from flangecal.commands import pose as pose_command
+
+    read = []
+    monkeypatch.setattr(pose_command, "read_image", lambda path: read.append(path))
+    (tmp_path / "ov" / "shot_01_overlay.png").mkdir(parents=True)
+    images = good_session / "images"
+    r = run_cli(["pose", images / "shot_02.png", images / "shot_01.png", "--camera",
+                 good_session / "camera.yaml", "--flange", "paper", "--json", "--overlay",
+                 tmp_path / "ov"])
+    assert r.exception is None and r.code == 2 and r.out == "" and read == [], r.err
+    ov = tmp_path / "ov"
+    assert r.err == (f"flangecal pose: error: --overlay '{ov}' cannot receive "
+                     f"'shot_01_overlay.png': '{ov}/shot_01_overlay.png' is a directory, "
+                     f"expected a file or nothing of that name (remove or rename it).\n")
+    assert [p.name for p in ov.iterdir()] == ["shot_01_overlay.png"]
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
