@@ -112,6 +112,21 @@ def test_image_without_flange_exits_with_the_detection_status(scene, capfd):
     assert code == 3 and doc["images"][0]["ok"] is False and doc["images"][0]["flange2cam"] is None
 
 
+def _replace_simulate(monkeypatch, func) -> None:
+    """Make ``flangecal simulate`` run ``func(args)`` (its parser as it is)."""
+    from flangecal import cli
+
+    parser_builder = cli.build_parser
+
+    def build():
+        parser = parser_builder()
+        for action in parser._subparsers._group_actions:
+            action.choices["simulate"].set_defaults(func=func)
+        return parser
+
+    monkeypatch.setattr(cli, "build_parser", build)
+
+
 def test_an_internal_error_is_one_sentence_and_exit_70(monkeypatch, capfd):
     """A bug (an exception that is not a FlangecalError) is reported in one sentence with exit
     status 70; --verbose re-raises it for the traceback."""
@@ -121,15 +136,7 @@ def test_an_internal_error_is_one_sentence_and_exit_70(monkeypatch, capfd):
     def broken(args):
         raise ZeroDivisionError("division by zero")
 
-    parser_builder = cli.build_parser
-
-    def build_with_broken_simulate():
-        parser = parser_builder()
-        for action in parser._subparsers._group_actions:
-            action.choices["simulate"].set_defaults(func=broken)
-        return parser
-
-    monkeypatch.setattr(cli, "build_parser", build_with_broken_simulate)
+    _replace_simulate(monkeypatch, broken)
     assert simulate.register  # the command exists; only its function is replaced
     assert cli.main(["simulate", "--out", "unused"]) == cli.INTERNAL_ERROR_EXIT == 70
     err = capfd.readouterr().err
@@ -155,15 +162,7 @@ def test_an_os_error_escaping_the_writers_is_exit_74_not_a_bug(monkeypatch, capf
     def failing(args):
         raise raised[0]
 
-    parser_builder = cli.build_parser
-
-    def build_with_failing_simulate():
-        parser = parser_builder()
-        for action in parser._subparsers._group_actions:
-            action.choices["simulate"].set_defaults(func=failing)
-        return parser
-
-    monkeypatch.setattr(cli, "build_parser", build_with_failing_simulate)
+    _replace_simulate(monkeypatch, failing)
     raised[:] = [OSError(errno.ENOSPC, "No space left on device", "/data/cell/shot_01.png")]
     assert cli.main(["simulate", "--out", "unused"]) == 74
     err = capfd.readouterr().err
