@@ -120,9 +120,10 @@ def test_known_matrix_with_prior_paper_and_ml(tmp_path):
     w = [s.weight for s in paper.shots if s.role == "calibrate"]
     assert max(w) <= 1.0 and min(w) > 0.0
     # the result documents say how each 1σ was obtained (here the poses carry covariances)
-    assert result_document(ml)["std"]["source"] == "linearised covariance"
+    assert result_document(ml)["std"]["cam2vflange"]["source"] == "linearised covariance"
     assert paper.uncertainty.startswith("linearised propagation")
-    assert result_document(paper)["std"]["source"] == "linearised covariance"
+    assert result_document(paper)["std"]["cam2vflange"]["source"] == "linearised covariance"
+    assert result_document(paper)["std"]["tbase2vbase"]["source"].startswith("as given")
 
 
 def test_tracker_free_refuses_missing_motion(tmp_path):
@@ -188,7 +189,9 @@ def test_cli_end_to_end(rendered_session, tmp_path, capsys):
     code, out, err = _run(capsys, "calibrate", session, "--method", "paper", "--json")
     doc = json.loads(out)
     assert code == 0 and doc["uncertainty"].startswith("scatter of the per-shot eq. (1) values")
-    assert doc["std"]["source"] == "scatter of the per-shot values"
+    assert doc["std"]["cam2vflange"]["source"] == "scatter of the per-shot values"
+    assert doc["std"]["tbase2vbase"]["source"] == ("linearised covariance of the tracker "
+                                                   "registration")
     # the declared reading noise as given: the summary says what was used
     code, out, err = _run(capsys, "calibrate", session, "--reading-noise", "declared")
     assert code == 0, err

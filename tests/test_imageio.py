@@ -66,6 +66,14 @@ def test_png_problem_walks_the_chunks():
     assert png_problem(b"GIF89a...") is None  # not a PNG: OpenCV decides
     assert "no IEND chunk" in png_problem(png[:-12])
     assert "inside a chunk that needs 33" in png_problem(png[:30])
+    # a damaged critical chunk is refused; a damaged ancillary one libpng drops (pixels intact)
+    def damaged(kind: bytes) -> bytes:
+        good = chunk(kind, b"x" * 4)
+        return good[:-1] + bytes([good[-1] ^ 0xFF])
+    with_text = png[:33] + damaged(b"tEXt") + png[33:]
+    assert png_problem(with_text) is None
+    with_idat = png[:33] + damaged(b"IDAT") + png[33:]
+    assert "chunk 'IDAT' at byte 33 fails its CRC check" in png_problem(with_idat)
 
 
 def test_missing_empty_and_directory(tmp_path):

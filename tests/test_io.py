@@ -255,3 +255,47 @@ def test_output_folder_checks_every_target_before_moving_any(tmp_path):
                     _io.atomic_write_text(f.path / name, "new")
                 f.commit()
         assert _tree(out) == before and not [p for p in out.iterdir() if p.name[0] == "."]
+
+
+def test_output_folder_writes_where_the_os_resolves_the_path(tmp_path):
+    """``link/..`` is the link target's parent for the OS (and for the checks before the run):
+    the outputs go there, not beside the link by a textual '..' fold."""
+    from flangecal._io import OutputFolder, atomic_write_text
+
+    (tmp_path / "elsewhere" / "dir").mkdir(parents=True)
+    (tmp_path / "work").mkdir()
+    (tmp_path / "work" / "sym").symlink_to(tmp_path / "elsewhere" / "dir")
+    (tmp_path / "work" / "result.json").write_text("mine\n")
+    with OutputFolder(tmp_path / "work" / "sym" / "..", "--out") as out:
+        atomic_write_text(out.path / "result.json", "{}\n")
+        out.commit()
+    assert (tmp_path / "elsewhere" / "result.json").read_text() == "{}\n"
+    assert (tmp_path / "work" / "result.json").read_text() == "mine\n"
+
+
+def test_output_folder_moves_across_file_systems(tmp_path, monkeypatch):
+    """A subfolder of the output on another file system (a symlinked images/): a rename there
+    fails with EXDEV, so the file is copied beside its target and renamed over it."""
+    import errno
+
+    from flangecal import _io
+
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    real_replace = os.replace
+    crossed = []
+
+    def replace(src, dst):
+        # the staged file itself moving in (not the atomic write into the staging folder)
+        if os.path.basename(src) == "b.txt" and os.path.dirname(dst) == str(out_dir):
+            crossed.append(dst)
+            raise OSError(errno.EXDEV, "Invalid cross-device link", str(src))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(_io.os, "replace", replace)
+    with _io.OutputFolder(out_dir, "--out") as out:
+        _io.atomic_write_text(out.path / "a.txt", "a\n")
+        _io.atomic_write_text(out.path / "b.txt", "b\n")
+        out.commit()
+    assert crossed and (out_dir / "b.txt").read_text() == "b\n"
+    assert sorted(p.name for p in out_dir.iterdir()) == ["a.txt", "b.txt"]

@@ -3,8 +3,10 @@ finite-number checks, and atomic writes (never a half-written output)."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import difflib
+import errno
 import json
 import logging
 import math
@@ -430,7 +432,7 @@ class OutputFolder:
         self._committed = False
 
     def __enter__(self) -> "OutputFolder":
-        out = Path(os.path.abspath(self.out_dir))
+        out = Path(self.out_dir).resolve()  # as the OS (and the checks) resolve it: link/.. too
         home = out if out.is_dir() else out.parent
         try:
             make_dirs(home, self._made)
@@ -461,7 +463,7 @@ class OutputFolder:
         stage = self.path
         files = sorted(p.relative_to(stage) for p in stage.rglob("*")
                        if p.is_symlink() or not p.is_dir())
-        out = Path(os.path.abspath(self.out_dir))
+        out = Path(self.out_dir).resolve()
         if not os.path.lexists(out):
             try:
                 os.replace(stage, out)
@@ -473,6 +475,27 @@ class OutputFolder:
             _move_in(stage, out, files, self.out_dir)
         self._committed = True
         return [self.out_dir / f for f in files]
+
+
+def _replace(src: Path, dst: Path) -> None:
+    """``os.replace``, also where ``dst``'s folder is on another file system (a symlinked
+    subfolder): then a copy beside ``dst`` first, renamed over it, so ``dst`` is still never
+    half-written."""
+    try:
+        os.replace(src, dst)
+    except OSError as exc:
+        if exc.errno != errno.EXDEV:
+            raise
+        fd, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", dir=str(dst.parent))
+        os.close(fd)
+        try:
+            shutil.copy2(src, tmp)
+            os.replace(tmp, dst)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+        os.unlink(src)
 
 
 def _move_in(stage: Path, out: Path, files: list[Path], shown: Path) -> None:
@@ -501,7 +524,7 @@ def _move_in(stage: Path, out: Path, files: list[Path], shown: Path) -> None:
     try:
         for rel in files:
             make_dirs((out / rel).parent, made)
-            os.replace(stage / rel, out / rel)
+            _replace(stage / rel, out / rel)
             moved.append(rel)
     except BaseException as exc:  # an interrupt as well: never a half-replaced set
         failed, restored = rel, True

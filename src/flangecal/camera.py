@@ -251,10 +251,11 @@ def _matrix_field(doc: dict, key: str, where: str, shape: tuple[int, int] | None
         if "data" not in node:
             raise InputError(f"{where}: field '{key}' has no 'data' list.")
         data = finite_array(node["data"], where, f"{key}.data")
-        # OpenCV's element type codes (one code, possibly with a channel count such as '3d');
-        # another value is no FileStorage matrix (the values themselves are read as numbers)
+        # OpenCV's element type codes (one code, possibly with a channel count such as '3d';
+        # OpenCV 5 adds U, n and b); another value is no FileStorage matrix (the values
+        # themselves are read as numbers)
         dt = node.get("dt")
-        if dt is not None and not re.fullmatch(r"[0-9]*[ucwsifdh]", str(dt)):
+        if dt is not None and not re.fullmatch(r"[0-9]*[ucwsifdhUnb]", str(dt)):
             raise InputError(f"{where}: field '{key}.dt' is {dt!r}, expected an OpenCV element "
                              f"type such as 'd' (float64) or 'f' (float32).")
         rows, cols = node.get("rows"), node.get("cols")

@@ -13,8 +13,10 @@ are atomic).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import logging
+import os
 import pkgutil
 import sys
 
@@ -103,6 +105,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("flangecal: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader of stdout went away (``| head``): nothing to say to it, nor on exit
+        with contextlib.suppress(OSError):
+            sys.stdout = open(os.devnull, "w")
+        return 141  # 128 + SIGPIPE, as a shell reports a command killed by it
     except Exception as exc:  # a bug: say so plainly; the traceback only on request
         if isinstance(exc, OSError) and exc.errno is not None:
             # an I/O refusal no reader or writer turned into its own sentence: the file system's

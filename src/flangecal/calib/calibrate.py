@@ -521,9 +521,11 @@ def calibrate(session: Session | str | Path, method: str = "ml",
             warnings.append(f"the paper method's uncertainty is unknown: its poses carry no "
                             f"covariance and {len(cal)} calibrate shot(s) give no scatter to "
                             f"state it by; use more shots, or --method ml.")
-        _refuse_gross_reprojection([session.shots[i] for i in cal],
-                                   [shots_out[i].rms_px for i in cal], fusion.per_shot, session,
-                                   allow_inconsistent, warnings)
+        cal_shots = [session.shots[i] for i in cal]
+        _refuse_gross_reprojection(cal_shots, [shots_out[i].rms_px for i in cal], fusion.per_shot,
+                                   session, allow_inconsistent, warnings,
+                                   _paper_gross_bound_px(session, cal_shots,
+                                                         [poses[i].flange2cam for i in cal]))
     return CalibrationResult(
         method=method, cam2vflange=X, tbase2vbase=Y, cov_cam2vflange=np.asarray(cov_X),
         cov_tbase2vbase=np.asarray(cov_Y), base_link_mode=mode, shots=tuple(shots_out),
@@ -575,20 +577,44 @@ def _refuse_gross_inconsistency(joint: JointResult, shots: Sequence[Shot], sessi
 
 #: The paper's chain (eq. (1) and the fusion, with a known base link; its poses carry no
 #: covariance to judge a shot by) reprojecting a calibrate shot's edges worse than this (px
-#: RMS) is a gross error: simulated paper cells give 0.3–2.1 px (the paper method's one-image
-#: pose errors), a 100 mm typo in one reading 128–131 px, swapped robots or images 500–800 px.
-#: Tracker-free, the closed form spreads a typo over all shots (53 px worst against up to
-#: 13 px without it), too close for a bound: there only ``ml`` screens the shots.
+#: RMS, for a focal length of ``PAPER_GROSS_FOCAL_PX``, scaled with it) is a gross error:
+#: simulated paper cells (1600 px) give 0.3–4.4 px (the paper method's one-image pose errors),
+#: a 100 mm typo in one reading 128–131 px, swapped robots or images 500–800 px. Tracker-free,
+#: the closed form spreads a typo over all shots (53 px worst against up to 13 px without it),
+#: too close for a bound: there only ``ml`` screens the shots.
 PAPER_GROSS_RMS_PX = 20.0
+PAPER_GROSS_FOCAL_PX = 1600.0
+#: ... or, when the declared reading noise is coarse, this many times the image displacement
+#: that noise alone gives a shot (both robots' translation and rotation σ at their reach).
+PAPER_GROSS_READING_SIGMAS = 10.0
+
+
+def _paper_gross_bound_px(session: Session, shots: Sequence[Shot], flange2cams) -> float:
+    """The reprojection RMS (px) beyond which a calibrate shot of the paper chain is a gross
+    error: ``PAPER_GROSS_RMS_PX`` at ``PAPER_GROSS_FOCAL_PX`` scaled by the camera's focal
+    length, or ``PAPER_GROSS_READING_SIGMAS`` times the declared reading noise's displacement
+    at the flange's distance, whichever is larger."""
+    focal = float(np.sqrt(session.camera.K[0, 0] * session.camera.K[1, 1]))
+    distance = float(np.median([np.linalg.norm(np.asarray(T)[:3, 3]) for T in flange2cams]))
+    var_mm = 0.0
+    for name, readings in (("target", [s.tflange2tbase for s in shots]),
+                           ("vision", [s.vflange2vbase for s in shots])):
+        noise = session.robots[name].noise
+        reach = float(np.median([np.linalg.norm(np.asarray(T)[:3, 3]) for T in readings]))
+        var_mm += noise.translation_mm ** 2 + (math.radians(noise.rotation_deg) * reach) ** 2
+    reading_px = focal * math.sqrt(var_mm) / max(distance, 1.0)
+    return max(PAPER_GROSS_RMS_PX * focal / PAPER_GROSS_FOCAL_PX,
+               PAPER_GROSS_READING_SIGMAS * reading_px)
 
 
 def _refuse_gross_reprojection(shots: Sequence[Shot], rms_px: Sequence[float], per_shot,
-                               session: Session, allow: bool, warnings: list[str]) -> None:
+                               session: Session, allow: bool, warnings: list[str],
+                               bound: float) -> None:
     """The paper chain's gross-error check: InconsistentDataError (unless ``allow``) when it
-    reprojects a calibrate shot's edges worse than ``PAPER_GROSS_RMS_PX``.  The message names
-    the shot whose own eq. (1) value ``per_shot`` is farthest from the others' (the fusion
-    spreads one bad shot's error over the rest, so the worst reprojected shot need not be it)."""
-    bound = PAPER_GROSS_RMS_PX
+    reprojects a calibrate shot's edges worse than ``bound`` px (:func:`_paper_gross_bound_px`).
+    The message names the shot whose own eq. (1) value ``per_shot`` is farthest from the
+    others' (the fusion spreads one bad shot's error over the rest, so the worst reprojected
+    shot need not be it)."""
     rms = np.array([float(r) if r is not None else np.nan for r in rms_px], dtype=np.float64)
     if rms.size == 0 or not np.any(np.isfinite(rms)):
         return
@@ -695,6 +721,23 @@ def _std(a2b, cov) -> dict:
             "translation_mm_xyz": s["translation_mm_xyz"]}
 
 
+def _cam2vflange_source(result: CalibrationResult) -> str:
+    """How ``cam2vflange``'s 1σ was obtained: the paper method's fusion without single-image
+    covariances states the scatter of its per-shot values."""
+    return ("scatter of the per-shot values" if result.uncertainty.startswith("scatter")
+            else "linearised covariance")
+
+
+def _tbase2vbase_source(result: CalibrationResult) -> str:
+    """How ``tbase2vbase``'s 1σ was obtained: the tracker registration's, the session's own
+    (a known matrix; the ml fit may refine it within it) or the fit's."""
+    if result.base_link_mode == "matrix" and result.method == "paper":
+        return "as given in the session (tbase2vbase.std or cov)"
+    if result.base_link_mode == "tracker" and result.method == "paper":
+        return "linearised covariance of the tracker registration"
+    return "linearised covariance"
+
+
 def _finite_or_none(x):
     return None if x is None or not np.isfinite(x) else float(x)
 
@@ -732,13 +775,10 @@ def result_document(result: CalibrationResult) -> dict:
         "method": result.method,
         "cam2vflange": np.asarray(result.cam2vflange).tolist(),
         "tbase2vbase": np.asarray(result.tbase2vbase).tolist(),
-        "std": {"cam2vflange": _std(result.cam2vflange, result.cov_cam2vflange),
-                "tbase2vbase": _std(result.tbase2vbase, result.cov_tbase2vbase),
-                # how the 1σ was obtained: the paper method's fusion without single-image
-                # covariances states the scatter of its per-shot values
-                "source": ("scatter of the per-shot values"
-                           if result.uncertainty.startswith("scatter")
-                           else "linearised covariance")},
+        "std": {"cam2vflange": _std(result.cam2vflange, result.cov_cam2vflange)
+                | {"source": _cam2vflange_source(result)},
+                "tbase2vbase": _std(result.tbase2vbase, result.cov_tbase2vbase)
+                | {"source": _tbase2vbase_source(result)}},
         "cov": {"cam2vflange": np.asarray(result.cov_cam2vflange).tolist(),
                 "tbase2vbase": np.asarray(result.cov_tbase2vbase).tolist()},
         "cov_convention": "left perturbation [rotation vector rad, translation mm] in the "

@@ -44,8 +44,8 @@ def summary_text(result: CalibrationResult, doc: dict) -> str:
         s = doc["std"][name]
         r, t = s["rotation_deg"], s["translation_mm"]
         if r is None or t is None or not (math.isfinite(r) and math.isfinite(t)):
-            lines.append(f"{name}  (1σ unknown: {doc['std'].get('source', 'no covariance')} "
-                         f"undefined for these shots)")
+            lines.append(f"{name}  (1σ unknown: {s.get('source', 'no covariance')} undefined "
+                         f"for these shots)")
         else:
             lines.append(f"{name}  (1σ {r:.4f}°, {t:.4f} mm)")
         lines += _matrix_lines(getattr(result, name))

@@ -10,7 +10,6 @@ the paper's published figures beside them.
 from __future__ import annotations
 
 import logging
-import os
 import shutil
 import sys
 import tempfile
@@ -82,7 +81,7 @@ def run_demo(seed: int = 1, out_dir: str | Path | None = None, force: bool = Fal
         root = check_output_dir(out_dir, force)
         fresh = not root.is_dir() or not any(root.iterdir())  # whatever is in it then is ours
         try:
-            make_dirs(Path(os.path.abspath(root)), made)
+            make_dirs(Path(root).resolve(), made)
         except OSError as exc:
             remove_dirs(made)
             raise file_system_error(exc, "create the folder", exc.filename or root) from None

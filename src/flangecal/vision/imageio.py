@@ -53,7 +53,7 @@ def read_image(path: str | os.PathLike, grayscale: bool = False) -> np.ndarray:
 
 def png_problem(data: bytes) -> str | None:
     """Why a file starting with the PNG signature is no complete PNG (cut short before its IEND
-    chunk, or a chunk failing its CRC), or None (also for data that is no PNG at all).
+    chunk, or a critical chunk failing its CRC), or None (also for data that is no PNG at all).
 
     Only the chunk structure is checked, not the compressed pixels: libpng reports what is left
     (a valid CRC over a broken zlib stream, a crafted file) on stderr itself.
@@ -72,7 +72,11 @@ def png_problem(data: bytes) -> str | None:
         if end > len(data):
             return (f"the PNG file is cut short ({len(data)} bytes, inside a chunk that needs "
                     f"{end}), expected a complete file")
-        if zlib.crc32(view[pos + 4:end - 4]) != int.from_bytes(view[end - 4:end], "big"):
+        # critical chunks only (type's first letter upper case: IHDR, PLTE, IDAT, IEND); a
+        # damaged ancillary one (tEXt, eXIf, ...) libpng drops with a warning, pixels intact
+        critical = kind[:1].isupper()
+        if critical and zlib.crc32(view[pos + 4:end - 4]) != int.from_bytes(view[end - 4:end],
+                                                                             "big"):
             name = kind.decode("latin-1") if kind.isalpha() else kind.hex()
             return (f"its PNG chunk '{name}' at byte {pos} fails its CRC check (the file is "
                     f"corrupt), expected an intact file")
