@@ -505,3 +505,25 @@ def test_paper_method_with_one_calibrate_shot_says_its_uncertainty_is_unknown(tm
     assert any("uncertainty is unknown" in w and "1 calibrate shot" in w for w in res.warnings)
     from flangecal.commands.calibrate import summary_text
     assert "1σ unknown" in summary_text(res, doc)
+
+
+def test_paper_gross_bound_scales_with_focal_length_and_reading_noise(tmp_path):
+    """20 px at a 1600 px focal length, proportional to it; with coarse declared readings ten
+    times the displacement they give a shot (a 4096 px camera with 0.6 mm / 0.024° readings
+    reprojects consistent shots up to 21 px: no gross error)."""
+    import dataclasses
+
+    from flangecal.calib.calibrate import _paper_gross_bound_px
+
+    cell, session, _ = _in_memory("paper", 3, tmp_path, None)
+    cal = [s for s in session.shots if s.role == "calibrate"]
+    poses = [s.tflange2cam for s in cell.shots if s.role == "calibrate"]
+    focal = float(np.sqrt(session.camera.K[0, 0] * session.camera.K[1, 1]))
+    assert _paper_gross_bound_px(session, cal, poses) == pytest.approx(20.0 * focal / 1600.0)
+    K = session.camera.K.copy()
+    K[:2] *= 3.2
+    sharp = dataclasses.replace(session, camera=dataclasses.replace(session.camera, K=K))
+    assert _paper_gross_bound_px(sharp, cal, poses) == pytest.approx(64.0 * focal / 1600.0)
+    coarse = RobotSpec(None, ReadingNoise(0.024, 0.6))
+    noisy = dataclasses.replace(sharp, robots={"target": coarse, "vision": coarse})
+    assert _paper_gross_bound_px(noisy, cal, poses) > 100.0
