@@ -428,11 +428,13 @@ class OutputFolder:
         self.out_dir = Path(out_dir)
         self.what = what  # names out_dir in messages ("--out")
         self.path: Path | None = None
+        # as the OS (and the checks before the run) resolve it: link/.. too
+        self._out = Path(self.out_dir).resolve()
         self._made: list[Path] = []  # folders made for the output (missing parents of out_dir)
         self._committed = False
 
     def __enter__(self) -> "OutputFolder":
-        out = Path(self.out_dir).resolve()  # as the OS (and the checks) resolve it: link/.. too
+        out = self._out
         home = out if out.is_dir() else out.parent
         try:
             make_dirs(home, self._made)
@@ -463,7 +465,7 @@ class OutputFolder:
         stage = self.path
         files = sorted(p.relative_to(stage) for p in stage.rglob("*")
                        if p.is_symlink() or not p.is_dir())
-        out = Path(self.out_dir).resolve()
+        out = self._out
         if not os.path.lexists(out):
             try:
                 os.replace(stage, out)

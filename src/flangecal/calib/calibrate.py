@@ -555,6 +555,14 @@ READING_SIGMA_WARN = 5.0
 SHOT_GROSS_SIGMA = 30.0
 
 
+def _inconsistent(msg: str, allow: bool, warnings: list[str]) -> None:
+    """Data that contradict each other beyond noise (``msg``, one sentence without its end):
+    InconsistentDataError, or with ``allow`` (``--allow-inconsistent``) a warning."""
+    if not allow:
+        raise InconsistentDataError(msg + ", or pass --allow-inconsistent to get a result anyway.")
+    warnings.append(msg + "; the result was written because --allow-inconsistent was given.")
+
+
 def _refuse_gross_inconsistency(joint: JointResult, shots: Sequence[Shot], session: Session,
                                 allow: bool, warnings: list[str]) -> None:
     """Raise InconsistentDataError when the worst shot is a gross error (a mistyped reading, a
@@ -570,9 +578,7 @@ def _refuse_gross_inconsistency(joint: JointResult, shots: Sequence[Shot], sessi
     msg = (f"image '{s.image}' (shots line {s.line}) disagrees with the calibrated chain by "
            f"{z:.0f}σ of the readings' and the image's noise, far beyond noise: check its robot "
            f"readings (pose_format '{session.pose_format}'), the base link and the image")
-    if not allow:
-        raise InconsistentDataError(msg + ", or pass --allow-inconsistent to get a result anyway.")
-    warnings.append(msg + "; the result was written because --allow-inconsistent was given.")
+    _inconsistent(msg, allow, warnings)
 
 
 #: The paper's chain (eq. (1) and the fusion, with a known base link; its poses carry no
@@ -594,13 +600,16 @@ def _paper_gross_bound_px(session: Session, shots: Sequence[Shot], flange2cams) 
     error: ``PAPER_GROSS_RMS_PX`` at ``PAPER_GROSS_FOCAL_PX`` scaled by the camera's focal
     length, or ``PAPER_GROSS_READING_SIGMAS`` times the declared reading noise's displacement
     at the flange's distance, whichever is larger."""
+    def median_distance(transforms) -> float:
+        return float(np.median([np.linalg.norm(np.asarray(T)[:3, 3]) for T in transforms]))
+
     focal = float(np.sqrt(session.camera.K[0, 0] * session.camera.K[1, 1]))
-    distance = float(np.median([np.linalg.norm(np.asarray(T)[:3, 3]) for T in flange2cams]))
+    distance = median_distance(flange2cams)
     var_mm = 0.0
     for name, readings in (("target", [s.tflange2tbase for s in shots]),
                            ("vision", [s.vflange2vbase for s in shots])):
         noise = session.robots[name].noise
-        reach = float(np.median([np.linalg.norm(np.asarray(T)[:3, 3]) for T in readings]))
+        reach = median_distance(readings)
         var_mm += noise.translation_mm ** 2 + (math.radians(noise.rotation_deg) * reach) ** 2
     reading_px = focal * math.sqrt(var_mm) / max(distance, 1.0)
     return max(PAPER_GROSS_RMS_PX * focal / PAPER_GROSS_FOCAL_PX,
@@ -643,9 +652,7 @@ def _refuse_gross_reprojection(shots: Sequence[Shot], rms_px: Sequence[float], p
     else:
         msg += (f": check the shots' robot readings (pose_format '{session.pose_format}'), the "
                 f"images and the base link")
-    if not allow:
-        raise InconsistentDataError(msg + ", or pass --allow-inconsistent to get a result anyway.")
-    warnings.append(msg + "; the result was written because --allow-inconsistent was given.")
+    _inconsistent(msg, allow, warnings)
 
 
 def _describe_discrepancy(e) -> str:
@@ -677,10 +684,7 @@ def _screening_messages(screening: ShotScreening, shots: Sequence[Shot],
                f"{len(screening.excluded)} of {len(shots)} shots, {names} still disagree with "
                f"the others beyond noise; check the robot readings (pose_format), the base link "
                f"and the images")
-        if not allow:
-            raise InconsistentDataError(msg + ", or pass --allow-inconsistent to get a result "
-                                              "anyway.")
-        out.append(msg + "; the result was written because --allow-inconsistent was given.")
+        _inconsistent(msg, allow, out)
     return out
 
 
