@@ -65,7 +65,7 @@ from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_
 from .detect import BORDER_MARGIN_PX, Detection, _detect_gray, to_gray
 from .edges import EdgeField, directional_derivative, ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
-from .paper_method import PaperPose, paper_flange_pose
+from .paper_method import DEFAULT_AMBIGUITY_MM, PaperPose, paper_flange_pose
 from .refine import FitAbandoned, RefinedPose, refine_flange_pose
 
 logger = logging.getLogger(__name__)
@@ -191,6 +191,13 @@ HOLE_SHIFT_REACH_PX = 3.0
 HOLE_SHIFT_STEP_PX = 1.0
 HOLE_MISPLACED_PX = 1.5
 HOLE_MISPLACED_MIN = 2
+#: A shift common to all holes beyond this (px) has the other branch fitted for comparison
+#: (:func:`_check_holes`): at right poses ≤ 0.2 px on sim.render images and ≤ 0.45 px on
+#: ray-traced ones (1 in 100: 1.4 px, lit hole walls at a 34° view); a wrong branch 31° off a
+#: 15°-tilted view shifted its holes alike by 2.2 px.
+HOLE_COMMON_SUSPECT_PX = 1.0
+#: The margin (mm) by which the paper's |OO1| test decides (``paper_flange_pose``'s default).
+PAPER_AMBIGUITY_MM = DEFAULT_AMBIGUITY_MM
 
 @dataclass(frozen=True)
 class FlangePose:
@@ -890,8 +897,16 @@ def _paper_stage(gray, camera, flange, det, image_name, decide_anyway: bool = Fa
         paper = paper_flange_pose(conics, flange)
         # a decisive test (the pin's |OO1| or all holes' fit) settles the branch; where it is
         # wrong the refined holes say so (``_check_holes`` tries the other branch), and where
-        # the branches are close both are fitted anyway (``CLOSE_BRANCHES_DEG``)
-        undecided = paper.ambiguous or paper.selection not in ("pin_distance", "all_holes")
+        # the branches are close both are fitted anyway (``CLOSE_BRANCHES_DEG``).  When the
+        # holes' fit overrules a pin test that decided the other way, neither test is sure:
+        # lit hole walls bias the holes' conics (a ray-traced 15°-tilted thick view chose the
+        # wrong branch so, 31° off, and its holes then shifted alike by 2 px, which
+        # ``_check_holes`` tolerates as a wall effect), so both branches are fitted.
+        pin_err = np.abs(np.asarray(paper.pin_distance_mm) - flange.pin_distance)
+        pin_overruled = (paper.selection == "all_holes"
+                         and pin_err[1] + PAPER_AMBIGUITY_MM < pin_err[0])
+        undecided = (paper.ambiguous or pin_overruled
+                     or paper.selection not in ("pin_distance", "all_holes"))
     except DetectionError as exc:
         if not decide_anyway or "cannot tell" not in str(exc):
             raise DetectionError(f"image '{image_name}': {exc}") from None
@@ -1230,23 +1245,34 @@ def _hole_shifts(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam,
     return [h[0] for h in holes], shifts
 
 
-def _misplaced_holes(edge_src, camera, flange, names, fit: RefinedPose) -> list:
-    """Names of the holes whose edges are not where ``fit`` puts them (:func:`_hole_shifts`):
-    beyond the search's reach, or more than ``HOLE_MISPLACED_PX`` from the holes' common shift.
+def _hole_agreement(edge_src, camera, flange, names, fit: RefinedPose) -> tuple[list, float]:
+    """``(misplaced, common)``: the names of the holes whose edges are not where ``fit`` puts
+    them (:func:`_hole_shifts`) — beyond the search's reach, or more than ``HOLE_MISPLACED_PX``
+    from the holes' common shift — and the length (px) of that common shift.
 
-    A shift within reach common to all holes is left out (with at least three holes): it is
-    what an unmodelled hole-wall crescent or edge-profile asymmetry does to every hole alike at
-    a right pose (and what the fit trades against the rim), while a wrong spin moves the holes
-    along the pitch circle in different directions and a wrong branch by different amounts;
-    holes beyond the reach (a pose far off, whose holes all point the same way) always count.
+    A shift within reach common to all holes is left out of ``misplaced`` (with at least three
+    holes): it is what an unmodelled hole-wall crescent or edge-profile asymmetry does to every
+    hole alike at a right pose (and what the fit trades against the rim), while a wrong spin
+    moves the holes along the pitch circle in different directions and a wrong branch by
+    different amounts; holes beyond the reach (a pose far off, whose holes all point the same
+    way) always count.  A common shift beyond ``HOLE_COMMON_SUSPECT_PX`` is judged by
+    :func:`_check_holes` against the other branch.
     """
     holes, shifts = _hole_shifts(edge_src, camera, flange, fit.flange2cam, names,
                                  fit.edge_offset_px)
     beyond = np.max(np.abs(shifts), axis=1) >= HOLE_SHIFT_REACH_PX - 1e-9 if len(holes) else []
+    common = 0.0
     if len(holes) >= 3:
-        shifts = shifts - shifts.mean(axis=0)
+        mean = shifts.mean(axis=0)
+        common = float(np.linalg.norm(mean))
+        shifts = shifts - mean
     far = (np.linalg.norm(shifts, axis=1) > HOLE_MISPLACED_PX) | beyond
-    return [h for h, f in zip(holes, far) if f]
+    return [h for h, f in zip(holes, far) if f], common
+
+
+def _misplaced_holes(edge_src, camera, flange, names, fit: RefinedPose) -> list:
+    """The ``misplaced`` holes of :func:`_hole_agreement`."""
+    return _hole_agreement(edge_src, camera, flange, names, fit)[0]
 
 
 def _check_holes(gray, edge_src, camera, flange, names, fit: RefinedPose, alternative,
@@ -1256,25 +1282,35 @@ def _check_holes(gray, edge_src, camera, flange, names, fit: RefinedPose, altern
     rejected fit's pose becomes the alternative).
 
     A rim fits both branches and, with a spin error, any spin: only the holes tell.  At least
-    ``HOLE_MISPLACED_MIN`` holes off by more than ``HOLE_MISPLACED_PX`` mean a wrong pose.
+    ``HOLE_MISPLACED_MIN`` holes off by more than ``HOLE_MISPLACED_PX`` mean a wrong pose.  A
+    shift common to all holes of more than ``HOLE_COMMON_SUSPECT_PX`` may be a wrong branch
+    too (its holes all move alike when the branches are ~30° apart and the view is moderately
+    tilted) or lit hole walls at a right pose: the other branch is fitted and the one whose
+    holes agree better (fewer misplaced, then the smaller common shift) is kept.
 
     Raises
     ------
     DetectionError
         The holes disagree with both branches' fits.
     """
-    bad = _misplaced_holes(edge_src, camera, flange, names, fit)
-    if len(bad) < HOLE_MISPLACED_MIN:
+    bad, common = _hole_agreement(edge_src, camera, flange, names, fit)
+    suspect = common > HOLE_COMMON_SUSPECT_PX
+    if len(bad) < HOLE_MISPLACED_MIN and not suspect:
         return fit, alternative
-    logger.debug("image '%s': holes %s are not where the fit puts them; trying the other "
-                 "branch", image_name, ", ".join(bad))
+    logger.debug("image '%s': holes %s are not where the fit puts them (common shift %.2f px); "
+                 "trying the other branch", image_name, ", ".join(bad) or "none", common)
     try:
         other = _first_pass(gray, edge_src, camera, flange, names, alternative, 0.0, image_name)
         other = _tight_pass(gray, edge_src, camera, flange, names, other, image_name)
         other = _check_spin(gray, edge_src, camera, flange, names, other, image_name)
-        other_bad = _misplaced_holes(edge_src, camera, flange, names, other)
+        other_bad, other_common = _hole_agreement(edge_src, camera, flange, names, other)
     except (DetectionError, DegenerateError):
-        other_bad = bad
+        other_bad, other_common = bad, math.inf
+    if len(bad) < HOLE_MISPLACED_MIN:
+        # only the common shift was suspect: the other branch must explain the holes better
+        if len(other_bad) < HOLE_MISPLACED_MIN and other_common < common:
+            return other, fit.flange2cam
+        return fit, alternative
     if len(other_bad) < HOLE_MISPLACED_MIN:
         return other, fit.flange2cam
     raise DetectionError(

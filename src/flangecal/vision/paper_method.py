@@ -38,6 +38,11 @@ from ..geometry.transforms import angle_between_deg, transform_from
 logger = logging.getLogger(__name__)
 
 
+#: Margin (mm) by which the |OO1| test (or the holes' RMS) must prefer one circle-pose
+#: solution to decide.
+DEFAULT_AMBIGUITY_MM = 0.05
+
+
 @dataclass(frozen=True)
 class PaperPose:
     """Result of :func:`paper_flange_pose`.
@@ -258,7 +263,7 @@ def paper_flange_pose(conics: Mapping[str, np.ndarray], flange: FlangeModel,
             raise InputError(f"paper flange pose, conic '{name}': {exc}") from None
     d = flange.pin_distance
     pin_tol = 0.15 * d if pin_tol_mm is None else float(pin_tol_mm)
-    ambiguity = 0.05 if ambiguity_mm is None else float(ambiguity_mm)
+    ambiguity = DEFAULT_AMBIGUITY_MM if ambiguity_mm is None else float(ambiguity_mm)
 
     # (1) the two circle-pose solutions of the outer rim
     solutions = circle_poses_from_conic(C["outer"], flange.outer_radius)
