@@ -49,11 +49,13 @@ from flangecal.errors import FlangecalError
 from flangecal.flange import paper_flange, read_flange
 from flangecal.geometry.transforms import angle_between_deg, invert_transform
 from flangecal.sim.poses import default_camera, sample_flange2cam
+from flangecal.sim.raycast import RaycastOptions, raycast_flange
 from flangecal.sim.render import RenderOptions, render_flange
 from flangecal.vision.detect import to_gray
 from flangecal.vision.flange_pose import estimate_flange_pose
 
 START, END = "<!-- pose_accuracy:start -->", "<!-- pose_accuracy:end -->"
+RAY_START, RAY_END = "<!-- pose_accuracy_raycast:start -->", "<!-- pose_accuracy_raycast:end -->"
 DOC = Path(__file__).resolve().parents[1] / "docs" / "pose.md"
 METHODS = ("paper", "refined", "opencv")
 
@@ -151,7 +153,10 @@ def pose_errors(est, truth) -> tuple[float, float, float, bool]:
 
 
 def run_kind(label, width, height, thickness, options, n, rng, methods=METHODS, flange=None,
-             distance_mm=(280.0, 520.0)):
+             distance_mm=(280.0, 520.0), render=None):
+    """Errors of each method over ``n`` random poses of one scene kind.  ``render(camera,
+    flange, truth, rng) -> image`` replaces ``render_flange(…, options, rng)`` (e.g. the
+    ray-traced renderer)."""
     camera = default_camera(width, height)
     flange = (paper_flange(thickness=thickness) if flange is None
               else dataclasses.replace(flange, thickness=thickness))
@@ -160,7 +165,8 @@ def run_kind(label, width, height, thickness, options, n, rng, methods=METHODS, 
     pin_ok = {m: 0 for m in methods}
     for _ in range(n):
         truth = sample_flange2cam(rng, camera, flange, distance_mm=distance_mm)
-        image = render_flange(camera, flange, truth, options, rng)
+        image = (render_flange(camera, flange, truth, options, rng) if render is None
+                 else render(camera, flange, truth, rng))
         for m in methods:
             try:
                 if m == "opencv":
@@ -220,7 +226,13 @@ def write_doc(text: str, start: str = START, end: str = END, path: Path = DOC) -
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--n", type=int, default=100, help="poses per scene kind (default 100)")
+    ap.add_argument("--n", type=int, help="poses per scene kind (default 100; 60 with "
+                                          "--renderer raycast)")
+    ap.add_argument("--renderer", choices=("sim", "raycast"), default="sim",
+                    help="sim: sim.render with each kind's preset (default); raycast: the "
+                         "ray-traced sim.raycast with RaycastOptions.randomized per image")
+    ap.add_argument("--ring-light", type=float, default=1 / 3, metavar="P",
+                    help="raycast: probability of a ring light at the lens (default 1/3)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--kinds", default="all", help="comma-separated scene-kind indices (0-3)")
     ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
@@ -243,6 +255,20 @@ def main(argv=None) -> int:
     ap.add_argument("--distance", default="280,520", help="camera-to-flange distance range, mm "
                                                           "(default 280,520)")
     args = ap.parse_args(argv)
+    raycast = args.renderer == "raycast"
+    if args.n is None:
+        args.n = 60 if raycast else 100
+    if raycast and (args.wall_level is not None or args.wall_shading is not None
+                    or args.wrist_level is not None or args.response is not None
+                    or args.defocus is not None or args.halo is not None
+                    or args.gaussian_scale != 1.0):
+        ap.error("the scene and camera overrides apply to --renderer sim only")
+    render = None
+    if raycast:
+        def render(camera, flange_, truth, rng):
+            opts = RaycastOptions.randomized(rng, truth, flange_.thickness > 0,
+                                             ring_light=args.ring_light)
+            return raycast_flange(camera, flange_, truth, opts, rng)
     flange = read_flange(args.flange) if args.flange else None
     distance_mm = tuple(float(v) for v in args.distance.split(","))
     kinds = list(enumerate(scene_kinds()))
@@ -277,14 +303,25 @@ def main(argv=None) -> int:
     # each kind keeps its own random stream, so that a subset reproduces the full run's rows
     for i, (label, w, h, thick, opts) in kinds:
         rng = np.random.default_rng([args.seed, i])
+        if raycast:
+            label = label.replace("thin", "thin (ray-traced)").replace(
+                "thick", "thick (ray-traced)")
         results += run_kind(label if flange is None else f"{label} {flange.name}", w, h, thick,
-                            opts, args.n, rng, args.methods.split(","), flange, distance_mm)
+                            opts, args.n, rng, args.methods.split(","), flange, distance_mm,
+                            render=render)
     text = markdown(results, args.n, args.seed, time.perf_counter() - t0)
+    if raycast:
+        text = (f"`sim.raycast`, `RaycastOptions.randomized` per image (ring light with "
+                f"probability {args.ring_light:.2g}). " + text)
     print(text)
     # only the full default run goes into the docs
+    default_raycast = not raycast or (args.n == 60 and abs(args.ring_light - 1 / 3) < 1e-12)
     if not (args.no_docs or overrides or args.kinds != "all" or flange is not None
-            or args.distance != "280,520"):
-        write_doc(text)
+            or args.distance != "280,520" or not default_raycast):
+        if raycast:
+            write_doc(text, RAY_START, RAY_END)
+        else:
+            write_doc(text)
     return 0
 
 

@@ -121,11 +121,12 @@ class RaycastOptions:
                 raise InputError(f"RaycastOptions.{name} is {v!r}, expected a number in [0, 1].")
 
     @classmethod
-    def randomized(cls, rng: np.random.Generator, flange2cam, thick: bool) -> "RaycastOptions":
+    def randomized(cls, rng: np.random.Generator, flange2cam, thick: bool,
+                   ring_light: float = 1 / 3) -> "RaycastOptions":
         """Light, materials and sensor drawn at random for one view ``flange2cam``.
 
-        The light is a ring light at the lens (a third of the draws: every visible surface lit,
-        the holes' inner walls fully) or a lamp 100–400 mm beside the camera, placed so that it
+        The light is a ring light at the lens (with probability ``ring_light`` per draw: every
+        visible surface lit, the holes' bottoms too) or a lamp 100–400 mm beside the camera, placed so that it
         lights the face at ≥ 60° from grazing (cos ≥ 0.5: an ordinary set-up, the face the
         brightest large surface); the exposure puts the face at 0.5–0.85 of full scale. Face
         albedo 0.5–0.9, side wall 0.3–1.0 × the face's (with its own specular lobe), holes'
@@ -135,7 +136,7 @@ class RaycastOptions:
         T = np.asarray(flange2cam, dtype=np.float64)
         centre, normal = T[:3, 3], T[:3, 2]
         for _ in range(200):
-            if rng.random() < 1 / 3:
+            if rng.random() < ring_light:
                 r, phi = rng.uniform(0.0, 30.0), rng.uniform(0.0, 2 * math.pi)
                 light = np.array([r * math.cos(phi), r * math.sin(phi), 0.0])
             else:
