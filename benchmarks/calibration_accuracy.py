@@ -22,7 +22,8 @@ flange poses and the cell is calibrated by
 Errors against the truth (geodesic rotation angle, Euclidean translation) are summarised by the
 median and the 95th percentile over seeds. Image-noise levels are render presets: ``standard``
 (``RenderOptions.thick()``) and ``hard`` (2× read noise, half the photon count, 15 % wider
-blur).
+blur); ``--image-levels raycast`` renders with the ray-traced ``sim.raycast`` instead (one
+random light and set of materials per cell, ``RaycastOptions.randomized``).
 
 Run ``python benchmarks/calibration_accuracy.py`` (``--seeds``, ``--presets``, ``--no-docs``);
 the table is printed and written into ``docs/calibration.md`` between the
@@ -45,6 +46,7 @@ import numpy as np
 from flangecal.calib.calibrate import calibrate, default_pose_estimator
 from flangecal.calib.session import ReadingNoise as SessionNoise
 from flangecal.calib.session import RobotSpec, read_session
+from flangecal.errors import FlangecalError
 from flangecal.geometry.transforms import (
     exp_pose,
     invert_transform,
@@ -54,6 +56,7 @@ from flangecal.geometry.transforms import (
     transform_from,
 )
 from flangecal.sim.cell import ReadingNoise, simulate_cell
+from flangecal.sim.raycast import RaycastOptions, raycast_flange
 from flangecal.sim.render import RenderOptions
 from flangecal.sim.session_writer import write_session
 
@@ -78,7 +81,21 @@ def image_levels() -> dict:
     hard = dataclasses.replace(standard, read_noise=standard.read_noise * 2.0,
                                shot_noise=standard.shot_noise / 2.0,
                                blur_sigma_px=standard.blur_sigma_px * 1.15)
-    return {"standard": standard, "hard": hard}
+    return {"standard": standard, "hard": hard, "raycast": RaycastCell}
+
+
+class RaycastCell:
+    """Renders a cell's shots with the ray-traced ``sim.raycast``: one light and one set of
+    materials per cell (``RaycastOptions.randomized``, drawn at the first shot), as in a real
+    cell whose lamp does not move."""
+
+    def __init__(self):
+        self.options = None
+
+    def __call__(self, camera, flange, flange2cam, rng):
+        if self.options is None:
+            self.options = RaycastOptions.randomized(rng, flange2cam, flange.thickness > 0)
+        return raycast_flange(camera, flange, flange2cam, self.options, rng)
 
 
 class CachedPoses:
@@ -146,6 +163,8 @@ def run_cell(preset: str, seed: int, image_level: str, render_options, workdir: 
     """All methods × reading levels on one rendered cell."""
     rows = []
     t0 = time.perf_counter()
+    if isinstance(render_options, type):  # a renderer class: a fresh one per cell
+        render_options = render_options()
     cell = simulate_cell(np.random.default_rng(seed), preset, render_options, seed=seed)
     out = workdir / f"{preset}_{image_level}_{seed}"
     write_session(cell, out)
@@ -174,7 +193,11 @@ def run_cell(preset: str, seed: int, image_level: str, render_options, workdir: 
                              "reading": level, "method": method, "failed": True})
             timing[method] = time.perf_counter() - t
         if preset == "free":
-            sols.update(opencv_solutions(session, poses))
+            try:
+                sols.update(opencv_solutions(session, poses))
+            except FlangecalError as exc:  # a shot's image failed: no OpenCV rows for this cell
+                print(f"  {preset} seed {seed} {image_level} {level} OpenCV: {exc}",
+                      file=sys.stderr)
         for name, (X, Y) in sols.items():
             rx, tx = transform_errors(X, cell.cam2vflange)
             ry, ty = transform_errors(Y, cell.tbase2vbase)
@@ -299,7 +322,7 @@ def main(argv=None) -> int:
              f"by `python benchmarks/calibration_accuracy.py --seeds {args.seeds}` in "
              f"{elapsed / 60:.1f} min on 2 shared cores.\n\n" + table)
     print(table)
-    if not args.no_docs:
+    if not args.no_docs and "raycast" not in args.image_levels:
         write_doc(block)
         print(f"written to {DOC}", file=sys.stderr)
     return 0

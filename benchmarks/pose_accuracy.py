@@ -31,6 +31,13 @@ model (the sRGB curve instead of a power law, a flat-topped or long-tailed PSF);
 then only printed. ``--flange FILE`` measures another flange layout (its YAML as in
 formats.md; e.g. your robot's ISO 9409-1 flange) and ``--distance LO,HI`` another range of
 distances; the table is then only printed as well.
+
+``--renderer raycast`` renders every image with the ray-traced ``sim.raycast`` instead — the
+same scene kinds and pose distribution, a point light (a ring light at the lens with probability
+``--ring-light``, default 1/3, else a lamp beside the camera) and random materials, holes and
+sensor per image (``RaycastOptions.randomized``): a renderer the pipeline was not developed on,
+whose hole interiors are lit and shaded (60 poses per kind by default; the default run goes into
+``docs/pose.md`` between the ``pose_accuracy_raycast`` markers).
 """
 
 from __future__ import annotations

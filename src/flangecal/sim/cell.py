@@ -342,8 +342,10 @@ def simulate_cell(rng: np.random.Generator, preset: str = "paper", render_option
         The only source of randomness.
     preset : {"paper", "free"}
         Layout (module docstring).
-    render_options : flangecal.sim.render.RenderOptions, optional
+    render_options : flangecal.sim.render.RenderOptions or callable, optional
         Image realism; default ``RenderOptions.thick()`` (8 mm side wall, dark wrist behind).
+        A callable ``(camera, flange, flange2cam, rng) -> image`` renders each shot instead
+        (e.g. with :func:`flangecal.sim.raycast.raycast_flange`).
     render : bool
         False skips rendering (truth and readings only; fast, for tests of the geometry).
     noise : ReadingNoise, optional
@@ -423,9 +425,12 @@ def simulate_cell(rng: np.random.Generator, preset: str = "paper", render_option
         name = f"images/{'shot' if role == 'calibrate' else 'check'}_{i + 1:02d}.png"
         image = None
         if render:
-            from .render import render_flange
+            if callable(render_options):
+                image = render_options(camera, flange, tflange2cam, rng)
+            else:
+                from .render import render_flange
 
-            image = render_flange(camera, flange, tflange2cam, render_options, rng)
+                image = render_flange(camera, flange, tflange2cam, render_options, rng)
         shots.append(SimShot(name=name, role=role, q_target_deg=q_t, q_vision_deg=q_v,
                              tflange2tbase=tflange2tbase, vflange2vbase=vflange2vbase,
                              tflange2tbase_reading=_reading(rng, tflange2tbase, noise),
