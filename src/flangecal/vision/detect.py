@@ -79,6 +79,14 @@ __all__ = ["Detection", "detect_flange", "to_gray", "ellipse_points", "conic_of_
 #: Pixels kept between the face rim and the image border; closer means "cut by the border".
 BORDER_MARGIN_PX = 3.0
 
+#: Largest squared ratio (predicted hole image / dark blob) along any direction accepted by the
+#: hole-shape test (see :func:`_match_pattern`); a blob larger than the hole image is held to
+#: the symmetric bound 2.2.  Measured on ray-cast images (sim.raycast, lit inner walls): the
+#: dark blob at a true hole exceeds 2.2 for 8 % of the holes, 4.0 for 2.6 % and 4.5 for 2.6 %
+#: (the rest are holes split in two by a lit band, which no bound should join); it never
+#: falls below 1 / 2.2 except for a blob merged with a shadow.
+HOLE_SHRINK_MAX = 4.5
+
 
 @dataclass(frozen=True, eq=False)
 class Detection:
@@ -739,10 +747,14 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     # Hole shape consistency: the blob's ellipse must match the affinity's image of the hole
     # circle in size, elongation and orientation. With Σ the ellipses' second-moment matrices
     # (+0.7² px² so that pixel-sized errors of small blobs do not count), the eigenvalues of
-    # Σ_blob⁻¹ Σ_pred are the squared axis ratios along the principal directions; each must lie
-    # within a factor 2.2 (axes within ~1.5×). Crescents of a side wall or the dark gap beside
-    # the rim are elongated the wrong way and fail this. Only (hypothesis, hole, blob) triples
-    # within the distance tolerance are tested (a few per cent of them).
+    # Σ_blob⁻¹ Σ_pred are the squared axis ratios along the principal directions. The blob may
+    # be no more than 1.5× the hole's image along any direction (λ > 1 / 2.2): crescents of a
+    # side wall or the dark gap beside the rim are elongated the wrong way and fail this. It may
+    # be smaller, down to ~0.47× (λ < HOLE_SHRINK_MAX = 4.5): a hole's inner wall seen through
+    # its mouth is often lit (a light near the lens lights all of it), which leaves only part
+    # of the hole dark, cut along the direction of the tilt — never more than the hole. Only
+    # (hypothesis, hole, blob) triples within the distance tolerance are tested (a few per cent
+    # of them).
     kk, jj, mm = np.nonzero(d < tol_px[:, None, None])
     Lk = np.swapaxes(AT[:, :2, :], 1, 2)  # (K, 2, 2) linear part, model mm -> px
     LLt = Lk @ np.swapaxes(Lk, 1, 2)
@@ -761,7 +773,7 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     dt = np.linalg.det(sig_pred) * (1.0 / det_blob[mm]) if len(mm) else np.zeros(0)
     disc = np.sqrt(np.maximum(tr * tr / 4 - dt, 0.0))
     lam_hi, lam_lo = tr / 2 + disc, tr / 2 - disc
-    size_ok = (lam_hi < 2.2) & (lam_lo > 1 / 2.2)
+    size_ok = (lam_hi < HOLE_SHRINK_MAX) & (lam_lo > 1 / 2.2)
     matched = np.full(d.shape, np.inf)
     matched[kk[size_ok], jj[size_ok], mm[size_ok]] = d[kk[size_ok], jj[size_ok], mm[size_ok]]
     nearest = np.argmin(matched, axis=2)  # (K, n)
