@@ -1103,6 +1103,15 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     return _detect_gray(gray, flange, border_margin_px, source=image, camera=camera)
 
 
+def _outlines_around(candidates: list, blobs: list) -> list:
+    """The outlines of every region (any binarisation) around these blobs (whose bounding box
+    holds their mean centre): the rim evidence."""
+    blob_center = np.mean([b.center for b in blobs], axis=0)
+    return [c.contour for c in candidates
+            if c.bbox[0] <= blob_center[0] <= c.bbox[0] + c.bbox[2]
+            and c.bbox[1] <= blob_center[1] <= c.bbox[1] + c.bbox[3]]
+
+
 def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
                  source=None, camera: CameraModel | None = None) -> Detection:
     """:func:`detect_flange` on an already converted and size-checked grey image.
@@ -1134,11 +1143,16 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
         key = (top.n_matched, -top.error_mm)
         if best is None or key > best[0]:
             best = (key, cand, matches, blobs)
-        # Every hole matched, tightly and with no rival: no other region can do better.
+        # Every hole matched, tightly and with no rival: no other region can do better — once
+        # the outlines seen so far support its rim (a region joining the face with part of the
+        # background, as a global threshold on a background ramp gives, does not: the regions
+        # of the other binarisations then supply the face's outline).
         if (top.n_matched == len(holes) and top.error_mm < 0.05 * spacing
                 and (len(matches) == 1 or matches[1].n_matched < top.n_matched
                      or matches[1].error_mm > max(3.0 * top.error_mm,
-                                                  top.error_mm + 0.05 * spacing))):
+                                                  top.error_mm + 0.05 * spacing))
+                and _rim_support(_outlines_around(seen, blobs), top.affine,
+                                 flange.outer_radius) >= 0.2):
             break
     if best is None:
         if cut_hint:
@@ -1147,11 +1161,7 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
         raise DetectionError(f"no flange found in the image: no bright region holds dark blobs "
                              f"matching the {n_pins_bolts} of flange '{flange.name}'.")
     _, _cand, matches, blobs = best
-    # the outlines of every region (any binarisation) around these blobs are the rim evidence
-    blob_center = np.mean([b.center for b in blobs], axis=0)
-    outlines = [c.contour for c in seen
-                if c.bbox[0] <= blob_center[0] <= c.bbox[0] + c.bbox[2]
-                and c.bbox[1] <= blob_center[1] <= c.bbox[1] + c.bbox[3]]
+    outlines = _outlines_around(seen, blobs)
     top, runner, support = _choose(matches, outlines, flange, spacing)
     # An affinity ignores perspective: a large face seen close up and steeply can leave the
     # right assignment no better than a wrong one, or its predicted rim off the outline.  Before
@@ -1233,34 +1243,90 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     # tilt. Then the region outlines near the predicted rim are fitted first (a face outline
     # follows the rim wherever no side wall or object touches it), and the edge search starts
     # from that ellipse.
+    # A hole whose inner wall is lit shows only part of itself dark, and that part's centre lies
+    # off the hole's (up to ~0.5 × its short axis, the same way for every hole): the
+    # homography then misses the rim by more than the ±1.5 px window, and the rim is searched
+    # as for three holes instead.
     if len(idx) >= 4:
-        outer, rim_points, _ = _refine_outer(edge_field, predicted, 1.5)
+        try:
+            outer, rim_points, _ = _refine_outer(edge_field, predicted, 1.5)
+        except DetectionError as exc:
+            reach = 1.5 + 0.6 * max(hole_ellipses[holes[j].name][2] for j in idx)
+            shifted = _shift_to_edges(edge_field, predicted, reach)
+            if shifted is None:
+                raise exc
+            logger.debug("rim not found within 1.5 px of the hole homography's (%s); shifted by "
+                         "%.1f, %.1f px to the edges", exc, shifted[0] - predicted[0],
+                         shifted[1] - predicted[1])
+            outer, rim_points, _ = _refine_outer(edge_field, shifted, 1.5)
     else:
-        starts = [(predicted, max(4.0, 0.06 * predicted[2]))]
-        tol = 2.0 + 0.1 * predicted[2]
-        near = [c[np.abs(_sampson_px(predicted, c)) < tol] for c in outlines]
-        near = [c for c in near if len(c) >= 20]
-        if near:
-            ell_a, inl_a = fit_ellipse_robust(max(near, key=len), min_sigma_px=0.7)
-            if inl_a.sum() >= 20 and abs(ell_a[2] - predicted[2]) < 0.15 * predicted[2]:
-                starts.append((ell_a, 4.0))
-        tries = []
-        last_error = DetectionError("the flange rim was not found around its predicted ellipse.")
-        for start, reach in starts:
-            try:
-                tries.append(_refine_outer(edge_field, start, reach, passes=3))
-            except DetectionError as exc:
-                last_error = exc
-        if not tries:
-            raise last_error
-        # the start whose edge search explains most of the rim wins
-        outer, rim_points, _ = max(tries, key=lambda t: t[2])
+        outer, rim_points = _refine_outer_wide(edge_field, predicted, outlines)
     _check_border(outer, w, h, border_margin_px)
     contour_points = {"outer": rim_points, **hole_points}
     return Detection(outer=outer, holes=hole_ellipses, missing=missing,
                      contour_points=contour_points, gray=gray, model2image=H,
                      assignment_error_mm=float(top.error_mm), runner_up_error_mm=float(support[2]),
                      rim_support=float(support[0]), edge_field=edge_field)
+
+
+def _shift_to_edges(edge_field: EdgeField, predicted: tuple, reach_px: float,
+                    tol_px: float = 0.75) -> tuple | None:
+    """The predicted rim ellipse translated onto the image's edges: the translation (px,
+    within ``reach_px``) that most edge points found along the rim's normals (either polarity,
+    ±``reach_px``) agree with to ``tol_px``, refined by least squares on them; None when fewer
+    than half of the samples agree.
+
+    Only a translation is fitted: the hole centres behind the prediction are all biased the
+    same way when lit inner walls leave only part of each hole dark, which moves the predicted
+    rim (the shape is right). Agreement all round the rim decides, so a side wall's silhouette,
+    beside one arc only, cannot pull it.
+    """
+    pts, normals, kappa = ellipse_samples(predicted, spacing_px=1.5, min_count=64)
+    found, _ = subpixel_edges(edge_field, pts, normals, -reach_px, reach_px, polarity=0,
+                              strong_fraction=0.15, curvature_px=kappa)
+    ok = np.isfinite(found).all(axis=1)
+    if ok.sum() < 0.5 * len(pts):
+        return None
+    nrm = normals[ok] / np.linalg.norm(normals[ok], axis=1)[:, None]
+    t = np.sum((found[ok] - pts[ok]) * nrm, axis=1)
+    grid = np.arange(-reach_px, reach_px + 0.25, 0.5)
+    gx, gy = np.meshgrid(grid, grid)
+    d = np.column_stack([gx.ravel(), gy.ravel()])  # (G, 2) candidate translations
+    votes = (np.abs(t[None, :] - d @ nrm.T) < tol_px).sum(axis=1)
+    best = d[int(np.argmax(votes))]
+    for _ in range(3):
+        inl = np.abs(t - nrm @ best) < tol_px
+        if inl.sum() < 0.5 * len(pts):
+            return None
+        best = np.linalg.lstsq(nrm[inl], t[inl], rcond=None)[0]
+    return (predicted[0] + float(best[0]), predicted[1] + float(best[1])) + tuple(predicted[2:])
+
+
+def _refine_outer_wide(edge_field: EdgeField, predicted: tuple, outlines: list
+                       ) -> tuple[tuple, np.ndarray]:
+    """Rim ellipse from a rough prediction (an affinity's, up to ~8 % of its size off): the
+    edge search from the prediction (±max(4 px, 6 %)) and from the region outline's arc near it
+    (±4 px), three passes each; the start whose search explains most of the rim wins."""
+    starts = [(predicted, max(4.0, 0.06 * predicted[2]))]
+    tol = 2.0 + 0.1 * predicted[2]
+    near = [c[np.abs(_sampson_px(predicted, c)) < tol] for c in outlines]
+    near = [c for c in near if len(c) >= 20]
+    if near:
+        ell_a, inl_a = fit_ellipse_robust(max(near, key=len), min_sigma_px=0.7)
+        if inl_a.sum() >= 20 and abs(ell_a[2] - predicted[2]) < 0.15 * predicted[2]:
+            starts.append((ell_a, 4.0))
+    tries = []
+    last_error = DetectionError("the flange rim was not found around its predicted ellipse.")
+    for start, reach in starts:
+        try:
+            tries.append(_refine_outer(edge_field, start, reach, passes=3))
+        except DetectionError as exc:
+            last_error = exc
+    if not tries:
+        raise last_error
+    # the start whose edge search explains most of the rim wins
+    outer, rim_points, _ = max(tries, key=lambda t: t[2])
+    return outer, rim_points
 
 
 def _flange_edge_field(gray: np.ndarray, affine: np.ndarray, outer_radius: float) -> EdgeField:
