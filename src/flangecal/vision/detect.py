@@ -87,6 +87,14 @@ BORDER_MARGIN_PX = 3.0
 #: falls below 1 / 2.2 except for a blob merged with a shadow.
 HOLE_SHRINK_MAX = 4.5
 
+#: The same bound for blobs *brighter* than the face (the fallback family "bright"): a wall
+#: lit more brightly than the face (a light at the lens, a steep view) is brightest where it
+#: faces the camera, in the middle of the hole, and falls off towards both ends of the hole's
+#: major axis, so the bright part can span a third of the hole's image along it (measured on
+#: ray-cast images: λ > 4.5 for 79 % of the bright blobs at true holes, > 10 for 36 %). An
+#: assignment of these blobs must match ≥ 4 holes (see _FAMILY_MIN_HOLES).
+BRIGHT_SHRINK_MAX = 12.0
+
 
 @dataclass(frozen=True, eq=False)
 class Detection:
@@ -351,6 +359,15 @@ class _Candidate:
     bbox: tuple                 # x, y, w, h
     blobs: list
     touches_border: bool
+    # the region's smoothed ROI and mask with the blob parameters, for the fallback families
+    roi_args: tuple = field(default=(), repr=False)
+    family_blobs: dict = field(default_factory=dict, repr=False)
+
+    def blobs_of(self, family: str) -> list:
+        """The region's blobs of a fallback family (see :data:`_FAMILIES`), found once."""
+        if family not in self.family_blobs:
+            self.family_blobs[family] = _find_blobs_levels(*self.roi_args, polarity=family)
+        return self.family_blobs[family]
 
 
 def _binaries(u8: np.ndarray):
@@ -498,8 +515,13 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
     dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN,
                             cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))
     contours, _ = cv2.findContours(dark, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    blobs = []
     min_axis = max(1.5, 0.5 * hole_frac_min * major_px * 0.2)
+    return [blob for blob, _ in _elliptical_blobs(contours, x0, y0, d_max, min_axis)]
+
+
+def _elliptical_blobs(contours, x0: int, y0: int, d_max: float, min_axis: float):
+    """The contours (ROI px) that are filled ellipses of plausible hole size: ``(blob,
+    contour)`` pairs, the blobs in full-image coordinates."""
     for c in contours:
         if len(c) < 6:
             continue
@@ -516,7 +538,84 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
         if not 0.7 < (area + 0.5 * len(c)) / ell_area < 1.3:
             continue
         full = (cx + x0, cy + y0, a, b, ell[4])
-        blobs.append(_Blob(np.array([full[0], full[1]]), full, pts + [x0, y0], area))
+        yield _Blob(np.array([full[0], full[1]]), full, pts + [x0, y0], area), c
+
+
+#: Hole signals of the fallback blob families (see :func:`_find_blobs_levels`): a hole darker
+#: than the face (black-hat) or, with its inner wall lit, brighter (excess over the median).
+_FAMILIES = ("dark", "bright")
+#: Per family: the shape bound of :func:`_match_pattern` and the fewest holes an assignment
+#: must match (three holes fit any affinity exactly: with the looser bright shape test they
+#: are too weak evidence).
+_FAMILY_SHRINK_MAX = {"dark": HOLE_SHRINK_MAX, "bright": BRIGHT_SHRINK_MAX}
+_FAMILY_MIN_HOLES = {"dark": 3, "bright": 4}
+
+
+def _find_blobs_levels(gray_roi: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
+                       hole_frac_max: float, hole_frac_min: float, major_px: float,
+                       min_contrast: float, polarity: str) -> list:
+    """Elliptical blobs darker (``polarity`` "dark") or brighter ("bright") than the
+    surrounding face, over a ladder of levels instead of one Otsu level: the largest
+    hole-like blob of each nested branch.
+
+    :func:`_find_blobs` thresholds the black-hat once, between the face and the holes; when a
+    hole's inner wall is lit that level can keep only part of it (or, with a dark gap beside
+    the rim in the same region, none), and a wall lit more brightly than the face makes the
+    hole brighter than it. Here the black-hat (or the excess over the local median) is
+    thresholded at levels from half the minimum hole depth up, ×1.6 apart; going up the
+    ladder a blob is kept unless it lies inside one kept at a lower level (the whole hole
+    rather than its darkest part).
+
+    ``gray_roi`` is the region's part of the image itself (not the first pass's stretch, which
+    clips the brightest 0.2 % of the image: often just the holes when their walls are lit) and
+    ``min_contrast`` is in its units; the ROI is stretched over its own range here.
+    """
+    lo_r, hi_r = float(np.min(gray_roi)), float(np.max(gray_roi))
+    scale_r = 255.0 / max(hi_r - lo_r, 1e-6)
+    gray_s = cv2.GaussianBlur(cv2.convertScaleAbs(np.subtract(gray_roi, lo_r, dtype=np.float64),
+                                                  alpha=scale_r), (0, 0), 1.0)
+    min_contrast = min_contrast * scale_r
+    d_max = max(5.0, hole_frac_max * major_px)
+    k = int(1.6 * d_max + 3) | 1
+    kernel = np.ones((k, k), np.uint8)
+    if polarity == "dark":
+        signal = cv2.morphologyEx(gray_s, cv2.MORPH_BLACKHAT, kernel,
+                                  borderType=cv2.BORDER_REPLICATE)
+    else:
+        # Brighter than the face level, which is the median over the kernel here: a top-hat
+        # (minus an opening) would also flag the face's specular highlight, a bump that an
+        # opening cuts off (≈ 5× more than a median does). Outside the region the image is
+        # taken at the region's median level, so that the darker surroundings cannot lower the
+        # level near the rim.
+        src = gray_s.copy()
+        outside = region_mask == 0
+        src[outside] = int(round(_percentile_u8(gray_s[~outside], 50.0)))
+        signal = cv2.subtract(gray_s, cv2.medianBlur(src, k))
+    deep = cv2.erode(region_mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    inside = deep > 0
+    if np.count_nonzero(inside) < 50:
+        return []
+    top = _percentile_u8(signal[inside], 99.5)
+    level = 0.5 * min_contrast
+    if top <= level:
+        return []
+    signal = np.where(inside, signal, 0).astype(np.uint8)
+    min_axis = max(1.5, 0.5 * hole_frac_min * major_px * 0.2)
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    claimed = np.zeros(signal.shape, np.uint8)
+    blobs = []
+    while level < top:
+        dark = (signal > np.float32(level)).astype(np.uint8)
+        dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN, cross)
+        contours, _ = cv2.findContours(dark, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        for blob, c in _elliptical_blobs(contours, x0, y0, d_max, min_axis):
+            ix, iy = int(round(blob.center[0] - x0)), int(round(blob.center[1] - y0))
+            if (0 <= iy < claimed.shape[0] and 0 <= ix < claimed.shape[1]
+                    and claimed[iy, ix]):
+                continue
+            cv2.drawContours(claimed, [c], -1, 1, -1)
+            blobs.append(blob)
+        level *= 1.6
     return blobs
 
 
@@ -653,8 +752,11 @@ def _candidates(gray: np.ndarray, flange: FlangeModel, source: np.ndarray | None
             blobs = _find_blobs(roi, mask, x0, y0, hole_frac_max, hole_frac_min, major,
                                 min_contrast)
             touches = xh <= 1 or yh <= 1 or xh + bwh >= ww_ - 1 or yh + bhh >= hh_ - 1
-            if len(blobs) >= 3 or (blobs and touches):
-                yield _Candidate(c_full, (x, y, bw, bh), blobs, touches)
+            # every region is yielded (the fallback families search all of them); the first
+            # pass uses those with ≥ 3 blobs, or one touching the border
+            yield _Candidate(c_full, (x, y, bw, bh), blobs, touches,
+                             (full[y0:y1, x0:x1], mask, x0, y0, hole_frac_max, hole_frac_min,
+                              major, min_contrast / scale))
 
 
 # ============================================================================================
@@ -696,10 +798,11 @@ def _model_triples(model_key: tuple) -> tuple[float, np.ndarray]:
     return spacing, Minv
 
 
-def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
-                   ) -> tuple[list[_Match], list]:
+def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14,
+                   shrink_max: float = HOLE_SHRINK_MAX) -> tuple[list[_Match], list]:
     """All distinct hole assignments with ≥ 3 matched holes, best first, and the blobs used
-    (the largest ``max_blobs``); assignments index into that blob list."""
+    (the largest ``max_blobs``); assignments index into that blob list. ``shrink_max``: the
+    largest squared ratio hole image / blob along a direction (see below)."""
     holes = flange.holes
     n = len(holes)
     model = np.array([[hh.x, hh.y] for hh in holes])
@@ -752,7 +855,8 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     # side wall or the dark gap beside the rim are elongated the wrong way and fail this. It may
     # be smaller, down to ~0.47× (λ < HOLE_SHRINK_MAX = 4.5): a hole's inner wall seen through
     # its mouth is often lit (a light near the lens lights all of it), which leaves only part
-    # of the hole dark, cut along the direction of the tilt — never more than the hole. Only
+    # of the hole dark, cut along the direction of the tilt — never more than the hole (the
+    # bright fallback family allows more, see BRIGHT_SHRINK_MAX). Only
     # (hypothesis, hole, blob) triples within the distance tolerance are tested (a few per cent
     # of them).
     kk, jj, mm = np.nonzero(d < tol_px[:, None, None])
@@ -773,7 +877,7 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     dt = np.linalg.det(sig_pred) * (1.0 / det_blob[mm]) if len(mm) else np.zeros(0)
     disc = np.sqrt(np.maximum(tr * tr / 4 - dt, 0.0))
     lam_hi, lam_lo = tr / 2 + disc, tr / 2 - disc
-    size_ok = (lam_hi < HOLE_SHRINK_MAX) & (lam_lo > 1 / 2.2)
+    size_ok = (lam_hi < shrink_max) & (lam_lo > 1 / 2.2)
     matched = np.full(d.shape, np.inf)
     matched[kk[size_ok], jj[size_ok], mm[size_ok]] = d[kk[size_ok], jj[size_ok], mm[size_ok]]
     nearest = np.argmin(matched, axis=2)  # (K, n)
@@ -1125,17 +1229,79 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     if not (isinstance(source, np.ndarray) and source.dtype == np.uint8
             and source.shape == gray.shape and min(gray.shape) >= 2):
         source = None
-    h, w = gray.shape
-    n_pins_bolts = f"{len(flange.holes)} holes"
     holes = flange.holes
     spacing = float(min(math.hypot(a.x - b.x, a.y - b.y)
                         for a, b in itertools.combinations(holes, 2)))
+    candidates = _candidates(gray, flange, source)
+    regions: list = []  # every region found, for the fallback families
+    best, seen, cut_hint = _scan(candidates, None, flange, spacing, regions)
+    try:
+        return _finish(gray, flange, camera, border_margin_px, spacing, best, seen, cut_hint)
+    except _Ambiguous:
+        raise
+    except DetectionError as exc:
+        first_error = exc
+    # The dark blobs at one Otsu level did not give a flange. A hole whose inner wall is lit
+    # (a light near the lens lights all of it) can be only partly darker than the face, or
+    # brighter: the regions are searched again for blobs over a ladder of levels, darker and
+    # then brighter than the face, each family on its own; a pattern must match within one.
+    regions.extend(candidates)
+    for family in _FAMILIES:
+        best, seen, cut_hint = _scan(regions, family, flange, spacing)
+        if best is None:
+            continue
+        try:
+            det = _finish(gray, flange, camera, border_margin_px, spacing, best, regions,
+                          cut_hint)
+        except _Ambiguous:
+            raise
+        except DetectionError as exc:
+            logger.debug("fallback blob family %r: %s", family, exc)
+            continue
+        logger.debug("flange found with the fallback blob family %r (first pass: %s)", family,
+                     first_error)
+        return det
+    raise first_error
+
+
+class _Ambiguous(DetectionError):
+    """A hole pattern that fits the image in two ways (or misses its pin among ≥ 4 holes): a
+    refusal no other blob family may overturn."""
+
+
+def _scan(candidates, family: str | None, flange: FlangeModel, spacing: float,
+          regions: list | None = None):
+    """The best hole assignment over the candidate regions: ``(best, seen, cut_hint)``.
+
+    ``family`` None: the regions' first-pass blobs (a region counts with ≥ 3 of them, or one
+    touching the border) and the scan stops at a region matching every hole tightly, with no
+    rival, whose rim the outlines seen so far support; ``regions`` then collects every region
+    taken from ``candidates``. Otherwise that fallback family's blobs of every region.
+    ``best`` is None or ``(key, region, matches, blobs)``; ``seen`` the regions counted.
+    """
+    holes = flange.holes
     best = None
     cut_hint = False
     seen = []
-    for cand in _candidates(gray, flange, source):
+    for cand in candidates:
+        if regions is not None:
+            regions.append(cand)
+        if family is None:
+            if not (len(cand.blobs) >= 3 or (cand.blobs and cand.touches_border)):
+                continue
+            blobs_c = cand.blobs
+        else:
+            blobs_c = cand.blobs_of(family)
         seen.append(cand)
-        matches, blobs = _match_pattern(cand.blobs, flange) if len(cand.blobs) >= 3 else ([], [])
+        if len(blobs_c) < 3:
+            matches, blobs = [], []
+        elif family is None:
+            matches, blobs = _match_pattern(blobs_c, flange)
+        else:
+            matches, blobs = _match_pattern(blobs_c, flange,
+                                            shrink_max=_FAMILY_SHRINK_MAX[family])
+            if matches and matches[0].n_matched < _FAMILY_MIN_HOLES[family]:
+                matches = []
         if not matches:
             cut_hint |= cand.touches_border
             continue
@@ -1147,13 +1313,24 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
         # the outlines seen so far support its rim (a region joining the face with part of the
         # background, as a global threshold on a background ramp gives, does not: the regions
         # of the other binarisations then supply the face's outline).
-        if (top.n_matched == len(holes) and top.error_mm < 0.05 * spacing
+        if (family is None and top.n_matched == len(holes) and top.error_mm < 0.05 * spacing
                 and (len(matches) == 1 or matches[1].n_matched < top.n_matched
                      or matches[1].error_mm > max(3.0 * top.error_mm,
                                                   top.error_mm + 0.05 * spacing))
                 and _rim_support(_outlines_around(seen, blobs), top.affine,
                                  flange.outer_radius) >= 0.2):
             break
+    return best, seen, cut_hint
+
+
+def _finish(gray: np.ndarray, flange: FlangeModel, camera: CameraModel | None,
+            border_margin_px: float, spacing: float, best, seen: list,
+            cut_hint: bool) -> Detection:
+    """The detection from the best assignment of :func:`_scan`: the checks that may refuse it
+    (ambiguity as :class:`_Ambiguous`), sub-pixel holes and rim."""
+    h, w = gray.shape
+    holes = flange.holes
+    n_pins_bolts = f"{len(holes)} holes"
     if best is None:
         if cut_hint:
             raise DetectionError("no complete flange found: the only region holding hole-like "
@@ -1191,7 +1368,9 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     # with ≥ 4 holes a rival that fits as well is the reason, whatever the rim (a symmetric
     # layout seen so close that the affinities' rims miss the outline)
     if runner is not None and top.n_matched >= 4:
-        raise DetectionError(pin_message if pin_missing else ambiguous)
+        if pin_missing:
+            raise DetectionError(pin_message)
+        raise _Ambiguous(ambiguous)
     if not support[0] >= need:
         raise DetectionError(f"the {top.n_matched} dark blobs matching the hole pattern of "
                              f"flange '{flange.name}' are not surrounded by its rim (only "
@@ -1200,7 +1379,7 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     if pin_missing:
         raise DetectionError(pin_message)
     if runner is not None:
-        raise DetectionError(ambiguous)
+        raise _Ambiguous(ambiguous)
     if top.n_matched == 3 and len(blobs) > 3:
         rim = _outer_from_homography(np.vstack([top.affine, [0, 0, 1]]), flange.outer_radius)
         used = set(top.assignment)
