@@ -366,7 +366,12 @@ class _Candidate:
     def blobs_of(self, family: str) -> list:
         """The region's blobs of a fallback family (see :data:`_FAMILIES`), found once."""
         if family not in self.family_blobs:
-            self.family_blobs[family] = _find_blobs_levels(*self.roi_args, polarity=family)
+            if family == "pairs":
+                _, _, _, _, hole_frac_max, _, major, _ = self.roi_args
+                blobs = _pair_blobs(self.blobs_of("dark"), max(5.0, hole_frac_max * major))
+            else:
+                blobs = _find_blobs_levels(*self.roi_args, polarity=family)
+            self.family_blobs[family] = blobs
         return self.family_blobs[family]
 
 
@@ -542,13 +547,62 @@ def _elliptical_blobs(contours, x0: int, y0: int, d_max: float, min_axis: float)
 
 
 #: Hole signals of the fallback blob families (see :func:`_find_blobs_levels`): a hole darker
-#: than the face (black-hat) or, with its inner wall lit, brighter (excess over the median).
-_FAMILIES = ("dark", "bright")
+#: than the face (black-hat) or, with its inner wall lit, brighter (excess over the median);
+#: or a pair of dark blobs standing for the two ends of one hole (:func:`_pair_blobs`).
+_FAMILIES = ("dark", "bright", "pairs")
 #: Per family: the shape bound of :func:`_match_pattern` and the fewest holes an assignment
-#: must match (three holes fit any affinity exactly: with the looser bright shape test they
-#: are too weak evidence).
-_FAMILY_SHRINK_MAX = {"dark": HOLE_SHRINK_MAX, "bright": BRIGHT_SHRINK_MAX}
-_FAMILY_MIN_HOLES = {"dark": 3, "bright": 4}
+#: must match (three holes fit any affinity exactly: with the looser shape tests they are
+#: too weak evidence).
+_FAMILY_SHRINK_MAX = {"dark": HOLE_SHRINK_MAX, "bright": BRIGHT_SHRINK_MAX,
+                      "pairs": BRIGHT_SHRINK_MAX}
+_FAMILY_MIN_HOLES = {"dark": 3, "bright": 4, "pairs": 4}
+
+
+def _pair_blobs(blobs: list, d_max: float) -> list:
+    """Blobs with every pair of dark blobs that may be the two ends of one hole replaced by
+    one blob spanning both.
+
+    Lit by a light near the lens, a hole's inner wall is seen at its darkest where it is seen
+    edge-on: at both ends of the hole's major axis, as two small dark blobs, symmetric about
+    the hole's centre, with the middle of the wall about as bright as the face. Two blobs
+    pair when they are mutually nearest, at most ``d_max`` (the largest hole image) and at
+    least their short axes apart, with areas within 4× of each other; the pair's blob is
+    centred between them, its major axis along the line joining them and spanning both, its
+    minor axis their mean extent across it. Unpaired blobs are kept as they are.
+    """
+    m = len(blobs)
+    if m < 2:
+        return list(blobs)
+    centers = np.array([b.center for b in blobs])
+    dist = np.linalg.norm(centers[:, None] - centers[None], axis=2)
+    np.fill_diagonal(dist, np.inf)
+    nearest = np.argmin(dist, axis=1)
+    out, used = [], set()
+    for i in range(m):
+        j = int(nearest[i])
+        if i in used or j in used or nearest[j] != i or j < i:
+            continue
+        bi, bj = blobs[i], blobs[j]
+        if not (bi.ellipse[3] + bj.ellipse[3] <= dist[i, j] <= d_max
+                and max(bi.area, bj.area) <= 4.0 * min(bi.area, bj.area)):
+            continue
+        u = (bj.center - bi.center) / dist[i, j]
+        v = np.array([-u[1], u[0]])
+
+        def half_width(blob, direction):
+            cx, cy, a, b, th = blob.ellipse
+            c, s_ = math.cos(th), math.sin(th)
+            along, across = direction @ [c, s_], direction @ [-s_, c]
+            return math.sqrt((a * along) ** 2 + (b * across) ** 2)
+
+        a_pair = 0.5 * dist[i, j] + 0.5 * (half_width(bi, u) + half_width(bj, u))
+        b_pair = 0.5 * (half_width(bi, v) + half_width(bj, v))
+        center = 0.5 * (bi.center + bj.center)
+        ell = _canonical(center[0], center[1], a_pair, b_pair, math.atan2(u[1], u[0]))
+        out.append(_Blob(center, ell, np.vstack([bi.contour, bj.contour]), bi.area + bj.area))
+        used.update((i, j))
+    out.extend(b for k, b in enumerate(blobs) if k not in used)
+    return out
 
 
 def _find_blobs_levels(gray_roi: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
