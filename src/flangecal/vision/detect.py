@@ -1300,8 +1300,9 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     # brighter: the regions are searched again for blobs over a ladder of levels, darker and
     # then brighter than the face, each family on its own; a pattern must match within one.
     regions.extend(candidates)
+    regions = _innermost(regions)
     for family in _FAMILIES:
-        best, seen, cut_hint = _scan(regions, family, flange, spacing)
+        best, seen, cut_hint = _scan(regions, family, flange, spacing, evidence=regions)
         if best is None:
             continue
         try:
@@ -1318,20 +1319,42 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     raise first_error
 
 
+def _innermost(regions: list) -> list:
+    """The regions without another region inside them (bounding box) of less than a quarter
+    of their box area: the fallback families search only these.
+
+    A region that holds a much smaller one is the face joined with the background, the wrist
+    or a neighbouring object, or a bright area around it: its blob size limits scale with its
+    size (a region four times as wide rejects the holes' image as too small), and it would
+    cost most of the fallback's time (its morphology kernels too).
+    """
+    boxes = [c.bbox for c in regions]
+
+    def inside(inner, outer):
+        return (outer[0] <= inner[0] and outer[1] <= inner[1]
+                and inner[0] + inner[2] <= outer[0] + outer[2]
+                and inner[1] + inner[3] <= outer[1] + outer[3])
+
+    return [c for c in regions
+            if not any(b is not c.bbox and b[2] * b[3] * 4 < c.bbox[2] * c.bbox[3]
+                       and inside(b, c.bbox) for b in boxes)]
+
+
 class _Ambiguous(DetectionError):
     """A hole pattern that fits the image in two ways (or misses its pin among ≥ 4 holes): a
     refusal no other blob family may overturn."""
 
 
 def _scan(candidates, family: str | None, flange: FlangeModel, spacing: float,
-          regions: list | None = None):
+          regions: list | None = None, evidence: list | None = None):
     """The best hole assignment over the candidate regions: ``(best, seen, cut_hint)``.
 
     ``family`` None: the regions' first-pass blobs (a region counts with ≥ 3 of them, or one
-    touching the border) and the scan stops at a region matching every hole tightly, with no
-    rival, whose rim the outlines seen so far support; ``regions`` then collects every region
-    taken from ``candidates``. Otherwise that fallback family's blobs of every region.
-    ``best`` is None or ``(key, region, matches, blobs)``; ``seen`` the regions counted.
+    touching the border); otherwise that fallback family's blobs of every region. The scan
+    stops at a region matching every hole tightly, with no rival, whose rim the outlines of
+    ``evidence`` (default: the regions seen so far) support. ``regions``: a list collecting
+    every region taken from ``candidates``. ``best`` is None or ``(key, region, matches,
+    blobs)``; ``seen`` the regions counted.
     """
     holes = flange.holes
     best = None
@@ -1367,11 +1390,12 @@ def _scan(candidates, family: str | None, flange: FlangeModel, spacing: float,
         # the outlines seen so far support its rim (a region joining the face with part of the
         # background, as a global threshold on a background ramp gives, does not: the regions
         # of the other binarisations then supply the face's outline).
-        if (family is None and top.n_matched == len(holes) and top.error_mm < 0.05 * spacing
+        if (top.n_matched == len(holes) and top.error_mm < 0.05 * spacing
                 and (len(matches) == 1 or matches[1].n_matched < top.n_matched
                      or matches[1].error_mm > max(3.0 * top.error_mm,
                                                   top.error_mm + 0.05 * spacing))
-                and _rim_support(_outlines_around(seen, blobs), top.affine,
+                and _rim_support(_outlines_around(seen if evidence is None else evidence,
+                                                  blobs), top.affine,
                                  flange.outer_radius) >= 0.2):
             break
     return best, seen, cut_hint
