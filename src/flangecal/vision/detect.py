@@ -79,12 +79,21 @@ __all__ = ["Detection", "detect_flange", "to_gray", "ellipse_points", "conic_of_
 #: Pixels kept between the face rim and the image border; closer means "cut by the border".
 BORDER_MARGIN_PX = 3.0
 
-#: Largest squared ratio (predicted hole image / dark blob) along any direction accepted by the
-#: hole-shape test (see :func:`_match_pattern`); a blob larger than the hole image is held to
-#: the symmetric bound 2.2.  Measured on ray-cast images (sim.raycast, lit inner walls): the
-#: dark blob at a true hole exceeds 2.2 for 8 % of the holes, 4.0 for 2.6 % and 4.5 for 2.6 %
-#: (the rest are holes split in two by a lit band, which no bound should join); it never
-#: falls below 1 / 2.2 except for a blob merged with a shadow.
+#: Largest squared ratio (predicted hole image / blob) along any direction accepted by the
+#: first pass's hole-shape test (see :func:`_match_pattern`): axes within ~1.5×, both ways.
+HOLE_SHAPE_MAX = 2.2
+
+#: The same bound, one-sided, for the fallback family "dark": a blob may be smaller than the
+#: hole's image down to ~0.47× along a direction (never larger than 1.5×). A hole's inner wall
+#: seen through its mouth is often lit (a light near the lens lights all of it), which leaves
+#: only part of the hole dark, cut along the direction of the tilt — never more than the hole.
+#: Measured on ray-cast images: the first pass's dark blob at a true hole exceeds 2.2 for 8 %
+#: of the holes, 4.0 for 2.6 % and 4.5 for 2.6 % (the rest are holes split in two by a lit band,
+#: see :func:`_pair_blobs`); it falls below 1 / 2.2 only for a blob merged with a shadow.
+#: Not in the first pass: the two-sided bound also rejects wrong assignments whose affinity
+#: implies larger holes (on ray-cast images with holes painted over, the one-sided bound there
+#: let a rotated 4-hole assignment with a spurious blob beside the rim beat the right 3-hole
+#: one); the fallback asks its matches for more rim support instead (FALLBACK_MIN_RIM_SUPPORT).
 HOLE_SHRINK_MAX = 4.5
 
 #: The same bound for blobs *brighter* than the face (the fallback family "bright"): a wall
@@ -94,6 +103,13 @@ HOLE_SHRINK_MAX = 4.5
 #: ray-cast images: λ > 4.5 for 79 % of the bright blobs at true holes, > 10 for 36 %). An
 #: assignment of these blobs must match ≥ 4 holes (see _FAMILY_MIN_HOLES).
 BRIGHT_SHRINK_MAX = 12.0
+
+#: Least rim support (see :class:`Detection`) of a detection by a fallback family, whatever
+#: the number of holes (the first pass asks 0.2, or 0.5 with three holes): its hole evidence
+#: is weaker (fainter blobs, looser shape bounds), so the face's outline must confirm it.
+#: Measured: right detections of ray-cast images have ≥ 0.46 (238 images), those of sim.render
+#: images ≥ 0.68; the wrong assignments the one-sided shape bound let through had 0.25–0.28.
+FALLBACK_MIN_RIM_SUPPORT = 0.4
 
 
 @dataclass(frozen=True, eq=False)
@@ -853,7 +869,7 @@ def _model_triples(model_key: tuple) -> tuple[float, np.ndarray]:
 
 
 def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14,
-                   shrink_max: float = HOLE_SHRINK_MAX) -> tuple[list[_Match], list]:
+                   shrink_max: float = HOLE_SHAPE_MAX) -> tuple[list[_Match], list]:
     """All distinct hole assignments with ≥ 3 matched holes, best first, and the blobs used
     (the largest ``max_blobs``); assignments index into that blob list. ``shrink_max``: the
     largest squared ratio hole image / blob along a direction (see below)."""
@@ -904,13 +920,10 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14,
     # Hole shape consistency: the blob's ellipse must match the affinity's image of the hole
     # circle in size, elongation and orientation. With Σ the ellipses' second-moment matrices
     # (+0.7² px² so that pixel-sized errors of small blobs do not count), the eigenvalues of
-    # Σ_blob⁻¹ Σ_pred are the squared axis ratios along the principal directions. The blob may
-    # be no more than 1.5× the hole's image along any direction (λ > 1 / 2.2): crescents of a
-    # side wall or the dark gap beside the rim are elongated the wrong way and fail this. It may
-    # be smaller, down to ~0.47× (λ < HOLE_SHRINK_MAX = 4.5): a hole's inner wall seen through
-    # its mouth is often lit (a light near the lens lights all of it), which leaves only part
-    # of the hole dark, cut along the direction of the tilt — never more than the hole (the
-    # bright fallback family allows more, see BRIGHT_SHRINK_MAX). Only
+    # Σ_blob⁻¹ Σ_pred are the squared axis ratios along the principal directions; each must lie
+    # within a factor 2.2 (axes within ~1.5×). Crescents of a side wall or the dark gap beside
+    # the rim are elongated the wrong way and fail this. The fallback families allow blobs
+    # smaller than the hole (``shrink_max``, see HOLE_SHRINK_MAX), never larger. Only
     # (hypothesis, hole, blob) triples within the distance tolerance are tested (a few per cent
     # of them).
     kk, jj, mm = np.nonzero(d < tol_px[:, None, None])
@@ -931,7 +944,7 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14,
     dt = np.linalg.det(sig_pred) * (1.0 / det_blob[mm]) if len(mm) else np.zeros(0)
     disc = np.sqrt(np.maximum(tr * tr / 4 - dt, 0.0))
     lam_hi, lam_lo = tr / 2 + disc, tr / 2 - disc
-    size_ok = (lam_hi < shrink_max) & (lam_lo > 1 / 2.2)
+    size_ok = (lam_hi < shrink_max) & (lam_lo > 1 / HOLE_SHAPE_MAX)
     matched = np.full(d.shape, np.inf)
     matched[kk[size_ok], jj[size_ok], mm[size_ok]] = d[kk[size_ok], jj[size_ok], mm[size_ok]]
     nearest = np.argmin(matched, axis=2)  # (K, n)
@@ -1307,7 +1320,7 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
             continue
         try:
             det = _finish(gray, flange, camera, border_margin_px, spacing, best, regions,
-                          cut_hint)
+                          cut_hint, min_support=FALLBACK_MIN_RIM_SUPPORT)
         except _Ambiguous:
             raise
         except DetectionError as exc:
@@ -1396,16 +1409,18 @@ def _scan(candidates, family: str | None, flange: FlangeModel, spacing: float,
                                                   top.error_mm + 0.05 * spacing))
                 and _rim_support(_outlines_around(seen if evidence is None else evidence,
                                                   blobs), top.affine,
-                                 flange.outer_radius) >= 0.2):
+                                 flange.outer_radius)
+                >= (0.2 if family is None else FALLBACK_MIN_RIM_SUPPORT)):
             break
     return best, seen, cut_hint
 
 
 def _finish(gray: np.ndarray, flange: FlangeModel, camera: CameraModel | None,
             border_margin_px: float, spacing: float, best, seen: list,
-            cut_hint: bool) -> Detection:
+            cut_hint: bool, min_support: float = 0.0) -> Detection:
     """The detection from the best assignment of :func:`_scan`: the checks that may refuse it
-    (ambiguity as :class:`_Ambiguous`), sub-pixel holes and rim."""
+    (ambiguity as :class:`_Ambiguous`), sub-pixel holes and rim. ``min_support``: a least rim
+    support on top of the usual 0.2 (0.5 with three holes)."""
     h, w = gray.shape
     holes = flange.holes
     n_pins_bolts = f"{len(holes)} holes"
@@ -1433,7 +1448,7 @@ def _finish(gray: np.ndarray, flange: FlangeModel, camera: CameraModel | None,
     runner_err = runner.error_mm if runner is not None else math.inf
     # With three holes the affinity fits them exactly, so the rim must confirm it, and no
     # unexplained hole-like blob may sit on the face: a decoy with dark dots is not a flange.
-    need = 0.5 if top.n_matched == 3 else 0.2
+    need = max(0.5 if top.n_matched == 3 else 0.2, min_support)
     ambiguous = (f"the hole pattern is ambiguous: two assignments of the {top.n_matched} holes "
                  f"found on flange '{flange.name}' fit the image (RMS {top.error_mm:.2f} mm and "
                  f"{runner_err:.2f} mm, rim support {support[0]:.0%} and {support[1]:.0%}); the "
