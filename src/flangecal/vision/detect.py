@@ -100,8 +100,7 @@ HOLE_SHRINK_MAX = 4.5
 #: lit more brightly than the face (a light at the lens, a steep view) is brightest where it
 #: faces the camera, in the middle of the hole, and falls off towards both ends of the hole's
 #: major axis, so the bright part can span a third of the hole's image along it (measured on
-#: ray-cast images: λ > 4.5 for 79 % of the bright blobs at true holes, > 10 for 36 %). An
-#: assignment of these blobs must match ≥ 4 holes (see _FAMILY_MIN_HOLES).
+#: ray-cast images: λ > 4.5 for 79 % of the bright blobs at true holes, > 10 for 36 %).
 BRIGHT_SHRINK_MAX = 12.0
 
 #: Least rim support (see :class:`Detection`) of a detection by a fallback family, whatever
@@ -367,6 +366,7 @@ class _Blob:
     ellipse: tuple              # (cx, cy, a, b, theta) px
     contour: np.ndarray         # (N, 2) px
     area: float
+    pair: bool = False          # two dark blobs standing for one hole (see _pair_blobs)
 
 
 @dataclass
@@ -566,12 +566,16 @@ def _elliptical_blobs(contours, x0: int, y0: int, d_max: float, min_axis: float)
 #: than the face (black-hat) or, with its inner wall lit, brighter (excess over the median);
 #: or a pair of dark blobs standing for the two ends of one hole (:func:`_pair_blobs`).
 _FAMILIES = ("dark", "bright", "pairs")
-#: Per family: the shape bound of :func:`_match_pattern` and the fewest holes an assignment
-#: must match (three holes fit any affinity exactly: with the looser shape tests they are
-#: too weak evidence).
+#: Per family: the shape bound of :func:`_match_pattern`. Every family's assignment must
+#: match ≥ 4 holes (FALLBACK_MIN_HOLES): three fit any affinity exactly, and with the fainter
+#: blobs and looser shape bounds of the fallback that is too weak evidence (on ray-cast images
+#: with three holes painted over, a 3-hole "dark" assignment of blobs 30–60 px off the holes
+#: had the rim support 0.5 asked of it; no right fallback detection used three holes).
 _FAMILY_SHRINK_MAX = {"dark": HOLE_SHRINK_MAX, "bright": BRIGHT_SHRINK_MAX,
-                      "pairs": BRIGHT_SHRINK_MAX}
-_FAMILY_MIN_HOLES = {"dark": 3, "bright": 4, "pairs": 4}
+                      "pairs": HOLE_SHRINK_MAX}
+FALLBACK_MIN_HOLES = 4
+#: The bound for a pair's blob (its minor axis is only the width of the hole's two ends).
+PAIR_SHRINK_MAX = BRIGHT_SHRINK_MAX
 
 
 def _pair_blobs(blobs: list, d_max: float) -> list:
@@ -615,7 +619,8 @@ def _pair_blobs(blobs: list, d_max: float) -> list:
         b_pair = 0.5 * (half_width(bi, v) + half_width(bj, v))
         center = 0.5 * (bi.center + bj.center)
         ell = _canonical(center[0], center[1], a_pair, b_pair, math.atan2(u[1], u[0]))
-        out.append(_Blob(center, ell, np.vstack([bi.contour, bj.contour]), bi.area + bj.area))
+        out.append(_Blob(center, ell, np.vstack([bi.contour, bj.contour]), bi.area + bj.area,
+                         pair=True))
         used.update((i, j))
     out.extend(b for k, b in enumerate(blobs) if k not in used)
     return out
@@ -923,7 +928,8 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14,
     # Σ_blob⁻¹ Σ_pred are the squared axis ratios along the principal directions; each must lie
     # within a factor 2.2 (axes within ~1.5×). Crescents of a side wall or the dark gap beside
     # the rim are elongated the wrong way and fail this. The fallback families allow blobs
-    # smaller than the hole (``shrink_max``, see HOLE_SHRINK_MAX), never larger. Only
+    # smaller than the hole (``shrink_max``, see HOLE_SHRINK_MAX; a pair's blob always
+    # PAIR_SHRINK_MAX), never larger. Only
     # (hypothesis, hole, blob) triples within the distance tolerance are tested (a few per cent
     # of them).
     kk, jj, mm = np.nonzero(d < tol_px[:, None, None])
@@ -944,7 +950,8 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14,
     dt = np.linalg.det(sig_pred) * (1.0 / det_blob[mm]) if len(mm) else np.zeros(0)
     disc = np.sqrt(np.maximum(tr * tr / 4 - dt, 0.0))
     lam_hi, lam_lo = tr / 2 + disc, tr / 2 - disc
-    size_ok = (lam_hi < shrink_max) & (lam_lo > 1 / HOLE_SHAPE_MAX)
+    shrink = np.where([b.pair for b in blobs], max(shrink_max, PAIR_SHRINK_MAX), shrink_max)
+    size_ok = (lam_hi < shrink[mm]) & (lam_lo > 1 / HOLE_SHAPE_MAX)
     matched = np.full(d.shape, np.inf)
     matched[kk[size_ok], jj[size_ok], mm[size_ok]] = d[kk[size_ok], jj[size_ok], mm[size_ok]]
     nearest = np.argmin(matched, axis=2)  # (K, n)
@@ -1390,7 +1397,7 @@ def _scan(candidates, family: str | None, flange: FlangeModel, spacing: float,
         else:
             matches, blobs = _match_pattern(blobs_c, flange,
                                             shrink_max=_FAMILY_SHRINK_MAX[family])
-            if matches and matches[0].n_matched < _FAMILY_MIN_HOLES[family]:
+            if matches and matches[0].n_matched < FALLBACK_MIN_HOLES:
                 matches = []
         if not matches:
             cut_hint |= cand.touches_border
