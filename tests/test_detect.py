@@ -548,3 +548,75 @@ def test_perspective_growth_adds_only_a_blob_where_and_as_large_as_the_hole():
                                              flange, camera, spacing)
         assert (match.assignment[covered] == covered) is grown
         assert error_mm < 0.01
+
+
+# --------------------------------------------------------------------------------------------
+# images of the independent ray-cast renderer, whose lit inner walls the first pass misses
+def _raycast_scene(seed: int, thickness: float):
+    """The first view of ``default_rng(seed)`` as ``rcbench`` draws it: a random pose, random
+    light and materials (``RaycastOptions.randomized``), 1024×768."""
+    from flangecal.sim.raycast import RaycastOptions, raycast_flange
+    camera = default_camera(1024, 768)
+    flange = paper_flange(thickness)
+    rng = np.random.default_rng(seed)
+    pose = sample_flange2cam(rng, camera, flange)
+    options = RaycastOptions.randomized(rng, pose, thickness > 0)
+    return camera, flange, pose, raycast_flange(camera, flange, pose, options, rng)
+
+
+def _raycast_bright_holes():
+    """A ring light at the lens, 31° tilt: every hole's inner wall is lit more brightly than the
+    face (hole albedo 0.62 against 0.56), so no hole is darker than the face."""
+    from flangecal.sim.raycast import RaycastOptions, raycast_flange
+    camera = default_camera(1024, 768)
+    flange = paper_flange(8.0)
+    pose = np.eye(4)
+    pose[:3, :3] = cv2.Rodrigues(np.array([-1.33984, 2.245134, -0.182384]))[0]
+    pose[:3, 3] = [87.7354, 2.1284, 303.1639]
+    options = RaycastOptions(
+        hole_depth=9.187, wrist=True, light_cam=(-5.99, -26.55, 0.0), light_power=1.5846,
+        ambient=0.0941, face_albedo=0.5641, wall_albedo=0.2784, hole_albedo=0.6189,
+        wrist_albedo=0.1739, specular=0.1819, shininess=37.4547, background_level=0.2937,
+        background_gradient=0.1761,
+        sensor=RenderOptions(blur_sigma_px=1.1566, gamma=0.5408, shot_noise=5955.7,
+                             read_noise=2.4208))
+    return camera, flange, pose, raycast_flange(camera, flange, pose, options,
+                                                np.random.default_rng(3))
+
+
+@pytest.mark.parametrize("scene", ["lamp, lit crescents", "ring light, hole ends",
+                                   "ring light, bright holes"])
+def test_raycast_lit_holes_detected(scene):
+    # Views the first pass refused before the fallback blob families (measured: "not
+    # surrounded by its rim", "no flange found"): a lamp beside the camera lighting part of
+    # every hole's far wall, so its dark part is smaller than the hole and off its centre
+    # (family "dark"); a ring light leaving only both ends of each hole dark (family "pairs");
+    # a ring light lighting the walls more brightly than the face (family "bright").
+    if scene == "ring light, bright holes":
+        camera, flange, pose, image = _raycast_bright_holes()
+        n_holes = 4   # one bright blob fails the shape test here (measured)
+    else:
+        seed, thickness, n_holes = {"lamp, lit crescents": (21, 8.0, 5),
+                                    "ring light, hole ends": (44, 0.0, 5)}[scene]
+        camera, flange, pose, image = _raycast_scene(seed, thickness)
+    truth = render_truth(camera, flange, pose)
+    det = detect_flange(image, camera, flange)
+    assert flange.pin.name in det.holes and len(det.holes) >= n_holes
+    assert set(det.holes) | set(det.missing) == {h.name for h in flange.holes}
+    # Only part of a lit hole is darker (or brighter) than the face, and that part's centre
+    # lies off the hole's (measured here: ≤ 0.16 × the hole's true short semi-axis with a lamp,
+    # ≤ 0.05 × at the ends of a ring-lit hole, ≤ 0.3 × for bright walls, ≤ 2.5 px): each hole
+    # within 0.35 × its true short semi-axis + 0.5 px of its true centre (the sim.render
+    # scenes' bound, there on the blob's own axis), nearer to it than to any other hole; the
+    # hole homography's rim moves with them (≤ 2.6 px here): within the 3 px window of the
+    # sub-pixel stage that follows.
+    centers = truth["centers_px"]
+    for name, ell in det.holes.items():
+        true_b = min(fit_ellipse_robust(truth[name])[0][2:4])
+        err = math.hypot(ell[0] - centers[name][0], ell[1] - centers[name][1])
+        assert err < 0.35 * true_b + 0.5, (name, err, true_b)
+        assert err < min(math.hypot(ell[0] - c[0], ell[1] - c[1])
+                         for k, c in centers.items() if k not in (name, "outer"))
+    assert np.abs(_sampson_px(det.outer, truth["outer"])).max() < 3.0
+    est = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(est.flange2cam[:3, 0], pose[:3, 0]) < 1.0   # the right pin
