@@ -34,12 +34,25 @@ Pipeline (OpenCV for the coarse stage)
    outline supports is kept. Nothing here is specific to the 5-hole paper
    flange: any :class:`FlangeModel` works, and a layout whose pin cannot be told from the bolts
    by geometry is reported as such.
+   **Fallback blob families.** When this first pass gives no flange (any refusal but an
+   ambiguous pattern, which is final), the regions are searched again with hole blobs of other
+   kinds, one family at a time: a hole whose inner wall is lit (a lamp beside the camera
+   lights part of its far wall, a light at the lens all of it) can be only partly darker than
+   the face, split into its two ends, or brighter than the face. The families are "dark"
+   (black-hat over a ladder of levels, the largest hole-like blob of each nested branch, on the
+   region's own unclipped stretch; a blob may be smaller than the hole's image, never larger),
+   "pairs" (two small dark blobs, the ends of one hole, joined) and "bright" (excess over the
+   local median, over a ladder of levels likewise). Their evidence is weaker, so an assignment must match ≥ 4
+   holes and the region outlines must support its rim ≥ 0.4. Only the innermost regions are
+   searched. On images the first pass detects nothing changes.
 4. **Sub-pixel holes and rim.** Each hole's edge is located with :func:`subpixel_edges` around
    its blob (≈ 0.25 px, vs ≈ 0.65 px for the threshold contour). The homography of the hole
    centres (an affinity for three holes) predicts the rim to ≈ 0.5 px; the rim edge is searched
    ±1.5 px around that prediction, either polarity (a side wall may be brighter or darker than
    the face), and fitted robustly, with the prediction standing in where no edge is found, so
-   neither a side wall's silhouette nor a neighbouring object can pull it. One gradient of the
+   neither a side wall's silhouette nor a neighbouring object can pull it; where no rim is
+   found there (hole centres biased by lit inner walls, all the same way), the predicted rim
+   is first translated onto the edges that agree with it all round. One gradient of the
    flange's neighbourhood (:class:`~flangecal.vision.edges.EdgeField`, kept as
    ``Detection.edge_field`` for the pose stages) serves all these searches.
 
@@ -138,7 +151,8 @@ class Detection:
         The same for the best *different* assignment with as many holes (inf if none).
     rim_support : float
         Fraction of the face region's outline lying on the rim the hole assignment predicts
-        (below 0.2, or 0.5 with only three holes, the detection is refused).
+        (below 0.2, or 0.5 with only three holes, the detection is refused; below 0.4 when a
+        fallback blob family found the holes).
     edge_field : EdgeField or None
         The gradient of ``gray`` over the flange's bounding box (+ margin), as used for the
         sub-pixel edges here; pass it to :func:`subpixel_edges` instead of ``gray`` to reuse it.
@@ -562,10 +576,11 @@ def _elliptical_blobs(contours, x0: int, y0: int, d_max: float, min_axis: float)
         yield _Blob(np.array([full[0], full[1]]), full, pts + [x0, y0], area), c
 
 
-#: Hole signals of the fallback blob families (see :func:`_find_blobs_levels`): a hole darker
-#: than the face (black-hat) or, with its inner wall lit, brighter (excess over the median);
-#: or a pair of dark blobs standing for the two ends of one hole (:func:`_pair_blobs`).
-_FAMILIES = ("dark", "bright", "pairs")
+#: Hole signals of the fallback blob families, in the order tried: a hole darker than the face
+#: (black-hat, see :func:`_find_blobs_levels`); a pair of those dark blobs standing for the two
+#: ends of one hole (:func:`_pair_blobs`: no new blob search); with its inner wall lit, a hole
+#: brighter than the face (excess over the median).
+_FAMILIES = ("dark", "pairs", "bright")
 #: Per family: the shape bound of :func:`_match_pattern`. Every family's assignment must
 #: match ≥ 4 holes (FALLBACK_MIN_HOLES): three fit any affinity exactly, and with the fainter
 #: blobs and looser shape bounds of the fallback that is too weak evidence (on ray-cast images
@@ -1316,13 +1331,17 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     except DetectionError as exc:
         first_error = exc
     # The dark blobs at one Otsu level did not give a flange. A hole whose inner wall is lit
-    # (a light near the lens lights all of it) can be only partly darker than the face, or
-    # brighter: the regions are searched again for blobs over a ladder of levels, darker and
-    # then brighter than the face, each family on its own; a pattern must match within one.
+    # can be only partly darker than the face, split into its two dark ends, or brighter than
+    # the face: the regions are searched again, one blob family at a time (a pattern must
+    # match within one).
     regions.extend(candidates)
-    regions = _innermost(regions)
+    # smallest first: a region holding a much smaller one that holds hole-like blobs is
+    # skipped (see _scan)
+    regions.sort(key=lambda c: c.bbox[2] * c.bbox[3])
+    holding = [c.bbox for c in regions if len(c.blobs) >= 3]
     for family in _FAMILIES:
-        best, seen, cut_hint = _scan(regions, family, flange, spacing, evidence=regions)
+        best, seen, cut_hint = _scan(regions, family, flange, spacing, evidence=regions,
+                                     holding=holding)
         if best is None:
             continue
         try:
@@ -1339,38 +1358,29 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     raise first_error
 
 
-def _innermost(regions: list) -> list:
-    """The regions without another region inside them (bounding box) of less than a quarter
-    of their box area: the fallback families search only these.
-
-    A region that holds a much smaller one is the face joined with the background, the wrist
-    or a neighbouring object, or a bright area around it: its blob size limits scale with its
-    size (a region four times as wide rejects the holes' image as too small), and it would
-    cost most of the fallback's time (its morphology kernels too).
-    """
-    boxes = [c.bbox for c in regions]
-
-    def inside(inner, outer):
-        return (outer[0] <= inner[0] and outer[1] <= inner[1]
-                and inner[0] + inner[2] <= outer[0] + outer[2]
-                and inner[1] + inner[3] <= outer[1] + outer[3])
-
-    return [c for c in regions
-            if not any(b is not c.bbox and b[2] * b[3] * 4 < c.bbox[2] * c.bbox[3]
-                       and inside(b, c.bbox) for b in boxes)]
+def _box_inside(inner: tuple, outer: tuple) -> bool:
+    """Whether the box ``inner`` (x, y, w, h) lies within ``outer``."""
+    return (outer[0] <= inner[0] and outer[1] <= inner[1]
+            and inner[0] + inner[2] <= outer[0] + outer[2]
+            and inner[1] + inner[3] <= outer[1] + outer[3])
 
 
 class _Ambiguous(DetectionError):
-    """A hole pattern that fits the image in two ways (or misses its pin among ≥ 4 holes): a
-    refusal no other blob family may overturn."""
+    """A hole pattern that fits the image in two ways: a refusal no other blob family may
+    overturn."""
 
 
 def _scan(candidates, family: str | None, flange: FlangeModel, spacing: float,
-          regions: list | None = None, evidence: list | None = None):
+          regions: list | None = None, evidence: list | None = None,
+          holding: list | None = None):
     """The best hole assignment over the candidate regions: ``(best, seen, cut_hint)``.
 
     ``family`` None: the regions' first-pass blobs (a region counts with ≥ 3 of them, or one
-    touching the border); otherwise that fallback family's blobs of every region. The scan
+    touching the border); otherwise that fallback family's blobs of every region but one that
+    holds (bounding box) a region of under a quarter of its box area with ≥ 3 blobs (of the
+    first pass or any family so far: ``holding``, the boxes, extended here): the face joined
+    with the background, the wrist or a bright surround, which adds nothing but most of the
+    fallback's time (its morphology kernels grow with it). The scan
     stops at a region matching every hole tightly, with no rival, whose rim the outlines of
     ``evidence`` (default: the regions seen so far) support. ``regions``: a list collecting
     every region taken from ``candidates``. ``best`` is None or ``(key, region, matches,
@@ -1380,6 +1390,8 @@ def _scan(candidates, family: str | None, flange: FlangeModel, spacing: float,
     best = None
     cut_hint = False
     seen = []
+    holding = [] if holding is None else holding
+    matched: list = []  # fallback: the blob centres of the regions matched so far
     for cand in candidates:
         if regions is not None:
             regions.append(cand)
@@ -1388,13 +1400,25 @@ def _scan(candidates, family: str | None, flange: FlangeModel, spacing: float,
                 continue
             blobs_c = cand.blobs
         else:
+            area = cand.bbox[2] * cand.bbox[3]
+            if any(4 * b[2] * b[3] < area and _box_inside(b, cand.bbox) for b in holding):
+                continue
             blobs_c = cand.blobs_of(family)
+            if len(blobs_c) >= 3:
+                holding.append(cand.bbox)
         seen.append(cand)
         if len(blobs_c) < 3:
             matches, blobs = [], []
         elif family is None:
             matches, blobs = _match_pattern(blobs_c, flange)
         else:
+            # The regions of several binarisations often hold the same blobs (to a pixel or
+            # two): a region whose blobs all lie where an earlier region's did adds nothing.
+            centers_c = np.array([b.center for b in blobs_c])
+            if any(np.all(np.min(np.linalg.norm(centers_c[:, None] - prev[None], axis=2),
+                                 axis=1) < 1.5) for prev in matched if len(prev) <= 14):
+                continue
+            matched.append(centers_c)
             matches, blobs = _match_pattern(blobs_c, flange,
                                             shrink_max=_FAMILY_SHRINK_MAX[family])
             if matches and matches[0].n_matched < FALLBACK_MIN_HOLES:
