@@ -59,7 +59,13 @@ Pipeline (OpenCV for the coarse stage)
 Measured on sim.render images (1280×960, f = 1600 px): 400/400 random cluttered scenes
 (thin, thick + wrist, bright wall, 2-px clutter gaps) detected with the right pin; rim within
 0.75 px and holes within ≈ 0.3 px of the truth (the rest is the gamma edge shift a pose fit
-estimates); with random holes painted over, never a wrong assignment.
+estimates); with random holes painted over, never a wrong assignment. On sim.raycast images
+(``RaycastOptions.randomized``: a random lamp or a light at the lens, lit inner walls; 480
+views at 1024×768 and 1280×960, thin and thick) the first pass refuses 50; the fallback
+families detect 42 of them with the right names (each hole's centre within 0.76 × its short
+semi-axis of the truth, p95 0.28: only part of a lit hole is dark or bright); the other 8
+are lit by a light at the lens so that their holes are within 2–5 noise σ of the face. With
+random holes painted over (3360 views), never a wrong assignment there either.
 
 Convention
 ----------
