@@ -64,8 +64,8 @@ estimates); with random holes painted over, never a wrong assignment. On sim.ray
 views at 1024×768 and 1280×960, thin and thick) the first pass refuses 50; the fallback
 families detect 42 of them with the right names (each hole's centre within 0.76 × its short
 semi-axis of the truth, p95 0.28: only part of a lit hole is dark or bright); the other 8
-are lit by a light at the lens so that their holes are within 2–5 noise σ of the face. With
-random holes painted over (3360 views), never a wrong assignment there either.
+are lit by a light at the lens so that the holes' median level is within 1–7 noise σ of the
+face's. With random holes painted over (3120 views), never a wrong assignment there either.
 
 Convention
 ----------
