@@ -34,19 +34,38 @@ Pipeline (OpenCV for the coarse stage)
    outline supports is kept. Nothing here is specific to the 5-hole paper
    flange: any :class:`FlangeModel` works, and a layout whose pin cannot be told from the bolts
    by geometry is reported as such.
+   **Fallback blob families.** When this first pass gives no flange (any refusal but an
+   ambiguous pattern, which is final), the regions are searched again with hole blobs of other
+   kinds, one family at a time: a hole whose inner wall is lit (a lamp beside the camera
+   lights part of its far wall, a light at the lens all of it) can be only partly darker than
+   the face, split into its two ends, or brighter than the face. The families are "dark"
+   (black-hat over a ladder of levels, the largest hole-like blob of each nested branch, on the
+   region's own unclipped stretch; a blob may be smaller than the hole's image, never larger),
+   "pairs" (two small dark blobs, the ends of one hole, joined) and "bright" (excess over the
+   local median, over a ladder of levels likewise). Their evidence is weaker, so an assignment must match ≥ 4
+   holes and the region outlines must support its rim ≥ 0.4. Only the innermost regions are
+   searched. On images the first pass detects nothing changes.
 4. **Sub-pixel holes and rim.** Each hole's edge is located with :func:`subpixel_edges` around
    its blob (≈ 0.25 px, vs ≈ 0.65 px for the threshold contour). The homography of the hole
    centres (an affinity for three holes) predicts the rim to ≈ 0.5 px; the rim edge is searched
    ±1.5 px around that prediction, either polarity (a side wall may be brighter or darker than
    the face), and fitted robustly, with the prediction standing in where no edge is found, so
-   neither a side wall's silhouette nor a neighbouring object can pull it. One gradient of the
+   neither a side wall's silhouette nor a neighbouring object can pull it; where no rim is
+   found there (hole centres biased by lit inner walls, all the same way), the predicted rim
+   is first translated onto the edges that agree with it all round. One gradient of the
    flange's neighbourhood (:class:`~flangecal.vision.edges.EdgeField`, kept as
    ``Detection.edge_field`` for the pose stages) serves all these searches.
 
 Measured on sim.render images (1280×960, f = 1600 px): 400/400 random cluttered scenes
 (thin, thick + wrist, bright wall, 2-px clutter gaps) detected with the right pin; rim within
 0.75 px and holes within ≈ 0.3 px of the truth (the rest is the gamma edge shift a pose fit
-estimates); with random holes painted over, never a wrong assignment.
+estimates); with random holes painted over, never a wrong assignment. On sim.raycast images
+(``RaycastOptions.randomized``: a random lamp or a light at the lens, lit inner walls; 480
+views at 1024×768 and 1280×960, thin and thick) the first pass refuses 50; the fallback
+families detect 42 of them with the right names (each hole's centre within 0.76 × its short
+semi-axis of the truth, p95 0.28: only part of a lit hole is dark or bright); the other 8
+are lit by a light at the lens so that the holes' median level is within 1–7 noise σ of the
+face's. With random holes painted over (3120 views), never a wrong assignment there either.
 
 Convention
 ----------
@@ -79,6 +98,37 @@ __all__ = ["Detection", "detect_flange", "to_gray", "ellipse_points", "conic_of_
 #: Pixels kept between the face rim and the image border; closer means "cut by the border".
 BORDER_MARGIN_PX = 3.0
 
+#: Largest squared ratio (predicted hole image / blob) along any direction accepted by the
+#: first pass's hole-shape test (see :func:`_match_pattern`): axes within ~1.5×, both ways.
+HOLE_SHAPE_MAX = 2.2
+
+#: The same bound, one-sided, for the fallback family "dark": a blob may be smaller than the
+#: hole's image down to ~0.47× along a direction (never larger than 1.5×). A hole's inner wall
+#: seen through its mouth is often lit (a light near the lens lights all of it), which leaves
+#: only part of the hole dark, cut along the direction of the tilt — never more than the hole.
+#: Measured on ray-cast images: the first pass's dark blob at a true hole exceeds 2.2 for 8 %
+#: of the holes, 4.0 for 2.6 % and 4.5 for 2.6 % (the rest are holes split in two by a lit band,
+#: see :func:`_pair_blobs`); it falls below 1 / 2.2 only for a blob merged with a shadow.
+#: Not in the first pass: the two-sided bound also rejects wrong assignments whose affinity
+#: implies larger holes (on ray-cast images with holes painted over, the one-sided bound there
+#: let a rotated 4-hole assignment with a spurious blob beside the rim beat the right 3-hole
+#: one); the fallback asks its matches for more rim support instead (FALLBACK_MIN_RIM_SUPPORT).
+HOLE_SHRINK_MAX = 4.5
+
+#: The same bound for blobs *brighter* than the face (the fallback family "bright"): a wall
+#: lit more brightly than the face (a light at the lens, a steep view) is brightest where it
+#: faces the camera, in the middle of the hole, and falls off towards both ends of the hole's
+#: major axis, so the bright part can span a third of the hole's image along it (measured on
+#: ray-cast images: λ > 4.5 for 79 % of the bright blobs at true holes, > 10 for 36 %).
+BRIGHT_SHRINK_MAX = 12.0
+
+#: Least rim support (see :class:`Detection`) of a detection by a fallback family, whatever
+#: the number of holes (the first pass asks 0.2, or 0.5 with three holes): its hole evidence
+#: is weaker (fainter blobs, looser shape bounds), so the face's outline must confirm it.
+#: Measured: right detections of ray-cast images have ≥ 0.46 (238 images), those of sim.render
+#: images ≥ 0.68; the wrong assignments the one-sided shape bound let through had 0.25–0.28.
+FALLBACK_MIN_RIM_SUPPORT = 0.4
+
 
 @dataclass(frozen=True, eq=False)
 class Detection:
@@ -107,7 +157,8 @@ class Detection:
         The same for the best *different* assignment with as many holes (inf if none).
     rim_support : float
         Fraction of the face region's outline lying on the rim the hole assignment predicts
-        (below 0.2, or 0.5 with only three holes, the detection is refused).
+        (below 0.2, or 0.5 with only three holes, the detection is refused; below 0.4 when a
+        fallback blob family found the holes).
     edge_field : EdgeField or None
         The gradient of ``gray`` over the flange's bounding box (+ margin), as used for the
         sub-pixel edges here; pass it to :func:`subpixel_edges` instead of ``gray`` to reuse it.
@@ -335,6 +386,7 @@ class _Blob:
     ellipse: tuple              # (cx, cy, a, b, theta) px
     contour: np.ndarray         # (N, 2) px
     area: float
+    pair: bool = False          # two dark blobs standing for one hole (see _pair_blobs)
 
 
 @dataclass
@@ -343,6 +395,20 @@ class _Candidate:
     bbox: tuple                 # x, y, w, h
     blobs: list
     touches_border: bool
+    # the region's smoothed ROI and mask with the blob parameters, for the fallback families
+    roi_args: tuple = field(default=(), repr=False)
+    family_blobs: dict = field(default_factory=dict, repr=False)
+
+    def blobs_of(self, family: str) -> list:
+        """The region's blobs of a fallback family (see :data:`_FAMILIES`), found once."""
+        if family not in self.family_blobs:
+            if family == "pairs":
+                _, _, _, _, hole_frac_max, _, major, _ = self.roi_args
+                blobs = _pair_blobs(self.blobs_of("dark"), max(5.0, hole_frac_max * major))
+            else:
+                blobs = _find_blobs_levels(*self.roi_args, polarity=family)
+            self.family_blobs[family] = blobs
+        return self.family_blobs[family]
 
 
 def _binaries(u8: np.ndarray):
@@ -490,8 +556,13 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
     dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN,
                             cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))
     contours, _ = cv2.findContours(dark, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    blobs = []
     min_axis = max(1.5, 0.5 * hole_frac_min * major_px * 0.2)
+    return [blob for blob, _ in _elliptical_blobs(contours, x0, y0, d_max, min_axis)]
+
+
+def _elliptical_blobs(contours, x0: int, y0: int, d_max: float, min_axis: float):
+    """The contours (ROI px) that are filled ellipses of plausible hole size: ``(blob,
+    contour)`` pairs, the blobs in full-image coordinates."""
     for c in contours:
         if len(c) < 6:
             continue
@@ -508,7 +579,139 @@ def _find_blobs(gray_s: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
         if not 0.7 < (area + 0.5 * len(c)) / ell_area < 1.3:
             continue
         full = (cx + x0, cy + y0, a, b, ell[4])
-        blobs.append(_Blob(np.array([full[0], full[1]]), full, pts + [x0, y0], area))
+        yield _Blob(np.array([full[0], full[1]]), full, pts + [x0, y0], area), c
+
+
+#: Hole signals of the fallback blob families, in the order tried: a hole darker than the face
+#: (black-hat, see :func:`_find_blobs_levels`); a pair of those dark blobs standing for the two
+#: ends of one hole (:func:`_pair_blobs`: no new blob search); with its inner wall lit, a hole
+#: brighter than the face (excess over the median).
+_FAMILIES = ("dark", "pairs", "bright")
+#: Per family: the shape bound of :func:`_match_pattern`. Every family's assignment must
+#: match ≥ 4 holes (FALLBACK_MIN_HOLES): three fit any affinity exactly, and with the fainter
+#: blobs and looser shape bounds of the fallback that is too weak evidence (on ray-cast images
+#: with three holes painted over, a 3-hole "dark" assignment of blobs 30–60 px off the holes
+#: had the rim support 0.5 asked of it; no right fallback detection used three holes).
+_FAMILY_SHRINK_MAX = {"dark": HOLE_SHRINK_MAX, "bright": BRIGHT_SHRINK_MAX,
+                      "pairs": HOLE_SHRINK_MAX}
+FALLBACK_MIN_HOLES = 4
+#: The bound for a pair's blob (its minor axis is only the width of the hole's two ends).
+PAIR_SHRINK_MAX = BRIGHT_SHRINK_MAX
+
+
+def _pair_blobs(blobs: list, d_max: float) -> list:
+    """Blobs with every pair of dark blobs that may be the two ends of one hole replaced by
+    one blob spanning both.
+
+    Lit by a light near the lens, a hole's inner wall is seen at its darkest where it is seen
+    edge-on: at both ends of the hole's major axis, as two small dark blobs, symmetric about
+    the hole's centre, with the middle of the wall about as bright as the face. Two blobs
+    pair when they are mutually nearest, at most ``d_max`` (the largest hole image) and at
+    least their short axes apart, with areas within 4× of each other; the pair's blob is
+    centred between them, its major axis along the line joining them and spanning both, its
+    minor axis their mean extent across it. Unpaired blobs are kept as they are.
+    """
+    m = len(blobs)
+    if m < 2:
+        return list(blobs)
+    centers = np.array([b.center for b in blobs])
+    dist = np.linalg.norm(centers[:, None] - centers[None], axis=2)
+    np.fill_diagonal(dist, np.inf)
+    nearest = np.argmin(dist, axis=1)
+    out, used = [], set()
+    for i in range(m):
+        j = int(nearest[i])
+        if i in used or j in used or nearest[j] != i or j < i:
+            continue
+        bi, bj = blobs[i], blobs[j]
+        if not (bi.ellipse[3] + bj.ellipse[3] <= dist[i, j] <= d_max
+                and max(bi.area, bj.area) <= 4.0 * min(bi.area, bj.area)):
+            continue
+        u = (bj.center - bi.center) / dist[i, j]
+        v = np.array([-u[1], u[0]])
+
+        def half_width(blob, direction):
+            cx, cy, a, b, th = blob.ellipse
+            c, s_ = math.cos(th), math.sin(th)
+            along, across = direction @ [c, s_], direction @ [-s_, c]
+            return math.sqrt((a * along) ** 2 + (b * across) ** 2)
+
+        a_pair = 0.5 * dist[i, j] + 0.5 * (half_width(bi, u) + half_width(bj, u))
+        b_pair = 0.5 * (half_width(bi, v) + half_width(bj, v))
+        center = 0.5 * (bi.center + bj.center)
+        ell = _canonical(center[0], center[1], a_pair, b_pair, math.atan2(u[1], u[0]))
+        out.append(_Blob(center, ell, np.vstack([bi.contour, bj.contour]), bi.area + bj.area,
+                         pair=True))
+        used.update((i, j))
+    out.extend(b for k, b in enumerate(blobs) if k not in used)
+    return out
+
+
+def _find_blobs_levels(gray_roi: np.ndarray, region_mask: np.ndarray, x0: int, y0: int,
+                       hole_frac_max: float, hole_frac_min: float, major_px: float,
+                       min_contrast: float, polarity: str) -> list:
+    """Elliptical blobs darker (``polarity`` "dark") or brighter ("bright") than the
+    surrounding face, over a ladder of levels instead of one Otsu level: the largest
+    hole-like blob of each nested branch.
+
+    :func:`_find_blobs` thresholds the black-hat once, between the face and the holes; when a
+    hole's inner wall is lit that level can keep only part of it (or, with a dark gap beside
+    the rim in the same region, none), and a wall lit more brightly than the face makes the
+    hole brighter than it. Here the black-hat (or the excess over the local median) is
+    thresholded at levels from half the minimum hole depth up, ×1.6 apart; going up the
+    ladder a blob is kept unless it lies inside one kept at a lower level (the whole hole
+    rather than its darkest part).
+
+    ``gray_roi`` is the region's part of the image itself (not the first pass's stretch, which
+    clips the brightest 0.2 % of the image: often just the holes when their walls are lit) and
+    ``min_contrast`` is in its units; the ROI is stretched over its own range here.
+    """
+    lo_r, hi_r = float(np.min(gray_roi)), float(np.max(gray_roi))
+    scale_r = 255.0 / max(hi_r - lo_r, 1e-6)
+    gray_s = cv2.GaussianBlur(cv2.convertScaleAbs(np.subtract(gray_roi, lo_r, dtype=np.float64),
+                                                  alpha=scale_r), (0, 0), 1.0)
+    min_contrast = min_contrast * scale_r
+    d_max = max(5.0, hole_frac_max * major_px)
+    k = int(1.6 * d_max + 3) | 1
+    kernel = np.ones((k, k), np.uint8)
+    if polarity == "dark":
+        signal = cv2.morphologyEx(gray_s, cv2.MORPH_BLACKHAT, kernel,
+                                  borderType=cv2.BORDER_REPLICATE)
+    else:
+        # Brighter than the face level, which is the median over the kernel here: a top-hat
+        # (minus an opening) would also flag the face's specular highlight, a bump that an
+        # opening cuts off (≈ 5× more than a median does). Outside the region the image is
+        # taken at the region's median level, so that the darker surroundings cannot lower the
+        # level near the rim.
+        src = gray_s.copy()
+        outside = region_mask == 0
+        src[outside] = int(round(_percentile_u8(gray_s[~outside], 50.0)))
+        signal = cv2.subtract(gray_s, cv2.medianBlur(src, k))
+    deep = cv2.erode(region_mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    inside = deep > 0
+    if np.count_nonzero(inside) < 50:
+        return []
+    top = _percentile_u8(signal[inside], 99.5)
+    level = 0.5 * min_contrast
+    if top <= level:
+        return []
+    signal = np.where(inside, signal, 0).astype(np.uint8)
+    min_axis = max(1.5, 0.5 * hole_frac_min * major_px * 0.2)
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    claimed = np.zeros(signal.shape, np.uint8)
+    blobs = []
+    while level < top:
+        dark = (signal > np.float32(level)).astype(np.uint8)
+        dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN, cross)
+        contours, _ = cv2.findContours(dark, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        for blob, c in _elliptical_blobs(contours, x0, y0, d_max, min_axis):
+            ix, iy = int(round(blob.center[0] - x0)), int(round(blob.center[1] - y0))
+            if (0 <= iy < claimed.shape[0] and 0 <= ix < claimed.shape[1]
+                    and claimed[iy, ix]):
+                continue
+            cv2.drawContours(claimed, [c], -1, 1, -1)
+            blobs.append(blob)
+        level *= 1.6
     return blobs
 
 
@@ -645,8 +848,11 @@ def _candidates(gray: np.ndarray, flange: FlangeModel, source: np.ndarray | None
             blobs = _find_blobs(roi, mask, x0, y0, hole_frac_max, hole_frac_min, major,
                                 min_contrast)
             touches = xh <= 1 or yh <= 1 or xh + bwh >= ww_ - 1 or yh + bhh >= hh_ - 1
-            if len(blobs) >= 3 or (blobs and touches):
-                yield _Candidate(c_full, (x, y, bw, bh), blobs, touches)
+            # every region is yielded (the fallback families search all of them); the first
+            # pass uses those with ≥ 3 blobs, or one touching the border
+            yield _Candidate(c_full, (x, y, bw, bh), blobs, touches,
+                             (full[y0:y1, x0:x1], mask, x0, y0, hole_frac_max, hole_frac_min,
+                              major, min_contrast / scale))
 
 
 # ============================================================================================
@@ -688,10 +894,11 @@ def _model_triples(model_key: tuple) -> tuple[float, np.ndarray]:
     return spacing, Minv
 
 
-def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
-                   ) -> tuple[list[_Match], list]:
+def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14,
+                   shrink_max: float = HOLE_SHAPE_MAX) -> tuple[list[_Match], list]:
     """All distinct hole assignments with ≥ 3 matched holes, best first, and the blobs used
-    (the largest ``max_blobs``); assignments index into that blob list."""
+    (the largest ``max_blobs``); assignments index into that blob list. ``shrink_max``: the
+    largest squared ratio hole image / blob along a direction (see below)."""
     holes = flange.holes
     n = len(holes)
     model = np.array([[hh.x, hh.y] for hh in holes])
@@ -741,8 +948,11 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     # (+0.7² px² so that pixel-sized errors of small blobs do not count), the eigenvalues of
     # Σ_blob⁻¹ Σ_pred are the squared axis ratios along the principal directions; each must lie
     # within a factor 2.2 (axes within ~1.5×). Crescents of a side wall or the dark gap beside
-    # the rim are elongated the wrong way and fail this. Only (hypothesis, hole, blob) triples
-    # within the distance tolerance are tested (a few per cent of them).
+    # the rim are elongated the wrong way and fail this. The fallback families allow blobs
+    # smaller than the hole (``shrink_max``, see HOLE_SHRINK_MAX; a pair's blob always
+    # PAIR_SHRINK_MAX), never larger. Only
+    # (hypothesis, hole, blob) triples within the distance tolerance are tested (a few per cent
+    # of them).
     kk, jj, mm = np.nonzero(d < tol_px[:, None, None])
     Lk = np.swapaxes(AT[:, :2, :], 1, 2)  # (K, 2, 2) linear part, model mm -> px
     LLt = Lk @ np.swapaxes(Lk, 1, 2)
@@ -761,7 +971,8 @@ def _match_pattern(blobs: list, flange: FlangeModel, max_blobs: int = 14
     dt = np.linalg.det(sig_pred) * (1.0 / det_blob[mm]) if len(mm) else np.zeros(0)
     disc = np.sqrt(np.maximum(tr * tr / 4 - dt, 0.0))
     lam_hi, lam_lo = tr / 2 + disc, tr / 2 - disc
-    size_ok = (lam_hi < 2.2) & (lam_lo > 1 / 2.2)
+    shrink = np.where([b.pair for b in blobs], max(shrink_max, PAIR_SHRINK_MAX), shrink_max)
+    size_ok = (lam_hi < shrink[mm]) & (lam_lo > 1 / HOLE_SHAPE_MAX)
     matched = np.full(d.shape, np.inf)
     matched[kk[size_ok], jj[size_ok], mm[size_ok]] = d[kk[size_ok], jj[size_ok], mm[size_ok]]
     nearest = np.argmin(matched, axis=2)  # (K, n)
@@ -1091,6 +1302,15 @@ def detect_flange(image, camera: CameraModel, flange: FlangeModel, *,
     return _detect_gray(gray, flange, border_margin_px, source=image, camera=camera)
 
 
+def _outlines_around(candidates: list, blobs: list) -> list:
+    """The outlines of every region (any binarisation) around these blobs (whose bounding box
+    holds their mean centre): the rim evidence."""
+    blob_center = np.mean([b.center for b in blobs], axis=0)
+    return [c.contour for c in candidates
+            if c.bbox[0] <= blob_center[0] <= c.bbox[0] + c.bbox[2]
+            and c.bbox[1] <= blob_center[1] <= c.bbox[1] + c.bbox[3]]
+
+
 def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
                  source=None, camera: CameraModel | None = None) -> Detection:
     """:func:`detect_flange` on an already converted and size-checked grey image.
@@ -1104,17 +1324,111 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     if not (isinstance(source, np.ndarray) and source.dtype == np.uint8
             and source.shape == gray.shape and min(gray.shape) >= 2):
         source = None
-    h, w = gray.shape
-    n_pins_bolts = f"{len(flange.holes)} holes"
     holes = flange.holes
     spacing = float(min(math.hypot(a.x - b.x, a.y - b.y)
                         for a, b in itertools.combinations(holes, 2)))
+    candidates = _candidates(gray, flange, source)
+    regions: list = []  # every region found, for the fallback families
+    best, seen, cut_hint = _scan(candidates, None, flange, spacing, regions)
+    try:
+        return _finish(gray, flange, camera, border_margin_px, spacing, best, seen, cut_hint)
+    except _Ambiguous:
+        raise
+    except DetectionError as exc:
+        first_error = exc
+    # The dark blobs at one Otsu level did not give a flange. A hole whose inner wall is lit
+    # can be only partly darker than the face, split into its two dark ends, or brighter than
+    # the face: the regions are searched again, one blob family at a time (a pattern must
+    # match within one).
+    regions.extend(candidates)
+    # smallest first: a region holding a much smaller one that holds hole-like blobs is
+    # skipped (see _scan)
+    regions.sort(key=lambda c: c.bbox[2] * c.bbox[3])
+    holding = [c.bbox for c in regions if len(c.blobs) >= 3]
+    for family in _FAMILIES:
+        best, seen, cut_hint = _scan(regions, family, flange, spacing, evidence=regions,
+                                     holding=holding)
+        if best is None:
+            continue
+        try:
+            det = _finish(gray, flange, camera, border_margin_px, spacing, best, regions,
+                          cut_hint, min_support=FALLBACK_MIN_RIM_SUPPORT)
+        except _Ambiguous:
+            raise
+        except DetectionError as exc:
+            logger.debug("fallback blob family %r: %s", family, exc)
+            continue
+        logger.debug("flange found with the fallback blob family %r (first pass: %s)", family,
+                     first_error)
+        return det
+    raise first_error
+
+
+def _box_inside(inner: tuple, outer: tuple) -> bool:
+    """Whether the box ``inner`` (x, y, w, h) lies within ``outer``."""
+    return (outer[0] <= inner[0] and outer[1] <= inner[1]
+            and inner[0] + inner[2] <= outer[0] + outer[2]
+            and inner[1] + inner[3] <= outer[1] + outer[3])
+
+
+class _Ambiguous(DetectionError):
+    """A hole pattern that fits the image in two ways: a refusal no other blob family may
+    overturn."""
+
+
+def _scan(candidates, family: str | None, flange: FlangeModel, spacing: float,
+          regions: list | None = None, evidence: list | None = None,
+          holding: list | None = None):
+    """The best hole assignment over the candidate regions: ``(best, seen, cut_hint)``.
+
+    ``family`` None: the regions' first-pass blobs (a region counts with ≥ 3 of them, or one
+    touching the border); otherwise that fallback family's blobs of every region but one that
+    holds (bounding box) a region of under a quarter of its box area with ≥ 3 blobs (of the
+    first pass or any family so far: ``holding``, the boxes, extended here): the face joined
+    with the background, the wrist or a bright surround, which adds nothing but most of the
+    fallback's time (its morphology kernels grow with it). The scan
+    stops at a region matching every hole tightly, with no rival, whose rim the outlines of
+    ``evidence`` (default: the regions seen so far) support. ``regions``: a list collecting
+    every region taken from ``candidates``. ``best`` is None or ``(key, region, matches,
+    blobs)``; ``seen`` the regions counted.
+    """
+    holes = flange.holes
     best = None
     cut_hint = False
     seen = []
-    for cand in _candidates(gray, flange, source):
+    holding = [] if holding is None else holding
+    matched: list = []  # fallback: the blob centres of the regions matched so far
+    for cand in candidates:
+        if regions is not None:
+            regions.append(cand)
+        if family is None:
+            if not (len(cand.blobs) >= 3 or (cand.blobs and cand.touches_border)):
+                continue
+            blobs_c = cand.blobs
+        else:
+            area = cand.bbox[2] * cand.bbox[3]
+            if any(4 * b[2] * b[3] < area and _box_inside(b, cand.bbox) for b in holding):
+                continue
+            blobs_c = cand.blobs_of(family)
+            if len(blobs_c) >= 3:
+                holding.append(cand.bbox)
         seen.append(cand)
-        matches, blobs = _match_pattern(cand.blobs, flange) if len(cand.blobs) >= 3 else ([], [])
+        if len(blobs_c) < 3:
+            matches, blobs = [], []
+        elif family is None:
+            matches, blobs = _match_pattern(blobs_c, flange)
+        else:
+            # The regions of several binarisations often hold the same blobs (to a pixel or
+            # two): a region whose blobs all lie where an earlier region's did adds nothing.
+            centers_c = np.array([b.center for b in blobs_c])
+            if any(np.all(np.min(np.linalg.norm(centers_c[:, None] - prev[None], axis=2),
+                                 axis=1) < 1.5) for prev in matched if len(prev) <= 14):
+                continue
+            matched.append(centers_c)
+            matches, blobs = _match_pattern(blobs_c, flange,
+                                            shrink_max=_FAMILY_SHRINK_MAX[family])
+            if matches and matches[0].n_matched < FALLBACK_MIN_HOLES:
+                matches = []
         if not matches:
             cut_hint |= cand.touches_border
             continue
@@ -1122,12 +1436,31 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
         key = (top.n_matched, -top.error_mm)
         if best is None or key > best[0]:
             best = (key, cand, matches, blobs)
-        # Every hole matched, tightly and with no rival: no other region can do better.
+        # Every hole matched, tightly and with no rival: no other region can do better — once
+        # the outlines seen so far support its rim (a region joining the face with part of the
+        # background, as a global threshold on a background ramp gives, does not: the regions
+        # of the other binarisations then supply the face's outline).
         if (top.n_matched == len(holes) and top.error_mm < 0.05 * spacing
                 and (len(matches) == 1 or matches[1].n_matched < top.n_matched
                      or matches[1].error_mm > max(3.0 * top.error_mm,
-                                                  top.error_mm + 0.05 * spacing))):
+                                                  top.error_mm + 0.05 * spacing))
+                and _rim_support(_outlines_around(seen if evidence is None else evidence,
+                                                  blobs), top.affine,
+                                 flange.outer_radius)
+                >= (0.2 if family is None else FALLBACK_MIN_RIM_SUPPORT)):
             break
+    return best, seen, cut_hint
+
+
+def _finish(gray: np.ndarray, flange: FlangeModel, camera: CameraModel | None,
+            border_margin_px: float, spacing: float, best, seen: list,
+            cut_hint: bool, min_support: float = 0.0) -> Detection:
+    """The detection from the best assignment of :func:`_scan`: the checks that may refuse it
+    (ambiguity as :class:`_Ambiguous`), sub-pixel holes and rim. ``min_support``: a least rim
+    support on top of the usual 0.2 (0.5 with three holes)."""
+    h, w = gray.shape
+    holes = flange.holes
+    n_pins_bolts = f"{len(holes)} holes"
     if best is None:
         if cut_hint:
             raise DetectionError("no complete flange found: the only region holding hole-like "
@@ -1135,11 +1468,7 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
         raise DetectionError(f"no flange found in the image: no bright region holds dark blobs "
                              f"matching the {n_pins_bolts} of flange '{flange.name}'.")
     _, _cand, matches, blobs = best
-    # the outlines of every region (any binarisation) around these blobs are the rim evidence
-    blob_center = np.mean([b.center for b in blobs], axis=0)
-    outlines = [c.contour for c in seen
-                if c.bbox[0] <= blob_center[0] <= c.bbox[0] + c.bbox[2]
-                and c.bbox[1] <= blob_center[1] <= c.bbox[1] + c.bbox[3]]
+    outlines = _outlines_around(seen, blobs)
     top, runner, support = _choose(matches, outlines, flange, spacing)
     # An affinity ignores perspective: a large face seen close up and steeply can leave the
     # right assignment no better than a wrong one, or its predicted rim off the outline.  Before
@@ -1156,7 +1485,7 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     runner_err = runner.error_mm if runner is not None else math.inf
     # With three holes the affinity fits them exactly, so the rim must confirm it, and no
     # unexplained hole-like blob may sit on the face: a decoy with dark dots is not a flange.
-    need = 0.5 if top.n_matched == 3 else 0.2
+    need = max(0.5 if top.n_matched == 3 else 0.2, min_support)
     ambiguous = (f"the hole pattern is ambiguous: two assignments of the {top.n_matched} holes "
                  f"found on flange '{flange.name}' fit the image (RMS {top.error_mm:.2f} mm and "
                  f"{runner_err:.2f} mm, rim support {support[0]:.0%} and {support[1]:.0%}); the "
@@ -1169,7 +1498,9 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     # with ≥ 4 holes a rival that fits as well is the reason, whatever the rim (a symmetric
     # layout seen so close that the affinities' rims miss the outline)
     if runner is not None and top.n_matched >= 4:
-        raise DetectionError(pin_message if pin_missing else ambiguous)
+        if pin_missing:
+            raise DetectionError(pin_message)
+        raise _Ambiguous(ambiguous)
     if not support[0] >= need:
         raise DetectionError(f"the {top.n_matched} dark blobs matching the hole pattern of "
                              f"flange '{flange.name}' are not surrounded by its rim (only "
@@ -1178,7 +1509,7 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     if pin_missing:
         raise DetectionError(pin_message)
     if runner is not None:
-        raise DetectionError(ambiguous)
+        raise _Ambiguous(ambiguous)
     if top.n_matched == 3 and len(blobs) > 3:
         rim = _outer_from_homography(np.vstack([top.affine, [0, 0, 1]]), flange.outer_radius)
         used = set(top.assignment)
@@ -1221,34 +1552,90 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     # tilt. Then the region outlines near the predicted rim are fitted first (a face outline
     # follows the rim wherever no side wall or object touches it), and the edge search starts
     # from that ellipse.
+    # A hole whose inner wall is lit shows only part of itself dark, and that part's centre lies
+    # off the hole's (up to ~0.5 × its short axis, the same way for every hole): the
+    # homography then misses the rim by more than the ±1.5 px window, and the rim is searched
+    # as for three holes instead.
     if len(idx) >= 4:
-        outer, rim_points, _ = _refine_outer(edge_field, predicted, 1.5)
+        try:
+            outer, rim_points, _ = _refine_outer(edge_field, predicted, 1.5)
+        except DetectionError as exc:
+            reach = 1.5 + 0.6 * max(hole_ellipses[holes[j].name][2] for j in idx)
+            shifted = _shift_to_edges(edge_field, predicted, reach)
+            if shifted is None:
+                raise exc
+            logger.debug("rim not found within 1.5 px of the hole homography's (%s); shifted by "
+                         "%.1f, %.1f px to the edges", exc, shifted[0] - predicted[0],
+                         shifted[1] - predicted[1])
+            outer, rim_points, _ = _refine_outer(edge_field, shifted, 1.5)
     else:
-        starts = [(predicted, max(4.0, 0.06 * predicted[2]))]
-        tol = 2.0 + 0.1 * predicted[2]
-        near = [c[np.abs(_sampson_px(predicted, c)) < tol] for c in outlines]
-        near = [c for c in near if len(c) >= 20]
-        if near:
-            ell_a, inl_a = fit_ellipse_robust(max(near, key=len), min_sigma_px=0.7)
-            if inl_a.sum() >= 20 and abs(ell_a[2] - predicted[2]) < 0.15 * predicted[2]:
-                starts.append((ell_a, 4.0))
-        tries = []
-        last_error = DetectionError("the flange rim was not found around its predicted ellipse.")
-        for start, reach in starts:
-            try:
-                tries.append(_refine_outer(edge_field, start, reach, passes=3))
-            except DetectionError as exc:
-                last_error = exc
-        if not tries:
-            raise last_error
-        # the start whose edge search explains most of the rim wins
-        outer, rim_points, _ = max(tries, key=lambda t: t[2])
+        outer, rim_points = _refine_outer_wide(edge_field, predicted, outlines)
     _check_border(outer, w, h, border_margin_px)
     contour_points = {"outer": rim_points, **hole_points}
     return Detection(outer=outer, holes=hole_ellipses, missing=missing,
                      contour_points=contour_points, gray=gray, model2image=H,
                      assignment_error_mm=float(top.error_mm), runner_up_error_mm=float(support[2]),
                      rim_support=float(support[0]), edge_field=edge_field)
+
+
+def _shift_to_edges(edge_field: EdgeField, predicted: tuple, reach_px: float,
+                    tol_px: float = 0.75) -> tuple | None:
+    """The predicted rim ellipse translated onto the image's edges: the translation (px,
+    within ``reach_px``) that most edge points found along the rim's normals (either polarity,
+    ±``reach_px``) agree with to ``tol_px``, refined by least squares on them; None when fewer
+    than half of the samples agree.
+
+    Only a translation is fitted: the hole centres behind the prediction are all biased the
+    same way when lit inner walls leave only part of each hole dark, which moves the predicted
+    rim (the shape is right). Agreement all round the rim decides, so a side wall's silhouette,
+    beside one arc only, cannot pull it.
+    """
+    pts, normals, kappa = ellipse_samples(predicted, spacing_px=1.5, min_count=64)
+    found, _ = subpixel_edges(edge_field, pts, normals, -reach_px, reach_px, polarity=0,
+                              strong_fraction=0.15, curvature_px=kappa)
+    ok = np.isfinite(found).all(axis=1)
+    if ok.sum() < 0.5 * len(pts):
+        return None
+    nrm = normals[ok] / np.linalg.norm(normals[ok], axis=1)[:, None]
+    t = np.sum((found[ok] - pts[ok]) * nrm, axis=1)
+    grid = np.arange(-reach_px, reach_px + 0.25, 0.5)
+    gx, gy = np.meshgrid(grid, grid)
+    d = np.column_stack([gx.ravel(), gy.ravel()])  # (G, 2) candidate translations
+    votes = (np.abs(t[None, :] - d @ nrm.T) < tol_px).sum(axis=1)
+    best = d[int(np.argmax(votes))]
+    for _ in range(3):
+        inl = np.abs(t - nrm @ best) < tol_px
+        if inl.sum() < 0.5 * len(pts):
+            return None
+        best = np.linalg.lstsq(nrm[inl], t[inl], rcond=None)[0]
+    return (predicted[0] + float(best[0]), predicted[1] + float(best[1])) + tuple(predicted[2:])
+
+
+def _refine_outer_wide(edge_field: EdgeField, predicted: tuple, outlines: list
+                       ) -> tuple[tuple, np.ndarray]:
+    """Rim ellipse from a rough prediction (an affinity's, up to ~8 % of its size off): the
+    edge search from the prediction (±max(4 px, 6 %)) and from the region outline's arc near it
+    (±4 px), three passes each; the start whose search explains most of the rim wins."""
+    starts = [(predicted, max(4.0, 0.06 * predicted[2]))]
+    tol = 2.0 + 0.1 * predicted[2]
+    near = [c[np.abs(_sampson_px(predicted, c)) < tol] for c in outlines]
+    near = [c for c in near if len(c) >= 20]
+    if near:
+        ell_a, inl_a = fit_ellipse_robust(max(near, key=len), min_sigma_px=0.7)
+        if inl_a.sum() >= 20 and abs(ell_a[2] - predicted[2]) < 0.15 * predicted[2]:
+            starts.append((ell_a, 4.0))
+    tries = []
+    last_error = DetectionError("the flange rim was not found around its predicted ellipse.")
+    for start, reach in starts:
+        try:
+            tries.append(_refine_outer(edge_field, start, reach, passes=3))
+        except DetectionError as exc:
+            last_error = exc
+    if not tries:
+        raise last_error
+    # the start whose edge search explains most of the rim wins
+    outer, rim_points, _ = max(tries, key=lambda t: t[2])
+    return outer, rim_points
 
 
 def _flange_edge_field(gray: np.ndarray, affine: np.ndarray, outer_radius: float) -> EdgeField:
