@@ -663,3 +663,38 @@ def test_edge_filter_scale_per_sample():
         if WALL_CONTOUR in scales:
             assert np.all(scales[WALL_CONTOUR] == wall)
 
+
+
+def test_a_rim_not_seen_against_a_wrist_as_bright_as_the_face_is_refused(monkeypatch):
+    """The wrist body as bright as the face (0.7 against 0.72): the detector finds the holes,
+    but the rim edges it is given are noise, and the pose came out 15° off with a stated σ of
+    1.3°.  The rim's edge strength where the fit puts it says so."""
+    camera = default_camera(1024, 768)
+    flange = paper_flange(thickness=8.0)
+    truth = np.array([[-0.57821135254, -0.76741565426, -0.27702860029, 81.24185958895],
+                      [-0.7922870457, 0.60920368859, -0.03394264329, 31.43508417486],
+                      [0.19481496095, 0.19986014961, -0.96026197029, 434.41162733175],
+                      [0.0, 0.0, 0.0, 1.0]])
+    options = dataclasses.replace(RenderOptions.thick(), wrist_level=0.7)
+    image = render_flange(camera, flange, truth, options, np.random.default_rng(5))
+    with pytest.raises(DetectionError, match="rim is not visible"):
+        estimate_flange_pose(image, camera, flange)
+    monkeypatch.setattr(flange_pose, "RIM_MIN_CONTRAST_SIGMAS", 0.0)
+    wrong = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(wrong.flange2cam[:3, 2], truth[:3, 2]) > 5.0
+
+
+def test_rim_contrast_in_noise_units():
+    """An ordinary rim is tens of noise σ; the same view with the background, wall and wrist
+    at the face's level is at the noise."""
+    camera, flange, truth, image = _case(3, 8.0, RenderOptions.thick())
+    gray = image.astype(np.float64)
+    det = type("Det", (), {"gray": gray})()
+    seen = flange_pose._rim_contrast_sigmas(det, gray, camera, flange, truth)
+    assert seen > 3 * flange_pose.RIM_MIN_CONTRAST_SIGMAS
+    flat = dataclasses.replace(RenderOptions.thick(), wall_level=0.72, wrist_level=0.72,
+                               background_level=0.72, clutter=0, wall_shading=0.0)
+    gray = render_flange(camera, flange, truth, flat, np.random.default_rng(0)).astype(float)
+    det = type("Det", (), {"gray": gray})()
+    assert flange_pose._rim_contrast_sigmas(det, gray, camera, flange, truth) \
+        < flange_pose.RIM_MIN_CONTRAST_SIGMAS

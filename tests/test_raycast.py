@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from flangecal.errors import InputError
+from flangecal.errors import DetectionError, InputError
 from flangecal.flange import paper_flange
 from flangecal.geometry.transforms import angle_between_deg
 from flangecal.sim.poses import default_camera, sample_flange2cam
@@ -92,28 +92,65 @@ def test_the_trap_is_what_it_claims(branch_trap):
     assert angle_between_deg(paper.flange2cam[:3, 2], BRANCH_TRAP_POSE[:3, 2]) > 20.0
 
 
-def test_a_pin_test_overruled_by_the_holes_fits_both_branches(branch_trap):
+def test_a_pin_test_overruled_by_the_holes_fits_both_branches(branch_trap, monkeypatch):
+    """The branches are 31° apart; with the both-branch range as it was (25°) only the paper's
+    disagreeing tests make the fit try both."""
     camera, flange, image = branch_trap
+    monkeypatch.setattr(flange_pose, "WEAK_CLOSE_BRANCHES_DEG", 25.0)
     pose = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(pose.flange2cam[:3, 2], BRANCH_TRAP_POSE[:3, 2]) < 0.1
     assert np.linalg.norm(pose.flange2cam[:3, 3] - BRANCH_TRAP_POSE[:3, 3]) < 0.5
 
 
-def test_holes_shifted_alike_by_pixels_have_the_other_branch_fitted(branch_trap, monkeypatch):
-    """Without the both-branch fit (the paper's choice taken as decided), the hole check sees
-    the wrong branch's holes all ≈ 2 px off alike and fits the other branch."""
-    camera, flange, image = branch_trap
-    monkeypatch.setattr(flange_pose, "PAPER_AMBIGUITY_MM", 1e9)
-    calls = []
-    original = flange_pose._hole_agreement
-
-    def spy(*args, **kwargs):
-        out = original(*args, **kwargs)
-        calls.append(out[1])
-        return out
-
-    monkeypatch.setattr(flange_pose, "_hole_agreement", spy)
+def test_branches_up_to_35_degrees_apart_are_both_fitted_when_the_holes_test_is_weak(
+        monkeypatch):
+    """A 14.6°-tilted thin view (480 mm, a lamp beside the camera, lit 8 mm deep holes) where
+    both of the paper's tests agree on the branch 29° off, the holes' only weakly (RMS 0.33
+    against 0.37 mm): fitting both branches and judging them on the same points settles it."""
+    flange2cam = np.array([
+        [-0.74445814889, -0.66754582165, 0.01283123373, -61.31541768251],
+        [-0.61234440204, 0.6749846808, -0.41161877262, 94.86891237244],
+        [0.26611350557, -0.31429008366, -0.91126579299, 480.39068553707],
+        [0.0, 0.0, 0.0, 1.0]])
+    options = RaycastOptions(
+        thickness=0.0, hole_depth=8.1, wrist=False, light_cam=(-237.3, 269.7, 109.1),
+        light_power=1.304, ambient=0.166, face_albedo=0.661, wall_albedo=0.213,
+        hole_albedo=0.682, specular=0.037, shininess=19.9, background_level=0.090,
+        background_gradient=0.232,
+        sensor=RenderOptions(blur_sigma_px=1.151, gamma=0.4174, shot_noise=3180.0,
+                             read_noise=2.04))
+    camera = default_camera(1280, 960)
+    flange = paper_flange(thickness=0.0)
+    image = raycast_flange(camera, flange, flange2cam, options, np.random.default_rng(0))
     pose = estimate_flange_pose(image, camera, flange)
-    assert angle_between_deg(pose.flange2cam[:3, 2], BRANCH_TRAP_POSE[:3, 2]) < 0.1
-    # the first judgement saw the wrong branch's common shift, the second the right one's
-    assert calls[0] > flange_pose.HOLE_COMMON_SUSPECT_PX > calls[-1]
+    assert angle_between_deg(pose.flange2cam[:3, 2], flange2cam[:3, 2]) < 0.3
+    monkeypatch.setattr(flange_pose, "WEAK_CLOSE_BRANCHES_DEG", 25.0)
+    before = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(before.flange2cam[:3, 2], flange2cam[:3, 2]) > 20.0
+
+
+def test_branches_the_image_cannot_tell_apart_are_refused_not_guessed(monkeypatch):
+    """A 6.7°-tilted thin view under a light at the lens (the holes' walls lit): both
+    circle-pose branches, 13° apart, explain the edges within 2 %; the guess was the wrong
+    one with a stated σ of 0.05°."""
+    flange2cam = np.array([
+        [-0.92047352089, -0.37581882643, 0.10718538631, -82.80454743],
+        [-0.38828327534, 0.91057131606, -0.14176027813, 57.962922705],
+        [-0.04432375692, -0.17210487520, -0.98408095018, 360.63840620], [0.0, 0.0, 0.0, 1.0]])
+    options = RaycastOptions(
+        thickness=0.0, hole_depth=12.74, wrist=False, light_cam=(24.69, 5.09, 0.0),
+        light_power=1.037, ambient=0.0929, face_albedo=0.806, wall_albedo=0.252,
+        hole_albedo=0.514, specular=0.141, shininess=9.34, background_level=0.177,
+        background_gradient=0.240,
+        sensor=RenderOptions(blur_sigma_px=0.809, gamma=0.4574, shot_noise=6800.0,
+                             read_noise=3.0))
+    camera = default_camera(1024, 768)
+    flange = paper_flange(thickness=0.0)
+    image = raycast_flange(camera, flange, flange2cam, options, np.random.default_rng(0))
+    with pytest.raises(DetectionError, match="equally well"):
+        estimate_flange_pose(image, camera, flange)
+    # what the refusal prevents
+    monkeypatch.setattr(flange_pose, "BRANCH_AMBIGUOUS_RATIO", 1.0)
+    guess = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(guess.flange2cam[:3, 2], flange2cam[:3, 2]) > 10.0
+    assert guess.std["normal_deg"] < 0.2

@@ -62,7 +62,7 @@ from ..flange import FlangeModel
 from ..geometry.conics import fit_conic, fit_conics_trimmed, refine_conic
 from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_cov,
                                    transform_points)
-from .detect import BORDER_MARGIN_PX, Detection, _detect_gray, to_gray
+from .detect import BORDER_MARGIN_PX, Detection, _detect_gray, _noise_sigma, to_gray
 from .edges import EdgeField, directional_derivative, ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
 from .paper_method import DEFAULT_AMBIGUITY_MM, PaperPose, paper_flange_pose
@@ -117,6 +117,16 @@ WALL_CONSISTENCY_FLOOR_PX = 0.05
 #: Below this angle (deg) between the two circle-pose solutions' normals (a view within about
 #: half of it of the face normal) the paper's pin-distance test is weak: both are refined.
 CLOSE_BRANCHES_DEG = 25.0
+#: ... and below this one when the paper's all-holes test is weak too (the two branches' hole
+#: RMS within WEAK_HOLES_RATIO of each other): on a ray-traced thin view tilted 14.6° with lit
+#: hole walls (hole RMS 0.33 against 0.37 mm) both of the paper's tests chose the branch 29°
+#: off (stated σ 0.06°), which the refined fits' common-points score rejects clearly (2.28
+#: against 1.27).  Not for every view up to 35°: the second fit costs ~10 ms.  The ratio:
+#: a pin test overruled by the holes (below) was right on ray-traced views at hole-RMS ratios
+#: of 1.4 and 1.7 (the holes' choice 31° and 42° off), wrong on sim.render thick views at
+#: 3.7–5.5 (3 in 20, where fitting both would cost the ~10 ms for nothing).
+WEAK_CLOSE_BRANCHES_DEG = 35.0
+WEAK_HOLES_RATIO = 2.5
 #: When both branches are refined, the first pass (2 px spacing, no back-rim contour) decides
 #: only if one branch's score is at least this factor worse; closer calls (rendered views seen
 #: at 0.93–1.4) get the tight pass on both and the cross-evaluation of :func:`_cross_score`.
@@ -191,11 +201,23 @@ HOLE_SHIFT_REACH_PX = 3.0
 HOLE_SHIFT_STEP_PX = 1.0
 HOLE_MISPLACED_PX = 1.5
 HOLE_MISPLACED_MIN = 2
-#: A shift common to all holes beyond this (px) has the other branch fitted for comparison
-#: (:func:`_check_holes`): at right poses ≤ 0.2 px on sim.render images and ≤ 0.45 px on
-#: ray-traced ones (1 in 100: 1.4 px, lit hole walls at a 34° view); a wrong branch 31° off a
-#: 15°-tilted view shifted its holes alike by 2.2 px.
-HOLE_COMMON_SUSPECT_PX = 1.0
+#: Close calls between the two circle-pose branches (both tight passes judged on the same
+#: points, :func:`_cross_score`) closer than this ratio of scores, with normals more than 3
+#: stated σ apart, are refused rather than guessed unless the holes reject the loser
+#: (:func:`_check_tie`): on near-frontal ray-traced thin views with lit hole walls the wrong
+#: branch (11–13° off, stated σ 0.05–0.09°) won by 1–2 % and the right one by as little as
+#: 0.6 %, with the holes agreeing with both; on sim.render's near-frontal views the right
+#: branch wins by ≥ 1.26×, and at steep views a tie is settled by the holes (a 54° hard view:
+#: 0.9 %, the loser's holes 2–9 px off).
+BRANCH_AMBIGUOUS_RATIO = 1.05
+#: Least median edge strength of the fitted rim, in units of the pixel noise's 1σ after the
+#: edge filter (``_rim_contrast_sigmas``): below it the rim is not seen against what lies
+#: behind it (a wrist or wall as bright as the face) and the pose rests on noise.  Measured: the
+#: rims of sim.render and ray-traced images (thick and thin, both sizes, randomised light and
+#: levels) ≥ 20; two sim.render views with the wrist as bright as the face, whose holes the
+#: detector found but whose rims it followed into noise, 1–3 (normal errors 14–15° at a stated
+#: σ of 1.3°).
+RIM_MIN_CONTRAST_SIGMAS = 6.0
 #: The margin (mm) by which the paper's |OO1| test decides (``paper_flange_pose``'s default).
 PAPER_AMBIGUITY_MM = DEFAULT_AMBIGUITY_MM
 
@@ -877,6 +899,13 @@ def _conics_from_edges(camera: CameraModel, edges: dict, geometric: bool = True)
     return conics
 
 
+def _holes_test_weak(paper: PaperPose) -> bool:
+    """The paper's all-holes test barely prefers one branch (hole RMS within
+    ``WEAK_HOLES_RATIO`` of each other)."""
+    rms = np.sort(np.asarray(paper.hole_rms_mm, dtype=np.float64))
+    return not rms[1] >= WEAK_HOLES_RATIO * rms[0]
+
+
 def _paper_stage(gray, camera, flange, det, image_name, decide_anyway: bool = False):
     """Paper pose from sub-pixel conics; returns (PaperPose, coarse edges, undecided flag).
 
@@ -898,14 +927,16 @@ def _paper_stage(gray, camera, flange, det, image_name, decide_anyway: bool = Fa
         # a decisive test (the pin's |OO1| or all holes' fit) settles the branch; where it is
         # wrong the refined holes say so (``_check_holes`` tries the other branch), and where
         # the branches are close both are fitted anyway (``CLOSE_BRANCHES_DEG``).  When the
-        # holes' fit overrules a pin test that decided the other way, neither test is sure:
-        # lit hole walls bias the holes' conics (a ray-traced 15°-tilted thick view chose the
-        # wrong branch so, 31° off, and its holes then shifted alike by 2 px, which
-        # ``_check_holes`` tolerates as a wall effect), so both branches are fitted.
+        # holes' fit overrules a pin test that decided the other way, but only weakly
+        # (``WEAK_HOLES_RATIO``), neither test is sure: lit hole walls bias the holes' conics
+        # (a ray-traced 15°-tilted thick view, hole RMS 0.62 against 0.87 mm, chose the branch
+        # 31° off so, and its holes then shifted alike by 2 px, which ``_check_holes``
+        # tolerates as a wall effect), so both branches are fitted.  (Overruled by a clear
+        # holes' fit, 3.7–5.5×, the pin test is wrong on 3 in 20 sim.render thick views.)
         pin_err = np.abs(np.asarray(paper.pin_distance_mm) - flange.pin_distance)
         pin_overruled = (paper.selection == "all_holes"
                          and pin_err[1] + PAPER_AMBIGUITY_MM < pin_err[0])
-        undecided = (paper.ambiguous or pin_overruled
+        undecided = (paper.ambiguous or (pin_overruled and _holes_test_weak(paper))
                      or paper.selection not in ("pin_distance", "all_holes"))
     except DetectionError as exc:
         if not decide_anyway or "cannot tell" not in str(exc):
@@ -979,6 +1010,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
         obs = FlangeObservation(name, tuple(contours), np.nan)
         res = PreparedEdges(obs).residuals(paper.flange2cam)
         T = paper.flange2cam
+        _check_rim_visible(det, edge_src, camera, flange, T, name)
         nan6 = np.full((6, 6), np.nan)
         return FlangePose(image=name, flange2cam=T, cov6=nan6, normal_cam=T[:3, 2].copy(),
                           center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, nan6),
@@ -993,12 +1025,14 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     # thick-flange views at 6° tilt: 12° normal error).  There, and when the paper's tests
     # could not choose, both branches are fitted and the one whose edges agree better (robust
     # scale of all residuals, then inlier share) is kept.
-    close = angle_between_deg(paper.flange2cam[:3, 2], paper.alternative[:3, 2]) \
-        < CLOSE_BRANCHES_DEG
+    gap = angle_between_deg(paper.flange2cam[:3, 2], paper.alternative[:3, 2])
+    close = gap < CLOSE_BRANCHES_DEG or (_holes_test_weak(paper)
+                                         and gap < WEAK_CLOSE_BRANCHES_DEG)
     def tight_pass(first: RefinedPose) -> RefinedPose:
         return _tight_pass(det.gray, edge_src, camera, flange, found, first, name)
 
     tight = None
+    tie = None  # (the losing branch's fit, both scores, the normals' angle) of a near tie
     if undecided or close:
         # the second branch stops early where its warm-up shows it loses clearly (None)
         clear_loss = max(BRANCH_CLEAR_RATIO, 1.0) * _fit_score(fit) / WARMUP_SCORE_FLOOR
@@ -1032,20 +1066,86 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
             # points, all edges either branch found (the back-rim contour included)
             tight_fit = tight_pass(hole_checked(fit))
             tight_other = tight_pass(hole_checked(other))
-            if _cross_score(tight_other, tight_fit) < _cross_score(tight_fit, tight_other):
+            score_fit = _cross_score(tight_fit, tight_other)
+            score_other = _cross_score(tight_other, tight_fit)
+            if score_other < score_fit:
                 tight, alternative = tight_other, paper.flange2cam
             else:
                 tight = tight_fit
+            # a near tie between solutions further apart than their own stated uncertainty:
+            # the holes (below) must tell them apart, or the image is refused
+            apart = angle_between_deg(tight_fit.flange2cam[:3, 2], tight_other.flange2cam[:3, 2])
+            stated = max(pose_std_deg_mm(t.flange2cam, t.cov6)["normal_deg"]
+                         for t in (tight_fit, tight_other))
+            if (apart >= max(SAME_SOLUTION_DEG, 3.0 * stated) and max(score_fit, score_other)
+                    < BRANCH_AMBIGUOUS_RATIO * min(score_fit, score_other)):
+                tie = (tight_fit if tight is tight_other else tight_other,
+                       min(score_fit, score_other), max(score_fit, score_other), apart)
     fit = tight if tight is not None else tight_pass(fit)
     fit = _check_spin(det.gray, edge_src, camera, flange, found, fit, name)
+    kept = fit
     fit, alternative = _check_holes(det.gray, edge_src, camera, flange, found, fit, alternative,
                                     name)
+    if tie is not None and fit is kept:
+        _check_tie(edge_src, camera, flange, found, tie, name)
     T = fit.flange2cam
+    _check_rim_visible(det, edge_src, camera, flange, T, name)
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
                       center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, fit.cov6),
                       rms_px=fit.rms_px, alternative=alternative, method="refined",
                       missing_holes=missing, observation=fit.observation,
                       edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper)
+
+
+def _check_tie(edge_src, camera, flange, names, tie, image_name: str) -> None:
+    """DetectionError when the branch that lost a near tie (``BRANCH_AMBIGUOUS_RATIO``) puts
+    the holes where their edges are as well as the kept one does (fewer than
+    ``HOLE_MISPLACED_MIN`` misplaced): then nothing in the image tells the two apart."""
+    rival, low, high, apart = tie
+    if len(_misplaced_holes(edge_src, camera, flange, names, rival)) >= HOLE_MISPLACED_MIN:
+        return
+    raise DetectionError(
+        f"image '{image_name}': the two circle-pose solutions, whose normals are {apart:.1f}° "
+        f"apart, explain the image's edges equally well (scores {low:.3f} and {high:.3f}) and "
+        f"both put the holes where their edges are, so the face's tilt cannot be told; a view "
+        f"tilted further from the line of sight tells them apart.")
+
+
+def _rim_contrast_sigmas(det: Detection, edge_src, camera: CameraModel, flange: FlangeModel,
+                        flange2cam) -> float:
+    """Median |∇I·n| along the rim that ``flange2cam`` projects (72 samples, the edge filter
+    of ``EDGE_FILTER_SIGMA_PX``), in units of the pixel noise's 1σ after that filter (the
+    detector's robust noise estimate near the flange × the filter's noise gain)."""
+    T = np.asarray(flange2cam, dtype=np.float64)
+    theta = np.linspace(0.0, 2.0 * np.pi, 73)[:-1]
+    R = flange.outer_radius
+    P = np.column_stack([R * np.cos(theta), R * np.sin(theta), np.zeros(theta.shape)])
+    uv = camera.project(transform_points(T, P))
+    tangent = np.roll(uv, -1, axis=0) - np.roll(uv, 1, axis=0)
+    normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1), 1e-12)[:, None]
+    strength = float(np.median(np.abs(directional_derivative(edge_src, uv, normal,
+                                                             EDGE_FILTER_SIGMA_PX))))
+    lo = np.floor(uv.min(axis=0)).astype(int) - 8
+    hi = np.ceil(uv.max(axis=0)).astype(int) + 9
+    h, w = det.gray.shape
+    crop = det.gray[max(0, lo[1]):min(h, hi[1]), max(0, lo[0]):min(w, hi[0])]
+    noise = max(_noise_sigma(crop), 0.25)  # an 8-bit image's quantisation at least
+    # noise gain of the Gaussian-derivative filter (σ s): sqrt(Σg'² Σg²) = 1 / (sqrt(8π) s²)
+    gain = 1.0 / (math.sqrt(8.0 * math.pi) * EDGE_FILTER_SIGMA_PX ** 2)
+    return strength / (noise * gain)
+
+
+def _check_rim_visible(det: Detection, edge_src, camera: CameraModel, flange: FlangeModel,
+                       flange2cam, image_name: str) -> None:
+    """DetectionError when the fitted rim shows no edge (``RIM_MIN_CONTRAST_SIGMAS``)."""
+    contrast = _rim_contrast_sigmas(det, edge_src, camera, flange, flange2cam)
+    if not contrast >= RIM_MIN_CONTRAST_SIGMAS:
+        raise DetectionError(
+            f"image '{image_name}': the flange rim is not visible against what lies behind it "
+            f"(its edge is {contrast:.1f}× the image noise where the holes put it, expected "
+            f"≥ {RIM_MIN_CONTRAST_SIGMAS:g}×: a wrist or wall as bright as the face?), so "
+            f"the pose cannot be trusted.")
 
 
 def _spun(flange2cam, spin_rad: float) -> np.ndarray:
@@ -1245,34 +1345,23 @@ def _hole_shifts(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam,
     return [h[0] for h in holes], shifts
 
 
-def _hole_agreement(edge_src, camera, flange, names, fit: RefinedPose) -> tuple[list, float]:
-    """``(misplaced, common)``: the names of the holes whose edges are not where ``fit`` puts
-    them (:func:`_hole_shifts`) — beyond the search's reach, or more than ``HOLE_MISPLACED_PX``
-    from the holes' common shift — and the length (px) of that common shift.
+def _misplaced_holes(edge_src, camera, flange, names, fit: RefinedPose) -> list:
+    """Names of the holes whose edges are not where ``fit`` puts them (:func:`_hole_shifts`):
+    beyond the search's reach, or more than ``HOLE_MISPLACED_PX`` from the holes' common shift.
 
-    A shift within reach common to all holes is left out of ``misplaced`` (with at least three
-    holes): it is what an unmodelled hole-wall crescent or edge-profile asymmetry does to every
-    hole alike at a right pose (and what the fit trades against the rim), while a wrong spin
-    moves the holes along the pitch circle in different directions and a wrong branch by
-    different amounts; holes beyond the reach (a pose far off, whose holes all point the same
-    way) always count.  A common shift beyond ``HOLE_COMMON_SUSPECT_PX`` is judged by
-    :func:`_check_holes` against the other branch.
+    A shift within reach common to all holes is left out (with at least three holes): it is
+    what an unmodelled hole-wall crescent or edge-profile asymmetry does to every hole alike at
+    a right pose (and what the fit trades against the rim), while a wrong spin moves the holes
+    along the pitch circle in different directions and a wrong branch by different amounts;
+    holes beyond the reach (a pose far off, whose holes all point the same way) always count.
     """
     holes, shifts = _hole_shifts(edge_src, camera, flange, fit.flange2cam, names,
                                  fit.edge_offset_px)
     beyond = np.max(np.abs(shifts), axis=1) >= HOLE_SHIFT_REACH_PX - 1e-9 if len(holes) else []
-    common = 0.0
     if len(holes) >= 3:
-        mean = shifts.mean(axis=0)
-        common = float(np.linalg.norm(mean))
-        shifts = shifts - mean
+        shifts = shifts - shifts.mean(axis=0)
     far = (np.linalg.norm(shifts, axis=1) > HOLE_MISPLACED_PX) | beyond
-    return [h for h, f in zip(holes, far) if f], common
-
-
-def _misplaced_holes(edge_src, camera, flange, names, fit: RefinedPose) -> list:
-    """The ``misplaced`` holes of :func:`_hole_agreement`."""
-    return _hole_agreement(edge_src, camera, flange, names, fit)[0]
+    return [h for h, f in zip(holes, far) if f]
 
 
 def _check_holes(gray, edge_src, camera, flange, names, fit: RefinedPose, alternative,
@@ -1282,35 +1371,25 @@ def _check_holes(gray, edge_src, camera, flange, names, fit: RefinedPose, altern
     rejected fit's pose becomes the alternative).
 
     A rim fits both branches and, with a spin error, any spin: only the holes tell.  At least
-    ``HOLE_MISPLACED_MIN`` holes off by more than ``HOLE_MISPLACED_PX`` mean a wrong pose.  A
-    shift common to all holes of more than ``HOLE_COMMON_SUSPECT_PX`` may be a wrong branch
-    too (its holes all move alike when the branches are ~30° apart and the view is moderately
-    tilted) or lit hole walls at a right pose: the other branch is fitted and the one whose
-    holes agree better (fewer misplaced, then the smaller common shift) is kept.
+    ``HOLE_MISPLACED_MIN`` holes off by more than ``HOLE_MISPLACED_PX`` mean a wrong pose.
 
     Raises
     ------
     DetectionError
         The holes disagree with both branches' fits.
     """
-    bad, common = _hole_agreement(edge_src, camera, flange, names, fit)
-    suspect = common > HOLE_COMMON_SUSPECT_PX
-    if len(bad) < HOLE_MISPLACED_MIN and not suspect:
+    bad = _misplaced_holes(edge_src, camera, flange, names, fit)
+    if len(bad) < HOLE_MISPLACED_MIN:
         return fit, alternative
-    logger.debug("image '%s': holes %s are not where the fit puts them (common shift %.2f px); "
-                 "trying the other branch", image_name, ", ".join(bad) or "none", common)
+    logger.debug("image '%s': holes %s are not where the fit puts them; trying the other "
+                 "branch", image_name, ", ".join(bad))
     try:
         other = _first_pass(gray, edge_src, camera, flange, names, alternative, 0.0, image_name)
         other = _tight_pass(gray, edge_src, camera, flange, names, other, image_name)
         other = _check_spin(gray, edge_src, camera, flange, names, other, image_name)
-        other_bad, other_common = _hole_agreement(edge_src, camera, flange, names, other)
+        other_bad = _misplaced_holes(edge_src, camera, flange, names, other)
     except (DetectionError, DegenerateError):
-        other_bad, other_common = bad, math.inf
-    if len(bad) < HOLE_MISPLACED_MIN:
-        # only the common shift was suspect: the other branch must explain the holes better
-        if len(other_bad) < HOLE_MISPLACED_MIN and other_common < common:
-            return other, fit.flange2cam
-        return fit, alternative
+        other_bad = bad
     if len(other_bad) < HOLE_MISPLACED_MIN:
         return other, fit.flange2cam
     raise DetectionError(
