@@ -13,7 +13,7 @@ from flangecal.geometry.transforms import angle_between_deg
 from flangecal.sim.poses import default_camera, sample_flange2cam
 from flangecal.sim.raycast import RaycastOptions, _rays_cam, raycast_flange, raycast_linear
 from flangecal.sim.render import RenderOptions, render_linear
-from flangecal.vision import flange_pose
+from flangecal.vision import flange_pose, paper_method
 from flangecal.vision.flange_pose import estimate_flange_pose
 
 
@@ -88,22 +88,23 @@ def test_the_trap_is_what_it_claims(branch_trap):
     paper = estimate_flange_pose(image, camera, flange, method="paper")
     assert paper.paper.selection == "all_holes"
     pin_err = np.abs(paper.paper.pin_distance_mm - flange.pin_distance)
-    assert pin_err[1] + flange_pose.PAPER_AMBIGUITY_MM < pin_err[0]
+    assert pin_err[1] + paper_method.DEFAULT_AMBIGUITY_MM < pin_err[0]
     assert angle_between_deg(paper.flange2cam[:3, 2], BRANCH_TRAP_POSE[:3, 2]) > 20.0
 
 
-def test_a_pin_test_overruled_by_the_holes_fits_both_branches(branch_trap, monkeypatch):
-    """The branches are 31° apart; with the both-branch range as it was (25°) only the paper's
-    disagreeing tests make the fit try both."""
+def test_a_weak_holes_test_has_both_branches_fitted(branch_trap, monkeypatch):
+    """The branches are 31° apart and the holes' RMS only 1.4× apart: both are fitted and the
+    right one kept; taking the paper's choice (the rule off) keeps the wrong one."""
     camera, flange, image = branch_trap
-    monkeypatch.setattr(flange_pose, "WEAK_CLOSE_BRANCHES_DEG", 25.0)
     pose = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(pose.flange2cam[:3, 2], BRANCH_TRAP_POSE[:3, 2]) < 0.1
     assert np.linalg.norm(pose.flange2cam[:3, 3] - BRANCH_TRAP_POSE[:3, 3]) < 0.5
+    monkeypatch.setattr(flange_pose, "WEAK_HOLES_RATIO", 1.0)
+    before = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(before.flange2cam[:3, 2], BRANCH_TRAP_POSE[:3, 2]) > 20.0
 
 
-def test_branches_up_to_35_degrees_apart_are_both_fitted_when_the_holes_test_is_weak(
-        monkeypatch):
+def test_a_weak_holes_test_agreeing_with_the_pin_has_both_branches_fitted(monkeypatch):
     """A 14.6°-tilted thin view (480 mm, a lamp beside the camera, lit 8 mm deep holes) where
     both of the paper's tests agree on the branch 29° off, the holes' only weakly (RMS 0.33
     against 0.37 mm): fitting both branches and judging them on the same points settles it."""
@@ -124,7 +125,7 @@ def test_branches_up_to_35_degrees_apart_are_both_fitted_when_the_holes_test_is_
     image = raycast_flange(camera, flange, flange2cam, options, np.random.default_rng(0))
     pose = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(pose.flange2cam[:3, 2], flange2cam[:3, 2]) < 0.3
-    monkeypatch.setattr(flange_pose, "WEAK_CLOSE_BRANCHES_DEG", 25.0)
+    monkeypatch.setattr(flange_pose, "WEAK_HOLES_RATIO", 1.0)
     before = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(before.flange2cam[:3, 2], flange2cam[:3, 2]) > 20.0
 

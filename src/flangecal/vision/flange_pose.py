@@ -65,7 +65,7 @@ from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_
 from .detect import BORDER_MARGIN_PX, Detection, _detect_gray, _noise_sigma, to_gray
 from .edges import EdgeField, directional_derivative, ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
-from .paper_method import DEFAULT_AMBIGUITY_MM, PaperPose, paper_flange_pose
+from .paper_method import PaperPose, paper_flange_pose
 from .refine import FitAbandoned, RefinedPose, refine_flange_pose
 
 logger = logging.getLogger(__name__)
@@ -117,15 +117,13 @@ WALL_CONSISTENCY_FLOOR_PX = 0.05
 #: Below this angle (deg) between the two circle-pose solutions' normals (a view within about
 #: half of it of the face normal) the paper's pin-distance test is weak: both are refined.
 CLOSE_BRANCHES_DEG = 25.0
-#: ... and below this one when the paper's all-holes test is weak too (the two branches' hole
-#: RMS within WEAK_HOLES_RATIO of each other): on a ray-traced thin view tilted 14.6° with lit
-#: hole walls (hole RMS 0.33 against 0.37 mm) both of the paper's tests chose the branch 29°
-#: off (stated σ 0.06°), which the refined fits' common-points score rejects clearly (2.28
-#: against 1.27).  Not for every view up to 35°: the second fit costs ~10 ms.  The ratio:
-#: a pin test overruled by the holes (below) was right on ray-traced views at hole-RMS ratios
-#: of 1.4 and 1.7 (the holes' choice 31° and 42° off), wrong on sim.render thick views at
-#: 3.7–5.5 (3 in 20, where fitting both would cost the ~10 ms for nothing).
-WEAK_CLOSE_BRANCHES_DEG = 35.0
+#: Both branches are refined too, at any angle, when the paper's all-holes test is weak (the
+#: two branches' hole RMS within this ratio of each other), i.e. the pin's |OO1| alone decides:
+#: lit hole walls bias the hole conics and the pin's centre, and on ray-traced views the
+#: paper's choice was the branch 29–42° off at ratios of 1.07–1.7 (stated σ 0.06–0.2°),
+#: which the refined fits' common-points score rejects clearly (e.g. 2.28 against 1.27).  On
+#: sim.render thick views the ratio is below 2.5 on 3 in 20, two of them < 25° apart anyway:
+#: the second fit (~10 ms) is rarely spent.
 WEAK_HOLES_RATIO = 2.5
 #: When both branches are refined, the first pass (2 px spacing, no back-rim contour) decides
 #: only if one branch's score is at least this factor worse; closer calls (rendered views seen
@@ -218,8 +216,6 @@ BRANCH_AMBIGUOUS_RATIO = 1.05
 #: detector found but whose rims it followed into noise, 1–3 (normal errors 14–15° at a stated
 #: σ of 1.3°).
 RIM_MIN_CONTRAST_SIGMAS = 6.0
-#: The margin (mm) by which the paper's |OO1| test decides (``paper_flange_pose``'s default).
-PAPER_AMBIGUITY_MM = DEFAULT_AMBIGUITY_MM
 
 @dataclass(frozen=True)
 class FlangePose:
@@ -926,18 +922,9 @@ def _paper_stage(gray, camera, flange, det, image_name, decide_anyway: bool = Fa
         paper = paper_flange_pose(conics, flange)
         # a decisive test (the pin's |OO1| or all holes' fit) settles the branch; where it is
         # wrong the refined holes say so (``_check_holes`` tries the other branch), and where
-        # the branches are close both are fitted anyway (``CLOSE_BRANCHES_DEG``).  When the
-        # holes' fit overrules a pin test that decided the other way, but only weakly
-        # (``WEAK_HOLES_RATIO``), neither test is sure: lit hole walls bias the holes' conics
-        # (a ray-traced 15°-tilted thick view, hole RMS 0.62 against 0.87 mm, chose the branch
-        # 31° off so, and its holes then shifted alike by 2 px, which ``_check_holes``
-        # tolerates as a wall effect), so both branches are fitted.  (Overruled by a clear
-        # holes' fit, 3.7–5.5×, the pin test is wrong on 3 in 20 sim.render thick views.)
-        pin_err = np.abs(np.asarray(paper.pin_distance_mm) - flange.pin_distance)
-        pin_overruled = (paper.selection == "all_holes"
-                         and pin_err[1] + PAPER_AMBIGUITY_MM < pin_err[0])
-        undecided = (paper.ambiguous or (pin_overruled and _holes_test_weak(paper))
-                     or paper.selection not in ("pin_distance", "all_holes"))
+        # the branches are close both are fitted anyway (``CLOSE_BRANCHES_DEG``), and so they
+        # are when the all-holes test is weak (``WEAK_HOLES_RATIO``)
+        undecided = paper.ambiguous or paper.selection not in ("pin_distance", "all_holes")
     except DetectionError as exc:
         if not decide_anyway or "cannot tell" not in str(exc):
             raise DetectionError(f"image '{image_name}': {exc}") from None
@@ -1025,9 +1012,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     # thick-flange views at 6° tilt: 12° normal error).  There, and when the paper's tests
     # could not choose, both branches are fitted and the one whose edges agree better (robust
     # scale of all residuals, then inlier share) is kept.
-    gap = angle_between_deg(paper.flange2cam[:3, 2], paper.alternative[:3, 2])
-    close = gap < CLOSE_BRANCHES_DEG or (_holes_test_weak(paper)
-                                         and gap < WEAK_CLOSE_BRANCHES_DEG)
+    close = (angle_between_deg(paper.flange2cam[:3, 2], paper.alternative[:3, 2])
+             < CLOSE_BRANCHES_DEG or _holes_test_weak(paper))
     def tight_pass(first: RefinedPose) -> RefinedPose:
         return _tight_pass(det.gray, edge_src, camera, flange, found, first, name)
 
