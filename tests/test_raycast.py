@@ -73,13 +73,17 @@ BRANCH_TRAP_OPTIONS = RaycastOptions(
     sensor=RenderOptions(blur_sigma_px=0.907, gamma=0.487))
 
 
+def _view(flange2cam, options, size, thickness):
+    """(camera, flange, image) of one ray-traced view, its noise from seed 0."""
+    camera = default_camera(*size)
+    flange = paper_flange(thickness=thickness)
+    image = raycast_flange(camera, flange, flange2cam, options, np.random.default_rng(0))
+    return camera, flange, image
+
+
 @pytest.fixture(scope="module")
 def branch_trap():
-    camera = default_camera(1024, 768)
-    flange = paper_flange(thickness=8.0)
-    image = raycast_flange(camera, flange, BRANCH_TRAP_POSE, BRANCH_TRAP_OPTIONS,
-                           np.random.default_rng(0))
-    return camera, flange, image
+    return _view(BRANCH_TRAP_POSE, BRANCH_TRAP_OPTIONS, (1024, 768), 8.0)
 
 
 def test_the_trap_is_what_it_claims(branch_trap):
@@ -120,9 +124,7 @@ def test_a_weak_holes_test_agreeing_with_the_pin_has_both_branches_fitted(monkey
         background_gradient=0.232,
         sensor=RenderOptions(blur_sigma_px=1.151, gamma=0.4174, shot_noise=3180.0,
                              read_noise=2.04))
-    camera = default_camera(1280, 960)
-    flange = paper_flange(thickness=0.0)
-    image = raycast_flange(camera, flange, flange2cam, options, np.random.default_rng(0))
+    camera, flange, image = _view(flange2cam, options, (1280, 960), 0.0)
     pose = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(pose.flange2cam[:3, 2], flange2cam[:3, 2]) < 0.3
     monkeypatch.setattr(flange_pose, "WEAK_HOLES_RATIO", 1.0)
@@ -145,9 +147,7 @@ def test_branches_the_image_cannot_tell_apart_are_refused_not_guessed(monkeypatc
         background_gradient=0.240,
         sensor=RenderOptions(blur_sigma_px=0.809, gamma=0.4574, shot_noise=6800.0,
                              read_noise=3.0))
-    camera = default_camera(1024, 768)
-    flange = paper_flange(thickness=0.0)
-    image = raycast_flange(camera, flange, flange2cam, options, np.random.default_rng(0))
+    camera, flange, image = _view(flange2cam, options, (1024, 768), 0.0)
     with pytest.raises(DetectionError, match="equally well"):
         estimate_flange_pose(image, camera, flange)
     # what the refusal prevents
