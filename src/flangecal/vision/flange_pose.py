@@ -1009,9 +1009,10 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     alternative = paper.alternative
     # Near a frontal view the two branches are only about twice the tilt apart and the paper's
     # pin-distance test can pick the wrong one with confidence (seen on rendered 1024×768
-    # thick-flange views at 6° tilt: 12° normal error).  There, and when the paper's tests
-    # could not choose, both branches are fitted and the one whose edges agree better (robust
-    # scale of all residuals, then inlier share) is kept.
+    # thick-flange views at 6° tilt: 12° normal error).  There, when the paper's tests could
+    # not choose, and when its all-holes test is weak (the pin alone decided), both branches
+    # are fitted and the one whose edges agree better (robust scale of all residuals, then
+    # inlier share) is kept.
     close = (angle_between_deg(paper.flange2cam[:3, 2], paper.alternative[:3, 2])
              < CLOSE_BRANCHES_DEG or _holes_test_weak(paper))
     def tight_pass(first: RefinedPose) -> RefinedPose:
@@ -1101,7 +1102,8 @@ def _rim_contrast_sigmas(det: Detection, edge_src, camera: CameraModel, flange: 
                         flange2cam) -> float:
     """Median |∇I·n| along the rim that ``flange2cam`` projects (72 samples, the edge filter
     of ``EDGE_FILTER_SIGMA_PX``), in units of the pixel noise's 1σ after that filter (the
-    detector's robust noise estimate near the flange × the filter's noise gain)."""
+    robust noise estimate of :func:`~flangecal.vision.detect._noise_sigma` over the rim's
+    bounding box × the filter's noise gain)."""
     T = np.asarray(flange2cam, dtype=np.float64)
     theta = np.linspace(0.0, 2.0 * np.pi, 73)[:-1]
     R = flange.outer_radius
