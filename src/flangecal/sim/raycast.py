@@ -28,6 +28,7 @@ test and benchmark, not to replace it.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -143,11 +144,11 @@ class RaycastOptions:
                 r, phi = rng.uniform(100.0, 400.0), rng.uniform(0.0, 2 * math.pi)
                 light = np.array([r * math.cos(phi), r * math.sin(phi), rng.uniform(-50, 200)])
             to_light = light - centre
-            if normal @ to_light / np.linalg.norm(to_light) >= 0.5:
+            cos_face = float(normal @ to_light / np.linalg.norm(to_light))
+            if cos_face >= 0.5:
                 break
         face = rng.uniform(0.5, 0.9)
         ambient = rng.uniform(0.05, 0.2)
-        cos_face = float(normal @ (light - centre) / np.linalg.norm(light - centre))
         level = rng.uniform(0.5, 0.85)
         power = (level / face - ambient) / ((1.0 - ambient) * max(cos_face, 0.5))
         return cls(thickness=None, hole_depth=rng.uniform(6.0, 15.0), wrist=thick,
@@ -188,6 +189,17 @@ def _cylinder_roots(o, d, center_xy, radius):
     return s1, s2
 
 
+def _light_passes_disc(points, light_f, center_xy, radius):
+    """True where the segment from ``points`` (below the face plane) towards the light crosses
+    the plane z = 0 inside the disc of ``radius`` about ``center_xy``."""
+    to_light = light_f - points
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = -points[:, 2] / to_light[:, 2]
+    cross = points[:, :2] + u[:, None] * to_light[:, :2]
+    return (to_light[:, 2] > 0) & (np.hypot(cross[:, 0] - center_xy[0],
+                                            cross[:, 1] - center_xy[1]) <= radius)
+
+
 def _shade(points, normals, albedo, light_f, cam_f, opts, specular, lit=None, ref2=1.0):
     """Radiance of surface points (flange frame): ambient + Lambert (+ Blinn–Phong)."""
     to_light = light_f - points
@@ -215,8 +227,7 @@ def _trace(o, d, flange: FlangeModel, thickness: float, opts: RaycastOptions, li
            ref2: float):
     """Linear radiance (N,) of the rays from ``o`` along ``d`` (flange frame); NaN: background.
     ``ref2``: the squared distance from the light at which the inverse-square law is 1."""
-    def _shade_(*args, **kw):
-        return _shade(*args, ref2=ref2, **kw)
+    _shade_ = functools.partial(_shade, ref2=ref2)
     n = len(d)
     out = np.full(n, np.nan)
     R = 0.5 * flange.outer_diameter
@@ -251,12 +262,7 @@ def _trace(o, d, flange: FlangeModel, thickness: float, opts: RaycastOptions, li
                        np.column_stack([-radial / r, np.zeros(len(pts))]),
                        np.array([0.0, 0.0, 1.0]))
         # lit only when the segment towards the light leaves through the hole's mouth
-        to_light = light_f - pts
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = -pts[:, 2] / to_light[:, 2]
-        mouth = pts[:, :2] + u[:, None] * to_light[:, :2]
-        lit = ((to_light[:, 2] > 0) & (np.hypot(mouth[:, 0] - c[0], mouth[:, 1] - c[1]) <= r)
-               ).astype(np.float64)
+        lit = _light_passes_disc(pts, light_f, c, r).astype(np.float64)
         vals = _shade_(pts, nrm, opts.hole_albedo, light_f, cam_f, opts, 0.0, lit)
         idx = np.flatnonzero(sel)
         out[idx] = vals
@@ -298,11 +304,7 @@ def _trace(o, d, flange: FlangeModel, thickness: float, opts: RaycastOptions, li
         m = kind == 2
         if m.any():
             # in the flange's shadow when the segment towards the light crosses the face disc
-            to_light = light_f - pts[m]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                u = -pts[m, 2] / to_light[:, 2]
-            top = pts[m, :2] + u[:, None] * to_light[:, :2]
-            lit = ~((to_light[:, 2] > 0) & (np.hypot(top[:, 0], top[:, 1]) <= R))
+            lit = ~_light_passes_disc(pts[m], light_f, (0.0, 0.0), R)
             nrm = np.tile([0.0, 0.0, 1.0], (int(m.sum()), 1))
             vals[m] = _shade_(pts[m], nrm, opts.wrist_albedo, light_f, cam_f, opts, 0.0,
                              lit.astype(np.float64))
