@@ -559,21 +559,36 @@ def test_holes_that_no_branch_explains_fail_the_image(monkeypatch):
 
 def test_misplaced_holes_allow_a_common_shift_not_one_beyond_reach(monkeypatch):
     """A shift common to all holes (what a crescent bias does to every hole alike) is not a
-    misplacement; one hole off its neighbours is; a hole beyond the search's reach always is,
-    even when every hole points the same way (a pose far off)."""
+    misplacement, also when it takes some holes to the search's reach (the search then looks
+    farther); one hole off its neighbours is; a hole beyond the wider reach always is, even
+    when every hole points the same way (a pose far off)."""
     names = ["outer", "pin", "bolt1", "bolt2", "bolt3", "bolt4"]
     holes = names[1:]
+    reach, wide = flange_pose.HOLE_SHIFT_REACH_PX, flange_pose.HOLE_SHIFT_WIDE_REACH_PX
+    looks = []
 
     def misplaced(shifts):
-        monkeypatch.setattr(flange_pose, "_hole_shifts",
-                            lambda *a, **k: (holes, np.asarray(shifts, dtype=np.float64)))
+        def scan(*args):  # the true shifts, as far as the search reaches (like _hole_shifts)
+            limit = args[6] if len(args) > 6 else reach
+            looks.append(limit)
+            return holes, np.clip(np.asarray(shifts, dtype=np.float64), -limit, limit)
+        monkeypatch.setattr(flange_pose, "_hole_shifts", scan)
         fit = type("Fit", (), {"flange2cam": np.eye(4), "edge_offset_px": 0.0})()
+        looks.clear()
         return flange_pose._misplaced_holes(None, None, None, names, fit)
 
-    assert misplaced([[2.0, 0.5]] * 5) == []
+    assert misplaced([[2.0, 0.5]] * 5) == [] and looks == [reach]
     assert misplaced([[0.1, 0.0], [0.0, 0.1], [2.2, 0.0], [0.0, 0.0], [0.1, 0.1]]) == ["bolt2"]
-    reach = flange_pose.HOLE_SHIFT_REACH_PX
-    assert misplaced([[reach, -reach]] * 5) == holes
+    # a crescent-like pull of 2.5-4.6 px, every hole the same way: looked at farther, common
+    assert misplaced([[0.0, 4.6], [0.1, 4.5], [0.0, 2.5], [-0.2, 2.6], [0.0, 4.6]]) == []
+    assert looks == [reach, wide]
+    # one hole at the reach, the others elsewhere: no wider look, and it counts
+    assert misplaced([[0.0, 4.0], [0.0, 0.1], [0.1, 0.0], [0.0, 0.0], [0.1, 0.1]]) == ["pin"]
+    assert looks == [reach]
+    # every hole beyond the wider reach alike (a pose far off)
+    assert misplaced([[wide + 2.0, -wide - 2.0]] * 5) == holes
+    # at the wider reach a hole off the others' common shift still counts
+    assert misplaced([[0.0, 5.0], [0.0, 5.0], [0.0, 3.5], [0.0, 3.5], [0.0, 1.8]]) == ["bolt4"]
 
 
 def test_spin_lock_on_a_standard_thick_view_is_recovered(monkeypatch):

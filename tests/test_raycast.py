@@ -155,3 +155,34 @@ def test_branches_the_image_cannot_tell_apart_are_refused_not_guessed(monkeypatc
     guess = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(guess.flange2cam[:3, 2], flange2cam[:3, 2]) > 10.0
     assert guess.std["normal_deg"] < 0.2
+
+
+def test_lit_crescents_that_pull_every_hole_alike_do_not_fail_a_right_pose(monkeypatch):
+    """A 28°-tilted thin view (382 mm, a lamp above the camera, 6.9 mm deep holes whose far
+    walls are lit): each crescent's inner edge is stronger than the mouth's, so every hole's
+    contour agrees best with the image 3–5 px the same way.  The per-hole check used to stop at
+    its 3 px reach and refuse the right pose; looking farther finds the common shift."""
+    flange2cam = np.array([
+        [0.21123277901, -0.97731530173, -0.01534646774, 51.39729904069],
+        [-0.86314185630, -0.17914231895, -0.47211668628, 23.94528887581],
+        [0.45865765989, 0.11297269832, -0.88140247360, 382.35056310684], [0.0, 0.0, 0.0, 1.0]])
+    options = RaycastOptions(
+        thickness=0.0, hole_depth=6.885, wrist=False, light_cam=(33.38, 166.48, 123.86),
+        light_power=2.106, ambient=0.190, face_albedo=0.528, wall_albedo=0.410,
+        hole_albedo=0.686, specular=0.0444, shininess=21.3, background_level=0.122,
+        background_gradient=0.141,
+        sensor=RenderOptions(blur_sigma_px=0.834, gamma=0.5183, shot_noise=5921.0,
+                             read_noise=2.08))
+    camera, flange, image = _view(flange2cam, options, (1024, 768), 0.0)
+    pose = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(pose.flange2cam[:3, 2], flange2cam[:3, 2]) < 0.05
+    assert np.linalg.norm(pose.flange2cam[:3, 3] - flange2cam[:3, 3]) < 0.1
+    names = ["outer"] + [h.name for h in flange.holes]
+    _, shifts = flange_pose._hole_shifts(image.astype(np.float64), camera, flange,
+                                         pose.flange2cam, names, pose.edge_offset_px,
+                                         flange_pose.HOLE_SHIFT_WIDE_REACH_PX)
+    assert np.all(np.linalg.norm(shifts, axis=1) > flange_pose.HOLE_SHIFT_REACH_PX)
+    # what the wider look prevents
+    monkeypatch.setattr(flange_pose, "HOLE_SHIFT_WIDE_REACH_PX", flange_pose.HOLE_SHIFT_REACH_PX)
+    with pytest.raises(DetectionError, match="does not explain the bolt holes"):
+        estimate_flange_pose(image, camera, flange)

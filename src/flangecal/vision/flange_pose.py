@@ -199,6 +199,9 @@ HOLE_SHIFT_REACH_PX = 3.0
 HOLE_SHIFT_STEP_PX = 1.0
 HOLE_MISPLACED_PX = 1.5
 HOLE_MISPLACED_MIN = 2
+#: When holes at HOLE_SHIFT_REACH_PX agree with the others' common shift, the check looks again
+#: within this reach and applies the same rules there.
+HOLE_SHIFT_WIDE_REACH_PX = 6.0
 #: Close calls between the two circle-pose branches (both tight passes judged on the same
 #: points, :func:`_cross_score`) closer than this ratio of scores, with normals more than 3
 #: stated σ apart, are refused rather than guessed unless the holes reject the loser
@@ -1286,16 +1289,16 @@ def _check_spin(gray, edge_src, camera, flange, names, fit: RefinedPose,
 
 
 def _hole_shifts(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam, names,
-                 edge_offset_px: float = 0.0) -> tuple[list, np.ndarray]:
+                 edge_offset_px: float = 0.0,
+                 reach_px: float = HOLE_SHIFT_REACH_PX) -> tuple[list, np.ndarray]:
     """Image shift (px) of each hole's projected contour that agrees best with the image's
     edges, each hole on its own.
 
     The same correlation as :func:`_spin_scan` (mean bright→dark edge strength over the
     contour, ``SPIN_SCAN_SAMPLES`` samples), over image translations on a grid of
-    ``HOLE_SHIFT_STEP_PX`` within ±``HOLE_SHIFT_REACH_PX`` on both axes, refined by a parabola
-    per axis.  A hole farther off than the reach shows as a shift at the grid's edge
-    (``HOLE_SHIFT_REACH_PX`` exactly in a coordinate; an interior peak stays half a step
-    inside).
+    ``HOLE_SHIFT_STEP_PX`` within ±``reach_px`` on both axes, refined by a parabola per axis.
+    A hole farther off than the reach shows as a shift at the grid's edge (``reach_px`` exactly
+    in a coordinate; an interior peak stays half a step inside).
 
     Returns
     -------
@@ -1310,7 +1313,7 @@ def _hole_shifts(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam,
     uv, normal = _hole_rims_px(camera, T, np.array([c for _, c, _ in holes]),
                                [r for _, _, r in holes], np.zeros(1))
     uv, normal = uv[0], normal[0]
-    n = int(np.ceil(HOLE_SHIFT_REACH_PX / HOLE_SHIFT_STEP_PX))
+    n = int(np.ceil(reach_px / HOLE_SHIFT_STEP_PX))
     grid = HOLE_SHIFT_STEP_PX * np.arange(-n, n + 1)
     dx, dy = np.meshgrid(grid, grid, indexing="ij")
     d = np.stack([dx.ravel(), dy.ravel()], axis=-1)  # (S, 2)
@@ -1340,12 +1343,25 @@ def _misplaced_holes(edge_src, camera, flange, names, fit: RefinedPose) -> list:
     A shift within reach common to all holes is left out (with at least three holes): it is
     what an unmodelled hole-wall crescent or edge-profile asymmetry does to every hole alike at
     a right pose (and what the fit trades against the rim), while a wrong spin moves the holes
-    along the pitch circle in different directions and a wrong branch by different amounts;
-    holes beyond the reach (a pose far off, whose holes all point the same way) always count.
+    along the pitch circle in different directions and a wrong branch by different amounts.
+    When holes at the reach agree with that common shift (a lit far wall whose inner edge is
+    stronger than the mouth's pulls every hole by up to the crescent's width), the search is
+    repeated within ``HOLE_SHIFT_WIDE_REACH_PX`` and judged there; holes beyond the reach of
+    the last search (a pose far off, whose holes all point the same way) always count.
     """
     holes, shifts = _hole_shifts(edge_src, camera, flange, fit.flange2cam, names,
                                  fit.edge_offset_px)
-    beyond = np.max(np.abs(shifts), axis=1) >= HOLE_SHIFT_REACH_PX - 1e-9 if len(holes) else []
+    reach = HOLE_SHIFT_REACH_PX
+    beyond = np.max(np.abs(shifts), axis=1) >= reach - 1e-9 if len(holes) else []
+    if len(holes) >= 3 and np.any(beyond) and np.all(
+            np.linalg.norm(shifts - shifts.mean(axis=0), axis=1) <= HOLE_MISPLACED_PX):
+        # holes at the reach that point the way of the rest: a lit inner wall whose far edge
+        # is stronger than the mouth's (a crescent several px wide) pulls every hole alike, by
+        # up to its width; look farther before judging
+        reach = HOLE_SHIFT_WIDE_REACH_PX
+        holes, shifts = _hole_shifts(edge_src, camera, flange, fit.flange2cam, names,
+                                     fit.edge_offset_px, reach)
+        beyond = np.max(np.abs(shifts), axis=1) >= reach - 1e-9
     if len(holes) >= 3:
         shifts = shifts - shifts.mean(axis=0)
     far = (np.linalg.norm(shifts, axis=1) > HOLE_MISPLACED_PX) | beyond
