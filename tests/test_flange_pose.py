@@ -549,6 +549,18 @@ def test_hole_shifts_measure_a_displaced_pose():
     assert np.all(np.linalg.norm(at_truth, axis=1) < 0.3)
 
 
+def test_dark_bores_keep_the_common_edge_offset():
+    """sim.render's bores (dark bottom, wall at 0.28 of full scale) are well below the lit-bore
+    ratio at any tilt, so their sizes keep fixing the edge offset (docs/pose.md step 10)."""
+    names = ["outer"] + [h.name for h in paper_flange().holes]
+    for seed, thickness, options in ((5, 8.0, RenderOptions.thick()),
+                                     (3, 0.0, RenderOptions.realistic())):
+        camera, flange, truth, image = _case(seed, thickness, options)
+        ratio = flange_pose._hole_interior_ratio(image.astype(np.float64), camera, flange,
+                                                 names, truth)
+        assert 0.2 < ratio < flange_pose.LIT_HOLES_RATIO - 0.05
+
+
 def test_holes_that_no_branch_explains_fail_the_image(monkeypatch):
     camera, flange, truth, image = _case(5, 8.0, RenderOptions.thick())
     monkeypatch.setattr(flange_pose, "_hole_shifts",

@@ -186,3 +186,33 @@ def test_lit_crescents_that_pull_every_hole_alike_do_not_fail_a_right_pose(monke
     monkeypatch.setattr(flange_pose, "HOLE_SHIFT_WIDE_REACH_PX", flange_pose.HOLE_SHIFT_REACH_PX)
     with pytest.raises(DetectionError, match="does not explain the bolt holes"):
         estimate_flange_pose(image, camera, flange)
+
+
+def test_lit_bores_get_an_edge_offset_of_their_own(monkeypatch):
+    """A 35°-tilted thin view under a light at the lens: the bores lit to 0.95 of the face's
+    grey level, their weak mouths pushed outwards by the thin dark line along them.  With the
+    common edge offset the flange came out 0.8–1.0 mm too near (11–14 stated σ) and 0.06° off
+    in tilt; fitting the holes' own offset takes that to −0.24…+0.04 mm and 0.02°."""
+    flange2cam = np.array([
+        [-0.30381008616, 0.87055640005, -0.38708007683, -80.05806672251],
+        [0.89793428148, 0.12583634303, -0.42175732467, -3.09189264594],
+        [-0.31845479693, -0.47570659981, -0.81993278579, 333.75825444686], [0.0, 0.0, 0.0, 1.0]])
+    options = RaycastOptions(
+        thickness=0.0, hole_depth=8.185, wrist=False, light_cam=(-4.0018, -9.4568, 0.0),
+        light_power=1.5234, ambient=0.1584, face_albedo=0.6316, wall_albedo=0.4579,
+        hole_albedo=0.6061, specular=0.2447, shininess=20.36, background_level=0.1927,
+        background_gradient=0.3491,
+        sensor=RenderOptions(blur_sigma_px=1.4839, gamma=0.4582, shot_noise=1839.0,
+                             read_noise=2.61))
+    camera, flange, image = _view(flange2cam, options, (1280, 960), 0.0)
+    names = ["outer"] + [h.name for h in flange.holes]
+    ratio = flange_pose._hole_interior_ratio(image.astype(np.float64), camera, flange, names,
+                                             flange2cam)
+    assert ratio >= flange_pose.LIT_HOLES_RATIO
+    ray = flange2cam[:3, 3] / np.linalg.norm(flange2cam[:3, 3])
+    pose = estimate_flange_pose(image, camera, flange)
+    assert abs((pose.flange2cam[:3, 3] - flange2cam[:3, 3]) @ ray) < 4 * pose.std["center_mm"]
+    assert angle_between_deg(pose.flange2cam[:3, 2], flange2cam[:3, 2]) < 0.04
+    monkeypatch.setattr(flange_pose, "LIT_HOLES_RATIO", np.inf)
+    common = estimate_flange_pose(image, camera, flange)
+    assert (common.flange2cam[:3, 3] - flange2cam[:3, 3]) @ ray < -0.6

@@ -7,7 +7,7 @@ from flangecal.errors import DegenerateError
 from flangecal.flange import paper_flange
 from flangecal.geometry.transforms import exp_pose, log_pose, transform_points
 from flangecal.sim.poses import default_camera, sample_flange2cam
-from flangecal.vision.observation import FlangeObservation, make_contour_edges
+from flangecal.vision.observation import FlangeObservation, edge_residuals, make_contour_edges
 from flangecal.vision.refine import (FitAbandoned, noise_correlation_factor, refine_flange_pose,
                                      robust_sigma)
 
@@ -37,8 +37,9 @@ def _contour_samples(camera, flange2cam, center, radius, z=0.0, spacing_px=1.5):
 
 
 def _synthetic_observation(rng, camera, flange, flange2cam, sigma_px, offset_px,
-                           outlier_fraction=0.10, wall_mm=8.0):
-    """Edge points with Gaussian noise, a common dark-side shift, outliers and a side-wall arc.
+                           outlier_fraction=0.10, wall_mm=8.0, hole_extra_px=0.0):
+    """Edge points with Gaussian noise, a common dark-side shift (the holes' ``hole_extra_px``
+    further), outliers and a side-wall arc.
 
     Returns the observation and, per contour, a boolean mask of the injected bad points.
     """
@@ -47,7 +48,8 @@ def _synthetic_observation(rng, camera, flange, flange2cam, sigma_px, offset_px,
         pts, outward, theta = _contour_samples(camera, flange2cam, center, radius)
         bright_inside = name == "outer"
         to_dark = outward if bright_inside else -outward
-        pts = pts + to_dark * (offset_px + rng.normal(0, sigma_px, len(pts)))[:, None]
+        shift = offset_px + (0.0 if bright_inside else hole_extra_px)
+        pts = pts + to_dark * (shift + rng.normal(0, sigma_px, len(pts)))[:, None]
         bad = rng.random(len(pts)) < outlier_fraction
         pts[bad] += outward[bad] * (rng.choice([-1, 1], bad.sum())
                                     * rng.uniform(4, 12, bad.sum()))[:, None]
@@ -116,6 +118,62 @@ def test_refine_without_noise_is_exact_and_rejects_wall():
     assert np.linalg.norm(err[:3]) < 1e-7 and np.linalg.norm(err[3:]) < 1e-5
     for ce, b in zip(fit.observation.contours, bad):
         assert np.array_equal(ce.inliers, ~b)
+
+
+def test_holes_own_edge_offset_removes_the_range_bias_of_holes_that_look_larger():
+    """Holes whose edges sit 0.5 px further out than the rim's offset predicts (a lit bore):
+    the common-offset fit trades that against the distance (the flange too near), the fit with the
+    holes' own offset recovers the pose exactly and measures the 0.5 px."""
+    rng = np.random.default_rng(11)
+    camera = default_camera()
+    flange = paper_flange(thickness=0.0)
+    truth = sample_flange2cam(rng, camera, flange)
+    obs, _ = _synthetic_observation(rng, camera, flange, truth, 0.0, 0.3, outlier_fraction=0.0,
+                                    wall_mm=0.0, hole_extra_px=-0.5)
+    start = truth @ exp_pose([0.002, -0.001, 0.001, 0.2, -0.1, 0.5])
+    common = refine_flange_pose(obs, start)
+    ray = truth[:3, 3] / np.linalg.norm(truth[:3, 3])
+    assert (common.flange2cam[:3, 3] - truth[:3, 3]) @ ray < -0.5  # too near, 0.75 mm here
+    own = refine_flange_pose(obs, start, hole_edge_offset=True)
+    err = log_pose(truth, own.flange2cam)
+    assert np.linalg.norm(err[:3]) < 1e-7 and np.linalg.norm(err[3:]) < 1e-4
+    assert own.edge_offset_px == pytest.approx(0.3, abs=1e-5)
+    assert own.hole_edge_offset_px == pytest.approx(-0.5, abs=1e-5)
+    assert common.hole_edge_offset_px == 0.0 and common.hole_edge_offset_std_px == 0.0
+    # the holes' offset travels with their points: the common offset alone reproduces the fit
+    # (what the joint calibration evaluates), which it does not on the raw observation
+    assert np.max(np.abs(edge_residuals(own.flange2cam, own.observation,
+                                        own.edge_offset_px))) < 1e-6
+    assert np.max(np.abs(edge_residuals(own.flange2cam, obs, own.edge_offset_px))) > 0.4
+    assert [c.extra_offset_px for c in own.observation.contours][1:] == \
+        pytest.approx([-0.5] * len(flange.holes), abs=1e-5)
+
+
+def test_holes_own_edge_offset_covariance_is_consistent_and_wider():
+    """With noise the fit stays unbiased, its covariance describes its scatter (χ²₆), and it
+    is wider along the line of sight than the common-offset fit's: the holes' sizes no longer
+    fix the offset against the distance."""
+    rng = np.random.default_rng(5)
+    camera = default_camera()
+    flange = paper_flange(thickness=0.0)
+    chi2, wider, extra = [], [], []
+    for _ in range(25):
+        truth = sample_flange2cam(rng, camera, flange)
+        obs, _ = _synthetic_observation(rng, camera, flange, truth, 0.15, 0.2,
+                                        outlier_fraction=0.0, wall_mm=0.0, hole_extra_px=-0.4)
+        own = refine_flange_pose(obs, truth, hole_edge_offset=True)
+        err = log_pose(truth, own.flange2cam)
+        chi2.append(err @ np.linalg.solve(own.cov6, err))
+        extra.append((own.hole_edge_offset_px + 0.4) / own.hole_edge_offset_std_px)
+        # on sound holes (no extra shift) the common offset's fit is the narrower one
+        sound, _ = _synthetic_observation(rng, camera, flange, truth, 0.15, 0.2,
+                                          outlier_fraction=0.0, wall_mm=0.0)
+        common = refine_flange_pose(sound, truth)
+        ray = truth[:3, 3] / np.linalg.norm(truth[:3, 3])
+        wider.append(ray @ own.cov6[3:, 3:] @ ray > 1.5 * ray @ common.cov6[3:, 3:] @ ray)
+    assert 6 - 2.2 < np.mean(chi2) < 6 + 2.2, np.mean(chi2)
+    assert abs(np.mean(extra)) < 3.0 / np.sqrt(len(extra)) * 1.5 and 0.5 < np.std(extra) < 1.6
+    assert all(wider)
 
 
 def test_abandon_score_stops_after_the_warm_up():

@@ -20,6 +20,10 @@ Pipeline of :func:`estimate_flange_pose`:
    over spin (:func:`_spin_scan`) and per-hole shifts (:func:`_hole_shifts`); a pose they
    disagree with is fitted again from the spin they give or from the other branch, and refused
    (``DetectionError``) when that does not agree either.
+5. Lit bores: where the holes' interiors are nearly as bright as the face
+   (:data:`LIT_HOLES_RATIO`), the final fit is repeated with an edge offset of the holes' own
+   (:func:`_refit_lit_holes`), so that their weak, outward-biased mouths no longer set the
+   distance.
 
 Walls.  For a flange of ``thickness`` > 0 the cylindrical side wall shows beside part of the
 rim, and its outer silhouette is a second edge near the rim; likewise each hole's inner wall
@@ -202,6 +206,16 @@ HOLE_MISPLACED_MIN = 2
 #: When holes at HOLE_SHIFT_REACH_PX agree with the others' common shift, the check looks again
 #: within this reach and applies the same rules there.
 HOLE_SHIFT_WIDE_REACH_PX = 6.0
+#: Lit bores (:func:`_hole_interior_ratio`): when the holes' interiors are at least this
+#: fraction of the face's grey level, the final fit is repeated with an edge offset of the
+#: holes' own (:func:`_refit_lit_holes`).  A bore lit to near the face's level leaves a weak
+#: step at the mouth, and a thin dark feature there (the wall seen edge-on, a shadow line)
+#: moves that weak edge outwards by much of its width: on ray-traced views the median range
+#: error grows from 0.02–0.07 mm at ratios < 0.4 to 0.3–0.5 mm at 0.75–0.9 and ≈ 1 mm above.
+#: Darker bores keep the common offset, which their sizes fix far more precisely than the
+#: rim's perspective alone (sim.render's, a dark bottom and a wall at 0.28, reach 0.66; fitted
+#: with the holes' own offset there, the centre p95 grows from 0.18 to 0.26 mm).
+LIT_HOLES_RATIO = 0.75
 #: Close calls between the two circle-pose branches (both tight passes judged on the same
 #: points, :func:`_cross_score`) closer than this ratio of scores, with normals more than 3
 #: stated σ apart, are refused rather than guessed unless the holes reject the loser
@@ -1078,6 +1092,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                                     name)
     if tie is not None and fit is kept:
         _check_tie(edge_src, camera, flange, found, tie, name)
+    fit = _refit_lit_holes(det.gray, camera, flange, found, fit)
     T = fit.flange2cam
     _check_rim_visible(det, edge_src, camera, flange, T, name)
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
@@ -1085,6 +1100,60 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                       rms_px=fit.rms_px, alternative=alternative, method="refined",
                       missing_holes=missing, observation=fit.observation,
                       edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper)
+
+
+def _hole_interior_ratio(gray, camera: CameraModel, flange: FlangeModel, names,
+                         flange2cam) -> float:
+    """Median grey level inside the holes ``names`` (their centres and half radii) over the
+    median level of the face around them (rings at 1.6 radii, within the rim and clear of the
+    other holes), at the pose ``flange2cam``; nan when either has no sample."""
+    T = np.asarray(flange2cam, dtype=np.float64)
+    holes = [(np.asarray(c, dtype=np.float64), r) for n, c, r in flange.circles()
+             if n in names and n != "outer"]
+    if not holes:
+        return float("nan")
+    theta = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
+    ring = np.column_stack([np.cos(theta), np.sin(theta)])
+    inside = np.concatenate([c + f * r * ring for c, r in holes for f in (0.0, 0.5)])
+    face = np.concatenate([c + 1.6 * r * ring for c, r in holes])
+    clear = np.linalg.norm(face, axis=1) < flange.outer_radius - 0.5
+    for c, r in holes:
+        clear &= np.linalg.norm(face - c, axis=1) > 1.3 * r
+
+    def levels(xy):
+        uv = camera.project(transform_points(T, np.column_stack([xy, np.zeros(len(xy))])))
+        h, w = gray.shape
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+        return _sample_gray(gray, uv[ok]) if np.any(ok) else np.empty(0)
+
+    lit, level = levels(inside), levels(face[clear])
+    if not lit.size or not level.size or np.median(level) <= 0:
+        return float("nan")
+    return float(np.median(lit) / np.median(level))
+
+
+def _refit_lit_holes(gray, camera: CameraModel, flange: FlangeModel, names,
+                     fit: RefinedPose) -> RefinedPose:
+    """``fit``, or — where the holes' interiors are lit (``LIT_HOLES_RATIO``) — the same edge
+    points fitted again from it with an edge offset of the holes' own, so that their sizes no
+    longer set the distance.  The refit starts at the checked pose and only moves it locally
+    (branch, spin and checks stay those of ``fit``); its covariance includes what the freed
+    offset costs."""
+    ratio = _hole_interior_ratio(gray, camera, flange, names, fit.flange2cam)
+    if not ratio >= LIT_HOLES_RATIO:
+        return fit
+    try:
+        lit = refine_flange_pose(fit.observation, fit.flange2cam,
+                                 init_edge_offset_px=fit.edge_offset_px, max_warmup=0,
+                                 max_rounds=4, round_tol_sigma=WARM_ROUND_TOL_SIGMA,
+                                 hole_edge_offset=True)
+    except (DegenerateError, np.linalg.LinAlgError):
+        return fit
+    logger.debug("image '%s': lit holes (interior %.2f of the face): holes' own edge offset "
+                 "%+.3f ± %.3f px, centre moved %.3f mm", fit.observation.image, ratio,
+                 lit.hole_edge_offset_px, lit.hole_edge_offset_std_px,
+                 float(np.linalg.norm(lit.flange2cam[:3, 3] - fit.flange2cam[:3, 3])))
+    return lit
 
 
 def _check_tie(edge_src, camera, flange, names, tie, image_name: str) -> None:

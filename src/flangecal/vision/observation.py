@@ -60,6 +60,11 @@ class ContourEdges:
         Flange-frame z of the circle's plane (default 0: the face).  The back rim of the side
         wall (z = −thickness), where it forms the flange's silhouette beside the face, is
         observed as a contour of its own.
+    extra_offset_px : float
+        A known further edge offset of this contour (px, default 0): its points are shifted by
+        ``(edge_offset_px + extra_offset_px) · offset_weight[i]`` towards the dark side.  The
+        single-image fit of lit bores measures the holes' own offset and stores it here, so
+        that every later evaluation (the joint calibration, validation) uses it.
 
     Convention
     ----------
@@ -76,6 +81,7 @@ class ContourEdges:
     inliers: np.ndarray
     offset_weight: np.ndarray | None = None
     plane_z_mm: float = 0.0
+    extra_offset_px: float = 0.0
 
     @property
     def n_points(self) -> int:
@@ -429,10 +435,11 @@ class PreparedEdges:
     """
 
     def __init__(self, observation: FlangeObservation, inliers_only: bool = True):
-        u, v, jacs, owner, counts, weights = [], [], [], [], [], []
+        u, v, jacs, owner, counts, weights, fixed = [], [], [], [], [], [], []
         for i, ce in enumerate(observation.contours):
             sel = ce.inliers if inliers_only else np.ones(ce.n_points, dtype=bool)
             weights.append(ce.offset_weights[sel])
+            fixed.append(float(ce.extra_offset_px) * weights[-1])
             u.append(ce.points_norm[sel, 0])
             v.append(ce.points_norm[sel, 1])
             jacs.append(ce.jac_px_from_norm[sel])
@@ -449,6 +456,10 @@ class PreparedEdges:
         #: per-point edge-offset weights (N,): the derivative of a residual w.r.t. the offset
         #: is ``−offset_weight``
         self.offset_weight = np.concatenate(weights) if k else np.empty(0)
+        #: per-point known shift (N,) px of the contours' ``extra_offset_px``; None when all 0
+        self.fixed_shift = np.concatenate(fixed) if k else np.empty(0)
+        if not np.any(self.fixed_shift):
+            self.fixed_shift = None
         self.side = np.array([1.0 if ce.bright_inside else -1.0 for ce in observation.contours])
         self.plane_conics = np.array([_plane_conic(ce.center_xy, ce.radius)
                                       for ce in observation.contours]).reshape(k, 3, 3)
@@ -497,7 +508,8 @@ class PreparedEdges:
         if self.n == 0:
             return np.empty(0)
         dist = self._distance(flange2cam, iterations)[1]
-        return self._side * dist - edge_offset_px * self.offset_weight
+        res = self._side * dist - edge_offset_px * self.offset_weight
+        return res if self.fixed_shift is None else res - self.fixed_shift
 
     def residuals_and_jacobian(self, flange2cam, edge_offset_px: float = 0.0,
                                iterations: int | None = None):
@@ -512,6 +524,8 @@ class PreparedEdges:
         T = np.asarray(flange2cam, dtype=np.float64)
         Hinv, dist, foot_u, foot_v, coef = self._distance(T, iterations)
         res = self._side * dist - edge_offset_px * self.offset_weight
+        if self.fixed_shift is not None:
+            res -= self.fixed_shift
         # f = pᵀ Q p with p = H⁻¹ x̃; for dH = [w]× H + v e₃ᵀ: ∂f/∂w = 2 (q × x̃), ∂f/∂v = −2 p₃ q,
         # q = H⁻ᵀ Q p = C x̃ (so ∇f = 2 q[:2]); all at the foot point, conic scaled as above.
         ca, cb, cc, lu, lv, c22 = coef

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -93,6 +93,9 @@ class RefinedPose:
         Common edge shift towards the dark side (px); 0 when not fitted.
     edge_offset_std_px : float
         Its 1σ (px); 0 when not fitted.
+    hole_edge_offset_px, hole_edge_offset_std_px : float
+        With ``hole_edge_offset``: the holes' own further shift towards their dark side (px),
+        beyond ``edge_offset_px``, and its 1σ; 0 otherwise.
     rms_px : float
         RMS residual of the inliers (px).
     sigma_px : float
@@ -126,6 +129,8 @@ class RefinedPose:
     noise_correlation: float = 1.0
     contour_sigma_px: tuple = ()
     contour_noise_correlation: tuple = ()
+    hole_edge_offset_px: float = 0.0
+    hole_edge_offset_std_px: float = 0.0
 
 
 def noise_correlation_factor(residuals_by_contour, max_lag: int = 10) -> float:
@@ -470,7 +475,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                        max_warmup: int = 6, account_correlation: bool = True,
                        round_tol_sigma: float = _ROUND_TOL_SIGMA,
                        noise_model: str = "common",
-                       abandon_score: float = math.inf) -> RefinedPose:
+                       abandon_score: float = math.inf,
+                       hole_edge_offset: bool = False) -> RefinedPose:
     """Robust maximum-likelihood flange pose from the edge points of one image.
 
     Parameters
@@ -515,6 +521,12 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         ``reject_sigma`` of its class's σ.  On rendered images the classes' σ differ by
         1.1–1.3× (the back rim ≈ 2×) and the weighting leaves the pose errors unchanged
         within their scatter (docs/pose.md), so it is not the default.
+    hole_edge_offset : bool
+        With ``fit_edge_offset``: a second offset, for the holes' contours (dark inside) only,
+        on top of the common one.  The holes' sizes then no longer fix the common offset
+        against the distance (only the rim's perspective does, far more weakly), so the
+        distance is less precise; it is meant for holes whose edges do not behave like the
+        rim's (a lit bore: :data:`flangecal.vision.flange_pose.LIT_HOLES_RATIO`).
     abandon_score : float
         Give up after the warm-up (when it accepted at least one fit) when its score — the
         robust σ of the residuals times all points over the points within ``reject_sigma`` σ
@@ -541,7 +553,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     if noise_model not in _NOISE_MODELS:
         raise ValueError(f"noise_model '{noise_model}' is unknown, expected one of "
                          f"{', '.join(_NOISE_MODELS)}.")
-    n_params = 7 if fit_edge_offset else 6
+    hole_edge_offset = bool(hole_edge_offset and fit_edge_offset)
+    n_params = 6 + int(fit_edge_offset) + int(hole_edge_offset)
     # One packing of all points serves every fit: each fit works on the rows of its inlier
     # mask, and its last evaluation (all points, at its result) gives the residuals for the
     # next rejection step and the start of the next fit, so no pose is evaluated twice.
@@ -550,15 +563,22 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         raise DegenerateError(f"image '{observation.image}': {all_points.n} edge points, expected "
                               f"at least {2 * n_params} for a pose fit.")
     offset_column = -all_points.offset_weight[:, None]
+    if hole_edge_offset:
+        in_hole = np.repeat([not c.bright_inside for c in observation.contours],
+                            all_points.counts)
+        offset_column = np.hstack([offset_column, offset_column * in_hole[:, None]])
 
     offset0 = float(init_edge_offset_px)
 
     def evaluate(T, extra):
-        # extra: [edge offset] when it is fitted, else empty (the offset stays at its start)
+        # extra: [edge offset (, the holes' further offset)] when fitted, else empty (the
+        # offset stays at its start)
         res, J6 = all_points.residuals_and_jacobian(T, extra[0] if fit_edge_offset else offset0)
+        if hole_edge_offset:
+            res = res + offset_column[:, 1] * extra[1]
         return res, (np.hstack([J6, offset_column]) if fit_edge_offset else J6)
 
-    extra = np.array([offset0]) if fit_edge_offset else np.empty(0)
+    extra = (np.array([offset0, 0.0][:n_params - 6]) if fit_edge_offset else np.empty(0))
     T = np.asarray(init_flange2cam, dtype=np.float64).copy()
     res, jac = evaluate(T, extra)
     mask = np.concatenate([c.inliers for c in observation.contours])
@@ -671,6 +691,12 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     # pooled over all contours, as a single number for the checks that use one
     corr = final.pooled_correlation
     final_obs = observation.with_inliers(masks, sigma_px=sigma_ls)
+    if hole_edge_offset:
+        # the holes' own offset goes with their points, so that any later evaluation with the
+        # common offset alone (edge_residuals, the joint calibration) reproduces this fit
+        final_obs = replace(final_obs, contours=tuple(
+            c if c.bright_inside else replace(c, extra_offset_px=c.extra_offset_px + extra[1])
+            for c in final_obs.contours))
     return RefinedPose(flange2cam=T, cov6=cov[:6, :6],
                        edge_offset_px=offset if fit_edge_offset else float(init_edge_offset_px),
                        edge_offset_std_px=float(np.sqrt(cov[6, 6])) if fit_edge_offset else 0.0,
@@ -679,4 +705,7 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                        n_inliers=n_inliers, rounds=rounds, noise_correlation=corr,
                        contour_sigma_px=tuple(float(v) for v in final.sigma[contour_class]),
                        contour_noise_correlation=tuple(float(v) for v in
-                                                       final.correlation[contour_class]))
+                                                       final.correlation[contour_class]),
+                       hole_edge_offset_px=float(extra[1]) if hole_edge_offset else 0.0,
+                       hole_edge_offset_std_px=(float(np.sqrt(cov[7, 7])) if hole_edge_offset
+                                                else 0.0))
