@@ -1140,7 +1140,7 @@ def _refit_lit_holes(gray, camera: CameraModel, flange: FlangeModel, names,
     (branch, spin and checks stay those of ``fit``); its covariance includes what the freed
     offset costs."""
     ratio = _hole_interior_ratio(gray, camera, flange, names, fit.flange2cam)
-    if not ratio >= LIT_HOLES_RATIO:
+    if not ratio >= LIT_HOLES_RATIO:  # also nan: no samples to judge by
         return fit
     try:
         lit = refine_flange_pose(fit.observation, fit.flange2cam,

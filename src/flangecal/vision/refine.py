@@ -575,10 +575,10 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         # offset stays at its start)
         res, J6 = all_points.residuals_and_jacobian(T, extra[0] if fit_edge_offset else offset0)
         if hole_edge_offset:
-            res = res + offset_column[:, 1] * extra[1]
+            res = res + offset_column[:, 1] * extra[1]  # the common offset is in res already
         return res, (np.hstack([J6, offset_column]) if fit_edge_offset else J6)
 
-    extra = (np.array([offset0, 0.0][:n_params - 6]) if fit_edge_offset else np.empty(0))
+    extra = np.array([offset0] + [0.0] * hole_edge_offset) if fit_edge_offset else np.empty(0)
     T = np.asarray(init_flange2cam, dtype=np.float64).copy()
     res, jac = evaluate(T, extra)
     mask = np.concatenate([c.inliers for c in observation.contours])
