@@ -44,7 +44,9 @@ def test_json_document_and_overlay(scene, capsys, tmp_path):
     e = doc["images"][0]
     assert e["ok"] and e["error"] is None and e["method"] == "refined"
     assert set(e) >= {"image", "ok", "error", "flange2cam", "normal_cam", "center_cam_mm", "std",
-                      "rms_px", "alternative", "method", "missing_holes", "edge_offset_px"}
+                      "rms_px", "alternative", "method", "missing_holes", "edge_offset_px",
+                      "hole_edge_offset_px"}
+    assert e["hole_edge_offset_px"] is None  # sim.render's dark bores: the common offset only
     T = np.array(e["flange2cam"])
     truth = scene["truth"]
     assert angle_between_deg(T[:3, 2], truth[:3, 2]) < 0.1

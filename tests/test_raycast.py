@@ -213,6 +213,8 @@ def test_lit_bores_get_an_edge_offset_of_their_own(monkeypatch):
     pose = estimate_flange_pose(image, camera, flange)
     assert abs((pose.flange2cam[:3, 3] - flange2cam[:3, 3]) @ ray) < 4 * pose.std["center_mm"]
     assert angle_between_deg(pose.flange2cam[:3, 2], flange2cam[:3, 2]) < 0.04
+    assert pose.hole_edge_offset_px < -0.1  # the holes look larger than the rim's offset says
     monkeypatch.setattr(flange_pose, "LIT_HOLES_RATIO", np.inf)
     common = estimate_flange_pose(image, camera, flange)
     assert (common.flange2cam[:3, 3] - flange2cam[:3, 3]) @ ray < -0.6
+    assert common.hole_edge_offset_px is None

@@ -27,12 +27,13 @@ def pose_entry(name: str, pose: FlangePose | None, error: str | None) -> dict:
                 "normal_cam": None, "center_cam_mm": None,
                 "std": {"normal_deg": None, "center_mm": None, "spin_deg": None},
                 "rms_px": None, "alternative": None, "method": None, "missing_holes": [],
-                "edge_offset_px": None}
+                "edge_offset_px": None, "hole_edge_offset_px": None}
     return {"image": name, "ok": True, "error": None, "flange2cam": pose.flange2cam,
             "normal_cam": pose.normal_cam, "center_cam_mm": pose.center_cam_mm,
             "std": dict(pose.std), "rms_px": pose.rms_px, "alternative": pose.alternative,
             "method": pose.method, "missing_holes": list(pose.missing_holes),
-            "edge_offset_px": pose.edge_offset_px}
+            "edge_offset_px": pose.edge_offset_px,
+            "hole_edge_offset_px": pose.hole_edge_offset_px}
 
 
 def _fmt(v, spec: str) -> str:

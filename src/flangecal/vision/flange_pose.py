@@ -266,6 +266,9 @@ class FlangePose:
         Edge points used (with inlier masks).
     edge_offset_px : float
         Fitted common edge shift towards the dark side (px); 0 for the paper method.
+    hole_edge_offset_px : float or None
+        The holes' own further shift (px) where their bores were lit and fitted with an offset
+        of their own (``LIT_HOLES_RATIO``); None otherwise.
     sigma_px : float
         Edge noise 1σ (px) from the fit; NaN for the paper method.
     paper : PaperPose or None
@@ -286,6 +289,7 @@ class FlangePose:
     edge_offset_px: float = 0.0
     sigma_px: float = float("nan")
     paper: PaperPose | None = field(default=None, repr=False)
+    hole_edge_offset_px: float | None = None
 
 
 def pose_std_deg_mm(flange2cam, cov6) -> dict:
@@ -1092,6 +1096,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                                     name)
     if tie is not None and fit is kept:
         _check_tie(edge_src, camera, flange, found, tie, name)
+    before = fit
     fit = _refit_lit_holes(det.gray, camera, flange, found, fit)
     T = fit.flange2cam
     _check_rim_visible(det, edge_src, camera, flange, T, name)
@@ -1099,7 +1104,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                       center_cam_mm=T[:3, 3].copy(), std=pose_std_deg_mm(T, fit.cov6),
                       rms_px=fit.rms_px, alternative=alternative, method="refined",
                       missing_holes=missing, observation=fit.observation,
-                      edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper)
+                      edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper,
+                      hole_edge_offset_px=None if fit is before else fit.hole_edge_offset_px)
 
 
 def _hole_interior_ratio(gray, camera: CameraModel, flange: FlangeModel, names,
