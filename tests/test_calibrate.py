@@ -527,3 +527,26 @@ def test_paper_gross_bound_scales_with_focal_length_and_reading_noise(tmp_path):
     coarse = RobotSpec(None, ReadingNoise(0.024, 0.6))
     noisy = dataclasses.replace(sharp, robots={"target": coarse, "vision": coarse})
     assert _paper_gross_bound_px(noisy, cal, poses) > 100.0
+
+
+@dataclass
+class ClippedFakePose(FakePose):
+    clipped_edge_fraction: float = 0.0
+    clipped_edges_kept: bool = False
+
+
+def test_a_clipped_shot_is_named_in_the_warnings(tmp_path):
+    _, session, est = _in_memory("free", 1, tmp_path, BaseLinkSpec("estimate"))
+    first = session.shots[0].image
+
+    def clipped(shot, sess, method):
+        p = est(shot, sess, method)
+        if shot.image != first:
+            return p
+        return ClippedFakePose(p.flange2cam, p.cov6, p.observation, p.edge_offset_px, p.rms_px,
+                               clipped_edge_fraction=0.31, clipped_edges_kept=True)
+
+    res = calibrate(session, "ml", pose_estimator=clipped)
+    notes = [w for w in res.warnings if "clipped (saturated)" in w]
+    assert len(notes) == 1 and f"image '{first}'" in notes[0] and "31 %" in notes[0]
+    assert "kept" in notes[0]

@@ -45,8 +45,9 @@ def test_json_document_and_overlay(scene, capsys, tmp_path):
     assert e["ok"] and e["error"] is None and e["method"] == "refined"
     assert set(e) >= {"image", "ok", "error", "flange2cam", "normal_cam", "center_cam_mm", "std",
                       "rms_px", "alternative", "method", "missing_holes", "edge_offset_px",
-                      "hole_edge_offset_px"}
+                      "hole_edge_offset_px", "clipped_edge_fraction"}
     assert e["hole_edge_offset_px"] is None  # sim.render's dark bores: the common offset only
+    assert e["clipped_edge_fraction"] == 0.0  # nothing saturated
     T = np.array(e["flange2cam"])
     truth = scene["truth"]
     assert angle_between_deg(T[:3, 2], truth[:3, 2]) < 0.1

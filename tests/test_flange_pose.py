@@ -725,3 +725,40 @@ def test_rim_contrast_in_noise_units():
     det = type("Det", (), {"gray": gray})()
     assert flange_pose._rim_contrast_sigmas(det, gray, camera, flange, truth) \
         < flange_pose.RIM_MIN_CONTRAST_SIGMAS
+
+
+def test_clipped_edge_samples_are_found_and_left_out():
+    """A bright block at full scale marks clipping; samples whose bright-side probes read
+    it are left out, unless they are nearly all of their contour's (then kept and counted)."""
+    gray = np.full((120, 120), 100.0)
+    gray[40:70, 40:70] = 255.0  # 900 pixels at the clip level
+    points = np.column_stack([np.linspace(30, 90, 14), np.full(14, 60.0)])
+    bright = np.full((3, 14), 180.0)
+    bright[:, :6] = 255.0          # contour A (10 samples): 6 clipped, 4 kept ≥ 25 %
+    bright[:, 10:] = 254.0         # contour B (4 samples): all within the margin
+    bright[0, 6] = 255.0           # one probe of three alone does not count
+    drop, left_out, kept = flange_pose._clipped_edges(gray, points, bright, [10, 4])
+    assert drop[0].tolist() == [True] * 6 + [False] * 4 and left_out == [6, 0]
+    assert not drop[1].any() and kept == [0, 4]
+    # many pixels at a maximum below full scale are a flat (noise-free or quantised) face
+    flat = np.where(gray == 255.0, 201.0, gray)
+    drop, left_out, kept = flange_pose._clipped_edges(flat, points, bright - 54.0, [10, 4])
+    assert not any(d.any() for d in drop) and left_out == [0, 0] and kept == [0, 0]
+    # a few pixels at the maximum are an unclipped face's noise, not a clip level
+    gray = np.full((120, 120), 100.0)
+    gray[50:55, 50:55] = 255.0
+    drop, left_out, kept = flange_pose._clipped_edges(gray, points, bright, [10, 4])
+    assert not any(d.any() for d in drop) and left_out == [0, 0] and kept == [0, 0]
+
+
+def test_the_clipped_note_says_what_was_done():
+    from types import SimpleNamespace
+
+    assert flange_pose.clipped_note(SimpleNamespace(image="a.png", clipped_edge_fraction=0.0,
+                                                    clipped_edges_kept=False)) is None
+    left = flange_pose.clipped_note(SimpleNamespace(image="a.png", clipped_edge_fraction=0.124,
+                                                    clipped_edges_kept=False))
+    assert left.startswith("image 'a.png':") and "12 %" in left and "left out" in left
+    kept = flange_pose.clipped_note(SimpleNamespace(image="a.png", clipped_edge_fraction=0.9,
+                                                    clipped_edges_kept=True), image="shot 3")
+    assert kept.startswith("image 'shot 3':") and "90 %" in kept and "kept" in kept

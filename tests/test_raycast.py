@@ -218,3 +218,55 @@ def test_lit_bores_get_an_edge_offset_of_their_own(monkeypatch):
     common = estimate_flange_pose(image, camera, flange)
     assert (common.flange2cam[:3, 3] - flange2cam[:3, 3]) @ ray < -0.6
     assert common.hole_edge_offset_px is None
+
+
+# a thin plate under a glossy lamp: the highlight clips the face over ~0.8 % of the image,
+# along ~70 % of the rim and all round two bolt holes
+_CLIPPED_VIEW = np.array([
+    [0.66881928762, -0.74078463079, -0.06260104869, 85.97665744294],
+    [-0.74340036636, -0.66573600103, -0.0644319193, 22.62357927929],
+    [0.00605440373, 0.08963095289, -0.99595664388, 374.38921326647], [0.0, 0.0, 0.0, 1.0]])
+_GLOSSY = RaycastOptions(
+    thickness=0.0, hole_depth=13.8, wrist=False, light_cam=(-93.61, 60.54, 133.11),
+    light_power=1.7783, ambient=0.0636, face_albedo=0.59, wall_albedo=0.298, hole_albedo=0.571,
+    specular=0.8, shininess=30.0, background_level=0.1164, background_gradient=0.2814,
+    sensor=RenderOptions(blur_sigma_px=0.929, gamma=0.4254, shot_noise=1678.0, read_noise=1.51))
+
+
+def test_edges_on_a_clipped_face_are_left_out(monkeypatch):
+    """Clipping cuts the top off the edge profiles beside the highlight and moves their gradient
+    maxima towards the dark side by an amount the clipped levels cannot tell: kept, they tilted
+    this pose 0.44° (6.8 stated σ) and moved it 0.24 mm; left out, 0.17° and 0.09 mm (over four
+    noise draws 0.09–0.30° against 0.38–0.44°)."""
+    camera, flange, image = _view(_CLIPPED_VIEW, _GLOSSY, (1280, 960), 0.0)
+    assert np.mean(image >= 255) > 0.005
+    pose = estimate_flange_pose(image, camera, flange)
+    rim = next(c for c in pose.observation.contours if c.name == "outer")
+    assert rim.clipped_left_out > 200 and rim.clipped_kept == 0
+    assert 0.3 < pose.clipped_edge_fraction < 0.5
+    # two bolt holes lie in the highlight all round: their samples stay (the shift is then
+    # nearly the same all round them), and the pose says so
+    assert pose.clipped_edges_kept
+    assert angle_between_deg(pose.flange2cam[:3, 2], _CLIPPED_VIEW[:3, 2]) < 0.25
+    assert np.linalg.norm(pose.flange2cam[:3, 3] - _CLIPPED_VIEW[:3, 3]) < 0.15
+    monkeypatch.setattr(flange_pose, "SATURATED_MIN_PIXELS", 10 ** 9)
+    kept = estimate_flange_pose(image, camera, flange)
+    assert kept.clipped_edge_fraction == 0.0
+    assert angle_between_deg(kept.flange2cam[:3, 2], _CLIPPED_VIEW[:3, 2]) > 0.35
+
+
+def test_the_pose_command_notes_a_clipped_face(tmp_path, capsys):
+    from flangecal.cli import main
+
+    camera, _, image = _view(_CLIPPED_VIEW, _GLOSSY, (1280, 960), 0.0)
+    path = tmp_path / "glossy.png"
+    cv2.imwrite(str(path), image)
+    cam = tmp_path / "camera.yaml"
+    cam.write_text(camera.to_opencv_yaml())
+    assert main(["pose", str(path), "--camera", str(cam), "--flange", "paper", "--json"]) == 0
+    out, err = capsys.readouterr()
+    import json
+    entry = json.loads(out)["images"][0]
+    assert 0.3 < entry["clipped_edge_fraction"] < 0.5
+    assert "clipped (saturated) along" in err and "glossy.png" in err
+    assert err.count("\n") == 1  # one sentence

@@ -14,7 +14,7 @@ from .._io import (OutputFolder, atomic_write_bytes, check_output_targets, check
 from ..camera import read_camera
 from ..errors import FlangecalError, InputError
 from ..flange import PRESETS, read_flange
-from ..vision.flange_pose import METHODS, FlangePose, estimate_flange_pose
+from ..vision.flange_pose import METHODS, FlangePose, clipped_note, estimate_flange_pose
 from ..vision.imageio import read_image
 
 FORMAT = "flangecal.pose/1"
@@ -27,13 +27,15 @@ def pose_entry(name: str, pose: FlangePose | None, error: str | None) -> dict:
                 "normal_cam": None, "center_cam_mm": None,
                 "std": {"normal_deg": None, "center_mm": None, "spin_deg": None},
                 "rms_px": None, "alternative": None, "method": None, "missing_holes": [],
-                "edge_offset_px": None, "hole_edge_offset_px": None}
+                "edge_offset_px": None, "hole_edge_offset_px": None,
+                "clipped_edge_fraction": None}
     return {"image": name, "ok": True, "error": None, "flange2cam": pose.flange2cam,
             "normal_cam": pose.normal_cam, "center_cam_mm": pose.center_cam_mm,
             "std": dict(pose.std), "rms_px": pose.rms_px, "alternative": pose.alternative,
             "method": pose.method, "missing_holes": list(pose.missing_holes),
             "edge_offset_px": pose.edge_offset_px,
-            "hole_edge_offset_px": pose.hole_edge_offset_px}
+            "hole_edge_offset_px": pose.hole_edge_offset_px,
+            "clipped_edge_fraction": pose.clipped_edge_fraction}
 
 
 def _fmt(v, spec: str) -> str:
@@ -106,6 +108,7 @@ def run(args) -> int:
     with (OutputFolder(args.overlay, "--overlay") if args.overlay
           else contextlib.nullcontext()) as overlays:
         entries = []
+        notes: list[str] = []
         exit_code = 0
         for path in args.images:
             try:
@@ -117,6 +120,9 @@ def run(args) -> int:
                 exit_code = exit_code or exc.exit_code  # the first failure's kind: 2, 3, ...
                 continue
             entries.append(pose_entry(path, pose, None))
+            note = clipped_note(pose)
+            if note:
+                notes.append(note)
             if overlays is not None:
                 _write_overlay(overlays.path, path, image, camera, flange, pose)
         if overlays is not None and any(e["ok"] for e in entries):
@@ -127,6 +133,8 @@ def run(args) -> int:
         print(_table(entries))
         print(f"method {args.method}; 1σ from the linearised covariance of the edge fit"
               if args.method == "refined" else "method paper (no covariance model)")
+    for note in notes:
+        print(f"flangecal pose: note: {note}", file=sys.stderr)
     failed = [e for e in entries if not e["ok"]]
     for e in failed:
         print(f"flangecal pose: {e['error']}", file=sys.stderr)

@@ -56,7 +56,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -177,6 +177,20 @@ NOMINAL_GAMMA = 1 / 2.2
 LEVEL_PROBE_PX = 3.0
 #: Moving-average length (samples along the contour) of the edge-shift shape.
 LEVEL_SMOOTH_SAMPLES = 9
+#: Clipped (saturated) face.  Within the flange's bounding box, at least SATURATED_MIN_PIXELS
+#: pixels at full scale (≥ SATURATED_GREY on the 0–255 grey scale of ``to_gray``, which maps
+#: 10-, 12- and 16-bit data there too) mark the face as clipped (a noisy unclipped face has a
+#: few pixels at its maximum; a noise-free or quantised flat one many, but below full scale).  An edge sample whose bright-side
+#: level probes (median of the three) read within SATURATED_MARGIN grey levels of it is left
+#: out (docs/pose.md, step 6: the median of the probes measured best): the clip cuts off the
+#: top of its profile, which moves the gradient maximum towards the dark side by an amount the
+#: levels cannot tell (the true bright level is unknown).  A contour that would keep less than
+#: SATURATED_KEEP_FRACTION of its samples keeps them all: clipped nearly all round, its shift is
+#: nearly uniform, which the fitted offset takes up in part (FlangePose.clipped_edges_kept).
+SATURATED_MIN_PIXELS = 50
+SATURATED_GREY = 254.5
+SATURATED_MARGIN = 2.0
+SATURATED_KEEP_FRACTION = 0.25
 
 #: Spin re-search (:func:`_spin_scan`): the holes' predicted contours are correlated with the
 #: image's edges over ±SPIN_SCAN_DEG about the face normal (the rim does not move), in steps
@@ -273,6 +287,12 @@ class FlangePose:
         Edge noise 1σ (px) from the fit; NaN for the paper method.
     paper : PaperPose or None
         The paper stage's full result.
+    clipped_edge_fraction : float
+        Share of the final fit's edge samples whose bright side was clipped (a saturated face,
+        ``SATURATED_MIN_PIXELS``); 0 when none was, or for the paper method.
+    clipped_edges_kept : bool
+        Some of those samples were kept (their contour was clipped nearly all round), so the
+        pose carries their unknown bias.
     """
 
     image: str
@@ -290,6 +310,8 @@ class FlangePose:
     sigma_px: float = float("nan")
     paper: PaperPose | None = field(default=None, repr=False)
     hole_edge_offset_px: float | None = None
+    clipped_edge_fraction: float = 0.0
+    clipped_edges_kept: bool = False
 
 
 def pose_std_deg_mm(flange2cam, cov6) -> dict:
@@ -765,6 +787,41 @@ def _filter_ratio(edge_sigma_px, filter_sigma_px) -> np.ndarray:
     return np.where(np.isfinite(total), scale / np.sqrt(blur_sq), 0.0)
 
 
+def _clipped_edges(gray, points, bright_values, counts) -> tuple[list, list, list]:
+    """Edge samples with a clipped bright side (see ``SATURATED_MIN_PIXELS``), per contour
+    (``counts`` consecutive rows of ``points`` (M, 2), the found samples; ``bright_values``
+    (3, M) their bright-side level probes): the mask of those to leave out, how many are left
+    out and how many are kept (a contour clipped nearly all round keeps them)."""
+    n = len(counts)
+    none = ([np.zeros(c, dtype=bool) for c in counts], [0] * n, [0] * n)
+    if len(points) == 0:
+        return none
+    # the flange's bounding box with the probes' reach: a clipped face shows many pixels at
+    # the clip level there, an unclipped one a few at its noisy maximum
+    h, w = gray.shape
+    x0, y0 = np.floor(points.min(axis=0) - 3 * LEVEL_PROBE_PX).astype(int)
+    x1, y1 = np.ceil(points.max(axis=0) + 3 * LEVEL_PROBE_PX + 1).astype(int)
+    box = gray[max(y0, 0):min(y1, h), max(x0, 0):min(x1, w)]
+    if box.size == 0:
+        return none
+    top = float(box.max())
+    if top < SATURATED_GREY or np.count_nonzero(box >= top - 0.25) < SATURATED_MIN_PIXELS:
+        return none
+    near = np.median(bright_values, axis=0) >= top - SATURATED_MARGIN
+    drop, left_out, kept = [], [], []
+    for part in np.split(near, np.cumsum(counts)[:-1]):
+        n_clipped = int(np.count_nonzero(part))
+        if part.size - n_clipped >= SATURATED_KEEP_FRACTION * part.size:
+            drop.append(part)
+            left_out.append(n_clipped)
+            kept.append(0)
+        else:
+            drop.append(np.zeros(part.size, dtype=bool))
+            left_out.append(0)
+            kept.append(n_clipped)
+    return drop, left_out, kept
+
+
 def _observation(camera, gray, searches, edge_points, image_name,
                  edge_sigma_px=None) -> FlangeObservation:
     contours, shapes = [], []
@@ -809,11 +866,20 @@ def _observation(camera, gray, searches, edge_points, image_name,
             flat[rows] = gamma_edge_shift(bright[rows], dark[rows], filter_ratio=float(r),
                                           counts=groups[groups > 0])
         shifts = np.split(flat, np.cumsum(counts)[:-1])
+    drop, left_out, kept = (_clipped_edges(gray, P, values[:3], counts) if levels
+                            else ([np.zeros(0, dtype=bool)] * len(edge_points),
+                                  [0] * len(edge_points), [0] * len(edge_points)))
+    edge_points = list(edge_points)
     for i, pts in enumerate(edge_points):
         ok = oks[i]
         shape = np.full(len(pts), np.nan)
         if ok.any():
             shape[ok] = _circular_smooth(shifts[i], LEVEL_SMOOTH_SAMPLES)
+            if drop[i].any():
+                rows = np.flatnonzero(ok)[drop[i]]
+                edge_points[i] = pts = pts.copy()
+                pts[rows] = np.nan
+                shape[rows] = np.nan
         shapes.append(shape)
     finite = np.concatenate([sh[np.isfinite(sh)] for sh in shapes]) if shapes else np.empty(0)
     # scale so that the fitted offset reads as the median edge shift (px)
@@ -838,12 +904,14 @@ def _observation(camera, gray, searches, edge_points, image_name,
     if good.any():
         all_jac[good] = camera.distort_jacobian(all_norm[good])
     bounds = np.cumsum([len(p) for p in edge_points])[:-1]
-    for s, pts, shape, norm, jac in zip(searches, edge_points, shapes, np.split(all_norm, bounds),
-                                        np.split(all_jac, bounds)):
-        contours.append(make_contour_edges(camera, s.name, s.center_xy, s.radius, pts,
-                                           s.bright_inside, offset_weight=shape / scale,
-                                           points_norm=norm, jac_px_from_norm=jac,
-                                           plane_z_mm=s.plane_z))
+    for s, pts, shape, norm, jac, n_out, n_kept in zip(
+            searches, edge_points, shapes, np.split(all_norm, bounds), np.split(all_jac, bounds),
+            left_out, kept):
+        c = make_contour_edges(camera, s.name, s.center_xy, s.radius, pts,
+                               s.bright_inside, offset_weight=shape / scale,
+                               points_norm=norm, jac_px_from_norm=jac, plane_z_mm=s.plane_z)
+        contours.append(replace(c, clipped_left_out=n_out, clipped_kept=n_kept)
+                        if n_out or n_kept else c)
     return FlangeObservation(image_name, tuple(c for c in contours if c.n_points > 0), np.nan)
 
 
@@ -1105,7 +1173,36 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                       rms_px=fit.rms_px, alternative=alternative, method="refined",
                       missing_holes=missing, observation=fit.observation,
                       edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper,
-                      hole_edge_offset_px=None if fit is before else fit.hole_edge_offset_px)
+                      hole_edge_offset_px=None if fit is before else fit.hole_edge_offset_px,
+                      **_clipped_summary(fit.observation))
+
+
+def clipped_note(pose, image: str | None = None) -> str | None:
+    """One sentence for a pose whose face was clipped (saturated) along some of its edges
+    (``FlangePose.clipped_edge_fraction`` > 0), None otherwise; ``image`` names the image
+    (default ``pose.image``)."""
+    fraction = getattr(pose, "clipped_edge_fraction", 0.0)
+    if not fraction > 0:
+        return None
+    name = pose.image if image is None else image
+    share = f"{100 * fraction:.0f} %"
+    if getattr(pose, "clipped_edges_kept", False):
+        return (f"image '{name}': the face is clipped (saturated) along {share} of its "
+                f"edge samples, some contour nearly all round, so those were kept and bias the "
+                f"pose by an amount that cannot be measured; expected an exposure that keeps the "
+                f"face below full scale.")
+    return (f"image '{name}': the face is clipped (saturated) along {share} of its edge "
+            f"samples; those were left out and the pose rests on the others (a lower exposure "
+            f"would keep them all).")
+
+
+def _clipped_summary(obs: FlangeObservation) -> dict:
+    """``clipped_edge_fraction`` and ``clipped_edges_kept`` of :class:`FlangePose`."""
+    left_out = sum(c.clipped_left_out for c in obs.contours)
+    kept = sum(c.clipped_kept for c in obs.contours)
+    total = sum(c.n_points for c in obs.contours) + left_out
+    return {"clipped_edge_fraction": (left_out + kept) / total if total else 0.0,
+            "clipped_edges_kept": kept > 0}
 
 
 def _hole_interior_ratio(gray, camera: CameraModel, flange: FlangeModel, names,

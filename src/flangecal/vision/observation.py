@@ -65,6 +65,10 @@ class ContourEdges:
         ``(edge_offset_px + extra_offset_px) · offset_weight[i]`` towards the dark side.  The
         single-image fit of lit bores measures the holes' own offset and stores it here, so
         that every later evaluation (the joint calibration, validation) uses it.
+    clipped_left_out, clipped_kept : int
+        Edge samples of this contour whose bright side was clipped (a saturated face): left
+        out of ``points_px`` (their positions are biased by an unknown amount), or — when they
+        were nearly all of the contour's samples — kept in it.
 
     Convention
     ----------
@@ -82,6 +86,8 @@ class ContourEdges:
     offset_weight: np.ndarray | None = None
     plane_z_mm: float = 0.0
     extra_offset_px: float = 0.0
+    clipped_left_out: int = 0
+    clipped_kept: int = 0
 
     @property
     def n_points(self) -> int:
