@@ -240,6 +240,11 @@ def main(argv=None) -> int:
                          "ray-traced sim.raycast with RaycastOptions.randomized per image")
     ap.add_argument("--ring-light", type=float, default=1 / 3, metavar="P",
                     help="raycast: probability of a ring light at the lens (default 1/3)")
+    ap.add_argument("--specular", type=float, metavar="S",
+                    help="raycast: the face's and wall's Blinn–Phong weight instead of the "
+                         "random draw (0–0.25): a glossy metal face, e.g. 0.5–0.8")
+    ap.add_argument("--shininess", type=float, metavar="N",
+                    help="raycast: the Blinn–Phong exponent instead of the random draw (5–40)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--kinds", default="all", help="comma-separated scene-kind indices (0-3)")
     ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
@@ -270,12 +275,19 @@ def main(argv=None) -> int:
                     or args.defocus is not None or args.halo is not None
                     or args.gaussian_scale != 1.0):
         ap.error("the scene and camera overrides apply to --renderer sim only")
+    if not raycast and (args.specular is not None or args.shininess is not None):
+        ap.error("--specular and --shininess apply to --renderer raycast only")
+    gloss = {name: value for name, value in (("specular", args.specular),
+                                             ("shininess", args.shininess))
+             if value is not None}
     render = None
     if raycast:
         def render(camera, flange_, truth, rng):
             opts = RaycastOptions.randomized(rng, truth, flange_.thickness > 0,
                                              ring_light=args.ring_light)
-            return raycast_flange(camera, flange_, truth, opts, rng)
+            # the draw itself is kept (the same scenes), only the lobe replaced
+            return raycast_flange(camera, flange_, truth, dataclasses.replace(opts, **gloss),
+                                  rng)
     flange = read_flange(args.flange) if args.flange else None
     distance_mm = tuple(float(v) for v in args.distance.split(","))
     kinds = list(enumerate(scene_kinds()))
@@ -319,11 +331,12 @@ def main(argv=None) -> int:
     text = markdown(results, args.n, args.seed, time.perf_counter() - t0)
     if raycast:
         text = (f"`sim.raycast`, `RaycastOptions.randomized` per image (ring light with "
-                f"probability {args.ring_light:.2g}). " + text)
+                f"probability {args.ring_light:.2g}"
+                + "".join(f", {k} {v:g}" for k, v in gloss.items()) + "). " + text)
     print(text)
     # only the full default run goes into the docs
     default_raycast = not raycast or (args.n == 60 and abs(args.ring_light - 1 / 3) < 1e-12)
-    if not (args.no_docs or overrides or args.kinds != "all" or flange is not None
+    if not (args.no_docs or overrides or gloss or args.kinds != "all" or flange is not None
             or args.distance != "280,520" or not default_raycast):
         if raycast:
             write_doc(text, RAY_START, RAY_END)

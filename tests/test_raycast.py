@@ -270,3 +270,30 @@ def test_the_pose_command_notes_a_clipped_face(tmp_path, capsys):
     assert 0.3 < entry["clipped_edge_fraction"] < 0.5
     assert "clipped (saturated) along" in err and "glossy.png" in err
     assert err.count("\n") == 1  # one sentence
+
+
+def test_the_holes_choose_the_branch_when_face_and_wall_merge(monkeypatch):
+    """A 32°-tilted thick flange under a broad glossy lobe: face and side wall are both
+    clipped white and form one near-circular silhouette, which the wrong branch (39° off)
+    fits better than the right one.  The holes cannot be fitted there (holes-only score ~1 px
+    against 0.07 px at the right branch), so they decide the close call."""
+    flange2cam = np.array([
+        [-0.14035193984, -0.8352024264, -0.53173136068, 114.42730744968],
+        [-0.98949856916, 0.13706421202, 0.04589099496, 20.29986886159],
+        [0.03455306962, 0.53258831073, -0.84566883391, 492.03656263761], [0.0, 0.0, 0.0, 1.0]])
+    options = RaycastOptions(
+        thickness=8.0, hole_depth=13.16, wrist=True, light_cam=(-186.47, 131.90, 80.24),
+        light_power=1.2097, ambient=0.1131, face_albedo=0.6987, wall_albedo=0.5783,
+        hole_albedo=0.2301, wrist_albedo=0.2274, specular=0.5, shininess=8.0,
+        background_level=0.138, background_gradient=0.0748,
+        sensor=RenderOptions(blur_sigma_px=1.588, gamma=0.4416, shot_noise=2536.0,
+                             read_noise=2.74))
+    camera = default_camera(1280, 960)
+    flange = paper_flange(thickness=8.0)
+    image = raycast_flange(camera, flange, flange2cam, options, np.random.default_rng(2))
+    pose = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(pose.flange2cam[:3, 2], flange2cam[:3, 2]) < 0.2
+    assert pose.clipped_edges_kept  # and the user is told that the face is clipped all round
+    monkeypatch.setattr(flange_pose, "HOLE_BRANCH_RATIO", np.inf)
+    rim_decides = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(rim_decides.flange2cam[:3, 2], flange2cam[:3, 2]) > 20.0

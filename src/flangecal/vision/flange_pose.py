@@ -142,6 +142,10 @@ BRANCH_CLEAR_RATIO = 1.5
 WARMUP_SCORE_FLOOR = 0.8
 #: Two first-pass fits whose normals are closer than this (deg) reached the same solution.
 SAME_SOLUTION_DEG = 1.0
+#: In a close call between the branches of a thick flange, a branch whose holes-only fit
+#: (:func:`_check_hole_pattern`) scores this factor worse than the other's loses, whatever the
+#: rim says (rendered views: 0.07–0.18 px at the right branch, 0.97–1.30 px at the wrong one).
+HOLE_BRANCH_RATIO = 4.0
 #: Residuals beyond this many σ count as a constant in :func:`_cross_score` (truncated loss).
 CROSS_SCORE_CLIP_SIGMAS = 3.0
 #: Near-frontal views of a thick flange (both branches fitted): the hole pattern's own pose is
@@ -1121,9 +1125,9 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
             other = None
         # a side wall brighter than the face can pull the rim's start (and both branches)
         # several degrees off near a frontal view; the holes are not affected by it
-        def hole_checked(first: RefinedPose) -> RefinedPose:
+        def hole_checked(first: RefinedPose) -> tuple[RefinedPose, float]:
             if flange.thickness <= 0:
-                return first
+                return first, math.nan
             return _check_hole_pattern(det.gray, edge_src, camera, flange, found, first, name)
 
         score_fit = _fit_score(fit)
@@ -1135,16 +1139,27 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                                                                            score_other):
             if score_other < score_fit:
                 fit, alternative = other, paper.flange2cam
-            fit = hole_checked(fit)
+            fit, _ = hole_checked(fit)
         else:
             # a close call: the first pass's points and scores differ between the branches
             # (each searched along its own contours); judge both refined poses on the same
             # points, all edges either branch found (the back-rim contour included)
-            tight_fit = tight_pass(hole_checked(fit))
-            tight_other = tight_pass(hole_checked(other))
+            checked_fit, holes_fit = hole_checked(fit)
+            checked_other, holes_other = hole_checked(other)
+            tight_fit = tight_pass(checked_fit)
+            tight_other = tight_pass(checked_other)
             score_fit = _cross_score(tight_fit, tight_other)
             score_other = _cross_score(tight_other, tight_fit)
-            if score_other < score_fit:
+            # the rim's conic fits both branches by construction, and a side wall that merges
+            # with the face into one silhouette (both clipped, or as bright) can make the
+            # wrong one fit the rim better; the holes cannot be fitted at the wrong branch
+            by_holes = (holes_fit > HOLE_BRANCH_RATIO * holes_other
+                        or holes_other > HOLE_BRANCH_RATIO * holes_fit)
+            if by_holes:
+                logger.debug("image '%s': the holes decide the branch (holes-only scores "
+                             "%.3f and %.3f px)", name, holes_fit, holes_other)
+            if (holes_fit > HOLE_BRANCH_RATIO * holes_other if by_holes
+                    else score_other < score_fit):
                 tight, alternative = tight_other, paper.flange2cam
             else:
                 tight = tight_fit
@@ -1153,7 +1168,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
             apart = angle_between_deg(tight_fit.flange2cam[:3, 2], tight_other.flange2cam[:3, 2])
             stated = max(pose_std_deg_mm(t.flange2cam, t.cov6)["normal_deg"]
                          for t in (tight_fit, tight_other))
-            if (apart >= max(SAME_SOLUTION_DEG, 3.0 * stated) and max(score_fit, score_other)
+            if (not by_holes and apart >= max(SAME_SOLUTION_DEG, 3.0 * stated)
+                    and max(score_fit, score_other)
                     < BRANCH_AMBIGUOUS_RATIO * min(score_fit, score_other)):
                 tie = (tight_fit if tight is tight_other else tight_other,
                        min(score_fit, score_other), max(score_fit, score_other), apart)
@@ -1596,8 +1612,10 @@ def _check_wall_contour(fit: RefinedPose) -> RefinedPose:
 
 
 def _check_hole_pattern(gray, edge_src, camera, flange, names, fit: RefinedPose,
-                        image_name) -> RefinedPose:
-    """``fit``, or the first pass started again from the holes' own pose when that fits better.
+                        image_name) -> tuple[RefinedPose, float]:
+    """``fit``, or the first pass started again from the holes' own pose when that fits better;
+    and the ``_fit_score`` of the holes-only fit (NaN when it failed), which the branch choice
+    uses: at a wrong branch the holes do not fit (``HOLE_BRANCH_RATIO``).
 
     Near a frontal view the rim conic's tilt is poorly conditioned (the ellipse's eccentricity
     is second order in the tilt), and a side wall brighter than the face merges with the rim
@@ -1614,23 +1632,24 @@ def _check_hole_pattern(gray, edge_src, camera, flange, names, fit: RefinedPose,
         hole_fit = _first_pass(gray, edge_src, camera, flange, holes, fit.flange2cam,
                                fit.edge_offset_px, image_name)
     except DegenerateError:
-        return fit
+        return fit, math.nan
+    holes_score = _fit_score(hole_fit)
     # the first pass's covariance leaves out the serial correlation of the edge noise
     sigma_deg = HOLE_NOISE_CORRELATION * pose_std_deg_mm(hole_fit.flange2cam,
                                                          hole_fit.cov6)["normal_deg"]
     gap_deg = angle_between_deg(hole_fit.flange2cam[:3, 2], fit.flange2cam[:3, 2])
     if not gap_deg > HOLE_CHECK_SIGMAS * sigma_deg:
-        return fit
+        return fit, holes_score
     try:
         other = _first_pass(gray, edge_src, camera, flange, names, hole_fit.flange2cam,
                             hole_fit.edge_offset_px, image_name)
     except DegenerateError:
-        return fit
+        return fit, holes_score
     if _fit_score(other) < _fit_score(fit):
         logger.debug("image '%s': start from the hole pattern (normals %.2f° apart, σ %.2f°)",
                      image_name, gap_deg, sigma_deg)
-        return other
-    return fit
+        return other, holes_score
+    return fit, holes_score
 
 
 def _fit_score(fit: RefinedPose) -> float:
