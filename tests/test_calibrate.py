@@ -532,7 +532,7 @@ def test_paper_gross_bound_scales_with_focal_length_and_reading_noise(tmp_path):
 @dataclass
 class ClippedFakePose(FakePose):
     clipped_edge_fraction: float = 0.0
-    clipped_edges_kept: bool = False
+    clipped_kept_fraction: float = 0.0
 
 
 def test_a_clipped_shot_is_named_in_the_warnings(tmp_path):
@@ -544,7 +544,7 @@ def test_a_clipped_shot_is_named_in_the_warnings(tmp_path):
         if shot.image != first:
             return p
         return ClippedFakePose(p.flange2cam, p.cov6, p.observation, p.edge_offset_px, p.rms_px,
-                               clipped_edge_fraction=0.31, clipped_edges_kept=True)
+                               clipped_edge_fraction=0.31, clipped_kept_fraction=0.31)
 
     res = calibrate(session, "ml", pose_estimator=clipped)
     notes = [w for w in res.warnings if "clipped (saturated)" in w]

@@ -45,9 +45,9 @@ def test_json_document_and_overlay(scene, capsys, tmp_path):
     assert e["ok"] and e["error"] is None and e["method"] == "refined"
     assert set(e) >= {"image", "ok", "error", "flange2cam", "normal_cam", "center_cam_mm", "std",
                       "rms_px", "alternative", "method", "missing_holes", "edge_offset_px",
-                      "hole_edge_offset_px", "clipped_edge_fraction"}
+                      "hole_edge_offset_px", "clipped_edge_fraction", "clipped_kept_fraction"}
     assert e["hole_edge_offset_px"] is None  # sim.render's dark bores: the common offset only
-    assert e["clipped_edge_fraction"] == 0.0  # nothing saturated
+    assert e["clipped_edge_fraction"] == 0.0 and e["clipped_kept_fraction"] == 0.0
     T = np.array(e["flange2cam"])
     truth = scene["truth"]
     assert angle_between_deg(T[:3, 2], truth[:3, 2]) < 0.1
@@ -65,6 +65,11 @@ def test_paper_method_and_table(scene, capsys):
     out = capsys.readouterr().out
     assert code == 0
     assert "good.png" in out and "yes" in out and "paper" in out
+    assert main(["pose", scene["good"], "--camera", scene["camera"], "--flange", "paper",
+                 "--method", "paper", "--json"]) == 0
+    e = json.loads(capsys.readouterr().out)["images"][0]
+    # the closed form does not look for a clipped face
+    assert e["clipped_edge_fraction"] is None and e["clipped_kept_fraction"] is None
 
 
 def test_bad_images_give_ok_false(scene, capsys):

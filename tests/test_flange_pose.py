@@ -754,11 +754,16 @@ def test_clipped_edge_samples_are_found_and_left_out():
 def test_the_clipped_note_says_what_was_done():
     from types import SimpleNamespace
 
-    assert flange_pose.clipped_note(SimpleNamespace(image="a.png", clipped_edge_fraction=0.0,
-                                                    clipped_edges_kept=False)) is None
-    left = flange_pose.clipped_note(SimpleNamespace(image="a.png", clipped_edge_fraction=0.124,
-                                                    clipped_edges_kept=False))
+    def note(fraction, kept, **kw):
+        return flange_pose.clipped_note(SimpleNamespace(
+            image="a.png", clipped_edge_fraction=fraction, clipped_kept_fraction=kept), **kw)
+
+    assert note(0.0, 0.0) is None
+    left = note(0.124, 0.0)
     assert left.startswith("image 'a.png':") and "12 %" in left and "left out" in left
-    kept = flange_pose.clipped_note(SimpleNamespace(image="a.png", clipped_edge_fraction=0.9,
-                                                    clipped_edges_kept=True), image="shot 3")
-    assert kept.startswith("image 'shot 3':") and "90 %" in kept and "kept" in kept
+    assert "kept" not in left
+    both = note(0.39, 0.13)
+    assert "39 %" in both and "26 % were left out" in both and "13 % kept" in both
+    kept = note(0.9, 0.9, image="shot 3")
+    assert kept.startswith("image 'shot 3':") and "90 %" in kept and "left out" not in kept
+    assert "< 1 %" in note(0.003, 0.0)

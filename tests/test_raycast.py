@@ -246,7 +246,7 @@ def test_edges_on_a_clipped_face_are_left_out(monkeypatch):
     assert 0.3 < pose.clipped_edge_fraction < 0.5
     # two bolt holes lie in the highlight all round: their samples stay (the shift is then
     # nearly the same all round them), and the pose says so
-    assert pose.clipped_edges_kept
+    assert 0.05 < pose.clipped_kept_fraction < 0.2
     assert angle_between_deg(pose.flange2cam[:3, 2], _CLIPPED_VIEW[:3, 2]) < 0.25
     assert np.linalg.norm(pose.flange2cam[:3, 3] - _CLIPPED_VIEW[:3, 3]) < 0.15
     monkeypatch.setattr(flange_pose, "SATURATED_MIN_PIXELS", 10 ** 9)
@@ -268,8 +268,16 @@ def test_the_pose_command_notes_a_clipped_face(tmp_path, capsys):
     import json
     entry = json.loads(out)["images"][0]
     assert 0.3 < entry["clipped_edge_fraction"] < 0.5
+    assert 0.05 < entry["clipped_kept_fraction"] < 0.2
     assert "clipped (saturated) along" in err and "glossy.png" in err
+    assert "were left out, and" in err and "kept because" in err
     assert err.count("\n") == 1  # one sentence
+    # with a failing image too, the failure's sentence comes first
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((960, 1280), 90, np.uint8))
+    assert main(["pose", str(path), str(blank), "--camera", str(cam), "--flange", "paper"]) == 3
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 2 and "blank.png" in lines[0] and "note:" in lines[1]
 
 
 def test_the_holes_choose_the_branch_when_face_and_wall_merge(monkeypatch):
@@ -293,7 +301,7 @@ def test_the_holes_choose_the_branch_when_face_and_wall_merge(monkeypatch):
     image = raycast_flange(camera, flange, flange2cam, options, np.random.default_rng(2))
     pose = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(pose.flange2cam[:3, 2], flange2cam[:3, 2]) < 0.2
-    assert pose.clipped_edges_kept  # and the user is told that the face is clipped all round
+    assert pose.clipped_kept_fraction > 0.5  # and the user is told: clipped nearly all round
     monkeypatch.setattr(flange_pose, "HOLE_BRANCH_RATIO", np.inf)
     rim_decides = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(rim_decides.flange2cam[:3, 2], flange2cam[:3, 2]) > 20.0

@@ -28,14 +28,16 @@ def pose_entry(name: str, pose: FlangePose | None, error: str | None) -> dict:
                 "std": {"normal_deg": None, "center_mm": None, "spin_deg": None},
                 "rms_px": None, "alternative": None, "method": None, "missing_holes": [],
                 "edge_offset_px": None, "hole_edge_offset_px": None,
-                "clipped_edge_fraction": None}
+                "clipped_edge_fraction": None, "clipped_kept_fraction": None}
     return {"image": name, "ok": True, "error": None, "flange2cam": pose.flange2cam,
             "normal_cam": pose.normal_cam, "center_cam_mm": pose.center_cam_mm,
             "std": dict(pose.std), "rms_px": pose.rms_px, "alternative": pose.alternative,
             "method": pose.method, "missing_holes": list(pose.missing_holes),
             "edge_offset_px": pose.edge_offset_px,
             "hole_edge_offset_px": pose.hole_edge_offset_px,
-            "clipped_edge_fraction": pose.clipped_edge_fraction}
+            # the paper method does not look for clipping
+            "clipped_edge_fraction": None if pose.method == "paper" else pose.clipped_edge_fraction,
+            "clipped_kept_fraction": None if pose.method == "paper" else pose.clipped_kept_fraction}
 
 
 def _fmt(v, spec: str) -> str:
@@ -133,11 +135,12 @@ def run(args) -> int:
         print(_table(entries))
         print(f"method {args.method}; 1σ from the linearised covariance of the edge fit"
               if args.method == "refined" else "method paper (no covariance model)")
-    for note in notes:
-        print(f"flangecal pose: note: {note}", file=sys.stderr)
     failed = [e for e in entries if not e["ok"]]
     for e in failed:
         print(f"flangecal pose: {e['error']}", file=sys.stderr)
+    # after the failures: the first line on stderr stays the first failure's sentence
+    for note in notes:
+        print(f"flangecal pose: note: {note}", file=sys.stderr)
     return exit_code
 
 

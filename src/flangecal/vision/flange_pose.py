@@ -182,17 +182,20 @@ LEVEL_PROBE_PX = 3.0
 #: Moving-average length (samples along the contour) of the edge-shift shape.
 LEVEL_SMOOTH_SAMPLES = 9
 #: Clipped (saturated) face.  Within the flange's bounding box, at least SATURATED_MIN_PIXELS
-#: pixels at full scale (≥ SATURATED_GREY on the 0–255 grey scale of ``to_gray``, which maps
-#: 10-, 12- and 16-bit data there too) mark the face as clipped (a noisy unclipped face has a
-#: few pixels at its maximum; a noise-free or quantised flat one many, but below full scale).  An edge sample whose bright-side
-#: level probes (median of the three) read within SATURATED_MARGIN grey levels of it is left
-#: out (docs/pose.md, step 6: the median of the probes measured best): the clip cuts off the
+#: pixels at full scale (255 on the 0–255 grey scale of ``to_gray``: the top code of 8-bit
+#: data, 2^k − 1 of uint16 data, white in all three colour channels) mark the face as clipped
+#: (a noisy unclipped face has a few pixels at its maximum; a noise-free or quantised flat one
+#: many, but below full scale).  A sensor clipping below its container's top code (a 14-bit
+#: white level, video range, one colour channel alone) is not recognised.  An edge sample
+#: whose bright-side level probes (median of the three) read within SATURATED_MARGIN grey
+#: levels of it is left out (docs/pose.md, step 6: the median of the probes measured best):
+#: the clip cuts off the
 #: top of its profile, which moves the gradient maximum towards the dark side by an amount the
 #: levels cannot tell (the true bright level is unknown).  A contour that would keep less than
 #: SATURATED_KEEP_FRACTION of its samples keeps them all: clipped nearly all round, its shift is
-#: nearly uniform, which the fitted offset takes up in part (FlangePose.clipped_edges_kept).
+#: nearly uniform, which the fitted offset takes up in part (FlangePose.clipped_kept_fraction).
 SATURATED_MIN_PIXELS = 50
-SATURATED_GREY = 254.5
+SATURATED_GREY = 255.0 - 1e-3
 SATURATED_MARGIN = 2.0
 SATURATED_KEEP_FRACTION = 0.25
 
@@ -293,10 +296,11 @@ class FlangePose:
         The paper stage's full result.
     clipped_edge_fraction : float
         Share of the final fit's edge samples whose bright side was clipped (a saturated face,
-        ``SATURATED_MIN_PIXELS``); 0 when none was, or for the paper method.
-    clipped_edges_kept : bool
-        Some of those samples were kept (their contour was clipped nearly all round), so the
-        pose carries their unknown bias.
+        ``SATURATED_MIN_PIXELS``), left out or kept; 0 when none was (the paper method does not
+        measure it: 0, and null in the pose JSON).
+    clipped_kept_fraction : float
+        The share of them that was kept (their contours were clipped nearly all round), so
+        that the pose carries their unknown bias; 0 when none was.
     """
 
     image: str
@@ -315,7 +319,7 @@ class FlangePose:
     paper: PaperPose | None = field(default=None, repr=False)
     hole_edge_offset_px: float | None = None
     clipped_edge_fraction: float = 0.0
-    clipped_edges_kept: bool = False
+    clipped_kept_fraction: float = 0.0
 
 
 def pose_std_deg_mm(flange2cam, cov6) -> dict:
@@ -878,12 +882,13 @@ def _observation(camera, gray, searches, edge_points, image_name,
         ok = oks[i]
         shape = np.full(len(pts), np.nan)
         if ok.any():
-            shape[ok] = _circular_smooth(shifts[i], LEVEL_SMOOTH_SAMPLES)
+            # the left-out samples' shifts must not leak into their neighbours' smoothing
+            keep = ~drop[i]
+            rows = np.flatnonzero(ok)
+            shape[rows[keep]] = _circular_smooth(shifts[i][keep], LEVEL_SMOOTH_SAMPLES)
             if drop[i].any():
-                rows = np.flatnonzero(ok)[drop[i]]
                 edge_points[i] = pts = pts.copy()
-                pts[rows] = np.nan
-                shape[rows] = np.nan
+                pts[rows[drop[i]]] = np.nan
         shapes.append(shape)
     finite = np.concatenate([sh[np.isfinite(sh)] for sh in shapes]) if shapes else np.empty(0)
     # scale so that the fitted offset reads as the median edge shift (px)
@@ -1197,28 +1202,36 @@ def clipped_note(pose, image: str | None = None) -> str | None:
     """One sentence for a pose whose face was clipped (saturated) along some of its edges
     (``FlangePose.clipped_edge_fraction`` > 0), None otherwise; ``image`` names the image
     (default ``pose.image``)."""
-    fraction = getattr(pose, "clipped_edge_fraction", 0.0)
+    fraction = getattr(pose, "clipped_edge_fraction", 0.0) or 0.0
     if not fraction > 0:
         return None
+    kept = getattr(pose, "clipped_kept_fraction", 0.0) or 0.0
     name = pose.image if image is None else image
-    share = f"{100 * fraction:.0f} %"
-    if getattr(pose, "clipped_edges_kept", False):
-        return (f"image '{name}': the face is clipped (saturated) along {share} of its "
-                f"edge samples, some contour nearly all round, so those were kept and bias the "
-                f"pose by an amount that cannot be measured; expected an exposure that keeps the "
-                f"face below full scale.")
-    return (f"image '{name}': the face is clipped (saturated) along {share} of its edge "
-            f"samples; those were left out and the pose rests on the others (a lower exposure "
+    text = (f"image '{name}': the face is clipped (saturated) along {_share(fraction)} of its "
+            f"edge samples")
+    if kept > 0:
+        left = fraction - kept
+        done = (f"{_share(left)} were left out, and {_share(kept)} kept because their contours "
+                f"are clipped nearly all round" if left > 0 else
+                "kept because their contours are clipped nearly all round")
+        return (f"{text}; {done}: those bias the pose by an amount that cannot be measured "
+                f"(expected an exposure that keeps the face below full scale).")
+    return (f"{text}; those were left out and the pose rests on the others (a lower exposure "
             f"would keep them all).")
 
 
+def _share(fraction: float) -> str:
+    """A share in per cent for a sentence: "< 1 %" below one per cent."""
+    return "< 1 %" if fraction < 0.005 else f"{100 * fraction:.0f} %"
+
+
 def _clipped_summary(obs: FlangeObservation) -> dict:
-    """``clipped_edge_fraction`` and ``clipped_edges_kept`` of :class:`FlangePose`."""
+    """``clipped_edge_fraction`` and ``clipped_kept_fraction`` of :class:`FlangePose`."""
     left_out = sum(c.clipped_left_out for c in obs.contours)
     kept = sum(c.clipped_kept for c in obs.contours)
     total = sum(c.n_points for c in obs.contours) + left_out
     return {"clipped_edge_fraction": (left_out + kept) / total if total else 0.0,
-            "clipped_edges_kept": kept > 0}
+            "clipped_kept_fraction": kept / total if total else 0.0}
 
 
 def _hole_interior_ratio(gray, camera: CameraModel, flange: FlangeModel, names,
