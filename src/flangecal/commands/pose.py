@@ -29,15 +29,15 @@ def pose_entry(name: str, pose: FlangePose | None, error: str | None) -> dict:
                 "rms_px": None, "alternative": None, "method": None, "missing_holes": [],
                 "edge_offset_px": None, "hole_edge_offset_px": None,
                 "clipped_edge_fraction": None, "clipped_kept_fraction": None}
+    measured = pose.method != "paper"  # the closed form does not look for clipping
     return {"image": name, "ok": True, "error": None, "flange2cam": pose.flange2cam,
             "normal_cam": pose.normal_cam, "center_cam_mm": pose.center_cam_mm,
             "std": dict(pose.std), "rms_px": pose.rms_px, "alternative": pose.alternative,
             "method": pose.method, "missing_holes": list(pose.missing_holes),
             "edge_offset_px": pose.edge_offset_px,
             "hole_edge_offset_px": pose.hole_edge_offset_px,
-            # the paper method does not look for clipping
-            "clipped_edge_fraction": None if pose.method == "paper" else pose.clipped_edge_fraction,
-            "clipped_kept_fraction": None if pose.method == "paper" else pose.clipped_kept_fraction}
+            "clipped_edge_fraction": pose.clipped_edge_fraction if measured else None,
+            "clipped_kept_fraction": pose.clipped_kept_fraction if measured else None}
 
 
 def _fmt(v, spec: str) -> str:

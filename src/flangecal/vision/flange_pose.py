@@ -189,11 +189,11 @@ LEVEL_SMOOTH_SAMPLES = 9
 #: white level, video range, one colour channel alone) is not recognised.  An edge sample
 #: whose bright-side level probes (median of the three) read within SATURATED_MARGIN grey
 #: levels of it is left out (docs/pose.md, step 6: the median of the probes measured best):
-#: the clip cuts off the
-#: top of its profile, which moves the gradient maximum towards the dark side by an amount the
-#: levels cannot tell (the true bright level is unknown).  A contour that would keep less than
-#: SATURATED_KEEP_FRACTION of its samples keeps them all: clipped nearly all round, its shift is
-#: nearly uniform, which the fitted offset takes up in part (FlangePose.clipped_kept_fraction).
+#: the clip cuts off the top of its profile, which moves the gradient maximum towards the dark
+#: side by an amount the levels cannot tell (the true bright level is unknown).  A contour
+#: that would keep less than SATURATED_KEEP_FRACTION of its samples keeps them all: clipped
+#: nearly all round, its shift is nearly uniform, which the fitted offset takes up in part
+#: (FlangePose.clipped_kept_fraction).
 SATURATED_MIN_PIXELS = 50
 SATURATED_GREY = 255.0 - 1e-3
 SATURATED_MARGIN = 2.0
