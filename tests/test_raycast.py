@@ -243,6 +243,14 @@ def test_edges_on_a_clipped_face_are_left_out(monkeypatch):
     pose = estimate_flange_pose(image, camera, flange)
     rim = next(c for c in pose.observation.contours if c.name == "outer")
     assert rim.clipped_left_out > 200 and rim.clipped_kept == 0
+    # the overlay shows where: the left-out samples as magenta dots (the image is grey)
+    from flangecal.vision.overlay import CLIPPED, draw_overlay
+
+    assert rim.clipped_px.shape == (rim.clipped_left_out, 2)
+    overlay = draw_overlay(image, camera, flange, pose.flange2cam, edges=pose.observation)
+    magenta = np.all(np.abs(overlay.astype(int) - CLIPPED) < 40, axis=2)
+    x, y = np.round(rim.clipped_px).astype(int).T
+    assert magenta[y, x].mean() > 0.5
     assert 0.3 < pose.clipped_edge_fraction < 0.5
     # two bolt holes lie in the highlight all round: their samples stay (the shift is then
     # nearly the same all round them), and the pose says so

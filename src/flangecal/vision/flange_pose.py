@@ -878,6 +878,7 @@ def _observation(camera, gray, searches, edge_points, image_name,
                             else ([np.zeros(0, dtype=bool)] * len(edge_points),
                                   [0] * len(edge_points), [0] * len(edge_points)))
     edge_points = list(edge_points)
+    clipped_px = [None] * len(edge_points)
     for i, pts in enumerate(edge_points):
         ok = oks[i]
         shape = np.full(len(pts), np.nan)
@@ -887,6 +888,7 @@ def _observation(camera, gray, searches, edge_points, image_name,
             rows = np.flatnonzero(ok)
             shape[rows[keep]] = _circular_smooth(shifts[i][keep], LEVEL_SMOOTH_SAMPLES)
             if drop[i].any():
+                clipped_px[i] = pts[rows[drop[i]]].copy()
                 edge_points[i] = pts = pts.copy()
                 pts[rows[drop[i]]] = np.nan
         shapes.append(shape)
@@ -913,14 +915,14 @@ def _observation(camera, gray, searches, edge_points, image_name,
     if good.any():
         all_jac[good] = camera.distort_jacobian(all_norm[good])
     bounds = np.cumsum([len(p) for p in edge_points])[:-1]
-    for s, pts, shape, norm, jac, n_out, n_kept in zip(
+    for s, pts, shape, norm, jac, n_out, n_kept, out_px in zip(
             searches, edge_points, shapes, np.split(all_norm, bounds), np.split(all_jac, bounds),
-            left_out, kept):
+            left_out, kept, clipped_px):
         c = make_contour_edges(camera, s.name, s.center_xy, s.radius, pts,
                                s.bright_inside, offset_weight=shape / scale,
                                points_norm=norm, jac_px_from_norm=jac, plane_z_mm=s.plane_z)
-        contours.append(replace(c, clipped_left_out=n_out, clipped_kept=n_kept)
-                        if n_out or n_kept else c)
+        contours.append(replace(c, clipped_left_out=n_out, clipped_kept=n_kept,
+                                clipped_px=out_px) if n_out or n_kept else c)
     return FlangeObservation(image_name, tuple(c for c in contours if c.n_points > 0), np.nan)
 
 

@@ -69,6 +69,8 @@ class ContourEdges:
         Edge samples of this contour whose bright side was clipped (a saturated face): left
         out of ``points_px`` (their positions are biased by an unknown amount), or — when they
         were nearly all of the contour's samples — kept in it.
+    clipped_px : ndarray, shape (clipped_left_out, 2), optional
+        Distorted pixel positions of the left-out ones (for the overlay).
 
     Convention
     ----------
@@ -88,6 +90,7 @@ class ContourEdges:
     extra_offset_px: float = 0.0
     clipped_left_out: int = 0
     clipped_kept: int = 0
+    clipped_px: np.ndarray | None = None
 
     @property
     def n_points(self) -> int:

@@ -5,7 +5,8 @@ Convention
 ``flange2cam`` maps flange-frame points (mm; face z = 0, z out of the face, x towards the pin)
 into the OpenCV camera frame; projections go through :meth:`CameraModel.project` (distortion
 included). Pixel (0, 0) is the centre of the top-left pixel. Colours are BGR: x axis red,
-y green, z blue (the usual RGB ↔ xyz convention); accepted edge points green, rejected red.
+y green, z blue (the usual RGB ↔ xyz convention); accepted edge points green, rejected red,
+left out beside a clipped (saturated) face magenta.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ __all__ = ["draw_overlay", "to_bgr8"]
 _SHIFT = 4                      # fixed-point bits for sub-pixel drawing
 _SCALE = float(1 << _SHIFT)
 RED, GREEN, BLUE = (40, 40, 255), (60, 220, 60), (255, 120, 40)
+CLIPPED = (255, 60, 255)        # edge samples left out beside a clipped face: magenta
 MODEL = (0, 215, 255)           # projected model contours: amber
 DETECTED = (255, 255, 0)        # coarse detection ellipses: cyan
 LABEL = (255, 255, 255)
@@ -127,7 +129,8 @@ def draw_overlay(image, camera: CameraModel, flange: FlangeModel, flange2cam=Non
         Coarse ellipses (cyan) with their labels; missing holes are listed in the corner.
     edges : ndarray (N, 2), list/dict of them, ContourEdges or FlangeObservation, optional
         Edge points, drawn as green dots; for ContourEdges/FlangeObservation the points outside
-        ``inliers`` are drawn red.
+        ``inliers`` are drawn red, and the samples left out beside a clipped face
+        (``ContourEdges.clipped_px``) magenta.
     rejected : same kinds as ``edges``, optional
         Edge points rejected by a fit, drawn as red dots.
 
@@ -190,4 +193,8 @@ def draw_overlay(image, camera: CameraModel, flange: FlangeModel, flange2cam=Non
     acc, rej = _split_edges(edges, rejected)
     _dots(canvas, acc, GREEN, dot_r)
     _dots(canvas, rej, RED, dot_r)
+    clipped = [c.clipped_px for c in getattr(edges, "contours", ())
+               if getattr(c, "clipped_px", None) is not None]
+    if clipped:
+        _dots(canvas, np.vstack(clipped), CLIPPED, dot_r)
     return canvas
