@@ -73,11 +73,12 @@ BRANCH_TRAP_OPTIONS = RaycastOptions(
     sensor=RenderOptions(blur_sigma_px=0.907, gamma=0.487))
 
 
-def _view(flange2cam, options, size, thickness):
-    """(camera, flange, image) of one ray-traced view, its noise from seed 0."""
+def _view(flange2cam, options, size, thickness, noise_seed=0):
+    """(camera, flange, image) of one ray-traced view, its noise from ``noise_seed``."""
     camera = default_camera(*size)
     flange = paper_flange(thickness=thickness)
-    image = raycast_flange(camera, flange, flange2cam, options, np.random.default_rng(0))
+    image = raycast_flange(camera, flange, flange2cam, options,
+                           np.random.default_rng(noise_seed))
     return camera, flange, image
 
 
@@ -304,9 +305,7 @@ def test_the_holes_choose_the_branch_when_face_and_wall_merge(monkeypatch):
         background_level=0.138, background_gradient=0.0748,
         sensor=RenderOptions(blur_sigma_px=1.588, gamma=0.4416, shot_noise=2536.0,
                              read_noise=2.74))
-    camera = default_camera(1280, 960)
-    flange = paper_flange(thickness=8.0)
-    image = raycast_flange(camera, flange, flange2cam, options, np.random.default_rng(2))
+    camera, flange, image = _view(flange2cam, options, (1280, 960), 8.0, noise_seed=2)
     pose = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(pose.flange2cam[:3, 2], flange2cam[:3, 2]) < 0.2
     assert pose.clipped_kept_fraction > 0.5  # and the user is told: clipped nearly all round
