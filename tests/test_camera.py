@@ -206,3 +206,15 @@ def test_a_folding_distortion_model_is_refused_and_a_corner_fold_only_warned(cap
         check_distortion_invertible(
             CameraModel(wide, np.array([-0.3, 0.1, 0.001, -0.001, -0.02]), 1280, 720), "c")
     assert "fold the image" in caplog.text
+
+
+def test_quoted_image_size_is_read(tmp_path):
+    p = tmp_path / "cam.yaml"
+    p.write_text('image_width: "1024"\nimage_height: "768"\n'
+                 "camera_matrix: [1500, 0, 512, 0, 1500, 384, 0, 0, 1]\n"
+                 "distortion_coefficients: [0, 0, 0, 0, 0]\n")
+    cam = read_camera(p)
+    assert (cam.width, cam.height) == (1024, 768)
+    p.write_text(p.read_text().replace('"1024"', '"wide"'))
+    with pytest.raises(InputError, match="image_width.*positive whole number"):
+        read_camera(p)

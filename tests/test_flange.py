@@ -60,3 +60,17 @@ def test_bad_flange_files(tmp_path, text, match):
 def test_unknown_preset():
     with pytest.raises(InputError, match="preset"):
         read_flange("iso9409-50")
+
+
+def test_case_of_units_and_roles_is_free(tmp_path):
+    p = tmp_path / "flange.yaml"
+    p.write_text(paper_flange().to_yaml().replace("role: pin", "role: Pin")
+                 .replace("role: bolt", "role: BOLT").replace("units: mm", "units: MM"))
+    f = read_flange(p)
+    assert [h.role for h in f.holes] == [h.role for h in paper_flange().holes]
+
+
+def test_a_folder_named_like_a_preset_does_not_hide_it(tmp_path, monkeypatch):
+    (tmp_path / "paper").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert read_flange("paper").name == "paper"

@@ -299,3 +299,11 @@ def test_output_folder_moves_across_file_systems(tmp_path, monkeypatch):
         out.commit()
     assert crossed and (out_dir / "b.txt").read_text() == "b\n"
     assert sorted(p.name for p in out_dir.iterdir()) == ["a.txt", "b.txt"]
+
+
+def test_csv_quoted_fields_after_spaces_and_rows_of_empty_cells(tmp_path):
+    p = tmp_path / "a.csv"
+    p.write_text('"image", "role", "t_x"\n"a b.png", "calibrate", 1.5\n,,\n , ,\n')
+    header, rows = _io.read_csv_rows(p, "shots")
+    assert header == ["image", "role", "t_x"]
+    assert rows == [(2, {"image": "a b.png", "role": "calibrate", "t_x": "1.5"})]

@@ -277,3 +277,43 @@ def test_windows_image_paths_are_read(tmp_path):
     assert [x.path for x in s.shots] == [tmp_path / "images" / f"shot_{i:02d}.png"
                                          for i in (1, 2, 3)]
     np.testing.assert_allclose(s.shots[0].tflange2tbase, T[0], atol=1e-9)
+
+
+def test_a_preset_name_is_not_looked_up_in_the_working_directory(tmp_path, monkeypatch):
+    # 'flange: paper' beside a folder (or file) called 'paper' in the working directory, e.g.
+    # the output of 'flangecal simulate --out paper': the preset, not that path
+    (tmp_path / "cell").mkdir()
+    path, _, _ = _write_session(tmp_path / "cell")
+    work = tmp_path / "work"
+    (work / "paper").mkdir(parents=True)
+    monkeypatch.chdir(work)
+    assert read_session(path).flange.name == "paper"
+    (work / "paper").rmdir()
+    (work / "paper").write_text("not a flange\n")
+    assert read_session(path).flange.name == "paper"
+    # nor does a folder of that name beside the session hide the presets
+    (path.parent / "paper").mkdir()
+    (path.parent / "abb_irb1400").mkdir()
+    s = read_session(_write_session(path.parent, extra={
+        "robots": {"vision": {"kinematics": "abb_irb1400"}}})[0])
+    assert s.flange.name == "paper" and s.robots["vision"].kinematics == "abb_irb1400"
+
+
+def test_case_of_names_and_a_rounded_matrix_are_accepted(tmp_path):
+    # KUKA users write t_A, t_B, t_C; a spreadsheet may capitalise a role; a matrix printed
+    # with 4 decimals is orthonormal to ~1e-4 (a quaternion with 3 to ~1e-3: both accepted)
+    fields = POSE_FORMATS["matrix"]
+    header = ["Image", "ROLE"] + [f"T_{f.upper()}" for f in fields] + [f"v_{f}" for f in fields]
+    T, V = _poses(3)
+    rows = [[f"images/shot_{i + 1:02d}.png", role]
+            + [f"{v:.4f}" for v in pose_from_transform(T[i], "matrix")]
+            + [f"{v:.4f}" for v in pose_from_transform(V[i], "matrix")]
+            for i, role in enumerate(["Calibrate", "calibrate", "VALIDATE"])]
+    path, _, _ = _write_session(tmp_path, "matrix", header=header, rows=rows,
+                                extra={"pose_format": "Matrix"})
+    s = read_session(path)
+    assert [x.role for x in s.shots] == ["calibrate", "calibrate", "validate"]
+    for shot, t in zip(s.shots, T):
+        R = shot.tflange2tbase[:3, :3]
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)  # projected
+        np.testing.assert_allclose(shot.tflange2tbase, t, atol=2e-3)

@@ -188,7 +188,8 @@ def check_known_keys(doc: dict, known: Iterable[str], where: str, field: str | N
 
 
 def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[tuple[int, dict]]]:
-    """Read a CSV with a header; ``#`` comment lines and blank lines are skipped.
+    """Read a CSV with a header; ``#`` comment lines, blank lines and lines of empty fields only
+    (``,,,``) are skipped; spaces after a comma are not part of the next field.
 
     Returns the header and ``(line_number, row_dict)`` pairs (1-based line numbers, for messages).
     """
@@ -211,9 +212,15 @@ def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[t
         numbered = numbered[1:]
         if not numbered:
             raise InputError(f"{what} file '{path}' is empty, expected a header line and rows.")
-    reader = csv.reader([line for _, line in numbered])
+    # skipinitialspace: "a", "b" (a space after each comma) quotes its fields like "a","b"
+    reader = csv.reader([line for _, line in numbered], skipinitialspace=True)
     rows = list(reader)
-    header = [h.strip() for h in rows[0]]
+    # a spreadsheet's trailing rows of empty cells (",,,,") are blank lines
+    kept = [k for k, r in enumerate(rows) if k == 0 or any(v.strip() for v in r)]
+    numbered = [numbered[k] for k in kept]
+    rows = [rows[k] for k in kept]
+    # column names are matched case-insensitively (a KUKA user writes t_A, t_B, t_C)
+    header = [h.strip().lower() for h in rows[0]]
     if len(header) == 1:
         # A spreadsheet export with another list separator reads as one column per line.
         for sep, name in separators:

@@ -323,7 +323,13 @@ def read_camera(path: str | os.PathLike) -> CameraModel:
         if k is None:
             raise InputError(f"{where}: missing field '{keys[0]}' (pixels).")
         v = doc[k]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or v <= 0 or v != int(v):
+        if isinstance(v, str):  # a quoted number ("1280"), as other fields accept
+            try:
+                v = float(v.strip())
+            except ValueError:
+                pass
+        if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                or v <= 0 or v != int(v)):
             raise InputError(f"{where}: field '{k}' is {v!r}, expected a positive whole number.")
         size.append(int(v))
     if dist.size == 0:

@@ -131,7 +131,8 @@ PRESETS = {"paper": paper_flange}
 def read_flange(path_or_preset: str | os.PathLike) -> FlangeModel:
     """A flange from a preset name (``paper``) or a flange YAML file (formats.md)."""
     key = str(path_or_preset)
-    if key in PRESETS and not os.path.exists(key):
+    # an existing file of that name wins; a directory of that name does not hide the preset
+    if key in PRESETS and not os.path.isfile(key):
         return PRESETS[key]()
     if not os.path.exists(key) and not key.lower().endswith((".yaml", ".yml")):
         raise InputError(f"flange '{key}' is neither a preset ({', '.join(PRESETS)}) nor an "
@@ -140,6 +141,7 @@ def read_flange(path_or_preset: str | os.PathLike) -> FlangeModel:
     where = f"flange file '{key}'"
     check_known_keys(doc, FLANGE_KEYS, where)
     units = doc.get("units", "mm")
+    units = units.lower() if isinstance(units, str) else units
     if units != "mm":
         raise InputError(f"{where}: units is '{units}', expected 'mm'.")
     if "outer_diameter" not in doc:
@@ -172,7 +174,7 @@ def read_flange(path_or_preset: str | os.PathLike) -> FlangeModel:
         if "name" in h and (not isinstance(h["name"], (str, int)) or isinstance(h["name"], bool)
                             or not str(h["name"]).strip()):
             raise InputError(f"{hw}: name is {h['name']!r}, expected a non-empty text.")
-        role = str(h["role"])
+        role = str(h["role"]).lower()
         if role not in ROLES:
             raise InputError(f"{hw}: role is '{role}', expected 'pin' or 'bolt'.")
         holes.append(Hole(str(h.get("name", f"hole{i + 1}")), parse_float(h["x"], hw, "x"),

@@ -37,8 +37,8 @@ from ..camera import CameraModel, read_camera
 from ..errors import InputError
 from ..flange import PRESETS as FLANGE_PRESETS
 from ..flange import FlangeModel, read_flange
-from ..geometry.transforms import (POSE_FORMATS, check_transform, rotation_angle_deg,
-                                   transform_from_pose)
+from ..geometry.transforms import (MATRIX_ORTHONORMAL_TOL, POSE_FORMATS, check_transform,
+                                   rotation_angle_deg, transform_from_pose)
 from ..robots.kinematics import PRESETS as KINEMATICS_PRESETS
 from ..robots.readings import MIN_FLANGE_DISTANCE_MM, check_kuka_degrees, check_reading_units
 
@@ -220,11 +220,11 @@ def _read_robots(doc: dict, root: Path, where: str) -> dict:
                                  f"or a preset name.")
             candidate = _resolve(root, kin, where, f"robots.{name}.kinematics")
             # A file beside the session wins over a preset of the same name.
-            kin = str(candidate) if candidate.exists() else kin
-            if not candidate.exists() and kin.lower().endswith((".yaml", ".yml")):
+            kin = str(candidate) if candidate.is_file() else kin
+            if not candidate.is_file() and kin.lower().endswith((".yaml", ".yml")):
                 raise InputError(f"{where}: field 'robots.{name}.kinematics': file '{candidate}' "
                                  f"does not exist.")
-            if not candidate.exists() and kin not in KINEMATICS_PRESETS:
+            if not candidate.is_file() and kin not in KINEMATICS_PRESETS:
                 raise InputError(f"{where}: field 'robots.{name}.kinematics' is '{kin}', neither "
                                  f"a file beside the session nor a preset "
                                  f"({', '.join(KINEMATICS_PRESETS)}).")
@@ -260,7 +260,7 @@ def _read_base_link(doc: dict, root: Path, where: str) -> BaseLinkSpec:
     if mode == "matrix":
         M = finite_array(node["matrix"], where, "tbase2vbase.matrix", (4, 4))
         try:
-            M = check_transform(M, "tbase2vbase.matrix", tol=1e-4)
+            M = check_transform(M, "tbase2vbase.matrix", tol=MATRIX_ORTHONORMAL_TOL)
         except InputError as exc:
             raise InputError(f"{where}: field {exc}") from None
         # Two robot bases are never within 10 mm of each other; an exact identity is the one
@@ -367,7 +367,7 @@ def _read_shots(path: Path, pose_format: str, root: Path) -> tuple[Shot, ...]:
         image = row["image"]
         if not image:
             raise InputError(f"{lw}: field 'image' is empty, expected an image path.")
-        role = row.get("role", "") or "calibrate"
+        role = (row.get("role", "") or "calibrate").lower()
         if role not in ROLES:
             raise InputError(f"{lw}: role is '{role}', expected 'calibrate' or 'validate'.")
         img_path = _image_path(image, root, path.parent)
@@ -429,6 +429,7 @@ def read_session(path: str | os.PathLike) -> Session:
             raise InputError(f"{where}: missing field '{key}' (a file path relative to the session "
                              f"file).")
     pose_format = doc.get("pose_format", "abb")
+    pose_format = pose_format.lower() if isinstance(pose_format, str) else pose_format
     if pose_format not in POSE_FORMATS:
         raise InputError(f"{where}: field 'pose_format' is '{pose_format}', expected one of "
                          f"{', '.join(POSE_FORMATS)}.")
@@ -441,11 +442,13 @@ def read_session(path: str | os.PathLike) -> Session:
         raise InputError(f"{where}: field 'flange' must be a flange YAML file or a preset name "
                          f"({', '.join(FLANGE_PRESETS)}).")
     flange_path = _resolve(root, flange_ref, where, "flange")
-    if flange_path.exists():
+    # a file beside the session wins over a preset of the same name; the preset itself is not
+    # looked up as a path again (that would be relative to the working directory)
+    if flange_path.is_file():
         flange = read_flange(flange_path)
         flange_source = str(flange_path)
     elif flange_ref in FLANGE_PRESETS:
-        flange = read_flange(flange_ref)
+        flange = FLANGE_PRESETS[flange_ref]()
         flange_source = flange_ref
     else:
         raise InputError(f"{where}: field 'flange': '{flange_ref}' is neither a file beside the "

@@ -28,6 +28,10 @@ POSE_FORMATS: dict[str, tuple[str, ...]] = {
 }
 
 QUATERNION_NORM_TOL = 1e-3
+#: Orthonormality error ``max|RᵀR − I|`` accepted in a ``matrix`` reading (or a given
+#: ``tbase2vbase`` matrix) before it is projected onto SO(3): the quaternion's tolerance, so that
+#: a matrix printed with 4 decimals (error ≈ 1e-4) reads like a quaternion printed with 3.
+MATRIX_ORTHONORMAL_TOL = 1e-3
 #: A ``ur`` reading farther than this from the base (metres) is millimetres written by mistake:
 #: UR arms reach under 2 m, and a flange within 0.1 m of the base is no real pose either.
 UR_MAX_TRANSLATION_M = 100.0
@@ -250,7 +254,8 @@ def transform_from_pose(values: Sequence[float] | Mapping[str, float], pose_form
     ``abb``: x y z mm, q1..q4 = (w, x, y, z); ``kuka``: x y z mm, A B C deg with
     ``R = Rz(A) Ry(B) Rx(C)``; ``ur``: x y z **metres**, rotation vector (rad); ``matrix``: the
     top three rows of the 4×4, row-major, mm. A quaternion whose norm is off by more than 1e-3 is
-    an error; smaller deviations are normalised. A ``ur`` position farther than
+    an error; smaller deviations are normalised (a matrix: orthonormality error
+    ``MATRIX_ORTHONORMAL_TOL``, then projected). A ``ur`` position farther than
     ``UR_MAX_TRANSLATION_M`` from the base (millimetres by mistake) or a rotation vector longer
     than 2π (degrees by mistake) is an error, as is a millimetre position farther than
     ``MAX_TRANSLATION_MM`` (100 m).
@@ -297,10 +302,10 @@ def transform_from_pose(values: Sequence[float] | Mapping[str, float], pose_form
     M = np.vstack([v.reshape(3, 4), [0, 0, 0, 1]])
     R = M[:3, :3]
     err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > 1e-4 or np.linalg.det(R) < 0:
+    if err > MATRIX_ORTHONORMAL_TOL or np.linalg.det(R) < 0:
         raise InputError(f"{where}: the rotation part m00..m22 is not a rotation matrix "
                          f"(orthonormality error {err:.2g}, det {np.linalg.det(R):.4f}), expected "
-                         f"orthonormal within 1e-4 with det +1.")
+                         f"orthonormal within {MATRIX_ORTHONORMAL_TOL:g} with det +1.")
     M[:3, :3] = orthonormalize(R)
     return M
 
