@@ -555,3 +555,84 @@ def test_analytic_jacobians_match_finite_differences():
     r0, J_num = numeric_jacobian(f_axyb, 12)
     J = he._axyb_jacobian(Aw, Bw, X, Y, r0[:, :3])
     np.testing.assert_allclose(J, J_num, atol=1e-5 * np.abs(J_num).max())
+
+
+# --------------------------------------------------------------------------------------------
+# noise_side="auto": the data choose where the pose noise enters
+def perturb_right(T, sigma_rot_deg, sigma_trans_mm, rng):
+    """Right-perturb each transform (noise in its source frame: a target pose from an image
+    turns about the target, not about the camera)."""
+    out = np.empty_like(np.asarray(T))
+    for k in range(len(T)):
+        delta = np.concatenate([rng.normal(scale=np.radians(sigma_rot_deg), size=3),
+                                rng.normal(scale=sigma_trans_mm, size=3)])
+        out[k] = T[k] @ exp_pose(delta)
+    return out
+
+
+@pytest.mark.parametrize("camera_side", ["left", "right"])
+def test_auto_noise_side_finds_where_the_camera_noise_enters(camera_side):
+    rng = np.random.default_rng(45)
+    chosen, errors = [], {"auto": [], "matching": [], "other": []}
+    other_side = "right" if camera_side == "left" else "left"
+    for _ in range(8):
+        cam2gripper, _, G, C = eye_in_hand_cell(rng, n=20)
+        G = perturb(G, 0.05, 0.05, rng)          # controller: noise in the base frame
+        C = (perturb(C, 0.3, 0.3, rng) if camera_side == "left"
+             else perturb_right(C, 0.3, 0.3, rng))
+        truth = invert_transform(cam2gripper)
+        _, Y, info = solve_axyb(C, invert_transform(G), return_info=True)
+        chosen.append(info["noise_side"][0])
+        assert set(info["noise_side_log_likelihood"]) == {"left/right", "right/right",
+                                                           "left/left", "right/left"}
+        errors["auto"].append(transform_errors(Y, truth))
+        errors["matching"].append(transform_errors(
+            solve_axyb(C, invert_transform(G), noise_side=(camera_side, "right"))[1], truth))
+        errors["other"].append(transform_errors(
+            solve_axyb(C, invert_transform(G), noise_side=(other_side, "right"))[1], truth))
+    assert chosen.count(camera_side) >= 7, chosen
+    mean = {k: np.mean(v, axis=0) for k, v in errors.items()}
+    # the robot's side is nearly unidentifiable at 1/6 of the camera's noise, so "auto" may
+    # take either there (measured on three seeds: 1.00–1.08× the matching side's errors); the
+    # wrong camera side costs 2–5× (measured 0.2–0.5×)
+    assert np.all(mean["auto"] <= 1.15 * mean["matching"]), mean
+    assert np.all(mean["auto"] < 0.6 * mean["other"]), mean
+
+
+def test_auto_noise_side_without_refinement_is_the_closed_form():
+    rng = np.random.default_rng(46)
+    _, _, G, C = eye_in_hand_cell(rng, sigma_rot_deg=0.1, sigma_trans_mm=0.1)
+    X, Y = solve_axyb(C, invert_transform(G), refine=False)
+    X2, Y2 = solve_axyb(C, invert_transform(G), refine=False, noise_side=("right", "left"))
+    assert np.allclose(X, X2) and np.allclose(Y, Y2)
+    # a fixed side reports itself; "auto" is also accepted by solve_axxb
+    info = solve_axyb(C, invert_transform(G), noise_side=("right", "left"), return_info=True)[2]
+    assert info["noise_side"] == ("right", "left") and np.isfinite(info["log_likelihood"])
+    A, B = handeye_motions(G, C)
+    info = solve_axxb(A, B, noise_side="auto", return_info=True)[1]
+    assert info["noise_side"] in he.NOISE_SIDES
+
+
+def test_auto_noise_side_on_tabbs_real_data_moves_towards_the_authors_estimate():
+    """Tabb & Ahmad Yousef's Dataset 1 (benchmarks/data/handeye): the target is ≈ 2 m from the
+    camera, its pose's rotation error turns it about the target, and the likelihood says so."""
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "benchmarks"))
+    try:
+        from handeye_accuracy import read_tabb
+    finally:
+        sys.path.pop(0)
+    gripper2base, target2cam, reference = read_tabb()
+    _, Y_auto, info = solve_axyb(target2cam, invert_transform(gripper2base), return_info=True)
+    _, Y_left = solve_axyb(target2cam, invert_transform(gripper2base),
+                           noise_side=("left", "right"))
+    assert info["noise_side"][0] == "right"
+    lik = info["noise_side_log_likelihood"]
+    assert lik["right/left"] > lik["left/right"] + 100
+    # the reference is the authors' gripper2cam (the benchmark compares inv(cam2gripper))
+    rot_auto, trans_auto = transform_errors(Y_auto, reference)
+    rot_left, trans_left = transform_errors(Y_left, reference)
+    assert rot_auto < rot_left and trans_auto < trans_left - 5.0

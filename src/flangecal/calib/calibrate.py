@@ -221,7 +221,8 @@ def _closed_form(V, T, F, refine: bool):
 
     A, B = dual_robot_poses(V, T, F)
     # HANDEYE's dual-robot form: A_i X = Y B_i with X = tbase2vbase, Y = cam2vflange.
-    tbase2vbase, cam2vflange = solve_axyb(A, B, method="shah", refine=refine)
+    tbase2vbase, cam2vflange = solve_axyb(A, B, method="shah", refine=refine,
+                                         noise_side=("left", "right"))
     return cam2vflange, tbase2vbase
 
 
@@ -406,7 +407,8 @@ def calibrate(session: Session | str | Path, method: str = "ml",
             closed = {"cam2vflange": X, "tbase2vbase": Y}
             # Shah's closed form has no covariance of its own: take the one of the pose-space
             # least-squares solution next to it (same data, linearised).
-            info = solve_axyb(A, B, method="shah", refine=True, return_info=True)[2]
+            info = solve_axyb(A, B, method="shah", refine=True, return_info=True,
+                              noise_side=("left", "right"))[2]
             cov12 = np.asarray(info.get("covariance", np.full((12, 12), np.nan)))
             cov_Y, cov_X = cov12[:6, :6], cov12[6:, 6:]
             uncertainty = ("closed-form A X = Y B (Shah) from the paper's poses; covariance of "

@@ -548,11 +548,13 @@ def _lever_arms(kind, A, B, state, noise_side):
 
 
 def _check_noise_side(noise_side):
+    if isinstance(noise_side, str) and noise_side == "auto":
+        return "auto"
     ok = (isinstance(noise_side, (tuple, list)) and len(noise_side) == 2
           and all(side in ("left", "right") for side in noise_side))
     if not ok:
-        raise InputError(f"noise_side {noise_side!r} is not valid, expected a pair of 'left' / "
-                         "'right' for A and B, e.g. ('left', 'right').")
+        raise InputError(f"noise_side {noise_side!r} is not valid, expected 'auto' or a pair "
+                         "of 'left' / 'right' for A and B, e.g. ('left', 'right').")
     return tuple(noise_side)
 
 
@@ -773,8 +775,13 @@ def _refine(kind, A, B, state, w, comps_user, noise_side):
     J = (white @ jac_u(state, res_u(state)[0])).reshape(-1, n_params)
     dof = max(r.size - n_params, 1)
     chi2_red = float(r @ r / dof)
+    # restricted (REML) log-likelihood of the noise model at the optimum, constants dropped:
+    # the same residuals under another noise_side compare by it (same number of parameters)
+    cov = _residual_cov(P, Q, comps) / wu[:, None, None]
+    log_lik = -0.5 * (float(np.sum(np.linalg.slogdet(cov)[1])) + float(r @ r)
+                      + float(np.linalg.slogdet(J.T @ J)[1]))
     return state, {"components": comps, "covariance": _covariance(J), "chi2_reduced": chi2_red,
-                   "iterations": iterations}
+                   "iterations": iterations, "log_likelihood": log_lik}
 
 
 # --------------------------------------------------------------------------------------------
@@ -967,6 +974,7 @@ def _summary(kind, A, B, state, w, inliers, method_label, refine_info):
             "noise_translation_mm": float(np.sqrt(refine_info["components"][2] / 2.0)),
             "chi2_reduced": refine_info["chi2_reduced"],
             "iterations": refine_info["iterations"],
+            "log_likelihood": refine_info["log_likelihood"],
         })
         names = ("X", "Y")
         for k, T in enumerate(state):
@@ -1032,12 +1040,15 @@ def solve_axxb(A, B, method: str = "park", robust: bool = False, refine: bool = 
         the rotation variances of A and B and the summed translation variance by maximum
         likelihood (variance components, alternated with the pose update to a fixed point, so
         the result does not depend on the closed form it started from).
-    noise_side : (str, str)
+    noise_side : (str, str) or "auto"
         Where the noise enters A and B: ``"left"`` for ``A_meas = exp(δ) @ A`` (noise in the
         destination frame, e.g. a ``target2cam`` measured by the camera), ``"right"`` for
         ``A_meas = A @ exp(δ)`` (noise in the source frame, e.g. the inverse of a controller
         pose). The default ``("left", "right")`` fits the motions of :func:`handeye_motions`
-        best in simulation; it only moves the lever arms of the rotation noise.
+        best in simulation; it only moves the lever arms of the rotation noise. ``"auto"``
+        chooses among ``NOISE_SIDES`` by the restricted likelihood of the refined fit, as
+        :func:`solve_axyb` does by default (for motions, whose noise comes from two poses each,
+        no side is exact, and on Tabb's real data the default predicts held-out poses better).
     rng : numpy.random.Generator, optional
         Source of the random minimal subsets when ``robust`` and there are more than
         ``robust_hypotheses`` pairs; ``None`` uses ``np.random.default_rng(0)`` (reproducible).
@@ -1085,7 +1096,7 @@ def solve_axxb(A, B, method: str = "park", robust: bool = False, refine: bool = 
 
 def solve_axyb(A, B, method: str = "shah", robust: bool = False, refine: bool = True,
                weights=None, return_info: bool = False, sigma=None,
-               noise_side=("left", "right"), rng: np.random.Generator | None = None,
+               noise_side="auto", rng: np.random.Generator | None = None,
                robust_hypotheses: int = 300):
     """Solve ``A_i X = Y B_i`` for the rigid transforms ``X`` and ``Y`` from absolute poses.
 
@@ -1103,11 +1114,22 @@ def solve_axyb(A, B, method: str = "shah", robust: bool = False, refine: bool = 
     robust, refine, weights, sigma, rng, robust_hypotheses
         As in :func:`solve_axxb`; the minimal subsets here are 3 poses (Shah), the residuals
         ``log(R_A R_X R_B^T R_Y^T)`` (rad) and ``R_A t_X + t_A - R_Y t_B - t_Y`` (mm).
-    noise_side : (str, str)
-        As in :func:`solve_axxb`. The default ``("left", "right")`` is the OpenCV form's
-        physics: ``world2cam`` is measured (noise in the camera frame), ``base2gripper`` is the
-        inverse of a controller reading (noise in the base frame). For
-        :func:`dual_robot_poses` use ``("right", "left")``.
+    noise_side : "auto" or (str, str)
+        As in :func:`solve_axxb`. ``"auto"`` (default) lets the data choose: the refined fit
+        with ``("left", "right")`` (``world2cam`` noisy in the camera frame, ``base2gripper``
+        the inverse of a controller reading noisy in the base frame), then the restricted
+        (REML) likelihood of the other three pairs of ``NOISE_SIDES`` at that fit, each with its
+        own noise levels; if one is larger the fit is repeated with it and kept when its own
+        likelihood is still the larger (``info["noise_side"]``,
+        ``info["noise_side_log_likelihood"]``). The choice matters where the poses come from
+        images of a distant target: their image position is sharp, so their rotation error
+        turns them about the target, not the camera — noise on the right of ``world2cam``.
+        On Tabb & Ahmad Yousef's real data (target ≈ 2 m away) the likelihood prefers
+        ``("right", "left")`` by 291 log units, the held-out camera position error falls from
+        6.0 to 3.8 mm and ``gripper2cam`` moves from 40 to 25 mm of the authors' own estimate
+        (docs/handeye.md); on simulated cells whose noise is on the left it keeps
+        ``("left", "right")`` (120 of 120 cells). About twice the time of one fixed side.
+        Without refinement the side plays no part.
     return_info : bool
         Also return the dictionary described in :func:`solve_axxb`; ``covariance`` is (12, 12)
         over ``[δX (rad, mm), δY (rad, mm)]`` and there are ``std_X`` and ``std_Y``.
@@ -1144,8 +1166,76 @@ def solve_axyb(A, B, method: str = "shah", robust: bool = False, refine: bool = 
     return (X, Y, info) if return_info else (X, Y)
 
 
+#: The noise sides ``noise_side="auto"`` chooses from, the first also taken without refinement.
+NOISE_SIDES = (("left", "right"), ("right", "right"), ("left", "left"), ("right", "left"))
+
+
 def _solve(kind: str, A, B, w, method: str, robust: bool, refine: bool, sig, side, rng,
            robust_hypotheses: int, with_info: bool):
+    """:func:`_solve_side` with ``side`` "auto" resolved (see :func:`solve_axyb`): the fit
+    with the first of ``NOISE_SIDES``, then each other side's restricted likelihood at that
+    fit (its own noise levels estimated); when one is larger, the fit again with that side,
+    kept if its likelihood at its own optimum is still the larger. A closed form has no noise
+    model: without refinement the first side."""
+    if side != "auto":
+        return _solve_side(kind, A, B, w, method, robust, refine, sig, side, rng,
+                           robust_hypotheses, with_info)
+    if robust and rng is None:
+        rng = np.random.default_rng(0)
+    seed = None if rng is None else rng.bit_generator.state
+    unknowns, info = _solve_side(kind, A, B, w, method, robust, refine, sig, NOISE_SIDES[0],
+                                 rng, robust_hypotheses, with_info or refine)
+    if not refine:
+        return unknowns, info
+    w_in = np.where(info["inliers"], w, 0.0)
+    lik = {NOISE_SIDES[0]: info["log_likelihood"]}
+    for candidate in NOISE_SIDES[1:]:
+        try:
+            lik[candidate] = _side_log_likelihood(kind, A, B, unknowns, w_in, sig, candidate)
+        except np.linalg.LinAlgError:  # a noise model that cannot be whitened: not a candidate
+            lik[candidate] = -np.inf
+    best = max(lik, key=lik.get)
+    if best != NOISE_SIDES[0]:
+        if seed is not None:  # the same minimal subsets as the first fit
+            rng.bit_generator.state = seed
+        other, other_info = _solve_side(kind, A, B, w, method, robust, refine, sig, best, rng,
+                                        robust_hypotheses, True)
+        if (other_info["n_inliers"] >= info["n_inliers"]
+                and other_info["log_likelihood"] > info["log_likelihood"]):
+            unknowns, info = other, other_info
+            lik[best] = other_info["log_likelihood"]
+    if not with_info:
+        return unknowns, None
+    return unknowns, dict(info, noise_side_log_likelihood={f"{a}/{b}": v
+                                                           for (a, b), v in lik.items()})
+
+
+def _side_log_likelihood(kind, A, B, state, w, comps_user, noise_side) -> float:
+    """Restricted log-likelihood (as :func:`_refine` reports it) of the residuals at ``state``
+    under ``noise_side``, with the noise levels estimated for that side (or ``comps_user``)."""
+    used = w > 0
+    Au, Bu, wu = A[used], B[used], w[used]
+    rot, trans = (axxb_residuals(Au, Bu, state[0]) if kind == "axxb"
+                  else axyb_residuals(Au, Bu, *state))
+    J = (_axxb_jacobian(Au, Bu, state[0], rot) if kind == "axxb"
+         else _axyb_jacobian(Au, Bu, state[0], state[1], rot))
+    p, q = _lever_arms(kind, Au, Bu, state, noise_side)
+    P, Q = _skew_stack(p), _skew_stack(q)
+    r = np.concatenate([rot, trans], axis=1)
+    if comps_user is not None:
+        comps = comps_user
+    else:
+        comps = _update_components(r, J, P, Q, wu, _initial_components(rot, trans, wu, P, Q))
+    cov = _residual_cov(P, Q, comps) / wu[:, None, None]
+    white = _whitening(_residual_cov(P, Q, comps), wu)
+    rw = np.einsum("nij,nj->ni", white, r).reshape(-1)
+    Jw = (white @ J).reshape(-1, J.shape[-1])
+    return -0.5 * (float(np.sum(np.linalg.slogdet(cov)[1])) + float(rw @ rw)
+                   + float(np.linalg.slogdet(Jw.T @ Jw)[1]))
+
+
+def _solve_side(kind: str, A, B, w, method: str, robust: bool, refine: bool, sig, side, rng,
+                robust_hypotheses: int, with_info: bool):
     """The unknowns of ``kind`` ("axxb": (X,), "axyb": (X, Y)) and, if ``with_info``, the info
     summary (else None): a robust consensus fit, or the closed form on the weighted motions,
     each optionally refined."""
@@ -1169,7 +1259,10 @@ def _solve(kind: str, A, B, w, method: str, robust: bool, refine: bool, sig, sid
     unknowns = tuple(unknowns)
     if not with_info:
         return unknowns, None
-    return unknowns, _summary(kind, A, B, unknowns, w, inliers, label, refine_info)
+    info = _summary(kind, A, B, unknowns, w, inliers, label, refine_info)
+    if refine:
+        info["noise_side"] = side
+    return unknowns, info
 
 
 # --------------------------------------------------------------------------------------------
