@@ -1,6 +1,7 @@
 """Session reader: session.yaml + shots.csv exactly as formats.md describes, and its errors."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -317,3 +318,41 @@ def test_case_of_names_and_a_rounded_matrix_are_accepted(tmp_path):
         R = shot.tflange2tbase[:3, :3]
         np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)  # projected
         np.testing.assert_allclose(shot.tflange2tbase, t, atol=2e-3)
+
+
+def test_a_rounded_base_link_matrix_is_projected_onto_a_rotation(tmp_path):
+    Y = exp_pose([0.01, 0.02, 3.0, 1900.0, 5.0, -3.0])
+    Y_scaled = Y.copy()
+    Y_scaled[:3, :3] *= 1.0004  # 4 printed decimals' worth of error (orthonormality 8e-4)
+    path, _, _ = _write_session(tmp_path, base_link={"matrix": Y_scaled.tolist()})
+    M = read_session(path).base_link.matrix
+    np.testing.assert_allclose(M[:3, :3].T @ M[:3, :3], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(M, Y, atol=1e-9)
+
+
+def test_a_kinematics_file_beside_a_session_named_without_a_folder(tmp_path, monkeypatch):
+    # "abb_irb1400" is also a preset: the file beside the session wins, however the session's
+    # path is spelt
+    path, _, _ = _write_session(tmp_path, extra={"robots": {"vision": {
+        "kinematics": "abb_irb1400"}}})
+    (tmp_path / "abb_irb1400").write_text("not: [a kinematic model\n")
+    monkeypatch.chdir(tmp_path)
+    for spelling in ("session.yaml", str(path)):
+        s = read_session(spelling)
+        kin = Path(s.robots["vision"].kinematics)
+        assert kin.is_absolute() and kin == (tmp_path / "abb_irb1400").resolve()
+
+
+def test_messages_quote_the_spelling_of_the_file(tmp_path):
+    T, V = _poses(1)
+    row = (["images/shot_01.png", "Calbrate"]
+           + [repr(float(v)) for v in pose_from_transform(T[0], "abb")]
+           + [repr(float(v)) for v in pose_from_transform(V[0], "abb")])
+    path, _, _ = _write_session(tmp_path, rows=[row])
+    with pytest.raises(InputError, match="role is 'Calbrate'"):
+        read_session(path)
+    from flangecal.calib.session import read_shots
+    path, _, _ = _write_session(tmp_path)
+    assert len(read_shots(tmp_path / "shots.csv", "ABB")) == 3
+    with pytest.raises(InputError, match="pose_format 'abc' is unknown"):
+        read_shots(tmp_path / "shots.csv", "abc")

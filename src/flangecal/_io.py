@@ -219,8 +219,10 @@ def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[t
     kept = [k for k, r in enumerate(rows) if k == 0 or any(v.strip() for v in r)]
     numbered = [numbered[k] for k in kept]
     rows = [rows[k] for k in kept]
-    # column names are matched case-insensitively (a KUKA user writes t_A, t_B, t_C)
-    header = [h.strip().lower() for h in rows[0]]
+    # column names are matched case-insensitively (a KUKA user writes t_A, t_B, t_C); the
+    # messages quote them as written
+    written = [h.strip() for h in rows[0]]
+    header = [h.lower() for h in written]
     if len(header) == 1:
         # A spreadsheet export with another list separator reads as one column per line.
         for sep, name in separators:
@@ -235,8 +237,11 @@ def read_csv_rows(path: str | os.PathLike, what: str) -> tuple[list[str], list[t
             raise InputError(f"{what} file '{path}' line {numbered[0][0]}: column {k + 1} of the "
                              f"header has no name, expected a name for every column.")
         if name in header[:k]:
+            first = written[header.index(name)]
+            same = f"'{written[k]}'" + (f" (as '{first}')" if first != written[k] else "")
             raise InputError(f"{what} file '{path}' line {numbered[0][0]}: duplicate column "
-                             f"'{name}' in the header, expected each column once.")
+                             f"{same} in the header, expected each column once (names are "
+                             f"read without regard to case).")
     header = header[:n_named]
     out = []
     for (lineno, _), values in zip(numbered[1:], rows[1:]):

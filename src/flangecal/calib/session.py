@@ -38,7 +38,8 @@ from ..errors import InputError
 from ..flange import PRESETS as FLANGE_PRESETS
 from ..flange import FlangeModel, read_flange
 from ..geometry.transforms import (MATRIX_ORTHONORMAL_TOL, POSE_FORMATS, check_transform,
-                                   rotation_angle_deg, transform_from_pose)
+                                   orthonormalize, pose_fields, rotation_angle_deg,
+                                   transform_from_pose)
 from ..robots.kinematics import PRESETS as KINEMATICS_PRESETS
 from ..robots.readings import MIN_FLANGE_DISTANCE_MM, check_kuka_degrees, check_reading_units
 
@@ -220,7 +221,9 @@ def _read_robots(doc: dict, root: Path, where: str) -> dict:
                                  f"or a preset name.")
             candidate = _resolve(root, kin, where, f"robots.{name}.kinematics")
             # A file beside the session wins over a preset of the same name.
-            kin = str(candidate) if candidate.is_file() else kin
+            # absolute: a bare "abb_irb1400" beside a session named without a folder would
+            # otherwise read as the preset of that name
+            kin = str(candidate.resolve()) if candidate.is_file() else kin
             if not candidate.is_file() and kin.lower().endswith((".yaml", ".yml")):
                 raise InputError(f"{where}: field 'robots.{name}.kinematics': file '{candidate}' "
                                  f"does not exist.")
@@ -263,6 +266,8 @@ def _read_base_link(doc: dict, root: Path, where: str) -> BaseLinkSpec:
             M = check_transform(M, "tbase2vbase.matrix", tol=MATRIX_ORTHONORMAL_TOL)
         except InputError as exc:
             raise InputError(f"{where}: field {exc}") from None
+        M = M.copy()
+        M[:3, :3] = orthonormalize(M[:3, :3])  # printed decimals: the nearest rotation
         # Two robot bases are never within 10 mm of each other; an exact identity is the one
         # legitimate small value (both robots reporting in one shared world frame).
         distance = float(np.linalg.norm(M[:3, 3]))
@@ -345,6 +350,8 @@ def read_shots(path: str | os.PathLike, pose_format: str) -> tuple[Shot, ...]:
     tuple of Shot
     """
     p = Path(path)
+    pose_format = pose_format.lower() if isinstance(pose_format, str) else pose_format
+    pose_fields(pose_format)  # an unknown format: one sentence
     return _read_shots(p, pose_format, p.parent)
 
 
@@ -367,9 +374,10 @@ def _read_shots(path: Path, pose_format: str, root: Path) -> tuple[Shot, ...]:
         image = row["image"]
         if not image:
             raise InputError(f"{lw}: field 'image' is empty, expected an image path.")
-        role = (row.get("role", "") or "calibrate").lower()
+        role_text = row.get("role", "") or "calibrate"
+        role = role_text.lower()
         if role not in ROLES:
-            raise InputError(f"{lw}: role is '{role}', expected 'calibrate' or 'validate'.")
+            raise InputError(f"{lw}: role is '{role_text}', expected 'calibrate' or 'validate'.")
         img_path = _image_path(image, root, path.parent)
         if img_path.is_dir():
             raise InputError(f"{lw}: image '{img_path}' is a directory, expected an image file.")
