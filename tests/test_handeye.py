@@ -636,3 +636,28 @@ def test_auto_noise_side_on_tabbs_real_data_moves_towards_the_authors_estimate()
     rot_auto, trans_auto = transform_errors(Y_auto, reference)
     rot_left, trans_left = transform_errors(Y_left, reference)
     assert rot_auto < rot_left and trans_auto < trans_left - 5.0
+
+
+def test_auto_noise_side_is_the_most_likely_side_at_its_own_fit():
+    # camera noise about the target, robot noise in the base frame (truth: right/right): the
+    # side chosen is within AUTO_SIDE_MARGIN of the best side's likelihood at its own optimum
+    rng = np.random.default_rng(47)
+    for _ in range(6):
+        _, _, G, C = eye_in_hand_cell(rng, n=20)
+        G = perturb(G, 0.05, 0.05, rng)
+        C = perturb_right(C, 0.3, 0.3, rng)
+        _, _, info = solve_axyb(C, invert_transform(G), return_info=True)
+        own = {side: solve_axyb(C, invert_transform(G), noise_side=side,
+                                return_info=True)[2]["log_likelihood"] for side in he.NOISE_SIDES}
+        assert own[info["noise_side"]] >= max(own.values()) - he.AUTO_SIDE_MARGIN, (own, info)
+        assert info["noise_side"][0] == "right"
+
+
+def test_auto_noise_side_keeps_the_first_side_on_exact_data():
+    rng = np.random.default_rng(48)
+    cam2gripper, _, G, C = eye_in_hand_cell(rng)
+    _, Y, info = solve_axyb(C, invert_transform(G), return_info=True)
+    assert info["noise_side"] == he.NOISE_SIDES[0]
+    assert list(info["noise_side_log_likelihood"]) == ["left/right"]
+    rot, trans = transform_errors(Y, invert_transform(cam2gripper))
+    assert rot < 1e-8 and trans < 1e-6

@@ -1119,14 +1119,15 @@ def solve_axyb(A, B, method: str = "shah", robust: bool = False, refine: bool = 
         with ``("left", "right")`` (``world2cam`` noisy in the camera frame, ``base2gripper``
         the inverse of a controller reading noisy in the base frame), then the restricted
         (REML) likelihood of the other three pairs of ``NOISE_SIDES`` at that fit, each with its
-        own noise levels; if one is larger the fit is repeated with it and kept when its own
-        likelihood is still the larger (``info["noise_side"]``,
-        ``info["noise_side_log_likelihood"]``). The choice matters where the poses come from
-        images of a distant target: their image position is sharp, so their rotation error
-        turns them about the target, not the camera — noise on the right of ``world2cam``.
-        On Tabb & Ahmad Yousef's real data (target ≈ 2 m away) the likelihood prefers
-        ``("right", "left")`` by 291 log units, the held-out camera position error falls from
-        6.0 to 3.8 mm and ``gripper2cam`` moves from 40 to 25 mm of the authors' own estimate
+        own noise levels; every pair scoring at least as high is fitted in its own right and
+        the most likely fit wins, a later pair needing ``AUTO_SIDE_MARGIN`` more; noise-free
+        data keep the first (``info["noise_side"]``, ``info["noise_side_log_likelihood"]``).
+        The choice matters where the poses come from images of a distant target: their image
+        position is sharp, so their rotation error turns them about the target, not the
+        camera — noise on the right of ``world2cam``. On Tabb & Ahmad Yousef's real data
+        (target ≈ 2 m away) the likelihood prefers the camera's noise on the right by 291 log
+        units, the held-out camera position error falls from 6.0 to 3.8 mm and
+        ``gripper2cam`` moves from 40 to 25 mm of the authors' own estimate
         (docs/handeye.md); on simulated cells whose noise is on the left it keeps
         ``("left", "right")`` (120 of 120 cells). About twice the time of one fixed side.
         Without refinement the side plays no part.
@@ -1166,48 +1167,70 @@ def solve_axyb(A, B, method: str = "shah", robust: bool = False, refine: bool = 
     return (X, Y, info) if return_info else (X, Y)
 
 
-#: The noise sides ``noise_side="auto"`` chooses from, the first also taken without refinement.
+#: The noise sides ``noise_side="auto"`` chooses from, in order of preference (the first also
+#: taken without refinement).
 NOISE_SIDES = (("left", "right"), ("right", "right"), ("left", "left"), ("right", "left"))
+#: Log-likelihood units by which a later side of ``NOISE_SIDES`` must beat an earlier one (3:
+#: "strong" evidence on Kass & Raftery's scale): a side the data cannot tell (e.g. one pose's
+#: noise level estimated at its floor, equal likelihoods to rounding) stays at the earlier one.
+AUTO_SIDE_MARGIN = 3.0
 
 
 def _solve(kind: str, A, B, w, method: str, robust: bool, refine: bool, sig, side, rng,
            robust_hypotheses: int, with_info: bool):
     """:func:`_solve_side` with ``side`` "auto" resolved (see :func:`solve_axyb`): the fit
-    with the first of ``NOISE_SIDES``, then each other side's restricted likelihood at that
-    fit (its own noise levels estimated); when one is larger, the fit again with that side,
-    kept if its likelihood at its own optimum is still the larger. A closed form has no noise
-    model: without refinement the first side."""
+    with the first of ``NOISE_SIDES``; each other side's restricted likelihood at that fit (its
+    own noise levels estimated); every side that scores at least the first's likelihood there
+    fitted in its own right; of those fits (the same inliers or more), the most likely, an
+    earlier side of ``NOISE_SIDES`` kept unless a later one beats it by ``AUTO_SIDE_MARGIN``
+    (a side the data cannot tell, e.g. a noise level at its floor, stays at the first). A closed
+    form has no noise model: without refinement the first side."""
     if side != "auto":
         return _solve_side(kind, A, B, w, method, robust, refine, sig, side, rng,
                            robust_hypotheses, with_info)
     if robust and rng is None:
         rng = np.random.default_rng(0)
     seed = None if rng is None else rng.bit_generator.state
-    unknowns, info = _solve_side(kind, A, B, w, method, robust, refine, sig, NOISE_SIDES[0],
-                                 rng, robust_hypotheses, with_info or refine)
+    first, first_info = _solve_side(kind, A, B, w, method, robust, refine, sig, NOISE_SIDES[0],
+                                    rng, robust_hypotheses, with_info or refine)
     if not refine:
-        return unknowns, info
-    w_in = np.where(info["inliers"], w, 0.0)
-    lik = {NOISE_SIDES[0]: info["log_likelihood"]}
+        return first, first_info
+    if _at_noise_floor(first_info):
+        # exact data: no noise to locate (the floors' likelihoods differ by artefacts only)
+        a, b = NOISE_SIDES[0]
+        return first, (dict(first_info, noise_side_log_likelihood={
+            f"{a}/{b}": first_info["log_likelihood"]}) if with_info else None)
+    w_in = np.where(first_info["inliers"], w, 0.0)
+    # screening: every side at the first fit
+    lik = {NOISE_SIDES[0]: first_info["log_likelihood"]}
     for candidate in NOISE_SIDES[1:]:
         try:
-            lik[candidate] = _side_log_likelihood(kind, A, B, unknowns, w_in, sig, candidate)
+            lik[candidate] = _side_log_likelihood(kind, A, B, first, w_in, sig, candidate)
         except np.linalg.LinAlgError:  # a noise model that cannot be whitened: not a candidate
             lik[candidate] = -np.inf
-    best = max(lik, key=lik.get)
-    if best != NOISE_SIDES[0]:
+    best, best_info, best_side = first, first_info, NOISE_SIDES[0]
+    for candidate in NOISE_SIDES[1:]:
+        if not lik[candidate] >= first_info["log_likelihood"]:
+            continue
         if seed is not None:  # the same minimal subsets as the first fit
             rng.bit_generator.state = seed
-        other, other_info = _solve_side(kind, A, B, w, method, robust, refine, sig, best, rng,
-                                        robust_hypotheses, True)
-        if (other_info["n_inliers"] >= info["n_inliers"]
-                and other_info["log_likelihood"] > info["log_likelihood"]):
-            unknowns, info = other, other_info
-            lik[best] = other_info["log_likelihood"]
+        fit, info = _solve_side(kind, A, B, w, method, robust, refine, sig, candidate, rng,
+                                robust_hypotheses, True)
+        lik[candidate] = info["log_likelihood"]  # at its own optimum
+        if (info["n_inliers"] >= first_info["n_inliers"]
+                and info["log_likelihood"] > best_info["log_likelihood"] + AUTO_SIDE_MARGIN):
+            best, best_info, best_side = fit, info, candidate
     if not with_info:
-        return unknowns, None
-    return unknowns, dict(info, noise_side_log_likelihood={f"{a}/{b}": v
-                                                           for (a, b), v in lik.items()})
+        return best, None
+    return best, dict(best_info, noise_side_log_likelihood={
+        f"{a}/{b}": v for (a, b), v in lik.items()})
+
+
+def _at_noise_floor(info) -> bool:
+    """Every estimated noise level of a refined fit at its floor (noise-free data)."""
+    rot_floor = np.degrees(_SIGMA_ROT_FLOOR) * 1.01
+    return (info["noise_rotation_deg_A"] <= rot_floor and info["noise_rotation_deg_B"] <= rot_floor
+            and info["noise_translation_mm"] <= _SIGMA_TRANS_FLOOR * 1.01)
 
 
 def _side_log_likelihood(kind, A, B, state, w, comps_user, noise_side) -> float:
