@@ -775,13 +775,19 @@ def _refine(kind, A, B, state, w, comps_user, noise_side):
     J = (white @ jac_u(state, res_u(state)[0])).reshape(-1, n_params)
     dof = max(r.size - n_params, 1)
     chi2_red = float(r @ r / dof)
-    # restricted (REML) log-likelihood of the noise model at the optimum, constants dropped:
-    # the same residuals under another noise_side compare by it (same number of parameters)
-    cov = _residual_cov(P, Q, comps) / wu[:, None, None]
-    log_lik = -0.5 * (float(np.sum(np.linalg.slogdet(cov)[1])) + float(r @ r)
-                      + float(np.linalg.slogdet(J.T @ J)[1]))
     return state, {"components": comps, "covariance": _covariance(J), "chi2_reduced": chi2_red,
-                   "iterations": iterations, "log_likelihood": log_lik}
+                   "iterations": iterations,
+                   "log_likelihood": _restricted_log_likelihood(P, Q, comps, wu, r, J)}
+
+
+def _restricted_log_likelihood(P, Q, comps, w, r_white, J_white) -> float:
+    """Restricted (REML) log-likelihood of a noise model, constants dropped, from its lever-arm
+    skews ``P``, ``Q``, components ``comps``, weights ``w`` and the residuals and Jacobian
+    whitened by it (flattened): the same residuals under another ``noise_side`` compare by it
+    (the same number of parameters)."""
+    cov = _residual_cov(P, Q, comps) / w[:, None, None]
+    return -0.5 * (float(np.sum(np.linalg.slogdet(cov)[1])) + float(r_white @ r_white)
+                   + float(np.linalg.slogdet(J_white.T @ J_white)[1]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -1208,7 +1214,7 @@ def _solve(kind: str, A, B, w, method: str, robust: bool, refine: bool, sig, sid
             lik[candidate] = _side_log_likelihood(kind, A, B, first, w_in, sig, candidate)
         except np.linalg.LinAlgError:  # a noise model that cannot be whitened: not a candidate
             lik[candidate] = -np.inf
-    best, best_info, best_side = first, first_info, NOISE_SIDES[0]
+    best, best_info = first, first_info
     for candidate in NOISE_SIDES[1:]:
         if not lik[candidate] >= first_info["log_likelihood"]:
             continue
@@ -1219,7 +1225,7 @@ def _solve(kind: str, A, B, w, method: str, robust: bool, refine: bool, sig, sid
         lik[candidate] = info["log_likelihood"]  # at its own optimum
         if (info["n_inliers"] >= first_info["n_inliers"]
                 and info["log_likelihood"] > best_info["log_likelihood"] + AUTO_SIDE_MARGIN):
-            best, best_info, best_side = fit, info, candidate
+            best, best_info = fit, info
     if not with_info:
         return best, None
     return best, dict(best_info, noise_side_log_likelihood={
@@ -1249,12 +1255,10 @@ def _side_log_likelihood(kind, A, B, state, w, comps_user, noise_side) -> float:
         comps = comps_user
     else:
         comps = _update_components(r, J, P, Q, wu, _initial_components(rot, trans, wu, P, Q))
-    cov = _residual_cov(P, Q, comps) / wu[:, None, None]
     white = _whitening(_residual_cov(P, Q, comps), wu)
-    rw = np.einsum("nij,nj->ni", white, r).reshape(-1)
-    Jw = (white @ J).reshape(-1, J.shape[-1])
-    return -0.5 * (float(np.sum(np.linalg.slogdet(cov)[1])) + float(rw @ rw)
-                   + float(np.linalg.slogdet(Jw.T @ Jw)[1]))
+    return _restricted_log_likelihood(P, Q, comps, wu,
+                                      np.einsum("nij,nj->ni", white, r).reshape(-1),
+                                      (white @ J).reshape(-1, J.shape[-1]))
 
 
 def _solve_side(kind: str, A, B, w, method: str, robust: bool, refine: bool, sig, side, rng,
