@@ -620,3 +620,66 @@ def test_raycast_lit_holes_detected(scene):
     assert np.abs(_sampson_px(det.outer, truth["outer"])).max() < 3.0
     est = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(est.flange2cam[:3, 0], pose[:3, 0]) < 1.0   # the right pin
+
+
+def _rim_first(image, camera, flange):
+    """:func:`~flangecal.vision.rim_first.detect_by_rim` alone on the coarse stage's regions."""
+    from flangecal.vision import detect as detect_module
+    from flangecal.vision.detect import _candidates, to_gray
+    from flangecal.vision.rim_first import detect_by_rim
+    gray = to_gray(image)
+    regions = list(_candidates(gray, flange, image if image.ndim == 2 else None))
+    spacing = min(math.hypot(a.x - b.x, a.y - b.y)
+                  for a in flange.holes for b in flange.holes if a is not b)
+    return detect_by_rim(gray, flange, camera, regions, detect_module.BORDER_MARGIN_PX, spacing)
+
+
+@pytest.mark.parametrize("kind", ["thin", "thick"])
+def test_rim_first_alone_names_the_holes_or_refuses(kind):
+    # The last-resort detector run on every cached scene (where the blob detector has no
+    # trouble): the right names wherever it answers — each hole nearer its own true centre
+    # than any other, within its short semi-axis (the pattern is placed at one circle-pose
+    # branch of the rim, which near a frontal view puts the holes a few px off, and a thick
+    # flange's wall can tilt that rim a few degrees: measured ≤ 0.67 × the semi-axis) — and it
+    # answers on most views (measured: 30 of 30 thin, 28 of 30 thick).
+    camera, flange, items = scenes(kind)
+    found = 0
+    for image, _, truth in items:
+        try:
+            det = _rim_first(image, camera, flange)
+        except DetectionError:
+            continue
+        found += 1
+        assert det.rim_first_starts is not None and len(det.rim_first_starts) == 2
+        centers = truth["centers_px"]
+        for name, ell in det.holes.items():
+            err = math.hypot(ell[0] - centers[name][0], ell[1] - centers[name][1])
+            assert err < ell[3], (name, err)
+            assert err < min(math.hypot(ell[0] - c[0], ell[1] - c[1])
+                             for k, c in centers.items() if k not in (name, "outer"))
+        assert det.missing == ()
+    assert found >= 0.9 * len(items)
+
+
+def test_rim_first_refuses_a_covered_hole_and_a_foreign_pattern():
+    # Every hole of the model must show at the accepted spin: one hole painted over (any of
+    # them) leaves the search without an answer, as does a face with another hole layout and
+    # the mirror image of a chiral one (no pose of the flange shows it).
+    camera, flange, items = scenes("thin")
+    rng = np.random.default_rng(41)
+    names = [h.name for h in flange.holes]
+    for image, _, truth in items[:12]:
+        covered = _cover_holes(image, truth, [str(rng.choice(names))], rng)
+        with pytest.raises(DetectionError):
+            _rim_first(covered, camera, flange)
+    odd = _flange("odd", (13.0, 0.0), [(21, 50), (21, 115), (21, 190), (21, 262)])
+    rng = np.random.default_rng(42)
+    for _ in range(4):
+        pose = sample_flange2cam(rng, camera, odd)
+        image = render_flange(camera, odd, pose, RenderOptions.realistic(), rng)
+        with pytest.raises(DetectionError):
+            _rim_first(np.ascontiguousarray(image[:, ::-1]), camera, odd)
+        with pytest.raises(DetectionError):
+            _rim_first(image, camera, paper_flange())
+        check_detection(_rim_first(image, camera, odd), render_truth(camera, odd, pose), odd,
+                        1.0)

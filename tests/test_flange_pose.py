@@ -767,3 +767,21 @@ def test_the_clipped_note_says_what_was_done():
     kept = note(0.9, 0.9, image="shot 3")
     assert kept.startswith("image 'shot 3':") and "90 %" in kept and "left out" not in kept
     assert "< 1 %" in note(0.003, 0.0)
+
+
+def test_pose_notes_name_lit_bores_and_clipped_faces():
+    from types import SimpleNamespace
+
+    def notes(ratio, rim_first=False, clipped=0.0):
+        return flange_pose.pose_notes(SimpleNamespace(
+            image="a.png", clipped_edge_fraction=clipped, clipped_kept_fraction=0.0,
+            hole_interior_ratio=ratio, holes_found_rim_first=rim_first), image="shot 2")
+
+    assert notes(0.5) == [] and notes(float("nan")) == []
+    assert notes(flange_pose.LIT_BORES_NOTE_RATIO - 0.01) == []
+    lit = notes(0.93)
+    assert len(lit) == 1 and lit[0].startswith("image 'shot 2':") and "0.93" in lit[0]
+    assert "beyond the stated 1σ" in lit[0] and "from the rim" not in lit[0]
+    assert "from the rim" in notes(0.93, rim_first=True)[0]
+    both = notes(1.1, clipped=0.2)
+    assert len(both) == 2 and "clipped" in both[0] and "1.10" in both[1]

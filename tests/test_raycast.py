@@ -14,6 +14,7 @@ from flangecal.sim.poses import default_camera, sample_flange2cam
 from flangecal.sim.raycast import RaycastOptions, _rays_cam, raycast_flange, raycast_linear
 from flangecal.sim.render import RenderOptions, render_linear
 from flangecal.vision import flange_pose, paper_method
+from flangecal.vision.detect import detect_flange
 from flangecal.vision.flange_pose import estimate_flange_pose
 
 
@@ -215,6 +216,8 @@ def test_lit_bores_get_an_edge_offset_of_their_own(monkeypatch):
     assert abs((pose.flange2cam[:3, 3] - flange2cam[:3, 3]) @ ray) < 4 * pose.std["center_mm"]
     assert angle_between_deg(pose.flange2cam[:3, 2], flange2cam[:3, 2]) < 0.04
     assert pose.hole_edge_offset_px < -0.1  # the holes look larger than the rim's offset says
+    assert pose.hole_interior_ratio == pytest.approx(ratio, abs=0.05)
+    assert len(flange_pose.pose_notes(pose)) == (ratio >= flange_pose.LIT_BORES_NOTE_RATIO)
     monkeypatch.setattr(flange_pose, "LIT_HOLES_RATIO", np.inf)
     common = estimate_flange_pose(image, camera, flange)
     assert (common.flange2cam[:3, 3] - flange2cam[:3, 3]) @ ray < -0.6
@@ -312,3 +315,44 @@ def test_the_holes_choose_the_branch_when_face_and_wall_merge(monkeypatch):
     monkeypatch.setattr(flange_pose, "HOLE_BRANCH_RATIO", np.inf)
     rim_decides = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(rim_decides.flange2cam[:3, 2], flange2cam[:3, 2]) > 20.0
+
+
+# A thin plate 510 mm away, tilted 53°, under a light at the lens: the bores' walls lit to
+# within a few noise σ of the face, so no hole shows as a blob of any family.
+_FAINT_HOLES_POSE = np.array([
+    [0.652405618839, -0.757417528647, -0.0261838844802, 40.8632402647],
+    [-0.441567479512, -0.40797169927, 0.799110288779, -63.9248798181],
+    [-0.615942423888, -0.509782090597, -0.600613977994, 508.305210776], [0.0, 0.0, 0.0, 1.0]])
+_FAINT_HOLES = RaycastOptions(
+    thickness=0.0, hole_depth=13.03, wrist=False, light_cam=(17.83, 1.48, 0.0),
+    light_power=1.543, ambient=0.1108, face_albedo=0.6108, wall_albedo=0.3813,
+    hole_albedo=0.5641, specular=0.2177, shininess=39.1, background_level=0.0716,
+    background_gradient=0.3395,
+    sensor=RenderOptions(blur_sigma_px=1.373, gamma=0.4660, shot_noise=2373.0, read_noise=2.26))
+
+
+def test_holes_no_blob_family_finds_are_found_rim_first(monkeypatch):
+    """The rim-first search (vision/rim_first.py) finds the flange from its rim and the hole
+    pattern's edges: the right pin, the normal within 0.1° (measured over six noise draws
+    0.02–0.12°: the lit bores bias the hole edges, as on every ring-lit view), and the paper's
+    method, which needs measured hole ellipses, refuses it with a clear sentence."""
+    camera, flange, image = _view(_FAINT_HOLES_POSE, _FAINT_HOLES, (1024, 768), 0.0, 2)
+    det = detect_flange(image, camera, flange)
+    assert det.rim_first_starts is not None
+    pose = estimate_flange_pose(image, camera, flange)
+    assert angle_between_deg(pose.flange2cam[:3, 0], _FAINT_HOLES_POSE[:3, 0]) < 1.0
+    assert angle_between_deg(pose.flange2cam[:3, 2], _FAINT_HOLES_POSE[:3, 2]) < 0.1
+    # its bores are lit to the face's level: the pose says what that does to it
+    assert pose.holes_found_rim_first
+    assert pose.hole_interior_ratio >= flange_pose.LIT_BORES_NOTE_RATIO
+    assert any("from the rim" in n for n in flange_pose.pose_notes(pose))
+    with pytest.raises(DetectionError, match="rim-first"):
+        estimate_flange_pose(image, camera, flange, method="paper")
+    # without it no blob family finds the holes
+    from flangecal.vision import rim_first
+
+    def refuse(*args, **kwargs):
+        raise DetectionError("off")
+    monkeypatch.setattr(rim_first, "detect_by_rim", refuse)
+    with pytest.raises(DetectionError, match="no flange found"):
+        detect_flange(image, camera, flange)

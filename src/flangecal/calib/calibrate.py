@@ -365,15 +365,13 @@ def calibrate(session: Session | str | Path, method: str = "ml",
                                   f"detection (first: image '{skipped[0]['image']}', shots line "
                                   f"{skipped[0]['line']}: {skipped[0]['reason']})")
     cal = [i for i, s in enumerate(session.shots) if s.role == "calibrate"]
-    from ..vision.flange_pose import clipped_note
+    from ..vision.flange_pose import pose_notes
 
     for i, p in enumerate(poses):
         if getattr(p, "missing_holes", ()):
             warnings.append(f"image '{session.shots[i].image}': holes not found: "
                             f"{', '.join(p.missing_holes)}.")
-        note = clipped_note(p, image=session.shots[i].image)
-        if note:
-            warnings.append(note)
+        warnings.extend(pose_notes(p, image=session.shots[i].image))
     F = np.stack([np.asarray(poses[i].flange2cam, dtype=np.float64) for i in cal])
     T = np.stack([session.shots[i].tflange2tbase for i in cal])
     V = np.stack([session.shots[i].vflange2vbase for i in cal])

@@ -14,7 +14,7 @@ from .._io import (OutputFolder, atomic_write_bytes, check_output_targets, check
 from ..camera import read_camera
 from ..errors import FlangecalError, InputError
 from ..flange import PRESETS, read_flange
-from ..vision.flange_pose import METHODS, FlangePose, clipped_note, estimate_flange_pose
+from ..vision.flange_pose import METHODS, FlangePose, estimate_flange_pose, pose_notes
 from ..vision.imageio import read_image
 
 FORMAT = "flangecal.pose/1"
@@ -122,9 +122,7 @@ def run(args) -> int:
                 exit_code = exit_code or exc.exit_code  # the first failure's kind: 2, 3, ...
                 continue
             entries.append(pose_entry(path, pose, None))
-            note = clipped_note(pose)
-            if note:
-                notes.append(note)
+            notes.extend(pose_notes(pose))
             if overlays is not None:
                 _write_overlay(overlays.path, path, image, camera, flange, pose)
         if overlays is not None and any(e["ok"] for e in entries):

@@ -45,6 +45,11 @@ Pipeline (OpenCV for the coarse stage)
    local median, over a ladder of levels likewise). Their evidence is weaker, so an assignment must match ≥ 4
    holes and the region outlines must support its rim ≥ 0.4. Only the innermost regions are
    searched. On images the first pass detects nothing changes.
+   **Rim first.** When every family fails too and the camera model is given, the face's
+   ellipse is taken from the region outlines and the hole pattern's spin from the image's
+   edges around the projected holes (:mod:`flangecal.vision.rim_first`): holes lit to within a
+   few noise σ of the face show no blob but still show edges. Every hole must show, at one spin
+   only; such a detection carries both circle-pose branches' poses (``rim_first_starts``).
 4. **Sub-pixel holes and rim.** Each hole's edge is located with :func:`subpixel_edges` around
    its blob (≈ 0.25 px, vs ≈ 0.65 px for the threshold contour). The homography of the hole
    centres (an affinity for three holes) predicts the rim to ≈ 0.5 px; the rim edge is searched
@@ -162,6 +167,12 @@ class Detection:
     edge_field : EdgeField or None
         The gradient of ``gray`` over the flange's bounding box (+ margin), as used for the
         sub-pixel edges here; pass it to :func:`subpixel_edges` instead of ``gray`` to reuse it.
+    rim_first_starts : tuple of ndarray (4, 4), or None
+        Set when the holes were placed by the rim-first spin search
+        (:mod:`flangecal.vision.rim_first`) rather than found as blobs: the flange2cam of each
+        circle-pose branch of the rim at its best spin, the accepted one first.  The holes'
+        ellipses (and, where no edge confirmed a hole, its points) are then the model's at the
+        first, whose branch the search does not decide: the pose stage fits both from these.
     """
 
     outer: tuple
@@ -174,6 +185,7 @@ class Detection:
     runner_up_error_mm: float = math.inf
     rim_support: float = math.nan
     edge_field: EdgeField | None = field(default=None, repr=False)
+    rim_first_starts: tuple | None = field(default=None, repr=False)
 
 
 # ============================================================================================
@@ -1361,6 +1373,19 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
         logger.debug("flange found with the fallback blob family %r (first pass: %s)", family,
                      first_error)
         return det
+    # No blob family found the holes: last, the rim first and the hole pattern's spin from the
+    # image's edges (holes lit to within a few noise σ of the face; see rim_first)
+    if camera is not None:
+        from .rim_first import detect_by_rim
+        try:
+            det = detect_by_rim(gray, flange, camera, regions, border_margin_px, spacing)
+        except _Ambiguous:
+            raise
+        except DetectionError as exc:
+            logger.debug("rim-first detection: %s", exc)
+        else:
+            logger.debug("flange found rim first (first pass: %s)", first_error)
+            return det
     raise first_error
 
 

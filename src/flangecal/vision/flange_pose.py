@@ -6,6 +6,11 @@ Pipeline of :func:`estimate_flange_pose`:
 2. Sub-pixel edges along the normals of each coarse ellipse, undistorted, give the contours'
    conics (``fit_conic`` + robust ``refine_conic``) and the paper method's pose
    (:func:`flangecal.vision.paper_method.paper_flange_pose`).  ``method="paper"`` stops here.
+   When the detector found the holes only rim first (:mod:`flangecal.vision.rim_first`: their
+   ellipses are the model's at a pose of the rim, not measured), there is no paper pose: the
+   paper method refuses the image, and the refined fits start from both circle-pose branches
+   of the rim at their best spins (``Detection.rim_first_starts``), a near tie between them
+   refused at the stricter ``BRANCH_AMBIGUOUS_RATIO_RIM_FIRST``.
    For a thick flange near a frontal view the first pass is checked against the hole
    pattern's own pose and repeated from it when that fits better (:func:`_check_hole_pattern`:
    a side wall brighter than the face can pull the rim's start several degrees off).
@@ -71,6 +76,7 @@ from .edges import EdgeField, directional_derivative, ellipse_samples, subpixel_
 from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
 from .paper_method import PaperPose, paper_flange_pose
 from .refine import FitAbandoned, RefinedPose, refine_flange_pose
+from .rim_first import hole_rims_px
 
 logger = logging.getLogger(__name__)
 
@@ -237,6 +243,15 @@ HOLE_SHIFT_WIDE_REACH_PX = 6.0
 #: rim's perspective alone (sim.render's, a dark bottom and a wall at 0.28, reach 0.66; fitted
 #: with the holes' own offset there, the centre p95 grows from 0.18 to 0.26 mm).
 LIT_HOLES_RATIO = 0.75
+#: From this ratio on (the bores lit nearly to the face's level) the pose carries a note
+#: (:func:`pose_notes`): the holes' mouths are then weak edges beside thin shadow lines, and
+#: their biased centres tilt the fitted face, which the rim's perspective turns into a
+#: distance error (≈ 15 mm per degree of tilt).  Measured on 720 ray-traced views (seeds 1–3):
+#: thin plates at ratios ≥ 0.9 have a median range error of −1.3 mm (p95 5.9 mm) at a stated σ
+#: of 0.13 mm and normal errors 4.6× their σ (median), against 0.03 mm and 0.8× for lamp-lit
+#: views with darker bores; thick flanges (their side wall's back rim adds evidence) 0.34 mm,
+#: 1.6×.  No refit removed it (docs/pose.md).
+LIT_BORES_NOTE_RATIO = 0.9
 #: Close calls between the two circle-pose branches (both tight passes judged on the same
 #: points, :func:`_cross_score`) closer than this ratio of scores, with normals more than 3
 #: stated σ apart, are refused rather than guessed unless the holes reject the loser
@@ -246,6 +261,11 @@ LIT_HOLES_RATIO = 0.75
 #: branch wins by ≥ 1.26×, and at steep views a tie is settled by the holes (a 54° hard view:
 #: 0.9 %, the loser's holes 2–9 px off).
 BRANCH_AMBIGUOUS_RATIO = 1.05
+#: The same for a detection whose holes the rim-first search placed (no hole blob was found,
+#: :mod:`flangecal.vision.rim_first`): its holes are faint or lit, so their edges separate
+#: the branches less.  Measured with every ray-traced view of seed 1 detected that way (240
+#: views): right near-frontal branches won by ≥ 1.30, a wrong one (17° off) by 1.09.
+BRANCH_AMBIGUOUS_RATIO_RIM_FIRST = 1.2
 #: Least median edge strength of the fitted rim, in units of the pixel noise's 1σ after the
 #: edge filter (``_rim_contrast_sigmas``): below it the rim is not seen against what lies
 #: behind it (a wrist or wall as bright as the face) and the pose rests on noise.  Measured: the
@@ -301,6 +321,12 @@ class FlangePose:
     clipped_kept_fraction : float
         The share of them that was kept (their contours were clipped nearly all round), so
         that the pose carries their unknown bias; 0 when none was.
+    hole_interior_ratio : float
+        Median grey level inside the holes over that of the face around them, at the final
+        pose (:func:`_hole_interior_ratio`); NaN when not measured (the paper method).  From
+        ``LIT_BORES_NOTE_RATIO`` on, :func:`pose_notes` says what lit bores do to the pose.
+    holes_found_rim_first : bool
+        The detector found the holes only rim first (:mod:`flangecal.vision.rim_first`).
     """
 
     image: str
@@ -320,6 +346,8 @@ class FlangePose:
     hole_edge_offset_px: float | None = None
     clipped_edge_fraction: float = 0.0
     clipped_kept_fraction: float = 0.0
+    hole_interior_ratio: float = math.nan
+    holes_found_rim_first: bool = False
 
 
 def pose_std_deg_mm(flange2cam, cov6) -> dict:
@@ -1083,8 +1111,21 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     # the detector's gradient field of the flange region serves every edge search (same
     # result as filtering the grey image again, a fraction of the time)
     edge_src = det.edge_field if det.edge_field is not None else det.gray
-    paper, coarse, undecided = _paper_stage(edge_src, camera, flange, det, name,
-                                            decide_anyway=method == "refined")
+    rim_first = det.rim_first_starts is not None
+    if rim_first and method == "paper":
+        raise DetectionError(
+            f"image '{name}': the holes were found only as edge patterns around the rim (the "
+            f"rim-first search), not as hole ellipses, which the paper's method needs; "
+            f"--method refined fits this image.")
+    if rim_first:
+        # the holes were placed from the rim's pose, not measured: no paper pose from their
+        # conics; the refined fits start from both branches of the rim at their best spins
+        paper, coarse, undecided = None, {}, True
+        start, start_other = det.rim_first_starts[0], det.rim_first_starts[-1]
+    else:
+        paper, coarse, undecided = _paper_stage(edge_src, camera, flange, det, name,
+                                                decide_anyway=method == "refined")
+        start, start_other = (paper.flange2cam, paper.alternative)
     found = ["outer"] + [h for h in det.holes]
     missing = tuple(det.missing)
 
@@ -1105,16 +1146,16 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                           alternative=paper.alternative, method="paper", missing_holes=missing,
                           observation=obs, edge_offset_px=0.0, paper=paper)
 
-    fit = _first_pass(det.gray, edge_src, camera, flange, found, paper.flange2cam, 0.0, name)
-    alternative = paper.alternative
+    fit = _first_pass(det.gray, edge_src, camera, flange, found, start, 0.0, name)
+    alternative = start_other
     # Near a frontal view the two branches are only about twice the tilt apart and the paper's
     # pin-distance test can pick the wrong one with confidence (seen on rendered 1024×768
     # thick-flange views at 6° tilt: 12° normal error).  There, when the paper's tests could
     # not choose, and when its all-holes test is weak (the pin alone decided), both branches
     # are fitted and the one whose edges agree better (robust scale of all residuals, then
     # inlier share) is kept.
-    close = (angle_between_deg(paper.flange2cam[:3, 2], paper.alternative[:3, 2])
-             < CLOSE_BRANCHES_DEG or _holes_test_weak(paper))
+    close = (angle_between_deg(start[:3, 2], start_other[:3, 2])
+             < CLOSE_BRANCHES_DEG or paper is None or _holes_test_weak(paper))
     def tight_pass(first: RefinedPose) -> RefinedPose:
         return _tight_pass(det.gray, edge_src, camera, flange, found, first, name)
 
@@ -1124,7 +1165,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
         # the second branch stops early where its warm-up shows it loses clearly (None)
         clear_loss = max(BRANCH_CLEAR_RATIO, 1.0) * _fit_score(fit) / WARMUP_SCORE_FLOOR
         try:
-            other = _first_pass(det.gray, edge_src, camera, flange, found, paper.alternative,
+            other = _first_pass(det.gray, edge_src, camera, flange, found, start_other,
                                 0.0, name, abandon_score=clear_loss)
         except FitAbandoned as exc:
             logger.debug("image '%s': the other branch's warm-up scores %.4f px (>= %.4f): "
@@ -1142,10 +1183,12 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
         same = other is not None and angle_between_deg(fit.flange2cam[:3, 2],
                                                        other.flange2cam[:3, 2]) \
             < SAME_SOLUTION_DEG
+        logger.debug("image '%s': both branches' first passes score %.4f and %.4f px",
+                     name, score_fit, score_other)
         if same or max(score_fit, score_other) >= BRANCH_CLEAR_RATIO * min(score_fit,
                                                                            score_other):
             if score_other < score_fit:
-                fit, alternative = other, paper.flange2cam
+                fit, alternative = other, start
             fit, _ = hole_checked(fit)
         else:
             # a close call: the first pass's points and scores differ between the branches
@@ -1167,17 +1210,21 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                              "%.3f and %.3f px)", name, holes_fit, holes_other)
             if (holes_fit > HOLE_BRANCH_RATIO * holes_other if by_holes
                     else score_other < score_fit):
-                tight, alternative = tight_other, paper.flange2cam
+                tight, alternative = tight_other, start
             else:
                 tight = tight_fit
             # a near tie between solutions further apart than their own stated uncertainty:
             # the holes (below) must tell them apart, or the image is refused
             apart = angle_between_deg(tight_fit.flange2cam[:3, 2], tight_other.flange2cam[:3, 2])
+            logger.debug("image '%s': close call, cross scores %.4f and %.4f, holes-only %.3f "
+                         "and %.3f px, normals %.1f° apart", name, score_fit, score_other,
+                         holes_fit, holes_other, apart)
             stated = max(pose_std_deg_mm(t.flange2cam, t.cov6)["normal_deg"]
                          for t in (tight_fit, tight_other))
             if (not by_holes and apart >= max(SAME_SOLUTION_DEG, 3.0 * stated)
                     and max(score_fit, score_other)
-                    < BRANCH_AMBIGUOUS_RATIO * min(score_fit, score_other)):
+                    < (BRANCH_AMBIGUOUS_RATIO_RIM_FIRST if rim_first
+                       else BRANCH_AMBIGUOUS_RATIO) * min(score_fit, score_other)):
                 tie = (tight_fit if tight is tight_other else tight_other,
                        min(score_fit, score_other), max(score_fit, score_other), apart)
     fit = tight if tight is not None else tight_pass(fit)
@@ -1188,7 +1235,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     if tie is not None and fit is kept:
         _check_tie(edge_src, camera, flange, found, tie, name)
     before = fit
-    fit = _refit_lit_holes(det.gray, camera, flange, found, fit)
+    ratio = _hole_interior_ratio(det.gray, camera, flange, found, fit.flange2cam)
+    fit = _refit_lit_holes(camera, flange, found, fit, ratio)
     T = fit.flange2cam
     _check_rim_visible(det, edge_src, camera, flange, T, name)
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
@@ -1197,6 +1245,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                       missing_holes=missing, observation=fit.observation,
                       edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper,
                       hole_edge_offset_px=None if fit is before else fit.hole_edge_offset_px,
+                      hole_interior_ratio=ratio, holes_found_rim_first=rim_first,
                       **_clipped_summary(fit.observation))
 
 
@@ -1220,6 +1269,28 @@ def clipped_note(pose, image: str | None = None) -> str | None:
                 f"(expected an exposure that keeps the face below full scale).")
     return (f"{text}; those were left out and the pose rests on the others (a lower exposure "
             f"would keep them all).")
+
+
+def pose_notes(pose, image: str | None = None) -> list[str]:
+    """The sentences a user should read beside a pose (none for an ordinary one): a face
+    clipped along some edges (:func:`clipped_note`), and bores lit nearly to the face's level
+    (``LIT_BORES_NOTE_RATIO``), whose pose is biased beyond its stated σ.  ``image`` names the
+    image (default ``pose.image``)."""
+    name = pose.image if image is None else image
+    notes = []
+    clipped = clipped_note(pose, image=name)
+    if clipped:
+        notes.append(clipped)
+    ratio = getattr(pose, "hole_interior_ratio", math.nan)
+    if ratio >= LIT_BORES_NOTE_RATIO:
+        found = (" (no hole shows as a blob: they were found from the rim and the pattern of "
+                 "their edges)" if getattr(pose, "holes_found_rim_first", False) else "")
+        notes.append(
+            f"image '{name}': the holes' interiors are lit to {ratio:.2f} of the face's grey "
+            f"level{found}; such weak hole edges bias the tilt and the distance beyond the "
+            f"stated 1σ (on ray-traced thin plates a median of 1.3 mm in distance, up to 6 mm): "
+            f"expected darker bores (a light beside the camera rather than at the lens).")
+    return notes
 
 
 def _share(fraction: float) -> str:
@@ -1266,14 +1337,13 @@ def _hole_interior_ratio(gray, camera: CameraModel, flange: FlangeModel, names,
     return float(np.median(lit) / np.median(level))
 
 
-def _refit_lit_holes(gray, camera: CameraModel, flange: FlangeModel, names,
-                     fit: RefinedPose) -> RefinedPose:
-    """``fit``, or — where the holes' interiors are lit (``LIT_HOLES_RATIO``) — the same edge
-    points fitted again from it with an edge offset of the holes' own, so that their sizes no
-    longer set the distance.  The refit starts at the checked pose and only moves it locally
-    (branch, spin and checks stay those of ``fit``); its covariance includes what the freed
-    offset costs."""
-    ratio = _hole_interior_ratio(gray, camera, flange, names, fit.flange2cam)
+def _refit_lit_holes(camera: CameraModel, flange: FlangeModel, names, fit: RefinedPose,
+                     ratio: float) -> RefinedPose:
+    """``fit``, or — where the holes' interiors are lit (``ratio``, from
+    :func:`_hole_interior_ratio`, ≥ ``LIT_HOLES_RATIO``) — the same edge points fitted again
+    from it with an edge offset of the holes' own, so that their sizes no longer set the
+    distance.  The refit starts at the checked pose and only moves it locally (branch, spin and
+    checks stay those of ``fit``); its covariance includes what the freed offset costs."""
     if not ratio >= LIT_HOLES_RATIO:  # also nan: no samples to judge by
         return fit
     try:
@@ -1352,28 +1422,9 @@ def _spun(flange2cam, spin_rad: float) -> np.ndarray:
 
 
 def _hole_rims_px(camera: CameraModel, flange2cam, centres, radii, spins):
-    """Image points and inward unit normals of hole rims spun about the face normal.
-
-    ``centres`` (H, 2) and ``radii`` (H,) in the flange frame (mm), ``spins`` (S,) radians;
-    returns ``uv, normal`` of shape (S, H, SPIN_SCAN_SAMPLES, 2): each rim sampled at
-    ``SPIN_SCAN_SAMPLES`` angles, the normals from the projected tangent (neighbouring
-    samples), pointing into the hole (bright face → dark hole).
-    """
-    theta = np.linspace(0, 2 * np.pi, SPIN_SCAN_SAMPLES, endpoint=False)
-    local = np.asarray(centres, dtype=np.float64)[:, None, :] + np.asarray(
-        radii, dtype=np.float64)[:, None, None] * np.stack([np.cos(theta), np.sin(theta)],
-                                                          axis=-1)[None, :, :]
-    cs, sn = np.cos(spins)[:, None, None], np.sin(spins)[:, None, None]
-    P = np.zeros((len(spins),) + local.shape[:2] + (3,))
-    P[..., 0] = cs * local[None, ..., 0] - sn * local[None, ..., 1]
-    P[..., 1] = sn * local[None, ..., 0] + cs * local[None, ..., 1]
-    uv = camera.project(transform_points(flange2cam, P.reshape(-1, 3))).reshape(
-        P.shape[:3] + (2,))
-    tangent = np.roll(uv, -1, axis=2) - np.roll(uv, 1, axis=2)
-    normal = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1)
-    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
-    inward = np.sum((uv.mean(axis=2, keepdims=True) - uv) * normal, axis=-1, keepdims=True)
-    return uv, np.where(inward < 0, -normal, normal)
+    """:func:`~flangecal.vision.rim_first.hole_rims_px` with ``SPIN_SCAN_SAMPLES`` samples per
+    hole: image points and inward unit normals, shape (S, H, SPIN_SCAN_SAMPLES, 2)."""
+    return hole_rims_px(camera, flange2cam, centres, radii, spins, SPIN_SCAN_SAMPLES)
 
 
 def _spin_scan(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam, names,
