@@ -683,3 +683,34 @@ def test_rim_first_refuses_a_covered_hole_and_a_foreign_pattern():
             _rim_first(image, camera, paper_flange())
         check_detection(_rim_first(image, camera, odd), render_truth(camera, odd, pose), odd,
                         1.0)
+
+
+def test_rim_first_never_takes_a_90_degree_alias():
+    # A dark disc of the pin's size painted where the pin would be after a 90° spin: that
+    # spin then matches every hole of the model but the (uncovered) pin. With a bore at the
+    # centre added to the model (whose angular radius, seen from the centre, is 90°) the
+    # alias check must still look at the other spins: the right names or a refusal, never
+    # the 90° alias (it accepted it in 3 of 6 views before the centre bore was left out).
+    from flangecal.geometry.transforms import transform_points
+    camera = crop_camera()
+    base = paper_flange()
+    models = [base, FlangeModel("bored", 50.0, base.holes + (Hole("bore", 0.0, 0.0, 6.0,
+                                                                   "bolt"),))]
+    t = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    decoy = np.column_stack([3 * np.cos(t), 20 + 3 * np.sin(t), 0 * t])
+    for trial in range(6):
+        for flange in models:
+            rng = np.random.default_rng(100 + trial)
+            pose = sample_flange2cam(rng, camera, flange)
+            image = render_flange(camera, flange, pose, RenderOptions.realistic(),
+                                  rng).astype(np.float64)
+            mask = np.zeros(image.shape[:2], np.uint8)
+            uv = camera.project(transform_points(pose, decoy))
+            cv2.fillPoly(mask, [np.round(uv * 16).astype(np.int32)], 255, cv2.LINE_AA, 4)
+            image[mask > 0] *= 0.35
+            try:
+                det = _rim_first(np.clip(image, 0, 255).astype(np.uint8), camera, flange)
+            except DetectionError:
+                continue
+            x_axis = det.rim_first_starts[0][:3, 0]
+            assert angle_between_deg(x_axis, pose[:3, 0]) < 20.0, (flange.name, trial)

@@ -171,8 +171,9 @@ class Detection:
         Set when the holes were placed by the rim-first spin search
         (:mod:`flangecal.vision.rim_first`) rather than found as blobs: the flange2cam of each
         circle-pose branch of the rim at its best spin, the accepted one first.  The holes'
-        ellipses (and, where no edge confirmed a hole, its points) are then the model's at the
-        first, whose branch the search does not decide: the pose stage fits both from these.
+        ellipses start as the model's at the first pose (refined to sub-pixel edges where
+        those are found, kept as they are where not), whose branch the search does not decide:
+        the pose stage fits both from these poses.
     """
 
     outer: tuple

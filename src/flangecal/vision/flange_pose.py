@@ -7,7 +7,7 @@ Pipeline of :func:`estimate_flange_pose`:
    conics (``fit_conic`` + robust ``refine_conic``) and the paper method's pose
    (:func:`flangecal.vision.paper_method.paper_flange_pose`).  ``method="paper"`` stops here.
    When the detector found the holes only rim first (:mod:`flangecal.vision.rim_first`: their
-   ellipses are the model's at a pose of the rim, not measured), there is no paper pose: the
+   ellipses placed from a pose of the rim, not found as blobs), there is no paper pose: the
    paper method refuses the image, and the refined fits start from both circle-pose branches
    of the rim at their best spins (``Detection.rim_first_starts``), a near tie between them
    refused at the stricter ``BRANCH_AMBIGUOUS_RATIO_RIM_FIRST``.
@@ -244,9 +244,10 @@ HOLE_SHIFT_WIDE_REACH_PX = 6.0
 #: with the holes' own offset there, the centre p95 grows from 0.18 to 0.26 mm).
 LIT_HOLES_RATIO = 0.75
 #: From this ratio on (the bores lit nearly to the face's level) the pose carries a note
-#: (:func:`pose_notes`): the holes' mouths are then weak edges beside thin shadow lines, and
-#: their biased centres tilt the fitted face, which the rim's perspective turns into a
-#: distance error (≈ 15 mm per degree of tilt).  Measured on 720 ray-traced views (seeds 1–3):
+#: (:func:`pose_notes`): the holes' mouths are then weak edges beside thin dark lines, which
+#: pull the fitted edge offset (−0.39 against +0.11 px on one noise-free thin view), and the
+#: distance and tilt follow it along the rim's perspective (≈ 15 mm of range per degree of
+#: tilt, the flange too near).  Measured on 720 ray-traced views (seeds 1–3):
 #: thin plates at ratios ≥ 0.9 have a median range error of −1.3 mm (p95 5.9 mm) at a stated σ
 #: of 0.13 mm and normal errors 4.6× their σ (median), against 0.03 mm and 0.8× for lamp-lit
 #: views with darker bores; thick flanges (their side wall's back rim adds evidence) 0.34 mm,
@@ -1115,8 +1116,8 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     if rim_first and method == "paper":
         raise DetectionError(
             f"image '{name}': the holes were found only as edge patterns around the rim (the "
-            f"rim-first search), not as hole ellipses, which the paper's method needs; "
-            f"--method refined fits this image.")
+            f"rim-first search), not as hole ellipses, which the paper's method needs; the "
+            f"refined method fits this image.")
     if rim_first:
         # the holes were placed from the rim's pose, not measured: no paper pose from their
         # conics; the refined fits start from both branches of the rim at their best spins

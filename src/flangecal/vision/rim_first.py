@@ -12,24 +12,28 @@ its lit wall a crescent.  Here the evidence comes the other way round:
    searched sub-pixel, either polarity, and both circle poses of its undistorted conic are
    computed.
 2. **Spin.** Each pose is then known up to the spin about the face normal.  For spins all
-   round (steps that move a hole by ≤ ``SPIN_STEP_PX``) the hole mouths are projected through
-   the camera model; a hole's *evidence* is the mean |∇I · n| across its projected mouth, in
+   round (steps of a quarter of the smallest hole's image radius, then ``SPIN_STEP_PX`` around
+   the best) the hole mouths are projected through the camera model; a hole's *evidence* is
+   the mean |∇I · n| across its projected mouth, in
    units of the same quantity's median over all spins and holes (the face's own texture and
    noise: most spins put the holes on plain face), and a spin's score is the geometric mean of
    its holes' evidence (every hole must agree; one strong feature cannot outvote the rest).
 3. **Acceptance.** At the best spin every hole of the model must show evidence ≥
-   ``HOLE_EVIDENCE_MIN``; every spin farther than ``RIVAL_APART_HOLES`` holes' angular radii
-   must have fewer such holes and a score lower by ``RIVAL_RATIO`` (the paper flange's bolts
-   map onto each other under 90°, 180° and 270°, where the pin lands on plain face).  A hole
-   painted over, a foreign hole layout or a mirrored one is refused (tests/test_detect.py).
+   ``HOLE_EVIDENCE_MIN``; every spin farther than ``RIVAL_APART_HOLES`` angular radii of the
+   off-centre holes (at most 0.45 × the smallest angular gap between them; a hole around the
+   centre says nothing about the spin) must have fewer such holes and a score lower by
+   ``RIVAL_RATIO`` (the paper flange's bolts map onto each other under 90°, 180° and 270°,
+   where the pin lands on plain face).  A hole painted over, a foreign hole layout or a
+   mirrored one is refused (tests/test_detect.py).
 
 The accepted spin's hole ellipses stand for the blobs of the ordinary detection, which then
 finishes as usual (sub-pixel holes and rim, rim support, border).  The search does not decide
 the circle-pose branch (near a frontal view both put the holes within a few px), so the
 detection carries both branches' poses at their best spins (``Detection.rim_first_starts``)
-and the pose stage fits both from there, with a stricter margin for a near tie, and repeats
-every check of the spin and the holes.  Only images that every blob family refused reach this
-stage, so nothing changes on the others.
+and the pose stage fits both from there, with a stricter margin for a near tie, and checks
+the spin (±10°) and each hole (a few px) as for any detection; the alias check over the whole
+turn is this module's.  Only images that every blob family refused reach this stage, so
+nothing changes on the others.
 
 Convention: pixels as in :mod:`flangecal.vision.detect` (OpenCV, top-left pixel centre at 0, 0).
 """
@@ -70,8 +74,16 @@ RIVAL_RATIO = 1.2
 RIVAL_APART_HOLES = 3.0
 #: Least share of a region outline that its robust ellipse must explain to be a rim candidate.
 RIM_OUTLINE_SHARE = 0.8
-#: Spin step: a hole centre moves at most this far (px) between neighbouring spins.
+#: At most this many rim candidates (the largest) are searched: each costs tens of ms, and an
+#: image of many plain bright discs would otherwise pay for every one before it is refused (40
+#: at 1280×960: 0.5 s with this cap, 1.1 s without, 0.13 s before the rim-first search).
+MAX_RIM_CANDIDATES = 8
+#: Spin steps: all round, a quarter of the smallest hole's image radius (at least
+#: SPIN_STEP_PX, at most MAX_SPINS spins); around the best of them, steps that move a hole
+#: centre at most SPIN_STEP_PX.
+COARSE_STEP_HOLE_RADII = 0.25
 SPIN_STEP_PX = 0.5
+MAX_SPINS = 4000
 #: Samples along each projected hole mouth.
 MOUTH_SAMPLES = 24
 #: Smallest hole radius in the image (px) for which the hole evidence means anything.
@@ -157,8 +169,9 @@ def spin_search(camera: CameraModel, flange: FlangeModel, rim_points: np.ndarray
     """Both circle-pose branches of the rim with sub-pixel points ``rim_points`` (px), each at
     the spin whose hole pattern the image's edges support best: a list of ``(flange2cam,
     evidence, score, accepted)``, best score first, with ``evidence`` (H,) the holes' evidence
-    at that spin and ``accepted`` whether it passes the rules of the module docstring (empty
-    when the rim gives no pose or the holes would be too small to judge)."""
+    at that spin and ``accepted`` whether it passes the rules of the module docstring; empty
+    when the rim gives no pose, the holes would be too small to judge on either branch, or no
+    hole lies off the centre (then nothing fixes the spin)."""
     holes = flange.holes
     centres = np.array([[hh.x, hh.y] for hh in holes])
     radii = np.array([hh.radius for hh in holes])
@@ -170,46 +183,77 @@ def spin_search(camera: CameraModel, flange: FlangeModel, rim_points: np.ndarray
         poses = circle_poses_from_conic(fit_conic(xn), flange.outer_radius)
     except (ValueError, np.linalg.LinAlgError, ArithmeticError, DetectionError):
         return []
-    pitch = float(np.max(np.hypot(centres[:, 0], centres[:, 1])))
-    # the angular radius of a hole seen from the centre (spins within RIVAL_APART_HOLES of it
-    # are the same detection)
-    hole_angle = float(np.max(np.arcsin(np.clip(radii / np.maximum(
-        np.hypot(centres[:, 0], centres[:, 1]), 1e-9), 0.0, 1.0))))
+    dist = np.hypot(centres[:, 0], centres[:, 1])
+    off_centre = dist > radii  # a hole around the centre tells nothing about the spin
+    if not np.any(off_centre):
+        return []
+    pitch = float(np.max(dist))
+    # spins closer than RIVAL_APART_HOLES holes' angular radii (seen from the centre) are the
+    # same detection, but never closer than 0.45 × the smallest angular gap between holes (no
+    # alias of one hole onto another may fall inside)
+    window = RIVAL_APART_HOLES * float(np.max(np.arcsin(radii[off_centre] / dist[off_centre])))
+    angles = np.sort(np.arctan2(centres[off_centre, 1], centres[off_centre, 0]))
+    gaps = np.diff(np.append(angles, angles[0] + 2 * math.pi))
+    gaps = gaps[gaps > 1e-6]
+    if gaps.size:
+        window = min(window, 0.45 * float(np.min(gaps)))
     out = []
     for cp in poses:
         T0 = _face_frame(cp.normal, cp.center)
-        # px per mm on the face, along the foreshortened and the full direction
+        # px per mm on the face: the singular values of the projection's Jacobian at the centre
         origin = camera.project(transform_points(T0, np.zeros((1, 3))))
         ends = camera.project(transform_points(T0, np.array([[1.0, 0, 0], [0, 1.0, 0]])))
-        scale = np.linalg.norm(ends - origin, axis=1)
-        if not np.all(np.isfinite(scale)) or scale.min() * radii.min() < MIN_HOLE_RADIUS_PX:
-            continue
-        n = int(min(4000, math.ceil(2 * math.pi * pitch * scale.max() / SPIN_STEP_PX)))
-        spins = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
-        uv, nrm = hole_rims_px(camera, T0, centres, radii, spins)
-        g = np.abs(directional_derivative(edge_field, uv.reshape(-1, 2), nrm.reshape(-1, 2),
-                                          edge_field.sigma)).reshape(uv.shape[:3])
-        evidence = g.mean(axis=2)  # (S, H)
+        jac = (ends - origin).T
+        if not np.all(np.isfinite(jac)):
+            return []
+        s_max, s_min = np.linalg.svd(jac, compute_uv=False)
+        if s_min * radii.min() < MIN_HOLE_RADIUS_PX:
+            return []
+
+        def evidence_at(spins):
+            uv, nrm = hole_rims_px(camera, T0, centres, radii, spins)
+            g = np.abs(directional_derivative(edge_field, uv.reshape(-1, 2),
+                                              nrm.reshape(-1, 2), edge_field.sigma))
+            return g.reshape(uv.shape[:3]).mean(axis=2)  # (S, H)
+
+        # all round on a coarse grid (a quarter of the smallest hole's radius), then the best
+        # spin on the fine one
+        circumference = 2 * math.pi * pitch * s_max
+        coarse = max(SPIN_STEP_PX, COARSE_STEP_HOLE_RADII * s_min * radii.min())
+        spins = np.linspace(0.0, 2 * math.pi, int(min(MAX_SPINS, math.ceil(
+            circumference / coarse))), endpoint=False)
+        evidence = evidence_at(spins)
         base = float(np.median(evidence))
         if not base > 0:
-            continue
+            return []
         evidence = evidence / base
-        # the geometric mean over the holes: every hole must agree, none can outvote the
-        # others, and a strong edge peaks where the contour lies on it (no plateau)
-        score = np.log(np.maximum(evidence, EVIDENCE_FLOOR)).mean(axis=1)
+
+        def score_of(ev):
+            # the geometric mean over the holes: every hole must agree, none can outvote the
+            # others, and a strong edge peaks where the contour lies on it (no plateau)
+            return np.log(np.maximum(ev, EVIDENCE_FLOOR)).mean(axis=1)
+
+        score = score_of(evidence)
         k = int(np.argmax(score))
+        step = spins[1] - spins[0]
+        fine = spins[k] + np.linspace(-step, step, 2 * int(math.ceil(
+            step * pitch * s_max / SPIN_STEP_PX)) + 1)
+        fine_evidence = evidence_at(fine) / base
+        fine_score = score_of(fine_evidence)
+        j = int(np.argmax(fine_score))
+        best_spin, best_evidence, best_score = float(fine[j]), fine_evidence[j], fine_score[j]
         n_ok = np.sum(evidence >= HOLE_EVIDENCE_MIN, axis=1)
-        apart = np.abs((spins - spins[k] + math.pi) % (2 * math.pi) - math.pi)
-        far = apart > RIVAL_APART_HOLES * hole_angle
+        apart = np.abs((spins - best_spin + math.pi) % (2 * math.pi) - math.pi)
+        far = apart > window
         rival = float(score[far].max()) if np.any(far) else -np.inf
         rival_n = int(n_ok[far].max()) if np.any(far) else 0
-        accepted = bool(n_ok[k] == len(holes) and rival_n < len(holes)
-                        and score[k] - rival >= math.log(RIVAL_RATIO))
+        accepted = bool(np.all(best_evidence >= HOLE_EVIDENCE_MIN) and rival_n < len(holes)
+                        and best_score - rival >= math.log(RIVAL_RATIO))
         logger.debug("rim-first spin search: evidence %s (geometric mean %.2f), best rival "
-                     "%.2f with %d holes: %s", np.round(evidence[k], 2).tolist(),
-                     math.exp(score[k]), math.exp(rival), rival_n,
+                     "%.2f with %d holes: %s", np.round(best_evidence, 2).tolist(),
+                     math.exp(best_score), math.exp(rival), rival_n,
                      "accepted" if accepted else "refused")
-        out.append((_spun(T0, float(spins[k])), evidence[k], float(score[k]), accepted))
+        out.append((_spun(T0, best_spin), best_evidence, float(best_score), accepted))
     return sorted(out, key=lambda r: -r[2])
 
 
@@ -225,7 +269,7 @@ def detect_by_rim(gray: np.ndarray, flange: FlangeModel, camera: CameraModel, re
     outlines = [c.contour for c in regions]
     last_error = DetectionError("no rim candidate's hole pattern is supported by the image's "
                                 "edges.")
-    for ell in _rim_candidates(outlines, flange):
+    for ell in _rim_candidates(outlines, flange)[:MAX_RIM_CANDIDATES]:
         grow = 0.12 * ell[2] + 16.0
         field = EdgeField(gray, roi=(int(ell[0] - ell[2] - grow), int(ell[1] - ell[2] - grow),
                                      int(ell[0] + ell[2] + grow) + 1,
@@ -235,7 +279,8 @@ def detect_by_rim(gray: np.ndarray, flange: FlangeModel, camera: CameraModel, re
         except DetectionError:
             continue
         branches = spin_search(camera, flange, rim_points, field)
-        if not branches or not any(b[3] for b in branches):
+        # both branches are needed: the pose stage chooses between them
+        if len(branches) < 2 or not any(b[3] for b in branches):
             continue
         flange2cam, evidence = next((b[0], b[1]) for b in branches if b[3])
         blobs = []
