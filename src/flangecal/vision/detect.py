@@ -93,6 +93,7 @@ import numpy as np
 from ..camera import CameraModel
 from ..errors import DetectionError, InputError
 from ..flange import FlangeModel
+from . import rim_first
 from .edges import EdgeField, ellipse_samples, subpixel_edges
 
 logger = logging.getLogger(__name__)
@@ -1377,11 +1378,9 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     # No blob family found the holes: last, the rim first and the hole pattern's spin from the
     # image's edges (holes lit to within a few noise σ of the face; see rim_first)
     if camera is not None:
-        from .rim_first import detect_by_rim
         try:
-            det = detect_by_rim(gray, flange, camera, regions, border_margin_px, spacing)
-        except _Ambiguous:
-            raise
+            det = rim_first.detect_by_rim(gray, flange, camera, regions, border_margin_px,
+                                          spacing)
         except DetectionError as exc:
             logger.debug("rim-first detection: %s", exc)
         else:
