@@ -141,7 +141,7 @@ def _rim_candidates(outlines: list, flange: FlangeModel) -> list:
     """Distinct ellipses (px) that lie on ≥ ``RIM_OUTLINE_SHARE`` of a region outline (within
     the detector's rim-support tolerance, 1.5 px + 3 % of the semi-major axis) and are large
     enough for the holes to be judged (``MIN_HOLE_RADIUS_PX``), largest first."""
-    from .detect import _from_cv_box, _sampson_px, fit_ellipse_robust
+    from .detect import _ellipse_support, _from_cv_box, fit_ellipse_robust
 
     min_b = MIN_HOLE_RADIUS_PX * flange.outer_radius / min(hh.radius for hh in flange.holes)
     found: list = []
@@ -150,18 +150,24 @@ def _rim_candidates(outlines: list, flange: FlangeModel) -> list:
             continue
         # a direct fit first (cheap): the robust one only for outlines near an ellipse
         rough = _from_cv_box(cv2.fitEllipseDirect(pts.astype(np.float32)))
-        if np.mean(np.abs(_sampson_px(rough, pts)) < 1.5 + 0.03 * rough[2]) < 0.6:
+        if _ellipse_support([pts], rough) < 0.6:
             continue
         ell, _ = fit_ellipse_robust(pts, min_sigma_px=0.7)
-        if (ell is None or not np.all(np.isfinite(ell)) or ell[3] < min_b
-                or np.mean(np.abs(_sampson_px(ell, pts)) < 1.5 + 0.03 * ell[2])
-                < RIM_OUTLINE_SHARE):
+        if (not np.all(np.isfinite(ell)) or ell[3] < min_b
+                or _ellipse_support([pts], ell) < RIM_OUTLINE_SHARE):
             continue
         if any(abs(ell[0] - e[0]) < 3 and abs(ell[1] - e[1]) < 3 and abs(ell[2] - e[2]) < 3
                for e in found):
             continue
         found.append(ell)
     return sorted(found, key=lambda e: -e[2] * e[3])
+
+
+def _spin_score(evidence: np.ndarray) -> np.ndarray:
+    """Per spin, the log of the geometric mean of its holes' evidence (S, H): every hole must
+    agree, none can outvote the others, and a strong edge peaks where the contour lies on it
+    (no plateau)."""
+    return np.log(np.maximum(evidence, EVIDENCE_FLOOR)).mean(axis=1)
 
 
 def spin_search(camera: CameraModel, flange: FlangeModel, rim_points: np.ndarray,
@@ -228,18 +234,13 @@ def spin_search(camera: CameraModel, flange: FlangeModel, rim_points: np.ndarray
             return []
         evidence = evidence / base
 
-        def score_of(ev):
-            # the geometric mean over the holes: every hole must agree, none can outvote the
-            # others, and a strong edge peaks where the contour lies on it (no plateau)
-            return np.log(np.maximum(ev, EVIDENCE_FLOOR)).mean(axis=1)
-
-        score = score_of(evidence)
+        score = _spin_score(evidence)
         k = int(np.argmax(score))
         step = spins[1] - spins[0]
         fine = spins[k] + np.linspace(-step, step, 2 * int(math.ceil(
             step * pitch * s_max / SPIN_STEP_PX)) + 1)
         fine_evidence = evidence_at(fine) / base
-        fine_score = score_of(fine_evidence)
+        fine_score = _spin_score(fine_evidence)
         j = int(np.argmax(fine_score))
         best_spin, best_evidence, best_score = float(fine[j]), fine_evidence[j], fine_score[j]
         n_ok = np.sum(evidence >= HOLE_EVIDENCE_MIN, axis=1)
