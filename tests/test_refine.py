@@ -176,6 +176,44 @@ def test_holes_own_edge_offset_covariance_is_consistent_and_wider():
     assert all(wider)
 
 
+def test_held_common_offset_with_the_holes_own_and_its_uncertainty_in_the_covariance():
+    """The common offset held (``fit_edge_offset=False``) and the holes' own offset fitted: at
+    the true common offset the pose and the holes' extra 0.5 px come out exact; held 0.1 px
+    off, the pose moves along dθ/dδ, and ``edge_offset_std_px`` adds std² (dθ/dδ)(dθ/dδ)ᵀ to
+    the covariance, dθ/dδ as refits at δ ± h measure it."""
+    rng = np.random.default_rng(23)
+    camera = default_camera()
+    flange = paper_flange(thickness=0.0)
+    truth = sample_flange2cam(rng, camera, flange)
+    exact, _ = _synthetic_observation(rng, camera, flange, truth, 0.0, 0.3, outlier_fraction=0.0,
+                                      wall_mm=0.0, hole_extra_px=-0.5)
+    start = truth @ exp_pose([0.002, -0.001, 0.001, 0.2, -0.1, 0.5])
+    held = refine_flange_pose(exact, start, init_edge_offset_px=0.3, fit_edge_offset=False,
+                              hole_edge_offset=True)
+    err = log_pose(truth, held.flange2cam)
+    assert np.linalg.norm(err[:3]) < 1e-7 and np.linalg.norm(err[3:]) < 1e-4
+    assert held.edge_offset_px == 0.3 and held.edge_offset_std_px == 0.0
+    assert held.hole_edge_offset_px == pytest.approx(-0.5, abs=1e-5)
+    assert held.hole_edge_offset_std_px > 0
+
+    obs, _ = _synthetic_observation(rng, camera, flange, truth, 0.1, 0.3, outlier_fraction=0.0,
+                                    wall_mm=0.0, hole_extra_px=-0.5)
+    h, std = 0.02, 0.08
+
+    def held_at(offset, offset_std=0.0):
+        return refine_flange_pose(obs, truth, init_edge_offset_px=offset, fit_edge_offset=False,
+                                  hole_edge_offset=True, edge_offset_std_px=offset_std)
+
+    moved = log_pose(held_at(0.3 + h).flange2cam, held_at(0.3 - h).flange2cam) / (2 * h)
+    assert np.linalg.norm(moved[3:]) > 1.0  # mm per px of offset: the distance follows it
+    plain, with_std = held_at(0.3), held_at(0.3, std)
+    assert np.allclose(with_std.flange2cam, plain.flange2cam)
+    assert with_std.edge_offset_std_px == std
+    added = with_std.cov6 - plain.cov6
+    assert np.allclose(added, std ** 2 * np.outer(moved, moved),
+                       atol=0.01 * std ** 2 * float(moved @ moved))
+
+
 def test_abandon_score_stops_after_the_warm_up():
     """The warm-up's score estimates the result's σ · points / inliers: a threshold below it
     stops the fit, one above it leaves the fit exactly as without a threshold."""

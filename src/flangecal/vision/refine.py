@@ -90,9 +90,9 @@ class RefinedPose:
         ``flange2cam`` (camera frame), ``noise_correlation · σ² (JᵀJ)⁻¹`` at the optimum, edge
         offset marginalised.
     edge_offset_px : float
-        Common edge shift towards the dark side (px); 0 when not fitted.
+        Common edge shift towards the dark side (px); the held value when not fitted.
     edge_offset_std_px : float
-        Its 1σ (px); 0 when not fitted.
+        Its 1σ (px); when not fitted, the held value's stated 1σ (``edge_offset_std_px``).
     hole_edge_offset_px, hole_edge_offset_std_px : float
         With ``hole_edge_offset``: the holes' own further shift towards their dark side (px),
         beyond ``edge_offset_px``, and its 1σ; 0 otherwise.
@@ -476,7 +476,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                        round_tol_sigma: float = _ROUND_TOL_SIGMA,
                        noise_model: str = "common",
                        abandon_score: float = math.inf,
-                       hole_edge_offset: bool = False) -> RefinedPose:
+                       hole_edge_offset: bool = False,
+                       edge_offset_std_px: float = 0.0) -> RefinedPose:
     """Robust maximum-likelihood flange pose from the edge points of one image.
 
     Parameters
@@ -488,7 +489,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     init_edge_offset_px : float
         Start (or fixed, when ``fit_edge_offset`` is False) edge offset (px).
     fit_edge_offset : bool
-        Estimate the common edge offset δ with the pose.
+        Estimate the common edge offset δ with the pose; False holds it at
+        ``init_edge_offset_px``.
     loss : {"huber", "cauchy", "soft_l1", "arctan"}
         Robust loss of the rejection rounds (``scipy.optimize.least_squares`` names and
         convention), scale ``huber_k · σ``.
@@ -522,11 +524,15 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         1.1–1.3× (the back rim ≈ 2×) and the weighting leaves the pose errors unchanged
         within their scatter (docs/pose.md), so it is not the default.
     hole_edge_offset : bool
-        With ``fit_edge_offset``: a second offset, for the holes' contours (dark inside) only,
-        on top of the common one.  The holes' sizes then no longer fix the common offset
-        against the distance (only the rim's perspective does, far more weakly), so the
-        distance is less precise; it is meant for holes whose edges do not behave like the
+        A further offset, for the holes' contours (dark inside) only, on top of the common one
+        (fitted or held).  The holes' sizes then no longer fix the common offset against the
+        distance (only the rim's perspective and the holes' pattern do, far more weakly), so
+        the distance is less precise; it is meant for holes whose edges do not behave like the
         rim's (a lit bore: :data:`flangecal.vision.flange_pose.LIT_HOLES_RATIO`).
+    edge_offset_std_px : float
+        With ``fit_edge_offset`` False: the 1σ of the held offset (px), carried into the
+        covariance along the pose's sensitivity to it, ``std² (dθ/dδ)(dθ/dδ)ᵀ``; it is also
+        the returned ``edge_offset_std_px``.  0 (default): the held offset is taken as exact.
     abandon_score : float
         Give up after the warm-up (when it accepted at least one fit) when its score — the
         robust σ of the residuals times all points over the points within ``reject_sigma`` σ
@@ -553,7 +559,7 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     if noise_model not in _NOISE_MODELS:
         raise ValueError(f"noise_model '{noise_model}' is unknown, expected one of "
                          f"{', '.join(_NOISE_MODELS)}.")
-    hole_edge_offset = bool(hole_edge_offset and fit_edge_offset)
+    hole_edge_offset = bool(hole_edge_offset)
     n_params = 6 + int(fit_edge_offset) + int(hole_edge_offset)
     # One packing of all points serves every fit: each fit works on the rows of its inlier
     # mask, and its last evaluation (all points, at its result) gives the residuals for the
@@ -562,23 +568,25 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     if all_points.n < 2 * n_params:
         raise DegenerateError(f"image '{observation.image}': {all_points.n} edge points, expected "
                               f"at least {2 * n_params} for a pose fit.")
-    offset_column = -all_points.offset_weight[:, None]
-    if hole_edge_offset:
-        in_hole = np.repeat([not c.bright_inside for c in observation.contours],
-                            all_points.counts)
-        offset_column = np.hstack([offset_column, offset_column * in_hole[:, None]])
+    # d residual / d offset: the common offset's column, and the holes' own offset's
+    common_column = -all_points.offset_weight
+    in_hole = np.repeat([not c.bright_inside for c in observation.contours], all_points.counts)
+    hole_column = common_column * in_hole
+    offset_columns = np.column_stack([common_column] * fit_edge_offset
+                                     + [hole_column] * hole_edge_offset
+                                     + [np.empty((all_points.n, 0))])
 
     offset0 = float(init_edge_offset_px)
 
     def evaluate(T, extra):
-        # extra: [edge offset (, the holes' further offset)] when fitted, else empty (the
-        # offset stays at its start)
+        # extra: the free offsets, [common offset when fitted (, the holes' further offset)];
+        # a common offset that is not fitted stays at its start
         res, J6 = all_points.residuals_and_jacobian(T, extra[0] if fit_edge_offset else offset0)
         if hole_edge_offset:
-            res = res + offset_column[:, 1] * extra[1]  # the common offset is in res already
-        return res, (np.hstack([J6, offset_column]) if fit_edge_offset else J6)
+            res = res + hole_column * extra[-1]  # the common offset is in res already
+        return res, np.hstack([J6, offset_columns])
 
-    extra = np.array([offset0] + [0.0] * hole_edge_offset) if fit_edge_offset else np.empty(0)
+    extra = np.array([offset0] * fit_edge_offset + [0.0] * hole_edge_offset)
     T = np.asarray(init_flange2cam, dtype=np.float64).copy()
     res, jac = evaluate(T, extra)
     mask = np.concatenate([c.inliers for c in observation.contours])
@@ -686,6 +694,11 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                               f"flange pose (singular normal equations).") from None
     meat = Jw.T @ (Jw * noise_var[:, None])
     cov = normal_inv @ meat @ normal_inv
+    if not fit_edge_offset and edge_offset_std_px > 0:
+        # the held offset's own uncertainty: the estimate moves by dθ/dδ = −A⁻¹ Σ wᵢ Jᵢ ∂rᵢ/∂δ
+        # per pixel of it
+        moved = -normal_inv @ (Jw.T @ common_column[mask])
+        cov = cov + float(edge_offset_std_px) ** 2 * np.outer(moved, moved)
     cov = 0.5 * (cov + cov.T)
     masks = np.split(mask, bounds[1:-1])
     # pooled over all contours, as a single number for the checks that use one
@@ -695,17 +708,18 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         # the holes' own offset goes with their points, so that any later evaluation with the
         # common offset alone (edge_residuals, the joint calibration) reproduces this fit
         final_obs = replace(final_obs, contours=tuple(
-            c if c.bright_inside else replace(c, extra_offset_px=c.extra_offset_px + extra[1])
+            c if c.bright_inside else replace(c, extra_offset_px=c.extra_offset_px + extra[-1])
             for c in final_obs.contours))
     return RefinedPose(flange2cam=T, cov6=cov[:6, :6],
                        edge_offset_px=offset if fit_edge_offset else float(init_edge_offset_px),
-                       edge_offset_std_px=float(np.sqrt(cov[6, 6])) if fit_edge_offset else 0.0,
+                       edge_offset_std_px=(float(np.sqrt(cov[6, 6])) if fit_edge_offset
+                                           else float(edge_offset_std_px)),
                        rms_px=float(np.sqrt(np.mean(res ** 2))), sigma_px=sigma_ls,
                        observation=final_obs, n_points=all_points.n,
                        n_inliers=n_inliers, rounds=rounds, noise_correlation=corr,
                        contour_sigma_px=tuple(float(v) for v in final.sigma[contour_class]),
                        contour_noise_correlation=tuple(float(v) for v in
                                                        final.correlation[contour_class]),
-                       hole_edge_offset_px=float(extra[1]) if hole_edge_offset else 0.0,
-                       hole_edge_offset_std_px=(float(np.sqrt(cov[7, 7])) if hole_edge_offset
+                       hole_edge_offset_px=float(extra[-1]) if hole_edge_offset else 0.0,
+                       hole_edge_offset_std_px=(float(np.sqrt(cov[-1, -1])) if hole_edge_offset
                                                 else 0.0))
