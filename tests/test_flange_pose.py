@@ -549,6 +549,79 @@ def test_hole_shifts_measure_a_displaced_pose():
     assert np.all(np.linalg.norm(at_truth, axis=1) < 0.3)
 
 
+@pytest.mark.parametrize("filter_px", [1.0, 1.3])
+def test_edge_width_model_matches_a_numerical_profile_and_inverts(filter_px):
+    """The width the edge finder measures (log-parabola of the filtered derivative at the peak
+    and ±1 px) on a blurred step after a gamma curve, against a brute-force profile (fine grid,
+    sampled Gaussians); a linear camera gives √(blur² + filter²); the inversion returns the
+    blur."""
+    from scipy.ndimage import gaussian_filter1d
+    from scipy.special import ndtr
+
+    dx = 0.002
+    x = np.arange(-25.0, 25.0, dx)
+    for blur, rho, gamma in [(0.6, 0.05, 1 / 2.2), (0.9, 0.15, 1 / 2.2), (1.2, 0.3, 1 / 2.2),
+                             (1.0, 0.1, 1 / 2.0), (1.0, 0.1, 1.0)]:
+        encoded = (rho + (1 - rho) * (1 - ndtr(x / blur))) ** gamma
+        slope = -gaussian_filter1d(encoded, filter_px / dx, order=1) / dx
+        i = int(np.argmax(slope))
+        peak = x[i] + 0.5 * dx * (slope[i - 1] - slope[i + 1]) / (
+            slope[i - 1] - 2 * slope[i] + slope[i + 1])
+        s_minus, s_0, s_plus = np.interp(peak + np.array([-1.0, 0.0, 1.0]), x, slope)
+        expected = np.sqrt(-1.0 / np.log(s_minus * s_plus / s_0 ** 2))
+        got = flange_pose._edge_width_px(rho, blur, filter_px, gamma)
+        assert got == pytest.approx(expected, abs=1e-3), (blur, rho, gamma)
+        if gamma == 1.0:
+            assert got == pytest.approx(np.hypot(blur, filter_px), abs=1e-3)
+        elif gamma < 0.5 and rho < 0.2:
+            assert got > np.hypot(blur, filter_px) * 1.01  # the gamma curve widens it
+        if gamma == flange_pose.NOMINAL_GAMMA:
+            assert flange_pose._blur_from_width(got, filter_px, rho) == pytest.approx(blur,
+                                                                                      abs=1e-3)
+    assert flange_pose._blur_from_width(0.1, filter_px, 0.1) == \
+        flange_pose.MIN_PRE_FILTER_BLUR_PX  # narrower than any blur gives: the floor
+    assert np.isnan(flange_pose._blur_from_width(2.0, filter_px, 1.0))  # no edge
+
+
+@pytest.mark.parametrize("blur", [0.6, 1.0, 1.5])
+def test_blur_and_predicted_edge_offset_on_renders(blur):
+    """sim.render blurs by ``blur_sigma_px`` after integrating over the pixel (a further
+    1/12 px² of variance) and encodes with γ 1/2.2: the blur measured from the rim's width is
+    within 3 % of that, and the edge offset it predicts within 0.02 px of the fitted one
+    (the bores are dark, so the fitted offset is right: the range is unbiased, see
+    test_range_unbiased_on_noise_free_gamma_renders)."""
+    camera, flange, truth, image = _case(7, 0.0, RenderOptions(blur_sigma_px=blur,
+                                                               gamma=1 / 2.2))
+    pose = estimate_flange_pose(image, camera, flange)
+    assert pose.observation.blur_sigma_px == pytest.approx(np.hypot(blur, 12 ** -0.5),
+                                                           rel=0.03)
+    assert flange_pose.predicted_edge_offset_px(pose.observation) == \
+        pytest.approx(pose.edge_offset_px, abs=0.02)
+    assert not pose.edge_offset_held
+
+
+def test_the_noise_tells_a_gamma_encoded_camera_from_a_linear_one():
+    """Shot noise grows as √L in a linear camera; a gamma curve compresses it on the bright
+    face: the face-to-background noise ratio is below 1 for γ 1/2.2 and above for γ 1, and a
+    clipped face cannot be judged."""
+    names = ["outer"] + [h.name for h in paper_flange().holes]
+    base = dict(shot_noise=4000.0, read_noise=1.5, blur_sigma_px=1.0)
+    for gamma, encoded in ((1 / 2.2, True), (1.0, False)):
+        for seed in (2, 3):
+            camera, flange, truth, image = _case(seed, 0.0, RenderOptions(gamma=gamma, **base))
+            gray = image.astype(np.float64)
+            ratio, level = flange_pose._face_background_noise(gray, camera, flange, names,
+                                                              truth)
+            assert (ratio < 0.95) if encoded else (ratio > 1.05), (gamma, ratio)
+            assert flange_pose._looks_gamma_encoded(gray, camera, flange, names,
+                                                    truth) == encoded
+    # a face at full scale has no noise left to measure
+    camera, flange, truth, image = _case(2, 0.0, RenderOptions(gamma=1 / 2.2, face_level=1.0,
+                                                               **base))
+    assert not flange_pose._looks_gamma_encoded(image.astype(np.float64), camera, flange,
+                                                names, truth)
+
+
 def test_dark_bores_keep_the_common_edge_offset():
     """sim.render's bores (dark bottom, wall at 0.28 of full scale) are well below the lit-bore
     ratio at any tilt, so their sizes keep fixing the edge offset (docs/pose.md step 10)."""
@@ -772,10 +845,11 @@ def test_the_clipped_note_says_what_was_done():
 def test_pose_notes_name_lit_bores_and_clipped_faces():
     from types import SimpleNamespace
 
-    def notes(ratio, rim_first=False, clipped=0.0):
+    def notes(ratio, rim_first=False, clipped=0.0, held=False):
         return flange_pose.pose_notes(SimpleNamespace(
             image="a.png", clipped_edge_fraction=clipped, clipped_kept_fraction=0.0,
-            hole_interior_ratio=ratio, holes_found_rim_first=rim_first), image="shot 2")
+            hole_interior_ratio=ratio, holes_found_rim_first=rim_first,
+            edge_offset_held=held), image="shot 2")
 
     assert notes(0.5) == [] and notes(float("nan")) == []
     assert notes(flange_pose.LIT_BORES_NOTE_RATIO - 0.01) == []
@@ -783,5 +857,8 @@ def test_pose_notes_name_lit_bores_and_clipped_faces():
     assert len(lit) == 1 and lit[0].startswith("image 'shot 2':") and "0.93" in lit[0]
     assert "beyond the stated 1σ" in lit[0] and "from the rim" not in lit[0]
     assert "from the rim" in notes(0.93, rim_first=True)[0]
+    held = notes(0.93, held=True)
+    assert len(held) == 1 and "rests on the rim's blur" in held[0]
+    assert "beyond the stated 1σ" not in held[0]
     both = notes(1.1, clipped=0.2)
     assert len(both) == 2 and "clipped" in both[0] and "1.10" in both[1]

@@ -9,7 +9,7 @@ import pytest
 
 from flangecal.errors import DetectionError, InputError
 from flangecal.flange import paper_flange
-from flangecal.geometry.transforms import angle_between_deg
+from flangecal.geometry.transforms import angle_between_deg, translation_cov_from_pose_cov
 from flangecal.sim.poses import default_camera, sample_flange2cam
 from flangecal.sim.raycast import RaycastOptions, _rays_cam, raycast_flange, raycast_linear
 from flangecal.sim.render import RenderOptions, render_linear
@@ -222,6 +222,50 @@ def test_lit_bores_get_an_edge_offset_of_their_own(monkeypatch):
     common = estimate_flange_pose(image, camera, flange)
     assert (common.flange2cam[:3, 3] - flange2cam[:3, 3]) @ ray < -0.6
     assert common.hole_edge_offset_px is None
+
+
+# A thin plate 464 mm away, tilted 46°, under a light at the lens: bores 8.5 mm deep lit to the
+# face's level (ratio 1.04).  Fitted freely (before the held offset), the common edge offset
+# came out at −0.61 and −0.65 px for the two noise draws below (the rim's blur says +0.12),
+# the range 5.4 and 5.8 mm short and the normal 0.34 and 0.33° off, at a stated 0.02–0.03°.
+_LIT_BORES_POSE = np.array([
+    [0.409989687414, -0.841928007809, -0.35080719189, 100.283637313],
+    [-0.564800401049, -0.536355566649, 0.627154855757, 100.330329967],
+    [-0.716176628486, -0.0589909806012, -0.695421527578, 464.134591556], [0.0, 0.0, 0.0, 1.0]])
+_LIT_BORES = RaycastOptions(
+    thickness=0.0, hole_depth=8.5488, wrist=False, light_cam=(21.9334, -1.7492, 0.0),
+    light_power=1.22064, ambient=0.12656, face_albedo=0.72258, wall_albedo=0.23494,
+    hole_albedo=0.63534, specular=0.10831, shininess=15.0736, background_level=0.21130,
+    background_gradient=0.37704,
+    sensor=RenderOptions(blur_sigma_px=0.80961, gamma=0.50382, shot_noise=5056.5,
+                         read_noise=2.4234))
+
+
+@pytest.mark.parametrize("noise_seed", [0, 1])
+def test_lit_bores_distance_rests_on_the_rims_blur(noise_seed):
+    """With the bores lit to the face's level the common edge offset is held at the rim's
+    blur (the camera's noise shows its gamma curve): the range within 3 stated σ and 1 mm
+    (measured +0.24 and +0.15 mm at σ 0.50), the normal within 0.06° (0.044, 0.017°); a linear
+    camera (γ 1, the same view) is recognised as such, and the offset is not held."""
+    camera, flange, image = _view(_LIT_BORES_POSE, _LIT_BORES, (1024, 768), 0.0, noise_seed)
+    pose = estimate_flange_pose(image, camera, flange)
+    assert pose.hole_interior_ratio >= flange_pose.LIT_BORES_NOTE_RATIO
+    assert pose.edge_offset_held
+    assert pose.edge_offset_px == pytest.approx(
+        flange_pose.predicted_edge_offset_px(pose.observation))
+    ray = _LIT_BORES_POSE[:3, 3] / np.linalg.norm(_LIT_BORES_POSE[:3, 3])
+    range_sigma = float(np.sqrt(ray @ translation_cov_from_pose_cov(pose.flange2cam,
+                                                                     pose.cov6) @ ray))
+    range_error = float((pose.flange2cam[:3, 3] - _LIT_BORES_POSE[:3, 3]) @ ray)
+    assert abs(range_error) < min(3 * range_sigma, 1.0), (range_error, range_sigma)
+    assert angle_between_deg(pose.flange2cam[:3, 2], _LIT_BORES_POSE[:3, 2]) < 0.06
+    assert angle_between_deg(pose.flange2cam[:3, 0], _LIT_BORES_POSE[:3, 0]) < 1.0
+    assert any("rests on the rim's blur" in n for n in flange_pose.pose_notes(pose))
+    linear = dataclasses.replace(_LIT_BORES,
+                                 sensor=dataclasses.replace(_LIT_BORES.sensor, gamma=1.0))
+    camera, flange, image = _view(_LIT_BORES_POSE, linear, (1024, 768), 0.0, noise_seed)
+    pose = estimate_flange_pose(image, camera, flange)
+    assert not pose.edge_offset_held
 
 
 # a thin plate under a glossy lamp: the highlight clips the face over ~0.8 % of the image,

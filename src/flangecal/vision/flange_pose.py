@@ -28,7 +28,9 @@ Pipeline of :func:`estimate_flange_pose`:
 5. Lit bores: where the holes' interiors are nearly as bright as the face
    (:data:`LIT_HOLES_RATIO`), the final fit is repeated with an edge offset of the holes' own
    (:func:`_refit_lit_holes`), so that their weak, outward-biased mouths no longer set the
-   distance.
+   distance, and with the common edge offset held at the value the rim's measured blur
+   predicts (:func:`predicted_edge_offset_px`) where the image noise shows a gamma-encoded
+   camera (:func:`_looks_gamma_encoded`), so that the holes' pattern does not set it either.
 
 Walls.  For a flange of ``thickness`` > 0 the cylindrical side wall shows beside part of the
 rim, and its outer silhouette is a second edge near the rim; likewise each hole's inner wall
@@ -47,6 +49,10 @@ amount that grows with the edge's contrast.  Each point's share of the fitted of
 (``ContourEdges.offset_weight``) is the shift of a blurred step after a gamma-1/2.2 curve with
 the intensities measured on both sides of that edge (:func:`gamma_edge_shift`), normalised to a
 median of 1; the scalar offset itself is fitted with the pose (≈ 0 for a linear camera).
+The same model predicts the offset from the rim's measured edge width alone
+(:func:`predicted_edge_offset_px`: the blur from the width, :func:`_blur_from_width`, times
+the shape's scale), which the lit-bores refit uses; on sim.render it is within 0.01 px of
+the fitted offset, on ray-traced views 0.064 px RMS (thin plates).
 
 Convention
 ----------
@@ -241,17 +247,43 @@ HOLE_SHIFT_WIDE_REACH_PX = 6.0
 #: error grows from 0.02–0.07 mm at ratios < 0.4 to 0.3–0.5 mm at 0.75–0.9 and ≈ 1 mm above.
 #: Darker bores keep the common offset, which their sizes fix far more precisely than the
 #: rim's perspective alone (sim.render's, a dark bottom and a wall at 0.28, reach 0.66; fitted
-#: with the holes' own offset there, the centre p95 grows from 0.18 to 0.26 mm).
+#: with the holes' own offset there, the centre p95 grows from 0.18 to 0.26 mm).  Freed of
+#: the holes' sizes, the common offset is set by the holes' pattern against the rim, which the
+#: lit walls bias as well; the refit holds it at the blur's prediction where it can
+#: (``PREDICTED_OFFSET_STD_PX``): on 720 ray-traced views (seeds 1–3) the range error of thin
+#: plates at ratios ≥ 0.9 went from a median of −1.26 mm (p95 5.9 mm, 10× its stated σ) to
+#: −0.01 mm (p95 0.46 mm, 0.5× its σ of 0.32 mm), the normal's p95 from 0.32 to 0.04°; at
+#: 0.75–0.9 the range p95 from 1.4 to 0.45 mm; on 8 mm flanges the range p95 from 1.2–1.5 to
+#: 0.9 mm, the normals unchanged (docs/pose.md, step 10).
 LIT_HOLES_RATIO = 0.75
+#: 1σ (px) of the common edge offset that the rim's blur predicts
+#: (:func:`predicted_edge_offset_px`), which the lit-holes refit holds, for a plate and for a
+#: flange whose side wall shows beside the rim (the wall's own edge next to it makes the rim's
+#: width measurement noisier): on 720 ray-traced views with dark bores (ratio < 0.4, where the
+#: fitted offset is right: range errors 0.01 mm median) the fitted offset differs from the
+#: prediction by 0.064 px RMS on plates (mean −0.036, p5–p95 −0.12…+0.04) and by 0.084 px on
+#: 8 mm flanges (mean −0.045, p5–p95 −0.15…+0.06).
+PREDICTED_OFFSET_STD_PX = 0.065
+PREDICTED_OFFSET_STD_WALL_PX = 0.085
+#: The response check of the held offset (:func:`_looks_gamma_encoded`): the largest ratio of
+#: the face's pixel noise to the background's taken for a gamma-encoded camera (the boundary
+#: is 1 in theory; on ray-traced views, faces unclipped: gamma cameras 0.26–0.97, linear ones
+#: 1.09–2.6), and the highest face level (grey, 0–255) at which the noise can be read (a
+#: clipped face has none: 0.56 on linear views).
+GAMMA_NOISE_RATIO_MAX = 0.95
+GAMMA_NOISE_MAX_LEVEL = 245.0
+#: Margin (px) of the noise samples from the rim and the holes, and the fewest pixels per
+#: region (:func:`_face_background_noise`).
+NOISE_MARGIN_PX = 5.0
+NOISE_MIN_PIXELS = 200
+#: Spacing (px) of the face's noise samples.
+NOISE_SPACING_PX = 2.0
 #: From this ratio on (the bores lit nearly to the face's level) the pose carries a note
-#: (:func:`pose_notes`): the holes' mouths are then weak edges beside thin dark lines, which
-#: pull the fitted edge offset (−0.39 against +0.11 px on one noise-free thin view), and the
-#: distance and tilt follow it along the rim's perspective (≈ 15 mm of range per degree of
-#: tilt, the flange too near).  Measured on 720 ray-traced views (seeds 1–3):
-#: thin plates at ratios ≥ 0.9 have a median range error of −1.3 mm (p95 5.9 mm) at a stated σ
-#: of 0.13 mm and normal errors 4.6× their σ (median), against 0.03 mm and 0.8× for lamp-lit
-#: views with darker bores; thick flanges (their side wall's back rim adds evidence) 0.34 mm,
-#: 1.6×.  No refit removed it (docs/pose.md).
+#: (:func:`pose_notes`): the holes' mouths are then weak edges beside thin dark lines, so the
+#: distance rests on the rim's blur (its stated σ is several times that of a view with dark
+#: bores: 0.32 against 0.035 mm on thin plates) or, where the offset could not be held (a
+#: camera that looks linear), is biased by the lit walls beyond its stated σ (ray-traced thin
+#: plates before the held offset: −1.3 mm median, 10× the stated σ).
 LIT_BORES_NOTE_RATIO = 0.9
 #: Close calls between the two circle-pose branches (both tight passes judged on the same
 #: points, :func:`_cross_score`) closer than this ratio of scores, with normals more than 3
@@ -328,6 +360,10 @@ class FlangePose:
         ``LIT_BORES_NOTE_RATIO`` on, :func:`pose_notes` says what lit bores do to the pose.
     holes_found_rim_first : bool
         The detector found the holes only rim first (:mod:`flangecal.vision.rim_first`).
+    edge_offset_held : bool
+        The bores were lit (``LIT_HOLES_RATIO``) and the common edge offset was held at the
+        value the rim's blur predicts (:func:`predicted_edge_offset_px`) instead of fitted;
+        ``edge_offset_px`` is then that value, and the covariance includes its uncertainty.
     """
 
     image: str
@@ -349,6 +385,7 @@ class FlangePose:
     clipped_kept_fraction: float = 0.0
     hole_interior_ratio: float = math.nan
     holes_found_rim_first: bool = False
+    edge_offset_held: bool = False
 
 
 def pose_std_deg_mm(flange2cam, cov6) -> dict:
@@ -952,7 +989,93 @@ def _observation(camera, gray, searches, edge_points, image_name,
                                points_norm=norm, jac_px_from_norm=jac, plane_z_mm=s.plane_z)
         contours.append(replace(c, clipped_left_out=n_out, clipped_kept=n_kept,
                                 clipped_px=out_px) if n_out or n_kept else c)
-    return FlangeObservation(image_name, tuple(c for c in contours if c.n_points > 0), np.nan)
+    blur = _rim_blur_px(searches, edge_sigma_px, oks, bright, dark) if levels else math.nan
+    return FlangeObservation(image_name, tuple(c for c in contours if c.n_points > 0), np.nan,
+                             blur_sigma_px=blur, offset_shape_scale=scale if finite.size
+                             else math.nan)
+
+
+def _rim_blur_px(searches, edge_sigma_px, oks, bright, dark) -> float:
+    """The pre-filter blur σ (px) from the rim's measured edge width (:func:`_blur_from_width`
+    at the rim's median filter scale and dark/bright ratio); nan without a rim width.
+    ``bright``, ``dark``: the level probes of all found points, contour after contour."""
+    if edge_sigma_px is None:
+        return math.nan
+    at = 0
+    for s, sig, ok in zip(searches, edge_sigma_px, oks):
+        n = int(np.count_nonzero(ok))
+        if s.name == "outer":
+            width, scale = sig[ok], s.filter_sigma[ok]
+            use = np.isfinite(width)
+            if not use.any():
+                return math.nan
+            with np.errstate(divide="ignore", invalid="ignore"):
+                rho = np.median((dark[at:at + n][use] / bright[at:at + n][use])
+                                ** (1.0 / NOMINAL_GAMMA))
+            return _blur_from_width(float(np.median(width[use])), float(np.median(scale[use])),
+                                    float(rho))
+        at += n
+    return math.nan
+
+
+def predicted_edge_offset_px(observation: FlangeObservation) -> float:
+    """The common edge offset (px) that the rim's measured blur and the gamma model predict
+    (``blur_sigma_px · offset_shape_scale``), independent of where the contours lie; nan when
+    either is unknown.  Its uncertainty: :func:`predicted_offset_std_px`."""
+    return float(observation.blur_sigma_px * observation.offset_shape_scale)
+
+
+def predicted_offset_std_px(flange: FlangeModel) -> float:
+    """1σ (px) of :func:`predicted_edge_offset_px` for this flange (``PREDICTED_OFFSET_STD_PX``,
+    or ``PREDICTED_OFFSET_STD_WALL_PX`` when its side wall shows)."""
+    return PREDICTED_OFFSET_STD_WALL_PX if flange.thickness > 0 else PREDICTED_OFFSET_STD_PX
+
+
+def _edge_width_px(rho: float, blur_px: float, filter_px: float,
+                   gamma: float = NOMINAL_GAMMA) -> float:
+    """The width (px) that the edge finder measures (the log-parabola through its filtered
+    derivative at the peak and ±1 px, :func:`~flangecal.vision.edges.subpixel_edges`) on a
+    Gaussian-blurred step of linear dark/bright ratio ``rho`` after a gamma curve.  For a
+    linear camera it is √(blur² + filter²); the gamma curve skews the profile and widens it,
+    by 1–8 % at rim contrasts (ρ 0.6–0.05)."""
+    from scipy.special import ndtr
+
+    r = filter_px / blur_px
+    nodes, weights = _hermite_nodes(_SHIFT_NODES[0] if r <= 1.5 else _SHIFT_NODES[1])
+    peak = float(_filtered_gamma_shift(np.array([rho]), gamma, r)[0])
+    v = (peak + np.array([-1.0, 0.0, 1.0]) / blur_px)[:, None] + r * nodes[None, :]
+    L = rho + (1.0 - rho) * (1.0 - ndtr(v))
+    s_minus, s_peak, s_plus = (L ** (gamma - 1.0) * np.exp(-0.5 * v * v)) @ weights
+    ratio = s_minus * s_plus / (s_peak * s_peak)
+    return float(np.sqrt(-1.0 / np.log(ratio))) if 0.0 < ratio < 1.0 else math.nan
+
+
+@functools.lru_cache(maxsize=4)
+def _hermite_nodes(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss–Hermite (probabilists') nodes and weights normalised to sum 1."""
+    nodes, weights = np.polynomial.hermite_e.hermegauss(n)
+    return nodes, weights / weights.sum()
+
+
+def _blur_from_width(width_px: float, filter_px: float, rho: float) -> float:
+    """The pre-filter blur σ (px) whose gamma-encoded step (:func:`_edge_width_px`) the edge
+    finder would measure ``width_px`` wide; at least ``MIN_PRE_FILTER_BLUR_PX``; nan for a
+    width or ratio that does not describe an edge.  The gamma curve's widening factor
+    ``W / √(blur² + filter²)`` changes slowly with the blur, so a fixed-point iteration on it
+    converges to 1e-4 px in 2–4 evaluations."""
+    if not (np.isfinite(width_px) and np.isfinite(rho) and 0.0 < rho < 1.0 and width_px > 0):
+        return math.nan
+    floor = MIN_PRE_FILTER_BLUR_PX ** 2
+    blur = math.sqrt(max(width_px ** 2 - filter_px ** 2, floor))
+    for _ in range(8):
+        widening = _edge_width_px(rho, blur, filter_px) / math.hypot(blur, filter_px)
+        if not np.isfinite(widening):
+            return math.nan
+        new = math.sqrt(max((width_px / widening) ** 2 - filter_px ** 2, floor))
+        if abs(new - blur) < 1e-4:
+            return new
+        blur = new
+    return blur
 
 
 # --------------------------------------------------------------------------------------------
@@ -1237,7 +1360,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
         _check_tie(edge_src, camera, flange, found, tie, name)
     before = fit
     ratio = _hole_interior_ratio(det.gray, camera, flange, found, fit.flange2cam)
-    fit = _refit_lit_holes(camera, flange, found, fit, ratio)
+    fit, held = _refit_lit_holes(det.gray, camera, flange, found, fit, ratio)
     T = fit.flange2cam
     _check_rim_visible(det, edge_src, camera, flange, T, name)
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
@@ -1247,7 +1370,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                       edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper,
                       hole_edge_offset_px=None if fit is before else fit.hole_edge_offset_px,
                       hole_interior_ratio=ratio, holes_found_rim_first=rim_first,
-                      **_clipped_summary(fit.observation))
+                      edge_offset_held=held, **_clipped_summary(fit.observation))
 
 
 def clipped_note(pose, image: str | None = None) -> str | None:
@@ -1275,7 +1398,8 @@ def clipped_note(pose, image: str | None = None) -> str | None:
 def pose_notes(pose, image: str | None = None) -> list[str]:
     """The sentences a user should read beside a pose (none for an ordinary one): a face
     clipped along some edges (:func:`clipped_note`), and bores lit nearly to the face's level
-    (``LIT_BORES_NOTE_RATIO``), whose pose is biased beyond its stated σ.  ``image`` names the
+    (``LIT_BORES_NOTE_RATIO``), whose distance is far less certain, or biased beyond its stated
+    σ where the edge offset could not be held (``edge_offset_held``).  ``image`` names the
     image (default ``pose.image``)."""
     name = pose.image if image is None else image
     notes = []
@@ -1286,11 +1410,19 @@ def pose_notes(pose, image: str | None = None) -> list[str]:
     if ratio >= LIT_BORES_NOTE_RATIO:
         found = (" (no hole shows as a blob: they were found from the rim and the pattern of "
                  "their edges)" if getattr(pose, "holes_found_rim_first", False) else "")
+        if getattr(pose, "edge_offset_held", False):
+            effect = ("their weak edges cannot fix the distance, which rests on the rim's blur "
+                      "instead, so it is several times less certain than with dark bores (the "
+                      "stated 1σ includes that)")
+        else:
+            effect = ("such weak hole edges bias the tilt and the distance beyond the stated "
+                      "1σ (on ray-traced thin plates a median of 1.3 mm in distance, up to 6 "
+                      "mm), and the image noise does not show the gamma-encoded camera response "
+                      "under which the rim's blur would give the distance instead")
         notes.append(
             f"image '{name}': the holes' interiors are lit to {ratio:.2f} of the face's grey "
-            f"level{found}; such weak hole edges bias the tilt and the distance beyond the "
-            f"stated 1σ (on ray-traced thin plates a median of 1.3 mm in distance, up to 6 mm): "
-            f"expected darker bores (a light beside the camera rather than at the lens).")
+            f"level{found}; {effect}: expected darker bores (a light beside the camera rather "
+            f"than at the lens).")
     return notes
 
 
@@ -1338,27 +1470,110 @@ def _hole_interior_ratio(gray, camera: CameraModel, flange: FlangeModel, names,
     return float(np.median(lit) / np.median(level))
 
 
-def _refit_lit_holes(camera: CameraModel, flange: FlangeModel, names, fit: RefinedPose,
-                     ratio: float) -> RefinedPose:
-    """``fit``, or — where the holes' interiors are lit (``ratio``, from
+def _refit_lit_holes(gray, camera: CameraModel, flange: FlangeModel, names, fit: RefinedPose,
+                     ratio: float) -> tuple[RefinedPose, bool]:
+    """(``fit``, False), or — where the holes' interiors are lit (``ratio``, from
     :func:`_hole_interior_ratio`, ≥ ``LIT_HOLES_RATIO``) — the same edge points fitted again
     from it with an edge offset of the holes' own, so that their sizes no longer set the
-    distance.  The refit starts at the checked pose and only moves it locally (branch, spin and
-    checks stay those of ``fit``); its covariance includes what the freed offset costs."""
+    distance, and whether the common offset was held.
+
+    Freed of the holes' sizes, the common offset would be set by the holes' pattern against
+    the rim, whose lit walls bias it (−0.39 against +0.11 px on one noise-free view), and the
+    distance follows it.  So it is held at the value the rim's blur predicts
+    (:func:`predicted_edge_offset_px`, 1σ :func:`predicted_offset_std_px`, which the
+    covariance includes) — where the camera's noise says that its response is gamma-encoded
+    as the prediction assumes (:func:`_looks_gamma_encoded`); otherwise it stays free.  The
+    refit starts at the checked pose and only moves it locally (branch, spin and checks stay
+    those of ``fit``)."""
     if not ratio >= LIT_HOLES_RATIO:  # also nan: no samples to judge by
-        return fit
+        return fit, False
+    predicted = predicted_edge_offset_px(fit.observation)
+    held = math.isfinite(predicted) and _looks_gamma_encoded(gray, camera, flange, names,
+                                                             fit.flange2cam)
     try:
         lit = refine_flange_pose(fit.observation, fit.flange2cam,
-                                 init_edge_offset_px=fit.edge_offset_px, max_warmup=0,
-                                 max_rounds=4, round_tol_sigma=WARM_ROUND_TOL_SIGMA,
-                                 hole_edge_offset=True)
+                                 init_edge_offset_px=predicted if held else fit.edge_offset_px,
+                                 fit_edge_offset=not held,
+                                 edge_offset_std_px=(predicted_offset_std_px(flange) if held
+                                                     else 0.0),
+                                 max_warmup=0, max_rounds=4,
+                                 round_tol_sigma=WARM_ROUND_TOL_SIGMA, hole_edge_offset=True)
     except (DegenerateError, np.linalg.LinAlgError):
-        return fit
-    logger.debug("image '%s': lit holes (interior %.2f of the face): holes' own edge offset "
-                 "%+.3f ± %.3f px, centre moved %.3f mm", fit.observation.image, ratio,
-                 lit.hole_edge_offset_px, lit.hole_edge_offset_std_px,
+        return fit, False
+    logger.debug("image '%s': lit holes (interior %.2f of the face): common edge offset %s "
+                 "(fitted before: %+.3f px), holes' own %+.3f ± %.3f px, centre moved %.3f mm",
+                 fit.observation.image, ratio,
+                 f"held at the blur's {predicted:+.3f} px" if held else "fitted",
+                 fit.edge_offset_px, lit.hole_edge_offset_px, lit.hole_edge_offset_std_px,
                  float(np.linalg.norm(lit.flange2cam[:3, 3] - fit.flange2cam[:3, 3])))
-    return lit
+    return lit, held
+
+
+def _looks_gamma_encoded(gray, camera: CameraModel, flange: FlangeModel, names,
+                         flange2cam) -> bool:
+    """Whether the image noise says the camera's response is gamma-encoded (as the edge-offset
+    prediction assumes) rather than linear: the ratio of the noise on the face to that on the
+    background beside the rim (:func:`_face_background_noise`) below
+    ``GAMMA_NOISE_RATIO_MAX``, with the face unclipped.  Shot noise grows with the linear
+    signal as √L and read noise is constant, so a linear camera shows a ratio ≥ 1 on a face
+    brighter than its background, and a gamma curve E = L^γ (γ ≈ 0.45) scales the noise by
+    dE/dL ∝ L^(γ−1), which brings it below 1."""
+    ratio, face_level = _face_background_noise(gray, camera, flange, names, flange2cam)
+    return bool(ratio < GAMMA_NOISE_RATIO_MAX and face_level < GAMMA_NOISE_MAX_LEVEL)
+
+
+def _face_background_noise(gray, camera: CameraModel, flange: FlangeModel, names,
+                           flange2cam) -> tuple[float, float]:
+    """(σ_face / σ_background, the face's median grey level): the pixel noise, a 3σ-trimmed
+    standard deviation of each pixel against the mean of its 8 neighbours, on the face (clear
+    of the rim and of the holes ``names`` by ``NOISE_MARGIN_PX``) and on a band beside the rim
+    outside it (``NOISE_MARGIN_PX`` to 3× that); nan when either has fewer than
+    ``NOISE_MIN_PIXELS`` pixels."""
+    T = np.asarray(flange2cam, dtype=np.float64)
+    g = np.asarray(gray, dtype=np.float64)
+    h, w = g.shape
+    axes = camera.project(transform_points(T, np.array([[0.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0]])))
+    px_per_mm = 0.5 * float(np.linalg.norm(axes[1] - axes[0]) + np.linalg.norm(axes[2] - axes[0]))
+    if not px_per_mm > 0:
+        return math.nan, math.nan
+    margin = NOISE_MARGIN_PX / px_per_mm
+    R = flange.outer_radius
+    # a few thousand pixels per region measure σ to ~2 %: every second pixel of the face
+    grid = np.arange(-R, R, NOISE_SPACING_PX / px_per_mm)
+    X, Y = np.meshgrid(grid, grid)
+    xy = np.column_stack([X.ravel(), Y.ravel()])
+    on_face = np.hypot(xy[:, 0], xy[:, 1]) < R - margin
+    for n, c, r in flange.circles():
+        if n != "outer" and n in names:
+            on_face &= np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) > r + margin
+    theta = np.linspace(0.0, 2.0 * np.pi, max(int(2 * np.pi * R * px_per_mm), 64),
+                        endpoint=False)
+    radii = R + margin * np.linspace(1.0, 3.0, max(int(NOISE_MARGIN_PX), 2))
+    band = np.column_stack([np.outer(radii, np.cos(theta)).ravel(),
+                            np.outer(radii, np.sin(theta)).ravel()])
+
+    def noise(points_xy):
+        uv = camera.project(transform_points(T, np.column_stack([points_xy,
+                                                                 np.zeros(len(points_xy))])))
+        ij = np.round(uv[np.all(np.isfinite(uv), axis=1)]).astype(int)
+        ij = np.unique(ij[(ij[:, 0] >= 1) & (ij[:, 0] < w - 1) & (ij[:, 1] >= 1)
+                          & (ij[:, 1] < h - 1)], axis=0)
+        if len(ij) < NOISE_MIN_PIXELS:
+            return math.nan, math.nan
+        x, y = ij[:, 0], ij[:, 1]
+        around = sum(g[y + dy, x + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx)
+        d = g[y, x] - around / 8.0
+        d = d - np.median(d)
+        mad = 1.4826 * float(np.median(np.abs(d)))
+        d = d[np.abs(d) <= 3.0 * mad] if mad > 0 else d
+        # a trimmed Gaussian's std is 0.9733 of its σ; the residual's noise gain is √(1 + 1/8)
+        return float(np.std(d)) / (0.9733 * math.sqrt(1.125)), float(np.median(g[y, x]))
+
+    sigma_face, face_level = noise(xy[on_face])
+    sigma_back, _ = noise(band)
+    if not (sigma_face > 0 and sigma_back > 0):
+        return math.nan, face_level
+    return sigma_face / sigma_back, face_level
 
 
 def _check_tie(edge_src, camera, flange, names, tie, image_name: str) -> None:
@@ -1672,8 +1887,8 @@ def _check_wall_contour(fit: RefinedPose) -> RefinedPose:
                                         + WALL_CONSISTENCY_FLOOR_PX):
             return fit
     logger.debug("image '%s': side-wall contour inconsistent with the face, dropped", obs.image)
-    rest = FlangeObservation(obs.image, tuple(c for c in obs.contours if c.name != WALL_CONTOUR),
-                             np.nan)
+    rest = replace(obs, contours=tuple(c for c in obs.contours if c.name != WALL_CONTOUR),
+                   sigma_px=np.nan)
     return refine_flange_pose(rest, fit.flange2cam, init_edge_offset_px=fit.edge_offset_px,
                               max_warmup=0, max_rounds=4, round_tol_sigma=WARM_ROUND_TOL_SIGMA)
 

@@ -18,6 +18,7 @@ outwards for the outer rim whose face is inside, towards the hole centre for a h
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -124,11 +125,20 @@ class FlangeObservation:
         One entry per contour observed, the outer rim first when present.
     sigma_px : float
         Edge noise 1σ in pixels as estimated by the single-image fit (NaN before any fit).
+    blur_sigma_px : float
+        The image's edge blur before the edge filter (optics and pixel area; px, 1σ of a
+        Gaussian), measured from the width of the rim's edge profile (NaN when unknown).
+    offset_shape_scale : float
+        The edge shift, in units of that blur σ, which an ``offset_weight`` of 1 stands for:
+        ``blur_sigma_px · offset_shape_scale`` is the edge offset (px) that the blur and the
+        gamma model predict, independently of the contours' positions (NaN when unknown).
     """
 
     image: str
     contours: tuple[ContourEdges, ...]
     sigma_px: float
+    blur_sigma_px: float = math.nan
+    offset_shape_scale: float = math.nan
 
     @property
     def n_points(self) -> int:
