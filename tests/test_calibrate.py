@@ -550,3 +550,25 @@ def test_a_clipped_shot_is_named_in_the_warnings(tmp_path):
     notes = [w for w in res.warnings if "clipped (saturated)" in w]
     assert len(notes) == 1 and f"image '{first}'" in notes[0] and "31 %" in notes[0]
     assert "kept" in notes[0]
+
+
+def test_held_edge_offsets_become_priors_of_the_joint_fit():
+    """A shot whose single image held its edge offset at the rim's blur (lit bores) keeps that
+    value in the joint fit, with the prediction's σ for its flange; the others stay free."""
+    from types import SimpleNamespace
+
+    from flangecal.calib.calibrate import _edge_offset_priors
+    from flangecal.flange import paper_flange
+    from flangecal.vision.flange_pose import predicted_offset_std_px
+
+    poses = [SimpleNamespace(edge_offset_px=0.21, edge_offset_held=True),
+             SimpleNamespace(edge_offset_px=0.33, edge_offset_held=False),
+             SimpleNamespace(edge_offset_px=0.3)]  # an estimator without the attribute
+    for thickness in (0.0, 8.0):
+        flange = paper_flange(thickness=thickness)
+        priors = _edge_offset_priors(poses, flange)
+        assert priors.shape == (3, 2)
+        assert priors[0] == pytest.approx([0.21, predicted_offset_std_px(flange)])
+        assert np.all(np.isnan(priors[1:]))
+    assert predicted_offset_std_px(paper_flange(thickness=8.0)) > \
+        predicted_offset_std_px(paper_flange(thickness=0.0))

@@ -14,7 +14,7 @@ from flangecal.calib.joint import (_Problem, exp_pose_jacobian, joint_estimate,
                                    pose_space_estimate, synthetic_observation)
 from flangecal.calib.session import ReadingNoise
 from flangecal.geometry.transforms import adjoint
-from flangecal.errors import DegenerateError
+from flangecal.errors import DegenerateError, InputError
 from flangecal.geometry.transforms import (exp_pose, invert_transform, log_pose,
                                            matrix_from_rotvec, transform_errors, transform_from)
 from flangecal.sim.cell import ReadingNoise as SimNoise
@@ -119,6 +119,60 @@ def test_jacobian_uses_the_per_point_offset_weights():
     N, g = prob.normal_equations(theta, r)
     np.testing.assert_allclose(N.toarray(), J.T @ J, rtol=1e-10, atol=1e-8)
     np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-8)
+
+
+def test_edge_offset_priors_enter_residuals_jacobian_and_normal_equations():
+    """A prior (mean, 1σ) on some shots' edge offsets adds a whitened row each; the Jacobian
+    and the normal equations carry it (finite differences), NaN rows add none."""
+    cell, obs, F, T, V, rng = _data("paper", 1, n_cal=3)
+    obs, T, V = obs[:3], T[:3], V[:3]
+    Y_cov = np.diag([math.radians(0.003) ** 2] * 3 + [0.03 ** 2] * 3)
+    priors = np.array([[0.3, 0.05], [np.nan, np.nan], [0.1, 0.02]])
+    plain = _Problem(obs, T, V, cell.cam2vflange, cell.tbase2vbase, "prior", Y_cov,
+                     np.full(3, SIGMA_PX), ReadingNoise(), ReadingNoise())
+    prob = _Problem(obs, T, V, cell.cam2vflange, cell.tbase2vbase, "prior", Y_cov,
+                    np.full(3, SIGMA_PX), ReadingNoise(), ReadingNoise(),
+                    edge_offset_priors=priors)
+    assert prob.n_prior == plain.n_prior + 2
+    theta = rng.normal(scale=1e-5, size=prob.n_params)
+    theta[prob.idelta] = [0.25, 0.2, 0.15]
+    r = prob.residuals(theta)
+    np.testing.assert_allclose(r[-2:], [(0.25 - 0.3) / 0.05, (0.15 - 0.1) / 0.02])
+    np.testing.assert_allclose(r[:-2], plain.residuals(theta))
+    J = prob.jacobian(theta).toarray()
+    h = 1e-7
+    for k in prob.idelta:
+        e = np.zeros(prob.n_params)
+        e[k] = h
+        num = (prob.residuals(theta + e) - prob.residuals(theta - e)) / (2 * h)
+        assert np.abs(num - J[:, k]).max() < 1e-6 * np.abs(num).max(), k
+    N, g = prob.normal_equations(theta, r)
+    np.testing.assert_allclose(N.toarray(), J.T @ J, rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-8)
+
+
+def test_edge_offset_priors_hold_the_offset_and_nan_leaves_it_free():
+    """A tight prior holds its shot's offset at the mean whatever the edges say; all-NaN priors
+    give exactly the fit without; a prior of the wrong shape is refused in one sentence."""
+    cell, obs, F, T, V, rng = _data("paper", 2)
+    Y_cov = np.diag([math.radians(0.003) ** 2] * 3 + [0.04 ** 2] * 3)
+    kw = dict(base_link="prior", tbase2vbase_cov=Y_cov, edge_offsets0=np.zeros(len(obs)),
+              measured_tflange2cam=F, measured_cov6=np.stack([POSE_COV] * len(obs)))
+    free = joint_estimate(obs, T, V, cell.cam2vflange, cell.tbase2vbase, **kw)
+    none = joint_estimate(obs, T, V, cell.cam2vflange, cell.tbase2vbase,
+                          edge_offset_priors=np.full((len(obs), 2), np.nan), **kw)
+    np.testing.assert_array_equal(none.cam2vflange, free.cam2vflange)
+    np.testing.assert_array_equal(none.edge_offsets_px, free.edge_offsets_px)
+    priors = np.full((len(obs), 2), np.nan)
+    priors[1] = (0.6, 1e-4)  # the edges say 0.25
+    held = joint_estimate(obs, T, V, cell.cam2vflange, cell.tbase2vbase,
+                          edge_offset_priors=priors, **kw)
+    assert held.edge_offsets_px[1] == pytest.approx(0.6, abs=1e-3)
+    np.testing.assert_allclose(np.delete(held.edge_offsets_px, 1), 0.25, atol=0.05)
+    assert held.rms_px[1] > 1.2 * free.rms_px[1]  # the edges disagree with the held value
+    with pytest.raises(InputError, match="edge_offset_priors"):
+        joint_estimate(obs, T, V, cell.cam2vflange, cell.tbase2vbase,
+                       edge_offset_priors=np.zeros((len(obs), 3)), **kw)
 
 
 def test_paper_layout_with_tracker_prior():

@@ -153,6 +153,19 @@ def default_pose_estimator(shot: Shot, session: Session, method: str):
         raise DetectionError(msg) from None
 
 
+def _edge_offset_priors(poses, flange) -> np.ndarray:
+    """(N, 2) ``(mean, 1σ)`` per shot for the joint fit's edge offsets: where the single image
+    held its offset at the rim's blur (lit bores, ``edge_offset_held``), that value and its
+    σ, so that the joint fit does not free what the image could not fit; NaN elsewhere."""
+    from ..vision.flange_pose import predicted_offset_std_px
+
+    out = np.full((len(poses), 2), np.nan)
+    for j, p in enumerate(poses):
+        if getattr(p, "edge_offset_held", False):
+            out[j] = (float(p.edge_offset_px), predicted_offset_std_px(flange))
+    return out
+
+
 def tracker_base_link(session: Session, allow_inconsistent: bool = False):
     """``tbase2vbase`` and its covariance from the session's two tracker files; a registration
     with residuals no real arm produces raises InconsistentDataError unless
@@ -459,6 +472,7 @@ def calibrate(session: Session | str | Path, method: str = "ml",
             [o for o, k in zip(obs, keep) if k], T[keep], V[keep], X_start, Y_start,
             base_link=base_mode, tbase2vbase_cov=Y_cov,
             edge_offsets0=[float(poses[i].edge_offset_px) for i in used],
+            edge_offset_priors=_edge_offset_priors([poses[i] for i in used], session.flange),
             target_noise=session.robots["target"].noise,
             vision_noise=session.robots["vision"].noise,
             measured_tflange2cam=F[keep], measured_cov6=None if cov6 is None else cov6[keep],

@@ -214,7 +214,7 @@ class _Problem:
     """Parameter layout, residuals and the sparse Jacobian of the joint fit."""
 
     def __init__(self, observations, T_read, V_read, X0, Y0, mode, Y_cov, sigma_px,
-                 target_noise, vision_noise, image_pose_sigma=None):
+                 target_noise, vision_noise, image_pose_sigma=None, edge_offset_priors=None):
         self.obs = list(observations)
         self.n = len(self.obs)
         self.T_read, self.V_read = T_read, V_read
@@ -251,10 +251,20 @@ class _Problem:
             # residual W y with WᵀW = cov⁻¹ (cov = L Lᵀ, W = L⁻¹)
             L = np.linalg.cholesky(Y_cov)
             self.W = np.linalg.inv(L)
+        # Gaussian priors on some shots' edge offsets (mean, 1σ): a shot whose offset the
+        # single image could not fit (lit bores) keeps the value its rim's blur predicts
+        self.off_shots = np.empty(0, dtype=int)
+        self.off_mean = self.off_std = np.empty(0)
+        if edge_offset_priors is not None:
+            pri = np.asarray(edge_offset_priors, dtype=np.float64).reshape(self.n, 2)
+            held = np.isfinite(pri[:, 0]) & np.isfinite(pri[:, 1]) & (pri[:, 1] > 0)
+            self.off_shots = np.flatnonzero(held)
+            self.off_mean, self.off_std = pri[held, 0], pri[held, 1]
         self.n_edge = np.array([o.n_inliers for o in self.obs])
         self.edge_start = np.concatenate([[0], np.cumsum(self.n_edge)])
         self.n_edge_total = int(self.edge_start[-1])
-        self.n_prior = (6 if mode == "prior" else 0) + 6 * (self.n_gt + self.n_gv) + self.ie.size
+        self.n_prior = ((6 if mode == "prior" else 0) + 6 * (self.n_gt + self.n_gv) + self.ie.size
+                        + self.off_shots.size)
         # One measurement model for the single-image fit and this one: PreparedEdges packs the
         # inlier edge points once and gives residuals with their analytic pose Jacobian.
         self.prepared = [PreparedEdges(o) for o in self.obs]
@@ -303,6 +313,8 @@ class _Problem:
             out.append(theta[self.iv].ravel())
         if self.ie.size:
             out.append(theta[self.ie].ravel())
+        if self.off_shots.size:
+            out.append((theta[self.idelta[self.off_shots]] - self.off_mean) / self.off_std)
         return np.concatenate(out)
 
     def _shot_blocks(self, theta, state=None):
@@ -368,6 +380,11 @@ class _Problem:
                 cols.append(idx.ravel())
                 vals.append(np.ones(k))
                 r0 += k
+        k = self.off_shots.size
+        if k:
+            rows.append(np.arange(r0, r0 + k))
+            cols.append(self.idelta[self.off_shots])
+            vals.append(1.0 / self.off_std)
         n_rows = self.n_edge_total + self.n_prior
         return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                              shape=(n_rows, self.n_params))
@@ -417,6 +434,13 @@ class _Problem:
                 vals.append(np.ones(k))
                 g[flat] += r[p0:p0 + k]
                 p0 += k
+        k = self.off_shots.size
+        if k:
+            flat = self.idelta[self.off_shots]
+            rows.append(flat)
+            cols.append(flat)
+            vals.append(1.0 / self.off_std ** 2)
+            g[flat] += r[p0:p0 + k] / self.off_std
         N = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                           shape=(self.n_params, self.n_params))
         return N, g
@@ -1285,7 +1309,7 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
                    vision_noise: ReadingNoise | None = ReadingNoise(),
                    measured_tflange2cam=None, measured_cov6=None,
                    image_pose_noise="auto", reading_noise: str = "estimate",
-                   max_nfev: int = 50) -> JointResult:
+                   max_nfev: int = 50, edge_offset_priors=None) -> JointResult:
     """One maximum-likelihood fit over the edge points of all calibrate shots.
 
     Parameters
@@ -1305,6 +1329,11 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         Left-perturbation covariance ``[rad, mm]`` of ``tbase2vbase0`` (needed for ``prior``).
     edge_offsets0 : array_like, shape (N,), optional
         Start values of the per-shot edge offsets δ (px), e.g. ``FlangePose.edge_offset_px``.
+    edge_offset_priors : array_like, shape (N, 2), optional
+        Per shot a Gaussian prior ``(mean, 1σ)`` on its edge offset (px), NaN for none (the
+        offset free, as by default): for shots whose single-image fit held the offset at the
+        rim's blur (``FlangePose.edge_offset_held``: lit bores, whose edges would otherwise
+        pull it and the distance with it).  A prior's mean is also its shot's start value.
     sigma_px : array_like, shape (N,), optional
         Per-shot edge noise 1σ (px); default ``observation.sigma_px``.
     target_noise, vision_noise : ReadingNoise or None
@@ -1411,14 +1440,19 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
         if base_link == "free":
             Y0 = Y_start
     # With a prior, the prior mean stays the reference of the Y parameters.
+    if edge_offset_priors is not None and np.shape(edge_offset_priors) != (len(observations), 2):
+        raise InputError(f"joint estimate: edge_offset_priors has shape "
+                         f"{np.shape(edge_offset_priors)}, expected ({len(observations)}, 2): a "
+                         f"(mean, 1σ) pair per shot.")
     prob = _Problem(observations, T, V, X0, Y0, base_link, Y_cov, sig, target_noise, vision_noise,
-                    image_pose_sigma=sig_img)
+                    image_pose_sigma=sig_img, edge_offset_priors=edge_offset_priors)
     theta0 = np.zeros(prob.n_params)
     if base_link == "prior":
         theta0[prob.iy] = log_pose(Y_start, Y0)
     if edge_offsets0 is not None:
         d0 = np.asarray(edge_offsets0, dtype=np.float64).reshape(-1)
         theta0[prob.idelta] = np.where(np.isfinite(d0), d0, 0.0)
+    theta0[prob.idelta[prob.off_shots]] = prob.off_mean
     theta, r, nfev, message = _levenberg_marquardt(prob, theta0, max_nfev)
     # Neighbouring edge points share noise (blur, edge filter): inflate each shot's σ by the
     # serial correlation of its residuals along the contours at the optimum, as the single-image

@@ -810,9 +810,7 @@ def _shift_table(gamma: float, ratio_index: int) -> np.ndarray:
     from scipy.special import ndtr
 
     r = ratio_index * _SHIFT_RATIO_STEP
-    nodes, weights = np.polynomial.hermite_e.hermegauss(_SHIFT_NODES[0] if r <= 1.5
-                                                        else _SHIFT_NODES[1])
-    weights = weights / weights.sum()
+    nodes, weights = _hermite_nodes(_SHIFT_NODES[0] if r <= 1.5 else _SHIFT_NODES[1])
     rho = np.exp(_SHIFT_LOG_RHO)[:, None, None]
     rows = np.arange(len(_SHIFT_LOG_RHO))
 
@@ -996,9 +994,11 @@ def _observation(camera, gray, searches, edge_points, image_name,
 
 
 def _rim_blur_px(searches, edge_sigma_px, oks, bright, dark) -> float:
-    """The pre-filter blur σ (px) from the rim's measured edge width (:func:`_blur_from_width`
-    at the rim's median filter scale and dark/bright ratio); nan without a rim width.
-    ``bright``, ``dark``: the level probes of all found points, contour after contour."""
+    """The pre-filter blur σ (px) from the edge width measured at the rim's samples (the edge
+    finder's median over all samples searched at the same filter scale, the rim's most of
+    them; :func:`_blur_from_width` at the rim's median filter scale and dark/bright ratio); nan
+    without one.  ``bright``, ``dark``: the level probes of all found points, contour after
+    contour."""
     if edge_sigma_px is None:
         return math.nan
     at = 0
@@ -1417,8 +1417,8 @@ def pose_notes(pose, image: str | None = None) -> list[str]:
         else:
             effect = ("such weak hole edges bias the tilt and the distance beyond the stated "
                       "1σ (on ray-traced thin plates a median of 1.3 mm in distance, up to 6 "
-                      "mm), and the image noise does not show the gamma-encoded camera response "
-                      "under which the rim's blur would give the distance instead")
+                      "mm), and the rim's blur could not stand in for them (that needs a camera "
+                      "whose image noise shows a gamma-encoded response)")
         notes.append(
             f"image '{name}': the holes' interiors are lit to {ratio:.2f} of the face's grey "
             f"level{found}; {effect}: expected darker bores (a light beside the camera rather "
