@@ -602,24 +602,25 @@ def test_blur_and_predicted_edge_offset_on_renders(blur):
 
 def test_the_noise_tells_a_gamma_encoded_camera_from_a_linear_one():
     """Shot noise grows as √L in a linear camera; a gamma curve compresses it on the bright
-    face: the face-to-background noise ratio is below 1 for γ 1/2.2 and above for γ 1, and a
-    clipped face cannot be judged."""
+    face: the face-to-background noise ratio is below 1 for γ 1/2.2 and above for γ 1 (with
+    sim.render's turning marks too), and a clipped face cannot be judged."""
     names = ["outer"] + [h.name for h in paper_flange().holes]
     base = dict(shot_noise=4000.0, read_noise=1.5, blur_sigma_px=1.0)
-    for gamma, encoded in ((1 / 2.2, True), (1.0, False)):
-        for seed in (2, 3):
-            camera, flange, truth, image = _case(seed, 0.0, RenderOptions(gamma=gamma, **base))
+    for gamma, response in ((1 / 2.2, "gamma"), (1.0, "linear")):
+        for seed, texture in ((2, 0.0), (3, 0.05)):
+            camera, flange, truth, image = _case(seed, 0.0, RenderOptions(
+                gamma=gamma, face_texture=texture, **base))
             gray = image.astype(np.float64)
             ratio, level = flange_pose._face_background_noise(gray, camera, flange, names,
                                                               truth)
-            assert (ratio < 0.95) if encoded else (ratio > 1.05), (gamma, ratio)
-            assert flange_pose._looks_gamma_encoded(gray, camera, flange, names,
-                                                    truth) == encoded
+            assert (ratio < 0.9) if response == "gamma" else (ratio > 1.1), (gamma, ratio)
+            assert flange_pose._camera_response(gray, camera, flange, names,
+                                                truth) == response
     # a face at full scale has no noise left to measure
     camera, flange, truth, image = _case(2, 0.0, RenderOptions(gamma=1 / 2.2, face_level=1.0,
                                                                **base))
-    assert not flange_pose._looks_gamma_encoded(image.astype(np.float64), camera, flange,
-                                                names, truth)
+    assert flange_pose._camera_response(image.astype(np.float64), camera, flange, names,
+                                        truth) is None
 
 
 def test_dark_bores_keep_the_common_edge_offset():
@@ -858,7 +859,7 @@ def test_pose_notes_name_lit_bores_and_clipped_faces():
     assert "beyond the stated 1σ" in lit[0] and "from the rim" not in lit[0]
     assert "from the rim" in notes(0.93, rim_first=True)[0]
     held = notes(0.93, held=True)
-    assert len(held) == 1 and "rests on the rim's blur" in held[0]
+    assert len(held) == 1 and "rests on the rim alone" in held[0]
     assert "beyond the stated 1σ" not in held[0]
     both = notes(1.1, clipped=0.2)
     assert len(both) == 2 and "clipped" in both[0] and "1.10" in both[1]

@@ -245,8 +245,10 @@ _LIT_BORES = RaycastOptions(
 def test_lit_bores_distance_rests_on_the_rims_blur(noise_seed):
     """With the bores lit to the face's level the common edge offset is held at the rim's
     blur (the camera's noise shows its gamma curve): the range within 3 stated σ and 1 mm
-    (measured +0.24 and +0.15 mm at σ 0.50), the normal within 0.06° (0.044, 0.017°); a linear
-    camera (γ 1, the same view) is recognised as such, and the offset is not held."""
+    (measured +0.24 and +0.15 mm at σ 0.50), the normal within 0.06° (0.044, 0.017°).  The
+    same view from a linear camera (γ 1) is recognised as such and held at 0 (+0.13 and
+    +0.05 mm, 0.052 and 0.015°; fitted freely it came out 4.5 and 5.8 mm short, the normal
+    0.30 and 0.33° off)."""
     camera, flange, image = _view(_LIT_BORES_POSE, _LIT_BORES, (1024, 768), 0.0, noise_seed)
     pose = estimate_flange_pose(image, camera, flange)
     assert pose.hole_interior_ratio >= flange_pose.LIT_BORES_NOTE_RATIO
@@ -260,12 +262,17 @@ def test_lit_bores_distance_rests_on_the_rims_blur(noise_seed):
     assert abs(range_error) < min(3 * range_sigma, 1.0), (range_error, range_sigma)
     assert angle_between_deg(pose.flange2cam[:3, 2], _LIT_BORES_POSE[:3, 2]) < 0.06
     assert angle_between_deg(pose.flange2cam[:3, 0], _LIT_BORES_POSE[:3, 0]) < 1.0
-    assert any("rests on the rim's blur" in n for n in flange_pose.pose_notes(pose))
+    assert any("rests on the rim alone" in n for n in flange_pose.pose_notes(pose))
     linear = dataclasses.replace(_LIT_BORES,
                                  sensor=dataclasses.replace(_LIT_BORES.sensor, gamma=1.0))
     camera, flange, image = _view(_LIT_BORES_POSE, linear, (1024, 768), 0.0, noise_seed)
     pose = estimate_flange_pose(image, camera, flange)
-    assert not pose.edge_offset_held
+    assert pose.edge_offset_held and pose.edge_offset_px == 0.0
+    range_sigma = float(np.sqrt(ray @ translation_cov_from_pose_cov(pose.flange2cam,
+                                                                     pose.cov6) @ ray))
+    range_error = float((pose.flange2cam[:3, 3] - _LIT_BORES_POSE[:3, 3]) @ ray)
+    assert abs(range_error) < min(3 * range_sigma, 1.0), (range_error, range_sigma)
+    assert angle_between_deg(pose.flange2cam[:3, 2], _LIT_BORES_POSE[:3, 2]) < 0.06
 
 
 # a thin plate under a glossy lamp: the highlight clips the face over ~0.8 % of the image,

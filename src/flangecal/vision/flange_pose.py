@@ -30,7 +30,8 @@ Pipeline of :func:`estimate_flange_pose`:
    (:func:`_refit_lit_holes`), so that their weak, outward-biased mouths no longer set the
    distance, and with the common edge offset held at the value the rim's measured blur
    predicts (:func:`predicted_edge_offset_px`) where the image noise shows a gamma-encoded
-   camera (:func:`_looks_gamma_encoded`), so that the holes' pattern does not set it either.
+   camera, at 0 where it shows a linear one (:func:`_camera_response`), so that the holes'
+   pattern does not set it either.
 
 Walls.  For a flange of ``thickness`` > 0 the cylindrical side wall shows beside part of the
 rim, and its outer silhouette is a second edge near the rim; likewise each hole's inner wall
@@ -249,12 +250,14 @@ HOLE_SHIFT_WIDE_REACH_PX = 6.0
 #: rim's perspective alone (sim.render's, a dark bottom and a wall at 0.28, reach 0.66; fitted
 #: with the holes' own offset there, the centre p95 grows from 0.18 to 0.26 mm).  Freed of
 #: the holes' sizes, the common offset is set by the holes' pattern against the rim, which the
-#: lit walls bias as well; the refit holds it at the blur's prediction where it can
-#: (``PREDICTED_OFFSET_STD_PX``): on 720 ray-traced views (seeds 1–3) the range error of thin
-#: plates at ratios ≥ 0.9 went from a median of −1.26 mm (p95 5.9 mm, 10× its stated σ) to
-#: −0.01 mm (p95 0.46 mm, 0.5× its σ of 0.32 mm), the normal's p95 from 0.32 to 0.04°; at
-#: 0.75–0.9 the range p95 from 1.4 to 0.45 mm; on 8 mm flanges the range p95 from 1.2–1.5 to
-#: 0.9 mm, the normals unchanged (docs/pose.md, step 10).
+#: lit walls bias as well; the refit holds it at the blur's prediction for a gamma-encoded
+#: camera and at 0 for a linear one, where the image noise tells which
+#: (``PREDICTED_OFFSET_STD_PX``, :func:`_camera_response`): on 720 ray-traced views (seeds
+#: 1–3) the range error of thin plates at ratios ≥ 0.9 went from a median of −1.26 mm (p95
+#: 5.9 mm, 10× its stated σ) to −0.01 mm (p95 0.46 mm, 0.5× its σ of 0.32 mm), the normal's
+#: p95 from 0.32 to 0.04°; at 0.75–0.9 the range p95 from 1.4 to 0.45 mm; on 8 mm flanges the
+#: range p95 from 1.2–1.5 to 0.9 mm, the normals unchanged; on 720 linear views the thin lit
+#: plates' range p95 from 3.8 to 0.12 mm (docs/pose.md, step 10).
 LIT_HOLES_RATIO = 0.75
 #: 1σ (px) of the common edge offset that the rim's blur predicts
 #: (:func:`predicted_edge_offset_px`), which the lit-holes refit holds, for a plate and for a
@@ -265,13 +268,17 @@ LIT_HOLES_RATIO = 0.75
 #: 8 mm flanges (mean −0.045, p5–p95 −0.15…+0.06).
 PREDICTED_OFFSET_STD_PX = 0.065
 PREDICTED_OFFSET_STD_WALL_PX = 0.085
-#: The response check of the held offset (:func:`_looks_gamma_encoded`): the largest ratio of
-#: the face's pixel noise to the background's taken for a gamma-encoded camera (the boundary
-#: is 1 in theory; on ray-traced views, faces unclipped: gamma cameras 0.26–0.97, linear ones
-#: 1.09–2.6), and the highest face level (grey, 0–255) at which the noise can be read (a
-#: clipped face has none: 0.56 on linear views).
+#: The response check of the held offset (:func:`_camera_response`): the largest ratio of the
+#: face's pixel noise to the background's taken for a gamma-encoded camera, the smallest taken
+#: for a linear one (the boundary is 1 in theory; on ray-traced views, faces unclipped: gamma
+#: cameras 0.26–0.97, linear ones 1.09–2.6; sim.render's realistic scenes 0.72–0.80 and
+#: 1.42–1.56, turning marks or not), and the face level (grey, 0–255) from which the noise
+#: cannot be read (a clipped face has none left: 0.56 on linear views).  A linear camera's
+#: offset is held at 0: on its ray-traced views with dark bores the fitted offset is
+#: −0.028 ± 0.038 px (RMS 0.048), within ``PREDICTED_OFFSET_STD_PX``.
 GAMMA_NOISE_RATIO_MAX = 0.95
-GAMMA_NOISE_MAX_LEVEL = 245.0
+LINEAR_NOISE_RATIO_MIN = 1.05
+RESPONSE_MAX_LEVEL = 245.0
 #: Margin (px) of the noise samples from the rim and the holes, and the fewest pixels per
 #: region (:func:`_face_background_noise`).
 NOISE_MARGIN_PX = 5.0
@@ -281,9 +288,9 @@ NOISE_SPACING_PX = 2.0
 #: From this ratio on (the bores lit nearly to the face's level) the pose carries a note
 #: (:func:`pose_notes`): the holes' mouths are then weak edges beside thin dark lines, so the
 #: distance rests on the rim's blur (its stated σ is several times that of a view with dark
-#: bores: 0.32 against 0.035 mm on thin plates) or, where the offset could not be held (a
-#: camera that looks linear), is biased by the lit walls beyond its stated σ (ray-traced thin
-#: plates before the held offset: −1.3 mm median, 10× the stated σ).
+#: bores: 0.32 against 0.035 mm on thin plates) or, where the offset could not be held (the
+#: noise does not tell the camera's response), is biased by the lit walls beyond its stated σ
+#: (ray-traced thin plates before the held offset: −1.3 mm median, 10× the stated σ).
 LIT_BORES_NOTE_RATIO = 0.9
 #: Close calls between the two circle-pose branches (both tight passes judged on the same
 #: points, :func:`_cross_score`) closer than this ratio of scores, with normals more than 3
@@ -1411,14 +1418,15 @@ def pose_notes(pose, image: str | None = None) -> list[str]:
         found = (" (no hole shows as a blob: they were found from the rim and the pattern of "
                  "their edges)" if getattr(pose, "holes_found_rim_first", False) else "")
         if getattr(pose, "edge_offset_held", False):
-            effect = ("their weak edges cannot fix the distance, which rests on the rim's blur "
-                      "instead, so it is several times less certain than with dark bores (the "
-                      "stated 1σ includes that)")
+            effect = ("their weak edges cannot fix the distance, which rests on the rim alone "
+                      "instead (with the edge offset the camera's response implies: the blur's "
+                      "for a gamma-encoded camera, none for a linear one), so it is several "
+                      "times less certain than with dark bores (the stated 1σ includes that)")
         else:
             effect = ("such weak hole edges bias the tilt and the distance beyond the stated "
                       "1σ (on ray-traced thin plates a median of 1.3 mm in distance, up to 6 "
-                      "mm), and the rim's blur could not stand in for them (that needs a camera "
-                      "whose image noise shows a gamma-encoded response)")
+                      "mm), and the rim could not stand in for them (that needs image noise "
+                      "that shows whether the camera's response is gamma-encoded or linear)")
         notes.append(
             f"image '{name}': the holes' interiors are lit to {ratio:.2f} of the face's grey "
             f"level{found}; {effect}: expected darker bores (a light beside the camera rather "
@@ -1479,17 +1487,19 @@ def _refit_lit_holes(gray, camera: CameraModel, flange: FlangeModel, names, fit:
 
     Freed of the holes' sizes, the common offset would be set by the holes' pattern against
     the rim, whose lit walls bias it (−0.39 against +0.11 px on one noise-free view), and the
-    distance follows it.  So it is held at the value the rim's blur predicts
-    (:func:`predicted_edge_offset_px`, 1σ :func:`predicted_offset_std_px`, which the
-    covariance includes) — where the camera's noise says that its response is gamma-encoded
-    as the prediction assumes (:func:`_looks_gamma_encoded`); otherwise it stays free.  The
-    refit starts at the checked pose and only moves it locally (branch, spin and checks stay
-    those of ``fit``)."""
+    distance follows it.  So it is held — with 1σ :func:`predicted_offset_std_px`, which the
+    covariance includes — at the value the rim's blur predicts
+    (:func:`predicted_edge_offset_px`) where the image noise shows a gamma-encoded camera, at 0
+    where it shows a linear one (:func:`_camera_response`); where it cannot tell, the offset
+    stays free.  The refit starts at the checked pose and only moves it locally (branch, spin
+    and checks stay those of ``fit``)."""
     if not ratio >= LIT_HOLES_RATIO:  # also nan: no samples to judge by
         return fit, False
-    predicted = predicted_edge_offset_px(fit.observation)
-    held = math.isfinite(predicted) and _looks_gamma_encoded(gray, camera, flange, names,
-                                                             fit.flange2cam)
+    response = _camera_response(gray, camera, flange, names, fit.flange2cam)
+    # a linear camera's edges sit where the step is: no gamma, no offset
+    predicted = (predicted_edge_offset_px(fit.observation) if response == "gamma"
+                 else 0.0 if response == "linear" else math.nan)
+    held = math.isfinite(predicted)
     try:
         lit = refine_flange_pose(fit.observation, fit.flange2cam,
                                  init_edge_offset_px=predicted if held else fit.edge_offset_px,
@@ -1503,23 +1513,30 @@ def _refit_lit_holes(gray, camera: CameraModel, flange: FlangeModel, names, fit:
     logger.debug("image '%s': lit holes (interior %.2f of the face): common edge offset %s "
                  "(fitted before: %+.3f px), holes' own %+.3f ± %.3f px, centre moved %.3f mm",
                  fit.observation.image, ratio,
-                 f"held at the blur's {predicted:+.3f} px" if held else "fitted",
+                 f"held at {predicted:+.3f} px ({response} response)" if held else "fitted",
                  fit.edge_offset_px, lit.hole_edge_offset_px, lit.hole_edge_offset_std_px,
                  float(np.linalg.norm(lit.flange2cam[:3, 3] - fit.flange2cam[:3, 3])))
     return lit, held
 
 
-def _looks_gamma_encoded(gray, camera: CameraModel, flange: FlangeModel, names,
-                         flange2cam) -> bool:
-    """Whether the image noise says the camera's response is gamma-encoded (as the edge-offset
-    prediction assumes) rather than linear: the ratio of the noise on the face to that on the
-    background beside the rim (:func:`_face_background_noise`) below
-    ``GAMMA_NOISE_RATIO_MAX``, with the face unclipped.  Shot noise grows with the linear
-    signal as √L and read noise is constant, so a linear camera shows a ratio ≥ 1 on a face
-    brighter than its background, and a gamma curve E = L^γ (γ ≈ 0.45) scales the noise by
-    dE/dL ∝ L^(γ−1), which brings it below 1."""
+def _camera_response(gray, camera: CameraModel, flange: FlangeModel, names,
+                     flange2cam) -> str | None:
+    """``"gamma"`` or ``"linear"``: the camera's response as the image noise shows it, or None
+    when it cannot tell.  The ratio of the pixel noise on the face to that on the background
+    beside the rim (:func:`_face_background_noise`): shot noise grows with the linear signal
+    as √L and read noise is constant, so a linear camera shows a ratio ≥ 1 on a face brighter
+    than its background, while a gamma curve E = L^γ (γ ≈ 0.45) scales the noise by
+    dE/dL ∝ L^(γ−1), which brings it below 1.  Below ``GAMMA_NOISE_RATIO_MAX`` gamma, above
+    ``LINEAR_NOISE_RATIO_MIN`` linear; a face at ``RESPONSE_MAX_LEVEL`` or brighter (clipped,
+    its noise gone) is not judged."""
     ratio, face_level = _face_background_noise(gray, camera, flange, names, flange2cam)
-    return bool(ratio < GAMMA_NOISE_RATIO_MAX and face_level < GAMMA_NOISE_MAX_LEVEL)
+    if not face_level < RESPONSE_MAX_LEVEL:
+        return None
+    if ratio < GAMMA_NOISE_RATIO_MAX:
+        return "gamma"
+    if ratio > LINEAR_NOISE_RATIO_MIN:
+        return "linear"
+    return None
 
 
 def _face_background_noise(gray, camera: CameraModel, flange: FlangeModel, names,
