@@ -95,6 +95,22 @@ def test_problem_jacobian_and_normal_equations():
                                edge_residuals(F0, obs[0], delta[0]) / SIGMA_PX, atol=1e-12)
 
 
+def _check_offset_derivatives(prob, theta):
+    """The Jacobian's edge-offset columns against central differences of the residuals, and
+    the normal equations against JᵀJ and Jᵀr."""
+    J = prob.jacobian(theta).toarray()
+    h = 1e-7
+    for k in prob.idelta:
+        e = np.zeros(prob.n_params)
+        e[k] = h
+        num = (prob.residuals(theta + e) - prob.residuals(theta - e)) / (2 * h)
+        assert np.abs(num - J[:, k]).max() < 1e-6 * np.abs(num).max(), k
+    r = prob.residuals(theta)
+    N, g = prob.normal_equations(theta, r)
+    np.testing.assert_allclose(N.toarray(), J.T @ J, rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-8)
+
+
 def test_jacobian_uses_the_per_point_offset_weights():
     """Each point's share of the edge offset (``offset_weight``, from its edge contrast) enters
     the residual as ``−δ·w``: the Jacobian and the normal equations must carry the same ``w``."""
@@ -108,17 +124,7 @@ def test_jacobian_uses_the_per_point_offset_weights():
                     np.full(3, SIGMA_PX), ReadingNoise(), ReadingNoise())
     theta = rng.normal(scale=1e-5, size=prob.n_params)
     theta[prob.idelta] = [0.2, 0.35, 0.5]
-    J = prob.jacobian(theta).toarray()
-    h = 1e-7
-    for k in prob.idelta:
-        e = np.zeros(prob.n_params)
-        e[k] = h
-        num = (prob.residuals(theta + e) - prob.residuals(theta - e)) / (2 * h)
-        assert np.abs(num - J[:, k]).max() < 1e-6 * np.abs(num).max(), k
-    r = prob.residuals(theta)
-    N, g = prob.normal_equations(theta, r)
-    np.testing.assert_allclose(N.toarray(), J.T @ J, rtol=1e-10, atol=1e-8)
-    np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-8)
+    _check_offset_derivatives(prob, theta)
 
 
 def test_edge_offset_priors_enter_residuals_jacobian_and_normal_equations():
@@ -139,16 +145,7 @@ def test_edge_offset_priors_enter_residuals_jacobian_and_normal_equations():
     r = prob.residuals(theta)
     np.testing.assert_allclose(r[-2:], [(0.25 - 0.3) / 0.05, (0.15 - 0.1) / 0.02])
     np.testing.assert_allclose(r[:-2], plain.residuals(theta))
-    J = prob.jacobian(theta).toarray()
-    h = 1e-7
-    for k in prob.idelta:
-        e = np.zeros(prob.n_params)
-        e[k] = h
-        num = (prob.residuals(theta + e) - prob.residuals(theta - e)) / (2 * h)
-        assert np.abs(num - J[:, k]).max() < 1e-6 * np.abs(num).max(), k
-    N, g = prob.normal_equations(theta, r)
-    np.testing.assert_allclose(N.toarray(), J.T @ J, rtol=1e-10, atol=1e-8)
-    np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-8)
+    _check_offset_derivatives(prob, theta)
 
 
 def test_edge_offset_priors_hold_the_offset_and_nan_leaves_it_free():

@@ -120,17 +120,25 @@ def test_refine_without_noise_is_exact_and_rejects_wall():
         assert np.array_equal(ce.inliers, ~b)
 
 
-def test_holes_own_edge_offset_removes_the_range_bias_of_holes_that_look_larger():
-    """Holes whose edges sit 0.5 px further out than the rim's offset predicts (a lit bore):
-    the common-offset fit trades that against the distance (the flange too near), the fit with the
-    holes' own offset recovers the pose exactly and measures the 0.5 px."""
-    rng = np.random.default_rng(11)
+def _larger_holes(seed):
+    """(rng, camera, flange, truth, observation, start): noise-free edge points of a thin plate
+    with a common offset of 0.3 px and holes 0.5 px larger than that predicts (a lit bore),
+    and a start a few tenths of a mm and degrees off."""
+    rng = np.random.default_rng(seed)
     camera = default_camera()
     flange = paper_flange(thickness=0.0)
     truth = sample_flange2cam(rng, camera, flange)
     obs, _ = _synthetic_observation(rng, camera, flange, truth, 0.0, 0.3, outlier_fraction=0.0,
                                     wall_mm=0.0, hole_extra_px=-0.5)
     start = truth @ exp_pose([0.002, -0.001, 0.001, 0.2, -0.1, 0.5])
+    return rng, camera, flange, truth, obs, start
+
+
+def test_holes_own_edge_offset_removes_the_range_bias_of_holes_that_look_larger():
+    """Holes whose edges sit 0.5 px further out than the rim's offset predicts (a lit bore):
+    the common-offset fit trades that against the distance (the flange too near), the fit with the
+    holes' own offset recovers the pose exactly and measures the 0.5 px."""
+    rng, camera, flange, truth, obs, start = _larger_holes(11)
     common = refine_flange_pose(obs, start)
     ray = truth[:3, 3] / np.linalg.norm(truth[:3, 3])
     assert (common.flange2cam[:3, 3] - truth[:3, 3]) @ ray < -0.5  # too near, 0.75 mm here
@@ -178,16 +186,10 @@ def test_holes_own_edge_offset_covariance_is_consistent_and_wider():
 
 def test_held_common_offset_with_the_holes_own_and_its_uncertainty_in_the_covariance():
     """The common offset held (``fit_edge_offset=False``) and the holes' own offset fitted: at
-    the true common offset the pose and the holes' extra 0.5 px come out exact; held 0.1 px
-    off, the pose moves along dθ/dδ, and ``edge_offset_std_px`` adds std² (dθ/dδ)(dθ/dδ)ᵀ to
-    the covariance, dθ/dδ as refits at δ ± h measure it."""
-    rng = np.random.default_rng(23)
-    camera = default_camera()
-    flange = paper_flange(thickness=0.0)
-    truth = sample_flange2cam(rng, camera, flange)
-    exact, _ = _synthetic_observation(rng, camera, flange, truth, 0.0, 0.3, outlier_fraction=0.0,
-                                      wall_mm=0.0, hole_extra_px=-0.5)
-    start = truth @ exp_pose([0.002, -0.001, 0.001, 0.2, -0.1, 0.5])
+    the true common offset the pose and the holes' extra 0.5 px come out exact; with noise,
+    ``edge_offset_std_px`` adds std² (dθ/dδ)(dθ/dδ)ᵀ to the covariance, dθ/dδ as refits
+    held at δ ± h measure it, and leaves the estimate as it was."""
+    rng, camera, flange, truth, exact, start = _larger_holes(23)
     held = refine_flange_pose(exact, start, init_edge_offset_px=0.3, fit_edge_offset=False,
                               hole_edge_offset=True)
     err = log_pose(truth, held.flange2cam)
