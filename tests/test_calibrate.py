@@ -572,3 +572,36 @@ def test_held_edge_offsets_become_priors_of_the_joint_fit():
         assert np.all(np.isnan(priors[1:]))
     assert predicted_offset_std_px(paper_flange(thickness=8.0)) > \
         predicted_offset_std_px(paper_flange(thickness=0.0))
+
+
+def test_calibrate_passes_the_held_offsets_to_the_joint_fit(tmp_path, monkeypatch):
+    """The ml path hands the joint fit a prior for exactly the shots whose image held its edge
+    offset, at the held value."""
+    from types import SimpleNamespace
+
+    import flangecal.calib.calibrate as calibrate_module
+    from flangecal.vision.flange_pose import predicted_offset_std_px
+
+    cell, session, est = _in_memory("free", 1, tmp_path, BaseLinkSpec("estimate"))
+    held_shot = session.shots[2].image
+
+    def estimator(shot, sess, method):
+        pose = est(shot, sess, method)
+        return SimpleNamespace(**vars(pose), edge_offset_held=shot.image == held_shot)
+
+    seen = {}
+    real = calibrate_module.joint_estimate
+
+    def recording(observations, *args, **kwargs):
+        seen["images"] = [o.image for o in observations]
+        seen["priors"] = np.asarray(kwargs["edge_offset_priors"])
+        seen["starts"] = np.asarray(kwargs["edge_offsets0"])
+        return real(observations, *args, **kwargs)
+
+    monkeypatch.setattr(calibrate_module, "joint_estimate", recording)
+    calibrate(session, "ml", pose_estimator=estimator)
+    row = seen["images"].index(held_shot)
+    priors = seen["priors"]
+    assert priors[row] == pytest.approx([seen["starts"][row],
+                                         predicted_offset_std_px(session.flange)])
+    assert np.all(np.isnan(np.delete(priors, row, axis=0)))

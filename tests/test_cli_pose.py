@@ -70,8 +70,9 @@ def test_paper_method_and_table(scene, capsys):
     assert main(["pose", scene["good"], "--camera", scene["camera"], "--flange", "paper",
                  "--method", "paper", "--json"]) == 0
     e = json.loads(capsys.readouterr().out)["images"][0]
-    # the closed form does not look for a clipped face
+    # the closed form does not look for a clipped face, nor fit or hold an edge offset
     assert e["clipped_edge_fraction"] is None and e["clipped_kept_fraction"] is None
+    assert e["edge_offset_held"] is None
 
 
 def test_bad_images_give_ok_false(scene, capsys):

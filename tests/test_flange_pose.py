@@ -602,8 +602,8 @@ def test_blur_and_predicted_edge_offset_on_renders(blur):
 
 def test_the_noise_tells_a_gamma_encoded_camera_from_a_linear_one():
     """Shot noise grows as √L in a linear camera; a gamma curve compresses it on the bright
-    face: the face-to-background noise ratio is below 1 for γ 1/2.2 and above for γ 1 (with
-    sim.render's turning marks too), and a clipped face cannot be judged."""
+    face: the face-to-background noise ratio is below 1 for γ 1/2.2 and well above for γ 1
+    (with sim.render's turning marks too), and the residuals of plain noise are white."""
     names = ["outer"] + [h.name for h in paper_flange().holes]
     base = dict(shot_noise=4000.0, read_noise=1.5, blur_sigma_px=1.0)
     for gamma, response in ((1 / 2.2, "gamma"), (1.0, "linear")):
@@ -611,16 +611,58 @@ def test_the_noise_tells_a_gamma_encoded_camera_from_a_linear_one():
             camera, flange, truth, image = _case(seed, 0.0, RenderOptions(
                 gamma=gamma, face_texture=texture, **base))
             gray = image.astype(np.float64)
-            ratio, level = flange_pose._face_background_noise(gray, camera, flange, names,
-                                                              truth)
-            assert (ratio < 0.9) if response == "gamma" else (ratio > 1.1), (gamma, ratio)
+            face, back = flange_pose._region_noise(gray, camera, flange, names, truth)
+            ratio = face[0] / back[0]
+            assert (ratio < 0.9) if response == "gamma" else (ratio > 1.3), (gamma, ratio)
+            assert max(face[2], back[2]) < 1.1  # white
             assert flange_pose._camera_response(gray, camera, flange, names,
                                                 truth) == response
-    # a face at full scale has no noise left to measure
-    camera, flange, truth, image = _case(2, 0.0, RenderOptions(gamma=1 / 2.2, face_level=1.0,
-                                                               **base))
-    assert flange_pose._camera_response(image.astype(np.float64), camera, flange, names,
-                                        truth) is None
+        # a side wall and a wrist beside the rim: the background band is taken beyond the
+        # wall's back rim, where it is plain again
+        camera, flange, truth, image = _case(4, 8.0, dataclasses.replace(RenderOptions.thick(),
+                                                                          gamma=gamma))
+        assert flange_pose._camera_response(image.astype(np.float64), camera, flange, names,
+                                            truth) == response
+
+
+@pytest.mark.parametrize("case", ["clipped face", "read-noise-limited linear",
+                                  "shot-noise-limited gamma 1/1.8", "low contrast",
+                                  "textured background"])
+def test_the_response_is_not_guessed_where_the_noise_cannot_tell(case):
+    """Where a linear and a gamma-encoded camera could show the same noise ratio, or where the
+    noise cannot be read, the response is None (the lit-bores refit then leaves the offset
+    free) — never the wrong one."""
+    names = ["outer"] + [h.name for h in paper_flange().holes]
+    options = {
+        # a face at full scale has no noise left to measure
+        "clipped face": RenderOptions(gamma=1 / 2.2, face_level=1.0, shot_noise=4000.0,
+                                      read_noise=1.5),
+        # read noise alone: the same σ at every level, ratio ≈ 1 (measured 1.07–1.13)
+        "read-noise-limited linear": RenderOptions(gamma=1.0, shot_noise=20000.0,
+                                                   read_noise=3.0),
+        # shot noise alone through E = L^0.56: (L_f/L_b)^0.06 ≈ 1.1, as a dim linear camera
+        "shot-noise-limited gamma 1/1.8": RenderOptions(gamma=1 / 1.8, shot_noise=10000.0,
+                                                        read_noise=0.1),
+        "low contrast": RenderOptions(gamma=1.0, face_level=0.3, background_level=0.25,
+                                      shot_noise=4000.0, read_noise=1.5),
+    }
+    camera, flange, truth, image = _case(2, 0.0, options.get(case, RenderOptions(
+        gamma=1.0, shot_noise=4000.0, read_noise=1.5)))
+    gray = image.astype(np.float64)
+    if case == "textured background":
+        # fine texture (blurred like everything the lens sees) outside the flange, as strong
+        # as the noise: it would pass for background noise and make the linear camera look
+        # gamma-encoded; its residuals are not white
+        rng = np.random.default_rng(0)
+        from scipy.ndimage import gaussian_filter
+
+        texture = gaussian_filter(rng.normal(size=gray.shape), 0.7)
+        face, back = flange_pose._region_noise(gray, camera, flange, names, truth)
+        gray = gray + 3.0 * back[0] * texture / texture.std() * (gray < 0.8 * back[1] + 0.2
+                                                                  * face[1])
+        face, back = flange_pose._region_noise(gray, camera, flange, names, truth)
+        assert face[0] / back[0] < 0.95 and back[2] > flange_pose.NOISE_WHITENESS_MAX
+    assert flange_pose._camera_response(gray, camera, flange, names, truth) is None
 
 
 def test_dark_bores_keep_the_common_edge_offset():

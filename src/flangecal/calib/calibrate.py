@@ -155,7 +155,8 @@ def default_pose_estimator(shot: Shot, session: Session, method: str):
 
 def _edge_offset_priors(poses, flange) -> np.ndarray:
     """(N, 2) ``(mean, 1σ)`` per shot for the joint fit's edge offsets: where the single image
-    held its offset at the rim's blur (lit bores, ``edge_offset_held``), that value and its
+    held its offset (lit bores, ``edge_offset_held``: at the rim's blur's prediction, or 0 for
+    a linear camera), that value and its
     σ, so that the joint fit does not free what the image could not fit; NaN elsewhere."""
     from ..vision.flange_pose import predicted_offset_std_px
 

@@ -252,7 +252,7 @@ class _Problem:
             L = np.linalg.cholesky(Y_cov)
             self.W = np.linalg.inv(L)
         # Gaussian priors on some shots' edge offsets (mean, 1σ): a shot whose offset the
-        # single image could not fit (lit bores) keeps the value its rim's blur predicts
+        # single image could not fit (lit bores) keeps the value it was held at
         self.off_shots = np.empty(0, dtype=int)
         self.off_mean = self.off_std = np.empty(0)
         if edge_offset_priors is not None:
@@ -1332,8 +1332,10 @@ def joint_estimate(observations: Sequence[FlangeObservation], tflange2tbase, vfl
     edge_offset_priors : array_like, shape (N, 2), optional
         Per shot a Gaussian prior ``(mean, 1σ)`` on its edge offset (px), NaN for none (the
         offset free, as by default): for shots whose single-image fit held the offset at the
-        rim's blur (``FlangePose.edge_offset_held``: lit bores, whose edges would otherwise
-        pull it and the distance with it).  A prior's mean is also its shot's start value.
+        rim's blur or at 0 (``FlangePose.edge_offset_held``: lit bores, whose edges would
+        otherwise pull it and the distance with it).  A prior's mean is also its shot's start
+        value.  The priors are independent; a bias common to one camera's predictions (on
+        ray-traced views −0.03 px, ≈ 0.1 mm of range) does not average out over the shots.
     sigma_px : array_like, shape (N,), optional
         Per-shot edge noise 1σ (px); default ``observation.sigma_px``.
     target_noise, vision_noise : ReadingNoise or None

@@ -254,9 +254,10 @@ HOLE_SHIFT_WIDE_REACH_PX = 6.0
 #: camera and at 0 for a linear one, where the image noise tells which
 #: (``PREDICTED_OFFSET_STD_PX``, :func:`_camera_response`): on 720 ray-traced views (seeds
 #: 1–3) the range error of thin plates at ratios ≥ 0.9 went from a median of −1.26 mm (p95
-#: 5.9 mm, 10× its stated σ) to −0.01 mm (p95 0.46 mm, 0.5× its σ of 0.32 mm), the normal's
-#: p95 from 0.32 to 0.04°; at 0.75–0.9 the range p95 from 1.4 to 0.45 mm; on 8 mm flanges the
-#: range p95 from 1.2–1.5 to 0.9 mm, the normals unchanged; on 720 linear views the thin lit
+#: 5.9 mm, 10× its stated σ) to −0.025 mm (p95 1.0 mm; 0.43 mm at a stated σ of 0.30 mm
+#: where held, 16 of 18), the normal's p95 from 0.32 to 0.07° (0.04° where held); at
+#: 0.75–0.9 the range p95 from 1.4 to 0.46 mm; on 8 mm flanges (held in 43 of 79) the range
+#: p95 from 1.2–1.5 to 0.8–1.4 mm, the normals unchanged; on 720 linear views the thin lit
 #: plates' range p95 from 3.8 to 0.12 mm (docs/pose.md, step 10).
 LIT_HOLES_RATIO = 0.75
 #: 1σ (px) of the common edge offset that the rim's blur predicts
@@ -268,23 +269,32 @@ LIT_HOLES_RATIO = 0.75
 #: 8 mm flanges (mean −0.045, p5–p95 −0.15…+0.06).
 PREDICTED_OFFSET_STD_PX = 0.065
 PREDICTED_OFFSET_STD_WALL_PX = 0.085
-#: The response check of the held offset (:func:`_camera_response`): the largest ratio of the
-#: face's pixel noise to the background's taken for a gamma-encoded camera, the smallest taken
-#: for a linear one (the boundary is 1 in theory; on ray-traced views, faces unclipped: gamma
-#: cameras 0.26–0.97, linear ones 1.09–2.6; sim.render's realistic scenes 0.72–0.80 and
-#: 1.42–1.56, turning marks or not), and the face level (grey, 0–255) from which the noise
-#: cannot be read (a clipped face has none left: 0.56 on linear views).  A linear camera's
-#: offset is held at 0: on its ray-traced views with dark bores the fitted offset is
-#: −0.028 ± 0.038 px (RMS 0.048), within ``PREDICTED_OFFSET_STD_PX``.
+#: The response check of the held offset (:func:`_camera_response`).  The ratio of the face's
+#: pixel noise to the background's below which the camera is taken for gamma-encoded (a linear
+#: one cannot go below 1 on a face brighter than its background); the steepest gamma curve
+#: accepted (1/1.8) and the margin above what it could give at the measured levels from which
+#: the camera is taken for linear; the levels (grey, 0–255) at or beyond which the noise
+#: cannot be read (a face clipped at white: 0.56 on linear views; a background clipped at
+#: black), the least face/background contrast, and the largest whiteness (the residual's
+#: variance against the pixels 2 px away over that against the neighbours: 1 for white noise).  Measured with faces unclipped: ray-traced
+#: gamma cameras 0.26–0.97, linear ones 1.09–2.6; sim.render's realistic scenes 0.72–0.80 and
+#: 1.42–1.56, turning marks or not.  A linear camera's offset is held at 0: on its
+#: ray-traced views with dark bores the fitted offset is −0.028 ± 0.038 px (RMS 0.048).
 GAMMA_NOISE_RATIO_MAX = 0.95
-LINEAR_NOISE_RATIO_MIN = 1.05
+RESPONSE_GAMMA_MAX = 1 / 1.8
+LINEAR_NOISE_MARGIN = 0.05
 RESPONSE_MAX_LEVEL = 245.0
+RESPONSE_MIN_LEVEL = 8.0
+RESPONSE_MIN_CONTRAST = 1.3
+NOISE_WHITENESS_MAX = 1.15
 #: Margin (px) of the noise samples from the rim and the holes, and the fewest pixels per
-#: region (:func:`_face_background_noise`).
+#: region (:func:`_region_noise`).
 NOISE_MARGIN_PX = 5.0
 NOISE_MIN_PIXELS = 200
-#: Spacing (px) of the face's noise samples.
+#: Spacing (px) of the face's noise samples, and the most samples per region (a few thousand
+#: measure σ to ~2 %).
 NOISE_SPACING_PX = 2.0
+NOISE_MAX_SAMPLES = 20000
 #: From this ratio on (the bores lit nearly to the face's level) the pose carries a note
 #: (:func:`pose_notes`): the holes' mouths are then weak edges beside thin dark lines, so the
 #: distance rests on the rim's blur (its stated σ is several times that of a view with dark
@@ -368,8 +378,9 @@ class FlangePose:
     holes_found_rim_first : bool
         The detector found the holes only rim first (:mod:`flangecal.vision.rim_first`).
     edge_offset_held : bool
-        The bores were lit (``LIT_HOLES_RATIO``) and the common edge offset was held at the
-        value the rim's blur predicts (:func:`predicted_edge_offset_px`) instead of fitted;
+        The bores were lit (``LIT_HOLES_RATIO``) and the common edge offset was held instead
+        of fitted: at the value the rim's blur predicts (:func:`predicted_edge_offset_px`) for
+        a gamma-encoded camera, at 0 for a linear one (:func:`_camera_response`);
         ``edge_offset_px`` is then that value, and the covariance includes its uncertainty.
     """
 
@@ -1500,16 +1511,26 @@ def _refit_lit_holes(gray, camera: CameraModel, flange: FlangeModel, names, fit:
     predicted = (predicted_edge_offset_px(fit.observation) if response == "gamma"
                  else 0.0 if response == "linear" else math.nan)
     held = math.isfinite(predicted)
+
+    def refit(hold: bool) -> RefinedPose:
+        return refine_flange_pose(fit.observation, fit.flange2cam,
+                                  init_edge_offset_px=predicted if hold else fit.edge_offset_px,
+                                  fit_edge_offset=not hold,
+                                  edge_offset_std_px=(predicted_offset_std_px(flange) if hold
+                                                      else 0.0),
+                                  max_warmup=0, max_rounds=4,
+                                  round_tol_sigma=WARM_ROUND_TOL_SIGMA, hole_edge_offset=True)
+
     try:
-        lit = refine_flange_pose(fit.observation, fit.flange2cam,
-                                 init_edge_offset_px=predicted if held else fit.edge_offset_px,
-                                 fit_edge_offset=not held,
-                                 edge_offset_std_px=(predicted_offset_std_px(flange) if held
-                                                     else 0.0),
-                                 max_warmup=0, max_rounds=4,
-                                 round_tol_sigma=WARM_ROUND_TOL_SIGMA, hole_edge_offset=True)
+        lit = refit(held)
     except (DegenerateError, np.linalg.LinAlgError):
-        return fit, False
+        if not held:
+            return fit, False
+        held = False  # the offset free as before, rather than no refit at all
+        try:
+            lit = refit(False)
+        except (DegenerateError, np.linalg.LinAlgError):
+            return fit, False
     logger.debug("image '%s': lit holes (interior %.2f of the face): common edge offset %s "
                  "(fitted before: %+.3f px), holes' own %+.3f ± %.3f px, centre moved %.3f mm",
                  fit.observation.image, ratio,
@@ -1522,75 +1543,124 @@ def _refit_lit_holes(gray, camera: CameraModel, flange: FlangeModel, names, fit:
 def _camera_response(gray, camera: CameraModel, flange: FlangeModel, names,
                      flange2cam) -> str | None:
     """``"gamma"`` or ``"linear"``: the camera's response as the image noise shows it, or None
-    when it cannot tell.  The ratio of the pixel noise on the face to that on the background
-    beside the rim (:func:`_face_background_noise`): shot noise grows with the linear signal
-    as √L and read noise is constant, so a linear camera shows a ratio ≥ 1 on a face brighter
-    than its background, while a gamma curve E = L^γ (γ ≈ 0.45) scales the noise by
-    dE/dL ∝ L^(γ−1), which brings it below 1.  Below ``GAMMA_NOISE_RATIO_MAX`` gamma, above
-    ``LINEAR_NOISE_RATIO_MIN`` linear; a face at ``RESPONSE_MAX_LEVEL`` or brighter (clipped,
-    its noise gone) is not judged."""
-    ratio, face_level = _face_background_noise(gray, camera, flange, names, flange2cam)
-    if not face_level < RESPONSE_MAX_LEVEL:
+    when it cannot tell.
+
+    The pixel noise on the face against that on the background beside the rim
+    (:func:`_region_noise`).  Shot noise grows with the linear signal L as √L and read noise is
+    constant, so in a linear camera the noise ratio face/background lies between 1 (read noise
+    alone) and √(E_face/E_back) (shot noise alone) on a face brighter than its background.  A
+    gamma curve E = L^γ scales the noise by dE/dL ∝ L^(γ−1): between (L_f/L_b)^(γ−1) and
+    (L_f/L_b)^(γ−½).  So a ratio below 1 (``GAMMA_NOISE_RATIO_MAX``, with a margin) can only be
+    a gamma curve, and one above what the steepest accepted curve (``RESPONSE_GAMMA_MAX``)
+    could give at the measured levels, with a margin (``LINEAR_NOISE_MARGIN``), only a linear
+    response.  Not judged: a face not clearly brighter than the background
+    (``RESPONSE_MIN_CONTRAST``), a face at ``RESPONSE_MAX_LEVEL`` or above (clipped: its noise
+    gone), a background at ``RESPONSE_MIN_LEVEL`` or below (clipped at black), and a region
+    whose residuals are not white (``NOISE_WHITENESS_MAX``: texture there would pass for
+    noise)."""
+    face, back = _region_noise(gray, camera, flange, names, flange2cam)
+    if face is None or back is None:
         return None
+    (sigma_f, level_f, white_f), (sigma_b, level_b, white_b) = face, back
+    if not (level_f < RESPONSE_MAX_LEVEL and level_b > RESPONSE_MIN_LEVEL
+            and level_f > RESPONSE_MIN_CONTRAST * level_b
+            and max(white_f, white_b) < NOISE_WHITENESS_MAX and sigma_b > 0):
+        return None
+    ratio = sigma_f / sigma_b
     if ratio < GAMMA_NOISE_RATIO_MAX:
         return "gamma"
-    if ratio > LINEAR_NOISE_RATIO_MIN:
+    g = RESPONSE_GAMMA_MAX
+    steepest = ((level_f / level_b) ** (1.0 / g)) ** (g - 0.5)
+    if ratio > max(1.0, steepest) * (1.0 + LINEAR_NOISE_MARGIN):
         return "linear"
     return None
 
 
-def _face_background_noise(gray, camera: CameraModel, flange: FlangeModel, names,
-                           flange2cam) -> tuple[float, float]:
-    """(σ_face / σ_background, the face's median grey level): the pixel noise, a 3σ-trimmed
-    standard deviation of each pixel against the mean of its 8 neighbours, on the face (clear
-    of the rim and of the holes ``names`` by ``NOISE_MARGIN_PX``) and on a band beside the rim
-    outside it (``NOISE_MARGIN_PX`` to 3× that); nan when either has fewer than
-    ``NOISE_MIN_PIXELS`` pixels."""
+def _region_noise(gray, camera: CameraModel, flange: FlangeModel, names, flange2cam):
+    """``(face, background)``, each ``(σ, median grey level, whiteness)`` or None (fewer than
+    ``NOISE_MIN_PIXELS`` pixels): the pixel noise on the face (clear of the rim and of the
+    holes ``names`` by ``NOISE_MARGIN_PX``) and on a band beside the rim outside it
+    (``NOISE_MARGIN_PX`` to 3× that; with a side wall, outside the back rim as well).  σ is a 3σ-trimmed standard deviation of each pixel
+    against the mean of its 8 neighbours (smooth shading does not enter it); whiteness is the
+    same against the 8 pixels 2 px away over that, 1 for white noise and larger where
+    structure of about a pixel's scale (texture seen through the lens) is in the region.  At
+    most
+    ``NOISE_MAX_SAMPLES`` pixels per region are read, so the cost does not grow with the
+    flange's size in the image."""
     T = np.asarray(flange2cam, dtype=np.float64)
     g = np.asarray(gray, dtype=np.float64)
     h, w = g.shape
     axes = camera.project(transform_points(T, np.array([[0.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0]])))
     px_per_mm = 0.5 * float(np.linalg.norm(axes[1] - axes[0]) + np.linalg.norm(axes[2] - axes[0]))
     if not px_per_mm > 0:
-        return math.nan, math.nan
+        return None, None
     margin = NOISE_MARGIN_PX / px_per_mm
     R = flange.outer_radius
-    # a few thousand pixels per region measure σ to ~2 %: every second pixel of the face
-    grid = np.arange(-R, R, NOISE_SPACING_PX / px_per_mm)
+    # a grid of face samples every NOISE_SPACING_PX px, wider on a large face
+    radius_px = R * px_per_mm
+    spacing_px = max(NOISE_SPACING_PX, radius_px * math.sqrt(math.pi / NOISE_MAX_SAMPLES))
+    grid = np.arange(-R, R, spacing_px / px_per_mm)
     X, Y = np.meshgrid(grid, grid)
     xy = np.column_stack([X.ravel(), Y.ravel()])
     on_face = np.hypot(xy[:, 0], xy[:, 1]) < R - margin
     for n, c, r in flange.circles():
         if n != "outer" and n in names:
             on_face &= np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) > r + margin
-    theta = np.linspace(0.0, 2.0 * np.pi, max(int(2 * np.pi * R * px_per_mm), 64),
-                        endpoint=False)
+    n_theta = int(min(max(2 * np.pi * radius_px, 64), NOISE_MAX_SAMPLES / NOISE_MARGIN_PX))
+    theta = np.linspace(0.0, 2.0 * np.pi, n_theta, endpoint=False)
     radii = R + margin * np.linspace(1.0, 3.0, max(int(NOISE_MARGIN_PX), 2))
-    band = np.column_stack([np.outer(radii, np.cos(theta)).ravel(),
+    ring = np.column_stack([np.outer(radii, np.cos(theta)).ravel(),
                             np.outer(radii, np.sin(theta)).ravel()])
+    # the band beside the rim, and for a flange with a side wall beside its back rim too,
+    # each part kept where its line of sight passes outside the other rim as well: the wall
+    # and its silhouette edge stay out of the background's noise
+    band = [np.column_stack([ring, np.full(len(ring), 0.0)])]
+    if flange.thickness > 0:
+        band.append(np.column_stack([ring, np.full(len(ring), -flange.thickness)]))
+        normal, origin = T[:3, 2], T[:3, 3]
+        kept = []
+        for part, other_z in zip(band, (-flange.thickness, 0.0)):
+            P = transform_points(T, part)  # camera frame
+            # where each line of sight crosses the other rim's plane, in flange coordinates
+            with np.errstate(divide="ignore", invalid="ignore"):
+                scale = (normal @ origin + other_z) / (P @ normal)
+            crossing = (P * scale[:, None] - origin) @ T[:3, :3]
+            kept.append(part[np.hypot(crossing[:, 0], crossing[:, 1]) > R + margin])
+        band = kept
+    band = np.vstack(band)
 
-    def noise(points_xy):
-        uv = camera.project(transform_points(T, np.column_stack([points_xy,
-                                                                 np.zeros(len(points_xy))])))
+    def trimmed(v):
+        """``v`` less its median, beyond 3 robust σ trimmed (an edge or a speck in the region
+        would dominate a plain variance; integer grey levels make a MAD alone coarse)."""
+        v = v - np.median(v)
+        mad = 1.4826 * float(np.median(np.abs(v)))
+        return v[np.abs(v) <= 3.0 * mad] if mad > 0 else v
+
+    def noise(points):  # flange-frame points, (M, 2) on the face's plane or (M, 3)
+        if points.shape[1] == 2:
+            points = np.column_stack([points, np.zeros(len(points))])
+        uv = camera.project(transform_points(T, points))
         ij = np.round(uv[np.all(np.isfinite(uv), axis=1)]).astype(int)
-        ij = np.unique(ij[(ij[:, 0] >= 1) & (ij[:, 0] < w - 1) & (ij[:, 1] >= 1)
-                          & (ij[:, 1] < h - 1)], axis=0)
+        ij = np.unique(ij[(ij[:, 0] >= 2) & (ij[:, 0] < w - 2) & (ij[:, 1] >= 2)
+                          & (ij[:, 1] < h - 2)], axis=0)
         if len(ij) < NOISE_MIN_PIXELS:
-            return math.nan, math.nan
+            return None
         x, y = ij[:, 0], ij[:, 1]
-        around = sum(g[y + dy, x + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx)
-        d = g[y, x] - around / 8.0
-        d = d - np.median(d)
-        mad = 1.4826 * float(np.median(np.abs(d)))
-        d = d[np.abs(d) <= 3.0 * mad] if mad > 0 else d
-        # a trimmed Gaussian's std is 0.9733 of its σ; the residual's noise gain is √(1 + 1/8)
-        return float(np.std(d)) / (0.9733 * math.sqrt(1.125)), float(np.median(g[y, x]))
 
-    sigma_face, face_level = noise(xy[on_face])
-    sigma_back, _ = noise(band)
-    if not (sigma_face > 0 and sigma_back > 0):
-        return math.nan, face_level
-    return sigma_face / sigma_back, face_level
+        def against_ring(step):  # each pixel less the mean of the 8 pixels `step` px around it
+            ring = sum(g[y + dy, x + dx] for dy in (-step, 0, step) for dx in (-step, 0, step)
+                       if dy or dx)
+            return trimmed(g[y, x] - ring / 8.0)
+
+        near, far = against_ring(1), against_ring(2)
+        # a ±3σ-trimmed Gaussian's std is 0.9866 of its σ; the residual's noise gain √(1 + 1/8)
+        sigma = float(np.std(near)) / (0.9866 * math.sqrt(1.125))
+        # both residuals ignore shading that is linear across 5 px; white noise gives both the
+        # same variance, structure of about a pixel's scale (blurred texture) raises the wider
+        whiteness = float(np.var(far) / np.var(near)) if np.var(near) > 0 else math.inf
+        return sigma, float(np.median(g[y, x])), whiteness
+
+    return noise(xy[on_face]), noise(band)
 
 
 def _check_tie(edge_src, camera, flange, names, tie, image_name: str) -> None:

@@ -127,7 +127,9 @@ class FlangeObservation:
         Edge noise 1σ in pixels as estimated by the single-image fit (NaN before any fit).
     blur_sigma_px : float
         The image's edge blur before the edge filter (optics and pixel area; px, 1σ of a
-        Gaussian), measured from the width of the rim's edge profile (NaN when unknown).
+        Gaussian), from the edge width measured at the rim's samples (the edge finder pools
+        the width over all samples searched at one filter scale, holes' included; NaN when
+        unknown).
     offset_shape_scale : float
         The edge shift, in units of that blur σ, which an ``offset_weight`` of 1 stands for:
         ``blur_sigma_px · offset_shape_scale`` is the edge offset (px) that the blur and the

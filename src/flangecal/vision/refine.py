@@ -559,7 +559,10 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     if noise_model not in _NOISE_MODELS:
         raise ValueError(f"noise_model '{noise_model}' is unknown, expected one of "
                          f"{', '.join(_NOISE_MODELS)}.")
-    hole_edge_offset = bool(hole_edge_offset)
+    fit_edge_offset, hole_edge_offset = bool(fit_edge_offset), bool(hole_edge_offset)
+    if not (math.isfinite(edge_offset_std_px) and edge_offset_std_px >= 0):
+        raise ValueError(f"edge_offset_std_px is {edge_offset_std_px!r}, expected a finite "
+                         f"number >= 0.")
     n_params = 6 + int(fit_edge_offset) + int(hole_edge_offset)
     # One packing of all points serves every fit: each fit works on the rows of its inlier
     # mask, and its last evaluation (all points, at its result) gives the residuals for the
