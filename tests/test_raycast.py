@@ -241,6 +241,13 @@ _LIT_BORES = RaycastOptions(
                          read_noise=2.4234))
 
 
+def _range_error_and_sigma(pose, truth):
+    """The pose's error along the line of sight to the flange (mm) and its stated 1σ there."""
+    ray = truth[:3, 3] / np.linalg.norm(truth[:3, 3])
+    sigma = float(np.sqrt(ray @ translation_cov_from_pose_cov(pose.flange2cam, pose.cov6) @ ray))
+    return float((pose.flange2cam[:3, 3] - truth[:3, 3]) @ ray), sigma
+
+
 @pytest.mark.parametrize("noise_seed", [0, 1])
 def test_lit_bores_distance_rests_on_the_rims_blur(noise_seed):
     """With the bores lit to the face's level the common edge offset is held at the rim's
@@ -255,10 +262,7 @@ def test_lit_bores_distance_rests_on_the_rims_blur(noise_seed):
     assert pose.edge_offset_held
     assert pose.edge_offset_px == pytest.approx(
         flange_pose.predicted_edge_offset_px(pose.observation))
-    ray = _LIT_BORES_POSE[:3, 3] / np.linalg.norm(_LIT_BORES_POSE[:3, 3])
-    range_sigma = float(np.sqrt(ray @ translation_cov_from_pose_cov(pose.flange2cam,
-                                                                     pose.cov6) @ ray))
-    range_error = float((pose.flange2cam[:3, 3] - _LIT_BORES_POSE[:3, 3]) @ ray)
+    range_error, range_sigma = _range_error_and_sigma(pose, _LIT_BORES_POSE)
     assert abs(range_error) < min(3 * range_sigma, 1.0), (range_error, range_sigma)
     assert angle_between_deg(pose.flange2cam[:3, 2], _LIT_BORES_POSE[:3, 2]) < 0.06
     assert angle_between_deg(pose.flange2cam[:3, 0], _LIT_BORES_POSE[:3, 0]) < 1.0
@@ -268,9 +272,7 @@ def test_lit_bores_distance_rests_on_the_rims_blur(noise_seed):
     camera, flange, image = _view(_LIT_BORES_POSE, linear, (1024, 768), 0.0, noise_seed)
     pose = estimate_flange_pose(image, camera, flange)
     assert pose.edge_offset_held and pose.edge_offset_px == 0.0
-    range_sigma = float(np.sqrt(ray @ translation_cov_from_pose_cov(pose.flange2cam,
-                                                                     pose.cov6) @ ray))
-    range_error = float((pose.flange2cam[:3, 3] - _LIT_BORES_POSE[:3, 3]) @ ray)
+    range_error, range_sigma = _range_error_and_sigma(pose, _LIT_BORES_POSE)
     assert abs(range_error) < min(3 * range_sigma, 1.0), (range_error, range_sigma)
     assert angle_between_deg(pose.flange2cam[:3, 2], _LIT_BORES_POSE[:3, 2]) < 0.06
 
