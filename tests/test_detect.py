@@ -714,3 +714,63 @@ def test_rim_first_never_takes_a_90_degree_alias():
                 continue
             x_axis = det.rim_first_starts[0][:3, 0]
             assert angle_between_deg(x_axis, pose[:3, 0]) < 20.0, (flange.name, trial)
+
+
+# An 8 mm flange 510 mm away, tilted 13°, in front of a lit wrist of nearly the face's grey
+# on its side away from the lamp: face and wrist form one bright region, whose outline is the
+# wrist's, not the rim.
+_MERGED_WRIST_POSE = np.array([
+    [0.768565212877, -0.634663641785, 0.0806819394375, 2.40284166861],
+    [-0.606082611723, -0.762664865532, -0.225845457462, 9.39369088010],
+    [0.204869180998, 0.124677042950, -0.970816282310, 509.812816202], [0.0, 0.0, 0.0, 1.0]])
+
+
+def _merged_wrist_view(noise_seed: int):
+    from flangecal.sim.raycast import RaycastOptions, raycast_flange
+    options = RaycastOptions(
+        hole_depth=13.19, wrist=True, light_cam=(62.76, 209.51, 14.40), light_power=1.600,
+        ambient=0.1811, face_albedo=0.5394, wall_albedo=0.3067, hole_albedo=0.4447,
+        wrist_albedo=0.1967, specular=0.0104, shininess=25.63, background_level=0.0688,
+        background_gradient=0.2099,
+        sensor=RenderOptions(blur_sigma_px=1.195, gamma=0.4252, shot_noise=5056.0,
+                             read_noise=2.85))
+    camera, flange = default_camera(1280, 960), paper_flange(thickness=8.0)
+    return camera, flange, raycast_flange(camera, flange, _MERGED_WRIST_POSE, options,
+                                          np.random.default_rng(noise_seed))
+
+
+@pytest.mark.parametrize("noise_seed", [0, 1])
+def test_a_rim_the_region_outline_misses_is_confirmed_by_its_edge(noise_seed, monkeypatch):
+    """All five holes match, but none of the region's outline lies on the rim they predict
+    (0 %): the rim's own edge, found all round within 1.5 px of the holes' homography and
+    tens of times the noise (RIM_EDGE_CONFIRM_SHARE, RIM_EDGE_CONFIRM_SIGMAS), confirms the
+    detection, and the pose is as good as its stated σ says.  Without it the image was
+    refused ("not surrounded by its rim")."""
+    from flangecal.vision import detect as detect_module
+    camera, flange, image = _merged_wrist_view(noise_seed)
+    pose = estimate_flange_pose(image, camera, flange)
+    normal = angle_between_deg(pose.flange2cam[:3, 2], _MERGED_WRIST_POSE[:3, 2])
+    assert normal < 3 * pose.std["normal_deg"] and normal < 0.2
+    assert angle_between_deg(pose.flange2cam[:3, 0], _MERGED_WRIST_POSE[:3, 0]) < 0.2
+    assert np.linalg.norm(pose.flange2cam[:3, 3] - _MERGED_WRIST_POSE[:3, 3]) < 0.3
+    monkeypatch.setattr(detect_module, "RIM_EDGE_CONFIRM_SHARE", 1.01)
+    with pytest.raises(DetectionError, match="not surrounded by its rim"):
+        detect_flange(image, camera, flange)
+
+
+def test_the_hole_pattern_without_a_rim_is_still_refused():
+    """The flange's five holes, exactly as a pose projects them, as dark dots on a bright
+    square: the region's outline is the square's, and the edges found within 1.5 px of the
+    predicted rim are noise (a fraction of RIM_EDGE_CONFIRM_SIGMAS): refused."""
+    camera, flange = default_camera(1280, 960), paper_flange(thickness=8.0)
+    truth = render_truth(camera, flange, _MERGED_WRIST_POSE)
+    image = np.full((960, 1280), 50.0)
+    cx, cy = np.round(truth["outer"].mean(axis=0)).astype(int)
+    cv2.rectangle(image, (cx - 200, cy - 200), (cx + 200, cy + 200), 200.0, -1)
+    for hole in flange.holes:
+        cv2.fillPoly(image, [np.round(truth[hole.name] * 16).astype(np.int32)], 25.0,
+                     cv2.LINE_AA, shift=4)
+    image = cv2.GaussianBlur(image, (0, 0), 1.0) + np.random.default_rng(0).normal(0, 2,
+                                                                                  image.shape)
+    with pytest.raises(DetectionError, match="not surrounded by its rim"):
+        detect_flange(np.clip(image, 0, 255).astype(np.uint8), camera, flange)

@@ -462,8 +462,16 @@ def test_spin_locked_off_by_the_start_is_recovered(noise_seed, monkeypatch):
     # 4σ: a consistent pose; the failure is ≈ 70σ
     assert spin < 4 * pose.std["spin_deg"] and spin < 0.1, (spin, pose.std)
     assert normal < 4 * pose.std["normal_deg"] + 0.04 and centre < 4 * pose.std["center_mm"] + 0.1
-    # without the re-search the holes' check refuses the locked pose ...
+    # without the re-search the holes' check refuses the locked pose, and the rim-first
+    # detection's second opinion finds the spin instead ...
     monkeypatch.setattr(flange_pose, "_check_spin", lambda *args: args[5])
+    second = estimate_flange_pose(image, camera, flange)
+    assert second.holes_found_rim_first
+    assert _errors(second.flange2cam, truth)[2] < 0.1
+    # ... without which the image is refused ...
+    def refuse(*args, **kwargs):
+        raise DetectionError("off")
+    monkeypatch.setattr(flange_pose, "detect_rim_first", refuse)
     with pytest.raises(DetectionError, match="does not explain the bolt holes"):
         estimate_flange_pose(image, camera, flange)
     # ... which, without that check too, is confidently wrong (the test's ability to fail)

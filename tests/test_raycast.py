@@ -409,3 +409,110 @@ def test_holes_no_blob_family_finds_are_found_rim_first(monkeypatch):
     monkeypatch.setattr(rim_first, "detect_by_rim", refuse)
     with pytest.raises(DetectionError, match="no flange found"):
         detect_flange(image, camera, flange)
+
+
+# A thin plate 344 mm away, tilted 41°, near the image's corner, lit by a lamp left of and
+# above the camera: each 11 mm deep hole shows a dark half beside its lit far wall, so the
+# dark blobs lie off the holes' centres and their pattern puts the spin degrees off.
+_HALF_LIT_POSE = np.array([
+    [0.665664683680, -0.243288830049, 0.705479322216, -108.978392856],
+    [-0.704451570126, -0.516813550679, 0.486468641519, -40.6423441804],
+    [0.246248886795, -0.820801010604, -0.515409727056, 343.651931487], [0.0, 0.0, 0.0, 1.0]])
+_HALF_LIT = RaycastOptions(
+    thickness=0.0, hole_depth=11.19, wrist=False, light_cam=(-137.97, 28.23, 169.65),
+    light_power=1.872, ambient=0.0510, face_albedo=0.6457, wall_albedo=0.6294,
+    hole_albedo=0.5529, specular=0.1542, shininess=35.25, background_level=0.2320,
+    background_gradient=0.3659,
+    sensor=RenderOptions(blur_sigma_px=1.209, gamma=0.5081, shot_noise=3051.0, read_noise=1.71))
+
+
+def test_a_pose_the_holes_refuse_gets_the_rim_first_second_opinion(monkeypatch):
+    """The blobs' detection leads to poses on both branches whose holes disagree with their
+    edges; the rim-first detection, asked then, places the holes from the rim and the edges
+    over the whole turn, and its pose passes the same checks: normal, spin and centre as
+    accurate as on any lamp-lit view.  Without it the image is refused."""
+    camera, flange, image = _view(_HALF_LIT_POSE, _HALF_LIT, (1280, 960), 0.0)
+    assert detect_flange(image, camera, flange).rim_first_starts is None
+    pose = estimate_flange_pose(image, camera, flange)
+    assert pose.holes_found_rim_first
+    assert angle_between_deg(pose.flange2cam[:3, 2], _HALF_LIT_POSE[:3, 2]) < 0.05
+    assert angle_between_deg(pose.flange2cam[:3, 0], _HALF_LIT_POSE[:3, 0]) < 0.05
+    assert np.linalg.norm(pose.flange2cam[:3, 3] - _HALF_LIT_POSE[:3, 3]) < 0.1
+
+    def refuse(*args, **kwargs):
+        raise DetectionError("off")
+    monkeypatch.setattr(flange_pose, "detect_rim_first", refuse)
+    with pytest.raises(DetectionError, match="does not explain the bolt holes"):
+        estimate_flange_pose(image, camera, flange)
+
+
+# A thin plate 475 mm away, tilted 62°, under a light at the lens: the 12 mm deep bores lit to
+# the face's level, their mouths weak edges beside thin shadow lines.
+_LIT_SPIN_POSE = np.array([
+    [-0.758529333334, 0.594170364867, -0.267572098668, 3.05599805119],
+    [0.487041330149, 0.244137211568, -0.838562916336, 100.837835813],
+    [-0.432924927901, -0.766393240733, -0.474570761173, 475.507156343], [0.0, 0.0, 0.0, 1.0]])
+_LIT_SPIN = RaycastOptions(
+    thickness=0.0, hole_depth=12.15, wrist=False, light_cam=(5.05, 11.04, 0.0),
+    light_power=1.566, ambient=0.0779, face_albedo=0.6749, wall_albedo=0.2423,
+    hole_albedo=0.5943, specular=0.1249, shininess=39.25, background_level=0.1068,
+    background_gradient=0.3991,
+    sensor=RenderOptions(blur_sigma_px=1.066, gamma=0.4303, shot_noise=6410.0, read_noise=2.29))
+
+
+@pytest.mark.parametrize("noise_seed", [1, 3])
+def test_lit_bores_whose_holes_disagree_with_the_pose_are_refused(noise_seed, monkeypatch):
+    """With bores lit to the face's level the holes' edges are held to 0.75 px of the pose
+    (HOLE_MISPLACED_LIT_PX) instead of 1.5 px: the poses those draws gave within 1.5 px had the
+    spin 0.8–1.0° off with a stated σ of ≈ 0.05°.  Refused, with the reason."""
+    camera, flange, image = _view(_LIT_SPIN_POSE, _LIT_SPIN, (1024, 768), 0.0, noise_seed)
+    with pytest.raises(DetectionError, match="lit nearly as bright as the face"):
+        estimate_flange_pose(image, camera, flange)
+    monkeypatch.setattr(flange_pose, "HOLE_MISPLACED_LIT_PX", flange_pose.HOLE_MISPLACED_PX)
+    pose = estimate_flange_pose(image, camera, flange)
+    assert pose.hole_interior_ratio >= flange_pose.LIT_BORES_NOTE_RATIO
+    spin_error = angle_between_deg(pose.flange2cam[:3, 0], _LIT_SPIN_POSE[:3, 0])
+    assert spin_error > 0.5 and spin_error > 5 * pose.std["spin_deg"]
+
+
+# A thin plate 471 mm away, tilted 12.5°, under a light at the lens: the bores lit to 0.8 of
+# the face, a shadow crescent in each; the circle-pose branches are 25° apart.
+_NEAR_FRONTAL_LIT_POSE = np.array([
+    [-0.920290218048, -0.260246544623, -0.292126086780, 85.3416561116],
+    [-0.360627944698, 0.853797259992, 0.375470004572, -103.923679517],
+    [0.151701681166, 0.450890202646, -0.879593443069, 470.837821828], [0.0, 0.0, 0.0, 1.0]])
+_NEAR_FRONTAL_LIT = RaycastOptions(
+    thickness=0.0, hole_depth=12.74, wrist=False, light_cam=(4.88, -3.00, 0.0),
+    light_power=1.080, ambient=0.0595, face_albedo=0.6700, wall_albedo=0.3429,
+    hole_albedo=0.5963, specular=0.1582, shininess=26.64, background_level=0.2307,
+    background_gradient=0.2023,
+    sensor=RenderOptions(blur_sigma_px=1.004, gamma=0.4996, shot_noise=7206.0, read_noise=2.16))
+
+
+@pytest.mark.parametrize("noise_seed", [0, 1, 2])
+def test_first_passes_do_not_overturn_a_decisive_branch_choice(noise_seed):
+    """The paper's pin test chooses the right branch; the first passes (one warm-up fit, one
+    rejection round) score the wrong one, 25° off, about half the right one's, which used to
+    decide.  They may now overturn a decisive choice only through the tight passes' close call:
+    the right branch (0.03–0.08° off over five draws) or, where those tie, a refusal; the wrong
+    branch never, nor through the rim-first second opinion (which does not decide branches and
+    is not asked on a tie)."""
+    camera, flange, image = _view(_NEAR_FRONTAL_LIT_POSE, _NEAR_FRONTAL_LIT, (1024, 768), 0.0,
+                                  noise_seed)
+    truth_normal = _NEAR_FRONTAL_LIT_POSE[:3, 2]
+    # the trap: the paper decides, right, and the first passes prefer the other branch
+    det = detect_flange(image, camera, flange)
+    paper, _, undecided = flange_pose._paper_stage(det.edge_field, camera, flange, det, "x",
+                                                   decide_anyway=True)
+    assert not undecided and angle_between_deg(paper.flange2cam[:3, 2], truth_normal) < 1.0
+    names = ["outer"] + list(det.holes)
+    right, wrong = (flange_pose._fit_score(flange_pose._first_pass(
+        det.gray, det.edge_field, camera, flange, names, start, 0.0, "x"))
+        for start in (paper.flange2cam, paper.alternative))
+    assert wrong * flange_pose.BRANCH_CLEAR_RATIO < right
+    try:
+        pose = estimate_flange_pose(image, camera, flange)
+    except DetectionError as exc:
+        assert "cannot be told" in str(exc)
+    else:
+        assert angle_between_deg(pose.flange2cam[:3, 2], truth_normal) < 0.15

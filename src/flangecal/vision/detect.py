@@ -94,7 +94,7 @@ from ..camera import CameraModel
 from ..errors import DetectionError, InputError
 from ..flange import FlangeModel
 from . import rim_first
-from .edges import EdgeField, ellipse_samples, subpixel_edges
+from .edges import EdgeField, directional_derivative, ellipse_samples, subpixel_edges
 
 logger = logging.getLogger(__name__)
 
@@ -134,6 +134,15 @@ BRIGHT_SHRINK_MAX = 12.0
 #: Measured: right detections of ray-cast images have ≥ 0.46 (238 images), those of sim.render
 #: images ≥ 0.68; the wrong assignments the one-sided shape bound let through had 0.25–0.28.
 FALLBACK_MIN_RIM_SUPPORT = 0.4
+#: With four or more holes matched, a region outline that does not follow the predicted rim
+#: (the face merged with a wrist or side wall as bright) is overruled when this share of the
+#: rim's samples finds an edge within 1.5 px of the holes' homography's rim, all agreeing on
+#: one ellipse.
+RIM_EDGE_CONFIRM_SHARE = 0.8
+#: ... and when that edge is a real one: its median |∇I·n| along the fitted rim at least this
+#: many times the pixel noise after the filter (:func:`_rim_edge_sigmas`; rims of rendered
+#: faces measure ≥ 15, median 33–55; plain noise finds "edges" within 1.5 px everywhere).
+RIM_EDGE_CONFIRM_SIGMAS = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -1389,6 +1398,28 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     raise first_error
 
 
+def detect_rim_first(gray: np.ndarray, flange: FlangeModel, camera: CameraModel,
+                     border_margin_px: float = BORDER_MARGIN_PX, source=None) -> Detection:
+    """The rim-first detection (:mod:`flangecal.vision.rim_first`) of an image whatever the
+    blob families find: the pose stage's second opinion when the blobs' detection gave a pose
+    whose holes disagree with their edges (a lit inner wall leaves each hole a crescent whose
+    blob puts the pattern's spin degrees off). ``gray``, ``source`` as for
+    :func:`_detect_gray`. Raises DetectionError when no rim candidate's hole pattern is
+    accepted."""
+    if not (isinstance(source, np.ndarray) and source.dtype == np.uint8
+            and source.shape == gray.shape and min(gray.shape) >= 2):
+        source = None
+    holes = flange.holes
+    spacing = float(min(math.hypot(a.x - b.x, a.y - b.y)
+                        for a, b in itertools.combinations(holes, 2)))
+    candidates = _candidates(gray, flange, source)
+    regions: list = []
+    _scan(candidates, None, flange, spacing, regions)
+    regions.extend(candidates)
+    regions.sort(key=lambda c: c.bbox[2] * c.bbox[3])
+    return rim_first.detect_by_rim(gray, flange, camera, regions, border_margin_px, spacing)
+
+
 def _box_inside(inner: tuple, outer: tuple) -> bool:
     """Whether the box ``inner`` (x, y, w, h) lies within ``outer``."""
     return (outer[0] <= inner[0] and outer[1] <= inner[1]
@@ -1526,11 +1557,16 @@ def _finish(gray: np.ndarray, flange: FlangeModel, camera: CameraModel | None,
         if pin_missing:
             raise DetectionError(pin_message)
         raise _Ambiguous(ambiguous)
+    unsupported = None
     if not support[0] >= need:
-        raise DetectionError(f"the {top.n_matched} dark blobs matching the hole pattern of "
-                             f"flange '{flange.name}' are not surrounded by its rim (only "
-                             f"{support[0]:.0%} of the region's outline lies on the predicted "
-                             f"rim).")
+        unsupported = (f"the {top.n_matched} dark blobs matching the hole pattern of flange "
+                       f"'{flange.name}' are not surrounded by its rim (only {support[0]:.0%} "
+                       f"of the region's outline lies on the predicted rim).")
+        # With four or more holes the region's outline is not the only witness: a face that
+        # merges with a wrist or a side wall as bright (one region, its outline theirs) still
+        # shows its rim as an edge where the holes' homography puts it (checked below).
+        if top.n_matched < 4:
+            raise DetectionError(unsupported)
     if pin_missing:
         raise DetectionError(pin_message)
     if runner is not None:
@@ -1583,8 +1619,10 @@ def _finish(gray: np.ndarray, flange: FlangeModel, camera: CameraModel | None,
     # as for three holes instead.
     if len(idx) >= 4:
         try:
-            outer, rim_points, _ = _refine_outer(edge_field, predicted, 1.5)
+            outer, rim_points, rim_share = _refine_outer(edge_field, predicted, 1.5)
         except DetectionError as exc:
+            if unsupported is not None:
+                raise DetectionError(unsupported) from None
             reach = 1.5 + 0.6 * max(hole_ellipses[holes[j].name][2] for j in idx)
             shifted = _shift_to_edges(edge_field, predicted, reach)
             if shifted is None:
@@ -1592,7 +1630,15 @@ def _finish(gray: np.ndarray, flange: FlangeModel, camera: CameraModel | None,
             logger.debug("rim not found within 1.5 px of the hole homography's (%s); shifted by "
                          "%.1f, %.1f px to the edges", exc, shifted[0] - predicted[0],
                          shifted[1] - predicted[1])
-            outer, rim_points, _ = _refine_outer(edge_field, shifted, 1.5)
+            outer, rim_points, rim_share = _refine_outer(edge_field, shifted, 1.5)
+        if unsupported is not None:
+            contrast = _rim_edge_sigmas(edge_field, gray, outer)
+            if not (rim_share >= RIM_EDGE_CONFIRM_SHARE
+                    and contrast >= RIM_EDGE_CONFIRM_SIGMAS):
+                raise DetectionError(unsupported)
+            logger.debug("%s; the rim's edge confirms it (%.0f%% of its samples within 1.5 px "
+                         "of the holes' homography, %.0f× the noise)", unsupported,
+                         100 * rim_share, contrast)
     else:
         outer, rim_points = _refine_outer_wide(edge_field, predicted, outlines)
     _check_border(outer, w, h, border_margin_px)
@@ -1601,6 +1647,22 @@ def _finish(gray: np.ndarray, flange: FlangeModel, camera: CameraModel | None,
                      contour_points=contour_points, gray=gray, model2image=H,
                      assignment_error_mm=float(top.error_mm), runner_up_error_mm=float(support[2]),
                      rim_support=float(support[0]), edge_field=edge_field)
+
+
+def _rim_edge_sigmas(edge_field: EdgeField, gray: np.ndarray, ellipse: tuple) -> float:
+    """Median |∇I·n| along ``ellipse`` (the edge field's filter) in units of the pixel noise's
+    1σ after that filter (:func:`_noise_sigma` over the ellipse's bounding box × the
+    Gaussian-derivative filter's noise gain 1 / (sqrt(8π) s²))."""
+    pts, normals, _ = ellipse_samples(ellipse, spacing_px=1.5, min_count=64)
+    strength = float(np.median(np.abs(directional_derivative(edge_field, pts, normals,
+                                                             edge_field.sigma))))
+    lo = np.floor(pts.min(axis=0)).astype(int) - 8
+    hi = np.ceil(pts.max(axis=0)).astype(int) + 9
+    h, w = gray.shape
+    crop = gray[max(0, lo[1]):min(h, hi[1]), max(0, lo[0]):min(w, hi[0])]
+    noise = max(_noise_sigma(crop), 0.25)  # an 8-bit image's quantisation at least
+    gain = 1.0 / (math.sqrt(8.0 * math.pi) * edge_field.sigma ** 2)
+    return strength / (noise * gain)
 
 
 def _shift_to_edges(edge_field: EdgeField, predicted: tuple, reach_px: float,

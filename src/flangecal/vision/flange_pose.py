@@ -24,7 +24,10 @@ Pipeline of :func:`estimate_flange_pose`:
    branches apart: window-free correlations of their predicted contours with the image's edges
    over spin (:func:`_spin_scan`) and per-hole shifts (:func:`_hole_shifts`); a pose they
    disagree with is fitted again from the spin they give or from the other branch, and refused
-   (``DetectionError``) when that does not agree either.
+   (``DetectionError``) when that does not agree either — after a second opinion: the
+   rim-first detection (:func:`~flangecal.vision.detect.detect_rim_first`), whose pose must
+   pass the same checks.  Where the bores are lit (``LIT_BORES_NOTE_RATIO``) the holes must
+   agree to ``HOLE_MISPLACED_LIT_PX`` (:func:`_check_lit_holes`).
 5. Lit bores: where the holes' interiors are nearly as bright as the face
    (:data:`LIT_HOLES_RATIO`), the final fit is repeated with an edge offset of the holes' own
    (:func:`_refit_lit_holes`), so that their weak, outward-biased mouths no longer set the
@@ -78,7 +81,8 @@ from ..flange import FlangeModel
 from ..geometry.conics import fit_conic, fit_conics_trimmed, refine_conic
 from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_cov,
                                    transform_points)
-from .detect import BORDER_MARGIN_PX, Detection, _detect_gray, _noise_sigma, to_gray
+from .detect import (BORDER_MARGIN_PX, Detection, _detect_gray, _noise_sigma, detect_rim_first,
+                     to_gray)
 from .edges import EdgeField, directional_derivative, ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
 from .paper_method import PaperPose, paper_flange_pose
@@ -302,6 +306,15 @@ NOISE_MAX_SAMPLES = 20000
 #: noise does not tell the camera's response), is biased by the lit walls beyond its stated σ
 #: (ray-traced thin plates before the held offset: −1.3 mm median, 10× the stated σ).
 LIT_BORES_NOTE_RATIO = 0.9
+#: Where the bores are lit that far (``LIT_BORES_NOTE_RATIO``), at least ``HOLE_MISPLACED_MIN``
+#: holes off their common shift by more than this (:func:`_misplaced_holes`, at the final
+#: pose) refuse the pose instead of ``HOLE_MISPLACED_PX``: such mouths are weak edges of
+#: either polarity beside thin shadow lines, and the spin they settle on can be a degree off
+#: while each hole stays within 1.5 px.  On 701 accepted ray-traced views (seeds 1–3) every
+#: view with bores lit to ≥ 0.9 whose second-worst hole lay > 0.75 px off (7) had its spin
+#: 0.9–1.25° off (stated σ 0.03–0.1°), three of them the centre 1.5–2.8 mm too; with darker
+#: bores holes lie up to 1.2 px off at right poses (crescents of lit walls), spin ≤ 0.005°.
+HOLE_MISPLACED_LIT_PX = 0.75
 #: Close calls between the two circle-pose branches (both tight passes judged on the same
 #: points, :func:`_cross_score`) closer than this ratio of scores, with normals more than 3
 #: stated σ apart, are refused rather than guessed unless the holes reject the loser
@@ -1203,6 +1216,14 @@ def _paper_stage(gray, camera, flange, det, image_name, decide_anyway: bool = Fa
     return paper, edges, undecided
 
 
+class _HolesDisagree(DetectionError):
+    """A pose refused because the holes' edges disagree with it (:func:`_check_holes`,
+    :func:`_check_lit_holes`): the detection's start may be at fault, so the rim-first
+    detection is asked (see :func:`estimate_flange_pose`).  Not a near tie of the branches
+    (:func:`_check_tie`): the rim-first search does not decide the branch, and its first
+    passes' scores would decide what the tie left open."""
+
+
 def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                          method: str = "refined", image_name: str = "") -> FlangePose:
     """Estimate the flange pose in one image.
@@ -1268,10 +1289,9 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
         paper, coarse, undecided = _paper_stage(edge_src, camera, flange, det, name,
                                                 decide_anyway=method == "refined")
         start, start_other = (paper.flange2cam, paper.alternative)
-    found = ["outer"] + [h for h in det.holes]
-    missing = tuple(det.missing)
-
     if method == "paper":
+        found = ["outer"] + [h for h in det.holes]
+        missing = tuple(det.missing)
         contours = []
         circles = {n: (c, r) for n, c, r in flange.circles()}
         for n, pts in coarse.items():
@@ -1288,6 +1308,41 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
                           alternative=paper.alternative, method="paper", missing_holes=missing,
                           observation=obs, edge_offset_px=0.0, paper=paper)
 
+    try:
+        return _refined_pose(edge_src, camera, flange, det, paper, start, start_other,
+                             undecided, name)
+    except _HolesDisagree as exc:
+        if rim_first:
+            raise
+        refusal = exc
+    # A second opinion on the holes: a lit inner wall leaves each hole a crescent or a dark
+    # half whose blob lies off the hole's centre, and the blobs' pattern can then put the spin
+    # degrees off, beyond the spin check's reach (seen on ray-traced views lit by a lamp
+    # beside the camera). The rim-first search places the holes from the rim's pose and the
+    # image's edges over the whole turn instead; its pose must pass the same checks.
+    try:
+        det_rim = detect_rim_first(gray, flange, camera, BORDER_MARGIN_PX, source=image)
+        starts = det_rim.rim_first_starts
+        edge_rim = det_rim.edge_field if det_rim.edge_field is not None else det_rim.gray
+        pose = _refined_pose(edge_rim, camera, flange, det_rim, None, starts[0],
+                             starts[-1], True, name)
+    except (DetectionError, DegenerateError) as exc:
+        logger.debug("image '%s': the rim-first second opinion failed too: %s", name, exc)
+        raise refusal from None
+    logger.debug("image '%s': %s; the rim-first detection's pose passes the checks", name,
+                 refusal)
+    return pose
+
+
+def _refined_pose(edge_src, camera: CameraModel, flange: FlangeModel, det: Detection,
+                  paper: PaperPose | None, start, start_other, undecided: bool,
+                  name: str) -> FlangePose:
+    """The refined pose (steps 3–5 of the module docstring) from a detection ``det`` and its
+    start poses: ``start`` (the paper pose or the rim-first search's best branch) and
+    ``start_other`` (the other circle-pose branch)."""
+    rim_first = det.rim_first_starts is not None
+    found = ["outer"] + [h for h in det.holes]
+    missing = tuple(det.missing)
     fit = _first_pass(det.gray, edge_src, camera, flange, found, start, 0.0, name)
     alternative = start_other
     # Near a frontal view the two branches are only about twice the tilt apart and the paper's
@@ -1327,8 +1382,15 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
             < SAME_SOLUTION_DEG
         logger.debug("image '%s': both branches' first passes score %.4f and %.4f px",
                      name, score_fit, score_other)
-        if same or max(score_fit, score_other) >= BRANCH_CLEAR_RATIO * min(score_fit,
-                                                                           score_other):
+        # The first passes (one warm-up fit, one rejection round) may overturn a decisive
+        # choice of the paper's tests only through the tight passes' close call: on a
+        # near-frontal ray-traced view with lit bores the wrong branch (25° off) scored half
+        # the right one's there, while both tight passes scored alike and the common points
+        # chose right.
+        overturns = (score_other < score_fit and not undecided and paper is not None
+                     and not same)
+        if same or (max(score_fit, score_other) >= BRANCH_CLEAR_RATIO
+                    * min(score_fit, score_other) and not overturns):
             if score_other < score_fit:
                 fit, alternative = other, start
             fit, _ = hole_checked(fit)
@@ -1379,6 +1441,7 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     before = fit
     ratio = _hole_interior_ratio(det.gray, camera, flange, found, fit.flange2cam)
     fit, held = _refit_lit_holes(det.gray, camera, flange, found, fit, ratio)
+    _check_lit_holes(edge_src, camera, flange, found, fit, ratio, name)
     T = fit.flange2cam
     _check_rim_visible(det, edge_src, camera, flange, T, name)
     return FlangePose(image=name, flange2cam=T, cov6=fit.cov6, normal_cam=T[:3, 2].copy(),
@@ -1893,9 +1956,10 @@ def _hole_shifts(edge_src, camera: CameraModel, flange: FlangeModel, flange2cam,
     return [h[0] for h in holes], shifts
 
 
-def _misplaced_holes(edge_src, camera, flange, names, fit: RefinedPose) -> list:
+def _misplaced_holes(edge_src, camera, flange, names, fit: RefinedPose,
+                     misplaced_px: float = HOLE_MISPLACED_PX) -> list:
     """Names of the holes whose edges are not where ``fit`` puts them (:func:`_hole_shifts`):
-    beyond the search's reach, or more than ``HOLE_MISPLACED_PX`` from the holes' common shift.
+    beyond the search's reach, or more than ``misplaced_px`` from the holes' common shift.
 
     A shift within reach common to all holes is left out (with at least three holes): it is
     what an unmodelled hole-wall crescent or edge-profile asymmetry does to every hole alike at
@@ -1921,8 +1985,25 @@ def _misplaced_holes(edge_src, camera, flange, names, fit: RefinedPose) -> list:
         beyond = np.max(np.abs(shifts), axis=1) >= reach - 1e-9
     if len(holes) >= 3:
         shifts = shifts - shifts.mean(axis=0)
-    far = (np.linalg.norm(shifts, axis=1) > HOLE_MISPLACED_PX) | beyond
+    far = (np.linalg.norm(shifts, axis=1) > misplaced_px) | beyond
     return [h for h, f in zip(holes, far) if f]
+
+
+def _check_lit_holes(edge_src, camera, flange, names, fit: RefinedPose, ratio: float,
+                     image_name: str) -> None:
+    """_HolesDisagree when the bores are lit (``LIT_BORES_NOTE_RATIO``) and the holes' edges
+    do not agree with ``fit`` to ``HOLE_MISPLACED_LIT_PX``."""
+    if not ratio >= LIT_BORES_NOTE_RATIO:
+        return
+    bad = _misplaced_holes(edge_src, camera, flange, names, fit, HOLE_MISPLACED_LIT_PX)
+    if len(bad) < HOLE_MISPLACED_MIN:
+        return
+    raise _HolesDisagree(
+        f"image '{image_name}': the holes' interiors are lit nearly as bright as the face "
+        f"({ratio:.2f} of its grey level) and the fitted pose does not explain them "
+        f"({', '.join(bad)} lie more than {HOLE_MISPLACED_LIT_PX:g} px from their edges), so "
+        f"its rotation about the face normal cannot be trusted; a light farther from the lens "
+        f"leaves the bores darker.")
 
 
 def _check_holes(gray, edge_src, camera, flange, names, fit: RefinedPose, alternative,
@@ -1953,7 +2034,7 @@ def _check_holes(gray, edge_src, camera, flange, names, fit: RefinedPose, altern
         other_bad = bad
     if len(other_bad) < HOLE_MISPLACED_MIN:
         return other, fit.flange2cam
-    raise DetectionError(
+    raise _HolesDisagree(
         f"image '{image_name}': the fitted pose does not explain the bolt holes "
         f"({', '.join(bad)} lie more than {HOLE_MISPLACED_PX:g} px from their edges), so it "
         f"cannot be trusted.")

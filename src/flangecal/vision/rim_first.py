@@ -32,8 +32,9 @@ the circle-pose branch (near a frontal view both put the holes within a few px),
 detection carries both branches' poses at their best spins (``Detection.rim_first_starts``)
 and the pose stage fits both from there, with a stricter margin for a near tie, and checks
 the spin (±10°) and each hole (a few px) as for any detection; the alias check over the whole
-turn is this module's.  Only images that every blob family refused reach this stage, so
-nothing changes on the others.
+turn is this module's.  Images reach this stage when every blob family refused them, or, as the
+pose stage's second opinion (:func:`flangecal.vision.detect.detect_rim_first`), when the holes'
+edges refused every pose fitted from the blobs' detection; nothing changes on the others.
 
 Convention: pixels as in :mod:`flangecal.vision.detect` (OpenCV, top-left pixel centre at 0, 0).
 """
