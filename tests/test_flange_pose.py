@@ -458,6 +458,7 @@ def test_spin_locked_off_by_the_start_is_recovered(noise_seed, monkeypatch):
     image = render_flange(camera, flange, truth, _hard_options(),
                           np.random.default_rng(noise_seed))
     pose = estimate_flange_pose(image, camera, flange)
+    assert not pose.holes_found_rim_first  # the spin check did it, not the second opinion
     normal, centre, spin = _errors(pose.flange2cam, truth)
     # 4σ: a consistent pose; the failure is ≈ 70σ
     assert spin < 4 * pose.std["spin_deg"] and spin < 0.1, (spin, pose.std)
@@ -466,7 +467,7 @@ def test_spin_locked_off_by_the_start_is_recovered(noise_seed, monkeypatch):
     # detection's second opinion finds the spin instead ...
     monkeypatch.setattr(flange_pose, "_check_spin", lambda *args: args[5])
     second = estimate_flange_pose(image, camera, flange)
-    assert second.holes_found_rim_first
+    assert second.rim_first_second_opinion
     assert _errors(second.flange2cam, truth)[2] < 0.1
     # ... without which the image is refused ...
     def refuse(*args, **kwargs):

@@ -434,7 +434,7 @@ def test_a_pose_the_holes_refuse_gets_the_rim_first_second_opinion(monkeypatch):
     camera, flange, image = _view(_HALF_LIT_POSE, _HALF_LIT, (1280, 960), 0.0)
     assert detect_flange(image, camera, flange).rim_first_starts is None
     pose = estimate_flange_pose(image, camera, flange)
-    assert pose.holes_found_rim_first
+    assert pose.holes_found_rim_first and pose.rim_first_second_opinion
     assert angle_between_deg(pose.flange2cam[:3, 2], _HALF_LIT_POSE[:3, 2]) < 0.05
     assert angle_between_deg(pose.flange2cam[:3, 0], _HALF_LIT_POSE[:3, 0]) < 0.05
     assert np.linalg.norm(pose.flange2cam[:3, 3] - _HALF_LIT_POSE[:3, 3]) < 0.1
@@ -460,22 +460,42 @@ _LIT_SPIN = RaycastOptions(
     sensor=RenderOptions(blur_sigma_px=1.066, gamma=0.4303, shot_noise=6410.0, read_noise=2.29))
 
 
-@pytest.mark.parametrize("noise_seed", [1, 3])
-def test_lit_bores_whose_holes_disagree_with_the_pose_are_refused(noise_seed, monkeypatch):
-    """With bores lit to the face's level the holes' edges are held to 0.75 px of the pose
-    (HOLE_MISPLACED_LIT_PX) instead of 1.5 px: the poses those draws gave within 1.5 px had the
-    spin 0.8–1.0° off with a stated σ of ≈ 0.05°.  Refused, with the reason."""
-    camera, flange, image = _view(_LIT_SPIN_POSE, _LIT_SPIN, (1024, 768), 0.0, noise_seed)
-    with pytest.raises(DetectionError, match="lit nearly as bright as the face"):
+# A thin plate 503 mm away, tilted 51°, under a light 26 mm beside the lens: the 7.8 mm deep
+# bores lit brighter than the face (1.15 of its grey level), found as blobs.
+_LIT_BLOBS_POSE = np.array([
+    [-0.570075215216, 0.261150005499, 0.778983262737, 7.35542816031],
+    [0.451123061574, 0.891918676554, 0.0311296921111, 2.90355501614],
+    [-0.686660201492, 0.369163580331, -0.626271521503, 503.457931766], [0.0, 0.0, 0.0, 1.0]])
+_LIT_BLOBS = RaycastOptions(
+    thickness=0.0, hole_depth=7.81, wrist=False, light_cam=(-25.72, -0.52, 0.0),
+    light_power=1.245, ambient=0.1320, face_albedo=0.6677, wall_albedo=0.2426,
+    hole_albedo=0.6855, specular=0.0921, shininess=34.85, background_level=0.1141,
+    background_gradient=0.0911,
+    sensor=RenderOptions(blur_sigma_px=1.116, gamma=0.5190, shot_noise=2411.0, read_noise=1.77))
+
+
+@pytest.mark.parametrize("case", ["blobs", "rim first"])
+def test_lit_bores_whose_holes_disagree_with_the_pose_are_refused(case, monkeypatch):
+    """With bores lit to the face's level or beyond, the holes' edges are held to 0.75 px of
+    the final pose (HOLE_MISPLACED_LIT_PX) instead of 1.5 px: without that check these draws
+    gave poses whose spin was 1.4° (blobs) and 1.0° (rim first) off, 10–30× their stated σ.
+    Refused, with the reason, whether the holes were found as blobs or rim first."""
+    pose_true, options, size, seed = {
+        "blobs": (_LIT_BLOBS_POSE, _LIT_BLOBS, (1280, 960), 6),
+        "rim first": (_LIT_SPIN_POSE, _LIT_SPIN, (1024, 768), 3)}[case]
+    camera, flange, image = _view(pose_true, options, size, 0.0, seed)
+    assert (detect_flange(image, camera, flange).rim_first_starts is None) == (case == "blobs")
+    with pytest.raises(DetectionError, match="interiors are lit to .* of the face's grey level"):
         estimate_flange_pose(image, camera, flange)
-    monkeypatch.setattr(flange_pose, "HOLE_MISPLACED_LIT_PX", flange_pose.HOLE_MISPLACED_PX)
+    # what the check prevents
+    monkeypatch.setattr(flange_pose, "_check_lit_holes", lambda *args: None)
     pose = estimate_flange_pose(image, camera, flange)
     assert pose.hole_interior_ratio >= flange_pose.LIT_BORES_NOTE_RATIO
-    spin_error = angle_between_deg(pose.flange2cam[:3, 0], _LIT_SPIN_POSE[:3, 0])
-    assert spin_error > 0.5 and spin_error > 5 * pose.std["spin_deg"]
+    spin_error = angle_between_deg(pose.flange2cam[:3, 0], pose_true[:3, 0])
+    assert spin_error > 0.8 and spin_error > 5 * pose.std["spin_deg"]
 
 
-# A thin plate 471 mm away, tilted 12.5°, under a light at the lens: the bores lit to 0.8 of
+# A thin plate 471 mm away, tilted 12.5°, under a light at the lens: the bores lit to 0.7 of
 # the face, a shadow crescent in each; the circle-pose branches are 25° apart.
 _NEAR_FRONTAL_LIT_POSE = np.array([
     [-0.920290218048, -0.260246544623, -0.292126086780, 85.3416561116],
@@ -494,7 +514,8 @@ def test_first_passes_do_not_overturn_a_decisive_branch_choice(noise_seed):
     """The paper's pin test chooses the right branch; the first passes (one warm-up fit, one
     rejection round) score the wrong one, 25° off, about half the right one's, which used to
     decide.  They may now overturn a decisive choice only through the tight passes' close call:
-    the right branch (0.03–0.08° off over five draws) or, where those tie, a refusal; the wrong
+    the right branch (0.03–0.08° off; measured over five draws, three right, two ties) or, where
+    those tie, a refusal; the wrong
     branch never, nor through the rim-first second opinion (which does not decide branches and
     is not asked on a tie)."""
     camera, flange, image = _view(_NEAR_FRONTAL_LIT_POSE, _NEAR_FRONTAL_LIT, (1024, 768), 0.0,
@@ -515,4 +536,5 @@ def test_first_passes_do_not_overturn_a_decisive_branch_choice(noise_seed):
     except DetectionError as exc:
         assert "cannot be told" in str(exc)
     else:
+        assert not pose.rim_first_second_opinion
         assert angle_between_deg(pose.flange2cam[:3, 2], truth_normal) < 0.15

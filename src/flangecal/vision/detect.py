@@ -184,6 +184,10 @@ class Detection:
         ellipses start as the model's at the first pose (refined to sub-pixel edges where
         those are found, kept as they are where not), whose branch the search does not decide:
         the pose stage fits both from these poses.
+    coarse_regions : tuple or None
+        The coarse stage's bright regions (:func:`_candidates` and the first scan's), kept so
+        that the pose stage's second opinion (:func:`detect_rim_first`) need not search the
+        image again.
     """
 
     outer: tuple
@@ -197,6 +201,7 @@ class Detection:
     rim_support: float = math.nan
     edge_field: EdgeField | None = field(default=None, repr=False)
     rim_first_starts: tuple | None = field(default=None, repr=False)
+    coarse_regions: tuple | None = field(default=None, repr=False)
 
 
 # ============================================================================================
@@ -1353,8 +1358,12 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     candidates = _candidates(gray, flange, source)
     regions: list = []  # every region found, for the fallback families
     best, seen, cut_hint = _scan(candidates, None, flange, spacing, regions)
+    # smallest first: a region holding a much smaller one that holds hole-like blobs is
+    # skipped (see _scan)
+    all_regions = sorted(regions + list(candidates), key=lambda c: c.bbox[2] * c.bbox[3])
     try:
-        return _finish(gray, flange, camera, border_margin_px, spacing, best, seen, cut_hint)
+        det = _finish(gray, flange, camera, border_margin_px, spacing, best, seen, cut_hint)
+        return replace(det, coarse_regions=tuple(all_regions))
     except _Ambiguous:
         raise
     except DetectionError as exc:
@@ -1363,10 +1372,7 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     # can be only partly darker than the face, split into its two dark ends, or brighter than
     # the face: the regions are searched again, one blob family at a time (a pattern must
     # match within one).
-    regions.extend(candidates)
-    # smallest first: a region holding a much smaller one that holds hole-like blobs is
-    # skipped (see _scan)
-    regions.sort(key=lambda c: c.bbox[2] * c.bbox[3])
+    regions = all_regions
     holding = [c.bbox for c in regions if len(c.blobs) >= 3]
     for family in _FAMILIES:
         best, seen, cut_hint = _scan(regions, family, flange, spacing, evidence=regions,
@@ -1383,7 +1389,7 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
             continue
         logger.debug("flange found with the fallback blob family %r (first pass: %s)", family,
                      first_error)
-        return det
+        return replace(det, coarse_regions=tuple(regions))
     # No blob family found the holes: last, the rim first and the hole pattern's spin from the
     # image's edges (holes lit to within a few noise σ of the face; see rim_first)
     if camera is not None:
@@ -1399,25 +1405,28 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
 
 
 def detect_rim_first(gray: np.ndarray, flange: FlangeModel, camera: CameraModel,
-                     border_margin_px: float = BORDER_MARGIN_PX, source=None) -> Detection:
+                     border_margin_px: float = BORDER_MARGIN_PX, source=None,
+                     regions=None) -> Detection:
     """The rim-first detection (:mod:`flangecal.vision.rim_first`) of an image whatever the
     blob families find: the pose stage's second opinion when the blobs' detection gave a pose
     whose holes disagree with their edges (a lit inner wall leaves each hole a crescent whose
     blob puts the pattern's spin degrees off). ``gray``, ``source`` as for
-    :func:`_detect_gray`. Raises DetectionError when no rim candidate's hole pattern is
-    accepted."""
-    if not (isinstance(source, np.ndarray) and source.dtype == np.uint8
-            and source.shape == gray.shape and min(gray.shape) >= 2):
-        source = None
+    :func:`_detect_gray`; ``regions``: the coarse stage's regions of that image
+    (``Detection.coarse_regions``), found again when None. Raises DetectionError when no rim
+    candidate's hole pattern is accepted."""
     holes = flange.holes
     spacing = float(min(math.hypot(a.x - b.x, a.y - b.y)
                         for a, b in itertools.combinations(holes, 2)))
-    candidates = _candidates(gray, flange, source)
-    regions: list = []
-    _scan(candidates, None, flange, spacing, regions)
-    regions.extend(candidates)
-    regions.sort(key=lambda c: c.bbox[2] * c.bbox[3])
-    return rim_first.detect_by_rim(gray, flange, camera, regions, border_margin_px, spacing)
+    if regions is None:
+        if not (isinstance(source, np.ndarray) and source.dtype == np.uint8
+                and source.shape == gray.shape and min(gray.shape) >= 2):
+            source = None
+        candidates = _candidates(gray, flange, source)
+        found: list = []
+        _scan(candidates, None, flange, spacing, found)
+        regions = sorted(found + list(candidates), key=lambda c: c.bbox[2] * c.bbox[3])
+    return rim_first.detect_by_rim(gray, flange, camera, list(regions), border_margin_px,
+                                   spacing)
 
 
 def _box_inside(inner: tuple, outer: tuple) -> bool:
@@ -1564,11 +1573,14 @@ def _finish(gray: np.ndarray, flange: FlangeModel, camera: CameraModel | None,
                        f"of the region's outline lies on the predicted rim).")
         # With four or more holes the region's outline is not the only witness: a face that
         # merges with a wrist or a side wall as bright (one region, its outline theirs) still
-        # shows its rim as an edge where the holes' homography puts it (checked below).
-        if top.n_matched < 4:
+        # shows its rim as an edge where the holes' homography puts it (checked below).  Not
+        # for a fallback family, whose weaker hole evidence the outline must confirm
+        # (FALLBACK_MIN_RIM_SUPPORT).
+        if top.n_matched < 4 or min_support > 0:
             raise DetectionError(unsupported)
     if pin_missing:
-        raise DetectionError(pin_message)
+        # an unconfirmed rim is the first thing wrong with dark dots that only look alike
+        raise DetectionError(unsupported or pin_message)
     if runner is not None:
         raise _Ambiguous(ambiguous)
     if top.n_matched == 3 and len(blobs) > 3:
@@ -1585,8 +1597,9 @@ def _finish(gray: np.ndarray, flange: FlangeModel, camera: CameraModel | None,
     missing = tuple(hh.name for j, hh in enumerate(holes) if top.assignment[j] < 0)
     pin = flange.pin.name
     if pin not in found:
-        raise DetectionError(f"the pin hole '{pin}' of flange '{flange.name}' was not found "
-                             f"(hidden or covered?); its position fixes the flange's x axis.")
+        raise DetectionError(unsupported or (
+            f"the pin hole '{pin}' of flange '{flange.name}' was not found (hidden or "
+            f"covered?); its position fixes the flange's x axis."))
     n_bolts = sum(1 for hh in flange.bolts if hh.name in found)
     if n_bolts < 2:
         raise DetectionError(f"only {n_bolts} bolt hole(s) of flange '{flange.name}' found, "
@@ -1595,18 +1608,24 @@ def _finish(gray: np.ndarray, flange: FlangeModel, camera: CameraModel | None,
     # pose stages after detection): the affinity's rim, grown for its perspective error (up to
     # ~8 % of the size) plus the rim search reach, side-wall bands and search windows.
     edge_field = _flange_edge_field(gray, top.affine, flange.outer_radius)
-    # sub-pixel hole ellipses first: their centres give the model→image homography
-    hole_ellipses, hole_points = _refine_holes(edge_field, found)
-    idx = [j for j, hh in enumerate(holes) if hh.name in found]
-    model_xy = np.array([[holes[j].x, holes[j].y] for j in idx])
-    img_xy = np.array([hole_ellipses[holes[j].name][:2] for j in idx])
-    H = _homography(model_xy, img_xy, top.affine)
-    predicted = _outer_from_homography(H, flange.outer_radius)
-    if predicted is None:
-        predicted = _outer_from_homography(np.vstack([top.affine, [0, 0, 1]]), flange.outer_radius)
-    if predicted is None:
-        raise DetectionError("the hole pattern implies no valid rim ellipse.")
-    _check_border(predicted, w, h, border_margin_px + 2.0)
+    try:
+        # sub-pixel hole ellipses first: their centres give the model→image homography
+        hole_ellipses, hole_points = _refine_holes(edge_field, found)
+        idx = [j for j, hh in enumerate(holes) if hh.name in found]
+        model_xy = np.array([[holes[j].x, holes[j].y] for j in idx])
+        img_xy = np.array([hole_ellipses[holes[j].name][:2] for j in idx])
+        H = _homography(model_xy, img_xy, top.affine)
+        predicted = _outer_from_homography(H, flange.outer_radius)
+        if predicted is None:
+            predicted = _outer_from_homography(np.vstack([top.affine, [0, 0, 1]]),
+                                               flange.outer_radius)
+        if predicted is None:
+            raise DetectionError("the hole pattern implies no valid rim ellipse.")
+        _check_border(predicted, w, h, border_margin_px + 2.0)
+    except DetectionError:
+        if unsupported is not None:  # the rim the outline does not confirm comes first
+            raise DetectionError(unsupported) from None
+        raise
     # With ≥ 4 holes the homography of the sub-pixel hole centres predicts the rim to ~0.5 px
     # (search ±1.5 px, which also keeps a side-wall silhouette out); an affinity (3 holes) ignores
     # perspective, which can shift the rim by up to ~8 % of its size at close range and strong

@@ -310,10 +310,11 @@ LIT_BORES_NOTE_RATIO = 0.9
 #: holes off their common shift by more than this (:func:`_misplaced_holes`, at the final
 #: pose) refuse the pose instead of ``HOLE_MISPLACED_PX``: such mouths are weak edges of
 #: either polarity beside thin shadow lines, and the spin they settle on can be a degree off
-#: while each hole stays within 1.5 px.  On 701 accepted ray-traced views (seeds 1–3) every
-#: view with bores lit to ≥ 0.9 whose second-worst hole lay > 0.75 px off (7) had its spin
-#: 0.9–1.25° off (stated σ 0.03–0.1°), three of them the centre 1.5–2.8 mm too; with darker
-#: bores holes lie up to 1.2 px off at right poses (crescents of lit walls), spin ≤ 0.005°.
+#: while each hole stays within 1.5 px.  Of 701 ray-traced views answered within 1.5 px (seeds
+#: 1–3), the 7 with bores lit to ≥ 0.9 whose second-worst hole lay > 0.75 px off were all wrong
+#: (stated σ of the spin 0.03–0.1°): six spins 0.9–1.25° off, the seventh the centre 2.4 mm;
+#: three centres 1.5–2.8 mm off.  With darker bores holes lie up to 1.2 px off at right poses
+#: (crescents of lit walls), spins ≤ 0.005° off.
 HOLE_MISPLACED_LIT_PX = 0.75
 #: Close calls between the two circle-pose branches (both tight passes judged on the same
 #: points, :func:`_cross_score`) closer than this ratio of scores, with normals more than 3
@@ -389,7 +390,11 @@ class FlangePose:
         pose (:func:`_hole_interior_ratio`); NaN when not measured (the paper method).  From
         ``LIT_BORES_NOTE_RATIO`` on, :func:`pose_notes` says what lit bores do to the pose.
     holes_found_rim_first : bool
-        The detector found the holes only rim first (:mod:`flangecal.vision.rim_first`).
+        The holes were placed rim first (:mod:`flangecal.vision.rim_first`): because no hole
+        showed as a blob, or as the second opinion (``rim_first_second_opinion``).
+    rim_first_second_opinion : bool
+        The blobs were found, but the holes' edges refused every pose fitted from them, and
+        the rim-first detection's pose passed the checks instead (:func:`estimate_flange_pose`).
     edge_offset_held : bool
         The bores were lit (``LIT_HOLES_RATIO``) and the common edge offset was held instead
         of fitted: at the value the rim's blur predicts (:func:`predicted_edge_offset_px`) for
@@ -416,6 +421,7 @@ class FlangePose:
     clipped_kept_fraction: float = 0.0
     hole_interior_ratio: float = math.nan
     holes_found_rim_first: bool = False
+    rim_first_second_opinion: bool = False
     edge_offset_held: bool = False
 
 
@@ -1321,17 +1327,17 @@ def estimate_flange_pose(image, camera: CameraModel, flange: FlangeModel,
     # beside the camera). The rim-first search places the holes from the rim's pose and the
     # image's edges over the whole turn instead; its pose must pass the same checks.
     try:
-        det_rim = detect_rim_first(gray, flange, camera, BORDER_MARGIN_PX, source=image)
+        det_rim = detect_rim_first(gray, flange, camera, BORDER_MARGIN_PX, source=image,
+                                   regions=det.coarse_regions)
         starts = det_rim.rim_first_starts
         edge_rim = det_rim.edge_field if det_rim.edge_field is not None else det_rim.gray
         pose = _refined_pose(edge_rim, camera, flange, det_rim, None, starts[0],
                              starts[-1], True, name)
     except (DetectionError, DegenerateError) as exc:
-        logger.debug("image '%s': the rim-first second opinion failed too: %s", name, exc)
-        raise refusal from None
-    logger.debug("image '%s': %s; the rim-first detection's pose passes the checks", name,
-                 refusal)
-    return pose
+        logger.debug("the rim-first second opinion failed too: %s", exc)
+        raise DetectionError(str(refusal)) from None
+    logger.debug("%s; the rim-first detection's pose passes the checks", refusal)
+    return replace(pose, rim_first_second_opinion=True)
 
 
 def _refined_pose(edge_src, camera: CameraModel, flange: FlangeModel, det: Detection,
@@ -1489,8 +1495,14 @@ def pose_notes(pose, image: str | None = None) -> list[str]:
         notes.append(clipped)
     ratio = getattr(pose, "hole_interior_ratio", math.nan)
     if ratio >= LIT_BORES_NOTE_RATIO:
-        found = (" (no hole shows as a blob: they were found from the rim and the pattern of "
-                 "their edges)" if getattr(pose, "holes_found_rim_first", False) else "")
+        if getattr(pose, "rim_first_second_opinion", False):
+            found = (" (the holes' blobs led to poses their edges refused: they were placed "
+                     "from the rim and the pattern of their edges)")
+        elif getattr(pose, "holes_found_rim_first", False):
+            found = (" (no hole shows as a blob: they were found from the rim and the pattern "
+                     "of their edges)")
+        else:
+            found = ""
         if getattr(pose, "edge_offset_held", False):
             effect = ("their weak edges cannot fix the distance, which rests on the rim alone "
                       "instead (with the edge offset the camera's response implies: the blur's "
@@ -1999,8 +2011,8 @@ def _check_lit_holes(edge_src, camera, flange, names, fit: RefinedPose, ratio: f
     if len(bad) < HOLE_MISPLACED_MIN:
         return
     raise _HolesDisagree(
-        f"image '{image_name}': the holes' interiors are lit nearly as bright as the face "
-        f"({ratio:.2f} of its grey level) and the fitted pose does not explain them "
+        f"image '{image_name}': the holes' interiors are lit to {ratio:.2f} of the face's grey "
+        f"level and the fitted pose does not explain them "
         f"({', '.join(bad)} lie more than {HOLE_MISPLACED_LIT_PX:g} px from their edges), so "
         f"its rotation about the face normal cannot be trusted; a light farther from the lens "
         f"leaves the bores darker.")
