@@ -365,7 +365,12 @@ def test_the_holes_choose_the_branch_when_face_and_wall_merge(monkeypatch):
     pose = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(pose.flange2cam[:3, 2], flange2cam[:3, 2]) < 0.2
     assert pose.clipped_kept_fraction > 0.5  # and the user is told: clipped nearly all round
+    # without the holes' decision the conflict between contours and holes refuses it ...
     monkeypatch.setattr(flange_pose, "HOLE_BRANCH_RATIO", np.inf)
+    with pytest.raises(DetectionError, match="the other way by the holes alone"):
+        estimate_flange_pose(image, camera, flange)
+    # ... and without that too the rim decides, wrongly
+    monkeypatch.setattr(flange_pose, "HOLE_CONFLICT_RATIO", np.inf)
     rim_decides = estimate_flange_pose(image, camera, flange)
     assert angle_between_deg(rim_decides.flange2cam[:3, 2], flange2cam[:3, 2]) > 20.0
 
@@ -538,3 +543,34 @@ def test_first_passes_do_not_overturn_a_decisive_branch_choice(noise_seed):
     else:
         assert not pose.rim_first_second_opinion
         assert angle_between_deg(pose.flange2cam[:3, 2], truth_normal) < 0.15
+
+
+# A thin plate 432 mm away, tilted 7°, under a light 22 mm beside the lens: the 6 mm deep
+# bores lit to 0.93 of the face; the circle-pose branches 13.5° apart.
+_LIT_TIE_POSE = np.array([
+    [0.515496063322, -0.822298254306, 0.241017405316, -65.0768787208],
+    [-0.847129634116, -0.531385145918, -0.00109986389558, -31.7206799876],
+    [0.128977485254, -0.203606010873, -0.970520170132, 431.931593877], [0.0, 0.0, 0.0, 1.0]])
+_LIT_TIE = RaycastOptions(
+    thickness=0.0, hole_depth=6.10, wrist=False, light_cam=(-21.19, 6.49, 0.0),
+    light_power=0.9629, ambient=0.1390, face_albedo=0.6320, wall_albedo=0.4942,
+    hole_albedo=0.6292, specular=0.1095, shininess=17.51, background_level=0.1337,
+    background_gradient=0.1197,
+    sensor=RenderOptions(blur_sigma_px=0.830, gamma=0.4354, shot_noise=6957.0, read_noise=2.91))
+
+
+@pytest.mark.parametrize("noise_seed", [2, 3, 5])
+def test_lit_bores_do_not_settle_a_branch_tie(noise_seed):
+    """Near a frontal view with bores lit to the face's level the holes' evidence contradicts
+    itself: in these draws the per-hole check took the branch 13.5° off from a right close
+    call (seed 3), kept it at a near tie its holes seemed to settle (seed 5), or the contours
+    chose it while the holes alone scored 2.5× worse there (seed 2) — stated σ 0.08°.  Each is
+    now refused (a lit tie is not settled by the holes; HOLE_CONFLICT_RATIO); never the wrong
+    branch."""
+    camera, flange, image = _view(_LIT_TIE_POSE, _LIT_TIE, (1024, 768), 0.0, noise_seed)
+    try:
+        pose = estimate_flange_pose(image, camera, flange)
+    except DetectionError as exc:
+        assert "circle-pose solutions" in str(exc)
+    else:
+        assert angle_between_deg(pose.flange2cam[:3, 2], _LIT_TIE_POSE[:3, 2]) < 0.3

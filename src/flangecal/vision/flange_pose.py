@@ -316,6 +316,13 @@ LIT_BORES_NOTE_RATIO = 0.9
 #: three centres 1.5–2.8 mm off.  With darker bores holes lie up to 1.2 px off at right poses
 #: (crescents of lit walls), spins ≤ 0.005° off.
 HOLE_MISPLACED_LIT_PX = 0.75
+#: A close call whose whole-contour scores are within ``BRANCH_CLEAR_RATIO`` while the
+#: holes-only fit of the winner scores more than this times the loser's is refused: the
+#: evidence conflicts.  On a ray-traced 7°-tilted thin view under a light at the lens (bores
+#: lit to 0.94) the branch 13.5° off won on the contours (stated σ 0.08°) while the holes alone
+#: scored 0.25 against the right branch's 0.10 px; the one right view of 1200 ray-traced
+#: views with holes this much against its winner had the contours' call clear (2.15).
+HOLE_CONFLICT_RATIO = 2.0
 #: Close calls between the two circle-pose branches (both tight passes judged on the same
 #: points, :func:`_cross_score`) closer than this ratio of scores, with normals more than 3
 #: stated σ apart, are refused rather than guessed unless the holes reject the loser
@@ -1410,6 +1417,12 @@ def _refined_pose(edge_src, camera: CameraModel, flange: FlangeModel, det: Detec
             tight_other = tight_pass(checked_other)
             score_fit = _cross_score(tight_fit, tight_other)
             score_other = _cross_score(tight_other, tight_fit)
+            if flange.thickness <= 0:
+                # the holes-only fits of the tight poses (a thick flange's come from
+                # _check_hole_pattern above)
+                holes_fit, holes_other = (_holes_only_score(det.gray, edge_src, camera, flange,
+                                                            found, t, name)
+                                          for t in (tight_fit, tight_other))
             # the rim's conic fits both branches by construction, and a side wall that merges
             # with the face into one silhouette (both clipped, or as bright) can make the
             # wrong one fit the rim better; the holes cannot be fitted at the wrong branch
@@ -1431,6 +1444,21 @@ def _refined_pose(edge_src, camera: CameraModel, flange: FlangeModel, det: Detec
                          holes_fit, holes_other, apart)
             stated = max(pose_std_deg_mm(t.flange2cam, t.cov6)["normal_deg"]
                          for t in (tight_fit, tight_other))
+            # the whole contours' call not clear while the holes alone clearly prefer the
+            # losing branch: the evidence conflicts, and the image is refused
+            holes_won, holes_lost = ((holes_other, holes_fit) if tight is tight_other
+                                     else (holes_fit, holes_other))
+            if (not by_holes and holes_won > HOLE_CONFLICT_RATIO * holes_lost
+                    and max(score_fit, score_other) < BRANCH_CLEAR_RATIO * min(score_fit,
+                                                                               score_other)
+                    and apart >= max(SAME_SOLUTION_DEG, 3.0 * stated)):
+                raise DetectionError(
+                    f"image '{name}': the two circle-pose solutions, whose normals are "
+                    f"{apart:.1f}° apart, are told apart one way by the whole contours (scores "
+                    f"{min(score_fit, score_other):.3f} and {max(score_fit, score_other):.3f}) "
+                    f"and the other way by the holes alone ({holes_lost:.3f} and "
+                    f"{holes_won:.3f} px), so the face's tilt cannot be told; a view tilted "
+                    f"further from the line of sight tells them apart.")
             if (not by_holes and apart >= max(SAME_SOLUTION_DEG, 3.0 * stated)
                     and max(score_fit, score_other)
                     < (BRANCH_AMBIGUOUS_RATIO_RIM_FIRST if rim_first
@@ -1442,10 +1470,12 @@ def _refined_pose(edge_src, camera: CameraModel, flange: FlangeModel, det: Detec
     kept = fit
     fit, alternative = _check_holes(det.gray, edge_src, camera, flange, found, fit, alternative,
                                     name)
-    if tie is not None and fit is kept:
-        _check_tie(edge_src, camera, flange, found, tie, name)
-    before = fit
     ratio = _hole_interior_ratio(det.gray, camera, flange, found, fit.flange2cam)
+    lit_close = (ratio >= LIT_BORES_NOTE_RATIO and tie is not None
+                 and tie[3] < CLOSE_BRANCHES_DEG)
+    if tie is not None and (fit is kept or lit_close):
+        _check_tie(edge_src, camera, flange, found, tie, name, lit=ratio >= LIT_BORES_NOTE_RATIO)
+    before = fit
     fit, held = _refit_lit_holes(det.gray, camera, flange, found, fit, ratio)
     _check_lit_holes(edge_src, camera, flange, found, fit, ratio, name)
     T = fit.flange2cam
@@ -1738,18 +1768,29 @@ def _region_noise(gray, camera: CameraModel, flange: FlangeModel, names, flange2
     return noise(xy[on_face]), noise(band)
 
 
-def _check_tie(edge_src, camera, flange, names, tie, image_name: str) -> None:
+def _check_tie(edge_src, camera, flange, names, tie, image_name: str,
+               lit: bool = False) -> None:
     """DetectionError when the branch that lost a near tie (``BRANCH_AMBIGUOUS_RATIO``) puts
     the holes where their edges are as well as the kept one does (fewer than
-    ``HOLE_MISPLACED_MIN`` misplaced): then nothing in the image tells the two apart."""
+    ``HOLE_MISPLACED_MIN`` misplaced): then nothing in the image tells the two apart.  Where
+    the bores are ``lit`` (``LIT_BORES_NOTE_RATIO``) and the branches are near each other
+    (< ``CLOSE_BRANCHES_DEG``: a near-frontal view, whose wrong branch moves the holes by
+    little) the holes cannot settle a tie at all, whichever branch the checks kept: refused (a
+    ray-traced 7° view lit at the lens, bores at 0.93: the per-hole check took the branch
+    13.5° off, or kept it, in 3 of 6 noise draws).  At steep views the branches lie ~100°
+    apart and the wrong one's holes several px off, lit or not."""
     rival, low, high, apart = tie
-    if len(_misplaced_holes(edge_src, camera, flange, names, rival)) >= HOLE_MISPLACED_MIN:
+    holes_can_tell = not (lit and apart < CLOSE_BRANCHES_DEG)
+    if holes_can_tell and len(_misplaced_holes(edge_src, camera, flange, names,
+                                               rival)) >= HOLE_MISPLACED_MIN:
         return
+    holes = ("both put the holes where their edges are" if holes_can_tell else
+             "the holes, their bores lit nearly to the face's level, cannot tell them apart")
     raise DetectionError(
         f"image '{image_name}': the two circle-pose solutions, whose normals are {apart:.1f}° "
         f"apart, explain the image's edges equally well (scores {low:.3f} and {high:.3f}) and "
-        f"both put the holes where their edges are, so the face's tilt cannot be told; a view "
-        f"tilted further from the line of sight tells them apart.")
+        f"{holes}, so the face's tilt cannot be told; a view tilted further from the line of "
+        f"sight tells them apart.")
 
 
 def _rim_contrast_sigmas(det: Detection, edge_src, camera: CameraModel, flange: FlangeModel,
@@ -2112,6 +2153,19 @@ def _check_hole_pattern(gray, edge_src, camera, flange, names, fit: RefinedPose,
                      image_name, gap_deg, sigma_deg)
         return other, holes_score
     return fit, holes_score
+
+
+def _holes_only_score(gray, edge_src, camera, flange, names, fit: RefinedPose,
+                      image_name) -> float:
+    """``_fit_score`` of the first pass over the holes' edges alone from ``fit`` (NaN when
+    too few): at a wrong branch the holes do not fit (``HOLE_BRANCH_RATIO``,
+    ``HOLE_CONFLICT_RATIO``)."""
+    holes = [n for n in names if n != "outer"]
+    try:
+        return _fit_score(_first_pass(gray, edge_src, camera, flange, holes, fit.flange2cam,
+                                      fit.edge_offset_px, image_name))
+    except DegenerateError:
+        return math.nan
 
 
 def _fit_score(fit: RefinedPose) -> float:
