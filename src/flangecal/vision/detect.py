@@ -184,10 +184,10 @@ class Detection:
         ellipses start as the model's at the first pose (refined to sub-pixel edges where
         those are found, kept as they are where not), whose branch the search does not decide:
         the pose stage fits both from these poses.
-    coarse_regions : tuple or None
-        The coarse stage's bright regions (:func:`_candidates` and the first scan's), kept so
-        that the pose stage's second opinion (:func:`detect_rim_first`) need not search the
-        image again.
+    coarse_regions : CoarseRegions or None
+        The coarse stage's bright regions, kept so that the pose stage's second opinion
+        (:func:`detect_rim_first`) need not search the image again; the binarisations the
+        first scan did not reach are made only when it asks (:meth:`CoarseRegions.all`).
     """
 
     outer: tuple
@@ -201,7 +201,25 @@ class Detection:
     rim_support: float = math.nan
     edge_field: EdgeField | None = field(default=None, repr=False)
     rim_first_starts: tuple | None = field(default=None, repr=False)
-    coarse_regions: tuple | None = field(default=None, repr=False)
+    coarse_regions: "CoarseRegions | None" = field(default=None, repr=False, compare=False)
+
+
+class CoarseRegions:
+    """The coarse stage's regions of one image (:func:`_candidates`): those the scans have
+    seen, and the rest of the binarisations, generated only when :meth:`all` is called (the
+    first scan usually stops at the first matching one; generating the rest costs ~25 ms at
+    1280×960)."""
+
+    def __init__(self, seen: list, rest) -> None:
+        self._seen, self._rest, self._all = list(seen), rest, None
+
+    def all(self) -> list:
+        """Every region, smallest first (the order the fallback scans use)."""
+        if self._all is None:
+            self._all = sorted(self._seen + list(self._rest or ()),
+                               key=lambda c: c.bbox[2] * c.bbox[3])
+            self._seen, self._rest = [], None
+        return self._all
 
 
 # ============================================================================================
@@ -1358,12 +1376,10 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     candidates = _candidates(gray, flange, source)
     regions: list = []  # every region found, for the fallback families
     best, seen, cut_hint = _scan(candidates, None, flange, spacing, regions)
-    # smallest first: a region holding a much smaller one that holds hole-like blobs is
-    # skipped (see _scan)
-    all_regions = sorted(regions + list(candidates), key=lambda c: c.bbox[2] * c.bbox[3])
+    coarse = CoarseRegions(regions, candidates)
     try:
         det = _finish(gray, flange, camera, border_margin_px, spacing, best, seen, cut_hint)
-        return replace(det, coarse_regions=tuple(all_regions))
+        return replace(det, coarse_regions=coarse)
     except _Ambiguous:
         raise
     except DetectionError as exc:
@@ -1371,8 +1387,9 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
     # The dark blobs at one Otsu level did not give a flange. A hole whose inner wall is lit
     # can be only partly darker than the face, split into its two dark ends, or brighter than
     # the face: the regions are searched again, one blob family at a time (a pattern must
-    # match within one).
-    regions = all_regions
+    # match within one), smallest first: a region holding a much smaller one that holds
+    # hole-like blobs is skipped (see _scan)
+    regions = coarse.all()
     holding = [c.bbox for c in regions if len(c.blobs) >= 3]
     for family in _FAMILIES:
         best, seen, cut_hint = _scan(regions, family, flange, spacing, evidence=regions,
@@ -1389,7 +1406,7 @@ def _detect_gray(gray: np.ndarray, flange: FlangeModel, border_margin_px: float,
             continue
         logger.debug("flange found with the fallback blob family %r (first pass: %s)", family,
                      first_error)
-        return replace(det, coarse_regions=tuple(regions))
+        return replace(det, coarse_regions=coarse)
     # No blob family found the holes: last, the rim first and the hole pattern's spin from the
     # image's edges (holes lit to within a few noise σ of the face; see rim_first)
     if camera is not None:
@@ -1412,12 +1429,14 @@ def detect_rim_first(gray: np.ndarray, flange: FlangeModel, camera: CameraModel,
     whose holes disagree with their edges (a lit inner wall leaves each hole a crescent whose
     blob puts the pattern's spin degrees off). ``gray``, ``source`` as for
     :func:`_detect_gray`; ``regions``: the coarse stage's regions of that image
-    (``Detection.coarse_regions``), found again when None. Raises DetectionError when no rim
-    candidate's hole pattern is accepted."""
+    (``Detection.coarse_regions``, a :class:`CoarseRegions`), found again when None. Raises
+    DetectionError when no rim candidate's hole pattern is accepted."""
     holes = flange.holes
     spacing = float(min(math.hypot(a.x - b.x, a.y - b.y)
                         for a, b in itertools.combinations(holes, 2)))
-    if regions is None:
+    if isinstance(regions, CoarseRegions):
+        regions = regions.all()
+    elif regions is None:
         if not (isinstance(source, np.ndarray) and source.dtype == np.uint8
                 and source.shape == gray.shape and min(gray.shape) >= 2):
             source = None
