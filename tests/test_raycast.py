@@ -74,6 +74,11 @@ BRANCH_TRAP_OPTIONS = RaycastOptions(
     sensor=RenderOptions(blur_sigma_px=0.907, gamma=0.487))
 
 
+def _refuse(*args, **kwargs):
+    """A detector stand-in that finds nothing (monkeypatched in to show what a path adds)."""
+    raise DetectionError("off")
+
+
 def _view(flange2cam, options, size, thickness, noise_seed=0):
     """(camera, flange, image) of one ray-traced view, its noise from ``noise_seed``."""
     camera = default_camera(*size)
@@ -409,9 +414,7 @@ def test_holes_no_blob_family_finds_are_found_rim_first(monkeypatch):
     # without it no blob family finds the holes
     from flangecal.vision import rim_first
 
-    def refuse(*args, **kwargs):
-        raise DetectionError("off")
-    monkeypatch.setattr(rim_first, "detect_by_rim", refuse)
+    monkeypatch.setattr(rim_first, "detect_by_rim", _refuse)
     with pytest.raises(DetectionError, match="no flange found"):
         detect_flange(image, camera, flange)
 
@@ -444,9 +447,7 @@ def test_a_pose_the_holes_refuse_gets_the_rim_first_second_opinion(monkeypatch):
     assert angle_between_deg(pose.flange2cam[:3, 0], _HALF_LIT_POSE[:3, 0]) < 0.05
     assert np.linalg.norm(pose.flange2cam[:3, 3] - _HALF_LIT_POSE[:3, 3]) < 0.1
 
-    def refuse(*args, **kwargs):
-        raise DetectionError("off")
-    monkeypatch.setattr(flange_pose, "detect_rim_first", refuse)
+    monkeypatch.setattr(flange_pose, "detect_rim_first", _refuse)
     with pytest.raises(DetectionError, match="does not explain the bolt holes"):
         estimate_flange_pose(image, camera, flange)
 
@@ -519,10 +520,9 @@ def test_first_passes_do_not_overturn_a_decisive_branch_choice(noise_seed):
     """The paper's pin test chooses the right branch; the first passes (one warm-up fit, one
     rejection round) score the wrong one, 25° off, about half the right one's, which used to
     decide.  They may now overturn a decisive choice only through the tight passes' close call:
-    the right branch (0.03–0.08° off; measured over five draws, three right, two ties) or, where
-    those tie, a refusal; the wrong
-    branch never, nor through the rim-first second opinion (which does not decide branches and
-    is not asked on a tie)."""
+    the right branch (0.03–0.08° off; measured over five draws, three right, two ties) or,
+    where those tie, a refusal; the wrong branch never, nor through the rim-first second
+    opinion (which does not decide branches and is not asked on a tie)."""
     camera, flange, image = _view(_NEAR_FRONTAL_LIT_POSE, _NEAR_FRONTAL_LIT, (1024, 768), 0.0,
                                   noise_seed)
     truth_normal = _NEAR_FRONTAL_LIT_POSE[:3, 2]
