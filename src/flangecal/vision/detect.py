@@ -1687,20 +1687,28 @@ def _finish(gray: np.ndarray, flange: FlangeModel, camera: CameraModel | None,
                      rim_support=float(support[0]), edge_field=edge_field)
 
 
-def _rim_edge_sigmas(edge_field: EdgeField, gray: np.ndarray, ellipse: tuple) -> float:
-    """Median |∇I·n| along ``ellipse`` (the edge field's filter) in units of the pixel noise's
-    1σ after that filter (:func:`_noise_sigma` over the ellipse's bounding box × the
-    Gaussian-derivative filter's noise gain 1 / (sqrt(8π) s²))."""
-    pts, normals, _ = ellipse_samples(ellipse, spacing_px=1.5, min_count=64)
-    strength = float(np.median(np.abs(directional_derivative(edge_field, pts, normals,
-                                                             edge_field.sigma))))
+def edge_strength_sigmas(edge_src, gray: np.ndarray, points_px, normals_px,
+                         filter_sigma_px: float) -> float:
+    """Median |∇I·n| at ``points_px`` across ``normals_px`` (a Gaussian-derivative filter of
+    ``filter_sigma_px``, from ``edge_src``: an EdgeField or the grey image) in units of the
+    pixel noise's 1σ after that filter: :func:`_noise_sigma` over the points' bounding box
+    (+8 px) × the filter's noise gain sqrt(Σg'² Σg²) = 1 / (sqrt(8π) s²)."""
+    pts = np.asarray(points_px, dtype=np.float64)
+    strength = float(np.median(np.abs(directional_derivative(edge_src, pts, normals_px,
+                                                             filter_sigma_px))))
     lo = np.floor(pts.min(axis=0)).astype(int) - 8
     hi = np.ceil(pts.max(axis=0)).astype(int) + 9
     h, w = gray.shape
     crop = gray[max(0, lo[1]):min(h, hi[1]), max(0, lo[0]):min(w, hi[0])]
     noise = max(_noise_sigma(crop), 0.25)  # an 8-bit image's quantisation at least
-    gain = 1.0 / (math.sqrt(8.0 * math.pi) * edge_field.sigma ** 2)
+    gain = 1.0 / (math.sqrt(8.0 * math.pi) * filter_sigma_px ** 2)
     return strength / (noise * gain)
+
+
+def _rim_edge_sigmas(edge_field: EdgeField, gray: np.ndarray, ellipse: tuple) -> float:
+    """:func:`edge_strength_sigmas` along ``ellipse`` at the edge field's own filter."""
+    pts, normals, _ = ellipse_samples(ellipse, spacing_px=1.5, min_count=64)
+    return edge_strength_sigmas(edge_field, gray, pts, normals, edge_field.sigma)
 
 
 def _shift_to_edges(edge_field: EdgeField, predicted: tuple, reach_px: float,

@@ -81,8 +81,8 @@ from ..flange import FlangeModel
 from ..geometry.conics import fit_conic, fit_conics_trimmed, refine_conic
 from ..geometry.transforms import (angle_between_deg, translation_cov_from_pose_cov,
                                    transform_points)
-from .detect import (BORDER_MARGIN_PX, Detection, _detect_gray, _noise_sigma, detect_rim_first,
-                     to_gray)
+from .detect import (BORDER_MARGIN_PX, Detection, _detect_gray, detect_rim_first,
+                     edge_strength_sigmas, to_gray)
 from .edges import EdgeField, directional_derivative, ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
 from .paper_method import PaperPose, paper_flange_pose
@@ -1471,10 +1471,9 @@ def _refined_pose(edge_src, camera: CameraModel, flange: FlangeModel, det: Detec
     fit, alternative = _check_holes(det.gray, edge_src, camera, flange, found, fit, alternative,
                                     name)
     ratio = _hole_interior_ratio(det.gray, camera, flange, found, fit.flange2cam)
-    lit_close = (ratio >= LIT_BORES_NOTE_RATIO and tie is not None
-                 and tie[3] < CLOSE_BRANCHES_DEG)
-    if tie is not None and (fit is kept or lit_close):
-        _check_tie(edge_src, camera, flange, found, tie, name, lit=ratio >= LIT_BORES_NOTE_RATIO)
+    if tie is not None:
+        _check_tie(edge_src, camera, flange, found, tie, name,
+                   lit=ratio >= LIT_BORES_NOTE_RATIO, switched=fit is not kept)
     before = fit
     fit, held = _refit_lit_holes(det.gray, camera, flange, found, fit, ratio)
     _check_lit_holes(edge_src, camera, flange, found, fit, ratio, name)
@@ -1769,10 +1768,11 @@ def _region_noise(gray, camera: CameraModel, flange: FlangeModel, names, flange2
 
 
 def _check_tie(edge_src, camera, flange, names, tie, image_name: str,
-               lit: bool = False) -> None:
+               lit: bool = False, switched: bool = False) -> None:
     """DetectionError when the branch that lost a near tie (``BRANCH_AMBIGUOUS_RATIO``) puts
     the holes where their edges are as well as the kept one does (fewer than
-    ``HOLE_MISPLACED_MIN`` misplaced): then nothing in the image tells the two apart.  Where
+    ``HOLE_MISPLACED_MIN`` misplaced): then nothing in the image tells the two apart.  When
+    the holes' check has ``switched`` to the other branch, the holes have settled it.  Where
     the bores are ``lit`` (``LIT_BORES_NOTE_RATIO``) and the branches are near each other
     (< ``CLOSE_BRANCHES_DEG``: a near-frontal view, whose wrong branch moves the holes by
     little) the holes cannot settle a tie at all, whichever branch the checks kept: refused (a
@@ -1781,8 +1781,8 @@ def _check_tie(edge_src, camera, flange, names, tie, image_name: str,
     apart and the wrong one's holes several px off, lit or not."""
     rival, low, high, apart = tie
     holes_can_tell = not (lit and apart < CLOSE_BRANCHES_DEG)
-    if holes_can_tell and len(_misplaced_holes(edge_src, camera, flange, names,
-                                               rival)) >= HOLE_MISPLACED_MIN:
+    if holes_can_tell and (switched or len(_misplaced_holes(
+            edge_src, camera, flange, names, rival)) >= HOLE_MISPLACED_MIN):
         return
     holes = ("both put the holes where their edges are" if holes_can_tell else
              "the holes, their bores lit nearly to the face's level, cannot tell them apart")
@@ -1797,8 +1797,8 @@ def _rim_contrast_sigmas(det: Detection, edge_src, camera: CameraModel, flange: 
                         flange2cam) -> float:
     """Median |∇I·n| along the rim that ``flange2cam`` projects (72 samples, the edge filter
     of ``EDGE_FILTER_SIGMA_PX``), in units of the pixel noise's 1σ after that filter (the
-    robust noise estimate of :func:`~flangecal.vision.detect._noise_sigma` over the rim's
-    bounding box × the filter's noise gain)."""
+    robust noise estimate over the rim's bounding box × the filter's noise gain:
+    :func:`~flangecal.vision.detect.edge_strength_sigmas`)."""
     T = np.asarray(flange2cam, dtype=np.float64)
     theta = np.linspace(0.0, 2.0 * np.pi, 73)[:-1]
     R = flange.outer_radius
@@ -1807,16 +1807,7 @@ def _rim_contrast_sigmas(det: Detection, edge_src, camera: CameraModel, flange: 
     tangent = np.roll(uv, -1, axis=0) - np.roll(uv, 1, axis=0)
     normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
     normal /= np.maximum(np.linalg.norm(normal, axis=1), 1e-12)[:, None]
-    strength = float(np.median(np.abs(directional_derivative(edge_src, uv, normal,
-                                                             EDGE_FILTER_SIGMA_PX))))
-    lo = np.floor(uv.min(axis=0)).astype(int) - 8
-    hi = np.ceil(uv.max(axis=0)).astype(int) + 9
-    h, w = det.gray.shape
-    crop = det.gray[max(0, lo[1]):min(h, hi[1]), max(0, lo[0]):min(w, hi[0])]
-    noise = max(_noise_sigma(crop), 0.25)  # an 8-bit image's quantisation at least
-    # noise gain of the Gaussian-derivative filter (σ s): sqrt(Σg'² Σg²) = 1 / (sqrt(8π) s²)
-    gain = 1.0 / (math.sqrt(8.0 * math.pi) * EDGE_FILTER_SIGMA_PX ** 2)
-    return strength / (noise * gain)
+    return edge_strength_sigmas(edge_src, det.gray, uv, normal, EDGE_FILTER_SIGMA_PX)
 
 
 def _check_rim_visible(det: Detection, edge_src, camera: CameraModel, flange: FlangeModel,
@@ -2130,11 +2121,8 @@ def _check_hole_pattern(gray, edge_src, camera, flange, names, fit: RefinedPose,
     away from ``fit``'s, the first pass is repeated from it and the better fit (``_fit_score``:
     the merged rim samples of the wrong pose do not fit a circle) is kept.
     """
-    holes = [n for n in names if n != "outer"]
-    try:
-        hole_fit = _first_pass(gray, edge_src, camera, flange, holes, fit.flange2cam,
-                               fit.edge_offset_px, image_name)
-    except DegenerateError:
+    hole_fit = _holes_only_fit(gray, edge_src, camera, flange, names, fit, image_name)
+    if hole_fit is None:
         return fit, math.nan
     holes_score = _fit_score(hole_fit)
     # the first pass's covariance leaves out the serial correlation of the edge noise
@@ -2155,17 +2143,23 @@ def _check_hole_pattern(gray, edge_src, camera, flange, names, fit: RefinedPose,
     return fit, holes_score
 
 
-def _holes_only_score(gray, edge_src, camera, flange, names, fit: RefinedPose,
-                      image_name) -> float:
-    """``_fit_score`` of the first pass over the holes' edges alone from ``fit`` (NaN when
-    too few): at a wrong branch the holes do not fit (``HOLE_BRANCH_RATIO``,
-    ``HOLE_CONFLICT_RATIO``)."""
+def _holes_only_fit(gray, edge_src, camera, flange, names, fit: RefinedPose,
+                    image_name) -> RefinedPose | None:
+    """The first pass over the holes' edges alone from ``fit`` (None when they are too few):
+    at a wrong branch the holes do not fit (``HOLE_BRANCH_RATIO``, ``HOLE_CONFLICT_RATIO``)."""
     holes = [n for n in names if n != "outer"]
     try:
-        return _fit_score(_first_pass(gray, edge_src, camera, flange, holes, fit.flange2cam,
-                                      fit.edge_offset_px, image_name))
+        return _first_pass(gray, edge_src, camera, flange, holes, fit.flange2cam,
+                           fit.edge_offset_px, image_name)
     except DegenerateError:
-        return math.nan
+        return None
+
+
+def _holes_only_score(gray, edge_src, camera, flange, names, fit: RefinedPose,
+                      image_name) -> float:
+    """``_fit_score`` of :func:`_holes_only_fit` (NaN when there is none)."""
+    hole_fit = _holes_only_fit(gray, edge_src, camera, flange, names, fit, image_name)
+    return math.nan if hole_fit is None else _fit_score(hole_fit)
 
 
 def _fit_score(fit: RefinedPose) -> float:
