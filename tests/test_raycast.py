@@ -440,7 +440,13 @@ def test_a_pose_the_holes_refuse_gets_the_rim_first_second_opinion(monkeypatch):
     over the whole turn, and its pose passes the same checks: normal, spin and centre as
     accurate as on any lamp-lit view.  Without it the image is refused."""
     camera, flange, image = _view(_HALF_LIT_POSE, _HALF_LIT, (1280, 960), 0.0)
-    assert detect_flange(image, camera, flange).rim_first_starts is None
+    det = detect_flange(image, camera, flange)
+    assert det.rim_first_starts is None
+    # the second opinion on the detection's own coarse regions is the one on a fresh search
+    from flangecal.vision.detect import detect_rim_first, to_gray
+    kept = detect_rim_first(to_gray(image), flange, camera, regions=det.coarse_regions)
+    fresh = detect_rim_first(to_gray(image), flange, camera, source=image)
+    assert np.allclose(kept.rim_first_starts[0], fresh.rim_first_starts[0])
     pose = estimate_flange_pose(image, camera, flange)
     assert pose.holes_found_rim_first and pose.rim_first_second_opinion
     assert angle_between_deg(pose.flange2cam[:3, 2], _HALF_LIT_POSE[:3, 2]) < 0.05

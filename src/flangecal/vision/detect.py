@@ -1443,7 +1443,7 @@ def detect_rim_first(gray: np.ndarray, flange: FlangeModel, camera: CameraModel,
         candidates = _candidates(gray, flange, source)
         found: list = []
         _scan(candidates, None, flange, spacing, found)
-        regions = sorted(found + list(candidates), key=lambda c: c.bbox[2] * c.bbox[3])
+        regions = CoarseRegions(found, candidates).all()
     return rim_first.detect_by_rim(gray, flange, camera, list(regions), border_margin_px,
                                    spacing)
 
