@@ -312,7 +312,7 @@ LIT_BORES_NOTE_RATIO = 0.9
 #: either polarity beside thin shadow lines, and the spin they settle on can be a degree off
 #: while each hole stays within 1.5 px.  Of 701 ray-traced views answered within 1.5 px (seeds
 #: 1–3), the 7 with bores lit to ≥ 0.9 whose second-worst hole lay > 0.75 px off were all wrong
-#: (stated σ of the spin 0.03–0.1°): six spins 0.9–1.25° off, the seventh the centre 2.4 mm;
+#: (stated σ of the spin 0.02–0.11°): six spins 0.9–1.25° off, the seventh the centre 2.4 mm;
 #: three centres 1.5–2.8 mm off.  With darker bores holes lie up to 1.2 px off at right poses
 #: (crescents of lit walls), spins ≤ 0.005° off.
 HOLE_MISPLACED_LIT_PX = 0.75
