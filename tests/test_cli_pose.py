@@ -45,8 +45,8 @@ def test_json_document_and_overlay(scene, capsys, tmp_path):
     assert e["ok"] and e["error"] is None and e["method"] == "refined"
     assert set(e) >= {"image", "ok", "error", "flange2cam", "normal_cam", "center_cam_mm", "std",
                       "rms_px", "alternative", "method", "missing_holes", "edge_offset_px",
-                      "hole_edge_offset_px", "edge_offset_held", "clipped_edge_fraction",
-                      "clipped_kept_fraction"}
+                      "hole_edge_offset_px", "tip_edge_offset_px", "edge_offset_held",
+                      "clipped_edge_fraction", "clipped_kept_fraction"}
     assert e["hole_edge_offset_px"] is None  # sim.render's dark bores: the common offset only
     assert e["edge_offset_held"] is False
     assert e["clipped_edge_fraction"] == 0.0 and e["clipped_kept_fraction"] == 0.0

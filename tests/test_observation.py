@@ -1,5 +1,7 @@
 """Tests of the edge measurement model: distances against brute force on projected circles."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -103,6 +105,34 @@ def test_inlier_masks_and_nan_rows_dropped():
     np.testing.assert_allclose(edge_residuals(flange2cam, obs), 0.0, atol=1e-6)
     with pytest.raises(ValueError):
         ce.with_inliers(np.ones(3, dtype=bool))
+
+
+def test_tip_flags_follow_the_dropped_rows_and_shift_only_the_tips():
+    """``tip`` flags are dropped with the NaN rows they belong to (and become None when no tip
+    is left); a contour's ``tip_offset_px`` shifts its tip points alone, on top of the common
+    and extra offsets, in every evaluation (PreparedEdges and edge_residuals alike)."""
+    camera = default_camera()
+    flange = paper_flange()
+    flange2cam = sample_flange2cam(np.random.default_rng(9), camera, flange)
+    name, center, radius = flange.circles()[1]  # a hole: positive residuals inwards
+    pts = _dense_contour(camera, flange2cam, center, radius, 61)[:-1]
+    tip = np.zeros(len(pts), dtype=bool)
+    tip[10:20] = True
+    pts[12] = np.nan
+    ce = make_contour_edges(camera, name, center, radius, pts, False, tip=tip)
+    assert ce.n_points == 59 and ce.tips.sum() == 9 and ce.tips[10:19].all()
+    assert make_contour_edges(camera, name, center, radius, pts[:5], False,
+                              tip=np.zeros(5, dtype=bool)).tip is None
+    with pytest.raises(ValueError, match="tip flags"):
+        make_contour_edges(camera, name, center, radius, pts, False, tip=tip[:5])
+    shifted = replace(ce, extra_offset_px=0.1, tip_offset_px=-0.3)
+    obs = FlangeObservation("t", (shifted,), np.nan)
+    res = edge_residuals(flange2cam, obs, 0.2)
+    expected = np.where(ce.tips, -(0.2 + 0.1 - 0.3), -(0.2 + 0.1))
+    np.testing.assert_allclose(res, expected, atol=1e-6)
+    np.testing.assert_allclose(PreparedEdges(obs).residuals(flange2cam, 0.2), expected,
+                               atol=1e-6)
+    np.testing.assert_array_equal(PreparedEdges(obs).tip, ce.tips)
 
 
 def _numeric_pose_jacobian(prepared, flange2cam):

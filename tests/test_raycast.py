@@ -139,29 +139,51 @@ def test_a_weak_holes_test_agreeing_with_the_pin_has_both_branches_fitted(monkey
     assert angle_between_deg(before.flange2cam[:3, 2], flange2cam[:3, 2]) > 20.0
 
 
+_NEAR_TIE_POSE = np.array([
+    [-0.92047352089, -0.37581882643, 0.10718538631, -82.80454743],
+    [-0.38828327534, 0.91057131606, -0.14176027813, 57.962922705],
+    [-0.04432375692, -0.17210487520, -0.98408095018, 360.63840620], [0.0, 0.0, 0.0, 1.0]])
+_NEAR_TIE = RaycastOptions(
+    thickness=0.0, hole_depth=12.74, wrist=False, light_cam=(24.69, 5.09, 0.0),
+    light_power=1.037, ambient=0.0929, face_albedo=0.806, wall_albedo=0.252,
+    hole_albedo=0.514, specular=0.141, shininess=9.34, background_level=0.177,
+    background_gradient=0.240,
+    sensor=RenderOptions(blur_sigma_px=0.809, gamma=0.4574, shot_noise=6800.0,
+                         read_noise=3.0))
+
+
 def test_branches_the_image_cannot_tell_apart_are_refused_not_guessed(monkeypatch):
-    """A 6.7°-tilted thin view under a light at the lens (the holes' walls lit): both
-    circle-pose branches, 13° apart, explain the edges within 2 %; the guess was the wrong
-    one with a stated σ of 0.05°."""
-    flange2cam = np.array([
-        [-0.92047352089, -0.37581882643, 0.10718538631, -82.80454743],
-        [-0.38828327534, 0.91057131606, -0.14176027813, 57.962922705],
-        [-0.04432375692, -0.17210487520, -0.98408095018, 360.63840620], [0.0, 0.0, 0.0, 1.0]])
-    options = RaycastOptions(
-        thickness=0.0, hole_depth=12.74, wrist=False, light_cam=(24.69, 5.09, 0.0),
-        light_power=1.037, ambient=0.0929, face_albedo=0.806, wall_albedo=0.252,
-        hole_albedo=0.514, specular=0.141, shininess=9.34, background_level=0.177,
-        background_gradient=0.240,
-        sensor=RenderOptions(blur_sigma_px=0.809, gamma=0.4574, shot_noise=6800.0,
-                             read_noise=3.0))
-    camera, flange, image = _view(flange2cam, options, (1024, 768), 0.0)
+    """A 6.7°-tilted thin view under a light at the lens (the holes' walls lit to 0.74 of the
+    face): with one edge offset for all edges both circle-pose branches, 13° apart, explain
+    the edges within 2 % and the image is refused; the guess was the wrong one with a stated
+    σ of 0.05°."""
+    camera, flange, image = _view(_NEAR_TIE_POSE, _NEAR_TIE, (1024, 768), 0.0)
+    monkeypatch.setattr(flange_pose, "LIT_TIPS_RATIO", np.inf)
     with pytest.raises(DetectionError, match="equally well"):
         estimate_flange_pose(image, camera, flange)
     # what the refusal prevents
     monkeypatch.setattr(flange_pose, "BRANCH_AMBIGUOUS_RATIO", 1.0)
     guess = estimate_flange_pose(image, camera, flange)
-    assert angle_between_deg(guess.flange2cam[:3, 2], flange2cam[:3, 2]) > 10.0
+    assert angle_between_deg(guess.flange2cam[:3, 2], _NEAR_TIE_POSE[:3, 2]) > 10.0
     assert guess.std["normal_deg"] < 0.2
+
+
+@pytest.mark.parametrize("noise_seed", [0, 1])
+def test_the_tips_own_offset_tells_near_tied_branches_apart(noise_seed):
+    """The same view with the holes' tips fitted with an offset of their own (step 11): the
+    right branch fits the lit walls' edges better.  In noise draws 0, 2 and 3 it is chosen
+    (normal 0.02–0.09° off, stated σ 0.06°); in 1 and 4 the margin stays below
+    BRANCH_AMBIGUOUS_RATIO and the image is refused — never the branch 13° off (forced, the
+    choice is right in all five)."""
+    camera, flange, image = _view(_NEAR_TIE_POSE, _NEAR_TIE, (1024, 768), 0.0, noise_seed)
+    try:
+        pose = estimate_flange_pose(image, camera, flange)
+    except DetectionError as exc:
+        assert noise_seed == 1 and "equally well" in str(exc)
+    else:
+        assert noise_seed == 0
+        assert pose.tip_edge_offset_px is not None and pose.tip_edge_offset_px < -0.3
+        assert angle_between_deg(pose.flange2cam[:3, 2], _NEAR_TIE_POSE[:3, 2]) < 0.2
 
 
 def test_lit_crescents_that_pull_every_hole_alike_do_not_fail_a_right_pose(monkeypatch):
@@ -223,10 +245,12 @@ def test_lit_bores_get_an_edge_offset_of_their_own(monkeypatch):
     assert pose.hole_edge_offset_px < -0.1  # the holes look larger than the rim's offset says
     assert pose.hole_interior_ratio == pytest.approx(ratio, abs=0.05)
     assert len(flange_pose.pose_notes(pose)) == (ratio >= flange_pose.LIT_BORES_NOTE_RATIO)
+    # one offset for all edges (neither the holes' own nor their tips', step 11)
     monkeypatch.setattr(flange_pose, "LIT_HOLES_RATIO", np.inf)
+    monkeypatch.setattr(flange_pose, "LIT_TIPS_RATIO", np.inf)
     common = estimate_flange_pose(image, camera, flange)
     assert (common.flange2cam[:3, 3] - flange2cam[:3, 3]) @ ray < -0.6
-    assert common.hole_edge_offset_px is None
+    assert common.hole_edge_offset_px is None and common.tip_edge_offset_px is None
 
 
 # A thin plate 464 mm away, tilted 46°, under a light at the lens: bores 8.5 mm deep lit to the
@@ -580,3 +604,59 @@ def test_lit_bores_do_not_settle_a_branch_tie(noise_seed):
         assert "circle-pose solutions" in str(exc)
     else:
         assert angle_between_deg(pose.flange2cam[:3, 2], _LIT_TIE_POSE[:3, 2]) < 0.3
+
+
+# A thin plate 426 mm away, tilted 32°, under a light 5 mm beside the lens: the 14 mm deep
+# bores show only their far wall, lit to 0.67 of the face and shaded by its angle to the view.
+_LIT_TIPS_POSE = np.array([
+    [0.6972166781698819, -0.5292185665854607, -0.4835458742073864, 41.84834803337489],
+    [-0.6974083199576386, -0.6568192124265377, -0.28672313726179544, -25.81588972421928],
+    [-0.16586301256042355, 0.5371370690695371, -0.8270267408589447, 426.0230462621704],
+    [0.0, 0.0, 0.0, 1.0]])
+_LIT_TIPS = RaycastOptions(
+    thickness=0.0, hole_depth=13.93, wrist=False, light_cam=(-0.124, 5.289, 0.0),
+    light_power=1.0623, ambient=0.14354, face_albedo=0.89883, wall_albedo=0.74073,
+    hole_albedo=0.68229, specular=0.23081, shininess=15.396, background_level=0.06481,
+    background_gradient=0.04643,
+    sensor=RenderOptions(blur_sigma_px=1.22006, gamma=0.54993, shot_noise=5033.3,
+                         read_noise=2.085))
+
+
+@pytest.mark.parametrize("noise_seed", [0, 1])
+def test_the_holes_lit_tips_get_an_edge_offset_of_their_own(noise_seed, monkeypatch):
+    """Where a lit wall is seen edge-on (each hole's tips) its shading rises inward from the
+    mouth and the edge sits outside it; with one offset for all edges the holes looked larger
+    and the flange 0.61 / 0.63 mm too near (9–11 stated σ).  The tips' own offset (fitted,
+    0.38 / 0.29 px outward) leaves −0.15 / −0.25 mm (2–4σ) and the normal as good or better."""
+    camera, flange, image = _view(_LIT_TIPS_POSE, _LIT_TIPS, (1280, 960), 0.0, noise_seed)
+    pose = estimate_flange_pose(image, camera, flange)
+    assert flange_pose.LIT_TIPS_RATIO <= pose.hole_interior_ratio < flange_pose.LIT_HOLES_RATIO
+    holes = [c for c in pose.observation.contours if c.name != "outer"]
+    assert all(c.tip is not None and 0 < c.tips.sum() < c.n_points for c in holes)
+    assert all(c.tip_offset_px < -0.15 for c in holes)
+    assert pose.tip_edge_offset_px == holes[0].tip_offset_px
+    range_error, range_sigma = _range_error_and_sigma(pose, _LIT_TIPS_POSE)
+    assert abs(range_error) < min(5 * range_sigma, 0.3), (range_error, range_sigma)
+    assert angle_between_deg(pose.flange2cam[:3, 2], _LIT_TIPS_POSE[:3, 2]) < 0.06
+    monkeypatch.setattr(flange_pose, "LIT_TIPS_RATIO", np.inf)
+    common = estimate_flange_pose(image, camera, flange)
+    assert all(c.tip is None for c in common.observation.contours)
+    assert common.tip_edge_offset_px is None
+    assert _range_error_and_sigma(common, _LIT_TIPS_POSE)[0] < -0.5
+
+
+@pytest.mark.parametrize("noise_seed", [0, 1])
+def test_unbiased_tips_keep_one_edge_offset(noise_seed):
+    """The same view under a lamp 200 mm beside the camera: the bores are lit to about half the
+    face (tips flagged) but the wall the lamp lights is not the one seen edge-on, the tips'
+    own offset is not significant (< TIP_OFFSET_SIGMAS of its σ) and the fit keeps one offset
+    for all edges: range −0.09 / −0.03 mm at σ 0.045 mm."""
+    options = dataclasses.replace(_LIT_TIPS, light_cam=(200.0, 0.0, 0.0))
+    camera, flange, image = _view(_LIT_TIPS_POSE, options, (1280, 960), 0.0, noise_seed)
+    pose = estimate_flange_pose(image, camera, flange)
+    assert flange_pose.LIT_TIPS_RATIO <= pose.hole_interior_ratio < flange_pose.LIT_HOLES_RATIO
+    assert any(c.tip is not None for c in pose.observation.contours)
+    assert pose.tip_edge_offset_px is None
+    assert all(c.tip_offset_px == 0.0 for c in pose.observation.contours)
+    range_error, range_sigma = _range_error_and_sigma(pose, _LIT_TIPS_POSE)
+    assert abs(range_error) < min(3 * range_sigma, 0.15), (range_error, range_sigma)

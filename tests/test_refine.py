@@ -216,6 +216,69 @@ def test_held_common_offset_with_the_holes_own_and_its_uncertainty_in_the_covari
                        atol=0.01 * std ** 2 * float(moved @ moved))
 
 
+def _larger_tips(seed, tip_shift_px=-0.3, hole_extra_px=0.0):
+    """(camera, flange, truth, observation, start): noise-free edge points of a thin plate
+    with a common offset of 0.3 px whose holes' tips — the samples whose outward normal lies
+    within 45° of the perpendicular to the face's tilt there — sit ``tip_shift_px`` further
+    (a lit wall seen edge-on: the edge outside the mouth), flagged as tips."""
+    from flangecal.vision.flange_pose import LIT_TIP_COS, _tilt_directions_px
+
+    rng = np.random.default_rng(seed)
+    camera = default_camera()
+    flange = paper_flange(thickness=0.0)
+    truth = sample_flange2cam(rng, camera, flange)
+    tilt = _tilt_directions_px(camera, truth, [c for _, c, _ in flange.circles()])
+    contours = []
+    for (name, center, radius), direction in zip(flange.circles(), tilt):
+        pts, outward, _ = _contour_samples(camera, truth, center, radius)
+        hole = name != "outer"
+        tip = (np.abs(outward @ direction) < LIT_TIP_COS) if hole else None
+        shift = 0.3 + (hole_extra_px + tip_shift_px * tip if hole else 0.0)
+        pts = pts + (-outward if hole else outward) * np.asarray(shift).reshape(-1, 1)
+        contours.append(make_contour_edges(camera, name, center, radius, pts, not hole,
+                                           tip=tip))
+    start = truth @ exp_pose([0.002, -0.001, 0.001, 0.2, -0.1, 0.5])
+    return camera, flange, truth, FlangeObservation("tips", tuple(contours), np.nan), start
+
+
+def test_tips_own_edge_offset_removes_the_range_bias_of_tips_that_look_larger():
+    """Holes whose tips alone sit 0.3 px further out: a common-offset fit that keeps every
+    point (in noise of their size it does) takes the holes for larger and the flange for
+    nearer (noise-free, the robust fit would reject the tips instead); with the tips' own
+    offset the pose comes out exact,
+    the 0.3 px is measured and stored with the tips (the common offset alone then reproduces
+    the fit), and it combines with the holes' own offset."""
+    camera, flange, truth, obs, start = _larger_tips(31)
+    ray = truth[:3, 3] / np.linalg.norm(truth[:3, 3])
+    common = refine_flange_pose(obs, start, loss="linear", reject_sigma=1e9, max_warmup=0)
+    assert (common.flange2cam[:3, 3] - truth[:3, 3]) @ ray < -0.1
+    assert common.tip_edge_offset_px == 0.0
+    tips = refine_flange_pose(obs, start, tip_edge_offset=True)
+    err = log_pose(truth, tips.flange2cam)
+    assert np.linalg.norm(err[:3]) < 1e-7 and np.linalg.norm(err[3:]) < 1e-4
+    assert tips.edge_offset_px == pytest.approx(0.3, abs=1e-5)
+    assert tips.tip_edge_offset_px == pytest.approx(-0.3, abs=1e-5)
+    assert np.max(np.abs(edge_residuals(tips.flange2cam, tips.observation,
+                                        tips.edge_offset_px))) < 1e-4
+    assert np.max(np.abs(edge_residuals(tips.flange2cam, obs, tips.edge_offset_px))) > 0.25
+    assert [c.tip_offset_px for c in tips.observation.contours] == \
+        pytest.approx([0.0] + [-0.3] * len(flange.holes), abs=1e-5)
+    # with the holes' own offset too (lit bores whose mouths are weak all round)
+    camera, flange, truth, obs, start = _larger_tips(32, hole_extra_px=-0.2)
+    both = refine_flange_pose(obs, start, hole_edge_offset=True, tip_edge_offset=True)
+    err = log_pose(truth, both.flange2cam)
+    assert np.linalg.norm(err[:3]) < 1e-7 and np.linalg.norm(err[3:]) < 1e-4
+    assert both.hole_edge_offset_px == pytest.approx(-0.2, abs=1e-5)
+    assert both.tip_edge_offset_px == pytest.approx(-0.3, abs=1e-5)
+    assert both.hole_edge_offset_std_px > 0
+    # without tip points the option is ignored, not a singular fit
+    plain, _ = _synthetic_observation(np.random.default_rng(3), camera, flange, truth, 0.0,
+                                      0.3, outlier_fraction=0.0, wall_mm=0.0)
+    fit = refine_flange_pose(plain, start, tip_edge_offset=True)
+    assert fit.tip_edge_offset_px == 0.0
+    assert np.linalg.norm(log_pose(truth, fit.flange2cam)[3:]) < 1e-4
+
+
 def test_abandon_score_stops_after_the_warm_up():
     """The warm-up's score estimates the result's σ · points / inliers: a threshold below it
     stops the fit, one above it leaves the fit exactly as without a threshold."""

@@ -27,7 +27,8 @@ def pose_entry(name: str, pose: FlangePose | None, error: str | None) -> dict:
                 "normal_cam": None, "center_cam_mm": None,
                 "std": {"normal_deg": None, "center_mm": None, "spin_deg": None},
                 "rms_px": None, "alternative": None, "method": None, "missing_holes": [],
-                "edge_offset_px": None, "hole_edge_offset_px": None, "edge_offset_held": None,
+                "edge_offset_px": None, "hole_edge_offset_px": None, "tip_edge_offset_px": None,
+                "edge_offset_held": None,
                 "clipped_edge_fraction": None, "clipped_kept_fraction": None}
     measured = pose.method != "paper"  # the closed form does not look for clipping
     return {"image": name, "ok": True, "error": None, "flange2cam": pose.flange2cam,
@@ -36,6 +37,7 @@ def pose_entry(name: str, pose: FlangePose | None, error: str | None) -> dict:
             "method": pose.method, "missing_holes": list(pose.missing_holes),
             "edge_offset_px": pose.edge_offset_px,
             "hole_edge_offset_px": pose.hole_edge_offset_px,
+            "tip_edge_offset_px": pose.tip_edge_offset_px,
             "edge_offset_held": bool(pose.edge_offset_held) if measured else None,
             "clipped_edge_fraction": pose.clipped_edge_fraction if measured else None,
             "clipped_kept_fraction": pose.clipped_kept_fraction if measured else None}

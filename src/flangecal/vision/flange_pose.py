@@ -34,7 +34,9 @@ Pipeline of :func:`estimate_flange_pose`:
    distance, and with the common edge offset held at the value the rim's measured blur
    predicts (:func:`predicted_edge_offset_px`) where the image noise shows a gamma-encoded
    camera, at 0 where it shows a linear one (:func:`_camera_response`), so that the holes'
-   pattern does not set it either.
+   pattern does not set it either.  Below that, from :data:`LIT_TIPS_RATIO`, a plate's holes'
+   tips (their inner wall seen edge-on, its shading moving the edge outward) get an edge
+   offset of their own in the tight pass where the image shows one.
 
 Walls.  For a flange of ``thickness`` > 0 the cylindrical side wall shows beside part of the
 rim, and its outer silhouette is a second edge near the rim; likewise each hole's inner wall
@@ -264,6 +266,27 @@ HOLE_SHIFT_WIDE_REACH_PX = 6.0
 #: p95 from 1.2–1.5 to 0.8–1.4 mm, the normals unchanged; on 720 linear views the thin lit
 #: plates' range p95 from 3.8 to 0.12 mm (docs/pose.md, step 10).
 LIT_HOLES_RATIO = 0.75
+#: On a plate (thickness 0) whose holes' interiors are lit to at least this share of the face
+#: and below LIT_HOLES_RATIO (where their sizes still set the distance), judged at the tight
+#: pass's start, each hole's samples whose outward image normal lies within acos(LIT_TIP_COS)
+#: = 45° of the perpendicular to the face's tilt there — its "tips", where the inner wall is
+#: seen edge-on — get an edge offset of their own (``refine_flange_pose(...,
+#: tip_edge_offset=True)``), kept where it differs from 0 by more than TIP_OFFSET_SIGMAS of
+#: its σ (else the tight pass is fitted again with one offset for all edges: unbiased tips'
+#: sizes help fix the distance).  A lit wall's shading rises inward from the mouth there
+#: (under a light at the lens with the cosine between wall normal and view, 0 at the tip), so
+#: the gradient maximum sits outside the mouth: at the true pose of a ray-traced plate (light
+#: at the lens, gamma 1, no noise) by 0.12–0.24 px at the tips and < 0.04 px elsewhere.  With
+#: one offset for all edges the holes looked larger and the flange nearer: on the 129
+#: ring-lit thin views with ratios 0.4–0.75 (seeds 1–5) the range error was −0.14 / −0.23 mm
+#: median (1280×960 / 1024×768, 3–4 stated σ), with the tips' offset −0.03 / −0.02 mm.  Below
+#: 0.4 the walls are dark or shadowed.  On 8 mm flanges it took the ring-lit views' range bias
+#: from −0.1 to +0.1 mm (another bias, of the rim beside the lit side wall, no longer offset)
+#: and the ray-traced paper-layout calibration's ``cam2vflange`` from 0.144 to 0.165 mm:
+#: plates only (docs/pose.md, step 11).
+LIT_TIPS_RATIO = 0.4
+LIT_TIP_COS = math.cos(math.radians(45.0))
+TIP_OFFSET_SIGMAS = 3.0
 #: 1σ (px) of the common edge offset that the rim's blur predicts
 #: (:func:`predicted_edge_offset_px`), which the lit-holes refit holds, for a plate and for a
 #: flange whose side wall shows beside the rim (the wall's own edge next to it makes the rim's
@@ -381,6 +404,10 @@ class FlangePose:
     hole_edge_offset_px : float or None
         The holes' own further shift (px) where their bores were lit and fitted with an offset
         of their own (``LIT_HOLES_RATIO``); None otherwise.
+    tip_edge_offset_px : float or None
+        The holes' tips' own further shift (px) where a plate's bores were lit and the tips'
+        own offset was fitted and significant (``LIT_TIPS_RATIO``, ``TIP_OFFSET_SIGMAS``);
+        None otherwise.
     sigma_px : float
         Edge noise 1σ (px) from the fit; NaN for the paper method.
     paper : PaperPose or None
@@ -424,6 +451,7 @@ class FlangePose:
     sigma_px: float = float("nan")
     paper: PaperPose | None = field(default=None, repr=False)
     hole_edge_offset_px: float | None = None
+    tip_edge_offset_px: float | None = None
     clipped_edge_fraction: float = 0.0
     clipped_kept_fraction: float = 0.0
     hole_interior_ratio: float = math.nan
@@ -597,19 +625,22 @@ class _Search:
     inner_probe: np.ndarray | None = None  # (M,) distance (px) of the bright-side level probe
     anchor_px: np.ndarray | None = None    # (M, 2) the projected model points (px) ...
     anchor_norm: np.ndarray | None = None  # (M, 2) ... and their normalised coordinates
+    tip: np.ndarray | None = None          # (M,) bool: a hole's edge-on tips (lit bores)
 
 
 def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, names,
                         window_px: float, edge_offset_px: float = 0.0,
                         band_margin_px: float = 1.0,
                         spacing_px: float = SAMPLE_SPACING_PX,
-                        wall_contour: bool = False, fine_filter: bool = False) -> list[_Search]:
+                        wall_contour: bool = False, fine_filter: bool = False,
+                        lit_bores: bool = False) -> list[_Search]:
     """Edge searches along the predicted contours of ``names`` for the pose ``flange2cam``
     (with ``wall_contour``, also along the side wall's back rim where it shows beside the
     face: :func:`_wall_contour_search`).  With ``fine_filter`` the samples beside no wall are
     searched at ``FINE_FILTER_SIGMA_PX`` and those beside one at ``WALL_FILTER_SIGMA_PX`` (the
     tight pass), else all at ``EDGE_FILTER_SIGMA_PX`` (the first pass only has to reach the
-    tight window: one filter scale, one search call)."""
+    tight window: one filter scale, one search call).  With ``lit_bores`` the holes' tips are
+    flagged (``_Search.tip``, ``LIT_TIPS_RATIO``)."""
     # every projection of every contour in one batch (see _circles_samples): the wall depth
     # below each circle, and the back rim's own samples for the wall contour
     chosen = [(name, center, radius) for name, center, radius in flange.circles()
@@ -623,11 +654,14 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
         outer_center, outer_radius = next((c, r) for n, c, r in chosen if n == "outer")
         batch.append((outer_center, outer_radius, -float(flange.thickness), (0.0,)))
     samples = _circles_samples(camera, flange2cam, batch, spacing_px)
-    centre = np.asarray(flange2cam, dtype=np.float64)[:3, 3]
-    view_tilt = angle_between_deg(np.asarray(flange2cam, dtype=np.float64)[:3, 2], -centre)
+    T = np.asarray(flange2cam, dtype=np.float64)
+    centre = T[:3, 3]
+    view_tilt = angle_between_deg(T[:3, 2], -centre)
+    if lit_bores:
+        tilt_dirs = _tilt_directions_px(camera, T, [c for _, c, _ in chosen])
     out = []
-    for (name, center, radius), depth, (theta, pts, n_out, k_out, extra, norm) in zip(
-            chosen, depths, samples):
+    for index, ((name, center, radius), depth, (theta, pts, n_out, k_out, extra, norm)) in \
+            enumerate(zip(chosen, depths, samples)):
         bright_inside = name == "outer"
         normals = n_out if bright_inside else -n_out
         curvature = k_out if bright_inside else -k_out
@@ -659,6 +693,8 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
             keep = hidden | wide
             # a wide filter would reach the wall's second edge: the narrow one beside a wall
             wall_near = ~hidden
+        tip = (np.abs(n_out @ tilt_dirs[index]) < LIT_TIP_COS if lit_bores and not bright_inside
+               else None)
         sel = keep & (hi > lo + 0.5)
         if fine_filter:
             narrow = wall_near | (bright_inside and depth > 0
@@ -669,13 +705,28 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
         out.append(_Search(name, np.asarray(center, float), float(radius), bright_inside,
                            pts[sel], normals[sel], curvature[sel], lo[sel], hi[sel],
                            polarity[sel], anchor_px=anchor[sel], anchor_norm=norm[sel],
-                           filter_sigma=scale[sel]))
+                           filter_sigma=scale[sel], tip=None if tip is None else tip[sel]))
         if bright_inside and with_wall:
             wall = _wall_contour_from(samples[-1], center, radius, -float(flange.thickness),
                                       window_px, band_margin_px, spacing_px)
             if wall is not None:
                 out.append(wall)
     return out
+
+
+def _tilt_directions_px(camera: CameraModel, flange2cam, centers) -> np.ndarray:
+    """Unit image direction (K, 2) in which the face normal at each flange-frame point
+    ``centers`` (K, 2) projects: the direction of the face's tilt there, along which a hole's
+    inner wall shows (zero rows where the face is seen exactly frontally: every sample of a
+    hole then counts as a tip, as its wall is seen edge-on all round)."""
+    T = np.asarray(flange2cam, dtype=np.float64)
+    xy = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    pts = np.column_stack([xy, np.zeros(len(xy))])
+    ends = transform_points(T, np.vstack([pts, pts + [0.0, 0.0, 1.0]]))
+    uv = camera.project(ends)
+    d = uv[len(xy):] - uv[:len(xy)]
+    length = np.linalg.norm(d, axis=1)
+    return np.where(length[:, None] > 1e-9, d / np.maximum(length, 1e-12)[:, None], 0.0)
 
 
 def _wall_contour_search(camera: CameraModel, flange: FlangeModel, flange2cam, center_xy,
@@ -1028,7 +1079,8 @@ def _observation(camera, gray, searches, edge_points, image_name,
             left_out, kept, clipped_px):
         c = make_contour_edges(camera, s.name, s.center_xy, s.radius, pts,
                                s.bright_inside, offset_weight=shape / scale,
-                               points_norm=norm, jac_px_from_norm=jac, plane_z_mm=s.plane_z)
+                               points_norm=norm, jac_px_from_norm=jac, plane_z_mm=s.plane_z,
+                               tip=s.tip)
         contours.append(replace(c, clipped_left_out=n_out, clipped_kept=n_kept,
                                 clipped_px=out_px) if n_out or n_kept else c)
     blur = _rim_blur_px(searches, edge_sigma_px, oks, bright, dark) if levels else math.nan
@@ -1485,6 +1537,9 @@ def _refined_pose(edge_src, camera: CameraModel, flange: FlangeModel, det: Detec
                       missing_holes=missing, observation=fit.observation,
                       edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper,
                       hole_edge_offset_px=None if fit is before else fit.hole_edge_offset_px,
+                      tip_edge_offset_px=next((c.tip_offset_px for c in fit.observation.contours
+                                               if c.tip is not None and c.tip_offset_px != 0.0),
+                                              None),
                       hole_interior_ratio=ratio, holes_found_rim_first=rim_first,
                       edge_offset_held=held, **_clipped_summary(fit.observation))
 
@@ -1916,11 +1971,17 @@ def _first_pass(gray, edge_src, camera, flange, names, flange2cam, edge_offset_p
 def _tight_pass(gray, edge_src, camera, flange, names, fit: RefinedPose,
                 image_name: str) -> RefinedPose:
     """The final fit: edges searched again in a window of ``TIGHT_SIGMAS`` × the first pass's
-    σ around its contours (all samples, the wall contour), then its consistency check."""
+    σ around its contours (all samples, the wall contour), then its consistency check.  Where
+    the bores are lit (``LIT_TIPS_RATIO``) the holes' tips get an edge offset of their own."""
     window = max(TIGHT_MIN_PX, TIGHT_SIGMAS * fit.sigma_px)
+    # lit bores whose sizes still set the distance (below LIT_HOLES_RATIO): the holes'
+    # edge-on tips get an edge offset of their own (LIT_TIPS_RATIO)
+    lit = flange.thickness <= 0 and (
+        LIT_TIPS_RATIO <= _hole_interior_ratio(gray, camera, flange, names, fit.flange2cam)
+        < LIT_HOLES_RATIO)
     fit = _refine_from(gray, edge_src, camera, flange, names, fit.flange2cam,
                        fit.edge_offset_px, window, image_name, band_margin_px=0.5,
-                       warm_start=True, wall_contour=True, fine_filter=True)
+                       warm_start=True, wall_contour=True, fine_filter=True, lit_bores=lit)
     return _check_wall_contour(fit)
 
 
@@ -2190,19 +2251,47 @@ def _cross_score(fit: RefinedPose, rival: RefinedPose) -> float:
 def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_px, window_px,
                  image_name, band_margin_px: float = 1.0, warm_start: bool = False,
                  spacing_px: float = SAMPLE_SPACING_PX, wall_contour: bool = False,
-                 abandon_score: float = math.inf, fine_filter: bool = False) -> RefinedPose:
+                 abandon_score: float = math.inf, fine_filter: bool = False,
+                 lit_bores: bool = False) -> RefinedPose:
     searches = _predicted_searches(camera, flange, flange2cam, names, window_px, edge_offset_px,
-                                   band_margin_px, spacing_px, wall_contour, fine_filter)
+                                   band_margin_px, spacing_px, wall_contour, fine_filter,
+                                   lit_bores)
     edge_points, edge_sigma = _run_searches(edge_src, searches)
     obs = _observation(camera, gray, searches, edge_points, image_name, edge_sigma)
     # from an already refined pose the residual scale is right at once: no graduated warm-up.
     # The first pass only has to bring the pose into the tight pass's window (which rejects
     # outliers again on all points): one warm-up fit and one rejection round suffice.
     # (The first pass's covariance is not used: its serial-correlation factor is skipped.)
-    return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px,
-                              max_warmup=0 if warm_start else FIRST_PASS_WARMUP,
-                              max_rounds=4 if warm_start else FIRST_PASS_ROUNDS,
-                              account_correlation=warm_start,
-                              round_tol_sigma=(WARM_ROUND_TOL_SIGMA if warm_start
-                                               else FIRST_PASS_ROUND_TOL_SIGMA),
-                              abandon_score=abandon_score)
+    def fit(tips: bool) -> RefinedPose:
+        return refine_flange_pose(obs, flange2cam, init_edge_offset_px=edge_offset_px,
+                                  max_warmup=0 if warm_start else FIRST_PASS_WARMUP,
+                                  max_rounds=4 if warm_start else FIRST_PASS_ROUNDS,
+                                  account_correlation=warm_start,
+                                  round_tol_sigma=(WARM_ROUND_TOL_SIGMA if warm_start
+                                                   else FIRST_PASS_ROUND_TOL_SIGMA),
+                                  abandon_score=abandon_score, tip_edge_offset=tips)
+
+    if not lit_bores:
+        return fit(False)
+    # lit bores: the tips' own offset, kept only where the image shows one (it costs the
+    # holes' sizes their say in the distance: where the tips are not biased, precision for
+    # nothing).  A σ of 0: too few tip points, nothing was fitted, this is the plain fit; a
+    # singular fit: the tips' points were all rejected.
+    try:
+        with_tips = fit(True)
+    except (DegenerateError, np.linalg.LinAlgError):
+        return fit(False)
+    if (with_tips.tip_edge_offset_std_px == 0.0 or abs(with_tips.tip_edge_offset_px)
+            > TIP_OFFSET_SIGMAS * with_tips.tip_edge_offset_std_px):
+        return with_tips
+    # not significant: one offset for all edges, from this fit's pose and inliers (the
+    # offset is near 0, so the plain optimum is near: the final weighted fit alone)
+    untipped = replace(with_tips.observation, contours=tuple(
+        replace(c, tip_offset_px=0.0) for c in with_tips.observation.contours))
+    try:
+        return refine_flange_pose(untipped, with_tips.flange2cam,
+                                  init_edge_offset_px=with_tips.edge_offset_px, max_warmup=0,
+                                  max_rounds=0, account_correlation=warm_start,
+                                  round_tol_sigma=WARM_ROUND_TOL_SIGMA)
+    except (DegenerateError, np.linalg.LinAlgError):
+        return fit(False)

@@ -72,6 +72,14 @@ class ContourEdges:
         were nearly all of the contour's samples — kept in it.
     clipped_px : ndarray, shape (clipped_left_out, 2), optional
         Distorted pixel positions of the left-out ones (for the overlay).
+    tip : ndarray, shape (N,), bool, optional
+        A hole's points at its edge-on tips, where a lit inner wall's shading moves the edge
+        outward by an amount of its own (``flange_pose.LIT_TIPS_RATIO``); None: no such points.
+    tip_offset_px : float
+        The tips' known further edge offset (px, default 0), on top of ``extra_offset_px``: a
+        tip point is shifted by ``(edge_offset_px + extra_offset_px + tip_offset_px) ·
+        offset_weight[i]`` towards the dark side.  The single-image fit measures it and stores
+        it here, so that every later evaluation uses it.
 
     Convention
     ----------
@@ -92,6 +100,8 @@ class ContourEdges:
     clipped_left_out: int = 0
     clipped_kept: int = 0
     clipped_px: np.ndarray | None = None
+    tip: np.ndarray | None = None
+    tip_offset_px: float = 0.0
 
     @property
     def n_points(self) -> int:
@@ -103,6 +113,13 @@ class ContourEdges:
         if self.offset_weight is None:
             return np.ones(self.n_points)
         return np.asarray(self.offset_weight, dtype=np.float64)
+
+    @property
+    def tips(self) -> np.ndarray:
+        """``tip`` (N,) bool, all False when not set."""
+        if self.tip is None:
+            return np.zeros(self.n_points, dtype=bool)
+        return np.asarray(self.tip, dtype=bool)
 
     def with_inliers(self, inliers) -> "ContourEdges":
         """A copy with another inlier mask (N,) bool."""
@@ -172,7 +189,8 @@ class FlangeObservation:
 
 def make_contour_edges(camera: CameraModel, name: str, center_xy, radius: float, points_px,
                        bright_inside: bool, offset_weight=None, points_norm=None,
-                       jac_px_from_norm=None, plane_z_mm: float = 0.0) -> ContourEdges:
+                       jac_px_from_norm=None, plane_z_mm: float = 0.0,
+                       tip=None) -> ContourEdges:
     """Build a :class:`ContourEdges` from distorted edge pixels (undistorts, adds Jacobians).
 
     Rows of ``points_px`` that are not finite (``subpixel_edges`` marks missed edges with NaN) or
@@ -200,6 +218,9 @@ def make_contour_edges(camera: CameraModel, name: str, center_xy, radius: float,
         has already computed them (for many contours at once); rows dropped with the points.
     plane_z_mm : float
         Flange-frame z of the circle's plane (0: the face; see :class:`ContourEdges`).
+    tip : array_like, shape (N,), bool, optional
+        The points at a hole's edge-on tips (see :class:`ContourEdges`); rows dropped with the
+        points.
 
     Returns
     -------
@@ -226,6 +247,11 @@ def make_contour_edges(camera: CameraModel, name: str, center_xy, radius: float,
     keep &= np.all(np.isfinite(norm), axis=1)
     px, norm = px[keep], norm[keep]
     weight = None if weight is None else weight[keep]
+    if tip is not None:
+        tip = np.asarray(tip, dtype=bool).reshape(-1)
+        if tip.shape[0] != n:
+            raise ValueError(f"contour '{name}': {tip.shape[0]} tip flags for {n} points.")
+        tip = tip[keep] if tip[keep].any() else None
     if jac is None:
         jac = camera.distort_jacobian(norm) if px.shape[0] else np.empty((0, 2, 2))
     else:
@@ -235,7 +261,7 @@ def make_contour_edges(camera: CameraModel, name: str, center_xy, radius: float,
                         radius=float(radius), points_px=px, points_norm=norm,
                         jac_px_from_norm=jac, bright_inside=bool(bright_inside),
                         inliers=np.ones(px.shape[0], dtype=bool), offset_weight=weight,
-                        plane_z_mm=float(plane_z_mm))
+                        plane_z_mm=float(plane_z_mm), tip=tip)
 
 
 # --------------------------------------------------------------------------------------------
@@ -456,11 +482,13 @@ class PreparedEdges:
     """
 
     def __init__(self, observation: FlangeObservation, inliers_only: bool = True):
-        u, v, jacs, owner, counts, weights, fixed = [], [], [], [], [], [], []
+        u, v, jacs, owner, counts, weights, fixed, tips = [], [], [], [], [], [], [], []
         for i, ce in enumerate(observation.contours):
             sel = ce.inliers if inliers_only else np.ones(ce.n_points, dtype=bool)
             weights.append(ce.offset_weights[sel])
-            fixed.append(float(ce.extra_offset_px) * weights[-1])
+            tips.append(ce.tips[sel])
+            fixed.append((float(ce.extra_offset_px) + float(ce.tip_offset_px) * tips[-1])
+                         * weights[-1])
             u.append(ce.points_norm[sel, 0])
             v.append(ce.points_norm[sel, 1])
             jacs.append(ce.jac_px_from_norm[sel])
@@ -477,6 +505,8 @@ class PreparedEdges:
         #: per-point edge-offset weights (N,): the derivative of a residual w.r.t. the offset
         #: is ``−offset_weight``
         self.offset_weight = np.concatenate(weights) if k else np.empty(0)
+        #: per-point flag (N,) of the holes' tip points (ContourEdges.tip)
+        self.tip = np.concatenate(tips) if k else np.empty(0, dtype=bool)
         #: per-point known shift (N,) px of the contours' ``extra_offset_px``; None when all 0
         self.fixed_shift = np.concatenate(fixed) if k else np.empty(0)
         if not np.any(self.fixed_shift):

@@ -61,6 +61,8 @@ _FINAL_TOL_SIGMA = 1e-3
 #: little while a class reduced to a handful of points keeps near the pooled weight.
 _NOISE_PRIOR_POINTS = 30.0
 _NOISE_MODELS = ("common", "class")
+#: Fewest tip points (``ContourEdges.tip``) for which ``tip_edge_offset`` fits their offset.
+MIN_TIP_POINTS = 12
 
 
 class FitAbandoned(Exception):
@@ -96,6 +98,9 @@ class RefinedPose:
     hole_edge_offset_px, hole_edge_offset_std_px : float
         With ``hole_edge_offset``: the holes' own further shift towards their dark side (px),
         beyond ``edge_offset_px``, and its 1σ; 0 otherwise.
+    tip_edge_offset_px, tip_edge_offset_std_px : float
+        With ``tip_edge_offset``: the holes' tip points' own further shift (px) and its 1σ; 0
+        otherwise.
     rms_px : float
         RMS residual of the inliers (px).
     sigma_px : float
@@ -131,6 +136,8 @@ class RefinedPose:
     contour_noise_correlation: tuple = ()
     hole_edge_offset_px: float = 0.0
     hole_edge_offset_std_px: float = 0.0
+    tip_edge_offset_px: float = 0.0
+    tip_edge_offset_std_px: float = 0.0
 
 
 def noise_correlation_factor(residuals_by_contour, max_lag: int = 10) -> float:
@@ -477,7 +484,8 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                        noise_model: str = "common",
                        abandon_score: float = math.inf,
                        hole_edge_offset: bool = False,
-                       edge_offset_std_px: float = 0.0) -> RefinedPose:
+                       edge_offset_std_px: float = 0.0,
+                       tip_edge_offset: bool = False) -> RefinedPose:
     """Robust maximum-likelihood flange pose from the edge points of one image.
 
     Parameters
@@ -529,6 +537,10 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         distance (only the rim's perspective and the holes' pattern do, far more weakly), so
         the distance is less precise; it is meant for holes whose edges do not behave like the
         rim's (a lit bore: :data:`flangecal.vision.flange_pose.LIT_HOLES_RATIO`).
+    tip_edge_offset : bool
+        A further offset for the holes' tip points (``ContourEdges.tip``) only, on top of the
+        others, fitted and stored in their contours' ``tip_offset_px`` (ignored when the
+        observation has fewer than ``MIN_TIP_POINTS`` tip points).
     edge_offset_std_px : float
         With ``fit_edge_offset`` False: the 1σ of the held offset (px), carried into the
         covariance along the pose's sensitivity to it, ``std² (dθ/dδ)(dθ/dδ)ᵀ``; it is also
@@ -563,11 +575,12 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     if not (math.isfinite(edge_offset_std_px) and edge_offset_std_px >= 0):
         raise ValueError(f"edge_offset_std_px is {edge_offset_std_px!r}, expected a finite "
                          f"number >= 0.")
-    n_params = 6 + int(fit_edge_offset) + int(hole_edge_offset)
     # One packing of all points serves every fit: each fit works on the rows of its inlier
     # mask, and its last evaluation (all points, at its result) gives the residuals for the
     # next rejection step and the start of the next fit, so no pose is evaluated twice.
     all_points = PreparedEdges(observation, inliers_only=False)
+    tip_edge_offset = bool(tip_edge_offset) and int(all_points.tip.sum()) >= MIN_TIP_POINTS
+    n_params = 6 + int(fit_edge_offset) + int(hole_edge_offset) + int(tip_edge_offset)
     if all_points.n < 2 * n_params:
         raise DegenerateError(f"image '{observation.image}': {all_points.n} edge points, expected "
                               f"at least {2 * n_params} for a pose fit.")
@@ -575,9 +588,14 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     common_column = -all_points.offset_weight
     in_hole = np.repeat([not c.bright_inside for c in observation.contours], all_points.counts)
     hole_column = common_column * in_hole
+    tip_column = common_column * all_points.tip
     offset_columns = np.column_stack([common_column] * fit_edge_offset
                                      + [hole_column] * hole_edge_offset
+                                     + [tip_column] * tip_edge_offset
                                      + [np.empty((all_points.n, 0))])
+    # positions in ``extra`` of the holes' and the tips' own offsets
+    hole_at = int(fit_edge_offset)
+    tip_at = hole_at + int(hole_edge_offset)
 
     offset0 = float(init_edge_offset_px)
 
@@ -586,10 +604,13 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         # a common offset that is not fitted stays at its start
         res, J6 = all_points.residuals_and_jacobian(T, extra[0] if fit_edge_offset else offset0)
         if hole_edge_offset:
-            res = res + hole_column * extra[-1]  # the common offset is in res already
+            res = res + hole_column * extra[hole_at]  # the common offset is in res already
+        if tip_edge_offset:
+            res = res + tip_column * extra[tip_at]
         return res, np.hstack([J6, offset_columns])
 
-    extra = np.array([offset0] * fit_edge_offset + [0.0] * hole_edge_offset)
+    extra = np.array([offset0] * fit_edge_offset + [0.0] * hole_edge_offset
+                     + [0.0] * tip_edge_offset)
     T = np.asarray(init_flange2cam, dtype=np.float64).copy()
     res, jac = evaluate(T, extra)
     mask = np.concatenate([c.inliers for c in observation.contours])
@@ -711,8 +732,13 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
         # the holes' own offset goes with their points, so that any later evaluation with the
         # common offset alone (edge_residuals, the joint calibration) reproduces this fit
         final_obs = replace(final_obs, contours=tuple(
-            c if c.bright_inside else replace(c, extra_offset_px=c.extra_offset_px + extra[-1])
+            c if c.bright_inside else replace(c, extra_offset_px=c.extra_offset_px
+                                              + extra[hole_at])
             for c in final_obs.contours))
+    if tip_edge_offset:
+        final_obs = replace(final_obs, contours=tuple(
+            replace(c, tip_offset_px=c.tip_offset_px + extra[tip_at]) if c.tip is not None
+            else c for c in final_obs.contours))
     return RefinedPose(flange2cam=T, cov6=cov[:6, :6],
                        edge_offset_px=offset if fit_edge_offset else float(init_edge_offset_px),
                        edge_offset_std_px=(float(np.sqrt(cov[6, 6])) if fit_edge_offset
@@ -723,6 +749,9 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
                        contour_sigma_px=tuple(float(v) for v in final.sigma[contour_class]),
                        contour_noise_correlation=tuple(float(v) for v in
                                                        final.correlation[contour_class]),
-                       hole_edge_offset_px=float(extra[-1]) if hole_edge_offset else 0.0,
-                       hole_edge_offset_std_px=(float(np.sqrt(cov[-1, -1])) if hole_edge_offset
-                                                else 0.0))
+                       hole_edge_offset_px=float(extra[hole_at]) if hole_edge_offset else 0.0,
+                       hole_edge_offset_std_px=(float(np.sqrt(cov[6 + hole_at, 6 + hole_at]))
+                                                if hole_edge_offset else 0.0),
+                       tip_edge_offset_px=float(extra[tip_at]) if tip_edge_offset else 0.0,
+                       tip_edge_offset_std_px=(float(np.sqrt(cov[6 + tip_at, 6 + tip_at]))
+                                               if tip_edge_offset else 0.0))
