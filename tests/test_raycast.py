@@ -16,6 +16,7 @@ from flangecal.sim.render import RenderOptions, render_linear
 from flangecal.vision import flange_pose, paper_method
 from flangecal.vision.detect import detect_flange
 from flangecal.vision.flange_pose import estimate_flange_pose
+from flangecal.vision.refine import refine_flange_pose
 
 
 def test_rays_are_opencvs_own_inverse_of_projectpoints():
@@ -170,20 +171,14 @@ def test_branches_the_image_cannot_tell_apart_are_refused_not_guessed(monkeypatc
 
 @pytest.mark.parametrize("noise_seed", [0, 1])
 def test_the_tips_own_offset_tells_near_tied_branches_apart(noise_seed):
-    """The same view with the holes' tips fitted with an offset of their own (step 11): the
-    right branch fits the lit walls' edges better.  In noise draws 0, 2 and 3 it is chosen
-    (normal 0.02–0.09° off, stated σ 0.06°); in 1 and 4 the margin stays below
-    BRANCH_AMBIGUOUS_RATIO and the image is refused — never the branch 13° off (forced, the
-    choice is right in all five)."""
+    """The same view with the holes' tips fitted with an offset of their own (step 11), each
+    branch scored on both branches' points under its own model: the right branch fits the
+    lit walls' edges better and is chosen in all of five noise draws (normal 0.02–0.13° off,
+    stated σ 0.06–0.075°), never the one 13° off."""
     camera, flange, image = _view(_NEAR_TIE_POSE, _NEAR_TIE, (1024, 768), 0.0, noise_seed)
-    try:
-        pose = estimate_flange_pose(image, camera, flange)
-    except DetectionError as exc:
-        assert noise_seed == 1 and "equally well" in str(exc)
-    else:
-        assert noise_seed == 0
-        assert pose.tip_edge_offset_px is not None and pose.tip_edge_offset_px < -0.3
-        assert angle_between_deg(pose.flange2cam[:3, 2], _NEAR_TIE_POSE[:3, 2]) < 0.2
+    pose = estimate_flange_pose(image, camera, flange)
+    assert pose.tip_edge_offset_px is not None and pose.tip_edge_offset_px < -0.3
+    assert angle_between_deg(pose.flange2cam[:3, 2], _NEAR_TIE_POSE[:3, 2]) < 0.2
 
 
 def test_lit_crescents_that_pull_every_hole_alike_do_not_fail_a_right_pose(monkeypatch):
@@ -645,18 +640,61 @@ def test_the_holes_lit_tips_get_an_edge_offset_of_their_own(noise_seed, monkeypa
     assert _range_error_and_sigma(common, _LIT_TIPS_POSE)[0] < -0.5
 
 
-@pytest.mark.parametrize("noise_seed", [0, 1])
-def test_unbiased_tips_keep_one_edge_offset(noise_seed):
+@pytest.mark.parametrize("noise_seed", [1, 2])
+def test_unbiased_tips_keep_one_edge_offset(noise_seed, monkeypatch):
     """The same view under a lamp 200 mm beside the camera: the bores are lit to about half the
-    face (tips flagged) but the wall the lamp lights is not the one seen edge-on, the tips'
-    own offset is not significant (< TIP_OFFSET_SIGMAS of its σ) and the fit keeps one offset
-    for all edges: range −0.09 / −0.03 mm at σ 0.045 mm."""
+    face (tips flagged) but the wall the lamp lights is not the one seen edge-on; the tips' own
+    offset is fitted, comes out within 0.3σ of 0 (TIP_OFFSET_SIGMAS is 3) and is dropped: one
+    offset for all edges, range −0.033 / −0.044 mm at σ 0.046 / 0.039 mm."""
+    fits = []
+
+    def recording(*args, **kwargs):
+        fit = refine_flange_pose(*args, **kwargs)
+        fits.append((kwargs.get("tip_edge_offset", False), fit))
+        return fit
+
+    monkeypatch.setattr(flange_pose, "refine_flange_pose", recording)
     options = dataclasses.replace(_LIT_TIPS, light_cam=(200.0, 0.0, 0.0))
     camera, flange, image = _view(_LIT_TIPS_POSE, options, (1280, 960), 0.0, noise_seed)
     pose = estimate_flange_pose(image, camera, flange)
     assert flange_pose.LIT_TIPS_RATIO <= pose.hole_interior_ratio < flange_pose.LIT_HOLES_RATIO
     assert any(c.tip is not None for c in pose.observation.contours)
+    tip_fits = [f for tips, f in fits if tips and f.tip_edge_offset_std_px > 0]
+    assert tip_fits and all(abs(f.tip_edge_offset_px) < 1.0 * f.tip_edge_offset_std_px
+                            for f in tip_fits)
     assert pose.tip_edge_offset_px is None
     assert all(c.tip_offset_px == 0.0 for c in pose.observation.contours)
     range_error, range_sigma = _range_error_and_sigma(pose, _LIT_TIPS_POSE)
     assert abs(range_error) < min(3 * range_sigma, 0.15), (range_error, range_sigma)
+
+
+def test_a_tips_offset_fitted_to_a_few_surviving_tips_is_not_kept(monkeypatch):
+    """Tip samples that are not edges of the mouth at all (here every one moved 3–10 px at
+    random): the robust fit rejects most of them, and an offset fitted to the few that
+    survive passed its 3σ test at 30–80σ on synthetic points; with fewer than
+    TIP_MIN_INLIER_SHARE of the tips its inliers the fit keeps one offset for all edges."""
+    rng = np.random.default_rng(4)
+    observation = flange_pose._observation
+
+    def scrambled(*args, **kwargs):
+        obs = observation(*args, **kwargs)
+        contours = []
+        for c in obs.contours:
+            if c.tip is not None:
+                pts = c.points_px.copy()
+                k = int(c.tips.sum())
+                angle = rng.uniform(0, 2 * np.pi, k)
+                pts[c.tips] += rng.uniform(3, 10, k)[:, None] * np.column_stack(
+                    [np.cos(angle), np.sin(angle)])
+                c = dataclasses.replace(c, points_px=pts, points_norm=camera.undistort(pts),
+                                        jac_px_from_norm=camera.distort_jacobian(
+                                            camera.undistort(pts)))
+            contours.append(c)
+        return dataclasses.replace(obs, contours=tuple(contours))
+
+    camera, flange, image = _view(_LIT_TIPS_POSE, _LIT_TIPS, (1280, 960), 0.0, 0)
+    monkeypatch.setattr(flange_pose, "_observation", scrambled)
+    pose = estimate_flange_pose(image, camera, flange)
+    assert any(c.tip is not None for c in pose.observation.contours)
+    assert pose.tip_edge_offset_px is None
+    assert angle_between_deg(pose.flange2cam[:3, 2], _LIT_TIPS_POSE[:3, 2]) < 0.1

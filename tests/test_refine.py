@@ -271,6 +271,12 @@ def test_tips_own_edge_offset_removes_the_range_bias_of_tips_that_look_larger():
     assert both.hole_edge_offset_px == pytest.approx(-0.2, abs=1e-5)
     assert both.tip_edge_offset_px == pytest.approx(-0.3, abs=1e-5)
     assert both.hole_edge_offset_std_px > 0
+    # the common offset held: the tips' offset is still measured
+    held = refine_flange_pose(obs, start, init_edge_offset_px=0.3, fit_edge_offset=False,
+                              hole_edge_offset=True, tip_edge_offset=True)
+    assert held.tip_edge_offset_px == pytest.approx(-0.3, abs=1e-5)
+    assert held.hole_edge_offset_px == pytest.approx(-0.2, abs=1e-5)
+    assert both.tip_edge_offset_std_px > 0 and common.tip_edge_offset_std_px == 0.0
     # without tip points the option is ignored, not a singular fit
     plain, _ = _synthetic_observation(np.random.default_rng(3), camera, flange, truth, 0.0,
                                       0.3, outlier_fraction=0.0, wall_mm=0.0)

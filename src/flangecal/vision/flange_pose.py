@@ -88,7 +88,7 @@ from .detect import (BORDER_MARGIN_PX, Detection, _detect_gray, detect_rim_first
 from .edges import EdgeField, directional_derivative, ellipse_samples, subpixel_edges
 from .observation import FlangeObservation, PreparedEdges, edge_residuals, make_contour_edges
 from .paper_method import PaperPose, paper_flange_pose
-from .refine import FitAbandoned, RefinedPose, refine_flange_pose
+from .refine import MIN_TIP_POINTS, FitAbandoned, RefinedPose, refine_flange_pose
 from .rim_first import hole_rims_px
 
 logger = logging.getLogger(__name__)
@@ -272,8 +272,9 @@ LIT_HOLES_RATIO = 0.75
 #: = 45° of the perpendicular to the face's tilt there — its "tips", where the inner wall is
 #: seen edge-on — get an edge offset of their own (``refine_flange_pose(...,
 #: tip_edge_offset=True)``), kept where it differs from 0 by more than TIP_OFFSET_SIGMAS of
-#: its σ (else the tight pass is fitted again with one offset for all edges: unbiased tips'
-#: sizes help fix the distance).  A lit wall's shading rises inward from the mouth there
+#: its σ and explaining at least TIP_MIN_INLIER_SHARE of the tip samples (else the final
+#: weighted fit is repeated with one offset for all edges: unbiased tips' sizes help fix the
+#: distance).  A lit wall's shading rises inward from the mouth there
 #: (under a light at the lens with the cosine between wall normal and view, 0 at the tip), so
 #: the gradient maximum sits outside the mouth: at the true pose of a ray-traced plate (light
 #: at the lens, gamma 1, no noise) by 0.12–0.24 px at the tips and < 0.04 px elsewhere.  With
@@ -287,6 +288,8 @@ LIT_HOLES_RATIO = 0.75
 LIT_TIPS_RATIO = 0.4
 LIT_TIP_COS = math.cos(math.radians(45.0))
 TIP_OFFSET_SIGMAS = 3.0
+#: ... and only where at least this share of the tip samples are inliers of that fit.
+TIP_MIN_INLIER_SHARE = 0.5
 #: 1σ (px) of the common edge offset that the rim's blur predicts
 #: (:func:`predicted_edge_offset_px`), which the lit-holes refit holds, for a plate and for a
 #: flange whose side wall shows beside the rim (the wall's own edge next to it makes the rim's
@@ -717,8 +720,8 @@ def _predicted_searches(camera: CameraModel, flange: FlangeModel, flange2cam, na
 def _tilt_directions_px(camera: CameraModel, flange2cam, centers) -> np.ndarray:
     """Unit image direction (K, 2) in which the face normal at each flange-frame point
     ``centers`` (K, 2) projects: the direction of the face's tilt there, along which a hole's
-    inner wall shows (zero rows where the face is seen exactly frontally: every sample of a
-    hole then counts as a tip, as its wall is seen edge-on all round)."""
+    inner wall shows (zero rows where the normal there points through the camera centre:
+    every sample of such a hole counts as a tip, its wall seen edge-on all round)."""
     T = np.asarray(flange2cam, dtype=np.float64)
     xy = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
     pts = np.column_stack([xy, np.zeros(len(xy))])
@@ -1537,9 +1540,7 @@ def _refined_pose(edge_src, camera: CameraModel, flange: FlangeModel, det: Detec
                       missing_holes=missing, observation=fit.observation,
                       edge_offset_px=fit.edge_offset_px, sigma_px=fit.sigma_px, paper=paper,
                       hole_edge_offset_px=None if fit is before else fit.hole_edge_offset_px,
-                      tip_edge_offset_px=next((c.tip_offset_px for c in fit.observation.contours
-                                               if c.tip is not None and c.tip_offset_px != 0.0),
-                                              None),
+                      tip_edge_offset_px=_tip_offset_of(fit.observation) or None,
                       hole_interior_ratio=ratio, holes_found_rim_first=rim_first,
                       edge_offset_held=held, **_clipped_summary(fit.observation))
 
@@ -1671,8 +1672,12 @@ def _refit_lit_holes(gray, camera: CameraModel, flange: FlangeModel, names, fit:
                  else 0.0 if response == "linear" else math.nan)
     held = math.isfinite(predicted)
 
+    # the holes' own offset replaces the tips' (step 11), which the tight pass may have fitted
+    # where its start read the bores just below LIT_HOLES_RATIO
+    untipped = _with_tip_offset(fit.observation, 0.0)
+
     def refit(hold: bool) -> RefinedPose:
-        return refine_flange_pose(fit.observation, fit.flange2cam,
+        return refine_flange_pose(untipped, fit.flange2cam,
                                   init_edge_offset_px=predicted if hold else fit.edge_offset_px,
                                   fit_edge_offset=not hold,
                                   edge_offset_std_px=(predicted_offset_std_px(flange) if hold
@@ -2228,6 +2233,19 @@ def _fit_score(fit: RefinedPose) -> float:
     return fit.sigma_px * fit.n_points / max(fit.n_inliers, 1)
 
 
+def _with_tip_offset(observation: FlangeObservation, tip_offset_px: float) -> FlangeObservation:
+    """``observation`` with every contour's stored tips' offset (``ContourEdges.tip_offset_px``)
+    set to ``tip_offset_px``."""
+    return replace(observation, contours=tuple(replace(c, tip_offset_px=float(tip_offset_px))
+                                               for c in observation.contours))
+
+
+def _tip_offset_of(observation: FlangeObservation) -> float:
+    """The tips' offset stored with ``observation`` (0 where none was fitted)."""
+    return next((c.tip_offset_px for c in observation.contours
+                 if c.tip is not None and c.tip_offset_px != 0.0), 0.0)
+
+
 def _cross_score(fit: RefinedPose, rival: RefinedPose) -> float:
     """Lower is better: the mean truncated squared residual of ``fit``'s pose over the edge
     points of both fits' observations (inliers and rejected alike), in units of the smaller of
@@ -2240,7 +2258,9 @@ def _cross_score(fit: RefinedPose, rival: RefinedPose) -> float:
     sigma = max(min(fit.sigma_px, rival.sigma_px), 1e-6)
     clip = CROSS_SCORE_CLIP_SIGMAS ** 2
     total, count = 0.0, 0
-    for obs in (fit.observation, rival.observation):
+    # the rival's points under this fit's own model: its tips' offset, not the rival's
+    for obs in (fit.observation,
+                _with_tip_offset(rival.observation, _tip_offset_of(fit.observation))):
         res = edge_residuals(fit.flange2cam, obs, fit.edge_offset_px, inliers_only=False) / sigma
         res = res[np.isfinite(res)]
         total += float(np.sum(np.minimum(res * res, clip)))
@@ -2281,7 +2301,15 @@ def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_
         with_tips = fit(True)
     except (DegenerateError, np.linalg.LinAlgError):
         return fit(False)
-    if (with_tips.tip_edge_offset_std_px == 0.0 or abs(with_tips.tip_edge_offset_px)
+    if with_tips.tip_edge_offset_std_px == 0.0:
+        return with_tips
+    tips = [(c.tips, c.inliers) for c in with_tips.observation.contours if c.tip is not None]
+    tip_inliers = sum(int(np.count_nonzero(t & i)) for t, i in tips)
+    # kept where it explains most tip samples (an offset fitted to the few that survive the
+    # rejection is meaningless) and differs from 0 by more than its noise
+    if (tip_inliers >= max(MIN_TIP_POINTS, TIP_MIN_INLIER_SHARE
+                           * sum(int(np.count_nonzero(t)) for t, _ in tips))
+            and abs(with_tips.tip_edge_offset_px)
             > TIP_OFFSET_SIGMAS * with_tips.tip_edge_offset_std_px):
         return with_tips
     # not significant: one offset for all edges, from this fit's pose and inliers (the
