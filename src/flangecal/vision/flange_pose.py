@@ -2314,10 +2314,9 @@ def _refine_from(gray, edge_src, camera, flange, names, flange2cam, edge_offset_
         return with_tips
     # not significant: one offset for all edges, from this fit's pose and inliers (the
     # offset is near 0, so the plain optimum is near: the final weighted fit alone)
-    untipped = replace(with_tips.observation, contours=tuple(
-        replace(c, tip_offset_px=0.0) for c in with_tips.observation.contours))
     try:
-        return refine_flange_pose(untipped, with_tips.flange2cam,
+        return refine_flange_pose(_with_tip_offset(with_tips.observation, 0.0),
+                                  with_tips.flange2cam,
                                   init_edge_offset_px=with_tips.edge_offset_px, max_warmup=0,
                                   max_rounds=0, account_correlation=warm_start,
                                   round_tol_sigma=WARM_ROUND_TOL_SIGMA)
