@@ -588,7 +588,7 @@ def refine_flange_pose(observation: FlangeObservation, init_flange2cam, *,
     common_column = -all_points.offset_weight
     in_hole = np.repeat([not c.bright_inside for c in observation.contours], all_points.counts)
     hole_column = common_column * in_hole
-    tip_column = common_column * all_points.tip
+    tip_column = common_column * all_points.tip if tip_edge_offset else None
     offset_columns = np.column_stack([common_column] * fit_edge_offset
                                      + [hole_column] * hole_edge_offset
                                      + [tip_column] * tip_edge_offset
